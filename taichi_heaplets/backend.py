@@ -1,0 +1,123 @@
+"""The one place ``ti.init`` is called.
+
+``init(arch="auto", precision="f32", threads=None)`` starts Taichi on the asked
+backend and reports the arch actually obtained: ``TI_ARCH`` in the environment
+overrides the argument, and "auto" falls back to the CPU when no GPU is present.
+Calling it again with the same settings does nothing; other settings reset Taichi
+(every field allocated before is then gone, so build Simulations after init).
+"""
+from __future__ import annotations
+
+import logging
+import os
+from dataclasses import dataclass
+
+import taichi as ti
+
+log = logging.getLogger("taichi_heaplets")
+
+ARCHS = ("auto", "cpu", "gpu", "cuda", "vulkan")
+PRECISIONS = ("f32", "f64")
+
+
+@dataclass(frozen=True)
+class Backend:
+    """What ``init`` obtained."""
+
+    arch: str          # the arch Taichi runs on: "x64", "arm64", "cuda", "vulkan", ...
+    precision: str     # "f32" or "f64"
+    threads: int | None
+    requested: str     # the arch asked for
+
+    @property
+    def is_gpu(self) -> bool:
+        return self.arch not in ("x64", "arm64")
+
+    @property
+    def real(self):
+        return ti.f64 if self.precision == "f64" else ti.f32
+
+
+_current: Backend | None = None
+_settings: tuple | None = None
+
+
+def _arch_of(name: str):
+    return {"auto": None, "cpu": ti.cpu, "gpu": ti.gpu, "cuda": ti.cuda, "vulkan": ti.vulkan}[name]
+
+
+def init(arch: str = "auto", precision: str = "f32", threads: int | None = None,
+         debug: bool = False) -> Backend:
+    """Start Taichi. Returns the Backend obtained (arch as Taichi reports it).
+
+    arch       "auto" (a GPU when there is one, else the CPU), "cpu", "gpu", "cuda", "vulkan".
+    precision  "f32" (default) or "f64": the type of the height field and its arithmetic.
+    threads    CPU threads (None: all cores). Sweep workers should set it.
+    """
+    global _current, _settings
+    if arch not in ARCHS:
+        raise ValueError(f"arch = {arch!r} is not allowed; choose one of {', '.join(map(repr, ARCHS))}")
+    if precision not in PRECISIONS:
+        raise ValueError(f"precision = {precision!r} is not allowed; choose 'f32' or 'f64'")
+    if threads is not None and (isinstance(threads, bool) or int(threads) != threads or threads < 1):
+        raise ValueError(f"threads = {threads!r} is out of range; allowed: None or an integer >= 1")
+    settings = (arch, precision, threads, debug, os.environ.get("TI_ARCH"))
+    if _current is not None and settings == _settings:
+        return _current
+    if _current is not None:
+        ti.reset()
+    kwargs = dict(default_fp=ti.f64 if precision == "f64" else ti.f32, default_ip=ti.i32,
+                  debug=debug, log_level=ti.WARN)
+    if threads is not None:
+        kwargs["cpu_max_num_threads"] = int(threads)
+    if arch == "auto" and "TI_ARCH" not in os.environ:
+        # Probe for a CUDA device through the driver itself: asking Taichi for ti.gpu
+        # on a machine without one can crash the process (seen with Taichi 1.7.4).
+        requested = ti.cuda if _cuda_device() else ti.cpu
+    else:
+        requested = _arch_of(arch) or ti.cpu
+    ti.init(arch=requested, **kwargs)
+    got = str(ti.lang.impl.current_cfg().arch).split(".")[-1]
+    _current = Backend(arch=got, precision=precision, threads=threads, requested=arch)
+    _settings = settings
+    if "TI_ARCH" in os.environ:
+        log.warning("TI_ARCH=%s overrides arch=%r", os.environ["TI_ARCH"], arch)
+    log.info("taichi_heaplets running on arch=%s (asked %s), precision=%s, threads=%s",
+             got, arch, precision, threads or "all")
+    return _current
+
+
+def current() -> Backend:
+    """The Backend in use; starts ``init("auto")`` if none was asked for."""
+    if _current is None:
+        return init("auto")
+    return _current
+
+
+def available_archs() -> list[str]:
+    """The archs this machine offers, probed through the drivers (Taichi is not started)."""
+    import ctypes
+    out = ["cpu"]
+    if _cuda_device():
+        out.append("cuda")
+    try:
+        ctypes.CDLL("libvulkan.so.1")
+        out.append("vulkan")
+    except OSError:
+        pass
+    return out
+
+
+def auto_arch() -> str:
+    """The arch that ``init("auto")`` picks here."""
+    return "cuda" if _cuda_device() else "cpu"
+
+
+def _cuda_device() -> bool:
+    try:
+        import ctypes
+        lib = ctypes.CDLL("libcuda.so.1")
+        n = ctypes.c_int(0)
+        return lib.cuInit(0) == 0 and lib.cuDeviceGetCount(ctypes.byref(n)) == 0 and n.value > 0
+    except OSError:
+        return False

@@ -1,0 +1,123 @@
+"""The relaxation dn/dt = -div J, J = -eta (beta |grad n|^2 - 1) grad n where
+|grad n| > s_c (Eq. J), as a conservative face-flux stencil, double-buffered.
+
+Fluxes live on the faces between two sites. The gradient on a face is the normal
+difference plus the transverse gradient averaged over the face's two sites (without
+it heaps relax into diamonds). Each site gathers its four faces; a face computed
+from either side is the same expression on the same values, so no atomics are
+needed and mass is conserved to round-off.
+
+dt adapts to the steepest face: eta*dt = c / (4 max(3 beta s_max^2 - 1, 2)). With
+c <= 3 every update is a convex combination of a site and its neighbours (the
+weights are eta (beta g^2 - 1) dt), so n stays >= 0 and the maximum never rises.
+
+One iteration is two passes: the largest face slope s_max of each replica, then
+the update. A replica whose s_max <= s_c + tolerance is relaxed: from then on its
+field is only copied, so when it stops does not depend on how many iterations are
+fused into one launch or on the other replicas of a batch. The host looks at the
+``done`` flags only between launches.
+"""
+import taichi as ti
+
+from .lattice import down, up
+
+
+@ti.func
+def face_x(n: ti.template(), r, i, j, ip, jp, jm, beta, sc2):
+    """(beta g^2 - 1) g_normal on the face between (i, j) and (ip, j), or 0 below s_c; and g^2."""
+    gn = n[r, ip, j] - n[r, i, j]
+    gt = 0.25 * ((n[r, i, jp] - n[r, i, jm]) + (n[r, ip, jp] - n[r, ip, jm]))
+    g2 = gn * gn + gt * gt
+    f = 0.0
+    if g2 > sc2:
+        f = (beta * g2 - 1.0) * gn
+    return f, g2
+
+
+@ti.func
+def face_y(n: ti.template(), r, i, j, jp, ip, im, beta, sc2):
+    """The same on the face between (i, j) and (i, jp)."""
+    gn = n[r, i, jp] - n[r, i, j]
+    gt = 0.25 * ((n[r, ip, j] - n[r, im, j]) + (n[r, ip, jp] - n[r, im, jp]))
+    g2 = gn * gn + gt * gt
+    f = 0.0
+    if g2 > sc2:
+        f = (beta * g2 - 1.0) * gn
+    return f, g2
+
+
+@ti.func
+def max_slope2(src: ti.template(), smax2: ti.template(), done: ti.template(), p: ti.template(),
+               rows: ti.template(), beta: float, sc2: float):
+    R, N, M = src.shape
+    W = ti.static(src.shape[2] if rows else 1)
+    for r, i, jb in ti.ndrange(R, N, M // W):
+        if done[r] == 0:
+            local = 0.0
+            ip = up(i, N)
+            im = down(i, N)
+            for jj in range(W):
+                j = jb * W + jj
+                jp = up(j, M)
+                jm = down(j, M)
+                _fe, ge = face_x(src, r, i, j, ip, jp, jm, beta, sc2)
+                _fn, gnn = face_y(src, r, i, j, jp, ip, im, beta, sc2)
+                local = ti.max(local, ti.max(ge, gnn))
+            ti.atomic_max(smax2[p, r], local)
+
+
+@ti.func
+def update(src: ti.template(), dst: ti.template(), smax2: ti.template(), done: ti.template(),
+           iters: ti.template(), last2: ti.template(), p: ti.template(), rows: ti.template(),
+           beta: float, sc2: float, thr2: float, safety: float):
+    R, N, M = src.shape
+    W = ti.static(src.shape[2] if rows else 1)
+    for r, i, jb in ti.ndrange(R, N, M // W):
+        s2 = smax2[p, r]
+        conv = s2 <= thr2
+        if i == 0 and jb == 0:
+            if done[r] == 0:
+                last2[r] = s2
+                if not conv:
+                    iters[r] += 1
+            done[r] = 1 if conv else 0
+            smax2[1 - p, r] = 0.0
+        c = safety / (4.0 * ti.max(3.0 * beta * s2 - 1.0, 2.0))
+        ip = up(i, N)
+        im = down(i, N)
+        for jj in range(W):
+            j = jb * W + jj
+            if conv:
+                dst[r, i, j] = src[r, i, j]
+            else:
+                jp = up(j, M)
+                jm = down(j, M)
+                fe, _ge = face_x(src, r, i, j, ip, jp, jm, beta, sc2)
+                fw, _gw = face_x(src, r, im, j, i, jp, jm, beta, sc2)
+                fn, _gn = face_y(src, r, i, j, jp, ip, im, beta, sc2)
+                fs, _gs = face_y(src, r, i, jm, j, ip, im, beta, sc2)
+                dst[r, i, j] = src[r, i, j] + c * ((fe - fw) + (fn - fs))
+
+
+@ti.kernel
+def reset(smax2: ti.template(), done: ti.template(), iters: ti.template(), last2: ti.template()):
+    for p, r in smax2:
+        smax2[p, r] = 0.0
+    for r in done:
+        done[r] = 0
+        iters[r] = 0
+        last2[r] = 0.0
+
+
+@ti.kernel
+def relax_block(a: ti.template(), b: ti.template(), smax2: ti.template(), done: ti.template(),
+                iters: ti.template(), last2: ti.template(), K: ti.template(), rows: ti.template(),
+                beta: float, sc2: float, thr2: float, safety: float):
+    """K iterations in one launch, a -> b -> a -> ...; K even leaves the result in ``a``."""
+    for t in ti.static(range(K)):
+        if ti.static(t % 2 == 0):
+            max_slope2(a, smax2, done, 0, rows, beta, sc2)
+            update(a, b, smax2, done, iters, last2, 0, rows, beta, sc2, thr2, safety)
+        else:
+            max_slope2(b, smax2, done, 1, rows, beta, sc2)
+            update(b, a, smax2, done, iters, last2, 1, rows, beta, sc2, thr2, safety)

@@ -1,0 +1,40 @@
+"""Small lattice helpers shared by the kernels: periodic neighbours, local maxima."""
+import taichi as ti
+
+
+@ti.func
+def up(i, n):
+    """i + 1 on a ring of n sites."""
+    return i + 1 if i + 1 < n else 0
+
+
+@ti.func
+def down(i, n):
+    """i - 1 on a ring of n sites."""
+    return i - 1 if i > 0 else n - 1
+
+
+@ti.func
+def wrap(i, n):
+    """Any integer offset index onto [0, n)."""
+    return i % n  # Taichi's % on integers follows Python: the result has the sign of n
+
+
+@ti.func
+def is_local_max(n: ti.template(), r, i, j):
+    """n[r, i, j] >= each of its 8 neighbours (periodic). Plateaus count as maxima."""
+    N = n.shape[1]
+    M = n.shape[2]
+    h = n[r, i, j]
+    ok = True
+    for di, dj in ti.static(((-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1, 1))):
+        if n[r, wrap(i + di, N), wrap(j + dj, M)] > h:
+            ok = False
+    return ok
+
+
+@ti.func
+def is_finite(h):
+    """Bit test of the exponent (fast-math may drop NaN comparisons)."""
+    bits = ti.bit_cast(ti.cast(h, ti.f64), ti.u64)
+    return (bits & ti.u64(0x7FF0000000000000)) != ti.u64(0x7FF0000000000000)

@@ -1,0 +1,96 @@
+"""One tap: the take-off velocity dv (Eq. dv) and the hop scatter (Eq. R_max).
+
+A site with dv > 0 sends all its grains away: floor(n) unit grains and one parcel
+of the fractional rest. Each hops in a uniform direction phi with a range R uniform
+in [0, R_max), R_max = xi*dv**2, and lands on the nearest site, wrapped periodically
+(for any R_max, also one many times the lattice). Landings are added into an int64
+fixed-point buffer in units of 2**-32 grain: integer adds commute, so a tap is
+bitwise reproducible on any thread count and mass is exact. The parcel is rounded
+down to that unit; the remainder (< 2**-32 grain) stays on its site.
+
+``scatter`` reads n, keeps what stays in ``out`` (scratch), then writes the new
+field back into n, so n stays the one buffer that holds the state.
+
+Loops run over blocks of ``W`` sites along a row (``rows=True``: W = a whole row,
+for CPUs; ``rows=False``: one site per thread, for GPUs); counts are reduced per
+block before one atomic add.
+"""
+import math
+
+import taichi as ti
+
+from .rng import site_key, stream_key, uniform
+
+FIXED_ONE = 2 ** 32
+FIXED_UNIT = 2.0 ** -32
+FIXED_ONE_F = 2.0 ** 32
+TWO_PI = 2.0 * math.pi
+
+
+@ti.func
+def take_off_velocity(h, n_top, a_eff, p_sin):
+    """dv = A_eff/n - (n_T - n) p sin(theta_c) for n > 1, A_eff - (...) for n <= 1."""
+    kick = a_eff / h if h > 1.0 else a_eff
+    return kick - (n_top - h) * p_sin
+
+
+@ti.func
+def land(i, dx, N):
+    """Index of the site nearest to i + dx on a ring of N sites."""
+    t = ti.floor(ti.cast(i, float) + dx + 0.5)
+    t = t - N * ti.floor(t / N)
+    a = ti.cast(t, ti.i32)
+    if a >= N:
+        a -= N
+    if a < 0:
+        a += N
+    return a
+
+
+@ti.kernel
+def dv_field(n: ti.template(), nT: ti.template(), a_eff: ti.template(), dv: ti.template(),
+             p_sin: float):
+    for r, i, j in n:
+        dv[r, i, j] = take_off_velocity(n[r, i, j], nT[r, i, j], a_eff[r], p_sin)
+
+
+@ti.kernel
+def scatter(n: ti.template(), nT: ti.template(), out: ti.template(), acc: ti.template(),
+            a_eff: ti.template(), seed: ti.template(), unstable: ti.template(),
+            tap_index: ti.u32, hop_scale: float, p_sin: float,
+            screened: ti.template(), rows: ti.template()):
+    R, N, M = n.shape
+    W = ti.static(n.shape[2] if rows else 1)
+    for I in ti.grouped(acc):
+        acc[I] = ti.i64(0)
+    for r in unstable:
+        unstable[r] = 0
+    for r, i, jb in ti.ndrange(R, N, M // W):
+        key0 = stream_key(seed[r], tap_index)
+        count = 0
+        for jj in range(W):
+            j = jb * W + jj
+            h = n[r, i, j]
+            top = nT[r, i, j] if ti.static(screened) else h
+            dv = take_off_velocity(h, top, a_eff[r], p_sin)
+            base = h
+            if dv > 0.0 and h > 0.0:
+                count += 1
+                rmax = hop_scale * dv * dv
+                key = site_key(key0, i * M + j)
+                whole = ti.cast(ti.floor(h), ti.i32)
+                frac = ti.cast(h, ti.f64) - ti.cast(whole, ti.f64)
+                q = ti.cast(ti.floor(frac * ti.f64(FIXED_ONE_F)), ti.i64)
+                base = ti.cast(frac - ti.cast(q, ti.f64) * FIXED_UNIT, float)
+                grains = whole + (1 if q > 0 else 0)
+                for g in range(grains):
+                    phi = TWO_PI * uniform(key, 2 * g)
+                    hop = rmax * uniform(key, 2 * g + 1)
+                    a = land(i, hop * ti.cos(phi), N)
+                    b = land(j, hop * ti.sin(phi), M)
+                    amount = ti.i64(FIXED_ONE) if g < whole else q
+                    ti.atomic_add(acc[r, a, b], amount)
+            out[r, i, j] = base
+        ti.atomic_add(unstable[r], count)
+    for r, i, j in n:
+        n[r, i, j] = ti.cast(ti.cast(out[r, i, j], ti.f64) + ti.cast(acc[r, i, j], ti.f64) * FIXED_UNIT, float)

@@ -1,0 +1,165 @@
+"""Model and solver parameters: frozen dataclasses, validated on construction.
+
+Names are the paper's words; the symbol of each is given in its docstring.
+Every check raises ``ValueError`` naming the parameter, the value and the
+allowed range, so a bad scene fails before any work is done.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields, replace
+from typing import Any
+
+PEAK_RULES = ("nearest", "window", "ascent")
+INTENSITY_READINGS = ("figures", "printed")
+
+
+def _real(name: str, value: Any) -> float:
+    try:
+        x = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be a real number, got {value!r}") from None
+    if isinstance(value, bool):
+        raise ValueError(f"{name} must be a real number, got {value!r}")
+    if not math.isfinite(x):
+        raise ValueError(f"{name} must be finite, got {value!r}")
+    return x
+
+
+def check_range(name: str, value: Any, lo: float | None = None, hi: float | None = None,
+                lo_open: bool = False, hi_open: bool = False) -> float:
+    """Return ``value`` as a float if it lies in the stated range, else raise ValueError."""
+    x = _real(name, value)
+    bad = (lo is not None and (x < lo or (lo_open and x == lo))) or \
+          (hi is not None and (x > hi or (hi_open and x == hi)))
+    if bad:
+        left = "(" if lo_open else "["
+        right = ")" if hi_open else "]"
+        lo_s = "-inf" if lo is None else f"{lo:g}"
+        hi_s = "inf" if hi is None else f"{hi:g}"
+        raise ValueError(f"{name} = {value!r} is out of range; allowed: {left}{lo_s}, {hi_s}{right}")
+    return x
+
+
+def check_int(name: str, value: Any, lo: int | None = None, hi: int | None = None) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int,)) and not (
+            hasattr(value, "__index__")):
+        raise ValueError(f"{name} must be an integer, got {value!r}")
+    x = int(value)
+    if (lo is not None and x < lo) or (hi is not None and x > hi):
+        lo_s = "-inf" if lo is None else str(lo)
+        hi_s = "inf" if hi is None else str(hi)
+        raise ValueError(f"{name} = {value!r} is out of range; allowed: integers in [{lo_s}, {hi_s}]")
+    return x
+
+
+def check_choice(name: str, value: Any, choices: tuple[str, ...]) -> str:
+    if value not in choices:
+        raise ValueError(f"{name} = {value!r} is not allowed; choose one of {', '.join(map(repr, choices))}")
+    return value
+
+
+class _Params:
+    """Shared helpers for the parameter dataclasses."""
+
+    def replace(self, **changes):
+        return replace(self, **changes)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {f.name: getattr(self, f.name) for f in fields(self)}
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any], where: str = ""):
+        names = {f.name for f in fields(cls)}
+        unknown = sorted(set(d) - names)
+        if unknown:
+            raise ValueError(f"unknown key{'s' if len(unknown) > 1 else ''} {', '.join(map(repr, unknown))}"
+                             f"{' in ' + where if where else ''}; allowed: {', '.join(sorted(names))}")
+        return cls(**d)
+
+
+@dataclass(frozen=True)
+class ModelParams(_Params):
+    """Parameters of the Goh & Jacobs model.
+
+    tapping_intensity   A, the dimensionless tap strength (Eq. dv); >= 0.
+    hop_scale           xi, with R_max = xi * dv**2 (Eq. R_max); >= 0.
+    screening           p, the avalanche screening factor of Eq. mass; >= 0.
+    angle_of_repose     theta_c in (0, pi/2); critical slope s_c = tan(theta_c),
+                        beta = 1 / tan(theta_c)**2.
+    avalanche_rate      eta > 0, the rate of the current J (Eq. J); it sets only the
+                        relaxation time unit.
+    peak_rule           how n_T, "the altitude of the nearest peak", is found:
+                        "nearest" (height of the nearest 8-neighbour local maximum),
+                        "window" (largest n within the square of half-width
+                        ``peak_radius``), or "ascent" (top reached by steepest ascent).
+    peak_radius         half-width r of the "window" rule; integer >= 1.
+    intensity_reading   "figures": dv = A*nbar/n, which reproduces the paper's figures
+                        and its transition near A = 18; "printed": dv = A/n as printed.
+    """
+
+    tapping_intensity: float
+    hop_scale: float = 0.2207
+    screening: float = 5.0
+    angle_of_repose: float = math.pi / 6
+    avalanche_rate: float = 1.0
+    peak_rule: str = "nearest"
+    peak_radius: int = 1
+    intensity_reading: str = "figures"
+
+    def __post_init__(self):
+        set_ = object.__setattr__
+        set_(self, "tapping_intensity", check_range("tapping_intensity (A)", self.tapping_intensity, lo=0))
+        set_(self, "hop_scale", check_range("hop_scale (xi)", self.hop_scale, lo=0))
+        set_(self, "screening", check_range("screening (p)", self.screening, lo=0))
+        set_(self, "angle_of_repose", check_range("angle_of_repose (theta_c)", self.angle_of_repose,
+                                                  lo=0, hi=math.pi / 2, lo_open=True, hi_open=True))
+        set_(self, "avalanche_rate", check_range("avalanche_rate (eta)", self.avalanche_rate,
+                                                 lo=0, lo_open=True))
+        check_choice("peak_rule", self.peak_rule, PEAK_RULES)
+        set_(self, "peak_radius", check_int("peak_radius", self.peak_radius, lo=1, hi=1024))
+        check_choice("intensity_reading", self.intensity_reading, INTENSITY_READINGS)
+
+    @property
+    def critical_slope(self) -> float:
+        """s_c = tan(theta_c) = 1/sqrt(beta)."""
+        return math.tan(self.angle_of_repose)
+
+    @property
+    def beta(self) -> float:
+        """beta = 1/tan(theta_c)**2."""
+        return 1.0 / math.tan(self.angle_of_repose) ** 2
+
+    def effective_intensity(self, mean_thickness: float) -> float:
+        """The numerator of dv: A*nbar ("figures") or A ("printed")."""
+        if self.intensity_reading == "figures":
+            return self.tapping_intensity * mean_thickness
+        return self.tapping_intensity
+
+
+@dataclass(frozen=True)
+class SolverParams(_Params):
+    """Numerical settings of the relaxation (the avalanche current J).
+
+    dt_safety           c in dt = c / (4*eta*max(3*beta*s_max**2 - 1, 2)); in (0, 3].
+                        c <= 3 keeps every update a convex combination of neighbours,
+                        so n never goes negative and the maximum never rises.
+    slope_tolerance     relaxed when no face slope exceeds s_c by more than this; > 0.
+    check_interval      iterations fused into one kernel launch between host checks of
+                        convergence (each check is one small device-to-host copy); >= 1.
+    max_iterations      cap on iterations of one relaxation; a relaxation that hits it
+                        warns (RelaxationWarning) and leaves the field where it got to.
+    """
+
+    dt_safety: float = 1.0
+    slope_tolerance: float = 1e-3
+    check_interval: int = 16
+    max_iterations: int = 200_000
+
+    def __post_init__(self):
+        set_ = object.__setattr__
+        set_(self, "dt_safety", check_range("dt_safety", self.dt_safety, lo=0, hi=3, lo_open=True))
+        set_(self, "slope_tolerance", check_range("slope_tolerance", self.slope_tolerance,
+                                                  lo=0, lo_open=True))
+        set_(self, "check_interval", check_int("check_interval", self.check_interval, lo=1, hi=256))
+        set_(self, "max_iterations", check_int("max_iterations", self.max_iterations, lo=1))

@@ -1,0 +1,249 @@
+"""NumPy twins of the Taichi kernels: the tests' oracle and the benchmarks' baseline.
+
+Each function works on one lattice ``n`` of shape (N, M) (no replica axis) and
+follows its kernel operation for operation, in the dtype of ``n``, so the two agree
+to round-off (bit for bit where no transcendental function is involved).
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+NEIGHBOURS = ((-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1, 1))
+GOLDEN = np.uint32(0x9E3779B9)
+FIXED_ONE = 2 ** 32
+FIXED_UNIT = 2.0 ** -32
+
+
+# ---------------------------------------------------------------- random numbers
+def hash32(x) -> np.ndarray:
+    """lowbias32, the twin of ``kernels.rng.hash32``."""
+    x = np.asarray(x).astype(np.uint32, copy=True)
+    with np.errstate(over="ignore"):
+        x ^= x >> np.uint32(16)
+        x *= np.uint32(0x7FEB352D)
+        x ^= x >> np.uint32(15)
+        x *= np.uint32(0x846CA68B)
+        x ^= x >> np.uint32(16)
+    return x
+
+
+def stream_key(seed: int, tap: int) -> np.uint32:
+    with np.errstate(over="ignore"):
+        return hash32(np.uint32(seed) ^ hash32(np.uint32(tap & 0xFFFFFFFF) + GOLDEN))
+
+
+def site_key(key, site) -> np.ndarray:
+    return hash32(np.uint32(key) ^ hash32(site))
+
+
+def uniform(key, counter, dtype=np.float32) -> np.ndarray:
+    h = hash32(np.asarray(key, dtype=np.uint32) ^ hash32(counter))
+    return (h >> np.uint32(8)).astype(dtype) * dtype(1.0 / 16777216.0)
+
+
+INITIAL_TAP = 0xFFFFFFFF  # the stream of the initial random state
+
+
+def initial_heights(shape, seed: int, dtype=np.float32, high: float = 5.0) -> np.ndarray:
+    """The paper's initial state before relaxation: n uniform in [0, high] per site."""
+    N, M = shape
+    key = stream_key(seed, INITIAL_TAP)
+    u = uniform(site_key(key, np.arange(N * M, dtype=np.uint32)), 0, dtype=np.float64)
+    return (high * u).reshape(N, M).astype(dtype)
+
+
+# ---------------------------------------------------------------- peaks
+def local_maxima(n: np.ndarray) -> np.ndarray:
+    """n >= each of its 8 periodic neighbours."""
+    ok = np.ones(n.shape, dtype=bool)
+    for di, dj in NEIGHBOURS:
+        ok &= np.roll(n, (-di, -dj), axis=(0, 1)) <= n
+    return ok
+
+
+def peak_nearest(n: np.ndarray) -> np.ndarray:
+    """Height of the nearest local maximum (min-image distance; ties: the higher)."""
+    N, M = n.shape
+    pi, pj = np.nonzero(local_maxima(n))
+    ph = n[pi, pj]
+    out = np.empty_like(n)
+    ii, jj = np.indices((N, M))
+    for a in range(N):
+        di = np.abs(pi[None, :] - ii[a][:, None]) % N
+        di = np.minimum(di, N - di)
+        dj = np.abs(pj[None, :] - jj[a][:, None]) % M
+        dj = np.minimum(dj, M - dj)
+        d2 = di * di + dj * dj
+        dmin = d2.min(axis=1, keepdims=True)
+        h = np.where(d2 == dmin, ph[None, :], -np.inf).max(axis=1)
+        out[a] = np.maximum(h.astype(n.dtype), n[a])
+    return out
+
+
+def peak_window(n: np.ndarray, radius: int = 1) -> np.ndarray:
+    out = n.copy()
+    for di in range(-radius, radius + 1):
+        for dj in range(-radius, radius + 1):
+            out = np.maximum(out, np.roll(n, (-di, -dj), axis=(0, 1)))
+    return out
+
+
+def ascent_pointers(n: np.ndarray) -> np.ndarray:
+    """Flat index of each site's highest strictly higher neighbour (itself if none)."""
+    N, M = n.shape
+    ii, jj = np.indices((N, M))
+    best = (ii * M + jj).ravel().copy()
+    h = n.ravel().copy()
+    for di, dj in NEIGHBOURS:
+        a = (ii + di) % N
+        b = (jj + dj) % M
+        hn = n[a, b].ravel()
+        better = hn > h
+        h = np.where(better, hn, h)
+        best = np.where(better, (a * M + b).ravel(), best)
+    return best.reshape(N, M)
+
+
+def pointer_rounds(size: int) -> int:
+    """Jumps p <- p[p] needed for chains of up to ``size`` sites."""
+    return max(1, math.ceil(math.log2(max(size, 2)))) + 1
+
+
+def peak_ascent(n: np.ndarray) -> np.ndarray:
+    p = ascent_pointers(n).ravel()
+    for _ in range(pointer_rounds(n.size)):
+        p = p[p]
+    return n.ravel()[p].reshape(n.shape)
+
+
+def peak_heights(n: np.ndarray, rule: str = "nearest", radius: int = 1) -> np.ndarray:
+    if rule == "nearest":
+        return peak_nearest(n)
+    if rule == "window":
+        return peak_window(n, radius)
+    if rule == "ascent":
+        return peak_ascent(n)
+    raise ValueError(f"peak_rule = {rule!r} is not allowed; choose 'nearest', 'window' or 'ascent'")
+
+
+# ---------------------------------------------------------------- tap
+def take_off_velocity(n: np.ndarray, n_top: np.ndarray, a_eff: float, p_sin: float) -> np.ndarray:
+    dt = n.dtype.type
+    a = dt(a_eff)
+    safe = np.where(n > 1, n, dt(1))
+    kick = np.where(n > 1, a / safe, a)
+    return kick - (n_top - n) * dt(p_sin)
+
+
+def _land(i, dx, size, dtype):
+    t = np.floor(i.astype(dtype) + dx + dtype(0.5))
+    t = t - dtype(size) * np.floor(t / dtype(size))
+    a = t.astype(np.int64)
+    a = np.where(a >= size, a - size, a)
+    return np.where(a < 0, a + size, a)
+
+
+def scatter(n: np.ndarray, dv: np.ndarray, hop_scale: float, seed: int, tap: int) -> tuple[np.ndarray, int]:
+    """Redistribute every grain of the sites with dv > 0. Returns (new n, unstable count)."""
+    N, M = n.shape
+    dtype = n.dtype.type
+    unstable = (dv > 0) & (n > 0)
+    out = n.copy()
+    acc = np.zeros((N, M), dtype=np.int64)
+    si, sj = np.nonzero(unstable)
+    if si.size:
+        h = n[si, sj]
+        whole = np.floor(h).astype(np.int64)
+        frac = h.astype(np.float64) - whole.astype(np.float64)
+        q = np.floor(frac * FIXED_ONE).astype(np.int64)
+        out[si, sj] = (frac - q.astype(np.float64) * FIXED_UNIT).astype(dtype)
+        grains = whole + (q > 0)
+        site = np.repeat(np.arange(si.size), grains)
+        g = np.arange(grains.sum()) - np.repeat(np.cumsum(grains) - grains, grains)
+        keys = site_key(stream_key(seed, tap), (si * M + sj).astype(np.uint32))[site]
+        dvs = dv[si, sj][site]
+        rmax = dtype(hop_scale) * dvs * dvs
+        phi = dtype(2.0 * math.pi) * uniform(keys, (2 * g).astype(np.uint32), dtype)
+        hop = rmax * uniform(keys, (2 * g + 1).astype(np.uint32), dtype)
+        a = _land(si[site], hop * np.cos(phi), N, dtype)
+        b = _land(sj[site], hop * np.sin(phi), M, dtype)
+        amount = np.where(g < whole[site], np.int64(FIXED_ONE), q[site])
+        np.add.at(acc, (a, b), amount)
+    new = (out.astype(np.float64) + acc.astype(np.float64) * FIXED_UNIT).astype(dtype)
+    return new, int(si.size)
+
+
+def tap(n: np.ndarray, model, seed: int, tap_index: int, mean: float | None = None) -> tuple[np.ndarray, int]:
+    """One whole tap of one lattice under ``model`` (a ModelParams)."""
+    mean = float(n.astype(np.float64).mean()) if mean is None else mean
+    if model.screening > 0:
+        top = peak_heights(n, model.peak_rule, model.peak_radius)
+    else:
+        top = n
+    p_sin = model.screening * math.sin(model.angle_of_repose)
+    dv = take_off_velocity(n, top, model.effective_intensity(mean), p_sin)
+    return scatter(n, dv, model.hop_scale, seed, tap_index)
+
+
+# ---------------------------------------------------------------- avalanche
+def _faces(n, beta, sc2):
+    """(beta g^2 - 1) g_normal on every x-face (i+1/2, j) and y-face (i, j+1/2), and g^2."""
+    dt = n.dtype.type
+    ip = np.roll(n, -1, axis=0)
+    jp = np.roll(n, -1, axis=1)
+    cy = np.roll(n, -1, axis=1) - np.roll(n, 1, axis=1)        # n[i, j+1] - n[i, j-1]
+    cx = np.roll(n, -1, axis=0) - np.roll(n, 1, axis=0)        # n[i+1, j] - n[i-1, j]
+    gnx = ip - n
+    gtx = dt(0.25) * (cy + np.roll(cy, -1, axis=0))
+    g2x = gnx * gnx + gtx * gtx
+    gny = jp - n
+    gty = dt(0.25) * (cx + np.roll(cx, -1, axis=1))
+    g2y = gny * gny + gty * gty
+    fx = np.where(g2x > dt(sc2), (dt(beta) * g2x - dt(1)) * gnx, dt(0))
+    fy = np.where(g2y > dt(sc2), (dt(beta) * g2y - dt(1)) * gny, dt(0))
+    return fx, fy, g2x, g2y
+
+
+def max_slope(n: np.ndarray) -> float:
+    """Largest face slope |grad n| (normal difference with the averaged transverse part)."""
+    _, _, g2x, g2y = _faces(n, 1.0, 0.0)
+    return float(np.sqrt(max(g2x.max(), g2y.max())))
+
+
+def avalanche_iteration(n: np.ndarray, beta: float, sc2: float, thr2: float, safety: float):
+    """One explicit step. Returns (new n, converged-before-step, s_max^2 of the input)."""
+    dt = n.dtype.type
+    fx, fy, g2x, g2y = _faces(n, beta, sc2)
+    s2 = max(g2x.max(), g2y.max())
+    if s2 <= dt(thr2):
+        return n.copy(), True, s2
+    c = dt(safety) / (dt(4.0) * max(dt(3.0) * dt(beta) * s2 - dt(1.0), dt(2.0)))
+    new = n + c * ((fx - np.roll(fx, 1, axis=0)) + (fy - np.roll(fy, 1, axis=1)))
+    return new, False, s2
+
+
+def relax(n: np.ndarray, model, solver) -> tuple[np.ndarray, int]:
+    """Relax until no face slope exceeds s_c + tolerance. Returns (field, iterations)."""
+    sc = model.critical_slope
+    args = (model.beta, sc * sc, (sc + solver.slope_tolerance) ** 2, solver.dt_safety)
+    iterations = 0
+    while iterations < solver.max_iterations:
+        n, done, _ = avalanche_iteration(n, *args)
+        if done:
+            break
+        iterations += 1
+    return n, iterations
+
+
+# ---------------------------------------------------------------- measures
+def measures(n: np.ndarray, mean: float | None = None) -> dict[str, float]:
+    """mass, l = sum n^2 / sum n, V = l^3, the largest face slope, peaks above ``mean``."""
+    d = n.astype(np.float64)
+    mass = float(d.sum())
+    sq = float((d * d).sum())
+    l = sq / mass if mass > 0 else 0.0
+    mean = n.dtype.type(mass / n.size if mean is None else mean)
+    peaks = int((local_maxima(n) & (n > mean)).sum())
+    return {"mass": mass, "l": l, "V": l ** 3, "max_slope": max_slope(n), "peaks": peaks}

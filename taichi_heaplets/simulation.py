@@ -1,0 +1,383 @@
+"""Simulation: the height field n(x, k) of one lattice or a batch of replicas, and
+the tap -> relax cycle of the model.
+
+Fields have a leading replica axis (R, N, M) from the start. A Simulation made
+without ``replicas=`` is one lattice: ``heights()`` is (N, M) and each history
+column is 1-D. With ``replicas=R`` (or a list of models or seeds) ``heights()`` is
+(R, N, M) and history columns are (taps, R); every replica has its own seed and
+tapping intensity and evolves exactly as it would alone.
+"""
+from __future__ import annotations
+
+import math
+import time
+import warnings
+from dataclasses import dataclass
+from typing import Any, Callable, Iterable, Sequence
+
+import numpy as np
+import taichi as ti
+
+from . import backend as _backend
+from . import reference as _ref
+from .kernels import avalanche as _av
+from .kernels import peaks as _pk
+from .kernels import reductions as _red
+from .kernels import tap as _tap
+from .params import ModelParams, SolverParams, check_int
+
+MEASURES = ("k", "mass", "l", "V", "max_slope", "unstable_fraction", "peaks", "iterations", "seconds")
+MAX_MASS = 2.0 ** 30   # grains per replica: the fixed-point scatter holds 2**31 on one site
+
+
+class RelaxationWarning(UserWarning):
+    """A relaxation stopped at ``SolverParams.max_iterations`` before it converged."""
+
+
+class SimulationError(RuntimeError):
+    """The run guard found a NaN, a negative height or a mass drift; names the tap."""
+
+
+@dataclass(frozen=True)
+class Guard:
+    """Checks made after every tap of ``run``: heights finite and >= 0, and the relative
+    mass drift from the start of the run below ``mass_drift`` (None: by precision,
+    1e-3 in f32 and 1e-9 in f64)."""
+
+    enabled: bool = True
+    mass_drift: float | None = None
+
+
+def _shape(shape) -> tuple[int, int]:
+    if isinstance(shape, (int, np.integer)) and not isinstance(shape, bool):
+        shape = (shape, shape)
+    try:
+        N, M = shape
+    except (TypeError, ValueError):
+        raise ValueError(f"shape = {shape!r} is not allowed; give (N, M) or N, with N, M >= 1") from None
+    return (check_int("shape[0] (N)", N, lo=1, hi=2 ** 15), check_int("shape[1] (M)", M, lo=1, hi=2 ** 15))
+
+
+def _models(model, R: int | None) -> list[ModelParams]:
+    if isinstance(model, ModelParams):
+        return [model] * (R or 1)
+    models = list(model)
+    if not models or not all(isinstance(m, ModelParams) for m in models):
+        raise ValueError("model must be a ModelParams or a non-empty sequence of them")
+    if R is not None and len(models) != R:
+        raise ValueError(f"model: {len(models)} ModelParams given for replicas = {R}")
+    first = models[0].replace(tapping_intensity=0.0)
+    for m in models[1:]:
+        if m.replace(tapping_intensity=0.0) != first:
+            raise ValueError("model: replicas of one Simulation may differ only in tapping_intensity; "
+                             "run other parameters as separate Simulations")
+    return models
+
+
+def _seeds(seed, R: int) -> list[int]:
+    if isinstance(seed, (int, np.integer)) and not isinstance(seed, bool):
+        seeds = [int(seed) + r for r in range(R)]
+    else:
+        seeds = [int(s) for s in seed]
+        if len(seeds) != R:
+            raise ValueError(f"seed: {len(seeds)} seeds given for {R} replicas")
+    for s in seeds:
+        check_int("seed", s, lo=0, hi=2 ** 32 - 1)
+    return seeds
+
+
+def check_heights(a, shape: tuple[int, ...], name: str = "heights") -> np.ndarray:
+    """Validate a height array: real dtype, the given shape, finite, >= 0."""
+    a = np.asarray(a)
+    if a.dtype.kind not in "fiu" or a.dtype == np.float16:
+        raise ValueError(f"{name}: dtype {a.dtype} is not allowed; give a real or integer array")
+    if a.shape != shape:
+        raise ValueError(f"{name}: shape {a.shape} does not match the lattice; expected {shape}")
+    if a.dtype.kind == "f":
+        bad = ~np.isfinite(a)
+        if bad.any():
+            idx = tuple(int(x) for x in np.argwhere(bad)[0])
+            raise ValueError(f"{name}: {int(bad.sum())} non-finite value(s), first {a[idx]!r} at {idx}; "
+                             "heights must be finite and >= 0")
+    if (a < 0).any():
+        idx = tuple(int(x) for x in np.argwhere(a < 0)[0])
+        raise ValueError(f"{name}: {int((a < 0).sum())} negative value(s), first {a[idx]!r} at {idx}; "
+                         "heights must be >= 0")
+    return a
+
+
+class Simulation:
+    """A tapped granular layer on an N x M periodic lattice (the paper's model).
+
+    shape       (N, M) or N for N x N.
+    model       ModelParams, or a sequence of them (one per replica; they may differ only
+                in tapping_intensity).
+    solver      SolverParams of the relaxation (default SolverParams()).
+    seed        int (replica r gets seed + r) or one seed per replica, each in [0, 2**32).
+    replicas    None for one lattice, or the number R of replicas in the batch.
+    initial     None: the paper's state (uniform in [0, 5] from the seed, then relaxed);
+                or an array (N, M) or (R, N, M) taken as it is.
+    """
+
+    def __init__(self, shape, model: ModelParams | Sequence[ModelParams], solver: SolverParams | None = None,
+                 *, seed: int | Sequence[int] = 0, replicas: int | None = None,
+                 initial: np.ndarray | None = None):
+        N, M = _shape(shape)
+        if replicas is not None:
+            replicas = check_int("replicas", replicas, lo=1, hi=2 ** 16)
+        if replicas is None and not isinstance(model, ModelParams):
+            replicas = len(list(model))
+        if replicas is None and not isinstance(seed, (int, np.integer)):
+            replicas = len(list(seed))
+        self.batched = replicas is not None
+        R = replicas or 1
+        self.models = _models(model, R)
+        self.model = self.models[0]
+        self.solver = solver if solver is not None else SolverParams()
+        if not isinstance(self.solver, SolverParams):
+            raise ValueError("solver must be a SolverParams")
+        self.seeds = _seeds(seed, R)
+        self.shape = (R, N, M)
+        self.k = 0
+        self.backend = _backend.current()
+        self._rows = not self.backend.is_gpu
+        self._real = self.backend.real
+        self._np_real = np.float64 if self.backend.precision == "f64" else np.float32
+        self._allocate()
+        self.last_iterations = np.zeros(R, dtype=np.int64)
+        self.last_unstable = np.zeros(R, dtype=np.int64)
+        if initial is None:
+            start = np.stack([_ref.initial_heights((N, M), s, self._np_real) for s in self.seeds])
+            self.set_heights(start if self.batched else start[0])
+            self.relax()
+        else:
+            self.set_heights(initial)
+
+    # ------------------------------------------------------------ allocation
+    def _allocate(self):
+        R, N, M = self.shape
+        real = self._real
+        self._n = ti.field(real, shape=self.shape)
+        self._m = ti.field(real, shape=self.shape)
+        self._acc = ti.field(ti.i64, shape=self.shape)
+        self._screened = self.model.screening > 0
+        rule = self.model.peak_rule
+        self._top = ti.field(real, shape=self.shape) if self._screened else None
+        self._peak = ti.field(ti.i8, shape=self.shape) if self._screened and rule == "nearest" else None
+        if self._screened and rule == "ascent":
+            self._ptr = (ti.field(ti.i32, shape=self.shape), ti.field(ti.i32, shape=self.shape))
+        else:
+            self._ptr = None
+        self._a_eff = ti.field(real, shape=R)
+        self._mean = ti.field(real, shape=R)
+        self._seed = ti.field(ti.u32, shape=R)
+        self._unstable = ti.field(ti.i32, shape=R)
+        self._smax2 = ti.field(real, shape=(2, R))
+        self._done = ti.field(ti.i32, shape=R)
+        self._iters = ti.field(ti.i32, shape=R)
+        self._last2 = ti.field(real, shape=R)
+        self._out = ti.field(ti.f64, shape=(R, _red.NCOLS))
+        self._seed.from_numpy(np.asarray(self.seeds, dtype=np.uint32))
+
+    # ------------------------------------------------------------ state
+    @property
+    def replicas(self) -> int:
+        return self.shape[0]
+
+    @property
+    def lattice(self) -> tuple[int, int]:
+        return self.shape[1:]
+
+    def heights(self, replica: int | None = None) -> np.ndarray:
+        """A numpy copy of n(x, k): (N, M) for one lattice, (R, N, M) for a batch."""
+        a = self._n.to_numpy()
+        if replica is not None:
+            return a[replica]
+        return a if self.batched else a[0]
+
+    def set_heights(self, heights) -> None:
+        """Replace the field. (N, M) sets every replica; (R, N, M) one field each."""
+        R, N, M = self.shape
+        a = np.asarray(heights)
+        expected = (R, N, M) if self.batched else (N, M)
+        a = check_heights(a, a.shape if a.shape in ((N, M), (R, N, M)) else expected)
+        if a.ndim == 2:
+            a = np.broadcast_to(a, self.shape)
+        a = np.ascontiguousarray(a, dtype=self._np_real)
+        mass = a.astype(np.float64).sum(axis=(1, 2))
+        if (mass > MAX_MASS).any():
+            raise ValueError(f"heights: total mass {mass.max():.4g} grains exceeds the allowed {MAX_MASS:.4g} "
+                             "per replica (the range of the exact fixed-point scatter)")
+        self._n.from_numpy(a)
+        self.mean_thickness = mass / (N * M)
+        self._mean.from_numpy(self.mean_thickness.astype(self._np_real))
+        self._a_eff.from_numpy(np.array([m.effective_intensity(nb) for m, nb in zip(self.models, self.mean_thickness)],
+                                        dtype=self._np_real))
+        self.initial_mass = mass
+
+    # ------------------------------------------------------------ the model
+    def peak_heights(self) -> np.ndarray | None:
+        """Compute n_T into the device field (None when screening = 0) and return a copy."""
+        if not self._screened:
+            return None
+        self._compute_peaks()
+        a = self._top.to_numpy()
+        return a if self.batched else a[0]
+
+    def _compute_peaks(self):
+        rule = self.model.peak_rule
+        if rule == "nearest":
+            _pk.mark_local_maxima(self._n, self._peak)
+            _pk.nearest_peak_height(self._n, self._peak, self._top)
+        elif rule == "window":
+            _pk.window_max(self._n, self._top, self.model.peak_radius)
+        else:
+            p, q = self._ptr
+            _pk.ascent_pointers(self._n, p)
+            for _ in range(_ref.pointer_rounds(self.shape[1] * self.shape[2])):
+                _pk.jump_pointers(p, q)
+                p, q = q, p
+            _pk.gather_by_pointer(self._n, p, self._top)
+
+    def tap(self) -> None:
+        """One tap: every site with dv > 0 sends all its grains on random hops."""
+        if self._screened:
+            self._compute_peaks()
+        top = self._top if self._screened else self._n
+        p_sin = self.model.screening * math.sin(self.model.angle_of_repose)
+        self.k += 1
+        _tap.scatter(self._n, top, self._m, self._acc, self._a_eff, self._seed, self._unstable,
+                     self.k & 0xFFFFFFFF, self.model.hop_scale, p_sin, self._screened, self._rows)
+
+    def relax(self) -> int | np.ndarray:
+        """Relax until no face slope exceeds s_c + slope_tolerance. Returns the iterations
+        (an int, or one per replica)."""
+        s = self.solver
+        sc = self.model.critical_slope
+        K = s.check_interval + (s.check_interval % 2)   # even: the result ends where it began
+        _av.reset(self._smax2, self._done, self._iters, self._last2)
+        total = 0
+        while True:
+            _av.relax_block(self._n, self._m, self._smax2, self._done, self._iters, self._last2, K, self._rows,
+                            self.model.beta, sc * sc, (sc + s.slope_tolerance) ** 2, s.dt_safety)
+            total += K
+            if self._done.to_numpy().all():
+                break
+            if total >= s.max_iterations:
+                warnings.warn(f"relaxation stopped at max_iterations = {s.max_iterations} before every face "
+                              f"slope fell below s_c + {s.slope_tolerance:g} (tap k = {self.k})",
+                              RelaxationWarning, stacklevel=2)
+                break
+        self.last_iterations = self._iters.to_numpy().astype(np.int64)
+        return self.last_iterations.copy() if self.batched else int(self.last_iterations[0])
+
+    def step(self) -> int | np.ndarray:
+        """One tap and its relaxation. Returns the relaxation iterations."""
+        self.tap()
+        return self.relax()
+
+    # ------------------------------------------------------------ measures
+    def measure(self) -> dict[str, np.ndarray]:
+        """The measures of the current field, one value per replica (always arrays)."""
+        _red.measures(self._n, self._mean, self._out, self._rows)
+        o = self._out.to_numpy()
+        mass = o[:, _red.MASS]
+        with np.errstate(invalid="ignore", divide="ignore"):
+            l = np.where(mass > 0, o[:, _red.SUM_SQ] / np.where(mass > 0, mass, 1), 0.0)
+        return {"mass": mass, "l": l, "V": l ** 3, "max_slope": np.sqrt(o[:, _red.SLOPE2]),
+                "peaks": o[:, _red.PEAKS].astype(np.int64), "min": o[:, _red.MIN], "max": o[:, _red.MAX],
+                "nonfinite": o[:, _red.NONFINITE].astype(np.int64)}
+
+    def _record(self, seconds: float, m: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        R, N, M = self.shape
+        unstable = self._unstable.to_numpy().astype(np.int64)
+        return {"k": np.full(R, self.k, dtype=np.int64), "mass": m["mass"], "l": m["l"], "V": m["V"],
+                "max_slope": m["max_slope"], "unstable_fraction": unstable / (N * M), "peaks": m["peaks"],
+                "iterations": self.last_iterations.copy(), "seconds": np.full(R, seconds)}
+
+    def _check(self, m: dict[str, np.ndarray], start_mass: np.ndarray, guard: Guard) -> None:
+        if not guard.enabled:
+            return
+        limit = guard.mass_drift if guard.mass_drift is not None else (
+            1e-9 if self.backend.precision == "f64" else 1e-3)
+        if (m["nonfinite"] > 0).any():
+            r = int(np.argmax(m["nonfinite"] > 0))
+            raise SimulationError(f"tap k = {self.k}: {int(m['nonfinite'][r])} non-finite height(s) in replica {r}")
+        if (m["min"] < 0).any():
+            r = int(np.argmin(m["min"]))
+            raise SimulationError(f"tap k = {self.k}: negative height {m['min'][r]:.6g} in replica {r}")
+        drift = np.abs(m["mass"] - start_mass) / np.maximum(start_mass, 1e-300)
+        if (drift > limit).any():
+            r = int(np.argmax(drift))
+            raise SimulationError(f"tap k = {self.k}: relative mass drift {drift[r]:.3g} in replica {r} "
+                                  f"exceeds {limit:g}")
+
+    def run(self, taps: int, recorders: Iterable[Any] = (), *, progress: Any = None,
+            guard: Guard | None = None, stop: Callable[["Simulation", dict], bool] | None = None
+            ) -> dict[str, np.ndarray]:
+        """Tap and relax ``taps`` times. Returns the history: one record per tap, numpy
+        arrays keyed by measure (``MEASURES``): 1-D for one lattice, (taps, R) for a batch.
+
+        recorders  objects with ``initialize(sim)``, ``handle(sim, record)`` (called when
+                   ``recorder.due(k)``), ``finalize(sim)``: files, frames, progress.
+        progress   an object with ``update(record)`` and ``close()`` (see recorders).
+        guard      Guard(): stop with SimulationError on NaN, negative n or mass drift.
+        stop       ``stop(sim, record) -> bool``: end the run early (e.g. saturation).
+        """
+        taps = check_int("taps", taps, lo=0)
+        guard = guard or Guard()
+        recorders = list(recorders)
+        for rec in recorders:
+            rec.initialize(self)
+        start_mass = self.measure()["mass"] if guard.enabled else None
+        rows: list[dict[str, np.ndarray]] = []
+        try:
+            for _ in range(taps):
+                t0 = time.perf_counter()
+                self.step()
+                m = self.measure()
+                record = self._record(time.perf_counter() - t0, m)
+                self._check(m, start_mass, guard)
+                rows.append(record)
+                for rec in recorders:
+                    if rec.due(self.k):
+                        rec.handle(self, record)
+                if progress is not None:
+                    progress.update(record)
+                if stop is not None and stop(self, record):
+                    break
+        finally:
+            for rec in recorders:
+                rec.finalize(self)
+            if progress is not None:
+                progress.close()
+        return self._stack(rows)
+
+    def _stack(self, rows: list[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
+        R = self.replicas
+        out = {}
+        for key in MEASURES:
+            if rows:
+                a = np.stack([r[key] for r in rows])
+            else:
+                a = np.zeros((0, R))
+            out[key] = a if self.batched else a[:, 0]
+        return out
+
+    # ------------------------------------------------------------ checkpoints
+    def state(self) -> dict[str, Any]:
+        """Everything needed to continue this run exactly (``from_state``)."""
+        return {"heights": self._n.to_numpy(), "k": self.k, "seeds": np.asarray(self.seeds, dtype=np.int64),
+                "models": [m.to_dict() for m in self.models], "solver": self.solver.to_dict(),
+                "batched": self.batched, "precision": self.backend.precision}
+
+    @classmethod
+    def from_state(cls, state: dict[str, Any]) -> "Simulation":
+        models = [ModelParams(**m) for m in state["models"]]
+        heights = np.asarray(state["heights"])
+        batched = bool(state["batched"])
+        sim = cls(heights.shape[1:], models if batched else models[0], SolverParams(**state["solver"]),
+                  seed=[int(s) for s in state["seeds"]] if batched else int(state["seeds"][0]),
+                  initial=heights if batched else heights[0])
+        sim.k = int(state["k"])
+        return sim
