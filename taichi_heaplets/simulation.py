@@ -157,26 +157,26 @@ class Simulation:
     def _allocate(self):
         R, N, M = self.shape
         real = self._real
-        self._n = ti.field(real, shape=self.shape)
-        self._m = ti.field(real, shape=self.shape)
-        self._acc = ti.field(ti.i64, shape=self.shape)
+        self._n = ti.ndarray(real, shape=self.shape)
+        self._m = ti.ndarray(real, shape=self.shape)
+        self._acc = ti.ndarray(ti.i64, shape=self.shape)
         self._screened = self.model.screening > 0
         rule = self.model.peak_rule
-        self._top = ti.field(real, shape=self.shape) if self._screened else None
-        self._peak = ti.field(ti.i8, shape=self.shape) if self._screened and rule == "nearest" else None
+        self._top = ti.ndarray(real, shape=self.shape) if self._screened else None
+        self._peak = ti.ndarray(ti.i8, shape=self.shape) if self._screened and rule == "nearest" else None
         if self._screened and rule == "ascent":
-            self._ptr = (ti.field(ti.i32, shape=self.shape), ti.field(ti.i32, shape=self.shape))
+            self._ptr = (ti.ndarray(ti.i32, shape=self.shape), ti.ndarray(ti.i32, shape=self.shape))
         else:
             self._ptr = None
-        self._a_eff = ti.field(real, shape=R)
-        self._mean = ti.field(real, shape=R)
-        self._seed = ti.field(ti.u32, shape=R)
-        self._unstable = ti.field(ti.i32, shape=R)
-        self._smax2 = ti.field(real, shape=(2, R))
-        self._done = ti.field(ti.i32, shape=R)
-        self._iters = ti.field(ti.i32, shape=R)
-        self._last2 = ti.field(real, shape=R)
-        self._out = ti.field(ti.f64, shape=(R, _red.NCOLS))
+        self._a_eff = ti.ndarray(real, shape=R)
+        self._mean = ti.ndarray(real, shape=R)
+        self._seed = ti.ndarray(ti.u32, shape=R)
+        self._unstable = ti.ndarray(ti.i32, shape=R)
+        self._smax2 = ti.ndarray(real, shape=(2, R))
+        self._done = ti.ndarray(ti.i32, shape=R)
+        self._iters = ti.ndarray(ti.i32, shape=R)
+        self._last2 = ti.ndarray(real, shape=R)
+        self._out = ti.ndarray(ti.f64, shape=(R, _red.NCOLS))
         self._seed.from_numpy(np.asarray(self.seeds, dtype=np.uint32))
 
     # ------------------------------------------------------------ state

@@ -19,7 +19,7 @@ fused into one launch or on the other replicas of a batch. The host looks at the
 """
 import taichi as ti
 
-from .lattice import down, up
+from .lattice import ARR1, ARR2, ARR3, down, up
 
 
 @ti.func
@@ -47,72 +47,101 @@ def face_y(n: ti.template(), r, i, j, jp, ip, im, beta, sc2):
 
 
 @ti.func
+def site_slope2(src: ti.template(), r, i, j, beta, sc2):
+    """The larger g^2 of the site's east and north faces (each face is counted once)."""
+    N = src.shape[1]
+    M = src.shape[2]
+    ip = up(i, N)
+    im = down(i, N)
+    jp = up(j, M)
+    jm = down(j, M)
+    _fe, ge = face_x(src, r, i, j, ip, jp, jm, beta, sc2)
+    _fn, gn = face_y(src, r, i, j, jp, ip, im, beta, sc2)
+    return ti.max(ge, gn)
+
+
+@ti.func
+def site_update(src: ti.template(), dst: ti.template(), r, i, j, beta, sc2, c):
+    N = src.shape[1]
+    M = src.shape[2]
+    ip = up(i, N)
+    im = down(i, N)
+    jp = up(j, M)
+    jm = down(j, M)
+    fe, _ge = face_x(src, r, i, j, ip, jp, jm, beta, sc2)
+    fw, _gw = face_x(src, r, im, j, i, jp, jm, beta, sc2)
+    fn, _gn = face_y(src, r, i, j, jp, ip, im, beta, sc2)
+    fs, _gs = face_y(src, r, i, jm, j, ip, im, beta, sc2)
+    dst[r, i, j] = src[r, i, j] + c * ((fe - fw) + (fn - fs))
+
+
+@ti.func
 def max_slope2(src: ti.template(), smax2: ti.template(), done: ti.template(), p: ti.template(),
                rows: ti.template(), beta: float, sc2: float):
-    R, N, M = src.shape
-    W = ti.static(src.shape[2] if rows else 1)
-    for r, i, jb in ti.ndrange(R, N, M // W):
-        if done[r] == 0:
-            local = 0.0
-            ip = up(i, N)
-            im = down(i, N)
-            for jj in range(W):
-                j = jb * W + jj
-                jp = up(j, M)
-                jm = down(j, M)
-                _fe, ge = face_x(src, r, i, j, ip, jp, jm, beta, sc2)
-                _fn, gnn = face_y(src, r, i, j, jp, ip, im, beta, sc2)
-                local = ti.max(local, ti.max(ge, gnn))
-            ti.atomic_max(smax2[p, r], local)
+    R, N, M = src.shape[0], src.shape[1], src.shape[2]
+    if ti.static(rows):
+        for r, i in ti.ndrange(R, N):
+            if done[r] == 0:
+                local = 0.0
+                for j in range(M):
+                    local = ti.max(local, site_slope2(src, r, i, j, beta, sc2))
+                ti.atomic_max(smax2[p, r], local)
+    else:
+        for r, i, j in ti.ndrange(R, N, M):
+            if done[r] == 0:
+                ti.atomic_max(smax2[p, r], site_slope2(src, r, i, j, beta, sc2))
+
+
+@ti.func
+def step_factor(s2, beta, safety):
+    """eta*dt = c / (4 max(3 beta s_max^2 - 1, 2))."""
+    return safety / (4.0 * ti.max(3.0 * beta * s2 - 1.0, 2.0))
 
 
 @ti.func
 def update(src: ti.template(), dst: ti.template(), smax2: ti.template(), done: ti.template(),
            iters: ti.template(), last2: ti.template(), p: ti.template(), rows: ti.template(),
            beta: float, sc2: float, thr2: float, safety: float):
-    R, N, M = src.shape
-    W = ti.static(src.shape[2] if rows else 1)
-    for r, i, jb in ti.ndrange(R, N, M // W):
+    R, N, M = src.shape[0], src.shape[1], src.shape[2]
+    for r in range(R):      # bookkeeping; the loops below do not read what this writes
         s2 = smax2[p, r]
-        conv = s2 <= thr2
-        if i == 0 and jb == 0:
-            if done[r] == 0:
-                last2[r] = s2
-                if not conv:
-                    iters[r] += 1
-            done[r] = 1 if conv else 0
-            smax2[1 - p, r] = 0.0
-        c = safety / (4.0 * ti.max(3.0 * beta * s2 - 1.0, 2.0))
-        ip = up(i, N)
-        im = down(i, N)
-        for jj in range(W):
-            j = jb * W + jj
-            if conv:
+        if done[r] == 0:
+            last2[r] = s2
+            if s2 > thr2:
+                iters[r] += 1
+        done[r] = 1 if s2 <= thr2 else 0
+        smax2[1 - p, r] = 0.0
+    if ti.static(rows):
+        for r, i in ti.ndrange(R, N):
+            s2 = smax2[p, r]
+            c = step_factor(s2, beta, safety)
+            for j in range(M):
+                if s2 <= thr2:
+                    dst[r, i, j] = src[r, i, j]
+                else:
+                    site_update(src, dst, r, i, j, beta, sc2, c)
+    else:
+        for r, i, j in ti.ndrange(R, N, M):
+            s2 = smax2[p, r]
+            if s2 <= thr2:
                 dst[r, i, j] = src[r, i, j]
             else:
-                jp = up(j, M)
-                jm = down(j, M)
-                fe, _ge = face_x(src, r, i, j, ip, jp, jm, beta, sc2)
-                fw, _gw = face_x(src, r, im, j, i, jp, jm, beta, sc2)
-                fn, _gn = face_y(src, r, i, j, jp, ip, im, beta, sc2)
-                fs, _gs = face_y(src, r, i, jm, j, ip, im, beta, sc2)
-                dst[r, i, j] = src[r, i, j] + c * ((fe - fw) + (fn - fs))
+                site_update(src, dst, r, i, j, beta, sc2, step_factor(s2, beta, safety))
 
 
 @ti.kernel
-def reset(smax2: ti.template(), done: ti.template(), iters: ti.template(), last2: ti.template()):
-    for p, r in smax2:
+def reset(smax2: ARR2, done: ARR1, iters: ARR1, last2: ARR1):
+    for p, r in ti.ndrange(smax2.shape[0], smax2.shape[1]):
         smax2[p, r] = 0.0
-    for r in done:
+    for r in range(done.shape[0]):
         done[r] = 0
         iters[r] = 0
         last2[r] = 0.0
 
 
 @ti.kernel
-def relax_block(a: ti.template(), b: ti.template(), smax2: ti.template(), done: ti.template(),
-                iters: ti.template(), last2: ti.template(), K: ti.template(), rows: ti.template(),
-                beta: float, sc2: float, thr2: float, safety: float):
+def relax_block(a: ARR3, b: ARR3, smax2: ARR2, done: ARR1, iters: ARR1, last2: ARR1,
+                K: ti.template(), rows: ti.template(), beta: float, sc2: float, thr2: float, safety: float):
     """K iterations in one launch, a -> b -> a -> ...; K even leaves the result in ``a``."""
     for t in ti.static(range(K)):
         if ti.static(t % 2 == 0):

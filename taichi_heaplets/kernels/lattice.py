@@ -1,5 +1,14 @@
-"""Small lattice helpers shared by the kernels: periodic neighbours, local maxima."""
+"""Small lattice helpers shared by the kernels: array types, periodic neighbours,
+local maxima, a NaN-proof finiteness test."""
 import taichi as ti
+
+# Kernels take Taichi ndarrays: compiled once per dtype, whatever the lattice size, so
+# a new Simulation does not recompile its kernels.
+ARR1 = ti.types.ndarray(ndim=1)
+ARR2 = ti.types.ndarray(ndim=2)
+ARR3 = ti.types.ndarray(ndim=3)
+
+NEIGHBOURS = ((-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1, 1))
 
 
 @ti.func
@@ -27,7 +36,7 @@ def is_local_max(n: ti.template(), r, i, j):
     M = n.shape[2]
     h = n[r, i, j]
     ok = True
-    for di, dj in ti.static(((-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1, 1))):
+    for di, dj in ti.static(NEIGHBOURS):
         if n[r, wrap(i + di, N), wrap(j + dj, M)] > h:
             ok = False
     return ok

@@ -10,26 +10,25 @@ ascent   each site points to its highest strictly higher neighbour (ties: the fi
 """
 import taichi as ti
 
-from .lattice import is_local_max, wrap
+from .lattice import ARR3, NEIGHBOURS, is_local_max, wrap
 
 # the four sides of the square ring of radius rho, walked by t = 0 .. 2*rho:
 # (dx, dy) = (cx_r*rho + cx_t*t, cy_r*rho + cy_t*t)
 RING_SIDES = ((-1, 1, -1, 0), (-1, 1, 1, 0), (-1, 0, -1, 1), (1, 0, -1, 1))
-NEIGHBOURS = ((-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1, 1))
 
 
 @ti.kernel
-def mark_local_maxima(n: ti.template(), peak: ti.template()):
-    for r, i, j in n:
+def mark_local_maxima(n: ARR3, peak: ARR3):
+    for r, i, j in ti.ndrange(n.shape[0], n.shape[1], n.shape[2]):
         peak[r, i, j] = ti.i8(1) if is_local_max(n, r, i, j) else ti.i8(0)
 
 
 @ti.kernel
-def nearest_peak_height(n: ti.template(), peak: ti.template(), nT: ti.template()):
+def nearest_peak_height(n: ARR3, peak: ARR3, nT: ARR3):
     N = n.shape[1]
     M = n.shape[2]
     max_rho = ti.max(N, M)
-    for r, i, j in n:
+    for r, i, j in ti.ndrange(n.shape[0], n.shape[1], n.shape[2]):
         best_d2 = 2 * max_rho * max_rho + 1
         best_h = n[r, i, j]
         rho = 0
@@ -51,10 +50,10 @@ def nearest_peak_height(n: ti.template(), peak: ti.template(), nT: ti.template()
 
 
 @ti.kernel
-def window_max(n: ti.template(), nT: ti.template(), radius: ti.i32):
+def window_max(n: ARR3, nT: ARR3, radius: ti.i32):
     N = n.shape[1]
     M = n.shape[2]
-    for r, i, j in n:
+    for r, i, j in ti.ndrange(n.shape[0], n.shape[1], n.shape[2]):
         h = n[r, i, j]
         for di in range(-radius, radius + 1):
             for dj in range(-radius, radius + 1):
@@ -63,10 +62,10 @@ def window_max(n: ti.template(), nT: ti.template(), radius: ti.i32):
 
 
 @ti.kernel
-def ascent_pointers(n: ti.template(), ptr: ti.template()):
+def ascent_pointers(n: ARR3, ptr: ARR3):
     N = n.shape[1]
     M = n.shape[2]
-    for r, i, j in n:
+    for r, i, j in ti.ndrange(n.shape[0], n.shape[1], n.shape[2]):
         best = i * M + j
         h = n[r, i, j]
         for di, dj in ti.static(NEIGHBOURS):
@@ -79,16 +78,16 @@ def ascent_pointers(n: ti.template(), ptr: ti.template()):
 
 
 @ti.kernel
-def jump_pointers(src: ti.template(), dst: ti.template()):
+def jump_pointers(src: ARR3, dst: ARR3):
     M = src.shape[2]
-    for r, i, j in src:
+    for r, i, j in ti.ndrange(src.shape[0], src.shape[1], src.shape[2]):
         p = src[r, i, j]
         dst[r, i, j] = src[r, p // M, p % M]
 
 
 @ti.kernel
-def gather_by_pointer(n: ti.template(), ptr: ti.template(), nT: ti.template()):
+def gather_by_pointer(n: ARR3, ptr: ARR3, nT: ARR3):
     M = n.shape[2]
-    for r, i, j in n:
+    for r, i, j in ti.ndrange(n.shape[0], n.shape[1], n.shape[2]):
         p = ptr[r, i, j]
         nT[r, i, j] = n[r, p // M, p % M]

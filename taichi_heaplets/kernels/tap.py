@@ -19,6 +19,7 @@ import math
 
 import taichi as ti
 
+from .lattice import ARR1, ARR3
 from .rng import site_key, stream_key, uniform
 
 FIXED_ONE = 2 ** 32
@@ -48,49 +49,61 @@ def land(i, dx, N):
 
 
 @ti.kernel
-def dv_field(n: ti.template(), nT: ti.template(), a_eff: ti.template(), dv: ti.template(),
-             p_sin: float):
-    for r, i, j in n:
+def dv_field(n: ARR3, nT: ARR3, a_eff: ARR1, dv: ARR3, p_sin: float):
+    for r, i, j in ti.ndrange(n.shape[0], n.shape[1], n.shape[2]):
         dv[r, i, j] = take_off_velocity(n[r, i, j], nT[r, i, j], a_eff[r], p_sin)
 
 
+@ti.func
+def redistribute(n: ti.template(), nT: ti.template(), out: ti.template(), acc: ti.template(),
+                 a_eff: ti.template(), seed: ti.template(), r, i, j, tap_index, hop_scale, p_sin,
+                 screened: ti.template()):
+    """Send away the grains of site (i, j) if it is unstable; 1 if it was, else 0."""
+    N = n.shape[1]
+    M = n.shape[2]
+    h = n[r, i, j]
+    top = nT[r, i, j] if ti.static(screened) else h
+    dv = take_off_velocity(h, top, a_eff[r], p_sin)
+    base = h
+    moved = 0
+    if dv > 0.0 and h > 0.0:
+        moved = 1
+        rmax = hop_scale * dv * dv
+        key = site_key(stream_key(seed[r], tap_index), i * M + j)
+        whole = ti.cast(ti.floor(h), ti.i32)
+        frac = ti.cast(h, ti.f64) - ti.cast(whole, ti.f64)
+        q = ti.cast(ti.floor(frac * ti.f64(FIXED_ONE_F)), ti.i64)
+        base = ti.cast(frac - ti.cast(q, ti.f64) * FIXED_UNIT, float)
+        grains = whole + (1 if q > 0 else 0)
+        for g in range(grains):
+            phi = TWO_PI * uniform(key, 2 * g)
+            hop = rmax * uniform(key, 2 * g + 1)
+            a = land(i, hop * ti.cos(phi), N)
+            b = land(j, hop * ti.sin(phi), M)
+            amount = ti.i64(FIXED_ONE) if g < whole else q
+            ti.atomic_add(acc[r, a, b], amount)
+    out[r, i, j] = base
+    return moved
+
+
 @ti.kernel
-def scatter(n: ti.template(), nT: ti.template(), out: ti.template(), acc: ti.template(),
-            a_eff: ti.template(), seed: ti.template(), unstable: ti.template(),
-            tap_index: ti.u32, hop_scale: float, p_sin: float,
-            screened: ti.template(), rows: ti.template()):
-    R, N, M = n.shape
-    W = ti.static(n.shape[2] if rows else 1)
-    for I in ti.grouped(acc):
-        acc[I] = ti.i64(0)
-    for r in unstable:
+def scatter(n: ARR3, nT: ARR3, out: ARR3, acc: ARR3, a_eff: ARR1, seed: ARR1, unstable: ARR1,
+            tap_index: ti.u32, hop_scale: float, p_sin: float, screened: ti.template(), rows: ti.template()):
+    R, N, M = n.shape[0], n.shape[1], n.shape[2]
+    for r, i, j in ti.ndrange(R, N, M):
+        acc[r, i, j] = ti.i64(0)
+    for r in range(R):
         unstable[r] = 0
-    for r, i, jb in ti.ndrange(R, N, M // W):
-        key0 = stream_key(seed[r], tap_index)
-        count = 0
-        for jj in range(W):
-            j = jb * W + jj
-            h = n[r, i, j]
-            top = nT[r, i, j] if ti.static(screened) else h
-            dv = take_off_velocity(h, top, a_eff[r], p_sin)
-            base = h
-            if dv > 0.0 and h > 0.0:
-                count += 1
-                rmax = hop_scale * dv * dv
-                key = site_key(key0, i * M + j)
-                whole = ti.cast(ti.floor(h), ti.i32)
-                frac = ti.cast(h, ti.f64) - ti.cast(whole, ti.f64)
-                q = ti.cast(ti.floor(frac * ti.f64(FIXED_ONE_F)), ti.i64)
-                base = ti.cast(frac - ti.cast(q, ti.f64) * FIXED_UNIT, float)
-                grains = whole + (1 if q > 0 else 0)
-                for g in range(grains):
-                    phi = TWO_PI * uniform(key, 2 * g)
-                    hop = rmax * uniform(key, 2 * g + 1)
-                    a = land(i, hop * ti.cos(phi), N)
-                    b = land(j, hop * ti.sin(phi), M)
-                    amount = ti.i64(FIXED_ONE) if g < whole else q
-                    ti.atomic_add(acc[r, a, b], amount)
-            out[r, i, j] = base
-        ti.atomic_add(unstable[r], count)
-    for r, i, j in n:
+    if ti.static(rows):
+        for r, i in ti.ndrange(R, N):
+            count = 0
+            for j in range(M):
+                count += redistribute(n, nT, out, acc, a_eff, seed, r, i, j, tap_index, hop_scale, p_sin,
+                                      screened)
+            ti.atomic_add(unstable[r], count)
+    else:
+        for r, i, j in ti.ndrange(R, N, M):
+            ti.atomic_add(unstable[r], redistribute(n, nT, out, acc, a_eff, seed, r, i, j, tap_index,
+                                                    hop_scale, p_sin, screened))
+    for r, i, j in ti.ndrange(R, N, M):
         n[r, i, j] = ti.cast(ti.cast(out[r, i, j], ti.f64) + ti.cast(acc[r, i, j], ti.f64) * FIXED_UNIT, float)

@@ -1,0 +1,31 @@
+"""Shared fixtures: headless matplotlib, a seeded rng, the CPU backend, the `slow` mark."""
+import os
+import sys
+import zlib
+
+import numpy as np
+import pytest
+
+os.environ.setdefault("MPLBACKEND", "Agg")
+sys.path.insert(0, os.path.dirname(__file__))   # tests/helpers.py
+
+import taichi_heaplets as th  # noqa: E402
+
+
+@pytest.fixture(scope="session", autouse=True)
+def cpu_backend():
+    """Every test runs on the CPU backend in float32 unless it asks otherwise."""
+    return th.init(arch="cpu", precision="f32")
+
+
+@pytest.fixture
+def rng(request):
+    """A numpy Generator seeded from the test's name, so each test is reproducible."""
+    return np.random.default_rng(zlib.crc32(request.node.nodeid.encode()))
+
+
+@pytest.fixture
+def f64():
+    """Run a test in float64, then go back to float32."""
+    yield th.init(arch="cpu", precision="f64")
+    th.init(arch="cpu", precision="f32")

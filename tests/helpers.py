@@ -1,0 +1,45 @@
+"""Shared test helpers: random lattices, min-image distances, running one avalanche step."""
+from __future__ import annotations
+
+import numpy as np
+import taichi as ti
+
+import taichi_heaplets as th
+from taichi_heaplets.kernels import avalanche as av
+
+SHAPES = [(1, 1), (2, 3), (7, 5), (16, 16), (12, 20)]
+
+
+def random_field(rng, shape, kind="smooth", dtype=np.float32, scale=5.0):
+    """Random heights: "uniform" noise, "smooth" heaps (relaxes slowly), or "plateaus"
+    (integer heights, so many ties between neighbours)."""
+    if kind == "uniform":
+        a = rng.uniform(0, scale, shape)
+    elif kind == "plateaus":
+        a = rng.integers(0, 4, shape).astype(float)
+    else:
+        a = rng.uniform(0, scale, shape)
+        for _ in range(2):
+            a = 0.25 * (np.roll(a, 1, 0) + np.roll(a, -1, 0) + np.roll(a, 1, 1) + np.roll(a, -1, 1))
+        a = np.maximum(a + rng.normal(0, 1.0, shape), 0) * 2
+    return a.astype(dtype)
+
+
+def one_iteration(sim: th.Simulation) -> bool:
+    """Run exactly one avalanche iteration of ``sim`` on the device. Returns converged-before."""
+    model, solver = sim.model, sim.solver
+    sc = model.critical_slope
+    av.reset(sim._smax2, sim._done, sim._iters, sim._last2)
+    av.relax_block(sim._n, sim._m, sim._smax2, sim._done, sim._iters, sim._last2, 1, sim._rows,
+                   model.beta, sc * sc, (sc + solver.slope_tolerance) ** 2, solver.dt_safety)
+    sim._n.copy_from(sim._m)
+    return bool(sim._done.to_numpy()[0])
+
+
+def min_image(d, size):
+    d = np.mod(d, size)
+    return np.where(d > size / 2, d - size, d)
+
+
+def real_dtype():
+    return np.float64 if th.backend.current().precision == "f64" else np.float32

@@ -1,0 +1,114 @@
+"""Each deterministic kernel against its NumPy twin, on the CPU backend."""
+import math
+
+import numpy as np
+import pytest
+
+import taichi_heaplets as th
+from taichi_heaplets import reference as ref
+from taichi_heaplets.kernels import tap as tapk
+
+from helpers import SHAPES, one_iteration, random_field
+
+th.init(arch="cpu")
+
+
+def make(shape, initial, **model):
+    model.setdefault("tapping_intensity", 10.0)
+    return th.Simulation(shape, th.ModelParams(**model), initial=initial)
+
+
+@pytest.mark.parametrize("shape", SHAPES)
+@pytest.mark.parametrize("kind", ["uniform", "plateaus", "smooth"])
+@pytest.mark.parametrize("rule", ["nearest", "window", "ascent"])
+def test_peak_heights_match_reference(rng, shape, kind, rule):
+    n = random_field(rng, shape, kind)
+    sim = make(shape, n, peak_rule=rule, peak_radius=2 if rule == "window" else 1)
+    got = sim.peak_heights()
+    want = ref.peak_heights(n, rule, 2 if rule == "window" else 1)
+    np.testing.assert_array_equal(got, want)
+    assert (got >= n).all()
+
+
+def test_nearest_peak_is_really_the_nearest():
+    n = np.zeros((9, 11), np.float32)
+    n[2, 2] = 5.0          # a peak
+    n[6, 8] = 3.0          # another, lower one
+    n[n == 0] = 0.0
+    sim = make(n.shape, n)
+    top = sim.peak_heights()
+    # on the zero plateau every site is a local maximum of its own (n >= neighbours)
+    # except the neighbours of the two peaks, which look to their nearest peak
+    assert top[2, 3] == 5.0 and top[6, 7] == 3.0 and top[0, 0] == 0.0
+
+
+@pytest.mark.parametrize("shape", SHAPES)
+@pytest.mark.parametrize("reading", ["figures", "printed"])
+def test_take_off_velocity_matches_reference(rng, shape, reading):
+    n = random_field(rng, shape, "uniform")
+    n.flat[0] = 0.5   # a thin site, n <= 1
+    model = th.ModelParams(tapping_intensity=12.0, intensity_reading=reading)
+    sim = th.Simulation(shape, model, initial=n)
+    top = sim.peak_heights()
+    import taichi as ti
+    dv = ti.ndarray(float, shape=sim.shape)
+    p_sin = model.screening * math.sin(model.angle_of_repose)
+    tapk.dv_field(sim._n, sim._top, sim._a_eff, dv, p_sin)
+    mean = float(n.astype(np.float64).mean())
+    want = ref.take_off_velocity(n, top, model.effective_intensity(mean), p_sin)
+    np.testing.assert_allclose(dv.to_numpy()[0], want, rtol=2e-6, atol=2e-5)
+    peaks = top == n
+    assert (dv.to_numpy()[0][peaks] > 0).all() or model.tapping_intensity == 0
+
+
+def test_intensity_readings_differ_by_mean_thickness():
+    m = th.ModelParams(tapping_intensity=6.0)
+    assert m.effective_intensity(2.5) == pytest.approx(15.0)
+    assert m.replace(intensity_reading="printed").effective_intensity(2.5) == pytest.approx(6.0)
+
+
+@pytest.mark.parametrize("shape", SHAPES)
+def test_one_avalanche_iteration_matches_reference(rng, shape):
+    n = random_field(rng, shape, "uniform")
+    sim = make(shape, n)
+    sc = sim.model.critical_slope
+    want, done, _ = ref.avalanche_iteration(n, sim.model.beta, sc * sc, (sc + sim.solver.slope_tolerance) ** 2,
+                                            sim.solver.dt_safety)
+    assert one_iteration(sim) == done
+    np.testing.assert_allclose(sim.heights(), want, rtol=1e-6, atol=1e-5)
+
+
+@pytest.mark.parametrize("shape", SHAPES)
+def test_relaxation_matches_reference(rng, shape):
+    n = random_field(rng, shape, "smooth")
+    sim = make(shape, n)
+    iters = sim.relax()
+    want, want_iters = ref.relax(n, sim.model, sim.solver)
+    np.testing.assert_allclose(sim.heights(), want, rtol=1e-4, atol=1e-4)
+    assert abs(iters - want_iters) <= max(2, 0.01 * want_iters)
+
+
+@pytest.mark.parametrize("shape", SHAPES)
+def test_measures_match_reference(rng, shape):
+    n = random_field(rng, shape, "plateaus")
+    sim = make(shape, n)
+    got = {k: v[0] for k, v in sim.measure().items()}
+    want = ref.measures(n, sim.mean_thickness[0])
+    for key in ("mass", "l", "V", "max_slope"):
+        assert got[key] == pytest.approx(want[key], rel=1e-6, abs=1e-9), key
+    assert got["peaks"] == want["peaks"]
+    assert got["min"] == n.min() and got["max"] == n.max() and got["nonfinite"] == 0
+
+
+@pytest.mark.parametrize("shape", [(2, 3), (16, 16), (12, 20)])
+def test_scatter_matches_reference(rng, shape):
+    """Grain for grain; a landing may differ only where cos/sin round differently."""
+    n = random_field(rng, shape, "smooth")
+    model = th.ModelParams(tapping_intensity=16.8)
+    sim = th.Simulation(shape, model, initial=n, seed=7)
+    sim.tap()
+    want, unstable = ref.tap(n, model, seed=7, tap_index=1, mean=float(sim.mean_thickness[0]))
+    got = sim.heights()
+    assert sim._unstable.to_numpy()[0] == unstable
+    moved = np.abs(got.astype(np.float64) - want).sum() / 2
+    assert moved <= 1e-3 * n.sum() + 1e-4
