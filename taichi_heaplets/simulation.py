@@ -195,8 +195,10 @@ class Simulation:
             return a[replica]
         return a if self.batched else a[0]
 
-    def set_heights(self, heights) -> None:
-        """Replace the field. (N, M) sets every replica; (R, N, M) one field each."""
+    def set_heights(self, heights, mean_thickness=None) -> None:
+        """Replace the field. (N, M) sets every replica; (R, N, M) one field each.
+        mean_thickness: nbar per replica (None: the mass of ``heights`` over N*M); a
+        checkpoint passes the nbar of its run so that a resumed run stays bit-identical."""
         R, N, M = self.shape
         a = np.asarray(heights)
         expected = (R, N, M) if self.batched else (N, M)
@@ -209,7 +211,8 @@ class Simulation:
             raise ValueError(f"heights: total mass {mass.max():.4g} grains exceeds the allowed {MAX_MASS:.4g} "
                              "per replica (the range of the exact fixed-point scatter)")
         self._n.from_numpy(a)
-        self.mean_thickness = mass / (N * M)
+        self.mean_thickness = mass / (N * M) if mean_thickness is None else \
+            np.broadcast_to(np.asarray(mean_thickness, dtype=np.float64), (R,)).copy()
         self._mean.from_numpy(self.mean_thickness.astype(self._np_real))
         self._a_eff.from_numpy(np.array([m.effective_intensity(nb) for m, nb in zip(self.models, self.mean_thickness)],
                                         dtype=self._np_real))
@@ -369,7 +372,8 @@ class Simulation:
         """Everything needed to continue this run exactly (``from_state``)."""
         return {"heights": self._n.to_numpy(), "k": self.k, "seeds": np.asarray(self.seeds, dtype=np.int64),
                 "models": [m.to_dict() for m in self.models], "solver": self.solver.to_dict(),
-                "batched": self.batched, "precision": self.backend.precision}
+                "batched": self.batched, "precision": self.backend.precision,
+                "mean_thickness": self.mean_thickness.copy()}
 
     @classmethod
     def from_state(cls, state: dict[str, Any]) -> "Simulation":
@@ -379,5 +383,7 @@ class Simulation:
         sim = cls(heights.shape[1:], models if batched else models[0], SolverParams(**state["solver"]),
                   seed=[int(s) for s in state["seeds"]] if batched else int(state["seeds"][0]),
                   initial=heights if batched else heights[0])
+        if "mean_thickness" in state:
+            sim.set_heights(heights if batched else heights[0], mean_thickness=state["mean_thickness"])
         sim.k = int(state["k"])
         return sim
