@@ -1,0 +1,778 @@
+"""Analysis of coarsening curves: power-law fits of V(k) with error bars, onset and
+saturation, the no-pattern test, and the structure-factor length of a field.
+
+Pure NumPy: this module imports neither Taichi nor matplotlib, so it can analyse
+saved histories anywhere.
+
+Notation (Goh & Jacobs): after k taps the layer has thickness n(x, k); its length
+l = sum n^2 / sum n and the heaplet volume V = l^3. For a batched ``Simulation`` the
+history is laid out (taps, replicas); the functions here take runs first, so pass
+``history["V"].T``.
+
+The rule for the fit window
+---------------------------
+A curve V(k) has three regions: an early plateau (the layer is still close to its
+random initial state), an intermediate region where V grows roughly like k^z, and a
+late plateau (one heap holds nearly all the grains). The exponent z is measured as
+follows; every threshold is a field of ``WindowRule`` and the defaults are given.
+
+1. **Ensemble curve.** For several runs, the curve analysed is ln <V>, the logarithm
+   of the mean over runs of V at each tap (``average="geometric"`` takes <ln V>
+   instead).
+2. **Log-binning.** ln V is averaged over bins of equal width in log10 k
+   (``bins_per_decade`` = 20); each bin's abscissa is the mean of ln k over its taps.
+   The first bins hold single taps, later bins average many, so every decade of k
+   weighs the same in the fit.
+3. **Plateau levels.** The early level e is the median of the binned ln V over the
+   first ``early_bins`` = 3 bins. The late level s is the median over the bins of the
+   last factor ``late_span`` = 2 in k (at least ``late_bins`` = 3 bins).
+   The rise is D = s - e.
+4. **Take-off.** The curve takes off (a pattern forms) if the growth exp(D) is at
+   least ``min_growth`` = 2, i.e. V at the end of the run is at least twice its early
+   value (l has grown by at least 2^(1/3), 26 %). Otherwise there is no
+   intermediate region: z is not defined (status ``"no_takeoff"``).
+5. **Window.** After a running median over 3 bins (against single-bin spikes), the
+   window is the run of bins that lies between ``low`` = 20 % and ``high`` = 80 % of the
+   way from e to s in ln V: it ends just before the first bin at or above
+   e + high*D, and starts just after the last bin, before that, that lies below
+   e + low*D (a "20-80 % rise" rule, as rise times are defined in signal processing).
+   If the window holds fewer than ``min_bins`` = 4 bins (a steep, sudden rise), the
+   bins are made finer (bins per decade doubled) until it holds ``min_bins`` or every
+   bin is a single tap; if it is still too short, status is ``"window_too_short"``.
+6. **Fit.** z is the slope of the ordinary least-squares line through the binned
+   (ln k, ln V) points of the window; the prefactor gives V ~ amplitude * k^z there.
+7. **Error bar.** For one curve, the regression standard error of the slope (it assumes
+   independent scatter of the binned points about the line, so it is a lower bound
+   when the noise along one run is correlated). For an ensemble, the spread over runs:
+   the jackknife (leave one run out, default) or the bootstrap (resample runs with
+   replacement) of the whole estimate, with the window kept as found on the full
+   ensemble (``refit_window=True`` re-finds it in every resample, so the error bar also
+   holds the uncertainty of the window). ``z_sys`` is the largest change of z when one
+   end of the window is moved by one bin either way: a systematic error from the rule.
+8. **Saturation.** The curve has saturated if the least-squares slope of ln V over the
+   late bins (the last factor ``late_span`` in k) is below ``saturation_slope`` = 0.25
+   times z (or, without a fit, times the mean slope of the rise): the late plateau then
+   spans at least the last factor of 2 in k.
+9. **Onset and saturation taps** are crossovers: the taps where the fitted power law
+   meets the early level (onset, k_on = exp((e - a)/z) with a the intercept) and the
+   late level (saturation, only if the curve has saturated), clipped to the taps
+   sampled. Without a fit they are the first and last taps of the window.
+
+The no-pattern rule
+-------------------
+``detect_pattern`` applies the take-off rule (4): no pattern forms within the run if
+V at the end (the late level) is less than ``min_growth`` = 2 times the reference, the
+early level by default. A flat layer has l = n_mean exactly and any roughness raises l,
+so n_mean^3 is a lower bound of V; pass ``reference=n_mean**3`` to measure growth from
+the flat-layer value instead of the first taps. A run that is still flat at its last
+tap counts as no pattern: the verdict holds for the taps run.
+
+Structure-factor length
+-----------------------
+``structure_factor_length(n)`` is L_S = 2 pi / <q>, with <q> the first moment of the
+circularly averaged structure factor S(q) = |FFT(n - mean)|^2 / (N M) of a periodic
+N x M lattice (see ``radial_structure_factor`` for the shells).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+__all__ = [
+    "WindowRule", "PowerLawFit", "Crossovers", "PatternTest",
+    "fit_power_law", "fit_ensemble", "find_crossovers", "detect_pattern",
+    "log_bin", "local_slope", "radial_structure_factor", "structure_factor_length",
+]
+
+_LN10 = math.log(10.0)
+_FLAT_TOL = 1e-9          # a field whose std is below this times max|n| is flat
+_MAX_REFINE = 60          # at most this many doublings of the bins per decade
+STATUSES = ("ok", "no_takeoff", "window_too_short")
+
+
+# ====================================================================== validation
+def _num(name: str, value: Any) -> float:
+    if isinstance(value, bool):
+        raise ValueError(f"{name} must be a real number, got {value!r}")
+    try:
+        x = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be a real number, got {value!r}") from None
+    if not math.isfinite(x):
+        raise ValueError(f"{name} must be finite, got {value!r}")
+    return x
+
+
+def _int(name: str, value: Any, lo: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+        raise ValueError(f"{name} must be an integer, got {value!r}")
+    if value < lo:
+        raise ValueError(f"{name} must be at least {lo}, got {value!r}")
+    return int(value)
+
+
+def _index(idx) -> str:
+    idx = tuple(int(i) for i in idx)
+    return str(idx[0]) if len(idx) == 1 else str(idx)
+
+
+def _array(name: str, a: Any) -> np.ndarray:
+    try:
+        arr = np.asarray(a, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be an array of real numbers") from None
+    return arr
+
+
+def _finite(name: str, arr: np.ndarray) -> None:
+    bad = ~np.isfinite(arr)
+    if bad.any():
+        at = np.argwhere(bad)[0]
+        raise ValueError(f"{name} must be finite; found {float(arr[tuple(at)])!r} at index {_index(at)}")
+
+
+def _positive(name: str, arr: np.ndarray) -> None:
+    bad = arr <= 0
+    if bad.any():
+        at = np.argwhere(bad)[0]
+        raise ValueError(f"{name} must be positive (its logarithm is taken); "
+                         f"found {arr[tuple(at)]:g} at index {_index(at)}")
+
+
+def _curves(V: Any, k: Any, ndim: int | tuple[int, ...], need: int,
+            why: str = " (early_bins + min_bins + late_bins of the rule)") -> tuple[np.ndarray, np.ndarray]:
+    """Validate V (1-D, or 2-D runs x taps) and k; return float64 arrays (V as 2-D)."""
+    V = _array("V", V)
+    allowed = (ndim,) if isinstance(ndim, int) else ndim
+    if V.ndim not in allowed:
+        want = " or ".join([{1: "1-D (taps,)", 2: "2-D (runs, taps)"}[d] for d in allowed])
+        raise ValueError(f"V must be {want}, got shape {V.shape}")
+    V2 = V[None, :] if V.ndim == 1 else V
+    if V2.shape[0] < 1:
+        raise ValueError(f"V must hold at least one run, got shape {V.shape}")
+    T = V2.shape[1]
+    if T < need:
+        raise ValueError(f"V has {T} taps; at least {need} are needed{why}")
+    _finite("V", V)
+    _positive("V", V)
+    if k is None:
+        k = np.arange(1, T + 1, dtype=np.float64)
+    else:
+        k = _array("k", k)
+        if k.ndim != 1 or k.shape[0] != T:
+            raise ValueError(f"k must be 1-D with one tap number per sample of V ({T}), got shape {k.shape}")
+        _finite("k", k)
+        _positive("k", k)
+        step = np.diff(k)
+        if (step <= 0).any():
+            i = int(np.argmax(step <= 0)) + 1
+            raise ValueError(f"k must be strictly increasing; k[{i}] = {k[i]:g} follows k[{i - 1}] = {k[i - 1]:g}")
+    return V2, k
+
+
+def _average(V2: np.ndarray, average: str) -> np.ndarray:
+    """ln of the ensemble curve: ln <V> ("mean") or <ln V> ("geometric")."""
+    if average == "mean":
+        return np.log(V2.mean(axis=0))
+    if average == "geometric":
+        return np.log(V2).mean(axis=0)
+    raise ValueError(f"average must be 'mean' or 'geometric', got {average!r}")
+
+
+# ====================================================================== the rule
+@dataclass(frozen=True)
+class WindowRule:
+    """The thresholds of the fit-window rule (see the module docstring for the rule).
+
+    low, high         the window spans the part of the rise of ln V between these
+                      fractions of the way from the early to the late level [0.2, 0.8]
+    bins_per_decade   log-bins per decade of k [20]
+    min_bins          fewest bins a window may hold (at least 3) [4]
+    early_bins        bins whose median is the early level [3]
+    late_span         the late level and slope come from the last factor late_span in k [2]
+    late_bins         ... and from at least this many bins [3]
+    min_growth        least growth late/early of V for a take-off (a pattern) [2]
+    saturation_slope  saturated when the late slope is below this times z [0.25]
+    """
+
+    low: float = 0.2
+    high: float = 0.8
+    bins_per_decade: float = 20.0
+    min_bins: int = 4
+    early_bins: int = 3
+    late_span: float = 2.0
+    late_bins: int = 3
+    min_growth: float = 2.0
+    saturation_slope: float = 0.25
+
+    def __post_init__(self):
+        low, high = _num("low", self.low), _num("high", self.high)
+        if not 0.0 < low < high < 1.0:
+            raise ValueError(f"low and high must satisfy 0 < low < high < 1; got low = {self.low!r}, "
+                             f"high = {self.high!r}")
+        if _num("bins_per_decade", self.bins_per_decade) <= 0:
+            raise ValueError(f"bins_per_decade must be positive, got {self.bins_per_decade!r}")
+        _int("min_bins", self.min_bins, 3)
+        _int("early_bins", self.early_bins, 1)
+        _int("late_bins", self.late_bins, 2)
+        if _num("late_span", self.late_span) <= 1:
+            raise ValueError(f"late_span must be greater than 1, got {self.late_span!r}")
+        if _num("min_growth", self.min_growth) <= 1:
+            raise ValueError(f"min_growth must be greater than 1, got {self.min_growth!r}")
+        if _num("saturation_slope", self.saturation_slope) <= 0:
+            raise ValueError(f"saturation_slope must be positive, got {self.saturation_slope!r}")
+
+    @property
+    def min_taps(self) -> int:
+        """The fewest taps a curve needs for the rule to apply."""
+        return self.early_bins + self.min_bins + self.late_bins
+
+
+def _rule(rule: WindowRule | None) -> WindowRule:
+    if rule is None:
+        return WindowRule()
+    if not isinstance(rule, WindowRule):
+        raise ValueError(f"rule must be a WindowRule, got {type(rule).__name__}")
+    return rule
+
+
+# ====================================================================== results
+def _g(x: float | None) -> str:
+    return "None" if x is None else f"{x:.4g}"
+
+
+@dataclass(frozen=True, repr=False)
+class Crossovers:
+    """Where a curve V(k) leaves its early plateau and reaches its late one.
+
+    onset, saturation      sample indices (into k) of the crossover taps; None when the
+                           curve never takes off / never saturates within the run
+    k_onset, k_saturation  the crossover taps themselves (real numbers; see rule 9)
+    early_level, late_level  V at the early and late plateaus (rule 3)
+    growth                 late_level / early_level
+    late_slope             d ln V / d ln k over the last factor late_span in k
+    took_off, saturated    rules 4 and 8
+    """
+
+    took_off: bool
+    saturated: bool
+    onset: int | None
+    saturation: int | None
+    k_onset: float | None
+    k_saturation: float | None
+    early_level: float
+    late_level: float
+    growth: float
+    late_slope: float
+
+    def __repr__(self) -> str:
+        if not self.took_off:
+            return (f"Crossovers(never takes off: V {_g(self.early_level)} -> {_g(self.late_level)}, "
+                    f"growth {self.growth:.3g})")
+        on = f"onset k = {_g(self.k_onset)} (index {self.onset})"
+        sat = (f"saturation k = {_g(self.k_saturation)} (index {self.saturation})" if self.saturated
+               else f"never saturates (late slope {self.late_slope:.3g})")
+        return (f"Crossovers({on}, {sat}, V {_g(self.early_level)} -> {_g(self.late_level)}, "
+                f"growth {self.growth:.3g})")
+
+
+@dataclass(frozen=True, repr=False)
+class PowerLawFit:
+    """V ~ amplitude * k^z over a window of taps.
+
+    z, z_err      the exponent and its standard error (nan unless status == "ok")
+    method        "regression" (one curve), "jackknife" or "bootstrap" (over runs)
+    n_runs        how many runs went into the curve
+    k_range       (first, last) tap of the window; index_range the same as sample indices
+    n_bins        bins in the window, found at bins_per_decade bins per decade
+    amplitude     prefactor of the fitted law
+    z_sys         largest change of z when a window end moves by one bin (rule 7)
+    status        "ok", "no_takeoff" or "window_too_short"; note says why in words
+    crossovers    onset and saturation (``Crossovers``)
+    z_runs        for an ensemble: z of each run alone over the same window
+    z_replicates  the jackknife or bootstrap values of z
+    """
+
+    z: float
+    z_err: float
+    method: str
+    n_runs: int
+    k_range: tuple[float, float] | None
+    index_range: tuple[int, int] | None
+    n_bins: int
+    bins_per_decade: float
+    amplitude: float
+    z_sys: float
+    status: str
+    note: str
+    crossovers: Crossovers
+    z_runs: np.ndarray | None = None
+    z_replicates: np.ndarray | None = None
+
+    @property
+    def ok(self) -> bool:
+        """True when z was measured."""
+        return self.status == "ok"
+
+    def __repr__(self) -> str:
+        runs = f"{self.n_runs} run{'s' if self.n_runs != 1 else ''}"
+        if not self.ok:
+            return f"PowerLawFit(z=nan, status={self.status!r}: {self.note}; {runs})"
+        lo, hi = self.k_range
+        return (f"PowerLawFit(z={self.z:.4g} ± {self.z_err:.2g} [{self.method}, {runs}], "
+                f"k in [{lo:g}, {hi:g}] ({self.n_bins} bins at {self.bins_per_decade:g}/decade), "
+                f"z_sys={self.z_sys:.2g}, status='ok')")
+
+
+@dataclass(frozen=True, repr=False)
+class PatternTest:
+    """Whether a pattern formed: V grew by at least ``threshold`` over ``reference``.
+
+    pattern    the verdict (for an ensemble: of the ensemble curve)
+    growth     late level of V / reference
+    reference  V that growth is measured from (the early level unless given)
+    late_level V at the end of the run (rule 3)
+    threshold  min_growth of the rule
+    per_run    for an ensemble: the verdict of each run alone; fraction: how many formed one
+    """
+
+    pattern: bool
+    growth: float
+    reference: float
+    late_level: float
+    threshold: float
+    per_run: np.ndarray | None = None
+    fraction: float | None = None
+
+    def __bool__(self) -> bool:
+        return bool(self.pattern)
+
+    def __repr__(self) -> str:
+        verdict = "pattern" if self.pattern else "no pattern"
+        runs = "" if self.per_run is None else f", {int(self.per_run.sum())}/{self.per_run.size} runs formed one"
+        return (f"PatternTest({verdict}: V grew by {self.growth:.3g} "
+                f"({'>=' if self.pattern else '<'} {self.threshold:g}) from {_g(self.reference)}{runs})")
+
+
+# ====================================================================== binning
+def _starts(lnk: np.ndarray, bpd: float) -> np.ndarray:
+    """First sample index of each occupied log-bin (k is increasing, so bins are contiguous)."""
+    b = np.floor((lnk - lnk[0]) * (bpd / _LN10) + 1e-9).astype(np.int64)
+    return np.flatnonzero(np.r_[True, b[1:] != b[:-1]])
+
+
+def _binned(y: np.ndarray, starts: np.ndarray) -> np.ndarray:
+    """Mean of y (..., T) over each bin."""
+    counts = np.diff(np.r_[starts, y.shape[-1]])
+    return np.add.reduceat(y, starts, axis=-1) / counts
+
+
+def _median3(y: np.ndarray) -> np.ndarray:
+    if y.size < 3:
+        return y.copy()
+    out = y.copy()
+    out[1:-1] = np.median(np.stack([y[:-2], y[1:-1], y[2:]]), axis=0)
+    return out
+
+
+def _ols(x: np.ndarray, Y: np.ndarray):
+    """Least-squares line through (x, Y[..., :]); returns slope, intercept, slope s.e."""
+    n = x.size
+    xm = x.mean()
+    dx = x - xm
+    sxx = float(dx @ dx)
+    ym = Y.mean(axis=-1)
+    slope = (Y - ym[..., None]) @ dx / sxx
+    icpt = ym - slope * xm
+    if n > 2:
+        r = Y - icpt[..., None] - slope[..., None] * x
+        se = np.sqrt((r * r).sum(axis=-1) / (n - 2) / sxx)
+    else:
+        se = np.full_like(slope, np.nan)
+    return slope, icpt, se
+
+
+@dataclass
+class _Analysis:
+    """Everything the rule finds on one curve (internal)."""
+
+    e: float
+    s: float
+    late_slope: float
+    took_off: bool
+    starts: np.ndarray | None = None     # the bins the window was found on
+    lo: int = 0
+    hi: int = 0                           # window = bins [lo, hi)
+    bpd: float = 0.0
+    z: float = math.nan
+    icpt: float = math.nan
+    se: float = math.nan
+    saturated: bool = False
+    status: str = "no_takeoff"
+
+
+def _window(xb, yb, e, D, rule):
+    sm = _median3(yb)
+    t_lo, t_hi = e + rule.low * D, e + rule.high * D
+    above = np.flatnonzero(sm >= t_hi)
+    hi = int(above[0]) if above.size else sm.size
+    below = np.flatnonzero(sm[:hi] < t_lo)
+    lo = int(below[-1]) + 1 if below.size else 0
+    return lo, hi
+
+
+def _analyse(y: np.ndarray, lnk: np.ndarray, rule: WindowRule) -> _Analysis:
+    """Apply rules 2-8 to the curve y = ln V(k)."""
+    T = y.size
+    starts = _starts(lnk, rule.bins_per_decade)
+    xb, yb = _binned(lnk, starts), _binned(y, starts)
+    nb = xb.size
+    e = float(np.median(yb[:min(rule.early_bins, nb)]))
+    late = np.flatnonzero(xb >= lnk[-1] - math.log(rule.late_span))
+    if late.size < rule.late_bins:
+        late = np.arange(max(nb - rule.late_bins, 0), nb)
+    s = float(np.median(yb[late]))
+    late_slope = float(_ols(xb[late], yb[late])[0]) if late.size >= 2 else math.nan
+    D = s - e
+    a = _Analysis(e=e, s=s, late_slope=late_slope, took_off=D >= math.log(rule.min_growth))
+    if not a.took_off:
+        return a
+    bpd = rule.bins_per_decade
+    for _ in range(_MAX_REFINE):
+        lo, hi = _window(xb, yb, e, D, rule)
+        if hi - lo >= rule.min_bins or starts.size == T:
+            break
+        bpd *= 2.0
+        starts = _starts(lnk, bpd)
+        xb, yb = _binned(lnk, starts), _binned(y, starts)
+    a.starts, a.lo, a.hi, a.bpd = starts, lo, hi, bpd
+    if hi - lo >= rule.min_bins:
+        z, icpt, se = _ols(xb[lo:hi], yb[lo:hi])
+        a.z, a.icpt, a.se, a.status = float(z), float(icpt), float(se), "ok"
+        z_ref = a.z
+    else:
+        a.status = "window_too_short"
+        x0 = xb[max(lo - 1, 0)]
+        x1 = xb[min(hi, xb.size - 1)]
+        z_ref = (rule.high - rule.low) * D / (x1 - x0) if x1 > x0 else math.inf
+    a.saturated = bool(late_slope < rule.saturation_slope * z_ref)
+    return a
+
+
+def _sample_range(a: _Analysis, T: int) -> tuple[int, int]:
+    ends = np.r_[a.starts, T]
+    return int(ends[a.lo]), int(ends[a.hi]) - 1
+
+
+def _crossovers(a: _Analysis, lnk: np.ndarray) -> Crossovers:
+    growth = math.exp(a.s - a.e)
+    base = dict(early_level=math.exp(a.e), late_level=math.exp(a.s), growth=growth, late_slope=a.late_slope)
+    if not a.took_off:
+        return Crossovers(took_off=False, saturated=False, onset=None, saturation=None,
+                          k_onset=None, k_saturation=None, **base)
+
+    def at(lnx):
+        lnx = min(max(lnx, lnk[0]), lnk[-1])
+        return int(np.argmin(np.abs(lnk - lnx))), math.exp(lnx)
+
+    if a.status == "ok" and a.z > 0:
+        on_i, k_on = at((a.e - a.icpt) / a.z)
+        sat_i, k_sat = at((a.s - a.icpt) / a.z) if a.saturated else (None, None)
+    else:
+        i0, i1 = _sample_range(a, lnk.size)
+        on_i, k_on = i0, math.exp(lnk[i0])
+        sat_i, k_sat = (i1, math.exp(lnk[i1])) if a.saturated else (None, None)
+    return Crossovers(took_off=True, saturated=a.saturated, onset=on_i, saturation=sat_i,
+                      k_onset=k_on, k_saturation=k_sat, **base)
+
+
+def _z_sys(a: _Analysis, y: np.ndarray, lnk: np.ndarray) -> float:
+    xb, yb = _binned(lnk, a.starts), _binned(y, a.starts)
+    best = 0.0
+    for lo, hi in ((a.lo - 1, a.hi), (a.lo + 1, a.hi), (a.lo, a.hi - 1), (a.lo, a.hi + 1)):
+        if 0 <= lo and hi <= xb.size and hi - lo >= 3:
+            best = max(best, abs(float(_ols(xb[lo:hi], yb[lo:hi])[0]) - a.z))
+    return best
+
+
+def _fit(a: _Analysis, y: np.ndarray, k: np.ndarray, rule: WindowRule, method: str, n_runs: int,
+         err: float, z_runs=None, z_reps=None) -> PowerLawFit:
+    lnk = np.log(k)
+    cross = _crossovers(a, lnk)
+    if a.status == "no_takeoff":
+        note = f"V grew by a factor {cross.growth:.3g} < min_growth = {rule.min_growth:g}"
+    elif a.status == "window_too_short":
+        i0, i1 = _sample_range(a, lnk.size)
+        note = (f"the rise from the low to the high level spans {max(i1 - i0 + 1, 0)} sampled tap(s), "
+                f"fewer than min_bins = {rule.min_bins}")
+    else:
+        note = "fit over the rule's window"
+    if a.status != "ok":
+        return PowerLawFit(z=math.nan, z_err=math.nan, method=method, n_runs=n_runs, k_range=None,
+                           index_range=None, n_bins=0, bins_per_decade=a.bpd, amplitude=math.nan,
+                           z_sys=math.nan, status=a.status, note=note, crossovers=cross)
+    i0, i1 = _sample_range(a, lnk.size)
+    return PowerLawFit(z=a.z, z_err=float(err), method=method, n_runs=n_runs,
+                       k_range=(float(k[i0]), float(k[i1])), index_range=(i0, i1),
+                       n_bins=a.hi - a.lo, bins_per_decade=a.bpd, amplitude=math.exp(a.icpt),
+                       z_sys=_z_sys(a, y, lnk), status="ok", note=note, crossovers=cross,
+                       z_runs=z_runs, z_replicates=z_reps)
+
+
+# ====================================================================== public API
+def log_bin(V: Any, k: Any = None, *, bins_per_decade: float = 20.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Log-bin a curve (rule 2): returns (k_bin, V_bin, counts), with k_bin and V_bin the
+    geometric means of k and V over each occupied bin. A 2-D V (runs, taps) is first
+    averaged over runs (arithmetic mean)."""
+    V2, k = _curves(V, k, (1, 2), 1, "")
+    bpd = _num("bins_per_decade", bins_per_decade)
+    if bpd <= 0:
+        raise ValueError(f"bins_per_decade must be positive, got {bins_per_decade!r}")
+    lnk = np.log(k)
+    starts = _starts(lnk, bpd)
+    y = np.log(V2.mean(axis=0))
+    return np.exp(_binned(lnk, starts)), np.exp(_binned(y, starts)), np.diff(np.r_[starts, k.size])
+
+
+def local_slope(V: Any, k: Any = None, *, bins_per_decade: float = 20.0, smooth: int = 3
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """The local exponent d ln V / d ln k of a log-binned curve, for plots and checks.
+
+    Central differences between neighbouring bins, then a running mean over ``smooth``
+    differences (1: none). Returns (k, slope): k at the midpoints (geometric) of the
+    differences. A 2-D V (runs, taps) is averaged over runs first.
+    """
+    smooth = _int("smooth", smooth, 1)
+    kb, Vb, _ = log_bin(V, k, bins_per_decade=bins_per_decade)
+    if kb.size < smooth + 1:
+        raise ValueError(f"the curve has {kb.size} log-bins; local_slope needs at least {smooth + 1}")
+    x, y = np.log(kb), np.log(Vb)
+    g = np.diff(y) / np.diff(x)
+    xm = 0.5 * (x[1:] + x[:-1])
+    if smooth > 1:
+        w = np.ones(smooth) / smooth
+        g = np.convolve(g, w, mode="valid")
+        xm = np.convolve(xm, w, mode="valid")
+    return np.exp(xm), g
+
+
+def fit_power_law(V: Any, k: Any = None, *, rule: WindowRule | None = None) -> PowerLawFit:
+    """Fit V ~ k^z to one curve over the window chosen by ``rule`` (module docstring).
+
+    V  1-D, V at each sampled tap (positive, finite)
+    k  the taps, strictly increasing positive numbers [1, 2, ..., len(V)]
+
+    The error bar is the regression standard error of the slope. z is nan, with
+    ``status`` saying why, when the curve never takes off or rises too steeply to fit.
+    """
+    rule = _rule(rule)
+    V2, k = _curves(V, k, 1, rule.min_taps)
+    lnk, y = np.log(k), np.log(V2[0])
+    a = _analyse(y, lnk, rule)
+    return _fit(a, y, k, rule, "regression", 1, a.se)
+
+
+def fit_ensemble(V: Any, k: Any = None, *, rule: WindowRule | None = None, error: str = "jackknife",
+                 average: str = "mean", n_boot: int = 1000, seed: int | None = 0,
+                 refit_window: bool = False) -> PowerLawFit:
+    """Fit V ~ k^z to an ensemble of runs, with an error bar from the spread over runs.
+
+    V             2-D (runs, taps), at least 2 runs; for a batched Simulation history
+                  pass ``history["V"].T``
+    k             the taps [1, 2, ..., taps]
+    error         "jackknife" (leave one run out) or "bootstrap" (resample runs)
+    average       "mean": fit ln <V> (the paper's average); "geometric": fit <ln V>
+    n_boot, seed  bootstrap resamples and the seed of their generator
+    refit_window  re-find the window in every resample (else keep the ensemble's)
+
+    ``z_runs`` holds each run's own z over the ensemble's window; ``z_replicates`` the
+    jackknife or bootstrap values.
+    """
+    rule = _rule(rule)
+    if error not in ("jackknife", "bootstrap"):
+        raise ValueError(f"error must be 'jackknife' or 'bootstrap', got {error!r}")
+    if average not in ("mean", "geometric"):
+        raise ValueError(f"average must be 'mean' or 'geometric', got {average!r}")
+    V2, k = _curves(V, k, 2, rule.min_taps)
+    R = V2.shape[0]
+    if R < 2:
+        raise ValueError(f"fit_ensemble needs at least 2 runs for an error bar, got {R}; "
+                         f"use fit_power_law for one curve")
+    if error == "bootstrap":
+        n_boot = _int("n_boot", n_boot, 2)
+    if not isinstance(refit_window, (bool, np.bool_)):
+        raise ValueError(f"refit_window must be True or False, got {refit_window!r}")
+    lnk = np.log(k)
+    y = _average(V2, average)
+    a = _analyse(y, lnk, rule)
+    if a.status != "ok":
+        return _fit(a, y, k, rule, error, R, math.nan)
+
+    # the curves of the resamples: weights (B, R) over runs, each row summing to 1
+    if error == "jackknife":
+        W = (np.ones((R, R)) - np.eye(R)) / (R - 1)
+    else:
+        rng = np.random.default_rng(seed)
+        picks = rng.integers(0, R, size=(n_boot, R))
+        W = np.stack([np.bincount(p, minlength=R) for p in picks]).astype(np.float64) / R
+    Y = np.log(W @ V2) if average == "mean" else W @ np.log(V2)
+
+    if refit_window:
+        reps = []
+        for row in Y:
+            b = _analyse(row, lnk, rule)
+            reps.append(b.z if b.status == "ok" else math.nan)
+        reps = np.asarray(reps)
+        if np.isnan(reps).mean() > 0.5:
+            raise ValueError("more than half of the resamples have no fit window; "
+                             "the ensemble is too noisy for refit_window=True")
+        reps = reps[np.isfinite(reps)]
+    else:
+        xb = _binned(lnk, a.starts)[a.lo:a.hi]
+        reps = _ols(xb, _binned(Y, a.starts)[:, a.lo:a.hi])[0]
+    if error == "jackknife":
+        n = reps.size
+        err = math.sqrt((n - 1) / n * float(((reps - reps.mean()) ** 2).sum()))
+    else:
+        err = float(np.std(reps, ddof=1))
+
+    xb = _binned(lnk, a.starts)[a.lo:a.hi]
+    z_runs = _ols(xb, _binned(np.log(V2), a.starts)[:, a.lo:a.hi])[0]
+    return _fit(a, y, k, rule, error, R, err, z_runs=z_runs, z_reps=np.asarray(reps))
+
+
+def find_crossovers(V: Any, k: Any = None, *, rule: WindowRule | None = None,
+                    average: str = "mean") -> Crossovers:
+    """Onset and saturation of a curve (rules 3, 4, 8, 9 of the module docstring).
+
+    V is 1-D (one run) or 2-D (runs, taps; the ensemble curve is used). ``onset`` and
+    ``saturation`` are sample indices into k, None when the curve never takes off or
+    never saturates within the run (see ``took_off`` and ``saturated``).
+    """
+    rule = _rule(rule)
+    V2, k = _curves(V, k, (1, 2), rule.min_taps)
+    lnk = np.log(k)
+    return _crossovers(_analyse(_average(V2, average), lnk, rule), lnk)
+
+
+def detect_pattern(V: Any, k: Any = None, *, reference: float | None = None,
+                   rule: WindowRule | None = None) -> PatternTest:
+    """Did a pattern form? True when V at the end of the run (the late level, rule 3)
+    is at least ``rule.min_growth`` (2) times ``reference``.
+
+    reference  V to measure growth from: the early level (median of the first log-bins)
+               by default; ``n_mean**3`` measures it from the flat layer (l = n_mean),
+               a lower bound of V
+    V          1-D, or 2-D (runs, taps): the verdict is that of the mean curve, and
+               ``per_run``/``fraction`` give each run's own verdict
+    """
+    rule = _rule(rule)
+    V2, k = _curves(V, k, (1, 2), rule.min_taps)
+    if reference is not None:
+        reference = _num("reference", reference)
+        if reference <= 0:
+            raise ValueError(f"reference must be positive, got {reference!r}")
+    lnk = np.log(k)
+
+    def one(y):
+        a = _analyse(y, lnk, rule)
+        ref = a.e if reference is None else math.log(reference)
+        g = math.exp(a.s - ref)
+        return g >= rule.min_growth, g, math.exp(ref), math.exp(a.s)
+
+    pattern, growth, ref, late = one(np.log(V2.mean(axis=0)))
+    per_run = fraction = None
+    if np.ndim(V) == 2:
+        per_run = np.array([one(np.log(v))[0] for v in V2])
+        fraction = float(per_run.mean())
+    return PatternTest(pattern=bool(pattern), growth=growth, reference=ref, late_level=late,
+                       threshold=rule.min_growth, per_run=per_run, fraction=fraction)
+
+
+# ====================================================================== structure factor
+def _field(n: Any) -> np.ndarray:
+    f = _array("field", n)
+    if f.ndim not in (2, 3):
+        raise ValueError(f"field must be a 2-D array (N, M) or a batch (R, N, M), got shape {f.shape}")
+    if f.shape[-2] < 2 or f.shape[-1] < 2 or (f.ndim == 3 and f.shape[0] < 1):
+        raise ValueError(f"field must have at least 2 sites along each lattice axis, got shape {f.shape}")
+    _finite("field", f)
+    return f
+
+
+def _spacing(spacing: Any) -> tuple[float, float]:
+    msg = f"spacing must be a positive number or a pair (dy, dx) of them, got {spacing!r}"
+    try:
+        s = np.asarray(spacing, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ValueError(msg) from None
+    if s.ndim == 0:
+        s = np.array([s, s])
+    if s.shape != (2,) or not np.isfinite(s).all() or (s <= 0).any():
+        raise ValueError(msg)
+    return float(s[0]), float(s[1])
+
+
+def _shells(f: np.ndarray, spacing: tuple[float, float]):
+    """Per replica and shell: mode count, sum of S, sum of |q| S, sum of |q| (shell 0: q = 0)."""
+    N, M = f.shape[-2:]
+    d0, d1 = spacing
+    g = f.reshape((-1, N, M))
+    dev = g - g.mean(axis=(1, 2), keepdims=True)
+    S = np.abs(np.fft.fft2(dev)) ** 2 / (N * M)
+    q0 = 2 * np.pi * np.fft.fftfreq(N, d0)
+    q1 = 2 * np.pi * np.fft.fftfreq(M, d1)
+    Q = np.hypot(q0[:, None], q1[None, :])
+    dq = 2 * np.pi / max(N * d0, M * d1)
+    shell = np.rint(Q / dq).astype(np.int64).ravel()
+    nsh = int(shell.max()) + 1
+    count = np.bincount(shell, minlength=nsh).astype(np.float64)
+    qsum = np.bincount(shell, weights=Q.ravel(), minlength=nsh)
+    R = g.shape[0]
+    idx = (np.arange(R)[:, None] * nsh + shell[None, :]).ravel()
+    Ssum = np.bincount(idx, weights=S.reshape(R, -1).ravel(), minlength=R * nsh).reshape(R, nsh)
+    QSsum = np.bincount(idx, weights=(S * Q).reshape(R, -1).ravel(), minlength=R * nsh).reshape(R, nsh)
+    scale = np.abs(g).max(axis=(1, 2))
+    flat = dev.std(axis=(1, 2)) <= _FLAT_TOL * scale
+    return count, qsum, Ssum, QSsum, flat
+
+
+def radial_structure_factor(n: Any, *, spacing: Any = 1.0) -> tuple[np.ndarray, np.ndarray]:
+    """The circularly averaged structure factor of a periodic field.
+
+    S(q) = |FFT(n - mean)|^2 / (N M) on the N x M lattice (lattice spacing ``spacing``,
+    one number or (dy, dx) for the two axes), averaged over shells of |q| of width
+    dq = 2 pi / max(N dy, M dx) (the finest wavenumber step; on a non-square lattice
+    some shells hold no mode and are left out). Returns (q, S): q the mean |q| of each
+    occupied shell with q > 0, S the mean of S over its modes; for a batch (R, N, M),
+    S has shape (R, shells).
+    """
+    f = _field(n)
+    count, qsum, Ssum, _, _ = _shells(f, _spacing(spacing))
+    keep = np.flatnonzero(count > 0)
+    keep = keep[keep > 0]
+    S = Ssum[:, keep] / count[keep]
+    return qsum[keep] / count[keep], (S[0] if f.ndim == 2 else S)
+
+
+def structure_factor_length(n: Any, *, spacing: Any = 1.0) -> float | np.ndarray:
+    """L_S = 2 pi / <q>, <q> the first moment of the circularly averaged S(q).
+
+    <q> = sum_shells q_b S_b / sum_shells S_b, with S_b the mean of |FFT(n - mean)|^2
+    over the modes of shell b (see ``radial_structure_factor``) and q_b the mean |q| of
+    those modes weighted by their power, so a single Fourier mode of wavelength lambda,
+    in any direction, gives L_S = lambda exactly. A flat field (std below 1e-9 max|n|)
+    has no length: nan. A batch (R, N, M) gives an array of R lengths.
+    """
+    f = _field(n)
+    count, _, Ssum, QSsum, flat = _shells(f, _spacing(spacing))
+    occ = count > 0
+    occ[0] = False
+    num = (QSsum[:, occ] / count[occ]).sum(axis=1)
+    den = (Ssum[:, occ] / count[occ]).sum(axis=1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        L = np.where(flat | (den <= 0), np.nan, 2 * np.pi * den / np.where(num > 0, num, 1.0))
+    return float(L[0]) if f.ndim == 2 else L
