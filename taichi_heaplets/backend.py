@@ -61,6 +61,7 @@ def init(arch: str = "auto", precision: str = "f32", threads: int | None = None,
         raise ValueError(f"precision = {precision!r} is not allowed; choose 'f32' or 'f64'")
     if threads is not None and (isinstance(threads, bool) or int(threads) != threads or threads < 1):
         raise ValueError(f"threads = {threads!r} is out of range; allowed: None or an integer >= 1")
+    _check_ti_arch()
     settings = (arch, precision, threads, debug, os.environ.get("TI_ARCH"))
     if _current is not None and settings == _settings:
         return _current
@@ -85,6 +86,21 @@ def init(arch: str = "auto", precision: str = "f32", threads: int | None = None,
     log.info("taichi_heaplets running on arch=%s (asked %s), precision=%s, threads=%s",
              got, arch, precision, threads or "all")
     return _current
+
+
+TI_ARCH_NAMES = ("x64", "arm64", "cuda", "vulkan", "metal", "opengl", "gles", "amdgpu", "dx11", "dx12")
+
+
+def _check_ti_arch() -> None:
+    """Taichi aborts the process on an unknown TI_ARCH: check it first; "cpu" means the host CPU."""
+    name = os.environ.get("TI_ARCH")
+    if name is None:
+        return
+    if name == "cpu":
+        import platform
+        os.environ["TI_ARCH"] = name = "arm64" if platform.machine() in ("aarch64", "arm64") else "x64"
+    if name not in TI_ARCH_NAMES:
+        raise ValueError(f"TI_ARCH = {name!r} is not a Taichi arch; use one of {', '.join(TI_ARCH_NAMES)} or cpu")
 
 
 def current() -> Backend:

@@ -97,11 +97,11 @@ def check_heights(a, shape: tuple[int, ...], name: str = "heights") -> np.ndarra
         bad = ~np.isfinite(a)
         if bad.any():
             idx = tuple(int(x) for x in np.argwhere(bad)[0])
-            raise ValueError(f"{name}: {int(bad.sum())} non-finite value(s), first {a[idx]!r} at {idx}; "
+            raise ValueError(f"{name}: {int(bad.sum())} non-finite value(s), first {a[idx].item()!r} at {idx}; "
                              "heights must be finite and >= 0")
     if (a < 0).any():
         idx = tuple(int(x) for x in np.argwhere(a < 0)[0])
-        raise ValueError(f"{name}: {int((a < 0).sum())} negative value(s), first {a[idx]!r} at {idx}; "
+        raise ValueError(f"{name}: {int((a < 0).sum())} negative value(s), first {a[idx].item()!r} at {idx}; "
                          "heights must be >= 0")
     return a
 

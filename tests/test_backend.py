@@ -1,0 +1,57 @@
+import os
+import subprocess
+import sys
+
+import pytest
+
+import taichi_heaplets as th
+from taichi_heaplets import backend
+
+
+def test_same_settings_are_harmless_and_other_settings_reinitialise():
+    a = th.init(arch="cpu", precision="f32")
+    assert th.init(arch="cpu", precision="f32") is a
+    assert a.arch == "x64" or a.arch == "arm64"
+    b = th.init(arch="cpu", precision="f64")
+    assert b.precision == "f64" and b is not a
+    sim = th.Simulation((6, 6), th.ModelParams(tapping_intensity=1.0))
+    assert sim.heights().dtype.name == "float64"
+    th.init(arch="cpu", precision="f32")
+    sim = th.Simulation((6, 6), th.ModelParams(tapping_intensity=1.0))
+    assert sim.heights().dtype.name == "float32"
+
+
+@pytest.mark.parametrize("kwargs, message", [
+    (dict(arch="tpu"), "arch = 'tpu' is not allowed; choose one of 'auto', 'cpu', 'gpu', 'cuda', 'vulkan'"),
+    (dict(precision="f16"), "precision = 'f16' is not allowed; choose 'f32' or 'f64'"),
+    (dict(threads=0), "threads = 0 is out of range; allowed: None or an integer >= 1"),
+])
+def test_bad_settings(kwargs, message):
+    with pytest.raises(ValueError) as e:
+        th.init(**kwargs)
+    assert str(e.value) == message
+
+
+def test_auto_reports_what_it_got():
+    code = "import taichi_heaplets as th; b = th.init('auto'); print(b.arch, b.requested)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    arch, requested = out.stdout.split()[-2:]
+    assert requested == "auto"
+    assert arch == ("cuda" if backend.auto_arch() == "cuda" else arch) and arch in ("x64", "arm64", "cuda")
+
+
+def test_ti_arch_overrides_and_is_logged():
+    code = ("import logging, taichi_heaplets as th; logging.basicConfig(level=logging.INFO); "
+            "b = th.init('auto'); print('GOT', b.arch)")
+    env = dict(os.environ, TI_ARCH="cpu")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, env=env)
+    assert "overrides arch='auto'" in out.stderr
+    assert "GOT x64" in out.stdout or "GOT arm64" in out.stdout
+
+
+def test_unknown_ti_arch_is_a_clear_error():
+    code = "import taichi_heaplets as th; th.init('cpu')"
+    env = dict(os.environ, TI_ARCH="tpu")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env)
+    assert out.returncode == 1
+    assert "ValueError: TI_ARCH = 'tpu' is not a Taichi arch" in out.stderr

@@ -1,0 +1,160 @@
+"""Simulation: the quickstart, relaxation invariants, batched replicas, state."""
+import math
+import warnings
+
+import numpy as np
+import pytest
+
+import taichi_heaplets as th
+from taichi_heaplets import reference as ref
+
+from helpers import random_field
+
+
+def test_quickstart():
+    sim = th.Simulation((80, 80), th.ModelParams(tapping_intensity=16.8), seed=1)
+    n0 = sim.heights()
+    assert n0.shape == (80, 80) and n0.dtype == np.float32
+    # the paper's initial state: uniform [0, 5], relaxed
+    assert ref.max_slope(n0) <= sim.model.critical_slope + sim.solver.slope_tolerance + 1e-6
+    history = sim.run(taps=30)
+    assert set(th.simulation.MEASURES) <= set(history)
+    assert all(v.shape == (30,) for v in history.values())
+    np.testing.assert_array_equal(history["k"], np.arange(1, 31))
+    assert history["V"][-1] > 3 * history["V"][0]                   # it coarsens
+    mass = history["mass"]
+    assert np.abs(mass - n0.astype(np.float64).sum()).max() < 1e-5 * mass[0]
+    n = sim.heights()
+    assert n.shape == (80, 80) and n.min() >= 0
+
+
+def test_tap_relax_step_on_their_own(rng):
+    sim = th.Simulation((24, 24), th.ModelParams(tapping_intensity=16.8), seed=2)
+    assert sim.k == 0
+    sim.tap()
+    assert sim.k == 1
+    iters = sim.relax()
+    assert isinstance(iters, int) and iters > 0
+    assert sim.relax() == 0              # relaxed already
+    assert isinstance(sim.step(), int) and sim.k == 2
+    field = random_field(rng, (24, 24))
+    sim.set_heights(field)
+    np.testing.assert_array_equal(sim.heights(), field)
+
+
+@pytest.mark.parametrize("kind", ["uniform", "smooth"])
+def test_relaxed_field_invariants(rng, kind):
+    n = random_field(rng, (40, 30), kind, scale=20.0)
+    sim = th.Simulation(n.shape, th.ModelParams(tapping_intensity=10.0), initial=n)
+    sim.relax()
+    h = sim.heights()
+    sc, tol = sim.model.critical_slope, sim.solver.slope_tolerance
+    assert ref.max_slope(h) <= sc + tol
+    assert h.astype(np.float64).sum() == pytest.approx(n.astype(np.float64).sum(), rel=1e-6)
+    assert h.max() <= n.max() and h.min() >= 0
+
+
+def test_relaxed_lone_column_is_round_not_a_diamond():
+    N = 121
+    n = np.zeros((N, N), np.float32)
+    n[60, 60] = 3000.0
+    sim = th.Simulation(n.shape, th.ModelParams(tapping_intensity=1.0), initial=n)
+    sim.relax()
+    h = sim.heights()
+    half = h.max() / 2
+
+    def radius(profile):
+        """Distance from the centre where the profile falls through half height."""
+        k = int(np.argmax(profile < half))
+        return k - 1 + (profile[k - 1] - half) / (profile[k - 1] - profile[k])
+
+    c = 60
+    axis = np.mean([radius(h[c, c:]), radius(h[c, c::-1]), radius(h[c:, c]), radius(h[c::-1, c])])
+    d = np.arange(N - c)
+    diag = math.sqrt(2) * np.mean([radius(h[c + d, c + d]), radius(h[c - d, c - d]),
+                                   radius(h[c + d, c - d]), radius(h[c - d, c + d])])
+    assert diag / axis == pytest.approx(1.0, abs=0.10)
+
+
+def test_iteration_cap_warns_and_keeps_mass():
+    n = np.zeros((32, 32), np.float32)
+    n[16, 16] = 500.0
+    sim = th.Simulation(n.shape, th.ModelParams(tapping_intensity=1.0),
+                        th.SolverParams(max_iterations=20, check_interval=4), initial=n)
+    with pytest.warns(th.RelaxationWarning, match="max_iterations = 20"):
+        sim.relax()
+    assert sim.heights().astype(np.float64).sum() == pytest.approx(500.0, rel=1e-6)
+
+
+def test_result_does_not_depend_on_the_check_interval(rng):
+    n = random_field(rng, (20, 20), "uniform", scale=10)
+    out = []
+    for k in (1, 4, 16):
+        sim = th.Simulation(n.shape, th.ModelParams(tapping_intensity=5.0), th.SolverParams(check_interval=k),
+                            initial=n)
+        out.append((sim.relax(), sim.heights()))
+    for iters, h in out[1:]:
+        assert iters == out[0][0]
+        np.testing.assert_array_equal(h, out[0][1])
+
+
+def test_batched_replicas_match_separate_runs():
+    models = [th.ModelParams(tapping_intensity=a) for a in (6.0, 16.8, 14.4)]
+    seeds = [3, 8, 21]
+    batch = th.Simulation((24, 20), models, seed=seeds)
+    assert batch.batched and batch.heights().shape == (3, 24, 20)
+    hb = batch.run(taps=4)
+    assert hb["V"].shape == (4, 3)
+    for r, (m, s) in enumerate(zip(models, seeds)):
+        alone = th.Simulation((24, 20), m, seed=s)
+        ha = alone.run(taps=4)
+        np.testing.assert_array_equal(batch.heights(r), alone.heights())
+        np.testing.assert_array_equal(hb["iterations"][:, r], ha["iterations"])
+
+
+def test_replicas_argument_gives_consecutive_seeds():
+    sim = th.Simulation((8, 8), th.ModelParams(tapping_intensity=3.0), seed=5, replicas=3)
+    assert sim.seeds == [5, 6, 7] and sim.heights().shape == (3, 8, 8)
+    with pytest.raises(ValueError, match="may differ only in tapping_intensity"):
+        th.Simulation((8, 8), [th.ModelParams(tapping_intensity=3.0), th.ModelParams(3.0, hop_scale=1.0)])
+
+
+def test_state_round_trip_continues_identically():
+    sim = th.Simulation((20, 20), th.ModelParams(tapping_intensity=16.8), seed=4)
+    sim.run(taps=2)
+    copy = th.Simulation.from_state(sim.state())
+    sim.run(taps=3)
+    copy.run(taps=3)
+    assert copy.k == sim.k == 5
+    np.testing.assert_array_equal(copy.heights(), sim.heights())
+
+
+@pytest.mark.parametrize("shape, message", [
+    ((0, 5), "shape[0] (N) = 0 is out of range; allowed: integers in [1, 32768]"),
+    ((5, -1), "shape[1] (M) = -1 is out of range; allowed: integers in [1, 32768]"),
+    ("big", "shape = 'big' is not allowed; give (N, M) or N, with N, M >= 1"),
+])
+def test_bad_shapes(shape, message):
+    with pytest.raises(ValueError) as e:
+        th.Simulation(shape, th.ModelParams(tapping_intensity=1.0))
+    assert str(e.value) == message
+
+
+@pytest.mark.parametrize("field, message", [
+    (np.full((4, 4), np.nan), "heights: 16 non-finite value(s), first nan at (0, 0); heights must be finite and >= 0"),
+    (np.full((4, 4), -1.0), "heights: 16 negative value(s), first -1.0 at (0, 0); heights must be >= 0"),
+    (np.ones((4, 5)), "heights: shape (4, 5) does not match the lattice; expected (4, 4)"),
+    (np.ones((4, 4), dtype=complex), "heights: dtype complex128 is not allowed; give a real or integer array"),
+])
+def test_bad_heights(field, message):
+    with pytest.raises(ValueError) as e:
+        th.Simulation((4, 4), th.ModelParams(tapping_intensity=1.0), initial=field)
+    assert str(e.value) == message
+
+
+def test_float64_relaxation_conserves_mass_to_round_off(f64, rng):
+    n = random_field(rng, (30, 30), "uniform", dtype=np.float64, scale=20)
+    sim = th.Simulation(n.shape, th.ModelParams(tapping_intensity=10.0), initial=n)
+    assert sim.heights().dtype == np.float64
+    sim.relax()
+    assert sim.heights().sum() == pytest.approx(n.sum(), rel=1e-13)
