@@ -7,7 +7,8 @@ saved histories anywhere.
 Notation (Goh & Jacobs): after k taps the layer has thickness n(x, k); its length
 l = sum n^2 / sum n and the heaplet volume V = l^3. For a batched ``Simulation`` the
 history is laid out (taps, replicas); the functions here take runs first, so pass
-``history["V"].T``.
+``history["V"].T``. Any positive coarsening measure may be passed in place of V
+(l, or L_S^3 from ``structure_factor_length``); the exponent is then that measure's.
 
 The rule for the fit window
 ---------------------------
@@ -24,7 +25,9 @@ follows; every threshold is a field of ``WindowRule`` and the defaults are given
    The first bins hold single taps, later bins average many, so every decade of k
    weighs the same in the fit.
 3. **Plateau levels.** The early level e is the median of the binned ln V over the
-   first ``early_bins`` = 3 bins. The late level s is the median over the bins of the
+   first ``early_bins`` = 3 bins (for a curve sampled at every tap: taps 1, 2, 3; a
+   curve that rises from the first tap has its early level, and so its onset, there).
+   The late level s is the median over the bins of the
    last factor ``late_span`` = 2 in k (at least ``late_bins`` = 3 bins).
    The rise is D = s - e.
 4. **Take-off.** The curve takes off (a pattern forms) if the growth exp(D) is at
@@ -41,6 +44,8 @@ follows; every threshold is a field of ``WindowRule`` and the defaults are given
    bin is a single tap; if it is still too short, status is ``"window_too_short"``.
 6. **Fit.** z is the slope of the ordinary least-squares line through the binned
    (ln k, ln V) points of the window; the prefactor gives V ~ amplitude * k^z there.
+   ``local_slope`` gives d ln V / d ln k on the same bins, to check by eye that it has
+   a plateau over the window.
 7. **Error bar.** For one curve, the regression standard error of the slope (it assumes
    independent scatter of the binned points about the line, so it is a lower bound
    when the noise along one run is correlated). For an ensemble, the spread over runs:
@@ -76,7 +81,7 @@ N x M lattice (see ``radial_structure_factor`` for the shells).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -89,7 +94,6 @@ __all__ = [
 
 _LN10 = math.log(10.0)
 _FLAT_TOL = 1e-9          # a field whose std is below this times max|n| is flat
-_MAX_REFINE = 60          # at most this many doublings of the bins per decade
 STATUSES = ("ok", "no_takeoff", "window_too_short")
 
 
@@ -441,13 +445,17 @@ def _analyse(y: np.ndarray, lnk: np.ndarray, rule: WindowRule) -> _Analysis:
     if not a.took_off:
         return a
     bpd = rule.bins_per_decade
-    for _ in range(_MAX_REFINE):
-        lo, hi = _window(xb, yb, e, D, rule)
-        if hi - lo >= rule.min_bins or starts.size == T:
-            break
+    # bins narrower than the closest pair of taps hold one tap each: no need to go finer
+    finest = 2.0 * _LN10 / float(np.diff(lnk).min())
+    lo, hi = _window(xb, yb, e, D, rule)
+    while hi - lo < rule.min_bins and starts.size < T:
         bpd *= 2.0
-        starts = _starts(lnk, bpd)
+        if bpd >= finest:
+            starts = np.arange(T)
+        else:
+            starts = _starts(lnk, bpd)
         xb, yb = _binned(lnk, starts), _binned(y, starts)
+        lo, hi = _window(xb, yb, e, D, rule)
     a.starts, a.lo, a.hi, a.bpd = starts, lo, hi, bpd
     if hi - lo >= rule.min_bins:
         z, icpt, se = _ols(xb[lo:hi], yb[lo:hi])
@@ -586,7 +594,9 @@ def fit_ensemble(V: Any, k: Any = None, *, rule: WindowRule | None = None, error
     error         "jackknife" (leave one run out) or "bootstrap" (resample runs)
     average       "mean": fit ln <V> (the paper's average); "geometric": fit <ln V>
     n_boot, seed  bootstrap resamples and the seed of their generator
-    refit_window  re-find the window in every resample (else keep the ensemble's)
+    refit_window  re-find the window in every resample (else keep the ensemble's);
+                  resamples without a window are left out of the error bar (``note``
+                  says how many), and z_err is nan when fewer than 2 remain
 
     ``z_runs`` holds each run's own z over the ensemble's window; ``z_replicates`` the
     jackknife or bootstrap values.
@@ -620,28 +630,33 @@ def fit_ensemble(V: Any, k: Any = None, *, rule: WindowRule | None = None, error
         W = np.stack([np.bincount(p, minlength=R) for p in picks]).astype(np.float64) / R
     Y = np.log(W @ V2) if average == "mean" else W @ np.log(V2)
 
+    failed = 0
     if refit_window:
         reps = []
         for row in Y:
             b = _analyse(row, lnk, rule)
             reps.append(b.z if b.status == "ok" else math.nan)
         reps = np.asarray(reps)
-        if np.isnan(reps).mean() > 0.5:
-            raise ValueError("more than half of the resamples have no fit window; "
-                             "the ensemble is too noisy for refit_window=True")
+        failed = int(np.isnan(reps).sum())
         reps = reps[np.isfinite(reps)]
     else:
         xb = _binned(lnk, a.starts)[a.lo:a.hi]
         reps = _ols(xb, _binned(Y, a.starts)[:, a.lo:a.hi])[0]
-    if error == "jackknife":
-        n = reps.size
+    n = reps.size
+    if n < 2:
+        err = math.nan
+    elif error == "jackknife":
         err = math.sqrt((n - 1) / n * float(((reps - reps.mean()) ** 2).sum()))
     else:
         err = float(np.std(reps, ddof=1))
 
     xb = _binned(lnk, a.starts)[a.lo:a.hi]
     z_runs = _ols(xb, _binned(np.log(V2), a.starts)[:, a.lo:a.hi])[0]
-    return _fit(a, y, k, rule, error, R, err, z_runs=z_runs, z_reps=np.asarray(reps))
+    fit = _fit(a, y, k, rule, error, R, err, z_runs=z_runs, z_reps=np.asarray(reps))
+    if failed:
+        fit = replace(fit, note=f"{fit.note}; {failed} of {failed + n} resamples had no window "
+                                f"and were left out of the error bar")
+    return fit
 
 
 def find_crossovers(V: Any, k: Any = None, *, rule: WindowRule | None = None,

@@ -373,3 +373,15 @@ def test_module_imports_neither_taichi_nor_matplotlib():
             f"assert not bad, bad\n")
     subprocess.run([sys.executable, "-c", code], check=True, timeout=60)
     assert importlib.util.find_spec("taichi_heaplets.analysis") is not None
+
+
+def test_resamples_without_a_window_are_counted_and_left_out():
+    # one run grows 3.5 times, the other stays flat: the mean grows about 2.25 times, but
+    # a bootstrap resample drawing the flat run twice never takes off
+    rng = np.random.default_rng(26)
+    V = np.vstack([synthetic(rng, 1, K[:500], 1.0, 20, 70, noise=0.01),
+                   10 * np.exp(0.01 * rng.standard_normal((1, 500)))])
+    fit = an.fit_ensemble(V, error="bootstrap", n_boot=200, refit_window=True)
+    assert fit.ok and np.isfinite(fit.z_err)
+    failed = int(re.search(r"(\d+) of 200 resamples had no window", fit.note).group(1))
+    assert 20 < failed < 80 and fit.z_replicates.size == 200 - failed
