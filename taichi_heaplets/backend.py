@@ -67,7 +67,7 @@ def init(arch: str = "auto", precision: str = "f32", threads: int | None = None,
         return _current
     if _current is not None:
         ti.reset()
-    kwargs = dict(default_fp=ti.f64 if precision == "f64" else ti.f32, default_ip=ti.i32,
+    kwargs = dict(default_fp=ti.f64 if precision == "f64" else ti.f32, default_ip=ti.i32, fast_math=False,
                   debug=debug, log_level=ti.WARN)
     if threads is not None:
         kwargs["cpu_max_num_threads"] = int(threads)

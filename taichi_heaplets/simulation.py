@@ -160,6 +160,10 @@ class Simulation:
         self._n = ti.ndarray(real, shape=self.shape)
         self._m = ti.ndarray(real, shape=self.shape)
         self._acc = ti.ndarray(ti.i64, shape=self.shape)
+        # float32 relaxations carry their rounding remainders (see kernels.avalanche)
+        self._compensated = self.backend.precision == "f32"
+        self._lo = (ti.ndarray(real, shape=self.shape), ti.ndarray(real, shape=self.shape)) \
+            if self._compensated else None
         self._screened = self.model.screening > 0
         rule = self.model.peak_rule
         self._top = ti.ndarray(real, shape=self.shape) if self._screened else None
@@ -259,10 +263,14 @@ class Simulation:
         sc = self.model.critical_slope
         K = s.check_interval + (s.check_interval % 2)   # even: the result ends where it began
         _av.reset(self._smax2, self._done, self._iters, self._last2)
+        if self._compensated:
+            _av.clear(self._lo[0])
+        lo = self._lo or (self._n, self._m)    # unused when not compensated
         total = 0
         while True:
-            _av.relax_block(self._n, self._m, self._smax2, self._done, self._iters, self._last2, K, self._rows,
-                            self.model.beta, sc * sc, (sc + s.slope_tolerance) ** 2, s.dt_safety)
+            _av.relax_block(self._n, self._m, lo[0], lo[1], self._smax2, self._done, self._iters, self._last2,
+                            K, self._rows, self.model.beta, sc * sc, (sc + s.slope_tolerance) ** 2, s.dt_safety,
+                            self._compensated)
             total += K
             if self._done.to_numpy().all():
                 break

@@ -30,8 +30,11 @@ def one_iteration(sim: th.Simulation) -> bool:
     model, solver = sim.model, sim.solver
     sc = model.critical_slope
     av.reset(sim._smax2, sim._done, sim._iters, sim._last2)
-    av.relax_block(sim._n, sim._m, sim._smax2, sim._done, sim._iters, sim._last2, 1, sim._rows,
-                   model.beta, sc * sc, (sc + solver.slope_tolerance) ** 2, solver.dt_safety)
+    lo = sim._lo or (sim._n, sim._m)
+    if sim._compensated:
+        av.clear(lo[0])
+    av.relax_block(sim._n, sim._m, lo[0], lo[1], sim._smax2, sim._done, sim._iters, sim._last2, 1, sim._rows,
+                   model.beta, sc * sc, (sc + solver.slope_tolerance) ** 2, solver.dt_safety, sim._compensated)
     sim._n.copy_from(sim._m)
     return bool(sim._done.to_numpy()[0])
 

@@ -61,7 +61,8 @@ def site_slope2(src: ti.template(), r, i, j, beta, sc2):
 
 
 @ti.func
-def site_update(src: ti.template(), dst: ti.template(), r, i, j, beta, sc2, c):
+def site_update(src: ti.template(), dst: ti.template(), lo_src: ti.template(), lo_dst: ti.template(),
+                r, i, j, beta, sc2, c, compensated: ti.template()):
     N = src.shape[1]
     M = src.shape[2]
     ip = up(i, N)
@@ -72,7 +73,16 @@ def site_update(src: ti.template(), dst: ti.template(), r, i, j, beta, sc2, c):
     fw, _gw = face_x(src, r, im, j, i, jp, jm, beta, sc2)
     fn, _gn = face_y(src, r, i, j, jp, ip, im, beta, sc2)
     fs, _gs = face_y(src, r, i, jm, j, ip, im, beta, sc2)
-    dst[r, i, j] = src[r, i, j] + c * ((fe - fw) + (fn - fs))
+    d = c * ((fe - fw) + (fn - fs))
+    if ti.static(compensated):
+        # Fast2Sum: carry what the sum loses to rounding into the next iteration
+        hi = src[r, i, j]
+        y = lo_src[r, i, j] + d
+        s = hi + y
+        lo_dst[r, i, j] = y - (s - hi)
+        dst[r, i, j] = s
+    else:
+        dst[r, i, j] = src[r, i, j] + d
 
 
 @ti.func
@@ -93,15 +103,24 @@ def max_slope2(src: ti.template(), smax2: ti.template(), done: ti.template(), p:
 
 
 @ti.func
+def copy_site(src: ti.template(), dst: ti.template(), lo_src: ti.template(), lo_dst: ti.template(),
+              r, i, j, compensated: ti.template()):
+    dst[r, i, j] = src[r, i, j]
+    if ti.static(compensated):
+        lo_dst[r, i, j] = lo_src[r, i, j]
+
+
+@ti.func
 def step_factor(s2, beta, safety):
     """eta*dt = c / (4 max(3 beta s_max^2 - 1, 2))."""
     return safety / (4.0 * ti.max(3.0 * beta * s2 - 1.0, 2.0))
 
 
 @ti.func
-def update(src: ti.template(), dst: ti.template(), smax2: ti.template(), done: ti.template(),
+def update(src: ti.template(), dst: ti.template(), lo_src: ti.template(), lo_dst: ti.template(),
+           smax2: ti.template(), done: ti.template(),
            iters: ti.template(), last2: ti.template(), p: ti.template(), rows: ti.template(),
-           beta: float, sc2: float, thr2: float, safety: float):
+           beta: float, sc2: float, thr2: float, safety: float, compensated: ti.template()):
     R, N, M = src.shape[0], src.shape[1], src.shape[2]
     for r in range(R):      # bookkeeping; the loops below do not read what this writes
         s2 = smax2[p, r]
@@ -117,16 +136,17 @@ def update(src: ti.template(), dst: ti.template(), smax2: ti.template(), done: t
             c = step_factor(s2, beta, safety)
             for j in range(M):
                 if s2 <= thr2:
-                    dst[r, i, j] = src[r, i, j]
+                    copy_site(src, dst, lo_src, lo_dst, r, i, j, compensated)
                 else:
-                    site_update(src, dst, r, i, j, beta, sc2, c)
+                    site_update(src, dst, lo_src, lo_dst, r, i, j, beta, sc2, c, compensated)
     else:
         for r, i, j in ti.ndrange(R, N, M):
             s2 = smax2[p, r]
             if s2 <= thr2:
-                dst[r, i, j] = src[r, i, j]
+                copy_site(src, dst, lo_src, lo_dst, r, i, j, compensated)
             else:
-                site_update(src, dst, r, i, j, beta, sc2, step_factor(s2, beta, safety))
+                site_update(src, dst, lo_src, lo_dst, r, i, j, beta, sc2, step_factor(s2, beta, safety),
+                            compensated)
 
 
 @ti.kernel
@@ -140,13 +160,24 @@ def reset(smax2: ARR2, done: ARR1, iters: ARR1, last2: ARR1):
 
 
 @ti.kernel
-def relax_block(a: ARR3, b: ARR3, smax2: ARR2, done: ARR1, iters: ARR1, last2: ARR1,
-                K: ti.template(), rows: ti.template(), beta: float, sc2: float, thr2: float, safety: float):
-    """K iterations in one launch, a -> b -> a -> ...; K even leaves the result in ``a``."""
+def relax_block(a: ARR3, b: ARR3, lo_a: ARR3, lo_b: ARR3, smax2: ARR2, done: ARR1, iters: ARR1, last2: ARR1,
+                K: ti.template(), rows: ti.template(), beta: float, sc2: float, thr2: float, safety: float,
+                compensated: ti.template()):
+    """K iterations in one launch, a -> b -> a -> ...; K even leaves the result in ``a``.
+
+    compensated: carry each site's rounding remainder in lo_a/lo_b (compensated
+    summation), so float32 mass drifts by round-off of the fluxes, not of the heights.
+    """
     for t in ti.static(range(K)):
         if ti.static(t % 2 == 0):
             max_slope2(a, smax2, done, 0, rows, beta, sc2)
-            update(a, b, smax2, done, iters, last2, 0, rows, beta, sc2, thr2, safety)
+            update(a, b, lo_a, lo_b, smax2, done, iters, last2, 0, rows, beta, sc2, thr2, safety, compensated)
         else:
             max_slope2(b, smax2, done, 1, rows, beta, sc2)
-            update(b, a, smax2, done, iters, last2, 1, rows, beta, sc2, thr2, safety)
+            update(b, a, lo_b, lo_a, smax2, done, iters, last2, 1, rows, beta, sc2, thr2, safety, compensated)
+
+
+@ti.kernel
+def clear(a: ARR3):
+    for r, i, j in ti.ndrange(a.shape[0], a.shape[1], a.shape[2]):
+        a[r, i, j] = 0.0
