@@ -1,0 +1,33 @@
+"""Subcommands of ``heaplets`` (see ``taichi_heaplets.cli.COMMANDS``)."""
+from __future__ import annotations
+
+import argparse
+
+ARCH_CHOICES = ("auto", "cpu", "gpu", "cuda", "vulkan")
+
+
+def add_progress_flags(p: argparse.ArgumentParser) -> None:
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("-q", "--quiet", action="store_true",
+                   help="no progress bar and only warnings (the bar is also off when stderr is not a terminal)")
+    g.add_argument("--progress", action="store_true", help="show the progress bar even when not on a terminal")
+
+
+def progress_choice(args) -> bool | None:
+    """True/False when asked on the command line, None to follow the scene."""
+    if args.quiet:
+        return False
+    return True if args.progress else None
+
+
+def report(result) -> int:
+    """Print where a run got to; return its exit code."""
+    if result is None:
+        return 0
+    lines = [f"{result.status} at tap k = {result.k} ({result.taps} taps in {result.seconds:.1f} s)"
+             + (f", stopped by {result.reason}" if result.reason and result.status != "interrupted" else "")]
+    if result.status == "interrupted":
+        lines.append(f"checkpoint written; continue with: heaplets resume {result.directory}")
+    lines.append(f"run folder: {result.directory}")
+    print("\n".join(lines))
+    return result.exit_code

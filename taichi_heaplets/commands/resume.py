@@ -1,0 +1,30 @@
+"""heaplets resume RUN_DIR: continue an interrupted run."""
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from . import ARCH_CHOICES, add_progress_flags, progress_choice, report
+
+
+def add_parser(sub) -> argparse.ArgumentParser:
+    p = sub.add_parser("resume", help="continue a run folder from its last checkpoint",
+                       description="Continue a run from its newest checkpoint (checkpoint.npz or a snapshot). "
+                                   "The result is the same as that of a run never interrupted.")
+    p.add_argument("run_dir", type=Path, metavar="RUN_DIR", help="the run folder")
+    p.add_argument("--taps", type=int, metavar="N", help="a new total number of taps (to run further)")
+    p.add_argument("--arch", choices=ARCH_CHOICES, help="continue on another backend")
+    p.add_argument("--threads", type=int, metavar="N", help="CPU threads")
+    add_progress_flags(p)
+    p.set_defaults(func=main)
+    return p
+
+
+def main(args) -> int:
+    from ..runner import resume_run
+    overrides = {}
+    if args.arch is not None:
+        overrides["backend.arch"] = args.arch
+    if args.threads is not None:
+        overrides["backend.threads"] = args.threads
+    return report(resume_run(args.run_dir, taps=args.taps, overrides=overrides, progress=progress_choice(args)))

@@ -1,0 +1,50 @@
+"""heaplets run SCENE: run a scene file into a run folder."""
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from . import ARCH_CHOICES, add_progress_flags, progress_choice, report
+
+
+def add_parser(sub) -> argparse.ArgumentParser:
+    p = sub.add_parser("run", help="run a scene file into a run folder",
+                       description="Run a scene (TOML) and write one folder: the scene as run, run.json, "
+                                   "run.log, metrics.csv, snapshots/, movies and stills. Ctrl-C or SIGTERM "
+                                   "finishes the tap, writes a checkpoint and exits (status 128 + signal); "
+                                   "`heaplets resume` continues it.")
+    p.add_argument("scene", type=Path, help="the scene file (e.g. assets/scenes/demo.toml)")
+    p.add_argument("-o", "--output", type=Path, metavar="DIR",
+                   help="the run folder (default: runs/<scene name>)")
+    p.add_argument("--arch", choices=ARCH_CHOICES, help="the backend (overrides [backend] arch)")
+    p.add_argument("--taps", type=int, metavar="N", help="number of taps (overrides [run] taps)")
+    p.add_argument("--seed", type=int, help="the random seed (overrides [run] seed)")
+    p.add_argument("--precision", choices=("f32", "f64"), help="overrides [backend] precision")
+    p.add_argument("--threads", type=int, metavar="N", help="CPU threads (overrides [backend] threads)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override any scene key, e.g. --set lattice.size=64 --set model.tapping_intensity=6 "
+                        "(the value is read as TOML; repeat for more)")
+    p.add_argument("--force", action="store_true", help="replace an earlier run in the output folder")
+    add_progress_flags(p)
+    p.set_defaults(func=main)
+    return p
+
+
+def overrides_of(args) -> dict:
+    from ..scene import parse_override
+    out = dict(parse_override(s) for s in args.set)
+    for key, value in (("backend.arch", getattr(args, "arch", None)), ("run.taps", getattr(args, "taps", None)),
+                       ("run.seed", getattr(args, "seed", None)),
+                       ("backend.precision", getattr(args, "precision", None)),
+                       ("backend.threads", getattr(args, "threads", None))):
+        if value is not None:
+            out[key] = value
+    return out
+
+
+def main(args) -> int:
+    from ..runner import start_run
+    from ..scene import load_scene
+    scene = load_scene(args.scene, overrides_of(args))
+    out = args.output or Path("runs") / scene.name
+    return report(start_run(scene, out, force=args.force, progress=progress_choice(args)))

@@ -1,0 +1,93 @@
+"""The recorder protocol of ``Simulation.run`` and what recorders share.
+
+A recorder has ``initialize(sim)``, ``due(k) -> bool``, ``handle(sim, record)`` and
+``finalize(sim)``. ``record`` holds the tap's measures (numpy arrays, one value per
+replica). Recorders that need the field take it through ``host_state``/``host_field``,
+which copy it from the device at most once per tap, however many recorders are due.
+"""
+from __future__ import annotations
+
+import weakref
+from typing import Any
+
+import numpy as np
+
+from .schedule import Schedule
+
+_copies: "weakref.WeakKeyDictionary[Any, tuple[int, dict]]" = weakref.WeakKeyDictionary()
+
+
+def host_state(sim) -> dict[str, Any]:
+    """``sim.state()`` (the field copied to the host, k, seeds, ...) for the current tap,
+    taken once per tap and shared by every recorder due on it."""
+    cached = _copies.get(sim)
+    if cached is None or cached[0] != sim.k:
+        cached = (sim.k, sim.state())
+        _copies[sim] = cached
+    return cached[1]
+
+
+def host_field(sim, replica: int = 0) -> np.ndarray:
+    """The (N, M) field of one replica at the current tap (see ``host_state``)."""
+    heights = host_state(sim)["heights"]
+    if not 0 <= replica < heights.shape[0]:
+        raise ValueError(f"replica = {replica} is out of range; allowed: [0, {heights.shape[0] - 1}]")
+    return heights[replica]
+
+
+def forget_host_copy(sim) -> None:
+    """Drop the cached copy (call after changing the field without a tap)."""
+    _copies.pop(sim, None)
+
+
+def initial_record(sim) -> dict[str, np.ndarray]:
+    """The record of the state a run starts from (no tap yet: unstable_fraction and
+    seconds are NaN; iterations are those of the last relaxation)."""
+    m = sim.measure()
+    R = sim.replicas
+    nan = np.full(R, np.nan)
+    return {"k": np.full(R, sim.k, dtype=np.int64), "mass": m["mass"], "l": m["l"], "V": m["V"],
+            "max_slope": m["max_slope"], "unstable_fraction": nan, "peaks": m["peaks"],
+            "iterations": np.asarray(sim.last_iterations, dtype=np.int64).copy(), "seconds": nan.copy()}
+
+
+class Recorder:
+    """Base of the recorders: a schedule, and whether to record the starting state.
+
+    start   record the state the run starts from in ``initialize`` when its tap is on
+            the schedule (a resumed run sets it False: that tap was recorded before).
+    """
+
+    def __init__(self, schedule: Schedule, *, start: bool = True):
+        if not isinstance(schedule, Schedule):
+            raise ValueError(f"schedule must be a Schedule (every, at or geometric), got {schedule!r}")
+        self.schedule = schedule
+        self.start = start
+
+    def due(self, k: int) -> bool:
+        return self.schedule.due(k)
+
+    def initialize(self, sim) -> None:
+        self.open(sim)
+        if self.start and self.due(sim.k):
+            self.handle(sim, initial_record(sim))
+        self.start = False          # a second run() on the same sim continues, it does not restart
+
+    def open(self, sim) -> None:
+        """Prepare for a run (files, buffers). Called once by ``initialize``."""
+
+    def handle(self, sim, record: dict[str, np.ndarray]) -> None:
+        raise NotImplementedError
+
+    def finalize(self, sim) -> None:
+        """Flush and close; called at the end of every ``run`` (also when it stops early)."""
+
+    def resume_at(self, k: int) -> None:
+        """Continue a run from its checkpoint at tap ``k``: keep what was recorded up to
+        ``k``, drop anything recorded later (a killed run may have gone past its last
+        checkpoint), and do not record tap ``k`` again."""
+        self.start = False
+
+    def outputs(self) -> list[str]:
+        """What this recorder writes (for logs and summaries)."""
+        return []

@@ -1,0 +1,599 @@
+"""Scene files: a TOML file that says everything about one run.
+
+    name = "demo"
+    [lattice]  size = 128                 # or [N, M]; replicas = R for a batch
+    [model]    tapping_intensity = 16.8   # any ModelParams field (a list of A: one replica each)
+    [solver]   ...                        # any SolverParams field
+    [backend]  arch = "auto"              # precision = "f32" | "f64", threads = 2
+    [run]      seed = 1, taps = 40        # wall_time = seconds, saturation = {...}, progress
+    [initial]  kind = "random"            # "file" (path, key) or a construction ("two_heaps")
+    [record.metrics]   every = 1
+    [record.snapshots] at = [10, 20, 40]
+    [[record.movie]]   file = "coarsening.mp4", every = 1, colormap = "viridis", ...
+    [record.stills]    at = [5, 10, 20, 30], panel = true
+
+``load_scene(path, overrides)`` reads and checks the whole file before any work is
+done: an unknown key or a bad value raises ``SceneError`` naming the file, the table,
+the key, the value and what is allowed. ``Scene.to_toml()`` writes the scene back out
+with every default filled in (the "scene as run" of a run folder).
+"""
+from __future__ import annotations
+
+import difflib
+import math
+import tomllib
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from .backend import ARCHS, PRECISIONS
+from .params import ModelParams, SolverParams, check_choice, check_int, check_range
+from .recorders.schedule import SCHEDULE_KEYS, Schedule
+
+TABLES = ("name", "description", "lattice", "model", "solver", "backend", "run", "initial", "record")
+RECORDER_KINDS = ("metrics", "snapshots", "movie", "stills")
+SATURATION_MEASURES = ("V", "l", "peaks", "max_slope")
+STYLE_KEYS = ("colormap", "range", "tap_counter", "scale", "replica")
+
+
+class SceneError(ValueError):
+    """A scene file that cannot be run; the message names the key, the value and what is allowed."""
+
+
+# ---------------------------------------------------------------- checking tables
+class _Table:
+    """One table of the scene: hands out its keys and complains about the rest."""
+
+    def __init__(self, data: Any, where: str, source: str):
+        self.where, self.source = where, source
+        if not isinstance(data, dict):
+            self.fail(f"must be a table, got {data!r}")
+        self.data = dict(data)
+        self.used: set[str] = set()
+
+    def fail(self, message: str):
+        raise SceneError(f"{self.source}: [{self.where}] {message}")
+
+    def has(self, key: str) -> bool:
+        return key in self.data
+
+    def get(self, key: str, default: Any = None, check: Callable[[str, Any], Any] | None = None,
+            required: bool = False) -> Any:
+        self.used.add(key)
+        if key not in self.data:
+            if required:
+                self.fail(f"{key} is required")
+            return default
+        value = self.data[key]
+        if check is None:
+            return value
+        try:
+            return check(key, value)
+        except ValueError as e:
+            self.fail(str(e))
+
+    def table(self, key: str) -> "_Table":
+        return _Table(self.get(key, {}), f"{self.where}.{key}" if self.where else key, self.source)
+
+    def done(self, allowed: tuple[str, ...] | None = None) -> None:
+        allowed = tuple(allowed) if allowed is not None else tuple(sorted(self.used))
+        unknown = [k for k in self.data if k not in allowed]
+        if unknown:
+            key = unknown[0]
+            close = difflib.get_close_matches(key, allowed, n=1)
+            hint = f" (did you mean {close[0]!r}?)" if close else ""
+            self.fail(f"unknown key {key!r}{hint}; allowed: {', '.join(allowed)}")
+
+
+def _bool(name: str, value: Any) -> bool:
+    if not isinstance(value, bool):
+        raise ValueError(f"{name} = {value!r} is not allowed; give true or false")
+    return value
+
+
+def _str(name: str, value: Any) -> str:
+    if not isinstance(value, str):
+        raise ValueError(f"{name} = {value!r} is not allowed; give a string")
+    return value
+
+
+def _filename(name: str, value: Any, suffixes: tuple[str, ...] = ()) -> str:
+    value = _str(name, value)
+    p = Path(value)
+    if not value or p.is_absolute() or len(p.parts) != 1 or value in (".", ".."):
+        raise ValueError(f"{name} = {value!r} is not allowed; give a plain file name (it is written "
+                         "inside the run folder)")
+    if suffixes and p.suffix.lower() not in suffixes:
+        raise ValueError(f"{name} = {value!r} is not allowed; the name must end in {' or '.join(suffixes)}")
+    return value
+
+
+def _size(name: str, value: Any) -> tuple[int, int]:
+    if isinstance(value, list):
+        if len(value) != 2:
+            raise ValueError(f"{name} = {value!r} is not allowed; give N or [N, M]")
+        return check_int(f"{name}[0]", value[0], lo=1, hi=2 ** 15), check_int(f"{name}[1]", value[1], lo=1, hi=2 ** 15)
+    n = check_int(name, value, lo=1, hi=2 ** 15)
+    return n, n
+
+
+def _progress(name: str, value: Any) -> str | bool:
+    if value == "auto" or isinstance(value, bool):
+        return value
+    raise ValueError(f"{name} = {value!r} is not allowed; give \"auto\" (a bar when on a terminal), true or false")
+
+
+def _positive(name: str, value: Any) -> float:
+    return check_range(name, value, lo=0, lo_open=True)
+
+
+# ---------------------------------------------------------------- initial states
+@dataclass(frozen=True)
+class Construction:
+    """A named initial state: ``build(shape, model, **params) -> heights (N, M)``;
+    ``params`` maps each parameter to (default, check)."""
+
+    build: Callable[..., np.ndarray]
+    params: dict[str, tuple[Any, Callable[[str, Any], Any]]]
+    doc: str
+
+
+def two_heaps(shape: tuple[int, int], model: ModelParams, radii=(0.16, 0.11), overlap: float = 0.3,
+              slope: float = 1.0, background: float = 1.0) -> np.ndarray:
+    """Two conical heaps that touch, side by side along the second axis, on a flat layer
+    (the paper's Fig. 2). radii: base radii as fractions of the lattice's shorter side;
+    overlap: how far the bases overlap, as a fraction of the smaller radius; slope: the
+    flank slope as a fraction of the critical slope tan(theta_c); background: the
+    thickness of the flat layer (grains per site)."""
+    N, M = shape
+    side = min(N, M)
+    r1, r2 = radii[0] * side, radii[1] * side
+    distance = r1 + r2 - overlap * min(r1, r2)
+    ci = (N - 1) / 2
+    c1 = (M - 1) / 2 - distance / 2
+    ii, jj = np.indices((N, M), dtype=np.float64)
+    s = slope * model.critical_slope
+    cones = [s * np.maximum(r - np.hypot(ii - ci, jj - cj), 0.0) for r, cj in ((r1, c1), (r2, c1 + distance))]
+    return background + np.maximum(*cones)
+
+
+def _radii(name: str, value: Any) -> tuple[float, float]:
+    if not isinstance(value, list) or len(value) != 2:
+        raise ValueError(f"{name} = {value!r} is not allowed; give two fractions of the lattice side, "
+                         "e.g. [0.16, 0.11]")
+    return tuple(check_range(f"{name}[{i}]", v, lo=0, hi=0.5, lo_open=True) for i, v in enumerate(value))
+
+
+CONSTRUCTIONS: dict[str, Construction] = {
+    "two_heaps": Construction(
+        two_heaps,
+        {"radii": ((0.16, 0.11), _radii),
+         "overlap": (0.3, lambda n, v: check_range(n, v, lo=0, hi=1)),
+         "slope": (1.0, lambda n, v: check_range(n, v, lo=0, hi=1)),
+         "background": (1.0, lambda n, v: check_range(n, v, lo=0))},
+        "two touching conical heaps on a flat layer (the paper's Fig. 2)"),
+}
+INITIAL_KINDS = ("random", "file", *CONSTRUCTIONS)
+
+
+def load_heights(path: Path, key: str = "heights") -> np.ndarray:
+    """A height field from a .npy file, or the array ``key`` of a .npz file (a snapshot
+    of a run works: its ``heights`` is (R, N, M))."""
+    if path.suffix == ".npz":
+        with np.load(path, allow_pickle=False) as f:
+            if key not in f.files:
+                raise ValueError(f"{path} holds no array {key!r}; it holds {', '.join(f.files)}")
+            return np.asarray(f[key])
+    return np.load(path, allow_pickle=False)
+
+
+# ---------------------------------------------------------------- the scene
+@dataclass(frozen=True)
+class RecorderSpec:
+    """One recorder of a scene: its kind, schedule and checked options."""
+
+    kind: str
+    schedule: Schedule
+    options: dict[str, Any] = field(default_factory=dict)
+
+    def to_spec(self) -> dict[str, Any]:
+        out = self.schedule.to_spec()
+        for key, value in self.options.items():
+            out.update(value.to_spec() if key == "style" else {key: value})
+        return out
+
+
+@dataclass(frozen=True)
+class Scene:
+    """A checked scene. Build one with ``load_scene`` or ``parse_scene``."""
+
+    name: str
+    description: str
+    shape: tuple[int, int]
+    replicas: int | None
+    models: tuple[ModelParams, ...]
+    solver: SolverParams
+    arch: str
+    precision: str
+    threads: int | None
+    seed: int
+    taps: int | None
+    wall_time: float | None
+    saturation: dict[str, Any] | None
+    guard: bool
+    progress: str | bool
+    initial: dict[str, Any]
+    recorders: tuple[RecorderSpec, ...]
+    source: str = "<scene>"
+
+    # ------------------------------------------------------------ derived
+    @property
+    def batched(self) -> bool:
+        return self.replicas is not None
+
+    def recorders_of(self, kind: str) -> list[RecorderSpec]:
+        return [r for r in self.recorders if r.kind == kind]
+
+    # ------------------------------------------------------------ building
+    def init_backend(self):
+        """Start Taichi as the scene asks (``taichi_heaplets.init``)."""
+        from .backend import init
+        return init(arch=self.arch, precision=self.precision, threads=self.threads)
+
+    def initial_heights(self) -> np.ndarray | None:
+        """The initial field before relaxation (None: the paper's random state, which the
+        Simulation draws from the seed itself)."""
+        kind = self.initial["kind"]
+        if kind == "random":
+            return None
+        if kind == "file":
+            a = load_heights(Path(self.initial["path"]), self.initial["key"])
+            return a[0] if a.ndim == 3 and a.shape[0] == 1 and not self.batched else a
+        params = {k: v for k, v in self.initial.items() if k not in ("kind", "relax")}
+        return CONSTRUCTIONS[kind].build(self.shape, self.models[0], **params)
+
+    def build_simulation(self):
+        """A Simulation in its initial state (relaxed). Call ``init_backend`` first."""
+        from .simulation import Simulation
+        model = list(self.models) if self.batched else self.models[0]
+        heights = self.initial_heights()
+        sim = Simulation(self.shape, model, self.solver, seed=self.seed, replicas=self.replicas, initial=heights)
+        if heights is not None and self.initial.get("relax", True):
+            sim.relax()
+        return sim
+
+    def with_overrides(self, overrides: dict[str, Any]) -> "Scene":
+        """The same scene with dotted keys replaced (``{"run.taps": 5}``), checked again."""
+        return parse_scene(apply_overrides(self.to_dict(), overrides), self.source)
+
+    # ------------------------------------------------------------ writing back
+    def to_dict(self) -> dict[str, Any]:
+        """The scene as a TOML-ready dict, every default filled in."""
+        model = self.models[0].to_dict()
+        if len({m.tapping_intensity for m in self.models}) > 1:
+            model["tapping_intensity"] = [m.tapping_intensity for m in self.models]
+        lattice: dict[str, Any] = {"size": list(self.shape)}
+        if self.replicas is not None:
+            lattice["replicas"] = self.replicas
+        backend: dict[str, Any] = {"arch": self.arch, "precision": self.precision}
+        if self.threads is not None:
+            backend["threads"] = self.threads
+        run: dict[str, Any] = {"seed": self.seed}
+        if self.taps is not None:
+            run["taps"] = self.taps
+        if self.wall_time is not None:
+            run["wall_time"] = self.wall_time
+        if self.saturation is not None:
+            run["saturation"] = dict(self.saturation)
+        run.update(guard=self.guard, progress=self.progress)
+        record: dict[str, Any] = {}
+        for r in self.recorders:
+            spec = r.to_spec()
+            if r.kind in ("metrics", "snapshots"):
+                record[r.kind] = spec
+            else:
+                record.setdefault(r.kind, []).append(spec)
+        return {"name": self.name, "description": self.description, "lattice": lattice, "model": model,
+                "solver": self.solver.to_dict(), "backend": backend, "run": run,
+                "initial": {k: list(v) if isinstance(v, tuple) else v for k, v in self.initial.items()},
+                "record": record}
+
+    def to_toml(self) -> str:
+        return dumps_toml(self.to_dict())
+
+
+def _model(t: _Table, replicas: int | None) -> tuple[tuple[ModelParams, ...], int | None]:
+    names = tuple(f.name for f in fields(ModelParams))
+    t.done(names)
+    d = dict(t.data)
+    if "tapping_intensity" not in d:
+        t.fail("tapping_intensity (A) is required")
+    A = d.pop("tapping_intensity")
+    As = A if isinstance(A, list) else [A]
+    if not As:
+        t.fail("tapping_intensity = [] is not allowed; give a number or a list of numbers (one per replica)")
+    if isinstance(A, list):
+        if replicas is None:
+            replicas = len(As)
+        elif replicas != len(As):
+            t.fail(f"tapping_intensity lists {len(As)} values but [lattice] replicas = {replicas}; "
+                   "give one value per replica or a single value")
+    try:
+        models = tuple(ModelParams(tapping_intensity=a, **d) for a in As)
+    except ValueError as e:
+        t.fail(str(e))
+    except TypeError as e:
+        t.fail(f"bad value: {e}")
+    if replicas is not None and len(models) == 1:
+        models = models * replicas
+    return models, replicas
+
+
+def _solver(t: _Table) -> SolverParams:
+    t.done(tuple(f.name for f in fields(SolverParams)))
+    try:
+        return SolverParams(**t.data)
+    except ValueError as e:
+        t.fail(str(e))
+
+
+def _saturation(t: _Table) -> dict[str, Any]:
+    out = {"measure": t.get("measure", "V", lambda n, v: check_choice(n, v, SATURATION_MEASURES)),
+           "window": t.get("window", 20, lambda n, v: check_int(n, v, lo=1)),
+           "tolerance": t.get("tolerance", 0.01, _positive),
+           "after": t.get("after", 0, lambda n, v: check_int(n, v, lo=0))}
+    t.done()
+    return out
+
+
+def _initial(t: _Table, base: Path, shape: tuple[int, int] | None, replicas: int | None
+             ) -> tuple[dict[str, Any], tuple[int, int] | None]:
+    kind = t.get("kind", "random", lambda n, v: check_choice(n, v, INITIAL_KINDS))
+    out: dict[str, Any] = {"kind": kind}
+    if kind == "file":
+        path = Path(t.get("path", check=_str, required=True))
+        path = path if path.is_absolute() else (base / path)
+        if path.suffix not in (".npy", ".npz"):
+            t.fail(f"path = {str(path)!r} is not allowed; give a .npy or .npz file")
+        if not path.is_file():
+            t.fail(f"path = {str(path)!r}: no such file")
+        out["path"] = str(path.resolve())
+        out["key"] = t.get("key", "heights", _str)
+        try:
+            a = load_heights(path, out["key"])
+        except (ValueError, OSError) as e:
+            t.fail(str(e))
+        lattice = tuple(a.shape[-2:]) if a.ndim in (2, 3) else None
+        ok_lead = a.ndim == 2 or (a.ndim == 3 and a.shape[0] in (1, replicas or 1))
+        if lattice is None or not ok_lead or (shape is not None and lattice != shape):
+            want = f"{shape[0]} x {shape[1]}" if shape else "N x M"
+            t.fail(f"path = {str(path)!r} holds an array of shape {a.shape}; the lattice needs ({want})"
+                   + (f" or ({replicas}, {want})" if replicas else ""))
+        if a.dtype.kind not in "fiu" or not np.isfinite(a).all() or (a < 0).any():
+            t.fail(f"path = {str(path)!r}: heights must be finite real numbers >= 0")
+        shape = shape or lattice
+    elif kind in CONSTRUCTIONS:
+        for key, (default, check) in CONSTRUCTIONS[kind].params.items():
+            out[key] = t.get(key, default, check)
+    if kind != "random":
+        out["relax"] = t.get("relax", True, _bool)
+    t.done(("kind",) + tuple(k for k in out if k != "kind"))
+    return out, shape
+
+
+def _style(t: _Table) -> Any:
+    from .render import FrameStyle
+    kwargs = {k: t.data[k] for k in STYLE_KEYS if k in t.data}
+    t.used.update(STYLE_KEYS)
+    try:
+        style = FrameStyle(**kwargs)
+        style.check()
+    except ValueError as e:
+        t.fail(str(e))
+    return style
+
+
+def _recorder(kind: str, t: _Table, replicas: int | None) -> RecorderSpec:
+    if not any(t.has(k) for k in SCHEDULE_KEYS):
+        if kind != "metrics":
+            t.fail("needs a schedule: every = K, at = [k1, k2, ...] or geometric = {start = 1, factor = 2}")
+        schedule = Schedule(every=1)
+    else:
+        try:
+            schedule = Schedule.from_spec(t.data)
+        except ValueError as e:
+            t.fail(str(e))
+    t.used.update(SCHEDULE_KEYS)
+    options: dict[str, Any] = {}
+    if kind == "snapshots":
+        options["compress"] = t.get("compress", True, _bool)
+    elif kind == "movie":
+        options["file"] = t.get("file", "movie.mp4", lambda n, v: _filename(n, v, (".mp4", ".gif")))
+        options["fps"] = t.get("fps", 10.0, lambda n, v: check_range(n, v, lo=0, hi=120, lo_open=True))
+        options["quality"] = t.get("quality", 7.0, lambda n, v: check_range(n, v, lo=1, hi=10))
+        options["style"] = _style(t)
+    elif kind == "stills":
+        options["folder"] = t.get("folder", "stills", _filename)
+        options["panel"] = t.get("panel", False, _bool)
+        options["style"] = _style(t)
+    if "style" in options and options["style"].replica >= (replicas or 1):
+        t.fail(f"replica = {options['style'].replica} is out of range; allowed: [0, {(replicas or 1) - 1}]")
+    t.done()
+    return RecorderSpec(kind, schedule, options)
+
+
+def _record(t: _Table, replicas: int | None) -> tuple[RecorderSpec, ...]:
+    out = []
+    for kind in RECORDER_KINDS:
+        value = t.get(kind)
+        if value is None:
+            continue
+        if isinstance(value, list) and kind in ("metrics", "snapshots"):
+            t.fail(f"{kind}: give one [record.{kind}] table, not a list")
+        for i, item in enumerate(value if isinstance(value, list) else [value]):
+            where = f"{kind}[{i}]" if isinstance(value, list) else kind
+            out.append(_recorder(kind, _Table(item, f"record.{where}", t.source), replicas))
+    t.done(RECORDER_KINDS)
+    names = [r.options.get("file") or r.options.get("folder") for r in out if r.kind in ("movie", "stills")]
+    clash = sorted({n for n in names if names.count(n) > 1})
+    if clash:
+        t.fail(f"two recorders write {clash[0]!r}; give each movie its own file and each stills its own folder")
+    return tuple(out)
+
+
+def parse_scene(raw: dict[str, Any], source: str = "<scene>", base: Path | None = None) -> Scene:
+    """Check a scene dict (as read from TOML) and return the Scene. ``base`` is the folder
+    relative file paths are taken from (the scene file's folder)."""
+    base = base or (Path(source).parent if source != "<scene>" else Path.cwd())
+    top = _Table(raw, "", source)
+    top.where = "scene"
+    top.done(TABLES)
+    name = top.get("name", Path(source).stem if source != "<scene>" else "scene", _str)
+    description = top.get("description", "", _str)
+
+    lattice = top.table("lattice")
+    shape = lattice.get("size", None, _size)
+    replicas = lattice.get("replicas", None, lambda n, v: check_int(n, v, lo=1, hi=2 ** 16))
+    lattice.done(("size", "replicas"))
+
+    if not top.has("model"):
+        raise SceneError(f"{source}: [model] is required (at least tapping_intensity = A)")
+    models, replicas = _model(top.table("model"), replicas)
+    solver = _solver(top.table("solver"))
+
+    be = top.table("backend")
+    arch = be.get("arch", "auto", lambda n, v: check_choice(n, v, ARCHS))
+    precision = be.get("precision", "f32", lambda n, v: check_choice(n, v, PRECISIONS))
+    threads = be.get("threads", None, lambda n, v: check_int(n, v, lo=1, hi=4096))
+    be.done()
+
+    run = top.table("run")
+    seed = run.get("seed", 0, lambda n, v: check_int(n, v, lo=0, hi=2 ** 32 - 1 - (replicas or 1)))
+    taps = run.get("taps", None, lambda n, v: check_int(n, v, lo=0))
+    wall_time = run.get("wall_time", None, _positive)
+    saturation = _saturation(run.table("saturation")) if run.has("saturation") else None
+    guard = run.get("guard", True, _bool)
+    progress = run.get("progress", "auto", _progress)
+    run.done(("seed", "taps", "wall_time", "saturation", "guard", "progress"))
+    if taps is None and wall_time is None and saturation is None:
+        run.fail("needs a length: taps = K, wall_time = seconds, or saturation = {measure, window, tolerance}")
+
+    initial, shape = _initial(top.table("initial"), base, shape, replicas)
+    if shape is None:
+        lattice.fail("size is required (N or [N, M])")
+    recorders = _record(top.table("record"), replicas)
+    return Scene(name=name, description=description, shape=shape, replicas=replicas, models=models,
+                 solver=solver, arch=arch, precision=precision, threads=threads, seed=seed, taps=taps,
+                 wall_time=wall_time, saturation=saturation, guard=guard, progress=progress,
+                 initial=initial, recorders=recorders, source=source)
+
+
+def load_scene(path, overrides: dict[str, Any] | None = None) -> Scene:
+    """Read and check a scene file. ``overrides`` replaces dotted keys first
+    (``{"run.taps": 5, "lattice.size": 32}``)."""
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError as e:
+        raise SceneError(f"{path}: cannot read the scene file ({e.strerror})") from None
+    return loads_scene(text, str(path), overrides, base=path.parent)
+
+
+def loads_scene(text: str, source: str = "<scene>", overrides: dict[str, Any] | None = None,
+                base: Path | None = None) -> Scene:
+    """Check a scene given as TOML text."""
+    try:
+        raw = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise SceneError(f"{source}: not valid TOML: {e}") from None
+    return parse_scene(apply_overrides(raw, overrides or {}, source), source, base)
+
+
+# ---------------------------------------------------------------- overrides
+def parse_override(text: str) -> tuple[str, Any]:
+    """``"run.taps=5"`` -> ("run.taps", 5). The value is read as TOML; a bare word is a string."""
+    key, sep, value = text.partition("=")
+    key = key.strip()
+    if not sep or not key:
+        raise SceneError(f"--set {text!r}: give KEY=VALUE, e.g. --set run.taps=10 or --set lattice.size=[32,32]")
+    try:
+        return key, tomllib.loads(f"v = {value.strip()}")["v"]
+    except tomllib.TOMLDecodeError:
+        return key, value.strip()
+
+
+def apply_overrides(raw: dict[str, Any], overrides: dict[str, Any], source: str = "<scene>") -> dict[str, Any]:
+    """A copy of ``raw`` with each dotted key set (into every entry of an array of tables)."""
+    import copy
+    out = copy.deepcopy(raw)
+    for dotted, value in overrides.items():
+        parts = dotted.split(".")
+        if parts[0] not in TABLES:
+            raise SceneError(f"{source}: override {dotted!r}: unknown table {parts[0]!r}; allowed: {', '.join(TABLES)}")
+        targets = [out]
+        for part in parts[:-1]:
+            nxt = []
+            for t in targets:
+                child = t.setdefault(part, {})
+                nxt.extend(child if isinstance(child, list) else [child])
+            targets = nxt
+        for t in targets:
+            if not isinstance(t, dict):
+                raise SceneError(f"{source}: override {dotted!r}: {'.'.join(parts[:-1])} is not a table")
+            t[parts[-1]] = value
+    return out
+
+
+# ---------------------------------------------------------------- TOML out
+def _toml_key(key: str) -> str:
+    return key if key and all(c.isalnum() or c in "_-" for c in key) else _toml_value(key)
+
+
+def _toml_value(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, int):
+        return str(v)
+    if isinstance(v, float):
+        if math.isnan(v):
+            return "nan"
+        if math.isinf(v):
+            return "inf" if v > 0 else "-inf"
+        return repr(v)
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"').replace("\n", "\\n") + '"'
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    if isinstance(v, dict):
+        return "{" + ", ".join(f"{_toml_key(k)} = {_toml_value(x)}" for k, x in v.items()) + "}"
+    raise TypeError(f"cannot write {v!r} as TOML")
+
+
+def dumps_toml(data: dict[str, Any]) -> str:
+    """Write a scene dict as TOML: tables and arrays of tables down to two levels
+    (``[record.movie]``), anything deeper inline."""
+    lines: list[str] = []
+
+    def is_tables(v):
+        return isinstance(v, list) and v and all(isinstance(x, dict) for x in v)
+
+    def section(path: list[str], d: dict[str, Any]):
+        subs = []
+        for k, v in d.items():
+            if len(path) < 2 and (isinstance(v, dict) or is_tables(v)):
+                subs.append((k, v))
+            else:
+                lines.append(f"{_toml_key(k)} = {_toml_value(v)}")
+        for k, v in subs:
+            name = ".".join(_toml_key(p) for p in [*path, k])
+            for item in (v if isinstance(v, list) else [v]):
+                header_only = isinstance(v, dict) and v and all(isinstance(x, dict) or is_tables(x) for x in v.values())
+                if not header_only:     # a table holding only tables needs no header of its own
+                    lines.append("")
+                    lines.append(f"[[{name}]]" if isinstance(v, list) else f"[{name}]")
+                section([*path, k], item)
+
+    section([], data)
+    return "\n".join(lines).strip() + "\n"
