@@ -40,16 +40,18 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def setup_logging(quiet: bool = False) -> None:
-    """Log messages of the package to stderr (warnings only when quiet)."""
+def setup_logging(verbose: bool = False) -> None:
+    """Log the package's warnings to stderr (and its progress messages when verbose);
+    a run folder's run.log gets everything regardless."""
     handler = logging.StreamHandler(sys.stderr)
     handler.setFormatter(logging.Formatter("heaplets: %(message)s"))
+    handler.setLevel(logging.INFO if verbose else logging.WARNING)
     for h in list(log.handlers):
         if getattr(h, "_heaplets_console", False):
             log.removeHandler(h)
     handler._heaplets_console = True
     log.addHandler(handler)
-    log.setLevel(logging.WARNING if quiet else logging.INFO)
+    log.setLevel(logging.INFO)
     log.propagate = False
 
 
@@ -57,7 +59,7 @@ def main(argv: list[str] | None = None) -> int:
     """Entry point of the console script. Returns the exit code."""
     parser = build_parser()
     args = parser.parse_args(argv)
-    setup_logging(getattr(args, "quiet", False))
+    setup_logging(getattr(args, "verbose", False))
     from .runner import RunError
     from .scene import SceneError
     from .simulation import SimulationError

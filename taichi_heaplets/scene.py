@@ -54,7 +54,7 @@ class _Table:
         self.used: set[str] = set()
 
     def fail(self, message: str):
-        raise SceneError(f"{self.source}: [{self.where}] {message}")
+        raise SceneError(f"{self.source}: [{self.where or 'scene'}] {message}")
 
     def has(self, key: str) -> bool:
         return key in self.data
@@ -448,7 +448,6 @@ def parse_scene(raw: dict[str, Any], source: str = "<scene>", base: Path | None 
     relative file paths are taken from (the scene file's folder)."""
     base = base or (Path(source).parent if source != "<scene>" else Path.cwd())
     top = _Table(raw, "", source)
-    top.where = "scene"
     top.done(TABLES)
     name = top.get("name", Path(source).stem if source != "<scene>" else "scene", _str)
     description = top.get("description", "", _str)

@@ -9,8 +9,10 @@ ARCH_CHOICES = ("auto", "cpu", "gpu", "cuda", "vulkan")
 def add_progress_flags(p: argparse.ArgumentParser) -> None:
     g = p.add_mutually_exclusive_group()
     g.add_argument("-q", "--quiet", action="store_true",
-                   help="no progress bar and only warnings (the bar is also off when stderr is not a terminal)")
+                   help="no progress bar (it is also off when stderr is not a terminal)")
     g.add_argument("--progress", action="store_true", help="show the progress bar even when not on a terminal")
+    p.add_argument("-v", "--verbose", action="store_true",
+                   help="print the log (as in the run folder's run.log) to stderr too")
 
 
 def progress_choice(args) -> bool | None:

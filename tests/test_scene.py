@@ -1,0 +1,227 @@
+"""Scene files: checking (errors name key, value and what is allowed), writing back,
+overrides, initial states, and every scene of assets/scenes run in a shortened form."""
+from __future__ import annotations
+
+import math
+import textwrap
+import tomllib
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import taichi_heaplets as th
+from taichi_heaplets import scene as sc
+from taichi_heaplets.recorders import read_metrics
+from taichi_heaplets.runner import start_run
+
+SCENES = sorted((Path(__file__).parent.parent / "assets" / "scenes").glob("*.toml"))
+BASE = """
+[lattice]
+size = 16
+[model]
+tapping_intensity = 12.0
+[run]
+taps = 3
+"""
+
+
+def merged(extra: str) -> dict:
+    """BASE with the tables of ``extra`` merged in."""
+    raw = tomllib.loads(BASE)
+    for table, values in tomllib.loads(extra).items():
+        raw.setdefault(table, {}).update(values)
+    return raw
+
+
+def scene_of(text: str = BASE, **kw) -> sc.Scene:
+    return sc.loads_scene(textwrap.dedent(text), "test.toml", **kw)
+
+
+# ---------------------------------------------------------------- the scenes shipped
+def test_the_scenes_are_there():
+    assert {p.stem for p in SCENES} >= {"demo", "fig1_ridges_A6", "fig1_heaplets_A16.8", "fig2_merge_A16",
+                                        "large_4096"}
+
+
+@pytest.mark.parametrize("path", SCENES, ids=lambda p: p.stem)
+def test_scene_reads_and_writes_back(path):
+    s = sc.load_scene(path)
+    assert s.name == path.stem and s.description
+    again = sc.loads_scene(s.to_toml(), str(path), base=path.parent)
+    assert again.to_dict() == s.to_dict() and again == s
+
+
+def test_scenes_say_what_the_paper_says():
+    by = {p.stem: sc.load_scene(p) for p in SCENES}
+    assert by["demo"].shape == (128, 128) and by["demo"].recorders_of("movie")
+    a6, a168 = by["fig1_ridges_A6"], by["fig1_heaplets_A16.8"]
+    assert (a6.models[0].tapping_intensity, a168.models[0].tapping_intensity) == (6.0, 16.8)
+    assert a6.shape == a168.shape and a6.seed == a168.seed and a6.initial == a168.initial   # same start
+    for s in (a6, a168):
+        assert s.recorders_of("stills")[0].schedule.taps(30) == [5, 10, 20, 30]
+    fig2 = by["fig2_merge_A16"]
+    assert fig2.models[0].tapping_intensity == 16.0 and fig2.initial["kind"] == "two_heaps"
+    assert all(m.hop_scale == 0.2207 for s in by.values() for m in s.models)
+    large = by["large_4096"]
+    assert large.shape == (4096, 4096) and large.arch == "auto"
+    assert {r.kind for r in large.recorders} == {"metrics", "snapshots"}
+    assert len(large.recorders_of("snapshots")[0].schedule.taps(large.taps)) <= 5
+
+
+@pytest.mark.parametrize("path", SCENES, ids=lambda p: p.stem)
+def test_each_scene_runs_in_a_shortened_form(path, tmp_path):
+    taps = 3
+    s = sc.load_scene(path, {"lattice.size": 16, "run.taps": taps, "backend.arch": "cpu",
+                             "run.progress": False})
+    result = start_run(s, tmp_path / "run")
+    assert result.status == "completed" and result.k == taps
+    run = tmp_path / "run"
+    for r in s.recorders:
+        due = r.schedule.taps(taps)
+        if r.kind == "metrics":
+            assert read_metrics(run / "metrics.csv")["k"].tolist() == due
+        elif r.kind == "snapshots":
+            assert sorted(p.name for p in (run / "snapshots").iterdir()) == [f"k{k:07d}.npz" for k in due]
+        elif r.kind == "movie":
+            assert (run / r.options["file"]).stat().st_size > 0
+            assert len(list((run / "frames").glob("*/*.npy"))) >= len(due)
+        elif r.kind == "stills":
+            names = sorted(p.name for p in (run / r.options["folder"]).glob("k*.png"))
+            assert names == [f"k{k:07d}.png" for k in due]
+
+
+# ---------------------------------------------------------------- errors
+@pytest.mark.parametrize("extra, expected", [
+    ("[lattice]\nsise = 3", ["[lattice]", "unknown key 'sise'", "did you mean 'size'", "allowed: size, replicas"]),
+    ("[model]\ntaping_intensity = 3", ["[model]", "unknown key 'taping_intensity'", "'tapping_intensity'"]),
+    ("[recrd]\nx = 1", ["[scene]", "unknown key 'recrd'", "did you mean 'record'"]),
+    ("[record.movei]\nevery = 1", ["[record]", "unknown key 'movei'", "allowed: metrics, snapshots, movie, stills"]),
+    ("[record.movie]\nevery = 1\nfps = 0", ["[record.movie]", "fps = 0 is out of range", "(0, 120]"]),
+    ("[record.movie]\nevery = 1\nfile = 'a.avi'", ["[record.movie]", "file = 'a.avi'", ".mp4 or .gif"]),
+    ("[record.movie]\nevery = 1\nfile = '../a.mp4'", ["file = '../a.mp4'", "plain file name"]),
+    ("[record.movie]\nevery = 1\ncolormap = 'nope'", ["[record.movie]", "colormap = 'nope'", "viridis"]),
+    ("[record.movie]\nevery = 1\nrange = [5, 1]", ["range = [5, 1]", "hi > lo"]),
+    ("[record.movie]\nevery = 1\nrange = 'auto'", ["range = 'auto'", "\"per_frame\" or [lo, hi]"]),
+    ("[record.snapshots]\ncompress = true", ["[record.snapshots]", "needs a schedule", "every = K"]),
+    ("[record.stills]\ngeometric = {start = 1, factor = 0.5}", ["[record.stills]", "geometric.factor = 0.5"]),
+    ("[record.stills]\nat = [1]\nreplica = 2", ["replica = 2 is out of range", "[0, 0]"]),
+    ("[backend]\narch = 'tpu'", ["[backend]", "arch = 'tpu'", "'auto', 'cpu', 'gpu', 'cuda', 'vulkan'"]),
+    ("[backend]\nthreads = 0", ["[backend]", "threads = 0 is out of range"]),
+    ("[initial]\nkind = 'three_heaps'", ["[initial]", "kind = 'three_heaps'", "'random', 'file', 'two_heaps'"]),
+    ("[initial]\nkind = 'two_heaps'\nradii = [0.7, 0.1]", ["radii[0] = 0.7 is out of range", "(0, 0.5]"]),
+    ("[initial]\nkind = 'file'\npath = 'missing.npy'", ["[initial]", "missing.npy", "no such file"]),
+    ("[initial]\nkind = 'random'\npath = 'x.npy'", ["[initial]", "unknown key 'path'", "allowed: kind"]),
+])
+def test_bad_keys_and_values_are_named(extra, expected):
+    with pytest.raises(sc.SceneError) as e:
+        sc.parse_scene(merged(extra), "test.toml")
+    assert str(e.value).startswith("test.toml: ")
+    for piece in expected:
+        assert piece in str(e.value)
+
+
+@pytest.mark.parametrize("table, key, value, expected", [
+    ("model", "tapping_intensity", "-1.0", "tapping_intensity (A) = -1.0 is out of range; allowed: [0, inf]"),
+    ("model", "peak_rule", "'highest'", "peak_rule = 'highest' is not allowed"),
+    ("solver", "dt_safety", "5", "dt_safety = 5 is out of range; allowed: (0, 3]"),
+    ("lattice", "size", "0", "size = 0 is out of range"),
+    ("lattice", "size", "[4, 5, 6]", "give N or [N, M]"),
+    ("run", "taps", "-2", "taps = -2 is out of range"),
+    ("run", "wall_time", "0", "wall_time = 0 is out of range"),
+    ("run", "progress", "'sometimes'", "progress = 'sometimes' is not allowed"),
+    ("run", "guard", "1", "guard = 1 is not allowed; give true or false"),
+])
+def test_bad_values_in_each_table(table, key, value, expected):
+    raw = tomllib.loads(BASE)
+    raw.setdefault(table, {})[key] = tomllib.loads(f"v = {value}")["v"]
+    with pytest.raises(sc.SceneError) as e:
+        sc.parse_scene(raw, "test.toml")
+    assert f"[{table}]" in str(e.value) and expected in str(e.value)
+
+
+def test_missing_pieces():
+    with pytest.raises(sc.SceneError, match=r"\[model\] is required"):
+        scene_of("[lattice]\nsize = 8\n[run]\ntaps = 1\n")
+    with pytest.raises(sc.SceneError, match=r"\[run\] needs a length: taps = K, wall_time"):
+        scene_of("[lattice]\nsize = 8\n[model]\ntapping_intensity = 1\n")
+    with pytest.raises(sc.SceneError, match=r"\[lattice\] size is required"):
+        scene_of("[model]\ntapping_intensity = 1\n[run]\ntaps = 1\n")
+    with pytest.raises(sc.SceneError, match="not valid TOML"):
+        scene_of("[lattice\n")
+    with pytest.raises(sc.SceneError, match="two recorders write 'm.gif'"):
+        scene_of(BASE + "[[record.movie]]\nevery = 1\nfile = 'm.gif'\n[[record.movie]]\nat = [1]\nfile = 'm.gif'\n")
+
+
+# ---------------------------------------------------------------- meaning
+def test_defaults_and_replicas():
+    s = scene_of()
+    assert s.models == (th.ModelParams(tapping_intensity=12.0),) and s.solver == th.SolverParams()
+    assert (s.arch, s.precision, s.threads, s.seed, s.replicas) == ("auto", "f32", None, 0, None)
+    assert s.recorders == () and s.initial == {"kind": "random"}
+    b = scene_of(BASE.replace("tapping_intensity = 12.0", "tapping_intensity = [6.0, 12.0, 16.8]"))
+    assert b.replicas == 3 and [m.tapping_intensity for m in b.models] == [6.0, 12.0, 16.8]
+    with pytest.raises(sc.SceneError, match="lists 3 values but \\[lattice\\] replicas = 2"):
+        scene_of(BASE.replace("tapping_intensity = 12.0", "tapping_intensity = [6.0, 12.0, 16.8]")
+                 .replace("size = 16", "size = 16\nreplicas = 2"))
+
+
+def test_overrides_reach_every_entry_of_an_array_of_tables():
+    text = BASE + "[[record.movie]]\nevery = 1\nfile = 'a.mp4'\n[[record.movie]]\nevery = 2\nfile = 'b.gif'\n"
+    s = scene_of(text, overrides={"record.movie.fps": 3, "lattice.size": [8, 10], "run.taps": 7})
+    assert [r.options["fps"] for r in s.recorders_of("movie")] == [3, 3]
+    assert s.shape == (8, 10) and s.taps == 7
+    assert sc.parse_override("run.taps=5") == ("run.taps", 5)
+    assert sc.parse_override("lattice.size=[4, 6]") == ("lattice.size", [4, 6])
+    assert sc.parse_override("backend.arch=cpu") == ("backend.arch", "cpu")
+    with pytest.raises(sc.SceneError, match="unknown table 'runn'"):
+        scene_of(overrides={"runn.taps": 1})
+    with pytest.raises(sc.SceneError, match="give KEY=VALUE"):
+        sc.parse_override("run.taps")
+
+
+def test_toml_writer_round_trips():
+    data = {"name": "x \"q\"", "a": {"b": 1, "c": [1.5, 2.0], "d": {"e": True, "f": {"g": "h"}},
+                                        "t": [{"u": 1}, {"u": 2, "w": {"start": 1, "factor": 2.5}}]},
+            "z": {"inf": math.inf}}
+    assert tomllib.loads(sc.dumps_toml(data)) == data
+
+
+def test_two_heaps_touch_and_rest_at_the_angle_of_repose():
+    model = th.ModelParams(tapping_intensity=16.0)
+    h = sc.two_heaps((40, 60), model, radii=(0.25, 0.15), overlap=0.5, background=1.0)
+    assert h.min() == pytest.approx(1.0)
+    row = h[h.shape[0] // 2 - 1: h.shape[0] // 2 + 1].mean(axis=0)       # through both centres
+    peaks = [j for j in range(1, len(row) - 1) if row[j] >= row[j - 1] and row[j] >= row[j + 1] and row[j] > 1.5]
+    assert len(peaks) == 2 and row[peaks[0]] > row[peaks[1]]               # a larger and a smaller heap
+    neck = row[peaks[0]:peaks[1] + 1].min()
+    assert neck > 1.0 + 0.1                                                 # they touch: the neck stands above the layer
+    slopes = np.abs(np.diff(h, axis=1))
+    assert slopes.max() <= model.critical_slope + 1e-9
+
+
+def test_initial_state_from_a_file_and_from_a_snapshot(tmp_path, rng):
+    field = rng.uniform(0, 4, (12, 10)).astype(np.float32)
+    np.save(tmp_path / "start.npy", field)
+    s = scene_of(BASE.replace("size = 16", "size = [12, 10]") + "[initial]\nkind = 'file'\npath = 'start.npy'\nrelax = false\n",
+                 base=tmp_path)
+    sim = s.build_simulation()
+    np.testing.assert_array_equal(sim.heights(), field)
+    # lattice size taken from the file when not given; a snapshot's (1, N, M) heights work
+    np.savez(tmp_path / "snap.npz", heights=field[None])
+    s2 = scene_of("[model]\ntapping_intensity = 1\n[run]\ntaps = 1\n[initial]\nkind = 'file'\npath = 'snap.npz'\n",
+                  base=tmp_path)
+    assert s2.shape == (12, 10)
+    with pytest.raises(sc.SceneError, match=r"shape \(12, 10\); the lattice needs \(16 x 16\)"):
+        scene_of(BASE + "[initial]\nkind = 'file'\npath = 'start.npy'\n", base=tmp_path)
+    np.save(tmp_path / "neg.npy", -field)
+    with pytest.raises(sc.SceneError, match="must be finite real numbers >= 0"):
+        scene_of(BASE.replace("size = 16", "size = [12, 10]") + "[initial]\nkind = 'file'\npath = 'neg.npy'\n",
+                 base=tmp_path)
+
+
+def test_random_initial_state_is_the_simulations_own():
+    s = scene_of(BASE.replace("[run]", "[run]\nseed = 5"))
+    a = s.build_simulation()
+    b = th.Simulation((16, 16), th.ModelParams(tapping_intensity=12.0), seed=5)
+    np.testing.assert_array_equal(a.heights(), b.heights())
