@@ -1,0 +1,280 @@
+"""The heaplets command: run folders, help, info, movies from snapshots, and interruption:
+Ctrl-C / SIGTERM write a checkpoint, `heaplets resume` gives the uninterrupted result."""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+import types
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from taichi_heaplets import cli
+from taichi_heaplets.recorders import list_snapshots, read_checkpoint, read_metrics
+from taichi_heaplets.runner import CHECKPOINT, resume_run, start_run
+from taichi_heaplets.scene import load_scene
+
+SCENE = """
+name = "tiny"
+[lattice]
+size = 16
+[model]
+tapping_intensity = 12.0
+[backend]
+arch = "cpu"
+[run]
+seed = 4
+taps = 8
+progress = false
+[record.metrics]
+every = 1
+[record.snapshots]
+every = 3
+[[record.movie]]
+file = "tiny.mp4"
+every = 1
+[[record.movie]]
+file = "tiny.gif"
+every = 2
+range = [0, 12]
+[record.stills]
+at = [4, 8]
+panel = true
+"""
+
+
+@pytest.fixture
+def scene_file(tmp_path):
+    path = tmp_path / "tiny.toml"
+    path.write_text(textwrap.dedent(SCENE))
+    return path
+
+
+def heaplets(*args) -> int:
+    return cli.main([str(a) for a in args])
+
+
+class SignalAt:
+    """A recorder that sends this process a signal at tap k, as Ctrl-C or `kill` would."""
+
+    def __init__(self, k: int, signum=signal.SIGINT):
+        self.k, self.signum = k, signum
+
+    def initialize(self, sim):
+        pass
+
+    def due(self, k):
+        return k == self.k
+
+    def handle(self, sim, record):
+        os.kill(os.getpid(), self.signum)
+
+    def finalize(self, sim):
+        pass
+
+
+def assert_same_run(a: Path, b: Path, movies: bool = True):
+    """Two run folders hold the same result: metrics (but the timings), snapshots, the final
+    field, the movie frames, the movies and stills."""
+    ma, mb = read_metrics(a / "metrics.csv"), read_metrics(b / "metrics.csv")
+    assert list(ma) == list(mb)
+    for key in ma:
+        if key != "seconds":
+            np.testing.assert_array_equal(ma[key], mb[key], err_msg=key)
+    sa, sb = list_snapshots(a / "snapshots"), list_snapshots(b / "snapshots")
+    assert [k for k, _ in sa] == [k for k, _ in sb]
+    for (_, pa), (_, pb) in zip(sa, sb):
+        np.testing.assert_array_equal(read_checkpoint(pa)[0]["heights"], read_checkpoint(pb)[0]["heights"])
+    ca, cb = read_checkpoint(a / CHECKPOINT)[0], read_checkpoint(b / CHECKPOINT)[0]
+    assert ca["k"] == cb["k"]
+    np.testing.assert_array_equal(ca["heights"], cb["heights"])
+    if movies:
+        fa = sorted(p.relative_to(a) for p in (a / "frames").rglob("*.npy"))
+        assert fa == sorted(p.relative_to(b) for p in (b / "frames").rglob("*.npy"))
+        for rel in fa:
+            np.testing.assert_array_equal(np.load(a / rel), np.load(b / rel))
+        for name in ("tiny.mp4", "tiny.gif", "stills/panel.png", "stills/k0000004.png"):
+            assert (a / name).read_bytes() == (b / name).read_bytes(), name
+    assert not [p for p in b.rglob(".*tmp*")], "temporary files left behind"
+
+
+# ---------------------------------------------------------------- commands
+@pytest.mark.parametrize("name", [name for name, _ in cli.COMMANDS])
+def test_each_command_has_help(name, capsys):
+    with pytest.raises(SystemExit) as e:
+        heaplets(name, "--help")
+    assert e.value.code == 0
+    assert f"usage: heaplets {name}" in capsys.readouterr().out
+
+
+def test_top_level_help_lists_the_commands(capsys):
+    with pytest.raises(SystemExit) as e:
+        heaplets("--help")
+    out = capsys.readouterr().out
+    assert e.value.code == 0 and all(name in out for name, _ in cli.COMMANDS)
+
+
+def test_a_command_is_added_by_one_registry_entry(monkeypatch, capsys):
+    mod = types.ModuleType("fake_bench")
+
+    def add_parser(sub):
+        p = sub.add_parser("bench", help="a benchmark")
+        p.add_argument("--size", type=int, default=4)
+        p.set_defaults(func=lambda args: print(f"bench {args.size}") or 0)
+    mod.add_parser = add_parser
+    monkeypatch.setitem(sys.modules, "fake_bench", mod)
+    monkeypatch.setattr(cli, "COMMANDS", [*cli.COMMANDS, ("bench", "fake_bench")])
+    assert heaplets("bench", "--size", 9) == 0
+    assert "bench 9" in capsys.readouterr().out
+
+
+def test_console_script_and_module_entry_point():
+    script = Path(sys.executable).with_name("heaplets")
+    out = subprocess.run([str(script) if script.exists() else "heaplets", "info", "--json"],
+                         capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    info = json.loads(out.stdout[out.stdout.index("{"):])
+    assert info["taichi"].startswith("1.") and "cpu" in info["archs"] and info["auto picks"] in info["archs"]
+    mod = subprocess.run([sys.executable, "-m", "taichi_heaplets", "--help"], capture_output=True, text=True,
+                         timeout=120)
+    assert mod.returncode == 0 and "usage: heaplets" in mod.stdout
+
+
+def test_info_prints_versions_and_archs(capsys):
+    assert heaplets("info") == 0
+    out = capsys.readouterr().out
+    for word in ("taichi_heaplets", "taichi", "numpy", "archs", "auto picks", "ffmpeg"):
+        assert word in out
+
+
+def test_bad_scene_fails_before_any_work(scene_file, tmp_path, capsys):
+    scene_file.write_text(scene_file.read_text().replace("fps", "fsp").replace("every = 2", "every = 2\nfsp = 3"))
+    out = tmp_path / "never"
+    assert heaplets("run", scene_file, "-o", out) == 2
+    err = capsys.readouterr().err
+    assert "[record.movie[1]] unknown key 'fsp'" in err and "did you mean 'fps'" in err
+    assert not out.exists()
+    assert heaplets("run", scene_file, "-o", out, "--set", "model.tapping_intensity=-3") == 2
+    assert "tapping_intensity (A) = -3 is out of range" in capsys.readouterr().err
+
+
+# ---------------------------------------------------------------- a run folder
+def test_run_writes_one_folder(scene_file, tmp_path, capsys):
+    out = tmp_path / "run"
+    assert heaplets("run", scene_file, "-o", out, "--taps", 6, "--set", "record.stills.at=[3, 6]") == 0
+    assert "completed at tap k = 6" in capsys.readouterr().out
+    names = {p.name for p in out.iterdir()}
+    assert names == {"scene.toml", "run.json", "run.log", "metrics.csv", "snapshots", "checkpoint.npz", "frames",
+                     "tiny.mp4", "tiny.gif", "stills"}
+    as_run = load_scene(out / "scene.toml")
+    assert as_run.taps == 6 and as_run.recorders_of("stills")[0].schedule.at == (3, 6)
+    status = json.loads((out / "run.json").read_text())
+    assert status["status"] == "completed" and status["k"] == 6 and status["backend"]["arch"] in ("x64", "arm64")
+    assert "completed at tap k = 6" in (out / "run.log").read_text()
+    assert read_metrics(out / "metrics.csv")["k"].tolist() == list(range(7))
+    assert [k for k, _ in list_snapshots(out / "snapshots")] == [0, 3, 6]
+    assert sorted(p.name for p in (out / "stills").iterdir()) == ["k0000003.png", "k0000006.png", "panel.png"]
+    assert not list(out.rglob(".*tmp*"))
+
+
+def test_run_refuses_an_occupied_folder_unless_forced(scene_file, tmp_path, capsys):
+    out = tmp_path / "run"
+    assert heaplets("run", scene_file, "-o", out, "--taps", 1) == 0
+    assert heaplets("run", scene_file, "-o", out, "--taps", 1) == 1
+    err = capsys.readouterr().err
+    assert "already holds a run" in err and "--force" in err and "heaplets resume" in err
+    assert heaplets("run", scene_file, "-o", out, "--taps", 2, "--force") == 0
+    assert json.loads((out / "run.json").read_text())["k"] == 2
+    other = tmp_path / "other"
+    other.mkdir()
+    (other / "keep.txt").write_text("mine")
+    assert heaplets("run", scene_file, "-o", other, "--force") == 1
+    assert "is not a run folder" in capsys.readouterr().err and (other / "keep.txt").exists()
+
+
+def test_movie_from_snapshots(scene_file, tmp_path, capsys):
+    out = tmp_path / "run"
+    assert heaplets("run", scene_file, "-o", out, "--set", "record.snapshots.every=1", "--taps", 4) == 0
+    assert heaplets("movie", out, "-o", tmp_path / "again.gif", "--range", 0, 10, "--no-tap-counter") == 0
+    assert "(5 frames)" in capsys.readouterr().out
+    from PIL import Image
+    with Image.open(tmp_path / "again.gif") as im:
+        assert im.n_frames == 5 and im.size[0] % 2 == 0
+    assert heaplets("movie", out, "-o", tmp_path / "again.mp4", "--colormap", "magma", "--fps", 4) == 0
+    assert (tmp_path / "again.mp4").stat().st_size > 0
+    assert heaplets("movie", out, "-o", tmp_path / "bad.avi") == 1
+    assert "'.avi' is not allowed" in capsys.readouterr().err
+
+
+# ---------------------------------------------------------------- interruption
+def test_ctrl_c_writes_a_checkpoint_and_resume_gives_the_same_result(scene_file, tmp_path, capsys):
+    scene = load_scene(scene_file)
+    whole = start_run(scene, tmp_path / "whole")
+    assert whole.status == "completed" and whole.k == 8
+
+    cut = start_run(scene, tmp_path / "cut", extra_recorders=[SignalAt(5)])
+    assert (cut.status, cut.k, cut.exit_code) == ("interrupted", 5, 128 + signal.SIGINT)
+    assert read_checkpoint(tmp_path / "cut" / CHECKPOINT)[0]["k"] == 5
+    assert json.loads((tmp_path / "cut" / "run.json").read_text())["status"] == "interrupted"
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler     # handlers restored
+    assert (tmp_path / "cut" / "tiny.mp4").is_file()                            # the movie so far
+
+    assert heaplets("resume", tmp_path / "cut", "-q") == 0
+    assert "completed at tap k = 8 (3 taps" in capsys.readouterr().out
+    assert_same_run(tmp_path / "whole", tmp_path / "cut")
+    assert heaplets("resume", tmp_path / "cut") == 0                            # nothing left to do
+    assert "nothing to do" in capsys.readouterr().err
+
+
+def test_killed_run_resumes_from_its_last_snapshot(scene_file, tmp_path):
+    scene = load_scene(scene_file)
+    start_run(scene, tmp_path / "whole")
+    start_run(scene, tmp_path / "cut", extra_recorders=[SignalAt(5, signal.SIGTERM)])
+    # as if killed at once after tap 5: no checkpoint, run.json still says running (by a dead process)
+    (tmp_path / "cut" / CHECKPOINT).unlink()
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    status = json.loads((tmp_path / "cut" / "run.json").read_text())
+    status.update(status="running", pid=dead.pid)
+    (tmp_path / "cut" / "run.json").write_text(json.dumps(status))
+    result = resume_run(tmp_path / "cut")
+    assert result.status == "completed" and result.taps == 8 - 3     # from the snapshot at k = 3
+    assert_same_run(tmp_path / "whole", tmp_path / "cut")
+
+
+def test_sigterm_to_the_command_then_resume(tmp_path):
+    """A real `heaplets run` process gets SIGTERM part-way, exits with 128 + 15 after
+    writing a checkpoint; `heaplets resume` then matches an uninterrupted run."""
+    scene = tmp_path / "long.toml"
+    scene.write_text(textwrap.dedent(SCENE).replace("taps = 8", "taps = 100000").replace("every = 3", "every = 5"))
+    cut = tmp_path / "cut"
+    proc = subprocess.Popen([sys.executable, "-m", "taichi_heaplets", "run", str(scene), "-o", str(cut), "-q"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 240
+        while time.monotonic() < deadline and proc.poll() is None:
+            if (cut / "metrics.csv").is_file() and len((cut / "metrics.csv").read_text().splitlines()) > 4:
+                break
+            time.sleep(0.2)
+        assert proc.poll() is None, proc.communicate()
+        proc.send_signal(signal.SIGTERM)
+        stdout, stderr = proc.communicate(timeout=240)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 128 + signal.SIGTERM, stderr
+    assert "interrupted at tap k" in stdout and "heaplets resume" in stdout
+    k = read_checkpoint(cut / CHECKPOINT)[0]["k"]
+    assert k >= 4 and json.loads((cut / "run.json").read_text())["status"] == "interrupted"
+    assert not list(cut.rglob(".*tmp*"))
+
+    assert heaplets("resume", cut, "--taps", k + 3, "-q") == 0
+    assert heaplets("run", scene, "-o", tmp_path / "whole", "--taps", k + 3, "-q") == 0
+    assert_same_run(tmp_path / "whole", cut)
