@@ -188,51 +188,65 @@ def tap(n: np.ndarray, model, seed: int, tap_index: int, mean: float | None = No
 
 
 # ---------------------------------------------------------------- avalanche
-def _faces(n, beta, sc2):
-    """(beta g^2 - 1) g_normal on every x-face (i+1/2, j) and y-face (i, j+1/2), and g^2."""
+def _faces(n, beta, sc2, c):
+    """Flux-times-step on every x-face (i+1/2, j) and y-face (i, j+1/2), and g^2.
+
+    A face's weight w = beta g^2 - 1 times the step is capped at 1/4 (see
+    kernels.avalanche)."""
     dt = n.dtype.type
-    ip = np.roll(n, -1, axis=0)
-    jp = np.roll(n, -1, axis=1)
     cy = np.roll(n, -1, axis=1) - np.roll(n, 1, axis=1)        # n[i, j+1] - n[i, j-1]
     cx = np.roll(n, -1, axis=0) - np.roll(n, 1, axis=0)        # n[i+1, j] - n[i-1, j]
-    gnx = ip - n
-    gtx = dt(0.25) * (cy + np.roll(cy, -1, axis=0))
-    g2x = gnx * gnx + gtx * gtx
-    gny = jp - n
-    gty = dt(0.25) * (cx + np.roll(cx, -1, axis=1))
-    g2y = gny * gny + gty * gty
-    fx = np.where(g2x > dt(sc2), (dt(beta) * g2x - dt(1)) * gnx, dt(0))
-    fy = np.where(g2y > dt(sc2), (dt(beta) * g2y - dt(1)) * gny, dt(0))
-    return fx, fy, g2x, g2y
+    out = []
+    for gn, ta, tb in ((np.roll(n, -1, axis=0) - n, cy, np.roll(cy, -1, axis=0)),
+                       (np.roll(n, -1, axis=1) - n, cx, np.roll(cx, -1, axis=1))):
+        gt = dt(0.25) * (ta + tb)
+        g2 = gn * gn + gt * gt
+        w = dt(beta) * g2 - dt(1)
+        with np.errstate(divide="ignore"):
+            f = np.where(g2 > dt(sc2), np.minimum(dt(c), dt(0.25) / w) * w * gn, dt(0))
+        out += [f, g2]
+    return out
 
 
 def max_slope(n: np.ndarray) -> float:
     """Largest face slope |grad n| (normal difference with the averaged transverse part)."""
-    _, _, g2x, g2y = _faces(n, 1.0, 0.0)
+    _, g2x, _, g2y = _faces(n, 1.0, 0.0, 0.0)
     return float(np.sqrt(max(g2x.max(), g2y.max())))
 
 
-def avalanche_iteration(n: np.ndarray, beta: float, sc2: float, thr2: float, safety: float):
-    """One explicit step. Returns (new n, converged-before-step, s_max^2 of the input)."""
+def step_factor(s2, beta: float, safety: float, dtype=np.float32):
+    """eta*dt = c / (4 max(3 beta s^2 - 1, 2))."""
+    dt = np.dtype(dtype).type
+    return dt(safety) / (dt(4.0) * max(dt(3.0) * dt(beta) * dt(s2) - dt(1.0), dt(2.0)))
+
+
+def avalanche_iteration(n: np.ndarray, beta: float, sc2: float, thr2: float, safety: float, s2_step=None):
+    """One explicit step with eta*dt from ``s2_step`` (default: n's own steepest face).
+    Returns (new n, relaxed-before-step, steepest g^2 of n)."""
     dt = n.dtype.type
-    fx, fy, g2x, g2y = _faces(n, beta, sc2)
+    _, g2x, _, g2y = _faces(n, beta, sc2, 0.0)
     s2 = max(g2x.max(), g2y.max())
     if s2 <= dt(thr2):
         return n.copy(), True, s2
-    c = dt(safety) / (dt(4.0) * max(dt(3.0) * dt(beta) * s2 - dt(1.0), dt(2.0)))
-    new = n + c * ((fx - np.roll(fx, 1, axis=0)) + (fy - np.roll(fy, 1, axis=1)))
+    c = step_factor(s2 if s2_step is None else s2_step, beta, safety, n.dtype)
+    fx, _, fy, _ = _faces(n, beta, sc2, c)
+    new = n + ((fx - np.roll(fx, 1, axis=0)) + (fy - np.roll(fy, 1, axis=1)))
     return new, False, s2
 
 
 def relax(n: np.ndarray, model, solver) -> tuple[np.ndarray, int]:
-    """Relax until no face slope exceeds s_c + tolerance. Returns (field, iterations)."""
+    """Relax until no face slope exceeds s_c + tolerance. Returns (field, iterations).
+    Each step takes eta*dt from the steepest face of the field before (as the kernel)."""
     sc = model.critical_slope
     args = (model.beta, sc * sc, (sc + solver.slope_tolerance) ** 2, solver.dt_safety)
     iterations = 0
+    s2_step = None
     while iterations < solver.max_iterations:
-        n, done, _ = avalanche_iteration(n, *args)
+        new, done, s2 = avalanche_iteration(n, *args, s2_step=s2_step)
         if done:
             break
+        s2_step = s2
+        n = new
         iterations += 1
     return n, iterations
 

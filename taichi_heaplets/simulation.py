@@ -158,12 +158,12 @@ class Simulation:
         R, N, M = self.shape
         real = self._real
         self._n = ti.ndarray(real, shape=self.shape)
-        self._m = ti.ndarray(real, shape=self.shape)
+        self._m = ti.ndarray(real, shape=self.shape)       # second buffer; the scatter's scratch
         self._acc = ti.ndarray(ti.i64, shape=self.shape)
         # float32 relaxations carry their rounding remainders (see kernels.avalanche)
         self._compensated = self.backend.precision == "f32"
         self._lo = (ti.ndarray(real, shape=self.shape), ti.ndarray(real, shape=self.shape)) \
-            if self._compensated else None
+            if self._compensated else (self._n, self._m)
         self._screened = self.model.screening > 0
         rule = self.model.peak_rule
         self._top = ti.ndarray(real, shape=self.shape) if self._screened else None
@@ -176,7 +176,9 @@ class Simulation:
         self._mean = ti.ndarray(real, shape=R)
         self._seed = ti.ndarray(ti.u32, shape=R)
         self._unstable = ti.ndarray(ti.i32, shape=R)
-        self._smax2 = ti.ndarray(real, shape=(2, R))
+        self._smax2 = ti.ndarray(real, shape=R)
+        self._step = ti.ndarray(real, shape=R)
+        self._where = ti.ndarray(ti.i32, shape=R)
         self._done = ti.ndarray(ti.i32, shape=R)
         self._iters = ti.ndarray(ti.i32, shape=R)
         self._last2 = ti.ndarray(real, shape=R)
@@ -261,16 +263,17 @@ class Simulation:
         (an int, or one per replica)."""
         s = self.solver
         sc = self.model.critical_slope
-        K = s.check_interval + (s.check_interval % 2)   # even: the result ends where it began
-        _av.reset(self._smax2, self._done, self._iters, self._last2)
+        K = s.check_interval + (s.check_interval % 2)    # even: a -> b -> a
+        beta = self.model.beta
+        _av.start(self._n, self._smax2, self._done, self._iters, self._last2, self._step, self._where, self._rows,
+                  beta, sc * sc, s.dt_safety)
         if self._compensated:
             _av.clear(self._lo[0])
-        lo = self._lo or (self._n, self._m)    # unused when not compensated
         total = 0
         while True:
-            _av.relax_block(self._n, self._m, lo[0], lo[1], self._smax2, self._done, self._iters, self._last2,
-                            K, self._rows, self.model.beta, sc * sc, (sc + s.slope_tolerance) ** 2, s.dt_safety,
-                            self._compensated)
+            _av.relax_block(self._n, self._m, self._lo[0], self._lo[1], self._smax2, self._done, self._iters,
+                            self._last2, self._step, self._where, K, self._rows, beta, sc * sc,
+                            (sc + s.slope_tolerance) ** 2, s.dt_safety, self._compensated)
             total += K
             if self._done.to_numpy().all():
                 break
@@ -279,6 +282,7 @@ class Simulation:
                               f"slope fell below s_c + {s.slope_tolerance:g} (tap k = {self.k})",
                               RelaxationWarning, stacklevel=2)
                 break
+        _av.finish(self._n, self._m, self._where)
         self.last_iterations = self._iters.to_numpy().astype(np.int64)
         return self.last_iterations.copy() if self.batched else int(self.last_iterations[0])
 

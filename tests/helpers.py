@@ -26,16 +26,17 @@ def random_field(rng, shape, kind="smooth", dtype=np.float32, scale=5.0):
 
 
 def one_iteration(sim: th.Simulation) -> bool:
-    """Run exactly one avalanche iteration of ``sim`` on the device. Returns converged-before."""
+    """Run exactly one avalanche iteration of ``sim`` on the device (its step from the
+    field's own steepest face). Returns whether the field was relaxed already."""
     model, solver = sim.model, sim.solver
     sc = model.critical_slope
-    av.reset(sim._smax2, sim._done, sim._iters, sim._last2)
-    lo = sim._lo or (sim._n, sim._m)
+    args = (sim._smax2, sim._done, sim._iters, sim._last2, sim._step, sim._where)
+    av.start(sim._n, *args, sim._rows, model.beta, sc * sc, solver.dt_safety)
     if sim._compensated:
-        av.clear(lo[0])
-    av.relax_block(sim._n, sim._m, lo[0], lo[1], sim._smax2, sim._done, sim._iters, sim._last2, 1, sim._rows,
-                   model.beta, sc * sc, (sc + solver.slope_tolerance) ** 2, solver.dt_safety, sim._compensated)
-    sim._n.copy_from(sim._m)
+        av.clear(sim._lo[0])
+    av.relax_block(sim._n, sim._m, sim._lo[0], sim._lo[1], *args, 1, sim._rows, model.beta, sc * sc,
+                   (sc + solver.slope_tolerance) ** 2, solver.dt_safety, sim._compensated)
+    av.finish(sim._n, sim._m, sim._where)
     return bool(sim._done.to_numpy()[0])
 
 

@@ -1,180 +1,195 @@
 """The relaxation dn/dt = -div J, J = -eta (beta |grad n|^2 - 1) grad n where
 |grad n| > s_c (Eq. J), as a conservative face-flux stencil, double-buffered.
 
-Fluxes live on the faces between two sites. The gradient on a face is the normal
-difference plus the transverse gradient averaged over the face's two sites (without
-it heaps relax into diamonds). Each site gathers its four faces; a face computed
-from either side is the same expression on the same values, so no atomics are
-needed and mass is conserved to round-off.
+Faces. Fluxes live on the faces between two sites. The gradient on a face is the
+normal difference plus the transverse gradient averaged over the face's two sites
+(without it heaps relax into diamonds). Each site gathers its four faces; a face
+computed from either side is the same expression on the same values, so no atomics
+are needed and mass is conserved to round-off.
 
-dt adapts to the steepest face: eta*dt = c / (4 max(3 beta s_max^2 - 1, 2)). With
-c <= 3 every update is a convex combination of a site and its neighbours (the
-weights are eta (beta g^2 - 1) dt), so n stays >= 0 and the maximum never rises.
+Step. eta*dt = c / (4 max(3 beta s^2 - 1, 2)) with s the steepest face of the
+previous iteration's field (of the field itself on the first iteration). Each face
+also caps its own weight w dt = eta (beta g^2 - 1) dt at 1/4, so every update is a
+convex combination of a site and its neighbours: n stays >= 0 and the maximum never
+rises even if slopes steepened since s was measured. With c <= 3 the cap never
+binds unless they did.
 
-One iteration is two passes: the largest face slope s_max of each replica, then
-the update. A replica whose s_max <= s_c + tolerance is relaxed: from then on its
-field is only copied, so when it stops does not depend on how many iterations are
-fused into one launch or on the other replicas of a batch. The host looks at the
-``done`` flags only between launches.
+Stop. An iteration reads n_t, writes n_{t+1} and measures the steepest face of n_t
+on the way. A replica whose n_t has no face steeper than s_c + tolerance is relaxed:
+n_t is its result and the replica is skipped from then on, so when it stops does not
+depend on how many iterations are fused into one launch or on the other replicas of
+a batch. The host looks at the ``done`` flags only between launches.
+
+Loops. On a CPU (``rows=True``) a thread walks a whole row with a sliding window of
+three columns, so each site loads three values and computes three faces; on a GPU
+(``rows=False``) a thread takes one site and computes its four faces.
 """
 import taichi as ti
 
-from .lattice import ARR1, ARR2, ARR3, down, up
+from .lattice import ARR1, ARR3, down, up
 
 
 @ti.func
-def face_x(n: ti.template(), r, i, j, ip, jp, jm, beta, sc2):
-    """(beta g^2 - 1) g_normal on the face between (i, j) and (ip, j), or 0 below s_c; and g^2."""
-    gn = n[r, ip, j] - n[r, i, j]
-    gt = 0.25 * ((n[r, i, jp] - n[r, i, jm]) + (n[r, ip, jp] - n[r, ip, jm]))
+def face(gn, ta, tb, beta, sc2, c):
+    """The flux-times-step of one face, from its normal difference gn and the two
+    central transverse differences ta, tb of its sites; and g^2."""
+    gt = 0.25 * (ta + tb)
     g2 = gn * gn + gt * gt
-    f = 0.0
-    if g2 > sc2:
-        f = (beta * g2 - 1.0) * gn
+    w = beta * g2 - 1.0
+    # a select, not a branch: both sides are cheap and the loop stays branch-free
+    f = ti.select(g2 > sc2, ti.min(c, 0.25 / w) * w * gn, 0.0)
     return f, g2
 
 
 @ti.func
-def face_y(n: ti.template(), r, i, j, jp, ip, im, beta, sc2):
-    """The same on the face between (i, j) and (i, jp)."""
-    gn = n[r, i, jp] - n[r, i, j]
-    gt = 0.25 * ((n[r, ip, j] - n[r, im, j]) + (n[r, ip, jp] - n[r, im, jp]))
-    g2 = gn * gn + gt * gt
-    f = 0.0
-    if g2 > sc2:
-        f = (beta * g2 - 1.0) * gn
-    return f, g2
-
-
-@ti.func
-def site_slope2(src: ti.template(), r, i, j, beta, sc2):
-    """The larger g^2 of the site's east and north faces (each face is counted once)."""
-    N = src.shape[1]
-    M = src.shape[2]
+def site_slope2(n: ti.template(), r, i, j, beta, sc2):
+    """The larger g^2 of the site's east (i+1) and north (j+1) faces: each face once."""
+    N = n.shape[1]
+    M = n.shape[2]
     ip = up(i, N)
     im = down(i, N)
     jp = up(j, M)
     jm = down(j, M)
-    _fe, ge = face_x(src, r, i, j, ip, jp, jm, beta, sc2)
-    _fn, gn = face_y(src, r, i, j, jp, ip, im, beta, sc2)
-    return ti.max(ge, gn)
+    _fx, gx = face(n[r, ip, j] - n[r, i, j], n[r, i, jp] - n[r, i, jm], n[r, ip, jp] - n[r, ip, jm], beta, sc2, 0.0)
+    _fy, gy = face(n[r, i, jp] - n[r, i, j], n[r, ip, j] - n[r, im, j], n[r, ip, jp] - n[r, im, jp], beta, sc2, 0.0)
+    return ti.max(gx, gy)
 
 
 @ti.func
-def site_update(src: ti.template(), dst: ti.template(), lo_src: ti.template(), lo_dst: ti.template(),
-                r, i, j, beta, sc2, c, compensated: ti.template()):
-    N = src.shape[1]
-    M = src.shape[2]
-    ip = up(i, N)
-    im = down(i, N)
-    jp = up(j, M)
-    jm = down(j, M)
-    fe, _ge = face_x(src, r, i, j, ip, jp, jm, beta, sc2)
-    fw, _gw = face_x(src, r, im, j, i, jp, jm, beta, sc2)
-    fn, _gn = face_y(src, r, i, j, jp, ip, im, beta, sc2)
-    fs, _gs = face_y(src, r, i, jm, j, ip, im, beta, sc2)
-    d = c * ((fe - fw) + (fn - fs))
+def store(dst: ti.template(), lo_src: ti.template(), lo_dst: ti.template(), r, i, j, h, d,
+          compensated: ti.template()):
+    """dst = h + d; compensated: Fast2Sum, carrying what the sum loses to rounding."""
     if ti.static(compensated):
-        # Fast2Sum: carry what the sum loses to rounding into the next iteration
-        hi = src[r, i, j]
         y = lo_src[r, i, j] + d
-        s = hi + y
-        lo_dst[r, i, j] = y - (s - hi)
+        s = h + y
+        lo_dst[r, i, j] = y - (s - h)
         dst[r, i, j] = s
     else:
-        dst[r, i, j] = src[r, i, j] + d
+        dst[r, i, j] = h + d
 
 
 @ti.func
-def max_slope2(src: ti.template(), smax2: ti.template(), done: ti.template(), p: ti.template(),
-               rows: ti.template(), beta: float, sc2: float):
+def sweep(src: ti.template(), dst: ti.template(), lo_src: ti.template(), lo_dst: ti.template(),
+          s2now: ti.template(), done: ti.template(), step: ti.template(), rows: ti.template(),
+          beta, sc2, compensated: ti.template()):
+    """One iteration src -> dst for every replica not yet relaxed; the steepest face of
+    src goes into s2now."""
     R, N, M = src.shape[0], src.shape[1], src.shape[2]
     if ti.static(rows):
         for r, i in ti.ndrange(R, N):
             if done[r] == 0:
+                c = step[r]
+                ip = up(i, N)
+                im = down(i, N)
+                # columns j-1 (m), j (0), j+1 (1) of rows im (u), i (c), ip (d)
+                um, cm, dm = src[r, im, M - 1], src[r, i, M - 1], src[r, ip, M - 1]
+                u0, c0, d0 = src[r, im, 0], src[r, i, 0], src[r, ip, 0]
+                fs, _gs = face(c0 - cm, dm - um, d0 - u0, beta, sc2, c)   # the face (j-1, j) for j = 0
                 local = 0.0
                 for j in range(M):
-                    local = ti.max(local, site_slope2(src, r, i, j, beta, sc2))
-                ti.atomic_max(smax2[p, r], local)
+                    jp = up(j, M)
+                    u1, c1, d1 = src[r, im, jp], src[r, i, jp], src[r, ip, jp]
+                    fe, ge = face(d0 - c0, c1 - cm, d1 - dm, beta, sc2, c)
+                    fw, _gw = face(c0 - u0, u1 - um, c1 - cm, beta, sc2, c)
+                    fn, gn = face(c1 - c0, d0 - u0, d1 - u1, beta, sc2, c)
+                    store(dst, lo_src, lo_dst, r, i, j, c0, (fe - fw) + (fn - fs), compensated)
+                    local = ti.max(local, ti.max(ge, gn))
+                    um, cm, dm = u0, c0, d0
+                    u0, c0, d0 = u1, c1, d1
+                    fs = fn
+                ti.atomic_max(s2now[r], local)
     else:
         for r, i, j in ti.ndrange(R, N, M):
             if done[r] == 0:
-                ti.atomic_max(smax2[p, r], site_slope2(src, r, i, j, beta, sc2))
-
-
-@ti.func
-def copy_site(src: ti.template(), dst: ti.template(), lo_src: ti.template(), lo_dst: ti.template(),
-              r, i, j, compensated: ti.template()):
-    dst[r, i, j] = src[r, i, j]
-    if ti.static(compensated):
-        lo_dst[r, i, j] = lo_src[r, i, j]
+                c = step[r]
+                ip = up(i, N)
+                im = down(i, N)
+                jp = up(j, M)
+                jm = down(j, M)
+                h = src[r, i, j]
+                fe, ge = face(src[r, ip, j] - h, src[r, i, jp] - src[r, i, jm], src[r, ip, jp] - src[r, ip, jm],
+                              beta, sc2, c)
+                fw, _gw = face(h - src[r, im, j], src[r, im, jp] - src[r, im, jm], src[r, i, jp] - src[r, i, jm],
+                               beta, sc2, c)
+                fn, gn = face(src[r, i, jp] - h, src[r, ip, j] - src[r, im, j], src[r, ip, jp] - src[r, im, jp],
+                              beta, sc2, c)
+                fs, _gs = face(h - src[r, i, jm], src[r, ip, jm] - src[r, im, jm], src[r, ip, j] - src[r, im, j],
+                               beta, sc2, c)
+                store(dst, lo_src, lo_dst, r, i, j, h, (fe - fw) + (fn - fs), compensated)
+                ti.atomic_max(s2now[r], ti.max(ge, gn))
 
 
 @ti.func
 def step_factor(s2, beta, safety):
-    """eta*dt = c / (4 max(3 beta s_max^2 - 1, 2))."""
+    """eta*dt = c / (4 max(3 beta s^2 - 1, 2))."""
     return safety / (4.0 * ti.max(3.0 * beta * s2 - 1.0, 2.0))
 
 
 @ti.func
-def update(src: ti.template(), dst: ti.template(), lo_src: ti.template(), lo_dst: ti.template(),
-           smax2: ti.template(), done: ti.template(),
-           iters: ti.template(), last2: ti.template(), p: ti.template(), rows: ti.template(),
-           beta: float, sc2: float, thr2: float, safety: float, compensated: ti.template()):
-    R, N, M = src.shape[0], src.shape[1], src.shape[2]
-    for r in range(R):      # bookkeeping; the loops below do not read what this writes
-        s2 = smax2[p, r]
+def bookkeeping(s2now: ti.template(), done: ti.template(), iters: ti.template(), last2: ti.template(),
+                step: ti.template(), where: ti.template(), parity: ti.template(), beta, thr2, safety):
+    """Per replica after a sweep of src (buffer ``parity``): relaxed? then src is the
+    result; else count the iteration and set the next step from src's steepest face."""
+    for r in range(s2now.shape[0]):
         if done[r] == 0:
+            s2 = s2now[r]
             last2[r] = s2
-            if s2 > thr2:
-                iters[r] += 1
-        done[r] = 1 if s2 <= thr2 else 0
-        smax2[1 - p, r] = 0.0
-    if ti.static(rows):
-        for r, i in ti.ndrange(R, N):
-            s2 = smax2[p, r]
-            c = step_factor(s2, beta, safety)
-            for j in range(M):
-                if s2 <= thr2:
-                    copy_site(src, dst, lo_src, lo_dst, r, i, j, compensated)
-                else:
-                    site_update(src, dst, lo_src, lo_dst, r, i, j, beta, sc2, c, compensated)
-    else:
-        for r, i, j in ti.ndrange(R, N, M):
-            s2 = smax2[p, r]
             if s2 <= thr2:
-                copy_site(src, dst, lo_src, lo_dst, r, i, j, compensated)
+                done[r] = 1
+                where[r] = parity
             else:
-                site_update(src, dst, lo_src, lo_dst, r, i, j, beta, sc2, step_factor(s2, beta, safety),
-                            compensated)
+                iters[r] += 1
+                step[r] = step_factor(s2, beta, safety)
+                where[r] = 1 - parity
+        s2now[r] = 0.0
 
 
 @ti.kernel
-def reset(smax2: ARR2, done: ARR1, iters: ARR1, last2: ARR1):
-    for p, r in ti.ndrange(smax2.shape[0], smax2.shape[1]):
-        smax2[p, r] = 0.0
-    for r in range(done.shape[0]):
+def start(n: ARR3, s2now: ARR1, done: ARR1, iters: ARR1, last2: ARR1, step: ARR1, where: ARR1,
+          rows: ti.template(), beta: float, sc2: float, safety: float):
+    """Before the first iteration: the step from n's own steepest face."""
+    R, N, M = n.shape[0], n.shape[1], n.shape[2]
+    for r in range(R):
+        s2now[r] = 0.0
         done[r] = 0
         iters[r] = 0
         last2[r] = 0.0
+        where[r] = 0
+    if ti.static(rows):
+        for r, i in ti.ndrange(R, N):
+            local = 0.0
+            for j in range(M):
+                local = ti.max(local, site_slope2(n, r, i, j, beta, sc2))
+            ti.atomic_max(s2now[r], local)
+    else:
+        for r, i, j in ti.ndrange(R, N, M):
+            ti.atomic_max(s2now[r], site_slope2(n, r, i, j, beta, sc2))
+    for r in range(R):
+        step[r] = step_factor(s2now[r], beta, safety)
+        s2now[r] = 0.0
 
 
 @ti.kernel
-def relax_block(a: ARR3, b: ARR3, lo_a: ARR3, lo_b: ARR3, smax2: ARR2, done: ARR1, iters: ARR1, last2: ARR1,
-                K: ti.template(), rows: ti.template(), beta: float, sc2: float, thr2: float, safety: float,
-                compensated: ti.template()):
-    """K iterations in one launch, a -> b -> a -> ...; K even leaves the result in ``a``.
-
-    compensated: carry each site's rounding remainder in lo_a/lo_b (compensated
-    summation), so float32 mass drifts by round-off of the fluxes, not of the heights.
-    """
+def relax_block(a: ARR3, b: ARR3, lo_a: ARR3, lo_b: ARR3, s2now: ARR1, done: ARR1, iters: ARR1, last2: ARR1,
+                step: ARR1, where: ARR1, K: ti.template(), rows: ti.template(), beta: float, sc2: float,
+                thr2: float, safety: float, compensated: ti.template()):
+    """K iterations in one launch, a -> b -> a -> ... (K even). ``where[r]`` tells which
+    buffer holds replica r's latest field (0: a, 1: b); ``finish`` brings it to a."""
     for t in ti.static(range(K)):
         if ti.static(t % 2 == 0):
-            max_slope2(a, smax2, done, 0, rows, beta, sc2)
-            update(a, b, lo_a, lo_b, smax2, done, iters, last2, 0, rows, beta, sc2, thr2, safety, compensated)
+            sweep(a, b, lo_a, lo_b, s2now, done, step, rows, beta, sc2, compensated)
+            bookkeeping(s2now, done, iters, last2, step, where, 0, beta, thr2, safety)
         else:
-            max_slope2(b, smax2, done, 1, rows, beta, sc2)
-            update(b, a, lo_b, lo_a, smax2, done, iters, last2, 1, rows, beta, sc2, thr2, safety, compensated)
+            sweep(b, a, lo_b, lo_a, s2now, done, step, rows, beta, sc2, compensated)
+            bookkeeping(s2now, done, iters, last2, step, where, 1, beta, thr2, safety)
+
+
+@ti.kernel
+def finish(a: ARR3, b: ARR3, where: ARR1):
+    """Copy the replicas whose latest field is in b back into a."""
+    for r, i, j in ti.ndrange(a.shape[0], a.shape[1], a.shape[2]):
+        if where[r] == 1:
+            a[r, i, j] = b[r, i, j]
 
 
 @ti.kernel
