@@ -82,6 +82,15 @@ def test_metrics_rows_match_the_run_history(tmp_path):
     np.testing.assert_allclose(table["V"], table["l"] ** 3, rtol=1e-12)
 
 
+def test_a_second_run_continues_the_same_recorders(tmp_path):
+    sim = small_sim()
+    recs = [Metrics(tmp_path / "m.csv"), Movie(tmp_path / "m.gif", every(1))]
+    sim.run(2, recs)
+    sim.run(2, recs)
+    assert read_metrics(tmp_path / "m.csv")["k"].tolist() == [0, 1, 2, 3, 4]
+    assert [k for k, _ in recs[1].frames()] == [0, 1, 2, 3, 4]
+
+
 def test_metrics_of_a_batch_have_a_row_per_replica(tmp_path):
     sim = th.Simulation((12, 12), [MODEL, MODEL.replace(tapping_intensity=6.0)], seed=[1, 2])
     sim.run(2, [Metrics(tmp_path / "m.csv")])

@@ -63,18 +63,21 @@ class Recorder:
             raise ValueError(f"schedule must be a Schedule (every, at or geometric), got {schedule!r}")
         self.schedule = schedule
         self.start = start
+        self._opened = False
 
     def due(self, k: int) -> bool:
         return self.schedule.due(k)
 
     def initialize(self, sim) -> None:
-        self.open(sim)
+        if not self._opened:        # a second run() with the same recorder continues, it does not restart
+            self.open(sim)
+            self._opened = True
         if self.start and self.due(sim.k):
             self.handle(sim, initial_record(sim))
-        self.start = False          # a second run() on the same sim continues, it does not restart
+        self.start = False
 
     def open(self, sim) -> None:
-        """Prepare for a run (files, buffers). Called once by ``initialize``."""
+        """Prepare for the first run (files, buffers). Called once, by ``initialize``."""
 
     def handle(self, sim, record: dict[str, np.ndarray]) -> None:
         raise NotImplementedError
