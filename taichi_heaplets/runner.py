@@ -246,6 +246,7 @@ class _Session:
         self.extra_recorders = list(extra_recorders)
         self.t0 = time.monotonic()
         self.status: dict[str, Any] = {}
+        self.rewrite_scene = False      # a resume with changes writes scene.toml once the checkpoint fits
 
     # ------------------------------------------------------------ files
     def write_status(self, **changes) -> None:
@@ -275,8 +276,13 @@ class _Session:
 
     # ------------------------------------------------------------ running
     def execute(self, resume_from: Path | None) -> RunResult:
+        before = dict(self.status)
         try:
             return self._execute(resume_from)
+        except RunError:                # refused before any tap: the run stays as it was
+            self.status = before
+            self.write_status()
+            raise
         except KeyboardInterrupt:
             self.write_status(status="interrupted", reason="aborted")
             raise
@@ -308,6 +314,8 @@ class _Session:
                 sim = self._restore(resume_from, stops)
                 resume_k = sim.k
                 log.info("resuming scene %s at tap k = %d from %s", scene.name, sim.k, resume_from.name)
+            if self.rewrite_scene:
+                write_text(self.directory / SCENE_FILE, scene.to_toml())
             k_start = sim.k
             if interrupt.signum is not None and resume_from is None:
                 # nothing recorded yet: leave no checkpoint, so a resume starts afresh
@@ -390,8 +398,7 @@ def resume_run(directory, *, taps: int | None = None, overrides: dict[str, Any] 
         log.warning("%s: nothing to do: the run is %s at k = %d%s", directory, status.get("status"), k,
                     "" if taps is not None else "; give --taps to continue further")
         return None
-    if changes:
-        write_text(directory / SCENE_FILE, scene.to_toml())
     session = _Session(scene, directory, progress, extra_recorders)
     session.status = status
+    session.rewrite_scene = bool(changes)
     return session.execute(latest[1] if latest else None)

@@ -449,7 +449,7 @@ def parse_scene(raw: dict[str, Any], source: str = "<scene>", base: Path | None 
     base = base or (Path(source).parent if source != "<scene>" else Path.cwd())
     top = _Table(raw, "", source)
     top.done(TABLES)
-    name = top.get("name", Path(source).stem if source != "<scene>" else "scene", _str)
+    name = top.get("name", Path(source).stem if source != "<scene>" else "scene", _filename)
     description = top.get("description", "", _str)
 
     lattice = top.table("lattice")

@@ -122,17 +122,17 @@ def test_top_level_help_lists_the_commands(capsys):
 
 
 def test_a_command_is_added_by_one_registry_entry(monkeypatch, capsys):
-    mod = types.ModuleType("fake_bench")
+    mod = types.ModuleType("fake_example")
 
     def add_parser(sub):
-        p = sub.add_parser("bench", help="a benchmark")
+        p = sub.add_parser("example", help="an example command")
         p.add_argument("--size", type=int, default=4)
-        p.set_defaults(func=lambda args: print(f"bench {args.size}") or 0)
+        p.set_defaults(func=lambda args: print(f"example {args.size}") or 0)
     mod.add_parser = add_parser
-    monkeypatch.setitem(sys.modules, "fake_bench", mod)
-    monkeypatch.setattr(cli, "COMMANDS", [*cli.COMMANDS, ("bench", "fake_bench")])
-    assert heaplets("bench", "--size", 9) == 0
-    assert "bench 9" in capsys.readouterr().out
+    monkeypatch.setitem(sys.modules, "fake_example", mod)
+    monkeypatch.setattr(cli, "COMMANDS", [*cli.COMMANDS, ("example", "fake_example")])
+    assert heaplets("example", "--size", 9) == 0
+    assert "example 9" in capsys.readouterr().out
 
 
 def test_console_script_and_module_entry_point():
@@ -278,3 +278,22 @@ def test_sigterm_to_the_command_then_resume(tmp_path):
     assert heaplets("resume", cut, "--taps", k + 3, "-q") == 0
     assert heaplets("run", scene, "-o", tmp_path / "whole", "--taps", k + 3, "-q") == 0
     assert_same_run(tmp_path / "whole", cut)
+
+
+def test_stop_rules_end_a_run_and_resume_goes_on(scene_file, tmp_path, capsys):
+    scene = load_scene(scene_file, {"run.wall_time": 1e-6, "run.taps": 6})
+    result = start_run(scene, tmp_path / "run")
+    assert (result.status, result.reason, result.k, result.exit_code) == ("stopped", "wall_time", 1, 0)
+    assert heaplets("resume", tmp_path / "run", "--set", "run.wall_time=1000", "-q") == 0
+    assert "completed at tap k = 6 (5 taps" in capsys.readouterr().out
+    assert load_scene(tmp_path / "run" / "scene.toml").wall_time == 1000
+    flat = load_scene(scene_file, {"run.saturation": {"window": 1, "tolerance": 10.0}, "run.taps": 6})
+    result = start_run(flat, tmp_path / "flat")
+    assert (result.status, result.reason, result.k) == ("stopped", "saturation", 2)
+    assert heaplets("resume", tmp_path / "flat") == 0                 # saturated: nothing to do
+    assert "nothing to do" in capsys.readouterr().err
+    before = (tmp_path / "flat" / "scene.toml").read_text()
+    assert heaplets("resume", tmp_path / "flat", "--set", "model.tapping_intensity=3", "--taps", 5) == 1
+    assert "keeps the model it started with" in capsys.readouterr().err
+    assert (tmp_path / "flat" / "scene.toml").read_text() == before
+    assert json.loads((tmp_path / "flat" / "run.json").read_text())["status"] == "stopped"

@@ -15,6 +15,9 @@ def add_parser(sub) -> argparse.ArgumentParser:
     p.add_argument("--taps", type=int, metavar="N", help="a new total number of taps (to run further)")
     p.add_argument("--arch", choices=ARCH_CHOICES, help="continue on another backend")
     p.add_argument("--threads", type=int, metavar="N", help="CPU threads")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="change how the run goes on, e.g. --set run.wall_time=3600 (the model and the "
+                        "lattice stay those of the run)")
     add_progress_flags(p)
     p.set_defaults(func=main)
     return p
@@ -22,7 +25,8 @@ def add_parser(sub) -> argparse.ArgumentParser:
 
 def main(args) -> int:
     from ..runner import resume_run
-    overrides = {}
+    from ..scene import parse_override
+    overrides = dict(parse_override(s) for s in args.set)
     if args.arch is not None:
         overrides["backend.arch"] = args.arch
     if args.threads is not None:
