@@ -3,10 +3,10 @@
     RUN_DIR/
       scene.toml       the scene as run (every default filled in, overrides applied)
       run.json         status (running, completed, stopped, interrupted), tap k, backend, times
-      run.log          the log of every session of the run
+      run.log          the log of every segment of the run (a start, each resume)
       metrics.csv      the metrics table (when the scene records metrics)
       snapshots/       k0000012.npz: field, k, scene, random state (they are checkpoints)
-      checkpoint.npz   the state at the end of the last session (same format)
+      checkpoint.npz   the state at the end of the last segment (same format)
       frames/          the movies' frames (colour indices), from which the movies are encoded
       stills/          PNG stills (and panel.png)
       movie.mp4 ...    the movies
@@ -85,7 +85,7 @@ class Saturation:
 
 
 class WallTime:
-    """Stop after ``seconds`` of wall time in this session."""
+    """Stop after ``seconds`` of wall time in this segment of the run (from its start or resume)."""
 
     reason = "wall_time"
 
@@ -166,8 +166,8 @@ class RunResult:
     status: str                 # "completed", "stopped", "interrupted"
     reason: str | None          # what stopped it early: "saturation", "wall_time", "interrupted"
     k: int                      # the last tap done
-    taps: int                   # taps done in this session
-    seconds: float              # wall time of this session
+    taps: int                   # taps done in this segment (from the start or resume)
+    seconds: float              # wall time of this segment
     outputs: list[str] = field(default_factory=list)
     signum: int | None = None   # the signal that interrupted it
 
@@ -237,8 +237,8 @@ def _check_not_running(directory: Path, status: dict) -> None:
         raise RunError(f"{directory} is in use by a running process (pid {status['pid']})")
 
 
-class _Session:
-    """One session of a run: from a fresh start or a checkpoint to a stop."""
+class _Segment:
+    """One segment of a run: from a fresh start or a checkpoint to a stop."""
 
     def __init__(self, scene: Scene, directory: Path, progress: bool | None, extra_recorders: Iterable[Any]):
         self.scene, self.directory = scene, directory
@@ -370,9 +370,9 @@ def start_run(scene: Scene, directory, *, force: bool = False, progress: bool | 
         shutil.rmtree(directory)
     directory.mkdir(parents=True, exist_ok=True)
     write_text(directory / SCENE_FILE, scene.to_toml())
-    session = _Session(scene, directory, progress, extra_recorders)
-    session.write_status(version=__version__, scene=scene.name, status="starting", k=0, taps=scene.taps)
-    return session.execute(None)
+    segment = _Segment(scene, directory, progress, extra_recorders)
+    segment.write_status(version=__version__, scene=scene.name, status="starting", k=0, taps=scene.taps)
+    return segment.execute(None)
 
 
 def resume_run(directory, *, taps: int | None = None, overrides: dict[str, Any] | None = None,
@@ -398,7 +398,7 @@ def resume_run(directory, *, taps: int | None = None, overrides: dict[str, Any] 
         log.warning("%s: nothing to do: the run is %s at k = %d%s", directory, status.get("status"), k,
                     "" if taps is not None else "; give --taps to continue further")
         return None
-    session = _Session(scene, directory, progress, extra_recorders)
-    session.status = status
-    session.rewrite_scene = bool(changes)
-    return session.execute(latest[1] if latest else None)
+    segment = _Segment(scene, directory, progress, extra_recorders)
+    segment.status = status
+    segment.rewrite_scene = bool(changes)
+    return segment.execute(latest[1] if latest else None)

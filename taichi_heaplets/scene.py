@@ -1,16 +1,28 @@
 """Scene files: a TOML file that says everything about one run.
 
     name = "demo"
-    [lattice]  size = 128                 # or [N, M]; replicas = R for a batch
-    [model]    tapping_intensity = 16.8   # any ModelParams field (a list of A: one replica each)
-    [solver]   ...                        # any SolverParams field
-    [backend]  arch = "auto"              # precision = "f32" | "f64", threads = 2
-    [run]      seed = 1, taps = 40        # wall_time = seconds, saturation = {...}, progress
-    [initial]  kind = "random"            # "file" (path, key) or a construction ("two_heaps")
-    [record.metrics]   every = 1
-    [record.snapshots] at = [10, 20, 40]
-    [[record.movie]]   file = "coarsening.mp4", every = 1, colormap = "viridis", ...
-    [record.stills]    at = [5, 10, 20, 30], panel = true
+    [lattice]
+    size = 128                      # or [N, M]; replicas = R for a batch
+    [model]
+    tapping_intensity = 16.8        # any ModelParams field; a list of A: one replica each
+    [solver]                        # any SolverParams field
+    [backend]
+    arch = "auto"                   # precision = "f32" | "f64", threads = N
+    [run]
+    seed = 1
+    taps = 40                       # wall_time = seconds, saturation = {...}, progress, guard
+    [initial]
+    kind = "random"                 # "file" (path, key, relax) or a construction ("two_heaps")
+    [record.metrics]
+    every = 1
+    [record.snapshots]
+    at = [10, 20, 40]
+    [[record.movie]]
+    file = "coarsening.mp4"         # every/at/geometric, fps, quality, colormap, range, ...
+    every = 1
+    [record.stills]
+    at = [5, 10, 20, 30]
+    panel = true
 
 ``load_scene(path, overrides)`` reads and checks the whole file before any work is
 done: an unknown key or a bad value raises ``SceneError`` naming the file, the table,
@@ -250,7 +262,7 @@ class Scene:
             return None
         if kind == "file":
             a = load_heights(Path(self.initial["path"]), self.initial["key"])
-            return a[0] if a.ndim == 3 and a.shape[0] == 1 and not self.batched else a
+            return a[0] if a.ndim == 3 and a.shape[0] == 1 else a      # one field: every replica starts from it
         params = {k: v for k, v in self.initial.items() if k not in ("kind", "relax")}
         return CONSTRUCTIONS[kind].build(self.shape, self.models[0], **params)
 

@@ -212,6 +212,9 @@ def test_initial_state_from_a_file_and_from_a_snapshot(tmp_path, rng):
     s2 = scene_of("[model]\ntapping_intensity = 1\n[run]\ntaps = 1\n[initial]\nkind = 'file'\npath = 'snap.npz'\n",
                   base=tmp_path)
     assert s2.shape == (12, 10)
+    batch = s2.with_overrides({"lattice.replicas": 2, "initial.relax": False})
+    both = batch.build_simulation().heights()
+    assert both.shape == (2, 12, 10) and (both == field).all()          # one field starts every replica
     with pytest.raises(sc.SceneError, match=r"shape \(12, 10\); the lattice needs \(16 x 16\)"):
         scene_of(BASE + "[initial]\nkind = 'file'\npath = 'start.npy'\n", base=tmp_path)
     np.save(tmp_path / "neg.npy", -field)
