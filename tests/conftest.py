@@ -14,7 +14,8 @@ import taichi_heaplets as th  # noqa: E402
 
 @pytest.fixture(scope="session", autouse=True)
 def cpu_backend():
-    """Every test runs on the CPU backend in float32 unless it asks otherwise."""
+    """Every test runs on the CPU backend in float32 unless it asks otherwise
+    (TI_ARCH=cuda in the environment runs them all on the GPU instead)."""
     return th.init(arch="cpu", precision="f32")
 
 

@@ -8,6 +8,11 @@ import taichi_heaplets as th
 from taichi_heaplets import backend
 
 
+on_host = pytest.mark.skipif(os.environ.get("TI_ARCH", "cpu") not in ("cpu", "x64", "arm64"),
+                             reason="TI_ARCH moves every init to another arch")
+
+
+@on_host
 def test_same_settings_are_harmless_and_other_settings_reinitialise():
     a = th.init(arch="cpu", precision="f32")
     assert th.init(arch="cpu", precision="f32") is a

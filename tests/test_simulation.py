@@ -158,3 +158,17 @@ def test_float64_relaxation_conserves_mass_to_round_off(f64, rng):
     assert sim.heights().dtype == np.float64
     sim.relax()
     assert sim.heights().sum() == pytest.approx(n.sum(), rel=1e-13)
+
+
+def test_gpu_loop_layout_gives_the_cpu_layouts_field():
+    """Kernels run one site per thread on GPUs and one row per thread on CPUs; both
+    layouts are run here on the CPU and must give the same field bit for bit."""
+    fields = []
+    for rows in (True, False):
+        sim = th.Simulation((20, 18), th.ModelParams(tapping_intensity=16.8), seed=6)
+        sim._rows = rows
+        h = sim.run(taps=3)
+        fields.append((sim.heights(), h["iterations"], h["unstable_fraction"], h["peaks"]))
+    np.testing.assert_array_equal(fields[0][0], fields[1][0])
+    for a, b in zip(fields[0][1:], fields[1][1:]):
+        np.testing.assert_array_equal(a, b)

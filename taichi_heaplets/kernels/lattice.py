@@ -25,8 +25,15 @@ def down(i, n):
 
 @ti.func
 def wrap(i, n):
-    """Any integer offset index onto [0, n)."""
-    return i % n  # Taichi's % on integers follows Python: the result has the sign of n
+    """Any integer index onto [0, n): one add or subtract for i in [-n, 2n), else a modulo."""
+    a = i
+    if a < 0:
+        a += n
+    elif a >= n:
+        a -= n
+    if a < 0 or a >= n:
+        a = a % n  # Taichi's % on integers follows Python: the result has the sign of n
+    return a
 
 
 @ti.func

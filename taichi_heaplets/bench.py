@@ -1,0 +1,353 @@
+"""``heaplets bench``: the kernels against the peers a user would pick instead.
+
+For each lattice size N, on the chosen arch and on the same input:
+
+avalanche   iterations of the relaxation: site updates per second, and an effective
+            bandwidth counting 8 bytes per site per iteration in float32 (one read,
+            one write; 16 in float64); peers: the NumPy reference and, when numba is
+            installed, a plain single-threaded ``numba.njit`` loop of the same face-flux
+            iteration; and the machine's copy bandwidth (a NumPy copy of a large array).
+scatter     grains per second of one tap's hops (peer: the NumPy reference).
+peaks       sites per second of the n_T search (peer: the NumPy reference, small N).
+tap         whole taps (scatter + relaxation) per second (peer: the NumPy reference,
+            run for the same number of relaxation iterations).
+launches    at N = 80 (one lattice): an iteration with ``check_interval`` iterations
+            fused per launch, against one launch per iteration, and the share of time
+            spent in launches.
+batch       10 replicas of 80 x 80 in one Simulation against 10 separate ones: time per
+            replica, and whether each replica's field is identical to its separate run.
+
+Ratios are printed beside the figures, with the machine named (CPU model, threads, arch).
+The results also go to a JSON file. Timings are medians over repeats after a warm-up.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import platform
+import statistics
+import time
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+DEFAULT_SIZES = (64, 128, 256, 512, 1024, 2048, 4096)
+
+
+# ---------------------------------------------------------------- timing helpers
+def timeit(fn: Callable[[], Any], *, min_time: float = 0.3, repeats: int = 3, sync: Callable[[], None] = lambda: None
+           ) -> float:
+    """Median seconds per call of ``fn`` (after one warm-up call)."""
+    fn()
+    sync()
+    samples = []
+    for _ in range(repeats):
+        calls = 0
+        t0 = time.perf_counter()
+        while True:
+            fn()
+            calls += 1
+            sync()
+            dt = time.perf_counter() - t0
+            if dt >= min_time / repeats:
+                break
+        samples.append(dt / calls)
+    return statistics.median(samples)
+
+
+def machine() -> dict[str, Any]:
+    """CPU model, cores, platform; the Taichi arch is added by the caller."""
+    model = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                model = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return {"cpu": model, "cores": os.cpu_count(), "python": platform.python_version(),
+            "platform": platform.platform()}
+
+
+def copy_bandwidth(nbytes: int = 256 * 2 ** 20) -> float:
+    """GB/s of a NumPy copy of a large float32 array (read + write counted)."""
+    a = np.ones(nbytes // 4, np.float32)
+    b = np.empty_like(a)
+    dt = timeit(lambda: np.copyto(b, a), min_time=0.5)
+    return 2 * a.nbytes / dt / 1e9
+
+
+# ---------------------------------------------------------------- numba peer
+def numba_iteration():
+    """A plain single-threaded numba loop of the same face-flux iteration (the kernel's
+    arithmetic, four faces per site), or None when numba is not installed."""
+    try:
+        import numba
+    except ImportError:
+        return None
+
+    @numba.njit(cache=False, fastmath=False)
+    def face(gn, ta, tb, beta, sc2, c):
+        gt = 0.25 * (ta + tb)
+        g2 = gn * gn + gt * gt
+        f = 0.0
+        if g2 > sc2:
+            w = beta * g2 - 1.0
+            f = min(c, 0.25 / w) * w * gn
+        return f, g2
+
+    @numba.njit(cache=False, fastmath=False)
+    def iterate(n, out, beta, sc2, c):
+        N, M = n.shape
+        s2max = 0.0
+        for i in range(N):
+            ip = i + 1 if i + 1 < N else 0
+            im = i - 1 if i > 0 else N - 1
+            for j in range(M):
+                jp = j + 1 if j + 1 < M else 0
+                jm = j - 1 if j > 0 else M - 1
+                h = n[i, j]
+                fe, ge = face(n[ip, j] - h, n[i, jp] - n[i, jm], n[ip, jp] - n[ip, jm], beta, sc2, c)
+                fw, _ = face(h - n[im, j], n[im, jp] - n[im, jm], n[i, jp] - n[i, jm], beta, sc2, c)
+                fn, gn = face(n[i, jp] - h, n[ip, j] - n[im, j], n[ip, jp] - n[im, jp], beta, sc2, c)
+                fs, _ = face(h - n[i, jm], n[ip, jm] - n[im, jm], n[ip, j] - n[im, j], beta, sc2, c)
+                out[i, j] = h + ((fe - fw) + (fn - fs))
+                s2max = max(s2max, max(ge, gn))
+        return s2max
+
+    return iterate
+
+
+# ---------------------------------------------------------------- the benchmarks
+def _field(N: int, rng, dtype) -> np.ndarray:
+    """A rough field far from relaxed (slopes everywhere above s_c)."""
+    return rng.uniform(0, 5, (N, N)).astype(dtype)
+
+
+def _relax_args(sim) -> tuple:
+    s, m = sim.solver, sim.model
+    sc = m.critical_slope
+    return (m.beta, sc * sc, -1.0, s.dt_safety)    # threshold < 0: never relaxed
+
+
+def bench_avalanche(th, N: int, rng, K: int, numba_iter, reference: bool) -> dict[str, Any]:
+    """Iterations of the relaxation on a field that never relaxes (threshold < 0)."""
+    import taichi as ti
+    from .kernels import avalanche as av
+    sim = th.Simulation((N, N), th.ModelParams(tapping_intensity=1.0), initial=_field(N, rng, sim_dtype(th)))
+    beta, sc2, thr2, safety = _relax_args(sim)
+    args = (sim._smax2, sim._done, sim._iters, sim._last2, sim._step, sim._where)
+    av.start(sim._n, *args, sim._rows, beta, sc2, safety)
+    block = (sim._n, sim._m, sim._lo[0], sim._lo[1], *args, K, sim._rows, beta, sc2, thr2, safety, sim._compensated)
+    t = timeit(lambda: av.relax_block(*block), sync=ti.sync) / K
+    out = {"N": N, "seconds_per_iteration": t, "site_updates_per_s": N * N / t}
+    out["effective_GB_per_s"] = N * N * 2 * np.dtype(sim_dtype(th)).itemsize / t / 1e9
+    n0 = _field(N, rng, sim_dtype(th))
+    c = n0.dtype.type(0.01)
+    if numba_iter is not None:
+        a, b = n0.copy(), np.empty_like(n0)
+        tn = timeit(lambda: numba_iter(a, b, n0.dtype.type(beta), n0.dtype.type(sc2), c))
+        out["numba_site_updates_per_s"] = N * N / tn
+        out["ratio_vs_numba"] = tn / t
+    if reference:
+        from . import reference as ref
+        tr = timeit(lambda: ref.avalanche_iteration(n0, beta, sc2, -1.0, safety), min_time=0.2, repeats=1)
+        out["numpy_site_updates_per_s"] = N * N / tr
+        out["ratio_vs_numpy"] = tr / t
+    return out
+
+
+def sim_dtype(th):
+    return np.float64 if th.backend.current().precision == "f64" else np.float32
+
+
+def _developed(th, N: int, seed: int = 1, taps: int = 3):
+    """A layer after a few taps at A = 16.8: heaplets on a thin background."""
+    sim = th.Simulation((N, N), th.ModelParams(tapping_intensity=16.8), seed=seed)
+    for _ in range(taps):
+        sim.step()
+    return sim
+
+
+def bench_tap(th, N: int, reference: bool, ref_max_sites: int) -> dict[str, Any]:
+    """The scatter alone, the peak search alone, and whole taps, on a developed layer."""
+    import taichi as ti
+    from . import reference as ref
+    sim = _developed(th, N)
+    state = sim.state()
+    n0 = sim.heights()
+    grains = float(np.floor(n0).sum() + np.count_nonzero(n0 % 1))
+
+    t_peaks = timeit(sim._compute_peaks, sync=ti.sync, min_time=0.3) if sim._screened else 0.0
+    t_scatter = max(timeit(sim.tap, sync=ti.sync, min_time=0.3) - t_peaks, 1e-12)   # tap() includes the peaks
+    sim = th.Simulation.from_state(state)
+    t0 = time.perf_counter()
+    taps, iters = 0, 0
+    while taps < 3 or time.perf_counter() - t0 < 0.5:
+        iters += sim.step()
+        taps += 1
+    t_tap = (time.perf_counter() - t0) / taps
+    out = {"N": N, "grains": grains, "scatter_seconds": t_scatter, "grains_per_s": grains / t_scatter,
+           "peaks_seconds": t_peaks, "peak_sites_per_s": N * N / t_peaks, "tap_seconds": t_tap,
+           "taps_per_s": 1.0 / t_tap, "iterations_per_tap": iters / taps}
+    if reference and N * N <= ref_max_sites:
+        model = sim.model
+        mean = float(state["mean_thickness"][0])
+        t0 = time.perf_counter()
+        ref.tap(n0, model, seed=1, tap_index=state["k"] + 1, mean=mean)
+        t_ref_tap_scatter = time.perf_counter() - t0
+        out["numpy_grains_per_s"] = grains / t_ref_tap_scatter
+        out["scatter_ratio_vs_numpy"] = t_ref_tap_scatter / (t_scatter + t_peaks)
+        # the reference tap relaxed for as many iterations as ours took
+        n1, _ = ref.tap(n0, model, seed=1, tap_index=state["k"] + 1, mean=mean)
+        its = max(1, int(round(iters / taps)))
+        solver = sim.solver.replace(max_iterations=its)
+        t0 = time.perf_counter()
+        ref.relax(n1, model, solver)
+        t_ref_relax = time.perf_counter() - t0
+        out["numpy_tap_seconds"] = t_ref_tap_scatter + t_ref_relax
+        out["tap_ratio_vs_numpy"] = out["numpy_tap_seconds"] / t_tap
+    return out
+
+
+def bench_launches(th, K: int) -> dict[str, Any]:
+    """N = 80, one lattice: K iterations fused per launch against one per launch."""
+    import taichi as ti
+    from .kernels import avalanche as av
+    rng = np.random.default_rng(0)
+    sim = th.Simulation((80, 80), th.ModelParams(tapping_intensity=1.0), initial=_field(80, rng, sim_dtype(th)))
+    beta, sc2, thr2, safety = _relax_args(sim)
+    args = (sim._smax2, sim._done, sim._iters, sim._last2, sim._step, sim._where)
+    av.start(sim._n, *args, sim._rows, beta, sc2, safety)
+
+    def block(k):
+        return (sim._n, sim._m, sim._lo[0], sim._lo[1], *args, k, sim._rows, beta, sc2, thr2, safety,
+                sim._compensated)
+    bk, b2 = block(K), block(2)
+    fused = timeit(lambda: av.relax_block(*bk), sync=ti.sync) / K
+    single = timeit(lambda: av.relax_block(*b2), sync=ti.sync) / 2
+    # the cost of one launch and host sync: an iteration's work subtracted
+    launch = max(single - fused, 0.0) * 2
+    return {"N": 80, "fused_iterations": K, "seconds_per_iteration_fused": fused,
+            "seconds_per_iteration_two_per_launch": single, "launch_seconds": launch,
+            "launch_share_fused": launch / K / fused if fused > 0 else math.nan,
+            "site_updates_per_s_fused": 6400 / fused}
+
+
+def bench_batch(th, replicas: int = 10, taps: int = 5) -> dict[str, Any]:
+    """Replicas of 80 x 80 in one Simulation against as many separate Simulations."""
+    models = [th.ModelParams(tapping_intensity=a) for a in np.linspace(14.0, 17.6, replicas)]
+    seeds = list(range(1, replicas + 1))
+    t0 = time.perf_counter()
+    batch = th.Simulation((80, 80), models, seed=seeds)
+    batch.run(taps)
+    t_batch = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    alone = []
+    for m, s in zip(models, seeds):
+        sim = th.Simulation((80, 80), m, seed=s)
+        sim.run(taps)
+        alone.append(sim.heights())
+    t_alone = time.perf_counter() - t0
+    identical = all(np.array_equal(batch.heights(r), alone[r]) for r in range(replicas))
+    return {"replicas": replicas, "taps": taps, "batch_seconds_per_replica": t_batch / replicas,
+            "separate_seconds_per_replica": t_alone / replicas, "speedup": t_alone / t_batch,
+            "identical": identical}
+
+
+# ---------------------------------------------------------------- the command
+def run_bench(sizes=DEFAULT_SIZES, *, arch: str = "auto", precision: str = "f32", threads: int | None = None,
+              check_interval: int = 16, reference_max: int = 512, numba: bool = True, batch: bool = True,
+              out: str | Path | None = "bench.json", echo: Callable[[str], None] = print) -> dict[str, Any]:
+    import taichi_heaplets as th
+    b = th.init(arch=arch, precision=precision, threads=threads)
+    info = machine()
+    info.update({"arch": b.arch, "precision": precision, "threads": threads or info["cores"]})
+    echo(f"machine: {info['cpu']}, {info['cores']} cores, taichi arch={b.arch}, threads={info['threads']}, "
+         f"{precision}")
+    results: dict[str, Any] = {"machine": info, "avalanche": [], "tap": []}
+    results["copy_GB_per_s"] = bw = copy_bandwidth()
+    echo(f"numpy copy bandwidth: {bw:.1f} GB/s")
+    numba_iter = numba_iteration() if numba else None
+    if numba and numba_iter is None:
+        echo("numba is not installed: pip install 'taichi_heaplets[bench]' for the numba peer")
+    rng = np.random.default_rng(0)
+    echo("\navalanche iteration (site updates/s)")
+    echo(f"{'N':>6} {'ours':>10} {'GB/s':>7} {'of copy':>8} {'numba':>10} {'ours/numba':>10} "
+         f"{'numpy':>10} {'ours/numpy':>10}")
+    for N in sizes:
+        r = bench_avalanche(th, N, rng, check_interval, numba_iter, reference=N <= reference_max * 2)
+        r["share_of_copy_bandwidth"] = r["effective_GB_per_s"] / bw
+        results["avalanche"].append(r)
+        echo(f"{N:>6} {r['site_updates_per_s'] / 1e6:>9.1f}M {r['effective_GB_per_s']:>7.2f} "
+             f"{100 * r['share_of_copy_bandwidth']:>7.1f}% "
+             f"{_m(r.get('numba_site_updates_per_s'))} {_x(r.get('ratio_vs_numba'))} "
+             f"{_m(r.get('numpy_site_updates_per_s'))} {_x(r.get('ratio_vs_numpy'))}")
+    echo("\ntaps on a developed layer (A = 16.8, after 3 taps)")
+    echo(f"{'N':>6} {'grains/s':>10} {'peaks/s':>10} {'taps/s':>8} {'iter/tap':>8} {'numpy tap s':>11} "
+         f"{'ours/numpy':>10}")
+    for N in sizes:
+        r = bench_tap(th, N, reference=True, ref_max_sites=reference_max ** 2)
+        results["tap"].append(r)
+        echo(f"{N:>6} {r['grains_per_s'] / 1e6:>9.1f}M {r['peak_sites_per_s'] / 1e6:>9.1f}M "
+             f"{r['taps_per_s']:>8.2f} {r['iterations_per_tap']:>8.0f} "
+             f"{r.get('numpy_tap_seconds', math.nan):>11.2f} {_x(r.get('tap_ratio_vs_numpy'))}")
+    r = results["launches"] = bench_launches(th, check_interval)
+    echo(f"\nlaunches at N = 80: {r['seconds_per_iteration_fused'] * 1e6:.1f} us per iteration with "
+         f"{check_interval} fused, {r['seconds_per_iteration_two_per_launch'] * 1e6:.1f} us with 2 per launch; "
+         f"a launch costs {r['launch_seconds'] * 1e6:.1f} us = {100 * r['launch_share_fused']:.1f} % of the fused time")
+    if numba_iter is not None:
+        n0 = _field(80, rng, sim_dtype(th))
+        a, b2 = n0.copy(), np.empty_like(n0)
+        tn = timeit(lambda: numba_iter(a, b2, n0.dtype.type(3.0), n0.dtype.type(1 / 3), n0.dtype.type(0.01)))
+        r["numba_seconds_per_iteration"] = tn
+        r["ratio_vs_numba"] = tn / r["seconds_per_iteration_fused"]
+        echo(f"numba at N = 80: {tn * 1e6:.1f} us per iteration; ours/numba = {r['ratio_vs_numba']:.2f}")
+    if batch:
+        r = results["batch"] = bench_batch(th)
+        echo(f"\n10 replicas of 80 x 80, 5 taps: {r['batch_seconds_per_replica']:.3f} s per replica batched, "
+             f"{r['separate_seconds_per_replica']:.3f} s separate: {r['speedup']:.1f}x; "
+             f"fields identical: {r['identical']}")
+    if out is not None:
+        path = Path(out)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(path.name + ".tmp")
+        tmp.write_text(json.dumps(results, indent=2, default=float))
+        os.replace(tmp, path)
+        echo(f"\nwrote {path}")
+    return results
+
+
+def _m(x) -> str:
+    return f"{x / 1e6:>9.1f}M" if x is not None else f"{'-':>10}"
+
+
+def _x(x) -> str:
+    return f"{x:>9.2f}x" if x is not None else f"{'-':>10}"
+
+
+def add_parser(subparsers) -> None:
+    p = subparsers.add_parser("bench", help="benchmark the kernels against NumPy, numba and the copy bandwidth",
+                              description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--sizes", type=lambda s: [int(x) for x in s.split(",")], default=list(DEFAULT_SIZES),
+                   help="lattice sizes N, comma-separated (default: %(default)s)")
+    p.add_argument("--arch", default="auto", choices=("auto", "cpu", "gpu", "cuda", "vulkan"))
+    p.add_argument("--precision", default="f32", choices=("f32", "f64"))
+    p.add_argument("--threads", type=int, default=None, help="CPU threads (default: all cores)")
+    p.add_argument("--check-interval", type=int, default=16, help="iterations fused per launch (default 16)")
+    p.add_argument("--reference-max", type=int, default=512,
+                   help="largest N at which whole taps of the NumPy reference are timed (default 512)")
+    p.add_argument("--no-numba", action="store_true", help="leave out the numba peer")
+    p.add_argument("--no-batch", action="store_true", help="leave out the batched-replica comparison")
+    p.add_argument("-o", "--output", default="bench.json", help="JSON file of the results (default bench.json)")
+    p.set_defaults(func=_main)
+
+
+def _main(args) -> int:
+    run_bench(args.sizes, arch=args.arch, precision=args.precision, threads=args.threads,
+              check_interval=args.check_interval, reference_max=args.reference_max, numba=not args.no_numba,
+              batch=not args.no_batch, out=args.output)
+    return 0

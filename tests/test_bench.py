@@ -1,0 +1,52 @@
+"""The benchmark command on tiny sizes: it runs, writes its JSON and its ratios add up."""
+import json
+import os
+import subprocess
+
+import numpy as np
+import pytest
+
+from taichi_heaplets import bench
+
+
+def test_bench_writes_figures_and_ratios(tmp_path):
+    out = tmp_path / "bench.json"
+    lines = []
+    r = bench.run_bench([16, 32], arch="cpu", reference_max=32, batch=True, out=out, echo=lines.append)
+    assert json.loads(out.read_text())["machine"]["arch"] in ("x64", "arm64")
+    assert any(line.startswith("machine:") for line in lines)
+    for row in r["avalanche"]:
+        assert row["site_updates_per_s"] > 0 and row["effective_GB_per_s"] > 0
+        assert row["ratio_vs_numpy"] == pytest.approx(row["site_updates_per_s"] / row["numpy_site_updates_per_s"])
+    for row in r["tap"]:
+        assert row["grains_per_s"] > 0 and row["iterations_per_tap"] > 0 and row["numpy_tap_seconds"] > 0
+    assert r["batch"]["identical"] is True
+    assert 0 <= r["launches"]["launch_share_fused"] < 1
+
+
+def test_numba_peer_computes_the_same_iteration(rng):
+    """The peer must do the same work: one iteration of the numba loop equals the reference."""
+    iterate = bench.numba_iteration()
+    if iterate is None:
+        pytest.skip("numba not installed")
+    from taichi_heaplets import reference as ref
+    n = rng.uniform(0, 5, (12, 10))
+    beta, sc2, safety = 3.0, 1 / 3, 1.0
+    want, _, s2 = ref.avalanche_iteration(n, beta, sc2, -1.0, safety)
+    out = np.empty_like(n)
+    c = ref.step_factor(s2, beta, safety, np.float64)
+    got_s2 = iterate(n, out, beta, sc2, c)
+    np.testing.assert_allclose(out, want, rtol=1e-12, atol=1e-12)
+    assert got_s2 == pytest.approx(s2)
+
+
+@pytest.mark.slow
+def test_gpu_check_script_on_its_cpu_path(tmp_path):
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    env = dict(os.environ, ARCH="cpu", SIZES="32", PYTEST_ARGS="-q -x tests/test_params.py",
+               VENV=str(tmp_path / "venv"))
+    p = subprocess.run(["bash", "demos/gpu_check.sh", str(tmp_path / "out")], cwd=root, env=env,
+                       capture_output=True, text=True, timeout=1800)
+    assert p.returncode == 0, p.stdout + p.stderr
+    assert "passed" in (tmp_path / "out" / "tests.txt").read_text()
+    assert json.loads((tmp_path / "out" / "bench.json").read_text())["avalanche"][0]["N"] == 32
