@@ -96,7 +96,7 @@ def numba_iteration():
         f = 0.0
         if g2 > sc2:
             w = beta * g2 - 1.0
-            f = min(c, 0.25 / w) * w * gn
+            f = min(c * w, 0.25) * gn
         return f, g2
 
     @numba.njit(cache=False, fastmath=False)

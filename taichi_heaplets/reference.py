@@ -142,7 +142,8 @@ def _land(i, dx, size, dtype):
     t = t - dtype(size) * np.floor(t / dtype(size))
     a = t.astype(np.int64)
     a = np.where(a >= size, a - size, a)
-    return np.where(a < 0, a + size, a)
+    a = np.where(a < 0, a + size, a)
+    return a % size     # past the float's integer resolution the reduction above can leave [0, size)
 
 
 def scatter(n: np.ndarray, dv: np.ndarray, hop_scale: float, seed: int, tap: int) -> tuple[np.ndarray, int]:
@@ -202,8 +203,7 @@ def _faces(n, beta, sc2, c):
         gt = dt(0.25) * (ta + tb)
         g2 = gn * gn + gt * gt
         w = dt(beta) * g2 - dt(1)
-        with np.errstate(divide="ignore"):
-            f = np.where(g2 > dt(sc2), np.minimum(dt(c), dt(0.25) / w) * w * gn, dt(0))
+        f = np.where(g2 > dt(sc2), np.minimum(dt(c) * w, dt(0.25)) * gn, dt(0))
         out += [f, g2]
     return out
 

@@ -37,7 +37,7 @@ def face(gn, ta, tb, beta, sc2, c):
     g2 = gn * gn + gt * gt
     w = beta * g2 - 1.0
     # a select, not a branch: both sides are cheap and the loop stays branch-free
-    f = ti.select(g2 > sc2, ti.min(c, 0.25 / w) * w * gn, 0.0)
+    f = ti.select(g2 > sc2, ti.min(c * w, 0.25) * gn, 0.0)
     return f, g2
 
 
