@@ -37,7 +37,12 @@ def take_off_velocity(h, n_top, a_eff, p_sin):
 
 @ti.func
 def land(i, dx, N):
-    """Index of the site nearest to i + dx on a ring of N sites."""
+    """Index of the site nearest to i + dx on a ring of N sites, always in [0, N).
+
+    Where |i + dx| is beyond the float's integer resolution (float32: past 2**24) the
+    reduction t - N floor(t/N) rounds and can fall outside [0, N) by more than N; the
+    final modulo keeps the landing on the lattice (the landing site itself is then only
+    as random as the float's last bits allow)."""
     t = ti.floor(ti.cast(i, float) + dx + 0.5)
     t = t - N * ti.floor(t / N)
     a = ti.cast(t, ti.i32)
@@ -45,6 +50,8 @@ def land(i, dx, N):
         a -= N
     if a < 0:
         a += N
+    if a < 0 or a >= N:
+        a = a % N       # Taichi's % on integers follows Python: the result lies in [0, N)
     return a
 
 
