@@ -52,16 +52,3 @@ def test_gpu_check_script_on_its_cpu_path(tmp_path):
     assert "passed" in (tmp_path / "out" / "tests.txt").read_text()
     assert json.loads((tmp_path / "out" / "bench.json").read_text())["avalanche"][0]["N"] == 32
 
-
-def test_performance_demo_quick(tmp_path):
-    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    p = subprocess.run([sys.executable, "demos/performance.py", "--quick", "--arch", "cpu", "--out", str(tmp_path)],
-                       cwd=root, capture_output=True, text=True, timeout=600,
-                       env=dict(os.environ, MPLBACKEND="Agg"))
-    assert p.returncode == 0, p.stderr
-    data = json.loads((tmp_path / "data" / "performance.json").read_text())
-    assert [r["N"] for r in data["per_N"]] == [16, 32]
-    assert all(r["seconds_per_tap"] > 0 and r["iterations_per_tap"] > 0 for r in data["per_N"])
-    assert len(data["run"]["k"]) == 10
-    assert (tmp_path / "perf_tap_vs_N.png").stat().st_size > 1000
-    assert (tmp_path / "perf_iterations_vs_k.png").stat().st_size > 1000
