@@ -1,0 +1,668 @@
+"""Error against wall time of the relaxation's numerical settings.
+
+For one fixed initial state and seed, two cases are run under a grid of solver
+settings (``SolverParams``: dt_safety c, slope_tolerance, check_interval; float32 and
+float64):
+
+relax   the initial state (the paper's random heights, or the scene's), relaxed once;
+tap     one whole tap (tap + relaxation) from a fixed state with heaps: the state after
+        ``start_tap`` taps (run once, float64, SolverParams()), or, with start_tap = 0,
+        the reference's relaxed initial state. Every setting starts from that field and
+        draws the same random numbers, so the tapped field is the same and only its
+        relaxation differs. This is the relaxation a run spends its time on;
+taps    a few whole taps from there (the same run, after its last tap): how the
+        difference grows from tap to tap. The tap rule is discontinuous (a site sends
+        all its grains away or none), so after a few taps a tiny difference has moved
+        whole sites' worth of grains: pointwise errors there saturate at the level the
+        reference check also shows, and V is the measure to read.
+
+Each result is compared with a tight reference (float64, a small dt and a small
+tolerance, ``REFERENCE``): L1 (mean |n - n_ref| per site, in grains), Linf
+(max |n - n_ref|), the relative error of V = l**3, and the run's own relative mass
+drift, beside its wall time (the best of ``repeats``; compilation is done before the
+clock starts and reported apart). A point is on the Pareto front of a case and an
+error measure when no other setting is at once no slower and no less accurate (and
+better in one of the two).
+
+The reference's own error is estimated by a second float64 run at twice its dt and
+ten times its tolerance ("reference check"); errors below that are not resolved.
+
+Taichi is started (and restarted, for the other precision) here: float64 settings run
+first, then float32, and no Simulation is kept across the restart. The backend the
+caller had is restored at the end.
+
+    heaplets accuracy [SCENE] [-o DIR] [--taps K] [--repeats R] ...
+
+writes ``accuracy.csv`` and ``accuracy.png`` (log-log error against time, front marked)
+into DIR and prints the table. matplotlib is imported only for the plot; Taichi only
+when the study runs.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import io
+import logging
+import math
+import time
+import warnings
+from dataclasses import dataclass, field
+from itertools import product
+from pathlib import Path
+from typing import Any, Callable, Iterable, Sequence
+
+import numpy as np
+
+from .params import ModelParams, SolverParams
+
+log = logging.getLogger("taichi_heaplets")
+
+CASES = ("relax", "tap", "taps")
+METRICS = ("L1", "Linf", "V_rel")
+PRECISIONS = ("f64", "f32")
+
+#: the tight reference: float64, a tenth of the default dt, a tolerance 1000 times smaller
+REFERENCE = SolverParams(dt_safety=0.1, slope_tolerance=1e-6, check_interval=16, max_iterations=2_000_000)
+#: the grid's values (each varied around the defaults; see ``grid``)
+DT_SAFETY = (0.5, 1.0, 2.0, 3.0)
+SLOPE_TOLERANCE = (1e-2, 1e-3, 1e-4)
+CHECK_INTERVAL = (4, 16, 64)
+
+#: the problem studied when no scene is given: the paper's heaplets (A = 16.8) on 64 x 64
+DEFAULT_SHAPE = (64, 64)
+DEFAULT_MODEL = ModelParams(tapping_intensity=16.8)
+DEFAULT_SEED = 1
+DEFAULT_TAPS = 5
+DEFAULT_START_TAP = 20
+
+
+# ---------------------------------------------------------------- what is run
+@dataclass(frozen=True)
+class Setting:
+    """One point of the grid: a precision and the solver settings.
+
+    role  "default" (SolverParams() as shipped), "reference", "reference check",
+          "scene" (the scene's own [solver]) or "" for the other grid points.
+    """
+
+    precision: str
+    solver: SolverParams
+    role: str = ""
+
+    def __post_init__(self):
+        if self.precision not in PRECISIONS:
+            raise ValueError(f"precision = {self.precision!r} is not allowed; choose 'f32' or 'f64'")
+        if not isinstance(self.solver, SolverParams):
+            raise ValueError("solver must be a SolverParams")
+
+    @property
+    def label(self) -> str:
+        s = self.solver
+        return f"{self.precision} c={s.dt_safety:g} tol={s.slope_tolerance:g} K={s.check_interval}"
+
+
+@dataclass(frozen=True)
+class Problem:
+    """The fixed input of a study: lattice, model, seed, the unrelaxed initial field
+    (float64, (N, M)), the number of whole taps of the ``taps`` case and the tap after
+    which the tap cases start (``start_tap``; 0: from the relaxed initial state)."""
+
+    name: str
+    shape: tuple[int, int]
+    model: ModelParams
+    seed: int
+    initial: np.ndarray
+    taps: int
+    start_tap: int = DEFAULT_START_TAP
+
+    def __post_init__(self):
+        from .simulation import check_heights
+        if not isinstance(self.model, ModelParams):
+            raise ValueError("model must be a ModelParams")
+        a = check_heights(self.initial, tuple(self.shape), "initial")
+        object.__setattr__(self, "initial", np.asarray(a, dtype=np.float64))
+        if isinstance(self.taps, bool) or not isinstance(self.taps, (int, np.integer)) or self.taps < 1:
+            raise ValueError(f"taps = {self.taps!r} is out of range; allowed: integers >= 1")
+        if isinstance(self.start_tap, bool) or not isinstance(self.start_tap, (int, np.integer)) \
+                or self.start_tap < 0:
+            raise ValueError(f"start_tap = {self.start_tap!r} is out of range; allowed: integers >= 0")
+
+
+def default_problem(shape: tuple[int, int] = DEFAULT_SHAPE, taps: int = DEFAULT_TAPS,
+                    model: ModelParams = DEFAULT_MODEL, seed: int = DEFAULT_SEED,
+                    start_tap: int = DEFAULT_START_TAP) -> Problem:
+    """The paper's initial state (uniform in [0, 5], from the seed) under ``model``."""
+    from .reference import initial_heights
+    shape = (int(shape[0]), int(shape[1]))
+    return Problem(f"{shape[0]}x{shape[1]}_A{model.tapping_intensity:g}_seed{seed}", shape, model, seed,
+                   initial_heights(shape, seed, np.float64), taps, start_tap)
+
+
+def problem_from_scene(scene, taps: int = DEFAULT_TAPS, start_tap: int = DEFAULT_START_TAP) -> Problem:
+    """The lattice, first model, seed and initial state of a scene (``scene.Scene``);
+    a batch contributes its first replica."""
+    from .reference import initial_heights
+    a = scene.initial_heights()
+    if a is None:
+        a = initial_heights(scene.shape, scene.seed, np.float64)
+    a = np.asarray(a)
+    if a.ndim == 3:
+        a = a[0]
+    return Problem(scene.name, tuple(scene.shape), scene.models[0], scene.seed, a, taps, start_tap)
+
+
+def grid(dt_safety: Sequence[float] = DT_SAFETY, slope_tolerance: Sequence[float] = SLOPE_TOLERANCE,
+         check_interval: Sequence[int] = CHECK_INTERVAL, precisions: Sequence[str] = PRECISIONS,
+         full: bool = False, extra: Iterable[SolverParams] = ()) -> list[Setting]:
+    """The settings of a study, for each precision: every (dt_safety, slope_tolerance)
+    pair at the default check_interval, and every check_interval at the default dt_safety
+    and tolerance (``full``: the whole product of the three). The defaults, SolverParams(),
+    are always included (role "default"); ``extra`` adds more solver settings (role "scene")."""
+    d = SolverParams()
+    combos: list[tuple[float, float, int]] = []
+    if full:
+        combos += list(product(dt_safety, slope_tolerance, check_interval))
+    else:
+        combos += [(c, t, d.check_interval) for c, t in product(dt_safety, slope_tolerance)]
+        combos += [(d.dt_safety, d.slope_tolerance, k) for k in check_interval]
+    combos.append((d.dt_safety, d.slope_tolerance, d.check_interval))
+    extra = list(extra)
+    out: list[Setting] = []
+    for precision in precisions:
+        seen: set[SolverParams] = set()
+        for c, t, k in combos:
+            s = SolverParams(dt_safety=c, slope_tolerance=t, check_interval=k, max_iterations=d.max_iterations)
+            if s not in seen:
+                seen.add(s)
+                out.append(Setting(precision, s, "default" if s == d else ""))
+        for s in extra:
+            if s not in seen:
+                seen.add(s)
+                out.append(Setting(precision, s, "scene"))
+    return out
+
+
+# ---------------------------------------------------------------- results
+@dataclass
+class Row:
+    """One setting on one case."""
+
+    case: str
+    setting: Setting
+    seconds: float            # wall time of the case (best of the repeats)
+    compile_seconds: float    # the first, untimed run on a small lattice (kernel compilation)
+    iterations: int           # relaxation iterations (summed over the taps)
+    L1: float                 # mean |n - n_ref| per site (grains)
+    Linf: float               # max |n - n_ref| (grains)
+    V_rel: float              # |V - V_ref| / V_ref
+    mass_drift: float         # |mass - mass at the start| / mass at the start
+    converged: bool           # no relaxation stopped at max_iterations
+    V: float = math.nan
+    front: dict[str, bool] = field(default_factory=dict)   # metric -> on the Pareto front
+
+
+def pareto_front(seconds: Sequence[float], errors: Sequence[float], time_resolution: float = 0.0,
+                 error_resolution: float = 0.0) -> np.ndarray:
+    """Mask of the points no other point dominates. q dominates p when q is no slower and
+    no less accurate than p, and better in one of the two; differences within the
+    resolutions (relative: q is "no slower" when t_q <= t_p (1 + time_resolution), and
+    "faster" when t_q (1 + time_resolution) < t_p; the same for errors) do not count.
+    With zero resolutions this is the strict Pareto front. NaN points are never on the
+    front and never dominate."""
+    t = np.asarray(seconds, dtype=np.float64)
+    e = np.asarray(errors, dtype=np.float64)
+    rt, re = 1.0 + float(time_resolution), 1.0 + float(error_resolution)
+    ok = np.isfinite(t) & np.isfinite(e)
+    on = ok.copy()
+    for i in np.flatnonzero(ok):
+        dom = ok & (t <= t[i] * rt) & (e <= e[i] * re) & ((t * rt < t[i]) | (e * re < e[i]))
+        if dom.any():
+            on[i] = False
+    return on
+
+
+@dataclass
+class Report:
+    """The outcome of ``run_accuracy``: one Row per setting and case."""
+
+    problem: Problem
+    rows: list[Row]
+    reference: Setting
+    reference_V: dict[str, float]
+    arch: str
+    repeats: int
+    time_resolution: float = 0.1      # see pareto_front: timing noise on a shared machine
+    error_resolution: float = 0.01
+
+    def rows_of(self, case: str, *, with_reference: bool = False) -> list[Row]:
+        return [r for r in self.rows if r.case == case and (with_reference or r.setting.role != "reference")]
+
+    def mark_fronts(self) -> None:
+        """Set ``row.front[metric]`` for every case and error measure (the reference itself,
+        with zero error, is left out)."""
+        for case in CASES:
+            rows = self.rows_of(case)
+            for m in METRICS:
+                on = pareto_front([r.seconds for r in rows], [getattr(r, m) for r in rows],
+                                  self.time_resolution, self.error_resolution)
+                for r, f in zip(rows, on):
+                    r.front[m] = bool(f)
+            for r in self.rows_of(case, with_reference=True):
+                if r.setting.role == "reference":
+                    r.front = {m: False for m in METRICS}
+
+    def defaults(self, precision: str | None = None) -> list[Row]:
+        return [r for r in self.rows if r.setting.role == "default"
+                and (precision is None or r.setting.precision == precision)]
+
+    def reference_error(self, case: str) -> Row | None:
+        """The "reference check" row: an estimate of the reference's own error."""
+        for r in self.rows_of(case):
+            if r.setting.role == "reference check":
+                return r
+        return None
+
+    def defaults_on_front(self) -> dict[tuple[str, str, str], bool]:
+        """(precision, case, metric) -> whether SolverParams() is on that front."""
+        return {(r.setting.precision, r.case, m): r.front.get(m, False) for r in self.defaults() for m in METRICS}
+
+    # ------------------------------------------------------------ output
+    COLUMNS = ("case", "precision", "dt_safety", "slope_tolerance", "check_interval", "role", "seconds",
+               "compile_seconds", "iterations", "L1", "Linf", "V_rel", "mass_drift", "converged", "V",
+               "front_L1", "front_Linf", "front_V_rel")
+
+    def records(self) -> list[dict[str, Any]]:
+        out = []
+        for r in self.rows:
+            s = r.setting.solver
+            out.append({"case": r.case, "precision": r.setting.precision, "dt_safety": s.dt_safety,
+                        "slope_tolerance": s.slope_tolerance, "check_interval": s.check_interval,
+                        "role": r.setting.role, "seconds": r.seconds, "compile_seconds": r.compile_seconds,
+                        "iterations": r.iterations, "L1": r.L1, "Linf": r.Linf, "V_rel": r.V_rel,
+                        "mass_drift": r.mass_drift, "converged": r.converged, "V": r.V,
+                        **{f"front_{m}": r.front.get(m, False) for m in METRICS}})
+        return out
+
+    def to_csv(self) -> str:
+        buf = io.StringIO()
+        w = csv.DictWriter(buf, fieldnames=self.COLUMNS, lineterminator="\n")
+        w.writeheader()
+        for rec in self.records():
+            w.writerow({k: (repr(v) if isinstance(v, float) else v) for k, v in rec.items()})
+        return buf.getvalue()
+
+    def write_csv(self, path) -> Path:
+        from .recorders.files import write_text
+        path = Path(path)
+        write_text(path, self.to_csv())
+        return path
+
+    def table(self) -> str:
+        """The table as text: one block per case, fastest first; * marks a point on the
+        front (L1, Linf, V_rel in that order), D the defaults, R the reference."""
+        p = self.problem
+        lines = [f"accuracy of the relaxation: {p.name}, {p.shape[0]} x {p.shape[1]}, "
+                 f"A = {p.model.tapping_intensity:g}, seed {p.seed}, arch {self.arch}, best of {self.repeats}",
+                 f"cases: relax (the initial state), tap (tap k = {p.start_tap + 1}), taps "
+                 f"(k = {p.start_tap + 1}..{p.start_tap + p.taps}), from "
+                 + (f"the state after {p.start_tap} taps (f64, SolverParams())" if p.start_tap
+                    else "the reference's relaxed initial state"),
+                 f"reference: {self.reference.label}"]
+        head = (f"{'':2} {'prec':4} {'c':>5} {'tol':>7} {'K':>3} {'seconds':>9} {'iters':>7} {'L1':>9} "
+                f"{'Linf':>9} {'V_rel':>9} {'drift':>9} front")
+        for case in CASES:
+            rows = sorted(self.rows_of(case, with_reference=True), key=lambda r: r.seconds)
+            lines += ["", f"case {case}" + (f" (V_ref = {self.reference_V[case]:.6g})" if case in self.reference_V
+                                            else ""), head]
+            for r in rows:
+                s = r.setting.solver
+                tag = {"default": "D", "reference": "R", "reference check": "r", "scene": "S"}.get(r.setting.role, "")
+                front = "".join("*" if r.front.get(m) else "." for m in METRICS)
+                conv = "" if r.converged else "  (hit max_iterations)"
+                lines.append(f"{tag:2} {r.setting.precision:4} {s.dt_safety:5g} {s.slope_tolerance:7.0e} "
+                             f"{s.check_interval:3d} {r.seconds:9.4f} {r.iterations:7d} {r.L1:9.2e} {r.Linf:9.2e} "
+                             f"{r.V_rel:9.2e} {r.mass_drift:9.2e} {front}{conv}")
+        lines += ["", "D: SolverParams() defaults, R: the reference, r: reference check (twice its dt, ten "
+                      "times its tolerance: about the reference's own error); front: * on the Pareto front of "
+                      "(seconds, L1), (seconds, Linf), (seconds, V_rel), differences under "
+                      f"{100 * self.time_resolution:g} % in time and {100 * self.error_resolution:g} % in error "
+                      "not counting"]
+        on = self.defaults_on_front()
+        for prec in PRECISIONS:
+            for case in CASES:
+                keys = [(prec, case, m) for m in METRICS if (prec, case, m) in on]
+                if keys:
+                    off = [m for (_, _, m) in keys if not on[(prec, case, m)]]
+                    lines.append(f"defaults ({prec}) on the front of case {case}: "
+                                 + ("all measures" if not off else f"not for {', '.join(off)}"))
+        return "\n".join(lines)
+
+    def plot(self, path, dpi: int = 110) -> Path:
+        """Log-log error against wall time, one panel per case and error measure; the
+        front is the line, the defaults are stars, the reference check a cross."""
+        from matplotlib.backends.backend_agg import FigureCanvasAgg
+        from matplotlib.figure import Figure
+        fig = Figure(figsize=(4.2 * len(METRICS), 3.6 * len(CASES)), layout="constrained")
+        FigureCanvasAgg(fig)
+        axes = fig.subplots(len(CASES), len(METRICS), squeeze=False)
+        colours = {"f64": "tab:blue", "f32": "tab:orange"}
+        for i, case in enumerate(CASES):
+            rows = self.rows_of(case)
+            for j, m in enumerate(METRICS):
+                ax = axes[i][j]
+                floor = _floor([getattr(r, m) for r in rows])
+                for prec in PRECISIONS:
+                    pts = [r for r in rows if r.setting.precision == prec]
+                    if pts:
+                        ax.scatter([r.seconds for r in pts], [max(getattr(r, m), floor) for r in pts], s=18,
+                                   color=colours[prec], alpha=0.75, label=prec)
+                check = self.reference_error(case)
+                if check is not None and getattr(check, m) > 0:
+                    ax.axhline(getattr(check, m), color="grey", ls=":", lw=1,
+                               label="reference's own error (estimate)")
+                front = sorted((r for r in rows if r.front.get(m)), key=lambda r: r.seconds)
+                if front:
+                    ax.plot([r.seconds for r in front], [max(getattr(r, m), floor) for r in front], "-",
+                            color="k", lw=1, label="Pareto front", zorder=1)
+                for r in rows:
+                    if r.setting.role == "default":
+                        ax.scatter([r.seconds], [max(getattr(r, m), floor)], marker="*", s=160,
+                                   facecolor=colours[r.setting.precision], edgecolor="k", zorder=3,
+                                   label=f"defaults {r.setting.precision}")
+                    elif r.setting.role == "reference check":
+                        ax.scatter([r.seconds], [max(getattr(r, m), floor)], marker="x", s=50, color="k",
+                                   zorder=3, label="reference check")
+                ax.set_xscale("log")
+                ax.set_yscale("log")
+                ax.set_xlabel("wall time (s)")
+                ax.set_ylabel({"L1": "L1 (grains per site)", "Linf": "Linf (grains)",
+                               "V_rel": "|V - V_ref| / V_ref"}[m])
+                ax.set_title(f"{case}: {m}", fontsize=10)
+                ax.grid(True, which="both", alpha=0.25)
+                if i == 0 and j == 0:
+                    ax.legend(fontsize=7, loc="best")
+        p = self.problem
+        fig.suptitle(f"error against wall time ({p.name}, {p.shape[0]}x{p.shape[1]}, taps "
+                     f"{p.start_tap + 1}..{p.start_tap + p.taps}, "
+                     f"reference {self.reference.label})", fontsize=10)
+        path = Path(path)
+        from .recorders.files import atomic_path
+        with atomic_path(path) as tmp:
+            fig.savefig(tmp, dpi=dpi, format="png")
+        return path
+
+
+def _floor(values: Sequence[float]) -> float:
+    """Zeros are drawn at a tenth of the smallest positive value (log axes)."""
+    pos = [v for v in values if v > 0 and math.isfinite(v)]
+    return min(pos) / 10 if pos else 1e-16
+
+
+# ---------------------------------------------------------------- running
+def _errors(h: np.ndarray, ref: np.ndarray, V_ref: float) -> tuple[float, float, float, float]:
+    from .reference import measures
+    d = np.abs(h.astype(np.float64) - ref)
+    V = measures(h.astype(np.float64))["V"]
+    V_rel = abs(V - V_ref) / V_ref if V_ref > 0 else abs(V - V_ref)
+    return float(d.mean()), float(d.max()), float(V_rel), float(V)
+
+
+class _Runner:
+    """Runs the cases of one setting in the current backend."""
+
+    def __init__(self, problem: Problem, dtype):
+        self.problem = problem
+        self.dtype = dtype
+
+    def _sim(self, setting: Setting, start: np.ndarray, mean: float, k: int = 0):
+        from .simulation import Simulation
+        p = self.problem
+        a = start.astype(self.dtype)
+        sim = Simulation(p.shape, p.model, setting.solver, seed=p.seed, initial=a)
+        sim.set_heights(a, mean_thickness=mean)
+        sim.k = k          # the next tap draws the random numbers of tap k + 1
+        return sim
+
+    def advance(self, mean: float) -> np.ndarray:
+        """The state after ``start_tap`` taps from the initial state, under SolverParams()."""
+        sim = self._sim(Setting("f64", SolverParams()), self.problem.initial, mean)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            sim.relax()
+            for _ in range(self.problem.start_tap):
+                sim.step()
+        h = sim.heights().astype(np.float64)
+        del sim
+        return h
+
+    def run(self, setting: Setting, kind: str, start: np.ndarray, mean: float, repeats: int
+            ) -> list[tuple[str, np.ndarray, float, int, bool, float]]:
+        """kind "relax": [("relax", ...)]; kind "taps": [("tap", ...), ("taps", ...)], the
+        first whole tap and all of them, from one run. Each entry is (case, field, best
+        seconds, iterations, converged, mass drift); the fields are those of the last repeat."""
+        from .simulation import RelaxationWarning
+        best: dict[str, float] = {}
+        out: dict[str, tuple] = {}
+        for _ in range(max(1, repeats)):
+            sim = self._sim(setting, start, mean, 0 if kind == "relax" else self.problem.start_tap)
+            m0 = float(sim.heights().astype(np.float64).sum())
+            marks: list[tuple[str, float, int, np.ndarray | None]] = []
+            with warnings.catch_warnings(record=True) as caught:
+                warnings.simplefilter("always", RelaxationWarning)
+                if kind == "relax":
+                    t0 = time.perf_counter()
+                    iterations = int(sim.relax())
+                    marks.append(("relax", time.perf_counter() - t0, iterations, None))
+                else:
+                    total, iterations = 0.0, 0
+                    for k in range(self.problem.taps):
+                        t0 = time.perf_counter()
+                        iterations += int(sim.step())
+                        total += time.perf_counter() - t0
+                        if k == 0:
+                            marks.append(("tap", total, iterations, sim.heights()))
+                            first_ok = not any(issubclass(w.category, RelaxationWarning) for w in caught)
+                    marks.append(("taps", total, iterations, None))
+            converged = not any(issubclass(w.category, RelaxationWarning) for w in caught)
+            h_end = sim.heights()
+            del sim
+            for case, seconds, iters, h in marks:
+                h = h_end if h is None else h
+                ok = first_ok if case == "tap" else converged
+                drift = abs(float(h.astype(np.float64).sum()) - m0) / m0 if m0 > 0 else 0.0
+                best[case] = min(best.get(case, math.inf), seconds)
+                out[case] = (h, iters, ok, drift)
+        return [(case, out[case][0], best[case], *out[case][1:]) for case in out]
+
+    def warm_up(self, setting: Setting) -> float:
+        """Compile the kernels this setting uses (a tiny lattice, same template arguments)."""
+        from .simulation import Simulation
+        p = self.problem
+        t0 = time.perf_counter()
+        small = np.asarray(self.problem.initial[:8, :8], dtype=self.dtype)
+        sim = Simulation(small.shape, p.model, setting.solver, seed=p.seed, initial=small)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            sim.relax()
+            sim.step()
+        del sim
+        return time.perf_counter() - t0
+
+
+def run_accuracy(problem: Problem, settings: Sequence[Setting] | None = None, *,
+                 reference: SolverParams = REFERENCE, repeats: int = 3, arch: str = "cpu",
+                 threads: int | None = None, progress: Callable[[str], None] | None = None,
+                 time_resolution: float = 0.1, error_resolution: float = 0.01) -> Report:
+    """Run every setting on every case and compare with the reference (see the module
+    docstring). ``progress`` is called with a line per finished setting; the resolutions
+    are those of the Pareto fronts (``pareto_front``)."""
+    from . import backend as _backend
+    if isinstance(repeats, bool) or not isinstance(repeats, (int, np.integer)) or repeats < 1:
+        raise ValueError(f"repeats = {repeats!r} is out of range; allowed: integers >= 1")
+    if not isinstance(reference, SolverParams):
+        raise ValueError("reference must be a SolverParams")
+    from .params import check_range
+    check_range("time_resolution", time_resolution, lo=0)
+    check_range("error_resolution", error_resolution, lo=0)
+    settings = list(grid() if settings is None else settings)
+    for s in settings:
+        if not isinstance(s, Setting):
+            raise ValueError(f"settings must be Setting objects, got {s!r}")
+    say = progress or (lambda line: log.info("%s", line))
+    ref_setting = Setting("f64", reference, "reference")
+    check = Setting("f64", reference.replace(dt_safety=min(3.0, 2 * reference.dt_safety),
+                                             slope_tolerance=10 * reference.slope_tolerance),
+                    "reference check")
+    previous = _backend._current
+    rows: list[Row] = []
+    ref_field: dict[str, np.ndarray] = {}
+    ref_V: dict[str, float] = {}
+    start: dict[str, np.ndarray] = {"relax": problem.initial}
+    mean = float(problem.initial.mean())
+    got_arch = arch
+    try:
+        for precision in ("f64", "f32"):
+            todo = [s for s in settings if s.precision == precision]
+            if precision == "f64":
+                todo = [ref_setting, check] + [s for s in todo if s.solver not in (reference, check.solver)]
+            if not todo:
+                continue
+            be = _backend.init(arch=arch, precision=precision, threads=threads)
+            got_arch = be.arch
+            runner = _Runner(problem, np.float64 if precision == "f64" else np.float32)
+            if precision == "f64" and problem.start_tap > 0:
+                start["taps"] = runner.advance(mean)
+            for s in todo:
+                compile_s = runner.warm_up(s)
+                done: list[Row] = []
+                for kind in ("relax", "taps"):
+                    if kind == "taps" and kind not in start:
+                        start["taps"] = ref_field["relax"]      # start_tap = 0: the reference's relaxed start
+                    for case, h, secs, iters, conv, drift in runner.run(
+                            s, kind, start[kind], mean, 1 if s.role == "reference" else repeats):
+                        if s.role == "reference":
+                            ref_field[case] = h.astype(np.float64)
+                            ref_V[case] = _errors(h, ref_field[case], 1.0)[3]
+                        L1, Linf, V_rel, V = _errors(h, ref_field[case], ref_V[case])
+                        done.append(Row(case, s, secs, compile_s, iters, L1, Linf, V_rel, drift, conv, V))
+                rows += done
+                say(f"{s.label:<32} " + "  ".join(
+                    f"{r.case}: {r.seconds:.3f} s, L1 {r.L1:.2e}, V_rel {r.V_rel:.2e}" for r in done))
+    finally:
+        if previous is not None:
+            _backend.init(arch=previous.requested, precision=previous.precision, threads=previous.threads)
+    report = Report(problem, rows, ref_setting, ref_V, got_arch, repeats, time_resolution, error_resolution)
+    report.mark_fronts()
+    return report
+
+
+# ---------------------------------------------------------------- the command
+def _floats(text: str) -> list[float]:
+    try:
+        return [float(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: give comma-separated numbers, e.g. 0.5,1,2") from None
+
+
+def _ints(text: str) -> list[int]:
+    try:
+        return [int(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: give comma-separated integers, e.g. 4,16,64") from None
+
+
+def _precisions(text: str) -> list[str]:
+    out = [x.strip() for x in text.split(",") if x.strip()]
+    bad = [x for x in out if x not in PRECISIONS]
+    if bad or not out:
+        raise argparse.ArgumentTypeError(f"{text!r}: give f32, f64 or f64,f32")
+    return out
+
+
+def add_parser(sub) -> argparse.ArgumentParser:
+    p = sub.add_parser(
+        "accuracy", help="error against wall time of the relaxation's solver settings",
+        description="For one initial state and seed, relax it and run a few whole taps under a grid of "
+                    "solver settings (dt_safety, slope_tolerance, check_interval, f32 and f64); compare each "
+                    "with a tight float64 reference (L1, Linf, relative error of V, mass drift) beside its "
+                    "wall time. Prints the table and writes accuracy.csv and accuracy.png (log-log, Pareto "
+                    "front marked) into the output folder.")
+    p.add_argument("scene", type=Path, nargs="?", metavar="SCENE",
+                   help="a scene file: its lattice, first model, seed and initial state are used (default: "
+                        f"the paper's random state, {DEFAULT_SHAPE[0]} x {DEFAULT_SHAPE[1]}, "
+                        f"A = {DEFAULT_MODEL.tapping_intensity:g}, seed {DEFAULT_SEED})")
+    p.add_argument("-o", "--output", type=Path, metavar="DIR",
+                   help="where accuracy.csv and accuracy.png go (default: runs/accuracy-<scene name>)")
+    p.add_argument("--taps", type=int, default=DEFAULT_TAPS, metavar="K",
+                   help=f"whole taps of the taps case (default {DEFAULT_TAPS})")
+    p.add_argument("--from-tap", type=int, default=DEFAULT_START_TAP, metavar="K0",
+                   help="the tap cases start from the state after K0 taps (float64, default solver; "
+                        f"default {DEFAULT_START_TAP}, when heaps have formed); 0: the relaxed initial state")
+    p.add_argument("--size", type=int, metavar="N", help="an N x N lattice instead of the scene's")
+    p.add_argument("--seed", type=int, help="the seed (overrides the scene's)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a scene key, as in `heaplets run` (e.g. --set model.tapping_intensity=6)")
+    p.add_argument("--dt-safety", type=_floats, default=list(DT_SAFETY), metavar="LIST",
+                   help=f"dt safety factors c (default {','.join(map(str, DT_SAFETY))})")
+    p.add_argument("--tolerance", type=_floats, default=list(SLOPE_TOLERANCE), metavar="LIST",
+                   help=f"slope tolerances (default {','.join(f'{t:g}' for t in SLOPE_TOLERANCE)})")
+    p.add_argument("--check-interval", type=_ints, default=list(CHECK_INTERVAL), metavar="LIST",
+                   help=f"check intervals (default {','.join(map(str, CHECK_INTERVAL))})")
+    p.add_argument("--precision", type=_precisions, default=list(PRECISIONS), metavar="LIST",
+                   help="precisions to study: f64,f32 (default), f64 or f32")
+    p.add_argument("--full", action="store_true",
+                   help="the whole product of the three lists (default: dt x tolerance, then the check "
+                        "intervals at the default dt and tolerance)")
+    p.add_argument("--repeats", type=int, default=3, metavar="R", help="timed runs per setting; the best counts")
+    p.add_argument("--time-resolution", type=float, default=0.1, metavar="F",
+                   help="relative time differences below F do not count on the Pareto front (default 0.1: "
+                        "timing noise); errors within 1 %% count as equal")
+    p.add_argument("--arch", choices=("auto", "cpu", "gpu", "cuda", "vulkan"), default=None,
+                   help="the backend (default: the scene's, else cpu)")
+    p.add_argument("--threads", type=int, metavar="N", help="CPU threads")
+    p.add_argument("--no-plot", action="store_true", help="write the CSV only")
+    p.add_argument("-v", "--verbose", action="store_true", help="log each setting's result as it finishes")
+    p.set_defaults(func=main)
+    return p
+
+
+def main(args) -> int:
+    scene = None
+    if args.scene is not None:
+        from .commands.run import overrides_of
+        from .scene import load_scene
+        overrides = overrides_of(argparse.Namespace(set=args.set))
+        if args.size is not None:
+            overrides["lattice.size"] = args.size
+        if args.seed is not None:
+            overrides["run.seed"] = args.seed
+        scene = load_scene(args.scene, overrides)
+        problem = problem_from_scene(scene, args.taps, args.from_tap)
+        extra = [scene.solver] if scene.solver != SolverParams() else []
+        arch = args.arch or scene.arch
+        threads = args.threads if args.threads is not None else scene.threads
+    else:
+        if args.set:
+            raise ValueError("--set needs a SCENE to override")
+        size = args.size if args.size is not None else DEFAULT_SHAPE[0]
+        if size < 1:
+            raise ValueError(f"--size = {size} is out of range; allowed: integers >= 1")
+        problem = default_problem((size, size), args.taps,
+                                  seed=args.seed if args.seed is not None else DEFAULT_SEED, start_tap=args.from_tap)
+        extra = []
+        arch = args.arch or "cpu"
+        threads = args.threads
+    settings = grid(args.dt_safety, args.tolerance, args.check_interval, args.precision, full=args.full,
+                    extra=extra)
+    out = args.output or Path("runs") / f"accuracy-{problem.name}"
+    if args.repeats < 1:
+        raise ValueError(f"--repeats = {args.repeats} is out of range; allowed: integers >= 1")
+    report = run_accuracy(problem, settings, repeats=args.repeats, arch=arch, threads=threads,
+                          progress=lambda line: log.info("%s", line), time_resolution=args.time_resolution)
+    out.mkdir(parents=True, exist_ok=True)
+    print(report.table())
+    paths = [report.write_csv(out / "accuracy.csv")]
+    if not args.no_plot:
+        paths.append(report.plot(out / "accuracy.png"))
+    print("wrote " + ", ".join(map(str, paths)))
+    return 0

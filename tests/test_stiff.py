@@ -1,0 +1,167 @@
+"""Stiff relaxations: steep columns, a checkerboard, a tall step, a small angle of repose and
+a large avalanche rate. Each finishes without NaN or Inf, without a negative n, with the
+mass conserved (relative 1e-6 in float32, 1e-12 in float64), with the maximum never rising
+along the way, and with no face steeper than s_c + tolerance at the end."""
+import math
+import warnings
+
+import numpy as np
+import pytest
+
+import taichi_heaplets as th
+from taichi_heaplets import reference as ref
+
+MASS_TOL = {"f32": 1e-6, "f64": 1e-12}
+
+
+@pytest.fixture(params=["f32", "f64"])
+def precision(request):
+    """Run the test in each precision (float64 through the shared fixture)."""
+    if request.param == "f64":
+        request.getfixturevalue("f64")
+    return request.param
+
+
+def dtype_of(precision):
+    return np.float64 if precision == "f64" else np.float32
+
+
+def column(N, height, background=1.0, dtype=np.float32):
+    n = np.full((N, N), background, dtype)
+    n[N // 2, N // 2] = height
+    return n
+
+
+def relax_watched(n0, model, precision, chunk=16, cap=60_000):
+    """Relax ``n0`` through the public API, ``chunk`` iterations at a time, and check after
+    every chunk: all finite, n >= 0, the maximum not above the one before, the mass.
+    Returns (the relaxed field, iterations, the maxima seen)."""
+    solver = th.SolverParams(check_interval=chunk, max_iterations=chunk)
+    sim = th.Simulation(n0.shape, model, solver, initial=n0)
+    m0 = n0.astype(np.float64).sum()
+    maxima = [float(n0.max())]
+    total = 0
+    while True:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", th.RelaxationWarning)
+            done = sim.relax()
+        total += done
+        h = sim.heights()
+        assert np.isfinite(h).all(), f"non-finite height after {total} iterations"
+        assert h.min() >= 0, f"negative height {h.min()} after {total} iterations"
+        assert float(h.max()) <= maxima[-1], f"maximum rose from {maxima[-1]} to {h.max()} at {total}"
+        maxima.append(float(h.max()))
+        assert abs(h.astype(np.float64).sum() - m0) <= MASS_TOL[precision] * m0, f"mass drift at {total}"
+        if done < chunk:
+            break
+        assert total < cap, "did not converge"
+    sc = model.critical_slope
+    assert ref.max_slope(h) <= sc + th.SolverParams().slope_tolerance + 1e-6 * max(1.0, sc)
+    return h, total, maxima
+
+
+def relax_whole(n0, model, precision):
+    """One uninterrupted relax() (the compensated float32 path as a run uses it): the
+    invariants at the end. Returns (field, iterations)."""
+    sim = th.Simulation(n0.shape, model, initial=n0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", th.RelaxationWarning)
+        iterations = sim.relax()
+    h = sim.heights()
+    m0 = n0.astype(np.float64).sum()
+    assert np.isfinite(h).all() and h.min() >= 0
+    assert h.max() <= n0.max()
+    assert abs(h.astype(np.float64).sum() - m0) <= MASS_TOL[precision] * m0
+    assert ref.max_slope(h) <= model.critical_slope + th.SolverParams().slope_tolerance + 1e-6
+    return h, iterations
+
+
+MODEL = th.ModelParams(tapping_intensity=1.0)
+
+
+def test_lone_column_of_a_thousand(precision):
+    """A column of 10^3 on a layer of 1 becomes a cone of slope s_c (radius about 12)."""
+    n0 = column(32, 1e3, dtype=dtype_of(precision))
+    h, iterations, maxima = relax_watched(n0, MODEL, precision)
+    assert iterations < 2000
+    # a cone: the top is at the centre, the layer far away is untouched
+    assert np.unravel_index(np.argmax(h), h.shape) == (16, 16)
+    assert h[0, 0] == pytest.approx(1.0, abs=1e-6)
+    # its volume above the layer, pi r^2 (s_c r) / 3 = 999, fixes its height s_c r
+    r = (3 * 999 / (math.pi * MODEL.critical_slope)) ** (1 / 3)
+    assert h.max() - 1 == pytest.approx(MODEL.critical_slope * r, rel=0.1)
+    relax_whole(n0, MODEL, precision)
+
+
+def test_lone_column_of_a_hundred_thousand_on_a_small_layer():
+    """10^5 grains on 64 x 64: the heap (radius about 54) is wider than the lattice, so
+    it spreads over the whole torus; slopes start at 10^5."""
+    n0 = column(64, 1e5)
+    h, iterations, maxima = relax_watched(n0, MODEL, "f32", chunk=16)
+    assert iterations < 20_000
+    assert maxima[-1] < 50
+    relax_whole(n0, MODEL, "f32")
+
+
+@pytest.mark.slow
+def test_lone_column_of_a_hundred_thousand_on_a_lattice_that_holds_its_heap():
+    n0 = column(128, 1e5)
+    h, iterations, maxima = relax_watched(n0, MODEL, "f32", chunk=16)
+    assert iterations < 20_000
+    r = (3 * (1e5 - 1) / (math.pi * MODEL.critical_slope)) ** (1 / 3)
+    assert h.max() - 1 == pytest.approx(MODEL.critical_slope * r, rel=0.1)
+    assert h[0, 0] == pytest.approx(1.0, abs=1e-5)
+
+
+def test_checkerboard_of_0_and_100(precision):
+    N = 16
+    ii, jj = np.indices((N, N))
+    n0 = (100.0 * ((ii + jj) % 2)).astype(dtype_of(precision))
+    h, iterations, maxima = relax_watched(n0, MODEL, precision, chunk=1)
+    assert iterations < 100
+    # by symmetry every site ends near the mean, 50
+    assert np.abs(h - 50).max() < 1
+    relax_whole(n0, MODEL, precision)
+
+
+def test_step_of_height_a_thousand(precision):
+    """Half the torus at 1000, half at 0: on 32 x 32 the two fronts meet and the layer
+    ends within s_c * N / 2 of the mean."""
+    N = 32
+    n0 = np.zeros((N, N), dtype_of(precision))
+    n0[:, : N // 2] = 1000
+    h, iterations, maxima = relax_watched(n0, MODEL, precision, chunk=16)
+    assert iterations < 10_000
+    assert np.abs(h - 500).max() <= MODEL.critical_slope * N / 2 + 1
+    # the step is along the first axis only: the result does not vary along it
+    assert np.abs(h - h[:1, :]).max() <= 1e-3
+
+
+def test_critical_slope_of_one_twentieth(precision):
+    """theta_c = atan(0.05): beta = 400, so dt is 200 times smaller on the paper's random state."""
+    model = th.ModelParams(tapping_intensity=1.0, angle_of_repose=math.atan(0.05))
+    assert model.beta == pytest.approx(400)
+    n0 = ref.initial_heights((32, 32), 1, dtype_of(precision))
+    h, iterations, maxima = relax_watched(n0, model, precision)
+    assert iterations < 2000
+    assert ref.max_slope(h) <= 0.05 + 1e-3 + 1e-6
+    relax_whole(n0, model, precision)
+
+
+def test_large_avalanche_rate_only_sets_the_time_unit(precision):
+    """eta = 1e6: the same iterations and the same field, bit for bit, as eta = 1."""
+    n0 = ref.initial_heights((32, 32), 2, dtype_of(precision)) * 20
+    h_fast, it_fast = relax_whole(n0, th.ModelParams(1.0, avalanche_rate=1e6), precision)
+    h_slow, it_slow = relax_whole(n0, th.ModelParams(1.0), precision)
+    assert it_fast == it_slow
+    np.testing.assert_array_equal(h_fast, h_slow)
+    relax_watched(n0, th.ModelParams(1.0, avalanche_rate=1e6), precision)
+
+
+def test_stiff_float32_mass_drift_is_round_off():
+    """The compensated float32 path: a 10^5 column drifts by about 1e-8, far below 1e-6."""
+    n0 = column(48, 1e5)
+    sim = th.Simulation(n0.shape, MODEL, initial=n0)
+    sim.relax()
+    m0 = n0.astype(np.float64).sum()
+    assert abs(sim.heights().astype(np.float64).sum() - m0) / m0 < 1e-7
