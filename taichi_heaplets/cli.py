@@ -22,6 +22,7 @@ COMMANDS: list[tuple[str, str]] = [
     ("resume", "taichi_heaplets.commands.resume"),
     ("movie", "taichi_heaplets.commands.movie"),
     ("info", "taichi_heaplets.commands.info"),
+    ("sweep", "taichi_heaplets.sweep"),
     ("accuracy", "taichi_heaplets.accuracy"),
 ]
 

@@ -1,0 +1,336 @@
+"""Sweeps: the sweep file, serial and Dask runs giving the same table, skipping what is
+done, failures that stay alone, retries of a dead worker, and the example sweeps."""
+import csv
+import functools
+import json
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import taichi_heaplets as th
+from taichi_heaplets import cli
+from taichi_heaplets import sweep as sw
+
+ROOT = Path(__file__).resolve().parents[1]
+SWEEPS = ROOT / "assets" / "sweeps"
+
+GRID = """
+name = "grid"
+[base]
+lattice.size = 16
+run.taps = 5
+backend.arch = "cpu"
+[axes]
+A = [12.0, 16.0]
+runs = 2
+"""
+
+
+@pytest.fixture(scope="module", autouse=True)
+def one_thread():
+    """Taichi here on the settings of the sweeps' runs (CPU, one thread), so that serial
+    sweeps need not restart it; the session's settings come back afterwards."""
+    yield th.init(arch="cpu", precision="f32", threads=1)
+    th.init(arch="cpu", precision="f32")
+
+
+def write(tmp_path, text, name="sweep.toml"):
+    path = tmp_path / name
+    path.write_text(textwrap.dedent(text), encoding="utf-8")
+    return path
+
+
+def table_without_seconds(path):
+    """The rows of a results table, less the wall-time column (the one thing that may differ)."""
+    with open(path, newline="", encoding="utf-8") as f:
+        rows = list(csv.reader(f))
+    drop = rows[0].index("seconds")
+    return [r[:drop] + r[drop + 1:] for r in rows]
+
+
+def result_files(out):
+    return {p.name: p.stat().st_mtime_ns for p in (out / "runs").glob("*.json")}
+
+
+# ---------------------------------------------------------------- the sweep file (no Taichi run)
+def test_axes_give_every_combination_with_its_seeds(tmp_path):
+    s = sw.load_sweep(write(tmp_path, GRID))
+    assert len(s.runs) == 4 and len(s.points) == 2
+    assert [(r.params["A"], r.seed) for r in s.runs] == [(12.0, 0), (12.0, 1), (16.0, 0), (16.0, 1)]
+    assert all(r.params["N"] == r.params["M"] == 16 for r in s.runs)
+    assert len({r.id for r in s.runs}) == 4 and s.varied == ("A",)
+    assert s.runs[0].id.startswith("A12_s0_")
+    # the same file gives the same ids; another scene gives others
+    assert [r.id for r in sw.load_sweep(write(tmp_path, GRID)).runs] == [r.id for r in s.runs]
+    other = sw.load_sweep(write(tmp_path, GRID), overrides={"run.taps": 6})
+    assert not {r.id for r in other.runs} & {r.id for r in s.runs}
+
+
+def test_grids_take_the_axes_as_defaults(tmp_path):
+    s = sw.load_sweep(write(tmp_path, f"""
+        scene = "{ROOT / 'assets' / 'scenes' / 'fig1_heaplets_A16.8.toml'}"
+        [base]
+        run.taps = 3
+        [axes]
+        xi = 0.2
+        runs = 2
+        [[grid]]
+        A = [14.4, 16.0]
+        size = 20
+        [[grid]]
+        A = 17.6
+        size = [[24, 32]]
+        seeds = [7]
+        """))
+    got = [(r.params["A"], r.params["N"], r.params["M"], r.params["hop_scale"], r.seed) for r in s.runs]
+    assert got == [(14.4, 20, 20, 0.2, 1), (14.4, 20, 20, 0.2, 2), (16.0, 20, 20, 0.2, 1), (16.0, 20, 20, 0.2, 2),
+                   (17.6, 24, 32, 0.2, 7)]     # the scene's run.seed = 1 is the first seed
+    assert s.columns == ("A", "N", "M", "hop_scale")
+    assert all("[record." not in r.scene and "progress = false" in r.scene for r in s.runs)
+
+
+@pytest.mark.parametrize("body, words", [
+    ("[axes]\nhop_scal = [0.2]", ["unknown axis 'hop_scal'", "did you mean 'hop_scale'"]),
+    ("[axes]\n\"run.seed\" = [1, 2]", ["runs = R or seeds"]),
+    ("[axes]\nruns = 2\nseeds = [1]", ["not both"]),
+    ("[axes]\nruns = 0", ["runs = 0 is not allowed"]),
+    ("[axes]\nA = []", ["A = [] is not allowed"]),
+    ("[tasks]\nthread = 2", ["unknown key 'thread'"]),
+    ("[base]\nrecord.movie = {}", ["record only their metrics"]),
+    ("scen = \"x.toml\"", ["unknown key 'scen'", "did you mean 'scene'"]),
+])
+def test_bad_sweep_files_say_what_is_wrong(tmp_path, body, words):
+    base = "[base]\nlattice.size = 16\nrun.taps = 5\nmodel.tapping_intensity = 12.0\n"
+    text = body if body.startswith("[base]") else (body + "\n" + base if not body.startswith("[") else base + body)
+    with pytest.raises(sw.SweepError) as e:
+        sw.load_sweep(write(tmp_path, text))
+    for w in words:
+        assert w in str(e.value)
+
+
+def test_example_sweeps_hold_the_paper_ensembles():
+    files = sorted(SWEEPS.glob("*.toml"))
+    assert {"small.toml", "fig3.toml", "fig4.toml"} <= {f.name for f in files}
+    for f in files:
+        s = sw.load_sweep(f)
+        assert all(r.scene is not None for r in s.runs), f
+    fig3 = sw.load_sweep(SWEEPS / "fig3.toml")
+    runs = {}
+    for r in fig3.runs:
+        runs.setdefault((r.params["A"], r.params["N"], r.params["M"]), set()).add(r.seed)
+    assert {k: len(v) for k, v in runs.items()} == {(14.4, 80, 80): 10, (16.0, 80, 80): 10, (17.6, 80, 80): 10,
+                                                    (18.0, 80, 80): 10, (17.6, 120, 120): 5}
+    assert all(r.params["hop_scale"] == 0.2207 for r in fig3.runs) if "hop_scale" in fig3.columns else True
+    fig4 = sw.load_sweep(SWEEPS / "fig4.toml")
+    A = sorted({r.params["A"] for r in fig4.runs})
+    steps = np.diff(A)
+    assert A[0] == 2.0 and A[-1] == 20.0 and steps.max() <= 1.0 + 1e-12
+    inside = [d for a, d in zip(A, steps) if 14 <= a < 19]
+    outside = [d for a, d in zip(A, steps) if not 14 <= a < 19]
+    assert max(inside) < min(outside)                       # finer between 14 and 19
+    counts = {a: sum(r.params["A"] == a for r in fig4.runs) for a in A}
+    assert set(counts.values()) == {10} and {(r.params["N"], r.params["M"]) for r in fig4.runs} == {(80, 80)}
+
+
+# ---------------------------------------------------------------- serial
+def test_serial_sweep_writes_each_result_at_once_and_reruns_only_what_is_missing(tmp_path, capsys):
+    path, out = write(tmp_path, GRID), tmp_path / "out"
+    seen = []
+
+    def watching(task):         # what is on disk when each task starts
+        seen.append(len(list((out / "runs").glob("*.json"))))
+        return sw.run_task(task)
+
+    s = sw.load_sweep(path)
+    r = sw.run_sweep(s, out, serial=True, progress=False, task_function=watching)
+    assert seen == [0, 1, 2, 3] and r.exit_code == 0
+    assert (r.done, len(r.computed), r.skipped, r.failed) == (4, 4, 0, [])
+
+    table = sw.read_table(out / "results.csv")
+    assert list(table)[:6] == ["point", "A", "N", "M", "seed", "k"]
+    assert {"V", "l", "mass", "iterations", "seconds", "run"} <= set(table)
+    assert len(table["k"]) == 4 * 5 and list(table["k"][:5]) == [1, 2, 3, 4, 5]
+    np.testing.assert_allclose(table["V"], table["l"] ** 3, rtol=1e-12)
+
+    # a sweep run is the run of its scene on its own
+    sim = th.Simulation((16, 16), th.ModelParams(tapping_intensity=16.0), seed=1)
+    h = sim.run(5)
+    mine = (table["A"] == 16.0) & (table["seed"] == 1)
+    for c in ("V", "l", "mass", "iterations", "peaks", "max_slope"):
+        np.testing.assert_array_equal(table[c][mine], h[c])
+
+    # the command: skips what is done, runs the deleted one, draws a bar only when asked
+    before = result_files(out)
+    gone = sorted(before)[2]
+    (out / "runs" / gone).unlink()
+    assert cli.main(["sweep", str(path), "-o", str(out), "--serial", "--progress"]) == 0
+    cap = capsys.readouterr()
+    assert "1/1" in cap.err and "sweep grid: 4 of 4 runs done (1 computed now, 3 already done, 0 failed)" in cap.out
+    after = result_files(out)
+    assert set(after) == set(before)
+    assert [n for n in after if after[n] != before.get(n)] == [gone]
+    assert cli.main(["sweep", str(path), "-o", str(out), "--serial"]) == 0
+    cap = capsys.readouterr()
+    assert "(0 computed now, 4 already done" in cap.out and "/" not in cap.err.replace(str(tmp_path), "")
+    summary = sw.read_table(out / "summary.csv")
+    assert list(summary["A"]) == [12.0, 16.0] and list(summary["runs"]) == [2, 2]
+    curves = sw.read_table(out / "mean_curves.csv")
+    v = table["V"][(table["A"] == 12.0) & (table["k"] == 5)]
+    np.testing.assert_allclose(curves["V_mean"][(curves["A"] == 12.0) & (curves["k"] == 5)], v.mean())
+    np.testing.assert_allclose(curves["V_std"][(curves["A"] == 12.0) & (curves["k"] == 5)], v.std(ddof=1))
+
+
+def test_summary_fits_z_with_an_error_bar(tmp_path):
+    text = GRID.replace("run.taps = 5", "run.taps = 40").replace("A = [12.0, 16.0]", "A = [16.0]")
+    out = tmp_path / "out"
+    r = sw.run_sweep(sw.load_sweep(write(tmp_path, text)), out, serial=True, progress=False)
+    (row,) = r.summary
+    table = sw.read_table(out / "results.csv")
+    V = np.stack([table["V"][table["seed"] == s] for s in (0, 1)])
+    fit = th.analysis.fit_ensemble(V, np.arange(1, 41))
+    assert row["fit_status"] == fit.status and row["runs"] == 2 and row["taps"] == 40
+    if fit.ok:
+        assert (row["z"], row["z_err"]) == (fit.z, fit.z_err)
+        assert f"{fit.z:.3g} ± {fit.z_err:.2g}" in r.text
+    assert row["pattern"] == th.analysis.detect_pattern(V, np.arange(1, 41)).pattern
+
+
+def test_batched_runs_give_the_table_of_separate_runs(tmp_path, monkeypatch):
+    path = write(tmp_path, GRID)
+    alone = sw.run_sweep(sw.load_sweep(path), tmp_path / "alone", serial=True, progress=False)
+    batched = sw.run_sweep(sw.load_sweep(path, batch=4), tmp_path / "batched", serial=True, progress=False)
+    assert alone.exit_code == batched.exit_code == 0
+    assert table_without_seconds(tmp_path / "alone" / "results.csv") == \
+        table_without_seconds(tmp_path / "batched" / "results.csv")
+    replicas = {json.loads(p.read_text())["replicas"] for p in (tmp_path / "batched" / "runs").glob("*.json")}
+    assert replicas == {4}
+
+    # a batch that fails is run again one run at a time
+    from taichi_heaplets import simulation
+    real_run = simulation.Simulation.run
+
+    def run(self, *a, **k):
+        if self.batched:
+            raise RuntimeError("batch trouble")
+        return real_run(self, *a, **k)
+
+    monkeypatch.setattr(simulation.Simulation, "run", run)
+    retried = sw.run_sweep(sw.load_sweep(path, batch=4), tmp_path / "retried", serial=True, progress=False)
+    assert retried.exit_code == 0 and retried.done == 4
+    assert table_without_seconds(tmp_path / "retried" / "results.csv") == \
+        table_without_seconds(tmp_path / "alone" / "results.csv")
+
+
+def test_a_sweep_run_imports_no_movie_or_figure_packages(tmp_path):
+    path = write(tmp_path, GRID.replace("A = [12.0, 16.0]", "A = 12.0").replace("runs = 2", "runs = 1"))
+    code = textwrap.dedent(f"""
+        import sys
+        from taichi_heaplets import sweep
+        r = sweep.run_sweep(sweep.load_sweep({str(path)!r}), {str(tmp_path / 'out')!r}, serial=True, progress=False)
+        assert r.done == 1, r.text
+        print(sorted(m for m in ("matplotlib", "imageio", "imageio_ffmpeg", "PIL") if m in sys.modules))
+        """)
+    env = {**os.environ, "TI_ARCH": "x64"}
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=300)
+    assert p.returncode == 0, p.stderr
+    assert p.stdout.strip().splitlines()[-1] == "[]"
+
+
+def test_without_dask_the_message_says_how_to_install_it(tmp_path, monkeypatch, capsys):
+    monkeypatch.setitem(sys.modules, "distributed", None)
+    path = write(tmp_path, GRID)
+    with pytest.raises(sw.SweepError, match=r"pip install 'taichi_heaplets\[dist\]'"):
+        sw.run_sweep(sw.load_sweep(path), tmp_path / "out")
+    assert cli.main(["sweep", str(path), "-o", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err
+    assert "dask[distributed] is not installed" in err and "--serial" in err
+    assert not (tmp_path / "out").exists()
+
+
+# ---------------------------------------------------------------- Dask
+@pytest.fixture(scope="module")
+def client():
+    """One local cluster for the module: 2 spawned worker processes, one thread each."""
+    distributed = pytest.importorskip("distributed")
+    import dask
+    with dask.config.set({"distributed.worker.multiprocessing-method": "spawn",
+                          "distributed.scheduler.allowed-failures": 3}):
+        with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None,
+                                      silence_logs=40) as cluster, distributed.Client(cluster) as c:
+            yield c
+
+
+def test_dask_gives_exactly_the_serial_table_and_reruns_only_the_missing_run(client, tmp_path):
+    path = write(tmp_path, GRID)
+    serial = sw.run_sweep(sw.load_sweep(path), tmp_path / "serial", serial=True, progress=False)
+    out = tmp_path / "dask"
+    r = sw.run_sweep(sw.load_sweep(path), out, scheduler=client, progress=False)
+    assert serial.exit_code == r.exit_code == 0 and len(r.computed) == 4
+    assert table_without_seconds(out / "results.csv") == table_without_seconds(tmp_path / "serial" / "results.csv")
+    pids = {json.loads(p.read_text())["pid"] for p in (out / "runs").glob("*.json")}
+    assert os.getpid() not in pids                      # the runs ran in the worker processes
+    assert (out / "summary.csv").read_text() == (tmp_path / "serial" / "summary.csv").read_text()
+
+    before = result_files(out)
+    gone = sorted(before)[1]
+    (out / "runs" / gone).unlink()
+    again = sw.run_sweep(sw.load_sweep(path), out, scheduler=client, progress=False)
+    assert [f"{i}.json" for i in again.computed] == [gone] and again.skipped == 3
+    after = result_files(out)
+    assert [n for n in after if after[n] != before.get(n)] == [gone]
+    assert table_without_seconds(out / "results.csv") == table_without_seconds(tmp_path / "serial" / "results.csv")
+
+
+def test_a_task_with_bad_parameters_fails_alone_with_its_message(client, tmp_path):
+    path = write(tmp_path, """
+        name = "bad"
+        [base]
+        lattice.size = 16
+        run.taps = 5
+        backend.arch = "cpu"
+        initial.kind = "two_heaps"
+        [axes]
+        A = [12.0, -1.0]
+        "initial.background" = [1.0, 1e9]
+        """)
+    out = tmp_path / "out"
+    r = sw.run_sweep(sw.load_sweep(path), out, scheduler=client, progress=False)
+    assert r.exit_code == 1 and r.done == 1 and len(r.failed) == 3
+    by = {(f.params["A"], f.params["initial.background"]): f for f in r.failed}
+    assert set(by) == {(-1.0, 1.0), (-1.0, 1e9), (12.0, 1e9)}
+    assert "tapping_intensity (A) = -1.0 is out of range" in by[(-1.0, 1.0)].error       # checked before it runs
+    assert "total mass" in by[(12.0, 1e9)].error and "exceeds the allowed" in by[(12.0, 1e9)].error  # in the worker
+    stored = json.loads((out / "failed" / f"{by[(12.0, 1e9)].id}.json").read_text())
+    assert stored["params"]["initial.background"] == 1e9 and "Traceback" in stored["traceback"]
+    assert "A = 12, N = 16, M = 16, initial.background = 1e+09, seed 0: ValueError: heights: total mass" in r.text
+    table = sw.read_table(out / "results.csv")
+    assert set(table["A"]) == {12.0} and set(table["initial.background"]) == {1.0} and len(table["k"]) == 5
+    # a rerun retries the failed runs and skips the finished one
+    again = sw.run_sweep(sw.load_sweep(path), out, scheduler=client, progress=False)
+    assert again.computed == [] and again.skipped == 1 and len(again.failed) == 3
+
+
+def _die_once(task, marker):
+    """Kill the worker process the first time; run the task the next time."""
+    with open(marker, "a") as f:
+        f.write(f"{os.getpid()}\n")
+    if len(Path(marker).read_text().split()) == 1:
+        os._exit(1)
+    return sw.run_task(task)
+
+
+def test_the_run_of_a_killed_worker_is_retried(client, tmp_path):
+    path = write(tmp_path, GRID.replace("A = [12.0, 16.0]", "A = 12.0").replace("runs = 2", "runs = 1"))
+    marker = tmp_path / "attempts"
+    r = sw.run_sweep(sw.load_sweep(path), tmp_path / "out", scheduler=client, progress=False,
+                     task_function=functools.partial(_die_once, marker=str(marker)))
+    attempts = marker.read_text().split()
+    assert r.exit_code == 0 and r.done == 1 and len(attempts) == 2 and attempts[0] != attempts[1]
+    serial = sw.run_sweep(sw.load_sweep(path), tmp_path / "serial", serial=True, progress=False)
+    assert table_without_seconds(tmp_path / "out" / "results.csv") == \
+        table_without_seconds(tmp_path / "serial" / "results.csv") and serial.done == 1
