@@ -1,0 +1,330 @@
+"""Bad input is refused before any work with a ValueError that names what is wrong and
+what is allowed, and a scene with bad input writes nothing; and the run guard: a NaN,
+a negative height or a mass drift stops a run with an error naming the tap, and the
+last good checkpoint stays."""
+from __future__ import annotations
+
+import json
+import math
+import textwrap
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import taichi_heaplets as th
+from taichi_heaplets import cli
+from taichi_heaplets.recorders import list_snapshots, read_checkpoint
+from taichi_heaplets.runner import CHECKPOINT, SNAPSHOTS, STATUS_FILE, resume_run, start_run
+from taichi_heaplets.scene import SceneError, load_scene
+from taichi_heaplets.simulation import MAX_MASS
+
+SCENE = """
+name = "tiny"
+[lattice]
+size = 8
+[model]
+tapping_intensity = 12.0
+[backend]
+arch = "cpu"
+[run]
+seed = 4
+taps = 6
+progress = false
+[record.metrics]
+every = 1
+[record.snapshots]
+every = 1
+"""
+
+
+@pytest.fixture
+def scene_file(tmp_path):
+    path = tmp_path / "tiny.toml"
+    path.write_text(textwrap.dedent(SCENE))
+    return path
+
+
+def heaplets(*args) -> int:
+    return cli.main([str(a) for a in args])
+
+
+# ---------------------------------------------------------------- parameters
+@pytest.mark.parametrize("kwargs, message", [
+    ({"hop_scale": -0.1}, "hop_scale (xi) = -0.1 is out of range; allowed: [0, inf]"),
+    ({"screening": -1}, "screening (p) = -1 is out of range; allowed: [0, inf]"),
+    ({"avalanche_rate": 0}, "avalanche_rate (eta) = 0 is out of range; allowed: (0, inf]"),
+    ({"avalanche_rate": -1e-9}, "avalanche_rate (eta) = -1e-09 is out of range; allowed: (0, inf]"),
+    ({"angle_of_repose": 0.0}, "angle_of_repose (theta_c) = 0.0 is out of range; allowed: (0, 1.5708)"),
+    ({"angle_of_repose": math.pi / 2},
+     "angle_of_repose (theta_c) = 1.5707963267948966 is out of range; allowed: (0, 1.5708)"),
+    ({"angle_of_repose": -0.3}, "angle_of_repose (theta_c) = -0.3 is out of range; allowed: (0, 1.5708)"),
+    ({"angle_of_repose": float("nan")}, "angle_of_repose (theta_c) must be finite, got nan"),
+    ({"hop_scale": float("inf")}, "hop_scale (xi) must be finite, got inf"),
+    ({"tapping_intensity": -1}, "tapping_intensity (A) = -1 is out of range; allowed: [0, inf]"),
+])
+def test_model_parameters(kwargs, message):
+    args = {"tapping_intensity": 1.0, **kwargs}
+    with pytest.raises(ValueError) as e:
+        th.ModelParams(**args)
+    assert str(e.value) == message
+
+
+@pytest.mark.parametrize("kwargs, message", [
+    ({"slope_tolerance": 0}, "slope_tolerance = 0 is out of range; allowed: (0, inf]"),
+    ({"slope_tolerance": -1e-3}, "slope_tolerance = -0.001 is out of range; allowed: (0, inf]"),
+    ({"dt_safety": 0}, "dt_safety = 0 is out of range; allowed: (0, 3]"),
+    ({"check_interval": 0}, "check_interval = 0 is out of range; allowed: integers in [1, 256]"),
+    ({"max_iterations": 0}, "max_iterations = 0 is out of range; allowed: integers in [1, inf]"),
+])
+def test_solver_parameters(kwargs, message):
+    with pytest.raises(ValueError) as e:
+        th.SolverParams(**kwargs)
+    assert str(e.value) == message
+
+
+# ---------------------------------------------------------------- lattices and heights
+@pytest.mark.parametrize("shape, message", [
+    ((0, 8), "shape[0] (N) = 0 is out of range; allowed: integers in [1, 32768]"),
+    ((8, -2), "shape[1] (M) = -2 is out of range; allowed: integers in [1, 32768]"),
+    (0, "shape[0] (N) = 0 is out of range; allowed: integers in [1, 32768]"),
+    ((8, 8, 8), "shape = (8, 8, 8) is not allowed; give (N, M) or N, with N, M >= 1"),
+    ((8.5, 8), "shape[0] (N) must be an integer, got 8.5"),
+])
+def test_lattice_sizes(shape, message):
+    with pytest.raises(ValueError) as e:
+        th.Simulation(shape, th.ModelParams(tapping_intensity=1.0))
+    assert str(e.value) == message
+
+
+def bad(value, at=(2, 3), shape=(8, 8), dtype=np.float64):
+    a = np.ones(shape, dtype)
+    a[at] = value
+    return a
+
+
+@pytest.mark.parametrize("field, message", [
+    (bad(np.nan), "heights: 1 non-finite value(s), first nan at (2, 3); heights must be finite and >= 0"),
+    (bad(np.inf, (7, 0)), "heights: 1 non-finite value(s), first inf at (7, 0); heights must be finite and >= 0"),
+    (bad(-np.inf), "heights: 1 non-finite value(s), first -inf at (2, 3); heights must be finite and >= 0"),
+    (bad(-0.5, (0, 5)), "heights: 1 negative value(s), first -0.5 at (0, 5); heights must be >= 0"),
+    (bad(-3, dtype=np.int32), "heights: 1 negative value(s), first -3 at (2, 3); heights must be >= 0"),
+    (np.ones((8, 6)), "heights: shape (8, 6) does not match the lattice; expected (8, 8)"),
+    (np.ones(64), "heights: shape (64,) does not match the lattice; expected (8, 8)"),
+    (np.ones((8, 8), bool), "heights: dtype bool is not allowed; give a real or integer array"),
+    (np.ones((8, 8), np.float16), "heights: dtype float16 is not allowed; give a real or integer array"),
+    (np.ones((8, 8), complex), "heights: dtype complex128 is not allowed; give a real or integer array"),
+    (np.full((8, 8), "1"), "heights: dtype <U1 is not allowed; give a real or integer array"),
+    (np.full((8, 8), 2.0 ** 25), f"heights: total mass 2.147e+09 grains exceeds the allowed {MAX_MASS:.4g} "
+                                 "per replica (the range of the exact fixed-point scatter)"),
+])
+def test_heights(field, message):
+    with pytest.raises(ValueError) as e:
+        th.Simulation((8, 8), th.ModelParams(tapping_intensity=1.0), initial=field)
+    assert str(e.value) == message
+
+
+def test_replaced_heights_are_checked_before_the_field_changes():
+    sim = th.Simulation((8, 8), th.ModelParams(tapping_intensity=1.0), seed=3)
+    before = sim.heights()
+    with pytest.raises(ValueError, match="first nan at"):
+        sim.set_heights(bad(np.nan))
+    np.testing.assert_array_equal(sim.heights(), before)
+    assert sim.k == 0
+
+
+def test_a_batch_needs_one_field_or_one_per_replica():
+    with pytest.raises(ValueError) as e:
+        th.Simulation((8, 8), th.ModelParams(tapping_intensity=1.0), replicas=2, initial=np.ones((3, 8, 8)))
+    assert str(e.value) == "heights: shape (3, 8, 8) does not match the lattice; expected (2, 8, 8)"
+
+
+def test_accuracy_problem_checks_its_initial_state():
+    from taichi_heaplets.accuracy import Problem
+    with pytest.raises(ValueError) as e:
+        Problem("p", (8, 8), th.ModelParams(1.0), 0, bad(np.nan), taps=2)
+    assert str(e.value) == "initial: 1 non-finite value(s), first nan at (2, 3); heights must be finite and >= 0"
+    with pytest.raises(ValueError) as e:
+        Problem("p", (8, 8), th.ModelParams(1.0), 0, np.ones((8, 8)), taps=0)
+    assert str(e.value) == "taps = 0 is out of range; allowed: integers >= 1"
+
+
+# ---------------------------------------------------------------- scenes and the command
+@pytest.mark.parametrize("override, message", [
+    ("model.hop_scale=-1", "[model] hop_scale (xi) = -1 is out of range; allowed: [0, inf]"),
+    ("model.screening=-0.5", "[model] screening (p) = -0.5 is out of range; allowed: [0, inf]"),
+    ("model.avalanche_rate=0", "[model] avalanche_rate (eta) = 0 is out of range; allowed: (0, inf]"),
+    ("model.angle_of_repose=0", "[model] angle_of_repose (theta_c) = 0 is out of range; allowed: (0, 1.5708)"),
+    ("model.angle_of_repose=1.6", "[model] angle_of_repose (theta_c) = 1.6 is out of range; allowed: (0, 1.5708)"),
+    ("model.hop_scale=nan", "[model] hop_scale (xi) must be finite, got nan"),
+    ("solver.slope_tolerance=0", "[solver] slope_tolerance = 0 is out of range; allowed: (0, inf]"),
+    ("solver.slope_tolerance=-1e-3", "[solver] slope_tolerance = -0.001 is out of range; allowed: (0, inf]"),
+    ("lattice.size=0", "[lattice] size = 0 is out of range; allowed: integers in [1, 32768]"),
+    ("lattice.size=-4", "[lattice] size = -4 is out of range; allowed: integers in [1, 32768]"),
+    ("lattice.size=[8,0]", "[lattice] size[1] = 0 is out of range; allowed: integers in [1, 32768]"),
+])
+def test_bad_scene_values_stop_the_command_before_it_writes(scene_file, tmp_path, capsys, override, message):
+    out = tmp_path / "never"
+    assert heaplets("run", scene_file, "-o", out, "--set", override) == 2
+    assert capsys.readouterr().err == f"heaplets: error: {scene_file}: {message}\n"
+    assert not out.exists()
+    # the same through the library: SceneError is a ValueError
+    key, _, value = override.partition("=")
+    with pytest.raises(ValueError) as e:
+        load_scene(scene_file, {key: __import__("tomllib").loads(f"v = {value}")["v"]})
+    assert isinstance(e.value, SceneError) and str(e.value) == f"{scene_file}: {message}"
+
+
+@pytest.mark.parametrize("name, array, message", [
+    ("nan.npy", bad(np.nan), "heights must be finite real numbers >= 0"),
+    ("inf.npy", bad(np.inf), "heights must be finite real numbers >= 0"),
+    ("negative.npy", bad(-1.0), "heights must be finite real numbers >= 0"),
+    ("complex.npy", np.ones((8, 8), complex), "heights must be finite real numbers >= 0"),
+    ("wide.npy", np.ones((8, 6)), "holds an array of shape (8, 6); the lattice needs (8 x 8)"),
+])
+def test_bad_initial_file_stops_the_command_before_it_writes(scene_file, tmp_path, capsys, name, array, message):
+    np.save(tmp_path / name, array)
+    scene_file.write_text(scene_file.read_text() + f'\n[initial]\nkind = "file"\npath = "{name}"\n')
+    out = tmp_path / "never"
+    assert heaplets("run", scene_file, "-o", out) == 2
+    err = capsys.readouterr().err
+    sep = ": " if message.startswith("heights") else " "
+    assert err == f"heaplets: error: {scene_file}: [initial] path = {str(tmp_path / name)!r}{sep}{message}\n"
+    assert not out.exists()
+
+
+def test_accuracy_command_refuses_bad_input_before_it_writes(scene_file, tmp_path, capsys):
+    out = tmp_path / "never"
+    assert heaplets("accuracy", scene_file, "-o", out, "--set", "model.avalanche_rate=-1") == 2
+    assert capsys.readouterr().err == (f"heaplets: error: {scene_file}: [model] avalanche_rate (eta) = -1 is out "
+                                       "of range; allowed: (0, inf]\n")
+    assert heaplets("accuracy", "-o", out, "--size", "0") == 1
+    assert capsys.readouterr().err == "heaplets: error: --size = 0 is out of range; allowed: integers >= 1\n"
+    assert not out.exists()
+
+
+# ---------------------------------------------------------------- the run guard
+def corrupt_after_step(sim, k, change):
+    """Make tap ``k`` of ``sim`` end with ``change`` applied to its field, as a faulty
+    kernel would (the field is written behind set_heights' checks)."""
+    step = sim.step
+
+    def faulty():
+        out = step()
+        if sim.k == k:
+            a = sim._n.to_numpy()
+            change(a)
+            sim._n.from_numpy(a)
+        return out
+
+    sim.step = faulty
+
+
+def put(value, at=(0, 1, 2)):
+    def change(a):
+        a[at] = value
+    return change
+
+
+def add_mass(fraction):
+    def change(a):
+        a[0, 0, 0] += fraction * a[0].astype(np.float64).sum()
+    return change
+
+
+@pytest.mark.parametrize("change, message", [
+    (put(np.nan), "tap k = 3: 1 non-finite height(s) in replica 0"),
+    (put(np.inf), "tap k = 3: 1 non-finite height(s) in replica 0"),
+    (put(-2.0), "tap k = 3: negative height -2 in replica 0"),
+    (add_mass(0.01), "tap k = 3: relative mass drift 0.01 in replica 0 exceeds 0.001"),
+])
+def test_guard_names_the_tap(change, message):
+    sim = th.Simulation((12, 12), th.ModelParams(tapping_intensity=12.0), seed=2)
+    corrupt_after_step(sim, 3, change)
+    with pytest.raises(th.SimulationError) as e:
+        sim.run(taps=6)
+    assert str(e.value) == message
+    assert sim.k == 3
+
+
+def test_guard_names_the_replica_of_a_batch():
+    sim = th.Simulation((12, 12), th.ModelParams(tapping_intensity=12.0), seed=2, replicas=3)
+    corrupt_after_step(sim, 2, put(np.nan, at=(1, 4, 4)))
+    with pytest.raises(th.SimulationError) as e:
+        sim.run(taps=4)
+    assert str(e.value) == "tap k = 2: 1 non-finite height(s) in replica 1"
+
+
+def test_guard_threshold_on_mass_drift():
+    """float32 round-off moves about 1e-9 of the mass a tap; a threshold below that trips
+    on the first tap, the default (1e-3) does not, and a disabled guard lets a NaN pass."""
+    sim = th.Simulation((16, 16), th.ModelParams(tapping_intensity=12.0), seed=5)
+    with pytest.raises(th.SimulationError, match=r"^tap k = 1: relative mass drift [0-9.e+-]+ in replica 0 "
+                                                 r"exceeds 1e-15$"):
+        sim.run(taps=3, guard=th.Guard(mass_drift=1e-15))
+    sim = th.Simulation((16, 16), th.ModelParams(tapping_intensity=12.0), seed=5)
+    assert len(sim.run(taps=3, guard=th.Guard())["k"]) == 3
+    corrupt_after_step(sim, 4, put(np.nan))
+    history = sim.run(taps=2, guard=th.Guard(enabled=False))
+    assert np.isnan(sim.heights()).any() and list(history["k"]) == [4, 5]
+
+
+def test_guard_default_threshold_in_float64(f64):
+    sim = th.Simulation((12, 12), th.ModelParams(tapping_intensity=12.0), seed=2)
+    corrupt_after_step(sim, 2, add_mass(1e-8))
+    with pytest.raises(th.SimulationError) as e:
+        sim.run(taps=3)
+    assert str(e.value) == "tap k = 2: relative mass drift 1e-08 in replica 0 exceeds 1e-09"
+
+
+class FaultAt:
+    """A recorder that, from ``initialize`` on, makes tap ``k`` end with a NaN (a faulty
+    kernel); it records nothing itself."""
+
+    def __init__(self, k):
+        self.k = k
+
+    def initialize(self, sim):
+        corrupt_after_step(sim, self.k, put(np.nan))
+
+    def due(self, k):
+        return False
+
+    def handle(self, sim, record):
+        pass
+
+    def finalize(self, sim):
+        pass
+
+
+def test_guard_stops_a_run_folder_and_the_last_good_snapshot_stays(scene_file, tmp_path):
+    out = tmp_path / "run"
+    with pytest.raises(th.SimulationError) as e:
+        start_run(load_scene(scene_file), out, extra_recorders=[FaultAt(4)])
+    assert str(e.value) == "tap k = 4: 1 non-finite height(s) in replica 0"
+    status = json.loads((out / STATUS_FILE).read_text())
+    assert status["status"] == "failed" and "tap k = 4" in status["error"]
+    snaps = list_snapshots(out / SNAPSHOTS)
+    assert [k for k, _ in snaps] == [0, 1, 2, 3]          # nothing written for the bad tap
+    state, _, _ = read_checkpoint(snaps[-1][1])
+    assert state["k"] == 3 and np.isfinite(state["heights"]).all()
+    assert not (out / CHECKPOINT).exists()
+    # resuming continues from the good snapshot (the fault is gone) to the end
+    result = resume_run(out)
+    assert result.status == "completed" and result.k == 6
+    assert np.isfinite(read_checkpoint(out / CHECKPOINT)[0]["heights"]).all()
+
+
+def test_guard_leaves_the_checkpoint_of_an_earlier_segment(scene_file, tmp_path):
+    scene_file.write_text(scene_file.read_text().replace("every = 1\n", "every = 100\n")
+                          .replace("[record.snapshots]\nevery = 100", "[record.snapshots]\nat = [1]"))
+    out = tmp_path / "run"
+    first = start_run(load_scene(scene_file, {"run.taps": 2}), out)
+    assert first.status == "completed" and read_checkpoint(out / CHECKPOINT)[0]["k"] == 2
+    before = (out / CHECKPOINT).read_bytes()
+    with pytest.raises(th.SimulationError, match=r"^tap k = 4: 1 non-finite height"):
+        resume_run(out, taps=6, extra_recorders=[FaultAt(4)])
+    assert (out / CHECKPOINT).read_bytes() == before
+    assert json.loads((out / STATUS_FILE).read_text())["status"] == "failed"
+    result = resume_run(out, taps=6)
+    assert result.status == "completed" and result.k == 6
