@@ -1,45 +1,131 @@
-"""Every script in demos/ runs headless in a short form.
-
-``SHORT_FORMS`` maps each demo to the arguments of its short form and to the files it
-must write ({tmp} is a fresh folder). A demo missing from the table fails
-``test_every_demo_has_a_short_form``.
-"""
+"""Every script in demos/ runs headless in a short form and writes what it says."""
 from __future__ import annotations
 
+import csv
 import importlib.util
+import math
 from pathlib import Path
 
+import numpy as np
 import pytest
 
-DEMOS_DIR = Path(__file__).parent.parent / "demos"
-HELPER_MODULES = {"common.py"}          # shared code of the demos, not a demo
-
-SHORT_FORMS: dict[str, tuple[list[str], list[str]]] = {
-    "coarsening.py": (["--arch", "cpu", "--headless", "--size", "16", "--taps", "3", "-o", "{tmp}/demo.gif"],
-                      ["demo.gif"]),
-    "performance.py": (["--quick", "--arch", "cpu", "--out", "{tmp}"],
-                       ["perf_tap_vs_N.png", "perf_iterations_vs_k.png", "data/performance.json"]),
-}
+DEMOS = Path(__file__).parent.parent / "demos"
+FIGURE_DEMOS = ("fig1", "fig2", "fig3", "fig4", "peak_rules", "finite_size")
 
 
-def load(path: Path):
-    spec = importlib.util.spec_from_file_location(f"demo_{path.stem}", path)
+def load(name: str):
+    path = DEMOS / f"{name}.py"
+    spec = importlib.util.spec_from_file_location(f"demo_{name}", path)
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     return module
 
 
-def test_every_demo_has_a_short_form():
-    demos = {p.name for p in DEMOS_DIR.glob("*.py")} - HELPER_MODULES
-    tested_elsewhere = {"accuracy.py", "fig1.py", "fig2.py", "fig3.py", "fig4.py", "finite_size.py",
-                        "readings.py", "peak_rules.py"}
-    assert demos - set(SHORT_FORMS) - tested_elsewhere == set()
+def rows(path: Path) -> list[dict[str, str]]:
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
 
 
-@pytest.mark.parametrize("name", sorted(SHORT_FORMS))
-def test_demo_runs_headless(name, tmp_path):
-    args, outputs = SHORT_FORMS[name]
-    args = [a.replace("{tmp}", str(tmp_path)) for a in args]
-    assert load(DEMOS_DIR / name).main(args) == 0
-    for out in outputs:
-        assert (tmp_path / out).stat().st_size > 0, out
+def finite(rs, *cols) -> bool:
+    return all(math.isfinite(float(r[c])) for r in rs for c in cols)
+
+
+def png(path: Path) -> bool:
+    return path.is_file() and path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+@pytest.fixture(scope="module")
+def out(tmp_path_factory):
+    """One output folder for the quick demos, so the later ones reuse the quick ensemble."""
+    return tmp_path_factory.mktemp("demos")
+
+
+def quick(name: str, out: Path, *extra: str) -> int:
+    return load(name).main(["--quick", "--threads", "1", "--out", str(out), *extra])
+
+
+def test_every_demo_is_tested():
+    scripts = {p.stem for p in DEMOS.glob("*.py")} - {"common", "coarsening"}
+    assert scripts == set(FIGURE_DEMOS)
+
+
+def test_coarsening_runs_headless(tmp_path, capsys):
+    movie = tmp_path / "demo.gif"
+    assert load("coarsening").main(["--arch", "cpu", "--headless", "--size", "16", "--taps", "3",
+                                    "-o", str(movie)]) == 0
+    assert movie.stat().st_size > 0 and "(4 frames)" in capsys.readouterr().out
+
+
+def test_fig4_quick(out):
+    assert quick("fig4", out) == 0
+    assert png(out / "fig4.png")
+    rs = rows(out / "data" / "fig4_z.csv")
+    assert [float(r["A"]) for r in rs] == [5.0, 8.0, 12.0]
+    assert all(0.0 <= float(r["pattern_fraction"]) <= 1.0 for r in rs)
+    assert all(r["status"] in ("ok", "no_takeoff", "window_too_short") for r in rs)
+    assert finite(rs, "V_end") and all(int(r["runs"]) == 2 for r in rs)
+    # the ensemble file holds one curve per replica and tap, all finite and positive
+    with np.load(out / "data" / "ensemble_80.npz") as z:
+        assert z["V"].shape == (12, 6) and np.isfinite(z["V"]).all() and (z["V"] > 0).all()
+        assert np.allclose(z["nbar"], z["nbar"][0], rtol=0.2)
+
+
+def test_fig4_reuses_a_saved_ensemble(out, capsys):
+    assert quick("fig4", out) == 0
+    assert "loaded" in capsys.readouterr().err
+
+
+def test_fig3_quick(out):
+    assert quick("fig3", out) == 0
+    assert png(out / "fig3.png")
+    rs = rows(out / "data" / "fig3_curves.csv")
+    assert set(rs[0]) == {"A", "N", "k", "V_mean", "V_p16", "V_p84"}
+    assert finite(rs, "V_mean", "V_p16", "V_p84")
+    assert all(float(r["V_p16"]) <= float(r["V_p84"]) for r in rs)
+    assert {int(r["N"]) for r in rs} == {16, 24}
+    shift = rows(out / "data" / "fig3_shift.csv")
+    assert math.isfinite(float(shift[-1]["shift_vs_small"]))
+
+
+def test_fig1_quick(out):
+    assert quick("fig1", out) == 0
+    assert png(out / "fig1.png") and png(out / "fig1_readings.png")
+    rs = rows(out / "data" / "fig1_metrics.csv")
+    assert {(r["scene"], r["reading"]) for r in rs} == {
+        (s, r) for s in ("fig1_ridges_A6", "fig1_heaplets_A16.8") for r in ("figures", "printed")}
+    assert finite(rs, "V", "l")
+    with np.load(out / "data" / "fig1_fields.npz") as z:
+        # both intensities start from the same initial state
+        assert np.array_equal(z["fig1_ridges_A6_figures_k0"], z["fig1_heaplets_A16.8_figures_k0"])
+    for name in ("fig1_ridges_A6", "fig1_heaplets_A16.8"):
+        assert (out / "movies" / f"{name}.mp4").stat().st_size > 0
+
+
+def test_fig2_quick(out):
+    assert quick("fig2", out) == 0
+    assert png(out / "fig2.png")
+    rs = rows(out / "data" / "fig2_metrics.csv")
+    mass = np.array([float(r["mass_left"]) + float(r["mass_right"]) for r in rs])
+    assert np.allclose(mass, mass[0], rtol=1e-4)      # the layer keeps its grains
+    assert (out / "movies" / "fig2_merge_A16.mp4").stat().st_size > 0
+
+
+def test_peak_rules_quick(out):
+    assert quick("peak_rules", out) == 0
+    assert png(out / "peak_rules.png")
+    rs = rows(out / "data" / "peak_rules.csv")
+    assert {(r["peak_rule"], float(r["A"])) for r in rs} == {
+        (p, a) for p in ("nearest", "window", "ascent") for a in (5.0, 8.0)}
+    assert finite(rs, "V_end")
+
+
+def test_finite_size_quick(out):
+    assert quick("finite_size", out) == 0
+    assert png(out / "finite_size.png")
+    rs = rows(out / "data" / "finite_size_Ac.csv")
+    assert [int(r["N"]) for r in rs] == [12, 16]
+    assert finite(rs, "predicted")
+    runs = rows(out / "data" / "finite_size_runs.csv")
+    assert {r["pattern"] for r in runs} <= {"0", "1"}
+    curves = rows(out / "data" / "finite_size_curves.csv")
+    assert finite(curves, "V_mean", "l_mean")

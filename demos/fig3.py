@@ -1,0 +1,113 @@
+"""Fig. 3 of Goh & Jacobs: log-log V against k for A = 14.4, 16.0, 17.6, 18.0 on
+80 x 80 (the mean of 10 runs each, with their spread), and A = 17.6 on 120 x 120
+(5 runs), with the saturation shift Delta log10 V between the two lattices (the
+paper: 0.360 measured, 2 log10(120/80) = 0.352 expected).
+
+    python demos/fig3.py              # 80 x 80 from the shared ensemble, 120 x 120 for 100 taps
+    python demos/fig3.py --taps2 200  # a longer 120 x 120 run
+    python demos/fig3.py --quick      # 16 and 24 sites a side, 12 taps (seconds)
+
+The 80 x 80 curves are those of the ensemble of Fig. 4 (``common.ensemble``: all A
+and seeds in one batched Simulation, saved in OUT/data/ensemble_80.npz and reused).
+The saturation level of a curve is the mean of its ensemble mean <V> over the last
+``--late`` taps; the curve is called saturated when ``analysis.find_crossovers``
+says so (the late slope is below a quarter of z). Writes OUT/fig3.png,
+OUT/data/fig3_curves.csv (k, mean V and its 16/84 % spread per curve) and
+OUT/data/fig3_shift.csv.
+"""
+from __future__ import annotations
+
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import common  # noqa: E402
+
+STYLE = {14.4: dict(ls=":", color="C0"), 16.0: dict(ls="-.", color="C1"), 17.6: dict(ls="--", color="C2"),
+         18.0: dict(ls="-", color="k")}
+
+
+def curves(ctx, args) -> tuple[list[dict], dict]:
+    from taichi_heaplets.analysis import find_crossovers
+    N2 = 24 if ctx.quick else 120
+    taps2 = 12 if ctx.quick else args.taps2
+    A2 = 12.0 if ctx.quick else 17.6
+    big = common.run_ensemble(ctx, ctx.data / f"fig3_{N2}.npz", N2, [A2] * 5, [101 + i for i in range(5)], taps2)
+    data = common.ensemble(ctx, saved_only=args.saved_only)
+    out = []
+    for d, label_N in ((data, int(data["N"])), (big, N2)):
+        k = np.asarray(d["k"], dtype=float)
+        for a, idx in common.groups(d):
+            if label_N == int(data["N"]) and not ctx.quick and a not in common.FIG3_A:
+                continue
+            if ctx.quick and label_N == int(data["N"]) and a == 5.0:
+                continue
+            V = d["V"][:, idx]
+            late = min(args.late, len(k))
+            cr = find_crossovers(V.T, k)
+            out.append(dict(A=a, N=label_N, runs=idx.size, k=k, mean=V.mean(axis=1),
+                            lo=np.percentile(V, 16, axis=1), hi=np.percentile(V, 84, axis=1),
+                            sat=float(V.mean(axis=1)[-late:].mean()), saturated=cr.saturated,
+                            k_sat=cr.k_saturation, k_on=cr.k_onset))
+    return out, big
+
+
+def plot(cs: list[dict], shift: float, path: Path, quick: bool) -> None:
+    plt = common.pyplot()
+    fig, ax = plt.subplots(figsize=(6.4, 4.8))
+    for c in cs:
+        st = dict(STYLE.get(c["A"], dict(ls="-", color="C4")))
+        lab = f"A = {c['A']:g}, {c['N']}x{c['N']}, {c['runs']} runs"
+        if c["N"] != cs[0]["N"]:
+            st.update(marker="o", ms=3, markevery=0.05)
+        ax.plot(c["k"], c["mean"], label=lab, lw=1.4, **st)
+        ax.fill_between(c["k"], c["lo"], c["hi"], color=st["color"], alpha=0.12, lw=0)
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_xlabel("taps k")
+    ax.set_ylabel("V = l$^3$ (mean over runs; band: 16-84 % of runs)")
+    ttl = "V against k, xi = 0.2207" + (f";  saturation shift $\\Delta\\log_{{10}}V$ = {shift:.3f}"
+                                       if math.isfinite(shift) else "")
+    ax.set_title(ttl, fontsize=10)
+    ax.legend(fontsize=8, loc="upper left")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = common.parser(__doc__)
+    p.add_argument("--taps2", type=int, default=100, help="taps of the 120 x 120 runs (100)")
+    p.add_argument("--saved-only", action="store_true",
+                   help="use the 80 x 80 ensemble as far as it is saved; never run it")
+    p.add_argument("--late", type=int, default=10, help="taps at the end that give the saturation level (10)")
+    args = p.parse_args(argv)
+    ctx = common.Context(args)
+    cs, _ = curves(ctx, args)
+    Aref = cs[-1]["A"]
+    small = [c for c in cs if c["A"] == Aref and c["N"] != cs[-1]["N"]]
+    shift = math.log10(cs[-1]["sat"] / small[0]["sat"]) if small else math.nan
+    expected = 2 * math.log10(cs[-1]["N"] / small[0]["N"]) if small else math.nan
+    rows = []
+    for c in cs:
+        for i, kk in enumerate(c["k"]):
+            rows.append([c["A"], c["N"], int(kk), c["mean"][i], c["lo"][i], c["hi"][i]])
+    common.write_csv(ctx.data / "fig3_curves.csv", ("A", "N", "k", "V_mean", "V_p16", "V_p84"), rows)
+    common.write_csv(ctx.data / "fig3_shift.csv",
+                     ("A", "N", "runs", "V_sat", "saturated", "k_onset", "k_saturation", "shift_vs_small",
+                      "expected_2dlog10L"),
+                     [[c["A"], c["N"], c["runs"], c["sat"], c["saturated"], c["k_on"] or math.nan,
+                       c["k_sat"] or math.nan, shift if c is cs[-1] else math.nan,
+                       expected if c is cs[-1] else math.nan] for c in cs])
+    plot(cs, shift, ctx.out / "fig3.png", ctx.quick)
+    ctx.log(f"saturation shift {shift:.3f} (expected {expected:.3f}); "
+            + "; ".join(f"A={c['A']:g} N={c['N']}: V_sat={c['sat']:.1f} saturated={c['saturated']}" for c in cs))
+    print(f"wrote {ctx.out / 'fig3.png'}, {ctx.data / 'fig3_curves.csv'} and {ctx.data / 'fig3_shift.csv'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
