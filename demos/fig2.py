@@ -1,6 +1,7 @@
 """Fig. 2 of Goh & Jacobs: two touching heaplets at A = 16.0 (xi = 0.2207) merge, the
-smaller drawn into the larger along the neck between them; panels at k = 15, 30, 50
-(and the start).
+smaller drawn into the larger along the neck between them; panels at the paper's
+k = 15, 30, 50, at the start and at k = 2, 4, 7, 10 (here the merger is under way
+from the first taps).
 
     python demos/fig2.py            # 80 x 80, 50 taps (about 1 min on 2 cores)
     python demos/fig2.py --quick    # 20 x 20, 6 taps (seconds)
@@ -31,7 +32,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--runs", type=Path, default=common.ROOT / "runs" / "fig2", help="run folder parent (runs/fig2)")
     args = p.parse_args(argv)
     ctx = common.Context(args)
-    taps = [0, 2, 4, 6] if ctx.quick else [0, 15, 30, 50]
+    taps = [0, 2, 4, 6] if ctx.quick else [0, 2, 4, 7, 10, 15, 30, 50]
     size = 20 if ctx.quick else 80
     runs = args.runs if not ctx.quick else ctx.data / "runs_fig2"
     over = {"backend.arch": args.arch, "backend.threads": args.threads, "backend.precision": "f32",
@@ -58,13 +59,14 @@ def main(argv: list[str] | None = None) -> int:
     np.savez_compressed(ctx.data / "fig2_fields.npz", taps=np.array(taps), **{f"k{k}": fields[k] for k in taps})
 
     plt = common.pyplot()
-    fig, axes = plt.subplots(1, len(taps), figsize=(2.5 * len(taps) + 0.6, 2.9))
+    fig, axes = plt.subplots(1, len(taps), figsize=(2.1 * len(taps) + 0.6, 2.6))
     hi = max(float(f.max()) for f in fields.values())
     for j, (ax, k) in enumerate(zip(axes, taps)):
         im = ax.imshow(fields[k], cmap="viridis", vmin=0, vmax=hi, interpolation="nearest")
         ax.set_xticks([])
         ax.set_yticks([])
-        ax.set_title(f"({'abcd'[j]}) k = {k}" if k else "start (relaxed)", fontsize=9)
+        ax.set_title((f"k = {k}" + (" (paper's a-c)" if k in (15, 30, 50) and not ctx.quick else ""))
+                     if k else "start (relaxed)", fontsize=9)
     fig.colorbar(im, ax=list(axes), fraction=0.02, pad=0.01, label="n")
     fig.suptitle(f"Two touching heaplets merging, A = 16.0, xi = 0.2207, {size}x{size}", fontsize=10)
     fig.savefig(ctx.out / "fig2.png", dpi=110, bbox_inches="tight")
