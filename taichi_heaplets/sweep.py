@@ -949,8 +949,9 @@ def summarize(sweep: Sweep, table: dict[str, list[Any]], failures: Iterable[Fail
         if c is not None:
             V, k = c["V"], c["k"]
             n = V.shape[0]
-            row.update(runs=n, taps=int(k[-1]) if k.size else 0, V_final_mean=float(V[:, -1].mean()) if k.size else None,
-                       V_final_std=float(V[:, -1].std(ddof=1 if n > 1 else 0)) if k.size else None)
+            if k.size:
+                row.update(runs=n, taps=int(k[-1]), V_final_mean=float(V[:, -1].mean()),
+                           V_final_std=float(V[:, -1].std(ddof=1 if n > 1 else 0)))
             try:
                 fit = analysis.fit_ensemble(V, k) if n > 1 else analysis.fit_power_law(V[0], k)
                 row.update(fit_status=fit.status, fit_method=fit.method, note=fit.note)
@@ -993,8 +994,6 @@ def format_summary(sweep: Sweep, result: SweepResult) -> str:
 
 # ====================================================================== the command
 def add_parser(sub):
-    import argparse
-
     from .commands import ARCH_CHOICES, add_progress_flags
     p = sub.add_parser("sweep", help="run a parameter sweep (every combination of the axes, many seeds)",
                        description="Run every combination of a sweep file's axes as a metrics-only run, on a "
@@ -1002,8 +1001,7 @@ def add_parser(sub):
                                    "(--serial). Each result is written as soon as it is done; running the "
                                    "sweep again skips the finished runs and retries the failed ones. Writes "
                                    "results.csv (V(k) of every run), mean_curves.csv and summary.csv (z ± error "
-                                   "per parameter point) and prints the summary.",
-                       formatter_class=argparse.RawDescriptionHelpFormatter)
+                                   "per parameter point) and prints the summary.")
     p.add_argument("sweep", type=Path, help="the sweep file (e.g. assets/sweeps/small.toml)")
     p.add_argument("-o", "--output", type=Path, metavar="DIR", help="the sweep folder (default: sweeps/<name>)")
     where = p.add_mutually_exclusive_group()
@@ -1017,14 +1015,15 @@ def add_parser(sub):
     p.add_argument("--threads", type=int, metavar="T", help="CPU threads of each run (overrides [tasks] threads)")
     p.add_argument("--batch", type=int, metavar="B",
                    help="runs that differ only in A and seed share one Simulation, up to B of them "
-                        "(overrides [tasks] batch; the results are the same)")
+                        "(overrides [tasks] batch; each run gives the field it gives alone)")
     p.add_argument("--runs", type=int, metavar="R", help="runs (seeds) per parameter point, for every grid")
     p.add_argument("--arch", choices=ARCH_CHOICES, help="the backend of every run (overrides backend.arch)")
     p.add_argument("--precision", choices=("f32", "f64"), help="overrides backend.precision")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="set a scene key of the base, e.g. --set run.taps=20 (axes still win; repeat for more)")
     p.add_argument("--retries", type=int, default=2, metavar="N",
-                   help="times a run is given to another worker when its worker dies (default 2)")
+                   help="times a run is given to another worker when its worker dies (the local cluster's "
+                        "allowed-failures; an existing cluster keeps its own) (default 2)")
     p.add_argument("--force", action="store_true", help="run again the runs that already have a result")
     p.add_argument("--list", action="store_true", help="list the runs and whether each is done; run nothing")
     add_progress_flags(p)

@@ -170,13 +170,14 @@ def test_serial_sweep_writes_each_result_at_once_and_reruns_only_what_is_missing
     (out / "runs" / gone).unlink()
     assert cli.main(["sweep", str(path), "-o", str(out), "--serial", "--progress"]) == 0
     cap = capsys.readouterr()
-    assert "1/1" in cap.err and "sweep grid: 4 of 4 runs done (1 computed now, 3 already done, 0 failed)" in cap.out
+    assert "1/1" in cap.err and "|" in cap.err and "sweep grid: 4 of 4 runs done (1 computed now, 3 already done, 0 failed)" in cap.out
     after = result_files(out)
     assert set(after) == set(before)
     assert [n for n in after if after[n] != before.get(n)] == [gone]
     assert cli.main(["sweep", str(path), "-o", str(out), "--serial"]) == 0
     cap = capsys.readouterr()
-    assert "(0 computed now, 4 already done" in cap.out and "/" not in cap.err.replace(str(tmp_path), "")
+    assert "(0 computed now, 4 already done" in cap.out
+    assert not any(bar in cap.err for bar in ("run/s", "s/run", "|"))      # no bar off a terminal
     summary = sw.read_table(out / "summary.csv")
     assert list(summary["A"]) == [12.0, 16.0] and list(summary["runs"]) == [2, 2]
     curves = sw.read_table(out / "mean_curves.csv")
@@ -224,6 +225,19 @@ def test_batched_runs_give_the_table_of_separate_runs(tmp_path, monkeypatch):
     assert retried.exit_code == 0 and retried.done == 4
     assert table_without_seconds(tmp_path / "retried" / "results.csv") == \
         table_without_seconds(tmp_path / "alone" / "results.csv")
+
+
+def test_tables_are_written_as_parquet_too_when_pyarrow_is_there(tmp_path):
+    pq = pytest.importorskip("pyarrow.parquet")
+    out = tmp_path / "out"
+    sw.run_sweep(sw.load_sweep(write(tmp_path, GRID)), out, serial=True, progress=False)
+    for name in ("results", "mean_curves", "summary"):
+        t = pq.read_table(out / f"{name}.parquet").to_pydict()
+        c = sw.read_table(out / f"{name}.csv")
+        assert list(t) == list(c)
+        for col in ("A", "k", "V", "V_mean", "z"):
+            if col in c and c[col].dtype != object:
+                np.testing.assert_array_equal(np.asarray(t[col], dtype=float), c[col].astype(float))
 
 
 def test_a_sweep_run_imports_no_movie_or_figure_packages(tmp_path):
