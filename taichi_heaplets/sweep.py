@@ -46,9 +46,10 @@ The output folder::
       mean_curves.csv    per parameter point and tap: runs, mean V and l, their spread
       summary.csv        per parameter point: runs, V at the last tap, z ± error (analysis.fit_ensemble)
 
-A run's id is a readable label (``A16_N32_s2``) and a hash of its scene as run, so a run
-whose scene changed is run again. Each result is written as soon as its run ends
-(atomically: a temporary file, then rename); running the sweep again skips every run
+A run's id is a readable label of its varied parameters and seed (``A16_N32_M32_s2_``)
+and a hash of its scene as run (``5f0c9e1a2b``), so a run whose scene changed is run
+again. Each result is written as soon as its run ends (atomically: a temporary file,
+then rename); running the sweep again skips every run
 whose result is there and retries the failed ones. A run that raises is reported with
 its error and parameters while the others go on; the run of a worker process that dies
 is given to another worker (Dask's ``allowed-failures``, ``--retries``).
@@ -60,7 +61,8 @@ several threads: give workers one thread each and Taichi ``threads`` of its own.
 A serial sweep runs on the same ``threads`` as the workers, so its table is the same
 bit for bit (the float64 sums of the measures are added in thread order).
 
-This module imports Taichi, Dask and tqdm only when a sweep runs.
+Importing this module (the command's parser) imports neither Taichi nor Dask; reading a
+sweep file imports Taichi (not started), running one imports Dask and tqdm.
 """
 from __future__ import annotations
 

@@ -341,6 +341,8 @@ def _die_once(task, marker):
 def test_the_run_of_a_killed_worker_is_retried(client, tmp_path):
     path = write(tmp_path, GRID.replace("A = [12.0, 16.0]", "A = 12.0").replace("runs = 2", "runs = 1"))
     marker = tmp_path / "attempts"
+    import cloudpickle          # send _die_once itself, so workers need not import this file
+    cloudpickle.register_pickle_by_value(sys.modules[__name__])
     r = sw.run_sweep(sw.load_sweep(path), tmp_path / "out", scheduler=client, progress=False,
                      task_function=functools.partial(_die_once, marker=str(marker)))
     attempts = marker.read_text().split()
