@@ -23,6 +23,7 @@ COMMANDS: list[tuple[str, str]] = [
     ("movie", "taichi_heaplets.commands.movie"),
     ("info", "taichi_heaplets.commands.info"),
     ("sweep", "taichi_heaplets.sweep"),
+    ("bench", "taichi_heaplets.bench"),
     ("accuracy", "taichi_heaplets.accuracy"),
 ]
 
