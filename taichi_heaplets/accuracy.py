@@ -5,6 +5,10 @@ settings (``SolverParams``: dt_safety c, slope_tolerance, check_interval; float3
 float64):
 
 relax   the initial state (the paper's random heights, or the scene's), relaxed once;
+heap    a lone column on an empty lattice, relaxed into a cone of radius about a
+        quarter of the lattice: the heap's slope ends up to ``slope_tolerance`` above s_c,
+        and V = l**3 grows as the cube of that slope, so this case shows the bias the
+        tolerance puts into heaps (which the saturated V of a long run inherits);
 tap     one whole tap (tap + relaxation) from a fixed state with heaps: the state after
         ``start_tap`` taps (run once, float64, SolverParams()), or, with start_tap = 0,
         the reference's relaxed initial state. Every setting starts from that field and
@@ -22,7 +26,9 @@ tolerance, ``REFERENCE``): L1 (mean |n - n_ref| per site, in grains), Linf
 drift, beside its wall time (the best of ``repeats``; compilation is done before the
 clock starts and reported apart). A point is on the Pareto front of a case and an
 error measure when no other setting is at once no slower and no less accurate (and
-better in one of the two).
+better in one of the two). The joint front takes every error measure of the relax,
+heap and tap cases together against the total time of the three: a setting is off it
+only when another is at least as good in all of them.
 
 The reference's own error is estimated by a second float64 run at twice its dt and
 ten times its tolerance ("reference check"); errors below that are not resolved.
@@ -57,7 +63,9 @@ from .params import ModelParams, SolverParams
 
 log = logging.getLogger("taichi_heaplets")
 
-CASES = ("relax", "tap", "taps")
+CASES = ("relax", "heap", "tap", "taps")
+JOINT_CASES = ("relax", "heap", "tap")
+COSTS = ("wall", "cpu", "iterations")      # the taps case's pointwise errors are chaotic, see above
 METRICS = ("L1", "Linf", "V_rel")
 PRECISIONS = ("f64", "f32")
 
@@ -126,6 +134,24 @@ class Problem:
         if isinstance(self.start_tap, bool) or not isinstance(self.start_tap, (int, np.integer)) \
                 or self.start_tap < 0:
             raise ValueError(f"start_tap = {self.start_tap!r} is out of range; allowed: integers >= 0")
+
+    @property
+    def heap_height(self) -> float:
+        return heap_height(self.shape, self.model)
+
+
+def heap_height(shape: tuple[int, int], model: ModelParams) -> float:
+    """The column of the heap case: the cone pi r^2 (s_c r) / 3 of radius r = min(N, M) / 4."""
+    r = min(shape) / 4
+    return max(10.0, math.pi * r ** 3 * model.critical_slope / 3)
+
+
+def heap_initial(shape: tuple[int, int], model: ModelParams) -> np.ndarray:
+    """The heap case's column at the centre of an empty lattice: l = sum n^2 / sum n is
+    then the cone's alone, proportional to its slope."""
+    n = np.zeros(shape)
+    n[shape[0] // 2, shape[1] // 2] = heap_height(shape, model)
+    return n
 
 
 def default_problem(shape: tuple[int, int] = DEFAULT_SHAPE, taps: int = DEFAULT_TAPS,
@@ -198,7 +224,12 @@ class Row:
     mass_drift: float         # |mass - mass at the start| / mass at the start
     converged: bool           # no relaxation stopped at max_iterations
     V: float = math.nan
+    cpu_seconds: float = math.nan   # CPU time of this process over the case (all its threads; best of the repeats)
     front: dict[str, bool] = field(default_factory=dict)   # metric -> on the Pareto front
+
+    def cost(self, kind: str) -> float:
+        """What the fronts weigh errors against: "wall" seconds, "cpu" seconds or "iterations"."""
+        return {"wall": self.seconds, "cpu": self.cpu_seconds, "iterations": float(self.iterations)}[kind]
 
 
 def pareto_front(seconds: Sequence[float], errors: Sequence[float], time_resolution: float = 0.0,
@@ -233,9 +264,27 @@ class Report:
     repeats: int
     time_resolution: float = 0.1      # see pareto_front: timing noise on a shared machine
     error_resolution: float = 0.01
+    cost: str = "wall"                # what the fronts weigh errors against (Row.cost)
+
+    @property
+    def _cost_name(self) -> str:
+        return {"wall": "wall time (s)", "cpu": "CPU time (s)", "iterations": "iterations"}[self.cost]
 
     def rows_of(self, case: str, *, with_reference: bool = False) -> list[Row]:
         return [r for r in self.rows if r.case == case and (with_reference or r.setting.role != "reference")]
+
+    def refront(self, cost: str | None = None, time_resolution: float | None = None,
+                error_resolution: float | None = None) -> "Report":
+        """Weigh the fronts again with another cost or resolution (in place; returns self)."""
+        from .params import check_choice
+        if cost is not None:
+            self.cost = check_choice("cost", cost, COSTS)
+        if time_resolution is not None:
+            self.time_resolution = float(time_resolution)
+        if error_resolution is not None:
+            self.error_resolution = float(error_resolution)
+        self.mark_fronts()
+        return self
 
     def mark_fronts(self) -> None:
         """Set ``row.front[metric]`` for every case and error measure (the reference itself,
@@ -243,13 +292,47 @@ class Report:
         for case in CASES:
             rows = self.rows_of(case)
             for m in METRICS:
-                on = pareto_front([r.seconds for r in rows], [getattr(r, m) for r in rows],
+                on = pareto_front([r.cost(self.cost) for r in rows], [getattr(r, m) for r in rows],
                                   self.time_resolution, self.error_resolution)
                 for r, f in zip(rows, on):
                     r.front[m] = bool(f)
             for r in self.rows_of(case, with_reference=True):
                 if r.setting.role == "reference":
                     r.front = {m: False for m in METRICS}
+
+    def settings(self) -> list[Setting]:
+        out: list[Setting] = []
+        for r in self.rows:
+            if r.setting not in out:
+                out.append(r.setting)
+        return out
+
+    def joint_front(self) -> dict[Setting, bool]:
+        """Setting -> on the joint front (every error measure of JOINT_CASES against their
+        total time; see the module docstring). The reference is left out."""
+        settings = [s for s in self.settings() if s.role != "reference"]
+        by = {(r.setting, r.case): r for r in self.rows}
+        t, e = [], []
+        for s in settings:
+            rows = [by.get((s, c)) for c in JOINT_CASES]
+            if any(r is None for r in rows):
+                t.append(math.nan)
+                e.append([math.nan] * (len(JOINT_CASES) * len(METRICS)))
+                continue
+            t.append(sum(r.cost(self.cost) for r in rows))
+            e.append([getattr(r, m) for r in rows for m in METRICS])
+        t, e = np.asarray(t), np.asarray(e)
+        rt, re = 1 + self.time_resolution, 1 + self.error_resolution
+        ok = np.isfinite(t) & np.isfinite(e).all(axis=1)
+        out = {}
+        for i, s in enumerate(settings):
+            if not ok[i]:
+                out[s] = False
+                continue
+            no_worse = ok & (t <= t[i] * rt) & (e <= e[i] * re).all(axis=1)
+            better = (t * rt < t[i]) | (e * re < e[i]).any(axis=1)
+            out[s] = not (no_worse & better).any()
+        return out
 
     def defaults(self, precision: str | None = None) -> list[Row]:
         return [r for r in self.rows if r.setting.role == "default"
@@ -268,19 +351,22 @@ class Report:
 
     # ------------------------------------------------------------ output
     COLUMNS = ("case", "precision", "dt_safety", "slope_tolerance", "check_interval", "role", "seconds",
-               "compile_seconds", "iterations", "L1", "Linf", "V_rel", "mass_drift", "converged", "V",
-               "front_L1", "front_Linf", "front_V_rel")
+               "cpu_seconds", "compile_seconds", "iterations", "L1", "Linf", "V_rel", "mass_drift", "converged", "V",
+               "front_L1", "front_Linf", "front_V_rel", "front_joint")
 
     def records(self) -> list[dict[str, Any]]:
         out = []
+        joint = self.joint_front()
         for r in self.rows:
             s = r.setting.solver
             out.append({"case": r.case, "precision": r.setting.precision, "dt_safety": s.dt_safety,
                         "slope_tolerance": s.slope_tolerance, "check_interval": s.check_interval,
-                        "role": r.setting.role, "seconds": r.seconds, "compile_seconds": r.compile_seconds,
+                        "role": r.setting.role, "seconds": r.seconds, "cpu_seconds": r.cpu_seconds,
+                        "compile_seconds": r.compile_seconds,
                         "iterations": r.iterations, "L1": r.L1, "Linf": r.Linf, "V_rel": r.V_rel,
                         "mass_drift": r.mass_drift, "converged": r.converged, "V": r.V,
-                        **{f"front_{m}": r.front.get(m, False) for m in METRICS}})
+                        **{f"front_{m}": r.front.get(m, False) for m in METRICS},
+                        "front_joint": joint.get(r.setting, False)})
         return out
 
     def to_csv(self) -> str:
@@ -303,15 +389,16 @@ class Report:
         p = self.problem
         lines = [f"accuracy of the relaxation: {p.name}, {p.shape[0]} x {p.shape[1]}, "
                  f"A = {p.model.tapping_intensity:g}, seed {p.seed}, arch {self.arch}, best of {self.repeats}",
-                 f"cases: relax (the initial state), tap (tap k = {p.start_tap + 1}), taps "
+                 f"cases: relax (the initial state), heap (a column of {p.heap_height:.4g} relaxing into a cone), "
+                 f"tap (tap k = {p.start_tap + 1}), taps "
                  f"(k = {p.start_tap + 1}..{p.start_tap + p.taps}), from "
                  + (f"the state after {p.start_tap} taps (f64, SolverParams())" if p.start_tap
                     else "the reference's relaxed initial state"),
                  f"reference: {self.reference.label}"]
-        head = (f"{'':2} {'prec':4} {'c':>5} {'tol':>7} {'K':>3} {'seconds':>9} {'iters':>7} {'L1':>9} "
-                f"{'Linf':>9} {'V_rel':>9} {'drift':>9} front")
+        head = (f"{'':2} {'prec':4} {'c':>5} {'tol':>7} {'K':>3} {'seconds':>9} {'cpu s':>9} {'iters':>7} "
+                f"{'L1':>9} {'Linf':>9} {'V_rel':>9} {'drift':>9} front")
         for case in CASES:
-            rows = sorted(self.rows_of(case, with_reference=True), key=lambda r: r.seconds)
+            rows = sorted(self.rows_of(case, with_reference=True), key=lambda r: r.cost(self.cost))
             lines += ["", f"case {case}" + (f" (V_ref = {self.reference_V[case]:.6g})" if case in self.reference_V
                                             else ""), head]
             for r in rows:
@@ -320,13 +407,14 @@ class Report:
                 front = "".join("*" if r.front.get(m) else "." for m in METRICS)
                 conv = "" if r.converged else "  (hit max_iterations)"
                 lines.append(f"{tag:2} {r.setting.precision:4} {s.dt_safety:5g} {s.slope_tolerance:7.0e} "
-                             f"{s.check_interval:3d} {r.seconds:9.4f} {r.iterations:7d} {r.L1:9.2e} {r.Linf:9.2e} "
+                             f"{s.check_interval:3d} {r.seconds:9.4f} {r.cpu_seconds:9.4f} {r.iterations:7d} "
+                             f"{r.L1:9.2e} {r.Linf:9.2e} "
                              f"{r.V_rel:9.2e} {r.mass_drift:9.2e} {front}{conv}")
         lines += ["", "D: SolverParams() defaults, R: the reference, r: reference check (twice its dt, ten "
                       "times its tolerance: about the reference's own error); front: * on the Pareto front of "
-                      "(seconds, L1), (seconds, Linf), (seconds, V_rel), differences under "
-                      f"{100 * self.time_resolution:g} % in time and {100 * self.error_resolution:g} % in error "
-                      "not counting"]
+                      f"({self._cost_name}, L1), ({self._cost_name}, Linf), ({self._cost_name}, V_rel), "
+                      f"differences under {100 * self.time_resolution:g} % in cost and "
+                      f"{100 * self.error_resolution:g} % in error not counting"]
         on = self.defaults_on_front()
         for prec in PRECISIONS:
             for case in CASES:
@@ -334,7 +422,17 @@ class Report:
                 if keys:
                     off = [m for (_, _, m) in keys if not on[(prec, case, m)]]
                     lines.append(f"defaults ({prec}) on the front of case {case}: "
-                                 + ("all measures" if not off else f"not for {', '.join(off)}"))
+                                 + ("all measures" if not off else
+                                    "none" if len(off) == len(keys) else f"not for {', '.join(off)}"))
+        joint = self.joint_front()
+        lines += ["", f"joint front (all measures of {', '.join(JOINT_CASES)} against their total "
+                      f"{self._cost_name}):"]
+        for st, on_front in joint.items():
+            if on_front:
+                lines.append(f"  {st.label}" + (f"  ({st.role})" if st.role else ""))
+        for st in joint:
+            if st.role == "default":
+                lines.append(f"defaults ({st.precision}) on the joint front: {'yes' if joint[st] else 'no'}")
         return "\n".join(lines)
 
     def plot(self, path, dpi: int = 110) -> Path:
@@ -354,27 +452,27 @@ class Report:
                 for prec in PRECISIONS:
                     pts = [r for r in rows if r.setting.precision == prec]
                     if pts:
-                        ax.scatter([r.seconds for r in pts], [max(getattr(r, m), floor) for r in pts], s=18,
+                        ax.scatter([r.cost(self.cost) for r in pts], [max(getattr(r, m), floor) for r in pts], s=18,
                                    color=colours[prec], alpha=0.75, label=prec)
                 check = self.reference_error(case)
                 if check is not None and getattr(check, m) > 0:
                     ax.axhline(getattr(check, m), color="grey", ls=":", lw=1,
                                label="reference's own error (estimate)")
-                front = sorted((r for r in rows if r.front.get(m)), key=lambda r: r.seconds)
+                front = sorted((r for r in rows if r.front.get(m)), key=lambda r: r.cost(self.cost))
                 if front:
-                    ax.plot([r.seconds for r in front], [max(getattr(r, m), floor) for r in front], "-",
+                    ax.plot([r.cost(self.cost) for r in front], [max(getattr(r, m), floor) for r in front], "-",
                             color="k", lw=1, label="Pareto front", zorder=1)
                 for r in rows:
                     if r.setting.role == "default":
-                        ax.scatter([r.seconds], [max(getattr(r, m), floor)], marker="*", s=160,
+                        ax.scatter([r.cost(self.cost)], [max(getattr(r, m), floor)], marker="*", s=160,
                                    facecolor=colours[r.setting.precision], edgecolor="k", zorder=3,
                                    label=f"defaults {r.setting.precision}")
                     elif r.setting.role == "reference check":
-                        ax.scatter([r.seconds], [max(getattr(r, m), floor)], marker="x", s=50, color="k",
+                        ax.scatter([r.cost(self.cost)], [max(getattr(r, m), floor)], marker="x", s=50, color="k",
                                    zorder=3, label="reference check")
                 ax.set_xscale("log")
                 ax.set_yscale("log")
-                ax.set_xlabel("wall time (s)")
+                ax.set_xlabel(self._cost_name)
                 ax.set_ylabel({"L1": "L1 (grains per site)", "Linf": "Linf (grains)",
                                "V_rel": "|V - V_ref| / V_ref"}[m])
                 ax.set_title(f"{case}: {m}", fontsize=10)
@@ -436,43 +534,43 @@ class _Runner:
         return h
 
     def run(self, setting: Setting, kind: str, start: np.ndarray, mean: float, repeats: int
-            ) -> list[tuple[str, np.ndarray, float, int, bool, float]]:
-        """kind "relax": [("relax", ...)]; kind "taps": [("tap", ...), ("taps", ...)], the
-        first whole tap and all of them, from one run. Each entry is (case, field, best
-        seconds, iterations, converged, mass drift); the fields are those of the last repeat."""
+            ) -> list[tuple[str, np.ndarray, float, float, int, bool, float]]:
+        """kind "relax" or "heap": [(kind, ...)], one relaxation; kind "taps": [("tap", ...),
+        ("taps", ...)], the first whole tap and all of them, from one run. Each entry is
+        (case, field, best wall seconds, best CPU seconds, iterations, converged, mass
+        drift); the fields are those of the last repeat."""
         from .simulation import RelaxationWarning
-        best: dict[str, float] = {}
+
+        def relaxation_warned(caught):
+            return any(issubclass(w.category, RelaxationWarning) for w in caught)
+
+        best: dict[str, tuple[float, float]] = {}
         out: dict[str, tuple] = {}
         for _ in range(max(1, repeats)):
-            sim = self._sim(setting, start, mean, 0 if kind == "relax" else self.problem.start_tap)
+            sim = self._sim(setting, start, mean, self.problem.start_tap if kind == "taps" else 0)
             m0 = float(sim.heights().astype(np.float64).sum())
-            marks: list[tuple[str, float, int, np.ndarray | None]] = []
+            marks: list[tuple[str, float, float, int, np.ndarray | None, bool]] = []
             with warnings.catch_warnings(record=True) as caught:
                 warnings.simplefilter("always", RelaxationWarning)
-                if kind == "relax":
-                    t0 = time.perf_counter()
-                    iterations = int(sim.relax())
-                    marks.append(("relax", time.perf_counter() - t0, iterations, None))
-                else:
-                    total, iterations = 0.0, 0
-                    for k in range(self.problem.taps):
-                        t0 = time.perf_counter()
-                        iterations += int(sim.step())
-                        total += time.perf_counter() - t0
-                        if k == 0:
-                            marks.append(("tap", total, iterations, sim.heights()))
-                            first_ok = not any(issubclass(w.category, RelaxationWarning) for w in caught)
-                    marks.append(("taps", total, iterations, None))
-            converged = not any(issubclass(w.category, RelaxationWarning) for w in caught)
+                wall = cpu = 0.0
+                iterations = 0
+                for k in range(1 if kind != "taps" else self.problem.taps):
+                    t0, c0 = time.perf_counter(), time.process_time()
+                    iterations += int(sim.relax() if kind != "taps" else sim.step())
+                    wall += time.perf_counter() - t0
+                    cpu += time.process_time() - c0
+                    if kind == "taps" and k == 0:
+                        marks.append(("tap", wall, cpu, iterations, sim.heights(), not relaxation_warned(caught)))
+                marks.append((kind, wall, cpu, iterations, None, not relaxation_warned(caught)))
             h_end = sim.heights()
             del sim
-            for case, seconds, iters, h in marks:
+            for case, wall, cpu, iters, h, ok in marks:
                 h = h_end if h is None else h
-                ok = first_ok if case == "tap" else converged
                 drift = abs(float(h.astype(np.float64).sum()) - m0) / m0 if m0 > 0 else 0.0
-                best[case] = min(best.get(case, math.inf), seconds)
+                w0, c0 = best.get(case, (math.inf, math.inf))
+                best[case] = (min(w0, wall), min(c0, cpu))
                 out[case] = (h, iters, ok, drift)
-        return [(case, out[case][0], best[case], *out[case][1:]) for case in out]
+        return [(case, out[case][0], *best[case], *out[case][1:]) for case in out]
 
     def warm_up(self, setting: Setting) -> float:
         """Compile the kernels this setting uses (a tiny lattice, same template arguments)."""
@@ -492,18 +590,20 @@ class _Runner:
 def run_accuracy(problem: Problem, settings: Sequence[Setting] | None = None, *,
                  reference: SolverParams = REFERENCE, repeats: int = 3, arch: str = "cpu",
                  threads: int | None = None, progress: Callable[[str], None] | None = None,
-                 time_resolution: float = 0.1, error_resolution: float = 0.01) -> Report:
+                 time_resolution: float = 0.1, error_resolution: float = 0.01, cost: str = "wall") -> Report:
     """Run every setting on every case and compare with the reference (see the module
-    docstring). ``progress`` is called with a line per finished setting; the resolutions
-    are those of the Pareto fronts (``pareto_front``)."""
+    docstring). ``progress`` is called with a line per finished setting; ``cost`` ("wall",
+    "cpu" or "iterations") and the resolutions are those of the Pareto fronts
+    (``pareto_front``; ``Report.refront`` weighs them again)."""
     from . import backend as _backend
     if isinstance(repeats, bool) or not isinstance(repeats, (int, np.integer)) or repeats < 1:
         raise ValueError(f"repeats = {repeats!r} is out of range; allowed: integers >= 1")
     if not isinstance(reference, SolverParams):
         raise ValueError("reference must be a SolverParams")
-    from .params import check_range
+    from .params import check_choice, check_range
     check_range("time_resolution", time_resolution, lo=0)
     check_range("error_resolution", error_resolution, lo=0)
+    check_choice("cost", cost, COSTS)
     settings = list(grid() if settings is None else settings)
     for s in settings:
         if not isinstance(s, Setting):
@@ -517,7 +617,7 @@ def run_accuracy(problem: Problem, settings: Sequence[Setting] | None = None, *,
     rows: list[Row] = []
     ref_field: dict[str, np.ndarray] = {}
     ref_V: dict[str, float] = {}
-    start: dict[str, np.ndarray] = {"relax": problem.initial}
+    start: dict[str, np.ndarray] = {"relax": problem.initial, "heap": heap_initial(problem.shape, problem.model)}
     mean = float(problem.initial.mean())
     got_arch = arch
     try:
@@ -535,23 +635,23 @@ def run_accuracy(problem: Problem, settings: Sequence[Setting] | None = None, *,
             for s in todo:
                 compile_s = runner.warm_up(s)
                 done: list[Row] = []
-                for kind in ("relax", "taps"):
+                for kind in ("relax", "heap", "taps"):
                     if kind == "taps" and kind not in start:
                         start["taps"] = ref_field["relax"]      # start_tap = 0: the reference's relaxed start
-                    for case, h, secs, iters, conv, drift in runner.run(
+                    for case, h, secs, cpu, iters, conv, drift in runner.run(
                             s, kind, start[kind], mean, 1 if s.role == "reference" else repeats):
                         if s.role == "reference":
                             ref_field[case] = h.astype(np.float64)
                             ref_V[case] = _errors(h, ref_field[case], 1.0)[3]
                         L1, Linf, V_rel, V = _errors(h, ref_field[case], ref_V[case])
-                        done.append(Row(case, s, secs, compile_s, iters, L1, Linf, V_rel, drift, conv, V))
+                        done.append(Row(case, s, secs, compile_s, iters, L1, Linf, V_rel, drift, conv, V, cpu))
                 rows += done
                 say(f"{s.label:<32} " + "  ".join(
                     f"{r.case}: {r.seconds:.3f} s, L1 {r.L1:.2e}, V_rel {r.V_rel:.2e}" for r in done))
     finally:
         if previous is not None:
             _backend.init(arch=previous.requested, precision=previous.precision, threads=previous.threads)
-    report = Report(problem, rows, ref_setting, ref_V, got_arch, repeats, time_resolution, error_resolution)
+    report = Report(problem, rows, ref_setting, ref_V, got_arch, repeats, time_resolution, error_resolution, cost)
     report.mark_fronts()
     return report
 
@@ -617,6 +717,9 @@ def add_parser(sub) -> argparse.ArgumentParser:
     p.add_argument("--time-resolution", type=float, default=0.1, metavar="F",
                    help="relative time differences below F do not count on the Pareto front (default 0.1: "
                         "timing noise); errors within 1 %% count as equal")
+    p.add_argument("--cost", choices=COSTS, default="wall",
+                   help="what the fronts weigh errors against: wall time (default), the process's CPU time "
+                        "(steadier on a shared machine) or relaxation iterations")
     p.add_argument("--arch", choices=("auto", "cpu", "gpu", "cuda", "vulkan"), default=None,
                    help="the backend (default: the scene's, else cpu)")
     p.add_argument("--threads", type=int, metavar="N", help="CPU threads")
@@ -658,7 +761,8 @@ def main(args) -> int:
     if args.repeats < 1:
         raise ValueError(f"--repeats = {args.repeats} is out of range; allowed: integers >= 1")
     report = run_accuracy(problem, settings, repeats=args.repeats, arch=arch, threads=threads,
-                          progress=lambda line: log.info("%s", line), time_resolution=args.time_resolution)
+                          progress=lambda line: log.info("%s", line), time_resolution=args.time_resolution,
+                          cost=args.cost)
     out.mkdir(parents=True, exist_ok=True)
     print(report.table())
     paths = [report.write_csv(out / "accuracy.csv")]
