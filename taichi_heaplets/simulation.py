@@ -183,6 +183,7 @@ class Simulation:
         self._iters = ti.ndarray(ti.i32, shape=R)
         self._last2 = ti.ndarray(real, shape=R)
         self._out = ti.ndarray(ti.f64, shape=(R, _red.NCOLS))
+        self._out_rows = ti.ndarray(ti.f64, shape=(R, N, _red.NCOLS))
         self._seed.from_numpy(np.asarray(self.seeds, dtype=np.uint32))
 
     # ------------------------------------------------------------ state
@@ -294,7 +295,7 @@ class Simulation:
     # ------------------------------------------------------------ measures
     def measure(self) -> dict[str, np.ndarray]:
         """The measures of the current field, one value per replica (always arrays)."""
-        _red.measures(self._n, self._mean, self._out, self._rows)
+        _red.measures(self._n, self._mean, self._out_rows, self._out)
         o = self._out.to_numpy()
         mass = o[:, _red.MASS]
         with np.errstate(invalid="ignore", divide="ignore"):

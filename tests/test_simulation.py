@@ -172,3 +172,19 @@ def test_gpu_loop_layout_gives_the_cpu_layouts_field():
     np.testing.assert_array_equal(fields[0][0], fields[1][0])
     for a, b in zip(fields[0][1:], fields[1][1:]):
         np.testing.assert_array_equal(a, b)
+
+
+def test_measures_do_not_depend_on_the_thread_count():
+    code = """
+import json, sys, taichi_heaplets as th
+th.init(arch="cpu", threads={threads})
+sim = th.Simulation((48, 40), th.ModelParams(tapping_intensity=16.8), seed=3)
+h = sim.run(taps=2)
+sys.stdout.write(json.dumps({{k: v.tolist() for k, v in h.items() if k != "seconds"}}))
+"""
+    import json
+    import subprocess
+    import sys
+    out = [json.loads(subprocess.run([sys.executable, "-c", code.format(threads=t)], capture_output=True, text=True,
+                                     check=True).stdout.strip().splitlines()[-1]) for t in (1, 2)]
+    assert out[0] == out[1]

@@ -1,5 +1,7 @@
 """Per-replica measures, summed in float64: mass, sum of n^2, largest face slope,
-number of peaks (8-neighbour local maxima above the replica's mean thickness)."""
+number of peaks (8-neighbour local maxima above the replica's mean thickness),
+smallest and largest height, non-finite heights. One thread per row on every arch,
+and rows added in a fixed order, so the figures are the same on any thread count."""
 import taichi as ti
 
 from .avalanche import site_slope2
@@ -20,45 +22,41 @@ def site_measures(n: ti.template(), mean: ti.template(), r, i, j):
     return hd, hd * hd, site_slope2(n, r, i, j, 1.0, 0.0), peak, bad
 
 
-@ti.func
-def accumulate(out: ti.template(), r, mass, sq, s2, peaks, bad, lo, hi):
-    ti.atomic_add(out[r, MASS], mass)
-    ti.atomic_add(out[r, SUM_SQ], sq)
-    ti.atomic_max(out[r, SLOPE2], ti.cast(s2, ti.f64))
-    ti.atomic_add(out[r, PEAKS], ti.cast(peaks, ti.f64))
-    ti.atomic_add(out[r, NONFINITE], ti.cast(bad, ti.f64))
-    ti.atomic_min(out[r, MIN], lo)
-    ti.atomic_max(out[r, MAX], hi)
-
-
 @ti.kernel
-def measures(n: ARR3, mean: ARR1, out: ARR2, rows: ti.template()):
+def measures(n: ARR3, mean: ARR1, rows_out: ARR3, out: ARR2):
+    """Row by row into ``rows_out`` (R, N, NCOLS), then each replica's rows in order: the
+    sums do not depend on the thread schedule, so the measures are reproducible."""
     R, N, M = n.shape[0], n.shape[1], n.shape[2]
+    for r, i in ti.ndrange(R, N):
+        mass = ti.f64(0.0)
+        sq = ti.f64(0.0)
+        s2 = 0.0
+        peaks = 0
+        bad = 0
+        lo = ti.cast(n[r, i, 0], ti.f64)
+        hi = lo
+        for j in range(M):
+            a, b, c, d, e = site_measures(n, mean, r, i, j)
+            mass += a
+            sq += b
+            s2 = ti.max(s2, c)
+            peaks += d
+            bad += e
+            lo = ti.min(lo, a)
+            hi = ti.max(hi, a)
+        rows_out[r, i, MASS] = mass
+        rows_out[r, i, SUM_SQ] = sq
+        rows_out[r, i, SLOPE2] = ti.cast(s2, ti.f64)
+        rows_out[r, i, PEAKS] = ti.cast(peaks, ti.f64)
+        rows_out[r, i, NONFINITE] = ti.cast(bad, ti.f64)
+        rows_out[r, i, MIN] = lo
+        rows_out[r, i, MAX] = hi
     for r in range(R):
         for c in ti.static(range(NCOLS)):
-            out[r, c] = 0.0
-        out[r, MIN] = ti.cast(n[r, 0, 0], ti.f64)
-        out[r, MAX] = ti.cast(n[r, 0, 0], ti.f64)
-    if ti.static(rows):
-        for r, i in ti.ndrange(R, N):
-            mass = ti.f64(0.0)
-            sq = ti.f64(0.0)
-            s2 = 0.0
-            peaks = 0
-            bad = 0
-            lo = ti.cast(n[r, i, 0], ti.f64)
-            hi = lo
-            for j in range(M):
-                a, b, c, d, e = site_measures(n, mean, r, i, j)
-                mass += a
-                sq += b
-                s2 = ti.max(s2, c)
-                peaks += d
-                bad += e
-                lo = ti.min(lo, a)
-                hi = ti.max(hi, a)
-            accumulate(out, r, mass, sq, s2, peaks, bad, lo, hi)
-    else:
-        for r, i, j in ti.ndrange(R, N, M):
-            a, b, c, d, e = site_measures(n, mean, r, i, j)
-            accumulate(out, r, a, b, c, d, e, a, a)
+            out[r, c] = rows_out[r, 0, c]
+        for i in range(1, N):
+            for c in ti.static((MASS, SUM_SQ, PEAKS, NONFINITE)):
+                out[r, c] += rows_out[r, i, c]
+            out[r, SLOPE2] = ti.max(out[r, SLOPE2], rows_out[r, i, SLOPE2])
+            out[r, MIN] = ti.min(out[r, MIN], rows_out[r, i, MIN])
+            out[r, MAX] = ti.max(out[r, MAX], rows_out[r, i, MAX])
