@@ -100,6 +100,11 @@ def run_ensemble(ctx: Context, path: Path, N: int, As: Sequence[float], seeds: S
             old = json.loads(str(z["meta"]))
             same = {**old, "taps": 0} == {**json.loads(meta), "taps": 0}
             saved = {key: z[key] for key in z.files} if same else None
+        if saved is None:
+            # other settings under the same name: keep that file, never overwrite it
+            keep = path.with_name(f"{path.stem}.previous.npz")
+            path.replace(keep)
+            ctx.log(f"{path.name}: holds other settings; moved to {keep.name}")
         if saved is not None:
             k0 = int(saved["state_k"])
             if k0 >= taps:

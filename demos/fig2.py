@@ -65,8 +65,8 @@ def main(argv: list[str] | None = None) -> int:
         im = ax.imshow(fields[k], cmap="viridis", vmin=0, vmax=hi, interpolation="nearest")
         ax.set_xticks([])
         ax.set_yticks([])
-        ax.set_title((f"k = {k}" + (" (paper's a-c)" if k in (15, 30, 50) and not ctx.quick else ""))
-                     if k else "start (relaxed)", fontsize=9)
+        paper = {15: " (paper: a)", 30: " (paper: b)", 50: " (paper: c)"}
+        ax.set_title((f"k = {k}" + ("" if ctx.quick else paper.get(k, ""))) if k else "start (relaxed)", fontsize=9)
     fig.colorbar(im, ax=list(axes), fraction=0.02, pad=0.01, label="n")
     fig.suptitle(f"Two touching heaplets merging, A = 16.0, xi = 0.2207, {size}x{size}", fontsize=10)
     fig.savefig(ctx.out / "fig2.png", dpi=110, bbox_inches="tight")

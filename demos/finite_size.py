@@ -3,6 +3,7 @@ the structure-factor length depend on the lattice.
 
     python demos/finite_size.py                       # N = 40, 80, 160; A_c and V(k) at A = 14.4
     python demos/finite_size.py --sizes 40 80 160 320 640 --seeds 4 --taps 60
+    python demos/finite_size.py --sizes 40 80 160 320 --seeds 2 2 2 1   # the runs in docs/RESULTS.md
     python demos/finite_size.py --quick               # N = 12, 16, 12 taps (seconds)
 
 A_c: for each N, a grid of A (one batched Simulation per N) with several seeds; a
@@ -41,7 +42,8 @@ def predicted(N: float) -> float:
 
 
 def grid(N: int) -> list[float]:
-    """A grid from 18 (an N-independent threshold) or below, to past sqrt(0.85 N/xi)."""
+    """A grid from 18 (an N-independent threshold) or below, to past sqrt(0.85 N/xi);
+    from N = 320 on, four points at 0.7 ... 1.2 sqrt(0.85 N/xi) (already far above 18)."""
     if N <= 20:
         return [4.0, 6.0, 8.0, 10.0, 12.0]
     if N <= 40:
@@ -49,8 +51,9 @@ def grid(N: int) -> list[float]:
     if N <= 80:
         return [16.0, 16.8, 17.6, 18.4, 19.2, 20.0]
     c = predicted(N)
-    lo = min(18.0, 0.75 * c)
-    return [round(float(x), 1) for x in np.linspace(lo, 1.2 * c, 5)]
+    if N >= 320:
+        return [round(f * c, 1) for f in (0.7, 0.9, 1.05, 1.2)]
+    return [round(float(x), 1) for x in np.linspace(min(18.0, 0.75 * c), 1.2 * c, 5)]
 
 
 def thresholds(ctx, sizes, taps, nseeds) -> tuple[list[list], list[list]]:
@@ -66,8 +69,8 @@ def thresholds(ctx, sizes, taps, nseeds) -> tuple[list[list], list[list]]:
             keep = np.flatnonzero(np.asarray(data["A"]) >= 16.0)
         else:
             As = grid(N)
-            A_list = [a for a in As for _ in range(nseeds)]
-            S_list = [1 + s for _ in As for s in range(nseeds)]
+            A_list = [a for a in As for _ in range(nseeds[N])]
+            S_list = [1 + s for _ in As for s in range(nseeds[N])]
             data = common.run_ensemble(ctx, ctx.data / f"finite_size_{N}.npz", N, A_list, S_list, taps)
             keep = np.arange(len(A_list))
         A = np.asarray(data["A"])[keep]
@@ -86,7 +89,8 @@ def thresholds(ctx, sizes, taps, nseeds) -> tuple[list[list], list[list]]:
 def main(argv: list[str] | None = None) -> int:
     p = common.parser(__doc__)
     p.add_argument("--sizes", type=int, nargs="+", default=[40, 80, 160])
-    p.add_argument("--seeds", type=int, default=2, help="seeds per A for the threshold (2)")
+    p.add_argument("--seeds", type=int, nargs="+", default=[2],
+                   help="seeds per A for the threshold: one number, or one per size (2)")
     p.add_argument("--taps", type=int, default=40, help="taps of the threshold runs (40)")
     p.add_argument("--same-A", type=float, default=14.4)
     p.add_argument("--curve-sizes", type=int, nargs="*", default=[160])
@@ -97,7 +101,10 @@ def main(argv: list[str] | None = None) -> int:
     ctx = common.Context(args)
     sizes = [12, 16] if ctx.quick else args.sizes
     taps = 12 if ctx.quick else args.taps
-    nseeds = 2 if ctx.quick else args.seeds
+    nseeds = [2] if ctx.quick else args.seeds
+    if len(nseeds) not in (1, len(sizes)):
+        raise SystemExit(f"--seeds: give one number or one per size ({len(sizes)})")
+    nseeds = dict(zip(sizes, nseeds * len(sizes) if len(nseeds) == 1 else nseeds))
     if args.skip_thresholds:
         rows, runs = [], []
         if (ctx.data / "finite_size_Ac.csv").is_file():
