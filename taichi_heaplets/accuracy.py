@@ -76,9 +76,11 @@ DT_SAFETY = (0.5, 1.0, 2.0, 3.0)
 SLOPE_TOLERANCE = (1e-2, 1e-3, 1e-4)
 CHECK_INTERVAL = (4, 16, 64)
 
-#: the problem studied when no scene is given: the paper's heaplets (A = 16.8) on 64 x 64
+#: the problem studied when no scene is given: the demo scene's A = 12 on 64 x 64, where heaps
+#: form by tap 10 and coarsen (at this size A = 16.8 is past the no-pattern threshold, which
+#: moves with the lattice: the layer would stay flat)
 DEFAULT_SHAPE = (64, 64)
-DEFAULT_MODEL = ModelParams(tapping_intensity=16.8)
+DEFAULT_MODEL = ModelParams(tapping_intensity=12.0)
 DEFAULT_SEED = 1
 DEFAULT_TAPS = 5
 DEFAULT_START_TAP = 20
@@ -440,6 +442,7 @@ class Report:
         front is the line, the defaults are stars, the reference check a cross."""
         from matplotlib.backends.backend_agg import FigureCanvasAgg
         from matplotlib.figure import Figure
+        from matplotlib.ticker import NullFormatter
         fig = Figure(figsize=(4.2 * len(METRICS), 3.6 * len(CASES)), layout="constrained")
         FigureCanvasAgg(fig)
         axes = fig.subplots(len(CASES), len(METRICS), squeeze=False)
@@ -472,6 +475,7 @@ class Report:
                                    zorder=3, label="reference check")
                 ax.set_xscale("log")
                 ax.set_yscale("log")
+                ax.xaxis.set_minor_formatter(NullFormatter())     # no crowded minor labels on short axes
                 ax.set_xlabel(self._cost_name)
                 ax.set_ylabel({"L1": "L1 (grains per site)", "Linf": "Linf (grains)",
                                "V_rel": "|V - V_ref| / V_ref"}[m])
