@@ -1,7 +1,7 @@
 """Error against cost of the relaxation's solver settings, and what the slope tolerance
 does to heaps over a whole run.
 
-    python demos/accuracy.py              # the study of `heaplets accuracy` on 64 x 64, A = 16.8,
+    python demos/accuracy.py              # the study of `heaplets accuracy` on 64 x 64, A = 12,
                                           # and an ensemble of 8 runs x 40 taps per setting
     python demos/accuracy.py --quick      # seconds: tiny lattice, small grid, tiny ensemble
 
@@ -134,9 +134,10 @@ def main(argv=None) -> int:
     if not args.no_ensemble:
         th.init(arch=args.arch, precision="f32", threads=args.threads)
         if args.quick:
-            data = ensemble(th, 12, 2, 4, 16.8, 100, say)
+            data = ensemble(th, 12, 2, 4, acc.DEFAULT_MODEL.tapping_intensity, 100, say)
         else:
-            data = ensemble(th, args.ensemble_size, args.replicas, args.ensemble_taps, 16.8, 100, say)
+            data = ensemble(th, args.ensemble_size, args.replicas, args.ensemble_taps,
+                            acc.DEFAULT_MODEL.tapping_intensity, 100, say)
         for s in data["settings"]:
             say(f"{s['label']:<26} V / V_tight over the last taps: {s['late_ratio']:.4f} "
                 f"+- {s['late_ratio_stderr']:.4f}")
