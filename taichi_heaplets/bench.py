@@ -209,6 +209,8 @@ def bench_tap(th, N: int, reference: bool, ref_max_sites: int) -> dict[str, Any]
         ref.relax(n1, model, solver)
         t_ref_relax = time.perf_counter() - t0
         out["numpy_tap_seconds"] = t_ref_tap_scatter + t_ref_relax
+        out["numpy_relax_seconds"] = t_ref_relax
+        out["relax_ratio_vs_numpy"] = t_ref_relax / max(t_tap - t_scatter - t_peaks, 1e-12)
         out["tap_ratio_vs_numpy"] = out["numpy_tap_seconds"] / t_tap
     return out
 
@@ -261,6 +263,7 @@ def bench_batch(th, replicas: int = 10, taps: int = 5) -> dict[str, Any]:
 # ---------------------------------------------------------------- the command
 def run_bench(sizes=DEFAULT_SIZES, *, arch: str = "auto", precision: str = "f32", threads: int | None = None,
               check_interval: int = 16, reference_max: int = 512, numba: bool = True, batch: bool = True,
+              tap_sizes=None,
               out: str | Path | None = "bench.json", echo: Callable[[str], None] = print) -> dict[str, Any]:
     import taichi_heaplets as th
     b = th.init(arch=arch, precision=precision, threads=threads)
@@ -269,6 +272,17 @@ def run_bench(sizes=DEFAULT_SIZES, *, arch: str = "auto", precision: str = "f32"
     echo(f"machine: {info['cpu']}, {info['cores']} cores, taichi arch={b.arch}, threads={info['threads']}, "
          f"{precision}")
     results: dict[str, Any] = {"machine": info, "avalanche": [], "tap": []}
+
+    def save() -> None:
+        """Write what is measured so far (atomically), so an interrupted run keeps it."""
+        if out is None:
+            return
+        path = Path(out)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(path.name + ".tmp")
+        tmp.write_text(json.dumps(results, indent=2, default=float))
+        os.replace(tmp, path)
+
     results["copy_GB_per_s"] = bw = copy_bandwidth()
     echo(f"numpy copy bandwidth: {bw:.1f} GB/s")
     numba_iter = numba_iteration() if numba else None
@@ -282,6 +296,7 @@ def run_bench(sizes=DEFAULT_SIZES, *, arch: str = "auto", precision: str = "f32"
         r = bench_avalanche(th, N, rng, check_interval, numba_iter, reference=N <= reference_max * 2)
         r["share_of_copy_bandwidth"] = r["effective_GB_per_s"] / bw
         results["avalanche"].append(r)
+        save()
         echo(f"{N:>6} {r['site_updates_per_s'] / 1e6:>9.1f}M {r['effective_GB_per_s']:>7.2f} "
              f"{100 * r['share_of_copy_bandwidth']:>7.1f}% "
              f"{_m(r.get('numba_site_updates_per_s'))} {_x(r.get('ratio_vs_numba'))} "
@@ -289,9 +304,10 @@ def run_bench(sizes=DEFAULT_SIZES, *, arch: str = "auto", precision: str = "f32"
     echo("\ntaps on a developed layer (A = 16.8, after 3 taps)")
     echo(f"{'N':>6} {'grains/s':>10} {'peaks/s':>10} {'taps/s':>8} {'iter/tap':>8} {'numpy tap s':>11} "
          f"{'ours/numpy':>10}")
-    for N in sizes:
+    for N in (sizes if tap_sizes is None else tap_sizes):
         r = bench_tap(th, N, reference=True, ref_max_sites=reference_max ** 2)
         results["tap"].append(r)
+        save()
         echo(f"{N:>6} {r['grains_per_s'] / 1e6:>9.1f}M {r['peak_sites_per_s'] / 1e6:>9.1f}M "
              f"{r['taps_per_s']:>8.2f} {r['iterations_per_tap']:>8.0f} "
              f"{r.get('numpy_tap_seconds', math.nan):>11.2f} {_x(r.get('tap_ratio_vs_numpy'))}")
@@ -312,12 +328,8 @@ def run_bench(sizes=DEFAULT_SIZES, *, arch: str = "auto", precision: str = "f32"
              f"{r['separate_seconds_per_replica']:.3f} s separate: {r['speedup']:.1f}x; "
              f"fields identical: {r['identical']}")
     if out is not None:
-        path = Path(out)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(path.name + ".tmp")
-        tmp.write_text(json.dumps(results, indent=2, default=float))
-        os.replace(tmp, path)
-        echo(f"\nwrote {path}")
+        save()
+        echo(f"\nwrote {out}")
     return results
 
 
@@ -337,6 +349,8 @@ def add_parser(subparsers) -> None:
     p.add_argument("--arch", default="auto", choices=("auto", "cpu", "gpu", "cuda", "vulkan"))
     p.add_argument("--precision", default="f32", choices=("f32", "f64"))
     p.add_argument("--threads", type=int, default=None, help="CPU threads (default: all cores)")
+    p.add_argument("--tap-sizes", type=lambda s: [int(x) for x in s.split(",")], default=None,
+                   help="sizes of the whole-tap benchmark (default: --sizes; a tap at 4096 takes minutes on a CPU)")
     p.add_argument("--check-interval", type=int, default=16, help="iterations fused per launch (default 16)")
     p.add_argument("--reference-max", type=int, default=512,
                    help="largest N at which whole taps of the NumPy reference are timed (default 512)")
@@ -349,5 +363,5 @@ def add_parser(subparsers) -> None:
 def _main(args) -> int:
     run_bench(args.sizes, arch=args.arch, precision=args.precision, threads=args.threads,
               check_interval=args.check_interval, reference_max=args.reference_max, numba=not args.no_numba,
-              batch=not args.no_batch, out=args.output)
+              batch=not args.no_batch, out=args.output, tap_sizes=args.tap_sizes)
     return 0
