@@ -182,7 +182,7 @@ def bench_tap(th, N: int, reference: bool, ref_max_sites: int) -> dict[str, Any]
     grains = float(np.floor(n0).sum() + np.count_nonzero(n0 % 1))
 
     t_peaks = timeit(sim._compute_peaks, sync=ti.sync, min_time=0.3) if sim._screened else 0.0
-    t_scatter = max(timeit(sim.tap, sync=ti.sync, min_time=0.3) - t_peaks, 1e-12)   # tap() includes the peaks
+    t_scatter = timeit(sim._scatter, sync=ti.sync, min_time=0.3)
     sim = th.Simulation.from_state(state)
     t0 = time.perf_counter()
     taps, iters = 0, 0

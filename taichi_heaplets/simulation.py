@@ -253,9 +253,13 @@ class Simulation:
         """One tap: every site with dv > 0 sends all its grains on random hops."""
         if self._screened:
             self._compute_peaks()
+        self.k += 1
+        self._scatter()
+
+    def _scatter(self) -> None:
+        """The hops of tap k (n_T computed already)."""
         top = self._top if self._screened else self._n
         p_sin = self.model.screening * math.sin(self.model.angle_of_repose)
-        self.k += 1
         _tap.scatter(self._n, top, self._m, self._acc, self._a_eff, self._seed, self._unstable,
                      self.k & 0xFFFFFFFF, self.model.hop_scale, p_sin, self._screened, self._rows)
 
