@@ -310,7 +310,7 @@ class Simulation:
 
     def _record(self, seconds: float, m: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         R, N, M = self.shape
-        unstable = self._unstable.to_numpy().astype(np.int64)
+        self.last_unstable = unstable = self._unstable.to_numpy().astype(np.int64)
         return {"k": np.full(R, self.k, dtype=np.int64), "mass": m["mass"], "l": m["l"], "V": m["V"],
                 "max_slope": m["max_slope"], "unstable_fraction": unstable / (N * M), "peaks": m["peaks"],
                 "iterations": self.last_iterations.copy(), "seconds": np.full(R, seconds)}

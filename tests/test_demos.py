@@ -128,3 +128,17 @@ def test_finite_size_quick(out):
     assert {r["pattern"] for r in runs} <= {"0", "1"}
     curves = rows(out / "data" / "finite_size_curves.csv")
     assert finite(curves, "V_mean", "l_mean")
+
+
+def test_performance_quick(tmp_path):
+    import json
+    spec = importlib.util.spec_from_file_location("demo_performance", DEMOS / "performance.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    assert module.main(["--quick", "--arch", "cpu", "--out", str(tmp_path)]) == 0
+    data = json.loads((tmp_path / "data" / "performance.json").read_text())
+    assert [r["N"] for r in data["per_N"]] == [16, 32]
+    assert all(r["seconds_per_tap"] > 0 and r["iterations_per_tap"] > 0 for r in data["per_N"])
+    assert len(data["run"]["k"]) == 10
+    assert (tmp_path / "perf_tap_vs_N.png").stat().st_size > 1000
+    assert (tmp_path / "perf_iterations_vs_k.png").stat().st_size > 1000
