@@ -126,7 +126,7 @@ class Problem:
     start_tap: int = DEFAULT_START_TAP
 
     def __post_init__(self):
-        from .simulation import check_heights
+        from .params import check_heights
         if not isinstance(self.model, ModelParams):
             raise ValueError("model must be a ModelParams")
         a = check_heights(self.initial, tuple(self.shape), "initial")

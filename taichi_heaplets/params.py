@@ -10,6 +10,8 @@ import math
 from dataclasses import dataclass, fields, replace
 from typing import Any
 
+import numpy as np
+
 PEAK_RULES = ("nearest", "window", "ascent")
 INTENSITY_READINGS = ("figures", "printed")
 
@@ -163,3 +165,23 @@ class SolverParams(_Params):
                                                   lo=0, lo_open=True))
         set_(self, "check_interval", check_int("check_interval", self.check_interval, lo=1, hi=256))
         set_(self, "max_iterations", check_int("max_iterations", self.max_iterations, lo=1))
+
+
+def check_heights(a, shape: tuple[int, ...], name: str = "heights") -> np.ndarray:
+    """Validate a height array: real dtype, the given shape, finite, >= 0."""
+    a = np.asarray(a)
+    if a.dtype.kind not in "fiu" or a.dtype == np.float16:
+        raise ValueError(f"{name}: dtype {a.dtype} is not allowed; give a real or integer array")
+    if a.shape != shape:
+        raise ValueError(f"{name}: shape {a.shape} does not match the lattice; expected {shape}")
+    if a.dtype.kind == "f":
+        bad = ~np.isfinite(a)
+        if bad.any():
+            idx = tuple(int(x) for x in np.argwhere(bad)[0])
+            raise ValueError(f"{name}: {int(bad.sum())} non-finite value(s), first {a[idx].item()!r} at {idx}; "
+                             "heights must be finite and >= 0")
+    if (a < 0).any():
+        idx = tuple(int(x) for x in np.argwhere(a < 0)[0])
+        raise ValueError(f"{name}: {int((a < 0).sum())} negative value(s), first {a[idx].item()!r} at {idx}; "
+                         "heights must be >= 0")
+    return a

@@ -41,7 +41,7 @@ from typing import Any, Callable
 import numpy as np
 
 from .backend import ARCHS, PRECISIONS
-from .params import ModelParams, SolverParams, check_choice, check_int, check_range
+from .params import ModelParams, SolverParams, check_choice, check_heights, check_int, check_range
 from .recorders.schedule import SCHEDULE_KEYS, Schedule
 
 TABLES = ("name", "description", "lattice", "model", "solver", "backend", "run", "initial", "record")
@@ -383,8 +383,10 @@ def _initial(t: _Table, base: Path, shape: tuple[int, int] | None, replicas: int
             want = f"{shape[0]} x {shape[1]}" if shape else "N x M"
             t.fail(f"path = {str(path)!r} holds an array of shape {a.shape}; the lattice needs ({want})"
                    + (f" or ({replicas}, {want})" if replicas else ""))
-        if a.dtype.kind not in "fiu" or not np.isfinite(a).all() or (a < 0).any():
-            t.fail(f"path = {str(path)!r}: heights must be finite real numbers >= 0")
+        try:
+            check_heights(a, a.shape, name="heights")
+        except ValueError as e:
+            t.fail(f"path = {str(path)!r}: {e}")
         shape = shape or lattice
     elif kind in CONSTRUCTIONS:
         for key, (default, check) in CONSTRUCTIONS[kind].params.items():

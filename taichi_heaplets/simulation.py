@@ -24,7 +24,7 @@ from .kernels import avalanche as _av
 from .kernels import peaks as _pk
 from .kernels import reductions as _red
 from .kernels import tap as _tap
-from .params import ModelParams, SolverParams, check_int
+from .params import ModelParams, SolverParams, check_heights, check_int
 
 MEASURES = ("k", "mass", "l", "V", "max_slope", "unstable_fraction", "peaks", "iterations", "seconds")
 MAX_MASS = 2.0 ** 30   # grains per replica: the fixed-point scatter holds 2**31 on one site
@@ -84,26 +84,6 @@ def _seeds(seed, R: int) -> list[int]:
     for s in seeds:
         check_int("seed", s, lo=0, hi=2 ** 32 - 1)
     return seeds
-
-
-def check_heights(a, shape: tuple[int, ...], name: str = "heights") -> np.ndarray:
-    """Validate a height array: real dtype, the given shape, finite, >= 0."""
-    a = np.asarray(a)
-    if a.dtype.kind not in "fiu" or a.dtype == np.float16:
-        raise ValueError(f"{name}: dtype {a.dtype} is not allowed; give a real or integer array")
-    if a.shape != shape:
-        raise ValueError(f"{name}: shape {a.shape} does not match the lattice; expected {shape}")
-    if a.dtype.kind == "f":
-        bad = ~np.isfinite(a)
-        if bad.any():
-            idx = tuple(int(x) for x in np.argwhere(bad)[0])
-            raise ValueError(f"{name}: {int(bad.sum())} non-finite value(s), first {a[idx].item()!r} at {idx}; "
-                             "heights must be finite and >= 0")
-    if (a < 0).any():
-        idx = tuple(int(x) for x in np.argwhere(a < 0)[0])
-        raise ValueError(f"{name}: {int((a < 0).sum())} negative value(s), first {a[idx].item()!r} at {idx}; "
-                         "heights must be >= 0")
-    return a
 
 
 class Simulation:

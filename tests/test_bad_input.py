@@ -176,10 +176,11 @@ def test_bad_scene_values_stop_the_command_before_it_writes(scene_file, tmp_path
 
 
 @pytest.mark.parametrize("name, array, message", [
-    ("nan.npy", bad(np.nan), "heights must be finite real numbers >= 0"),
-    ("inf.npy", bad(np.inf), "heights must be finite real numbers >= 0"),
-    ("negative.npy", bad(-1.0), "heights must be finite real numbers >= 0"),
-    ("complex.npy", np.ones((8, 8), complex), "heights must be finite real numbers >= 0"),
+    ("nan.npy", bad(np.nan), "heights: 1 non-finite value(s), first nan at (2, 3); heights must be finite and >= 0"),
+    ("inf.npy", bad(np.inf), "heights: 1 non-finite value(s), first inf at (2, 3); heights must be finite and >= 0"),
+    ("negative.npy", bad(-1.0), "heights: 1 negative value(s), first -1.0 at (2, 3); heights must be >= 0"),
+    ("complex.npy", np.ones((8, 8), complex),
+     "heights: dtype complex128 is not allowed; give a real or integer array"),
     ("wide.npy", np.ones((8, 6)), "holds an array of shape (8, 6); the lattice needs (8 x 8)"),
 ])
 def test_bad_initial_file_stops_the_command_before_it_writes(scene_file, tmp_path, capsys, name, array, message):

@@ -218,7 +218,7 @@ def test_initial_state_from_a_file_and_from_a_snapshot(tmp_path, rng):
     with pytest.raises(sc.SceneError, match=r"shape \(12, 10\); the lattice needs \(16 x 16\)"):
         scene_of(BASE + "[initial]\nkind = 'file'\npath = 'start.npy'\n", base=tmp_path)
     np.save(tmp_path / "neg.npy", -field)
-    with pytest.raises(sc.SceneError, match="must be finite real numbers >= 0"):
+    with pytest.raises(sc.SceneError, match=r"negative value\(s\), first .* heights must be >= 0"):
         scene_of(BASE.replace("size = 16", "size = [12, 10]") + "[initial]\nkind = 'file'\npath = 'neg.npy'\n",
                  base=tmp_path)
 
