@@ -143,12 +143,18 @@ class ModelParams(_Params):
 class SolverParams(_Params):
     """Numerical settings of the relaxation (the avalanche current J).
 
-    dt_safety           c in dt = c / (4*eta*max(3*beta*s_max**2 - 1, 2)); in (0, 3].
-                        c <= 3 keeps every update a convex combination of neighbours,
-                        so n never goes negative and the maximum never rises.
+    dt_safety           c in eta*dt = c / (4*max(3*beta*s**2 - 1, 2)), s the steepest face
+                        of the previous iteration's field; in (0, 3]. Each face also caps
+                        its weight eta*(beta*g**2 - 1)*dt at 1/4, so every update is a
+                        convex combination of neighbours: n never goes negative and the
+                        maximum never rises; with c <= 3 the cap binds only where slopes
+                        steepened since s was measured. The error is first order in c.
     slope_tolerance     relaxed when no face slope exceeds s_c by more than this; > 0.
+                        Relaxed heaps are steeper by up to this much (V of a heap is about
+                        2 % high at 1e-2, 0.1 % at 1e-3).
     check_interval      iterations fused into one kernel launch between host checks of
-                        convergence (each check is one small device-to-host copy); >= 1.
+                        convergence (each check is one small device-to-host copy); >= 1,
+                        rounded up to an even number. Results do not depend on it.
     max_iterations      cap on iterations of one relaxation; a relaxation that hits it
                         warns (RelaxationWarning) and leaves the field where it got to.
     """
