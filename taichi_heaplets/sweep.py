@@ -557,7 +557,7 @@ class SweepResult:
     directory: Path
     total: int                      # runs in the sweep
     done: int                       # runs with a result now
-    computed: list[str]             # ids of the runs computed (ok) in this session
+    computed: list[str]             # ids of the runs computed (ok) in this call
     skipped: int                    # runs whose result was already there
     failed: list[Failure]
     seconds: float
