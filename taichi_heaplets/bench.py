@@ -197,12 +197,11 @@ def bench_tap(th, N: int, reference: bool, ref_max_sites: int) -> dict[str, Any]
         model = sim.model
         mean = float(state["mean_thickness"][0])
         t0 = time.perf_counter()
-        ref.tap(n0, model, seed=1, tap_index=state["k"] + 1, mean=mean)
+        n1, _ = ref.tap(n0, model, seed=1, tap_index=state["k"] + 1, mean=mean)
         t_ref_tap_scatter = time.perf_counter() - t0
         out["numpy_grains_per_s"] = grains / t_ref_tap_scatter
         out["scatter_ratio_vs_numpy"] = t_ref_tap_scatter / (t_scatter + t_peaks)
         # the reference tap relaxed for as many iterations as ours took
-        n1, _ = ref.tap(n0, model, seed=1, tap_index=state["k"] + 1, mean=mean)
         its = max(1, int(round(iters / taps)))
         solver = sim.solver.replace(max_iterations=its)
         t0 = time.perf_counter()

@@ -189,11 +189,8 @@ def tap(n: np.ndarray, model, seed: int, tap_index: int, mean: float | None = No
 
 
 # ---------------------------------------------------------------- avalanche
-def _faces(n, beta, sc2, c):
-    """Flux-times-step on every x-face (i+1/2, j) and y-face (i, j+1/2), and g^2.
-
-    A face's weight w = beta g^2 - 1 times the step is capped at 1/4 (see
-    kernels.avalanche)."""
+def _face_gradients(n):
+    """(normal difference, g^2) on every x-face (i+1/2, j) and every y-face (i, j+1/2)."""
     dt = n.dtype.type
     cy = np.roll(n, -1, axis=1) - np.roll(n, 1, axis=1)        # n[i, j+1] - n[i, j-1]
     cx = np.roll(n, -1, axis=0) - np.roll(n, 1, axis=0)        # n[i+1, j] - n[i-1, j]
@@ -201,17 +198,23 @@ def _faces(n, beta, sc2, c):
     for gn, ta, tb in ((np.roll(n, -1, axis=0) - n, cy, np.roll(cy, -1, axis=0)),
                        (np.roll(n, -1, axis=1) - n, cx, np.roll(cx, -1, axis=1))):
         gt = dt(0.25) * (ta + tb)
-        g2 = gn * gn + gt * gt
-        w = dt(beta) * g2 - dt(1)
-        f = np.where(g2 > dt(sc2), np.minimum(dt(c) * w, dt(0.25)) * gn, dt(0))
-        out += [f, g2]
+        out.append((gn, gn * gn + gt * gt))
     return out
+
+
+def _face_fluxes(gradients, beta, sc2, c, dt):
+    """Flux-times-step of each face; a face's weight w = beta g^2 - 1 times the step is
+    capped at 1/4 (see kernels.avalanche)."""
+    fluxes = []
+    for gn, g2 in gradients:
+        w = dt(beta) * g2 - dt(1)
+        fluxes.append(np.where(g2 > dt(sc2), np.minimum(dt(c) * w, dt(0.25)) * gn, dt(0)))
+    return fluxes
 
 
 def max_slope(n: np.ndarray) -> float:
     """Largest face slope |grad n| (normal difference with the averaged transverse part)."""
-    _, g2x, _, g2y = _faces(n, 1.0, 0.0, 0.0)
-    return float(np.sqrt(max(g2x.max(), g2y.max())))
+    return float(np.sqrt(max(g2.max() for _, g2 in _face_gradients(n))))
 
 
 def step_factor(s2, beta: float, safety: float, dtype=np.float32):
@@ -224,12 +227,12 @@ def avalanche_iteration(n: np.ndarray, beta: float, sc2: float, thr2: float, saf
     """One explicit step with eta*dt from ``s2_step`` (default: n's own steepest face).
     Returns (new n, relaxed-before-step, steepest g^2 of n)."""
     dt = n.dtype.type
-    _, g2x, _, g2y = _faces(n, beta, sc2, 0.0)
-    s2 = max(g2x.max(), g2y.max())
+    gradients = _face_gradients(n)
+    s2 = max(g2.max() for _, g2 in gradients)
     if s2 <= dt(thr2):
         return n.copy(), True, s2
     c = step_factor(s2 if s2_step is None else s2_step, beta, safety, n.dtype)
-    fx, _, fy, _ = _faces(n, beta, sc2, c)
+    fx, fy = _face_fluxes(gradients, beta, sc2, c, dt)
     new = n + ((fx - np.roll(fx, 1, axis=0)) + (fy - np.roll(fy, 1, axis=1)))
     return new, False, s2
 

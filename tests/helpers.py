@@ -45,5 +45,15 @@ def min_image(d, size):
     return np.where(d > size / 2, d - size, d)
 
 
-def real_dtype():
-    return np.float64 if th.backend.current().precision == "f64" else np.float32
+def heaplets(*args) -> int:
+    """Run the heaplets command in this process; returns its exit code."""
+    from taichi_heaplets import cli
+    return cli.main([str(a) for a in args])
+
+
+def write_scene(folder, text: str, name: str = "tiny.toml"):
+    """Write a scene file (dedented) into ``folder``; returns its path."""
+    import textwrap
+    path = folder / name
+    path.write_text(textwrap.dedent(text))
+    return path

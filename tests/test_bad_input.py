@@ -6,14 +6,14 @@ from __future__ import annotations
 
 import json
 import math
-import textwrap
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 import taichi_heaplets as th
-from taichi_heaplets import cli
+
+from helpers import heaplets, write_scene
 from taichi_heaplets.recorders import list_snapshots, read_checkpoint
 from taichi_heaplets.runner import CHECKPOINT, SNAPSHOTS, STATUS_FILE, resume_run, start_run
 from taichi_heaplets.scene import SceneError, load_scene
@@ -40,13 +40,7 @@ every = 1
 
 @pytest.fixture
 def scene_file(tmp_path):
-    path = tmp_path / "tiny.toml"
-    path.write_text(textwrap.dedent(SCENE))
-    return path
-
-
-def heaplets(*args) -> int:
-    return cli.main([str(a) for a in args])
+    return write_scene(tmp_path, SCENE)
 
 
 # ---------------------------------------------------------------- parameters

@@ -17,6 +17,8 @@ import numpy as np
 import pytest
 
 from taichi_heaplets import cli
+
+from helpers import heaplets, write_scene
 from taichi_heaplets.recorders import list_snapshots, read_checkpoint, read_metrics
 from taichi_heaplets.runner import CHECKPOINT, resume_run, start_run
 from taichi_heaplets.scene import load_scene
@@ -52,13 +54,7 @@ panel = true
 
 @pytest.fixture
 def scene_file(tmp_path):
-    path = tmp_path / "tiny.toml"
-    path.write_text(textwrap.dedent(SCENE))
-    return path
-
-
-def heaplets(*args) -> int:
-    return cli.main([str(a) for a in args])
+    return write_scene(tmp_path, SCENE)
 
 
 class SignalAt:
