@@ -270,35 +270,65 @@ FIG4_A = (2.0, 4.0, 6.0, 8.0, 10.0, 12.0, 13.0, 14.0, 14.4, 14.8, 15.2, 15.6, 16
           18.0, 18.4, 18.8, 19.2, 20.0)
 
 
-def ensemble_spec(quick: bool, full: bool = False) -> dict:
+def ensemble_spec(quick: bool, full: bool = False, part: str = "all") -> dict:
     """The 80 x 80 ensemble shared by Figs. 3 and 4: every A of FIG4_A, with 10 seeds for
     the A of Fig. 3 and ``seeds_other`` for the rest, all in one batched Simulation.
-    ``full``: 10 seeds for every A (the paper's ensemble)."""
+    ``full``: 10 seeds for every A (the paper's ensemble). ``part``: "all", "base" (the
+    ensemble without ``full``) or "extra" (what ``full`` adds to it: seeds 4-10 of the
+    other A)."""
     if quick:
         As, per, other, N, taps = (5.0, 8.0, 12.0), (), 2, 16, 12
     else:
         As, per, other, N, taps = FIG4_A, FIG3_A, (10 if full else 3), 80, 60
+    base_other = 2 if quick else 3
     A, seeds = [], []
     for a in As:
         n = 10 if (a in per) else other
-        A += [a] * n
-        seeds += [1 + i for i in range(n)]
+        first = {"all": 0, "base": 0, "extra": min(n, base_other) if a not in per else n}[part]
+        last = min(n, base_other) if (part == "base" and a not in per) else n
+        A += [a] * (last - first)
+        seeds += [1 + i for i in range(first, last)]
     return dict(N=N, As=A, seeds=seeds, taps=taps)
+
+
+PER_REPLICA = ("V", "l", "LS", "iterations", "unstable")
+
+
+def merge_ensembles(a: dict, b: dict) -> dict:
+    """Two ensembles of the same N and taps as one: each replica of a batched
+    Simulation runs as it would alone (bit for bit), so a + b is the ensemble run in
+    one batch."""
+    if int(a["N"]) != int(b["N"]) or not np.array_equal(a["k"], b["k"]):
+        raise ValueError("ensembles of different lattices or lengths cannot be merged")
+    out = dict(a)
+    for key in PER_REPLICA:
+        out[key] = np.concatenate([a[key], b[key]], axis=1)
+    for key in ("A", "seed", "nbar"):
+        out[key] = np.concatenate([a[key], b[key]])
+    for key in [k for k in a if k.startswith("field_k") and k in b] + ["state_heights"]:
+        out[key] = np.concatenate([a[key], b[key]], axis=0)
+    out["seconds"] = np.asarray(a["seconds"]) + np.asarray(b["seconds"])
+    return out
 
 
 def ensemble(ctx: Context, full: bool = False, saved_only: bool = False) -> dict:
     """The shared ensemble (run, continued or loaded). ``saved_only``: never run it,
-    use the taps saved so far (another process may be running it)."""
-    spec = ensemble_spec(ctx.quick, full)
-    name = "ensemble_80_full.npz" if full else "ensemble_80.npz"
-    taps = spec["taps"]
-    if saved_only:
-        have = saved_taps(ctx.data / name)
-        if have == 0:
-            raise SystemExit(f"{ctx.data / name} holds no taps yet; run demos/fig4.py first")
-        taps = min(taps, have)
-    return run_ensemble(ctx, ctx.data / name, spec["N"], spec["As"], spec["seeds"], taps,
-                        snap_at=(10, 30, spec["taps"]) if not ctx.quick else ())
+    use the taps saved so far (another process may be running it). ``full`` runs the
+    seeds it adds as a second ensemble (``ensemble_80_extra.npz``) and merges the two."""
+    parts = [("base", "ensemble_80.npz")] + ([("extra", "ensemble_80_extra.npz")] if full else [])
+    data = None
+    for part, name in parts:
+        spec = ensemble_spec(ctx.quick, full, part)
+        taps = spec["taps"]
+        if saved_only:
+            have = saved_taps(ctx.data / name)
+            if have == 0:
+                raise SystemExit(f"{ctx.data / name} holds no taps yet; run demos/fig4.py first")
+            taps = min(taps, have)
+        got = run_ensemble(ctx, ctx.data / name, spec["N"], spec["As"], spec["seeds"], taps,
+                           snap_at=(10, 30, spec["taps"]) if not ctx.quick else ())
+        data = got if data is None else merge_ensembles(data, got)
+    return data
 
 
 def saved_taps(path: Path) -> int:

@@ -18,7 +18,9 @@ batch       10 replicas of 80 x 80 in one Simulation against 10 separate ones: t
             replica, and whether each replica's field is identical to its separate run.
 
 Ratios are printed beside the figures, with the machine named (CPU model, threads, arch).
-The results also go to a JSON file. Timings are medians over repeats after a warm-up.
+The results also go to a JSON file. Ours and the numba loop are timed in alternation
+(five rounds, each keeping its best: ``side_by_side``); the rest are medians over
+repeats after a warm-up.
 """
 from __future__ import annotations
 
@@ -56,6 +58,31 @@ def timeit(fn: Callable[[], Any], *, min_time: float = 0.3, repeats: int = 3, sy
                 break
         samples.append(dt / calls)
     return statistics.median(samples)
+
+
+def side_by_side(fns: dict[str, tuple[Callable[[], Any], Callable[[], None]]], *, rounds: int = 5,
+                 min_time: float = 0.1) -> dict[str, float]:
+    """Seconds per call of each (fn, sync), timed in alternation for ``rounds`` rounds
+    of at least ``min_time`` each; each keeps its best round. Other work on a shared
+    machine only ever adds time, and alternating exposes every peer to the same
+    slowdowns, so the ratios hold where single timings drift by tens of per cent."""
+    for fn, sync in fns.values():
+        fn()
+        sync()
+    best = {name: math.inf for name in fns}
+    for _ in range(rounds):
+        for name, (fn, sync) in fns.items():
+            calls = 0
+            t0 = time.perf_counter()
+            while True:
+                fn()
+                calls += 1
+                sync()
+                dt = time.perf_counter() - t0
+                if dt >= min_time:
+                    break
+            best[name] = min(best[name], dt / calls)
+    return best
 
 
 def machine() -> dict[str, Any]:
@@ -140,18 +167,22 @@ def bench_avalanche(th, N: int, rng, K: int, numba_iter, reference: bool) -> dic
     sim = th.Simulation((N, N), th.ModelParams(tapping_intensity=1.0), initial=_field(N, rng, sim_dtype(th)))
     beta, sc2, thr2, safety = _relax_args(sim)
     args = (sim._smax2, sim._done, sim._iters, sim._last2, sim._step, sim._where)
-    av.start(sim._n, *args, sim._rows, beta, sc2, safety)
-    block = (sim._n, sim._m, sim._lo[0], sim._lo[1], *args, K, sim._rows, beta, sc2, thr2, safety, sim._compensated)
-    t = timeit(lambda: av.relax_block(*block), sync=ti.sync) / K
-    out = {"N": N, "seconds_per_iteration": t, "site_updates_per_s": N * N / t}
-    out["effective_GB_per_s"] = N * N * 2 * np.dtype(sim_dtype(th)).itemsize / t / 1e9
+    av.start(sim._n, *args, sim._layout, beta, sc2, safety)
+    block = (sim._n, sim._m, sim._lo[0], sim._lo[1], *args, K, sim._layout, beta, sc2, thr2, safety, sim._compensated)
+    fns = {"ours": (lambda: av.relax_block(*block), ti.sync)}
     n0 = _field(N, rng, sim_dtype(th))
     c = n0.dtype.type(0.01)
     if numba_iter is not None:
         a, b = n0.copy(), np.empty_like(n0)
-        tn = timeit(lambda: numba_iter(a, b, n0.dtype.type(beta), n0.dtype.type(sc2), c))
-        out["numba_site_updates_per_s"] = N * N / tn
-        out["ratio_vs_numba"] = tn / t
+        fns["numba"] = (lambda: numba_iter(a, b, n0.dtype.type(beta), n0.dtype.type(sc2), c), lambda: None)
+    best = side_by_side(fns)
+    t = best["ours"] / K
+    out = {"N": N, "seconds_per_iteration": t, "site_updates_per_s": N * N / t,
+           "layout": {av.SITES: "sites", av.ROWS: "rows", av.SERIAL: "serial"}[sim._layout]}
+    out["effective_GB_per_s"] = N * N * 2 * np.dtype(sim_dtype(th)).itemsize / t / 1e9
+    if numba_iter is not None:
+        out["numba_site_updates_per_s"] = N * N / best["numba"]
+        out["ratio_vs_numba"] = best["numba"] / t
     if reference:
         from . import reference as ref
         tr = timeit(lambda: ref.avalanche_iteration(n0, beta, sc2, -1.0, safety), min_time=0.2, repeats=1)
@@ -214,7 +245,7 @@ def bench_tap(th, N: int, reference: bool, ref_max_sites: int) -> dict[str, Any]
     return out
 
 
-def bench_launches(th, K: int) -> dict[str, Any]:
+def bench_launches(th, K: int, numba_iter=None) -> dict[str, Any]:
     """N = 80, one lattice: K iterations fused per launch against one per launch."""
     import taichi as ti
     from .kernels import avalanche as av
@@ -222,20 +253,31 @@ def bench_launches(th, K: int) -> dict[str, Any]:
     sim = th.Simulation((80, 80), th.ModelParams(tapping_intensity=1.0), initial=_field(80, rng, sim_dtype(th)))
     beta, sc2, thr2, safety = _relax_args(sim)
     args = (sim._smax2, sim._done, sim._iters, sim._last2, sim._step, sim._where)
-    av.start(sim._n, *args, sim._rows, beta, sc2, safety)
+    av.start(sim._n, *args, sim._layout, beta, sc2, safety)
 
     def block(k):
-        return (sim._n, sim._m, sim._lo[0], sim._lo[1], *args, k, sim._rows, beta, sc2, thr2, safety,
+        return (sim._n, sim._m, sim._lo[0], sim._lo[1], *args, k, sim._layout, beta, sc2, thr2, safety,
                 sim._compensated)
     bk, b2 = block(K), block(2)
-    fused = timeit(lambda: av.relax_block(*bk), sync=ti.sync) / K
-    single = timeit(lambda: av.relax_block(*b2), sync=ti.sync) / 2
+    fns = {"fused": (lambda: av.relax_block(*bk), ti.sync), "two": (lambda: av.relax_block(*b2), ti.sync)}
+    if numba_iter is not None:
+        n0 = _field(80, rng, sim_dtype(th))
+        a, b = n0.copy(), np.empty_like(n0)
+        dt = n0.dtype.type
+        fns["numba"] = (lambda: numba_iter(a, b, dt(beta), dt(sc2), dt(0.01)), lambda: None)
+    best = side_by_side(fns)
+    fused, single = best["fused"] / K, best["two"] / 2
     # the cost of one launch and host sync: an iteration's work subtracted
     launch = max(single - fused, 0.0) * 2
-    return {"N": 80, "fused_iterations": K, "seconds_per_iteration_fused": fused,
-            "seconds_per_iteration_two_per_launch": single, "launch_seconds": launch,
-            "launch_share_fused": launch / K / fused if fused > 0 else math.nan,
-            "site_updates_per_s_fused": 6400 / fused}
+    out = {"N": 80, "fused_iterations": K, "seconds_per_iteration_fused": fused,
+           "seconds_per_iteration_two_per_launch": single, "launch_seconds": launch,
+           "launch_share_fused": launch / K / fused if fused > 0 else math.nan,
+           "site_updates_per_s_fused": 6400 / fused,
+           "layout": {av.SITES: "sites", av.ROWS: "rows", av.SERIAL: "serial"}[sim._layout]}
+    if numba_iter is not None:
+        out["numba_seconds_per_iteration"] = best["numba"]
+        out["ratio_vs_numba"] = best["numba"] / fused
+    return out
 
 
 def bench_batch(th, replicas: int = 10, taps: int = 5) -> dict[str, Any]:
@@ -310,17 +352,13 @@ def run_bench(sizes=DEFAULT_SIZES, *, arch: str = "auto", precision: str = "f32"
         echo(f"{N:>6} {r['grains_per_s'] / 1e6:>9.1f}M {r['peak_sites_per_s'] / 1e6:>9.1f}M "
              f"{r['taps_per_s']:>8.2f} {r['iterations_per_tap']:>8.0f} "
              f"{r.get('numpy_tap_seconds', math.nan):>11.2f} {_x(r.get('tap_ratio_vs_numpy'))}")
-    r = results["launches"] = bench_launches(th, check_interval)
+    r = results["launches"] = bench_launches(th, check_interval, numba_iter)
     echo(f"\nlaunches at N = 80: {r['seconds_per_iteration_fused'] * 1e6:.1f} us per iteration with "
          f"{check_interval} fused, {r['seconds_per_iteration_two_per_launch'] * 1e6:.1f} us with 2 per launch; "
          f"a launch costs {r['launch_seconds'] * 1e6:.1f} us = {100 * r['launch_share_fused']:.1f} % of the fused time")
     if numba_iter is not None:
-        n0 = _field(80, rng, sim_dtype(th))
-        a, b2 = n0.copy(), np.empty_like(n0)
-        tn = timeit(lambda: numba_iter(a, b2, n0.dtype.type(3.0), n0.dtype.type(1 / 3), n0.dtype.type(0.01)))
-        r["numba_seconds_per_iteration"] = tn
-        r["ratio_vs_numba"] = tn / r["seconds_per_iteration_fused"]
-        echo(f"numba at N = 80: {tn * 1e6:.1f} us per iteration; ours/numba = {r['ratio_vs_numba']:.2f}")
+        echo(f"numba at N = 80: {r['numba_seconds_per_iteration'] * 1e6:.1f} us per iteration; "
+             f"ours/numba = {r['ratio_vs_numba']:.2f}")
     if batch:
         r = results["batch"] = bench_batch(th)
         echo(f"\n10 replicas of 80 x 80, 5 taps: {r['batch_seconds_per_replica']:.3f} s per replica batched, "

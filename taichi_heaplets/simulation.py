@@ -48,6 +48,19 @@ class Guard:
     mass_drift: float | None = None
 
 
+# Below this many sites (all replicas together) a CPU relaxation runs on one thread:
+# dispatching a sweep to the thread pool costs more than the second thread gives.
+SERIAL_MAX_SITES = 2 ** 15
+
+
+def _relax_layout(backend, sites: int) -> int:
+    if backend.is_gpu:
+        return _av.SITES
+    if backend.threads == 1 or sites <= SERIAL_MAX_SITES:
+        return _av.SERIAL
+    return _av.ROWS
+
+
 def _shape(shape) -> tuple[int, int]:
     if isinstance(shape, (int, np.integer)) and not isinstance(shape, bool):
         shape = (shape, shape)
@@ -121,6 +134,7 @@ class Simulation:
         self.k = 0
         self.backend = _backend.current()
         self._rows = not self.backend.is_gpu
+        self._layout = _relax_layout(self.backend, R * N * M)
         self._real = self.backend.real
         self._np_real = np.float64 if self.backend.precision == "f64" else np.float32
         self._allocate()
@@ -250,14 +264,14 @@ class Simulation:
         sc = self.model.critical_slope
         K = s.check_interval + (s.check_interval % 2)    # even: a -> b -> a
         beta = self.model.beta
-        _av.start(self._n, self._smax2, self._done, self._iters, self._last2, self._step, self._where, self._rows,
+        _av.start(self._n, self._smax2, self._done, self._iters, self._last2, self._step, self._where, self._layout,
                   beta, sc * sc, s.dt_safety)
         if self._compensated:
             _av.clear(self._lo[0])
         total = 0
         while True:
             _av.relax_block(self._n, self._m, self._lo[0], self._lo[1], self._smax2, self._done, self._iters,
-                            self._last2, self._step, self._where, K, self._rows, beta, sc * sc,
+                            self._last2, self._step, self._where, K, self._layout, beta, sc * sc,
                             (sc + s.slope_tolerance) ** 2, s.dt_safety, self._compensated)
             total += K
             if self._done.to_numpy().all():
@@ -267,7 +281,7 @@ class Simulation:
                               f"slope fell below s_c + {s.slope_tolerance:g} (tap k = {self.k})",
                               RelaxationWarning, stacklevel=2)
                 break
-        _av.finish(self._n, self._m, self._where)
+        _av.finish(self._n, self._m, self._where, self._layout)
         self.last_iterations = self._iters.to_numpy().astype(np.int64)
         return self.last_iterations.copy() if self.batched else int(self.last_iterations[0])
 

@@ -31,12 +31,12 @@ def one_iteration(sim: th.Simulation) -> bool:
     model, solver = sim.model, sim.solver
     sc = model.critical_slope
     args = (sim._smax2, sim._done, sim._iters, sim._last2, sim._step, sim._where)
-    av.start(sim._n, *args, sim._rows, model.beta, sc * sc, solver.dt_safety)
+    av.start(sim._n, *args, sim._layout, model.beta, sc * sc, solver.dt_safety)
     if sim._compensated:
         av.clear(sim._lo[0])
-    av.relax_block(sim._n, sim._m, sim._lo[0], sim._lo[1], *args, 1, sim._rows, model.beta, sc * sc,
+    av.relax_block(sim._n, sim._m, sim._lo[0], sim._lo[1], *args, 1, sim._layout, model.beta, sc * sc,
                    (sc + solver.slope_tolerance) ** 2, solver.dt_safety, sim._compensated)
-    av.finish(sim._n, sim._m, sim._where)
+    av.finish(sim._n, sim._m, sim._where, sim._layout)
     return bool(sim._done.to_numpy()[0])
 
 

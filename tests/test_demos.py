@@ -142,3 +142,28 @@ def test_performance_quick(tmp_path):
     assert len(data["run"]["k"]) == 10
     assert (tmp_path / "perf_tap_vs_N.png").stat().st_size > 1000
     assert (tmp_path / "perf_iterations_vs_k.png").stat().st_size > 1000
+
+
+def test_merged_ensembles_are_the_ensemble_run_in_one_batch(tmp_path):
+    """The full Fig. 4 ensemble is the saved one plus the seeds it adds, run apart and
+    merged: that must be what one batch of all of them gives."""
+    common = load("common")
+    ctx = common.Context(common.parser("x").parse_args(["--threads", "1", "--out", str(tmp_path)]))
+    As, seeds = [5.0, 8.0, 12.0, 8.0], [1, 1, 2, 3]
+    one = common.run_ensemble(ctx, tmp_path / "one.npz", 12, As, seeds, 6, snap_at=(3, 6))
+    a = common.run_ensemble(ctx, tmp_path / "a.npz", 12, As[:2], seeds[:2], 6, snap_at=(3, 6))
+    b = common.run_ensemble(ctx, tmp_path / "b.npz", 12, As[2:], seeds[2:], 6, snap_at=(3, 6))
+    merged = common.merge_ensembles(a, b)
+    for key in (*common.PER_REPLICA, "A", "seed", "nbar", "field_k3", "field_k6", "state_heights"):
+        np.testing.assert_array_equal(merged[key], one[key], err_msg=key)
+    with pytest.raises(ValueError, match="cannot be merged"):
+        common.merge_ensembles(a, common.run_ensemble(ctx, tmp_path / "c.npz", 12, As[2:], seeds[2:], 4))
+
+
+def test_the_full_ensemble_is_the_saved_one_and_what_full_adds():
+    common = load("common")
+    every = sorted(zip(*(common.ensemble_spec(False, True)[k] for k in ("As", "seeds"))))
+    base, extra = (common.ensemble_spec(False, True, part) for part in ("base", "extra"))
+    assert base == common.ensemble_spec(False, False)
+    assert sorted(zip(base["As"] + extra["As"], base["seeds"] + extra["seeds"])) == every
+    assert all(every.count(p) == 1 for p in every) and len(every) == 10 * len(common.FIG4_A)

@@ -160,18 +160,33 @@ def test_float64_relaxation_conserves_mass_to_round_off(f64, rng):
     assert sim.heights().sum() == pytest.approx(n.sum(), rel=1e-13)
 
 
-def test_gpu_loop_layout_gives_the_cpu_layouts_field():
-    """Kernels run one site per thread on GPUs and one row per thread on CPUs; both
-    layouts are run here on the CPU and must give the same field bit for bit."""
+@pytest.mark.parametrize("shape", [(20, 18), (1, 7)])
+def test_loop_layouts_give_the_same_field(shape):
+    """Kernels run one site per thread on GPUs, one row per thread on CPUs, and all
+    rows on one thread for small CPU lattices; all are run here on the CPU and must
+    give the same field bit for bit."""
+    from taichi_heaplets.kernels import avalanche as av
     fields = []
-    for rows in (True, False):
-        sim = th.Simulation((20, 18), th.ModelParams(tapping_intensity=16.8), seed=6)
-        sim._rows = rows
+    for rows, layout in ((True, av.ROWS), (True, av.SERIAL), (False, av.SITES)):
+        sim = th.Simulation(shape, th.ModelParams(tapping_intensity=16.8), seed=6)
+        sim._rows, sim._layout = rows, layout
         h = sim.run(taps=3)
         fields.append((sim.heights(), h["iterations"], h["unstable_fraction"], h["peaks"]))
-    np.testing.assert_array_equal(fields[0][0], fields[1][0])
-    for a, b in zip(fields[0][1:], fields[1][1:]):
-        np.testing.assert_array_equal(a, b)
+    for other in fields[1:]:
+        np.testing.assert_array_equal(fields[0][0], other[0])
+        for a, b in zip(fields[0][1:], other[1:]):
+            np.testing.assert_array_equal(a, b)
+
+
+def test_small_cpu_lattices_relax_on_one_thread():
+    from taichi_heaplets.kernels import avalanche as av
+    from taichi_heaplets.simulation import SERIAL_MAX_SITES
+    small = th.Simulation((16, 16), th.ModelParams(tapping_intensity=1.0))
+    assert small._layout == av.SERIAL
+    n = int(SERIAL_MAX_SITES ** 0.5) + 1
+    large = th.Simulation((n, n), th.ModelParams(tapping_intensity=1.0),
+                          initial=np.ones((n, n), dtype=np.float32))
+    assert large._layout == av.ROWS
 
 
 def test_measures_do_not_depend_on_the_thread_count():

@@ -20,13 +20,26 @@ n_t is its result and the replica is skipped from then on, so when it stops does
 depend on how many iterations are fused into one launch or on the other replicas of
 a batch. The host looks at the ``done`` flags only between launches.
 
-Loops. On a CPU (``rows=True``) a thread walks a whole row with a sliding window of
-three columns, so each site loads three values and computes three faces; on a GPU
-(``rows=False``) a thread takes one site and computes its four faces.
+Loops (``layout``). ``ROWS`` (CPUs): a thread walks a whole row with a sliding window
+of three columns, so each site loads three values and computes three faces.
+``SERIAL`` (CPUs, small lattices): the same walk, all rows on the launching thread, so
+an iteration costs no dispatch to the thread pool (on two cores a dispatch costs about
+as much as a sweep of 40 x 40 sites). ``SITES`` (GPUs): a thread takes one site and
+computes its four faces. All three give the same field bit for bit.
 """
 import taichi as ti
 
 from .lattice import ARR1, ARR3, down, up
+
+SITES, ROWS, SERIAL = 0, 1, 2
+
+
+@ti.func
+def larger(a, b):
+    """max(a, b) as a compare and select. ti.max lowers to LLVM's maxnum, whose NaN rules
+    cost several instructions on x86 without fast-math: the sweep runs about 1.25x
+    faster with this (the same values; a NaN b gives a, as maxnum does)."""
+    return ti.select(b > a, b, a)
 
 
 @ti.func
@@ -35,9 +48,9 @@ def face(gn, ta, tb, beta, sc2, c):
     central transverse differences ta, tb of its sites; and g^2."""
     gt = 0.25 * (ta + tb)
     g2 = gn * gn + gt * gt
-    w = beta * g2 - 1.0
-    # a select, not a branch: both sides are cheap and the loop stays branch-free
-    f = ti.select(g2 > sc2, ti.min(c * w, 0.25) * gn, 0.0)
+    x = c * (beta * g2 - 1.0)
+    # selects, not branches: both sides are cheap and the loop stays branch-free
+    f = ti.select(g2 > sc2, ti.select(x < 0.25, x, 0.25) * gn, 0.0)
     return f, g2
 
 
@@ -52,7 +65,7 @@ def site_slope2(n: ti.template(), r, i, j, beta, sc2):
     jm = down(j, M)
     _fx, gx = face(n[r, ip, j] - n[r, i, j], n[r, i, jp] - n[r, i, jm], n[r, ip, jp] - n[r, ip, jm], beta, sc2, 0.0)
     _fy, gy = face(n[r, i, jp] - n[r, i, j], n[r, ip, j] - n[r, im, j], n[r, ip, jp] - n[r, im, jp], beta, sc2, 0.0)
-    return ti.max(gx, gy)
+    return larger(gx, gy)
 
 
 @ti.func
@@ -70,12 +83,13 @@ def store(dst: ti.template(), lo_src: ti.template(), lo_dst: ti.template(), r, i
 
 @ti.func
 def sweep(src: ti.template(), dst: ti.template(), lo_src: ti.template(), lo_dst: ti.template(),
-          s2now: ti.template(), done: ti.template(), step: ti.template(), rows: ti.template(),
+          s2now: ti.template(), done: ti.template(), step: ti.template(), layout: ti.template(),
           beta, sc2, compensated: ti.template()):
     """One iteration src -> dst for every replica not yet relaxed; the steepest face of
     src goes into s2now."""
     R, N, M = src.shape[0], src.shape[1], src.shape[2]
-    if ti.static(rows):
+    if ti.static(layout != SITES):
+        ti.loop_config(serialize=ti.static(layout == SERIAL))
         for r, i in ti.ndrange(R, N):
             if done[r] == 0:
                 c = step[r]
@@ -93,7 +107,7 @@ def sweep(src: ti.template(), dst: ti.template(), lo_src: ti.template(), lo_dst:
                     fw, _gw = face(c0 - u0, u1 - um, c1 - cm, beta, sc2, c)
                     fn, gn = face(c1 - c0, d0 - u0, d1 - u1, beta, sc2, c)
                     store(dst, lo_src, lo_dst, r, i, j, c0, (fe - fw) + (fn - fs), compensated)
-                    local = ti.max(local, ti.max(ge, gn))
+                    local = larger(local, larger(ge, gn))
                     um, cm, dm = u0, c0, d0
                     u0, c0, d0 = u1, c1, d1
                     fs = fn
@@ -116,7 +130,7 @@ def sweep(src: ti.template(), dst: ti.template(), lo_src: ti.template(), lo_dst:
                 fs, _gs = face(h - src[r, i, jm], src[r, ip, jm] - src[r, im, jm], src[r, ip, j] - src[r, im, j],
                                beta, sc2, c)
                 store(dst, lo_src, lo_dst, r, i, j, h, (fe - fw) + (fn - fs), compensated)
-                ti.atomic_max(s2now[r], ti.max(ge, gn))
+                ti.atomic_max(s2now[r], larger(ge, gn))
 
 
 @ti.func
@@ -146,24 +160,27 @@ def bookkeeping(s2now: ti.template(), done: ti.template(), iters: ti.template(),
 
 @ti.kernel
 def start(n: ARR3, s2now: ARR1, done: ARR1, iters: ARR1, last2: ARR1, step: ARR1, where: ARR1,
-          rows: ti.template(), beta: float, sc2: float, safety: float):
+          layout: ti.template(), beta: float, sc2: float, safety: float):
     """Before the first iteration: the step from n's own steepest face."""
     R, N, M = n.shape[0], n.shape[1], n.shape[2]
+    ti.loop_config(serialize=True)
     for r in range(R):
         s2now[r] = 0.0
         done[r] = 0
         iters[r] = 0
         last2[r] = 0.0
         where[r] = 0
-    if ti.static(rows):
+    if ti.static(layout != SITES):
+        ti.loop_config(serialize=ti.static(layout == SERIAL))
         for r, i in ti.ndrange(R, N):
             local = 0.0
             for j in range(M):
-                local = ti.max(local, site_slope2(n, r, i, j, beta, sc2))
+                local = larger(local, site_slope2(n, r, i, j, beta, sc2))
             ti.atomic_max(s2now[r], local)
     else:
         for r, i, j in ti.ndrange(R, N, M):
             ti.atomic_max(s2now[r], site_slope2(n, r, i, j, beta, sc2))
+    ti.loop_config(serialize=True)
     for r in range(R):
         step[r] = step_factor(s2now[r], beta, safety)
         s2now[r] = 0.0
@@ -171,22 +188,23 @@ def start(n: ARR3, s2now: ARR1, done: ARR1, iters: ARR1, last2: ARR1, step: ARR1
 
 @ti.kernel
 def relax_block(a: ARR3, b: ARR3, lo_a: ARR3, lo_b: ARR3, s2now: ARR1, done: ARR1, iters: ARR1, last2: ARR1,
-                step: ARR1, where: ARR1, K: ti.template(), rows: ti.template(), beta: float, sc2: float,
+                step: ARR1, where: ARR1, K: ti.template(), layout: ti.template(), beta: float, sc2: float,
                 thr2: float, safety: float, compensated: ti.template()):
     """K iterations in one launch, a -> b -> a -> ... (K even). ``where[r]`` tells which
     buffer holds replica r's latest field (0: a, 1: b); ``finish`` brings it to a."""
     for t in ti.static(range(K)):
         if ti.static(t % 2 == 0):
-            sweep(a, b, lo_a, lo_b, s2now, done, step, rows, beta, sc2, compensated)
+            sweep(a, b, lo_a, lo_b, s2now, done, step, layout, beta, sc2, compensated)
             bookkeeping(s2now, done, iters, last2, step, where, 0, beta, thr2, safety)
         else:
-            sweep(b, a, lo_b, lo_a, s2now, done, step, rows, beta, sc2, compensated)
+            sweep(b, a, lo_b, lo_a, s2now, done, step, layout, beta, sc2, compensated)
             bookkeeping(s2now, done, iters, last2, step, where, 1, beta, thr2, safety)
 
 
 @ti.kernel
-def finish(a: ARR3, b: ARR3, where: ARR1):
+def finish(a: ARR3, b: ARR3, where: ARR1, layout: ti.template()):
     """Copy the replicas whose latest field is in b back into a."""
+    ti.loop_config(serialize=ti.static(layout == SERIAL))
     for r, i, j in ti.ndrange(a.shape[0], a.shape[1], a.shape[2]):
         if where[r] == 1:
             a[r, i, j] = b[r, i, j]
