@@ -268,27 +268,28 @@ def pyplot():
 FIG3_A = (14.4, 16.0, 17.6, 18.0)
 FIG4_A = (2.0, 4.0, 6.0, 8.0, 10.0, 12.0, 13.0, 14.0, 14.4, 14.8, 15.2, 15.6, 16.0, 16.4, 16.8, 17.2, 17.6,
           18.0, 18.4, 18.8, 19.2, 20.0)
+FIG4_FILL_A = (3.0, 5.0, 7.0, 9.0, 11.0)      # the full ensemble's steps of 1 below A = 12
 
 
 def ensemble_spec(quick: bool, full: bool = False, part: str = "all") -> dict:
     """The 80 x 80 ensemble shared by Figs. 3 and 4: every A of FIG4_A, with 10 seeds for
-    the A of Fig. 3 and ``seeds_other`` for the rest, all in one batched Simulation.
-    ``full``: 10 seeds for every A (the paper's ensemble). ``part``: "all", "base" (the
-    ensemble without ``full``) or "extra" (what ``full`` adds to it: seeds 4-10 of the
-    other A)."""
+    the A of Fig. 3 and 3 for the rest, all in one batched Simulation. ``full`` (the
+    paper's ensemble): 10 seeds for every A, and the A of FIG4_FILL_A too, so that the
+    steps in A are at most 1. It is run in parts, each its own batch: "base" (the
+    ensemble without ``full``), "extra" (seeds 4-10 of the A with 3 in "base") and
+    "fill" (FIG4_FILL_A, 10 seeds); ``part="all"`` is their union."""
     if quick:
-        As, per, other, N, taps = (5.0, 8.0, 12.0), (), 2, 16, 12
+        N, taps = 16, 12
+        base = [(a, s) for a in (5.0, 8.0, 12.0) for s in (1, 2)]
+        extra, fill = [], []
     else:
-        As, per, other, N, taps = FIG4_A, FIG3_A, (10 if full else 3), 80, 60
-    base_other = 2 if quick else 3
-    A, seeds = [], []
-    for a in As:
-        n = 10 if (a in per) else other
-        first = {"all": 0, "base": 0, "extra": min(n, base_other) if a not in per else n}[part]
-        last = min(n, base_other) if (part == "base" and a not in per) else n
-        A += [a] * (last - first)
-        seeds += [1 + i for i in range(first, last)]
-    return dict(N=N, As=A, seeds=seeds, taps=taps)
+        N, taps = 80, 60
+        base = [(a, s) for a in FIG4_A for s in range(1, 11 if a in FIG3_A else 4)]
+        extra = [(a, s) for a in FIG4_A if a not in FIG3_A for s in range(4, 11)]
+        fill = [(a, s) for a in FIG4_FILL_A for s in range(1, 11)]
+    parts = {"base": base, "extra": extra if full else [], "fill": fill if full else []}
+    runs = sorted(base + parts["extra"] + parts["fill"]) if part == "all" else parts[part]
+    return dict(N=N, As=[a for a, _ in runs], seeds=[s for _, s in runs], taps=taps)
 
 
 PER_REPLICA = ("V", "l", "LS", "iterations", "unstable")
@@ -314,8 +315,11 @@ def merge_ensembles(a: dict, b: dict) -> dict:
 def ensemble(ctx: Context, full: bool = False, saved_only: bool = False) -> dict:
     """The shared ensemble (run, continued or loaded). ``saved_only``: never run it,
     use the taps saved so far (another process may be running it). ``full`` runs the
-    seeds it adds as a second ensemble (``ensemble_80_extra.npz``) and merges the two."""
-    parts = [("base", "ensemble_80.npz")] + ([("extra", "ensemble_80_extra.npz")] if full else [])
+    runs it adds as two more ensembles (``ensemble_80_extra.npz``, ``ensemble_80_fill.npz``)
+    and merges the three."""
+    parts = [("base", "ensemble_80.npz")]
+    if full and not ctx.quick:
+        parts += [("extra", "ensemble_80_extra.npz"), ("fill", "ensemble_80_fill.npz")]
     data = None
     for part, name in parts:
         spec = ensemble_spec(ctx.quick, full, part)

@@ -12,7 +12,8 @@ run forms no pattern when V at its last tap is below twice the flat layer's nbar
 seed's A_c is the midpoint between the largest A of the grid that formed a pattern
 and the next one; the error bar is the standard error over seeds (with the grid's
 step). The N = 80 runs are the first --taps taps of the shared ensemble of Figs. 3
-and 4 (OUT/data/ensemble_80.npz), used only when it holds them. The hop-range
+and 4 (OUT/data/ensemble_80.npz, with the seeds of ensemble_80_extra.npz when that
+holds them too), used only when it holds them. The hop-range
 argument (a flat layer of thickness nbar has dv = A and hops up to xi A^2; the
 threshold is where that reaches about 0.85 N) predicts A_c = sqrt(0.85 N / xi).
 
@@ -25,6 +26,7 @@ finite_size_curves.csv.
 """
 from __future__ import annotations
 
+import json
 import math
 import sys
 from pathlib import Path
@@ -43,7 +45,9 @@ def predicted(N: float) -> float:
 
 def grid(N: int) -> list[float]:
     """A grid from 18 (an N-independent threshold) or below, to past sqrt(0.85 N/xi);
-    from N = 320 on, four points at 0.7 ... 1.2 sqrt(0.85 N/xi) (already far above 18)."""
+    N = 320: four points at 0.7 ... 1.2 sqrt(0.85 N/xi) (already far above 18); from
+    N = 640 on, three at 0.9, 1.0, 1.1 of it (N = 160 and 320 put A_c within 3 % of it,
+    and each replica of 640 x 640 costs 16 of 160 x 160)."""
     if N <= 20:
         return [4.0, 6.0, 8.0, 10.0, 12.0]
     if N <= 40:
@@ -51,9 +55,36 @@ def grid(N: int) -> list[float]:
     if N <= 80:
         return [16.0, 16.8, 17.6, 18.4, 19.2, 20.0]
     c = predicted(N)
+    if N >= 640:
+        return [round(f * c, 1) for f in (0.9, 1.0, 1.1)]
     if N >= 320:
         return [round(f * c, 1) for f in (0.7, 0.9, 1.05, 1.2)]
     return [round(float(x), 1) for x in np.linspace(min(18.0, 0.75 * c), 1.2 * c, 5)]
+
+
+def _runs(As, seeds) -> tuple[list[float], list[int]]:
+    return [a for a in As for _ in seeds], [s for _ in As for s in seeds]
+
+
+def threshold_runs(ctx, N: int, As: list[float], nseeds: int, taps: int) -> dict:
+    """Seeds 1 ... nseeds at every A of the grid, one batch per file: when
+    finite_size_N.npz holds seeds 1 ... s of the same grid and taps (s < nseeds), it is
+    kept and seeds s+1 ... nseeds run as finite_size_N_seeds<s+1>-<nseeds>.npz, then
+    merged (a replica runs in a batch as it would alone)."""
+    path = ctx.data / f"finite_size_{N}.npz"
+    saved = nseeds
+    if path.is_file() and not ctx.fresh:
+        with np.load(path, allow_pickle=False) as z:
+            meta = json.loads(str(z["meta"]))
+        s0 = len(set(meta["seeds"]))
+        if s0 < nseeds and meta["taps"] == taps and (meta["A"], meta["seeds"]) == _runs(As, range(1, s0 + 1)):
+            saved = s0
+    data = common.run_ensemble(ctx, path, N, *_runs(As, range(1, saved + 1)), taps)
+    if saved < nseeds:
+        more = common.run_ensemble(ctx, ctx.data / f"finite_size_{N}_seeds{saved + 1}-{nseeds}.npz", N,
+                                   *_runs(As, range(saved + 1, nseeds + 1)), taps)
+        data = common.merge_ensembles(data, more)
+    return data
 
 
 def thresholds(ctx, sizes, taps, nseeds) -> tuple[list[list], list[list]]:
@@ -66,13 +97,14 @@ def thresholds(ctx, sizes, taps, nseeds) -> tuple[list[list], list[list]]:
                 ctx.log(f"N = {N}: the shared ensemble does not hold {taps} taps yet; left out")
                 continue
             data = common.run_ensemble(ctx, ens_path, spec["N"], spec["As"], spec["seeds"], taps)
+            extra = common.ensemble_spec(ctx.quick, True, "extra")
+            if common.saved_taps(ctx.data / "ensemble_80_extra.npz") >= taps:   # seeds 4-10 of the full one
+                data = common.merge_ensembles(data, common.run_ensemble(
+                    ctx, ctx.data / "ensemble_80_extra.npz", extra["N"], extra["As"], extra["seeds"], taps))
             keep = np.flatnonzero(np.asarray(data["A"]) >= 16.0)
         else:
-            As = grid(N)
-            A_list = [a for a in As for _ in range(nseeds[N])]
-            S_list = [1 + s for _ in As for s in range(nseeds[N])]
-            data = common.run_ensemble(ctx, ctx.data / f"finite_size_{N}.npz", N, A_list, S_list, taps)
-            keep = np.arange(len(A_list))
+            data = threshold_runs(ctx, N, grid(N), nseeds[N], taps)
+            keep = np.arange(len(data["A"]))
         A = np.asarray(data["A"])[keep]
         seeds = np.asarray(data["seed"])[keep]
         k = np.asarray(data["k"], dtype=float)
@@ -89,8 +121,9 @@ def thresholds(ctx, sizes, taps, nseeds) -> tuple[list[list], list[list]]:
 def main(argv: list[str] | None = None) -> int:
     p = common.parser(__doc__)
     p.add_argument("--sizes", type=int, nargs="+", default=[40, 80, 160])
-    p.add_argument("--seeds", type=int, nargs="+", default=[2],
-                   help="seeds per A for the threshold: one number, or one per size (2)")
+    p.add_argument("--seeds", type=int, nargs="+", default=None,
+                   help="seeds per A for the threshold: one number, or one per size (2); more seeds than a "
+                        "saved run holds are run apart and merged with it")
     p.add_argument("--taps", type=int, default=40, help="taps of the threshold runs (40)")
     p.add_argument("--same-A", type=float, default=14.4)
     p.add_argument("--curve-sizes", type=int, nargs="*", default=[160])
@@ -101,7 +134,7 @@ def main(argv: list[str] | None = None) -> int:
     ctx = common.Context(args)
     sizes = [12, 16] if ctx.quick else args.sizes
     taps = 12 if ctx.quick else args.taps
-    nseeds = [2] if ctx.quick else args.seeds
+    nseeds = args.seeds or [2]
     if len(nseeds) not in (1, len(sizes)):
         raise SystemExit(f"--seeds: give one number or one per size ({len(sizes)})")
     nseeds = dict(zip(sizes, nseeds * len(sizes) if len(nseeds) == 1 else nseeds))

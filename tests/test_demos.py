@@ -130,6 +130,23 @@ def test_finite_size_quick(out):
     assert finite(curves, "V_mean", "l_mean")
 
 
+def test_finite_size_adds_seeds_to_a_saved_run(tmp_path):
+    assert quick("finite_size", tmp_path, "--seeds", "1") == 0
+    before = (tmp_path / "data" / "finite_size_12.npz").stat().st_mtime_ns
+    assert quick("finite_size", tmp_path, "--seeds", "2") == 0
+    assert (tmp_path / "data" / "finite_size_12.npz").stat().st_mtime_ns == before      # kept, not rerun
+    assert (tmp_path / "data" / "finite_size_12_seeds2-2.npz").is_file()
+    runs = rows(tmp_path / "data" / "finite_size_runs.csv")
+    assert {(r["N"], r["seed"]) for r in runs} == {(n, s) for n in ("12", "16") for s in ("1", "2")}
+    ac = rows(tmp_path / "data" / "finite_size_Ac.csv")
+    # the merged runs give what one batch of both seeds gives
+    one = tmp_path / "one"
+    assert quick("finite_size", one, "--seeds", "2") == 0
+    key = lambda r: (int(r["N"]), float(r["A"]), int(r["seed"]))  # noqa: E731
+    assert rows(one / "data" / "finite_size_Ac.csv") == ac
+    assert sorted(rows(one / "data" / "finite_size_runs.csv"), key=key) == sorted(runs, key=key)
+
+
 def test_performance_quick(tmp_path):
     import json
     spec = importlib.util.spec_from_file_location("demo_performance", DEMOS / "performance.py")
@@ -162,8 +179,11 @@ def test_merged_ensembles_are_the_ensemble_run_in_one_batch(tmp_path):
 
 def test_the_full_ensemble_is_the_saved_one_and_what_full_adds():
     common = load("common")
-    every = sorted(zip(*(common.ensemble_spec(False, True)[k] for k in ("As", "seeds"))))
-    base, extra = (common.ensemble_spec(False, True, part) for part in ("base", "extra"))
-    assert base == common.ensemble_spec(False, False)
-    assert sorted(zip(base["As"] + extra["As"], base["seeds"] + extra["seeds"])) == every
-    assert all(every.count(p) == 1 for p in every) and len(every) == 10 * len(common.FIG4_A)
+    every = list(zip(*(common.ensemble_spec(False, True)[k] for k in ("As", "seeds"))))
+    parts = {p: common.ensemble_spec(False, True, p) for p in ("base", "extra", "fill")}
+    assert parts["base"] == common.ensemble_spec(False, False)
+    union = [(a, s) for d in parts.values() for a, s in zip(d["As"], d["seeds"])]
+    assert sorted(union) == sorted(every) and len(set(every)) == len(every)
+    A = sorted(set(a for a, _ in every))
+    assert all(every.count((a, s)) == 1 for a in A for s in range(1, 11)) and len(every) == 10 * len(A)
+    assert A[0] == 2.0 and A[-1] == 20.0 and max(np.diff(A)) <= 1.0
