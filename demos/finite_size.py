@@ -2,8 +2,8 @@
 the structure-factor length depend on the lattice.
 
     python demos/finite_size.py                       # N = 40, 80, 160; A_c and V(k) at A = 14.4
-    python demos/finite_size.py --sizes 40 80 160 320 640 --seeds 4 --taps 60
-    python demos/finite_size.py --sizes 40 80 160 320 --seeds 2 2 2 1   # the runs in docs/RESULTS.md
+    python demos/finite_size.py --sizes 40 80 160 320 640 --seeds 4 10 4 4 2 \
+        --curve-sizes 160 320 640                     # the runs in docs/RESULTS.md
     python demos/finite_size.py --quick               # N = 12, 16, 12 taps (seconds)
 
 A_c: for each N, a grid of A (one batched Simulation per N) with several seeds; a
