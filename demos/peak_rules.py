@@ -7,7 +7,8 @@
     python demos/peak_rules.py --quick          # 16 x 16, 12 taps (seconds)
 
 The "nearest" runs are the first taps of the shared 80 x 80 ensemble (same A, same
-seeds: ``common.ensemble``) when it holds them, so they are not run twice. Each other
+seeds: ``common.ensemble``, the full one when it is saved) when it holds them, so
+they are not run twice. Each other
 rule is one batched Simulation (the rule is a model parameter; replicas of one
 Simulation differ only in A). Writes OUT/peak_rules.png and OUT/data/peak_rules.csv.
 """
@@ -36,15 +37,19 @@ def main(argv: list[str] | None = None) -> int:
     taps = 12 if ctx.quick else args.taps
     As = [5.0, 8.0] if ctx.quick else args.intensities
     seeds = list(range(1, 1 + (2 if ctx.quick else args.seeds)))
-    spec = common.ensemble_spec(ctx.quick)
+    # the full ensemble (10 seeds of every A) when all its parts are saved, else the base one
+    full = not ctx.quick and all(common.saved_taps(ctx.data / name) >= common.ensemble_spec(False)["taps"]
+                                 for name in ("ensemble_80.npz", "ensemble_80_extra.npz", "ensemble_80_fill.npz"))
+    spec = common.ensemble_spec(ctx.quick, full)
     ens_path = ctx.data / "ensemble_80.npz"
     curves = {}
     for rule in RULES:
         data = None
-        if rule == "nearest" and common.saved_taps(ens_path) >= taps and \
+        if rule == "nearest" and common.saved_taps(ens_path) >= taps and taps <= spec["taps"] and \
                 all(sum(1 for a, s in zip(spec["As"], spec["seeds"]) if a == A and s in seeds) == len(seeds)
                     for A in As) and spec["N"] == N:
-            ens = common.run_ensemble(ctx, ens_path, spec["N"], spec["As"], spec["seeds"], taps)
+            ens = common.ensemble(ctx, full=full, saved_only=True)
+            ens = {**ens, **{key: ens[key][:taps] for key in ("V", "LS", "k")}}
             pick = [i for i, (a, s) in enumerate(zip(ens["A"], ens["seed"])) if a in As and s in seeds]
             data = {key: (ens[key][:, pick] if np.ndim(ens[key]) == 2 else ens[key]) for key in ("V", "LS", "k")}
             data.update(A=ens["A"][pick], nbar=ens["nbar"][pick])
