@@ -97,8 +97,8 @@ def thresholds(ctx, sizes, taps, nseeds) -> tuple[list[list], list[list]]:
                 ctx.log(f"N = {N}: the shared ensemble does not hold {taps} taps yet; left out")
                 continue
             data = common.run_ensemble(ctx, ens_path, spec["N"], spec["As"], spec["seeds"], taps)
-            extra = common.ensemble_spec(ctx.quick, True, "extra")
             if common.saved_taps(ctx.data / "ensemble_80_extra.npz") >= taps:   # seeds 4-10 of the full one
+                extra = common.ensemble_spec(ctx.quick, True, "extra")
                 data = common.merge_ensembles(data, common.run_ensemble(
                     ctx, ctx.data / "ensemble_80_extra.npz", extra["N"], extra["As"], extra["seeds"], taps))
             keep = np.flatnonzero(np.asarray(data["A"]) >= 16.0)

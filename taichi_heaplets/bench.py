@@ -40,24 +40,25 @@ DEFAULT_SIZES = (64, 128, 256, 512, 1024, 2048, 4096)
 
 
 # ---------------------------------------------------------------- timing helpers
+def _per_call(fn: Callable[[], Any], sync: Callable[[], None], min_time: float) -> float:
+    """Seconds per call of ``fn`` over as many calls as fill ``min_time``."""
+    calls = 0
+    t0 = time.perf_counter()
+    while True:
+        fn()
+        calls += 1
+        sync()
+        dt = time.perf_counter() - t0
+        if dt >= min_time:
+            return dt / calls
+
+
 def timeit(fn: Callable[[], Any], *, min_time: float = 0.3, repeats: int = 3, sync: Callable[[], None] = lambda: None
            ) -> float:
     """Median seconds per call of ``fn`` (after one warm-up call)."""
     fn()
     sync()
-    samples = []
-    for _ in range(repeats):
-        calls = 0
-        t0 = time.perf_counter()
-        while True:
-            fn()
-            calls += 1
-            sync()
-            dt = time.perf_counter() - t0
-            if dt >= min_time / repeats:
-                break
-        samples.append(dt / calls)
-    return statistics.median(samples)
+    return statistics.median(_per_call(fn, sync, min_time / repeats) for _ in range(repeats))
 
 
 def side_by_side(fns: dict[str, tuple[Callable[[], Any], Callable[[], None]]], *, rounds: int = 5,
@@ -72,16 +73,7 @@ def side_by_side(fns: dict[str, tuple[Callable[[], Any], Callable[[], None]]], *
     best = {name: math.inf for name in fns}
     for _ in range(rounds):
         for name, (fn, sync) in fns.items():
-            calls = 0
-            t0 = time.perf_counter()
-            while True:
-                fn()
-                calls += 1
-                sync()
-                dt = time.perf_counter() - t0
-                if dt >= min_time:
-                    break
-            best[name] = min(best[name], dt / calls)
+            best[name] = min(best[name], _per_call(fn, sync, min_time))
     return best
 
 
@@ -178,7 +170,7 @@ def bench_avalanche(th, N: int, rng, K: int, numba_iter, reference: bool) -> dic
     best = side_by_side(fns)
     t = best["ours"] / K
     out = {"N": N, "seconds_per_iteration": t, "site_updates_per_s": N * N / t,
-           "layout": {av.SITES: "sites", av.ROWS: "rows", av.SERIAL: "serial"}[sim._layout]}
+           "layout": av.LAYOUT_NAMES[sim._layout]}
     out["effective_GB_per_s"] = N * N * 2 * np.dtype(sim_dtype(th)).itemsize / t / 1e9
     if numba_iter is not None:
         out["numba_site_updates_per_s"] = N * N / best["numba"]
@@ -273,7 +265,7 @@ def bench_launches(th, K: int, numba_iter=None) -> dict[str, Any]:
            "seconds_per_iteration_two_per_launch": single, "launch_seconds": launch,
            "launch_share_fused": launch / K / fused if fused > 0 else math.nan,
            "site_updates_per_s_fused": 6400 / fused,
-           "layout": {av.SITES: "sites", av.ROWS: "rows", av.SERIAL: "serial"}[sim._layout]}
+           "layout": av.LAYOUT_NAMES[sim._layout]}
     if numba_iter is not None:
         out["numba_seconds_per_iteration"] = best["numba"]
         out["ratio_vs_numba"] = best["numba"] / fused

@@ -51,6 +51,27 @@ def heaplets(*args) -> int:
     return cli.main([str(a) for a in args])
 
 
+def tiny_scene(size: int, taps: int, snapshots_every: int, extra: str = "") -> str:
+    """The text of a small CPU scene (A = 12, seed 4) that records metrics every tap."""
+    return f"""
+name = "tiny"
+[lattice]
+size = {size}
+[model]
+tapping_intensity = 12.0
+[backend]
+arch = "cpu"
+[run]
+seed = 4
+taps = {taps}
+progress = false
+[record.metrics]
+every = 1
+[record.snapshots]
+every = {snapshots_every}
+""" + extra
+
+
 def write_scene(folder, text: str, name: str = "tiny.toml"):
     """Write a scene file (dedented) into ``folder``; returns its path."""
     import textwrap

@@ -13,29 +13,13 @@ import pytest
 
 import taichi_heaplets as th
 
-from helpers import heaplets, write_scene
+from helpers import heaplets, tiny_scene, write_scene
 from taichi_heaplets.recorders import list_snapshots, read_checkpoint
 from taichi_heaplets.runner import CHECKPOINT, SNAPSHOTS, STATUS_FILE, resume_run, start_run
 from taichi_heaplets.scene import SceneError, load_scene
 from taichi_heaplets.simulation import MAX_MASS
 
-SCENE = """
-name = "tiny"
-[lattice]
-size = 8
-[model]
-tapping_intensity = 12.0
-[backend]
-arch = "cpu"
-[run]
-seed = 4
-taps = 6
-progress = false
-[record.metrics]
-every = 1
-[record.snapshots]
-every = 1
-"""
+SCENE = tiny_scene(size=8, taps=6, snapshots_every=1)
 
 
 @pytest.fixture

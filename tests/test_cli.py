@@ -18,27 +18,12 @@ import pytest
 
 from taichi_heaplets import cli
 
-from helpers import heaplets, write_scene
+from helpers import heaplets, tiny_scene, write_scene
 from taichi_heaplets.recorders import list_snapshots, read_checkpoint, read_metrics
 from taichi_heaplets.runner import CHECKPOINT, resume_run, start_run
 from taichi_heaplets.scene import load_scene
 
-SCENE = """
-name = "tiny"
-[lattice]
-size = 16
-[model]
-tapping_intensity = 12.0
-[backend]
-arch = "cpu"
-[run]
-seed = 4
-taps = 8
-progress = false
-[record.metrics]
-every = 1
-[record.snapshots]
-every = 3
+SCENE = tiny_scene(size=16, taps=8, snapshots_every=3, extra="""
 [[record.movie]]
 file = "tiny.mp4"
 every = 1
@@ -49,7 +34,7 @@ range = [0, 12]
 [record.stills]
 at = [4, 8]
 panel = true
-"""
+""")
 
 
 @pytest.fixture

@@ -32,6 +32,7 @@ import taichi as ti
 from .lattice import ARR1, ARR3, down, up
 
 SITES, ROWS, SERIAL = 0, 1, 2
+LAYOUT_NAMES = {SITES: "sites", ROWS: "rows", SERIAL: "serial"}
 
 
 @ti.func
