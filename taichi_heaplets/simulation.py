@@ -48,12 +48,13 @@ class Guard:
     mass_drift: float | None = None
 
 
-# Below this many sites (all replicas together) a CPU relaxation runs on one thread:
-# dispatching a sweep to the thread pool costs more than the second thread gives.
+# Below this many sites (all replicas together) a CPU run keeps every loop on one
+# thread: a dispatch to the thread pool (about 0.1 ms) costs more than a second thread
+# gives (kernels.lattice).
 SERIAL_MAX_SITES = 2 ** 15
 
 
-def _relax_layout(backend, sites: int) -> int:
+def _loop_layout(backend, sites: int) -> int:
     if backend.is_gpu:
         return _av.SITES
     if backend.threads == 1 or sites <= SERIAL_MAX_SITES:
@@ -133,8 +134,7 @@ class Simulation:
         self.shape = (R, N, M)
         self.k = 0
         self.backend = _backend.current()
-        self._rows = not self.backend.is_gpu
-        self._layout = _relax_layout(self.backend, R * N * M)
+        self._layout = _loop_layout(self.backend, R * N * M)
         self._real = self.backend.real
         self._np_real = np.float64 if self.backend.precision == "f64" else np.float32
         self._allocate()
@@ -231,17 +231,17 @@ class Simulation:
     def _compute_peaks(self):
         rule = self.model.peak_rule
         if rule == "nearest":
-            _pk.mark_local_maxima(self._n, self._peak)
-            _pk.nearest_peak_height(self._n, self._peak, self._top)
+            _pk.mark_local_maxima(self._n, self._peak, self._layout)
+            _pk.nearest_peak_height(self._n, self._peak, self._top, self._layout)
         elif rule == "window":
-            _pk.window_max(self._n, self._top, self.model.peak_radius)
+            _pk.window_max(self._n, self._top, self.model.peak_radius, self._layout)
         else:
             p, q = self._ptr
-            _pk.ascent_pointers(self._n, p)
+            _pk.ascent_pointers(self._n, p, self._layout)
             for _ in range(_ref.pointer_rounds(self.shape[1] * self.shape[2])):
-                _pk.jump_pointers(p, q)
+                _pk.jump_pointers(p, q, self._layout)
                 p, q = q, p
-            _pk.gather_by_pointer(self._n, p, self._top)
+            _pk.gather_by_pointer(self._n, p, self._top, self._layout)
 
     def tap(self) -> None:
         """One tap: every site with dv > 0 sends all its grains on random hops."""
@@ -255,7 +255,7 @@ class Simulation:
         top = self._top if self._screened else self._n
         p_sin = self.model.screening * math.sin(self.model.angle_of_repose)
         _tap.scatter(self._n, top, self._m, self._acc, self._a_eff, self._seed, self._unstable,
-                     self.k & 0xFFFFFFFF, self.model.hop_scale, p_sin, self._screened, self._rows)
+                     self.k & 0xFFFFFFFF, self.model.hop_scale, p_sin, self._screened, self._layout)
 
     def relax(self) -> int | np.ndarray:
         """Relax until no face slope exceeds s_c + slope_tolerance. Returns the iterations
@@ -267,7 +267,7 @@ class Simulation:
         _av.start(self._n, self._smax2, self._done, self._iters, self._last2, self._step, self._where, self._layout,
                   beta, sc * sc, s.dt_safety)
         if self._compensated:
-            _av.clear(self._lo[0])
+            _av.clear(self._lo[0], self._layout)
         total = 0
         while True:
             _av.relax_block(self._n, self._m, self._lo[0], self._lo[1], self._smax2, self._done, self._iters,
@@ -293,7 +293,7 @@ class Simulation:
     # ------------------------------------------------------------ measures
     def measure(self) -> dict[str, np.ndarray]:
         """The measures of the current field, one value per replica (always arrays)."""
-        _red.measures(self._n, self._mean, self._out_rows, self._out)
+        _red.measures(self._n, self._mean, self._out_rows, self._out, self._layout)
         o = self._out.to_numpy()
         mass = o[:, _red.MASS]
         with np.errstate(invalid="ignore", divide="ignore"):

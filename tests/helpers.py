@@ -33,7 +33,7 @@ def one_iteration(sim: th.Simulation) -> bool:
     args = (sim._smax2, sim._done, sim._iters, sim._last2, sim._step, sim._where)
     av.start(sim._n, *args, sim._layout, model.beta, sc * sc, solver.dt_safety)
     if sim._compensated:
-        av.clear(sim._lo[0])
+        av.clear(sim._lo[0], sim._layout)
     av.relax_block(sim._n, sim._m, sim._lo[0], sim._lo[1], *args, 1, sim._layout, model.beta, sc * sc,
                    (sc + solver.slope_tolerance) ** 2, solver.dt_safety, sim._compensated)
     av.finish(sim._n, sim._m, sim._where, sim._layout)

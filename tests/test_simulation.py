@@ -160,16 +160,18 @@ def test_float64_relaxation_conserves_mass_to_round_off(f64, rng):
     assert sim.heights().sum() == pytest.approx(n.sum(), rel=1e-13)
 
 
-@pytest.mark.parametrize("shape", [(20, 18), (1, 7)])
-def test_loop_layouts_give_the_same_field(shape):
-    """Kernels run one site per thread on GPUs, one row per thread on CPUs, and all
-    rows on one thread for small CPU lattices; all are run here on the CPU and must
-    give the same field bit for bit."""
+@pytest.mark.parametrize("shape, rule, replicas", [((20, 18), "nearest", None), ((1, 7), "nearest", None),
+                                                   ((12, 10), "window", 3), ((12, 10), "ascent", 3)])
+def test_loop_layouts_give_the_same_field(shape, rule, replicas):
+    """Kernels run one site per thread on GPUs, one row per thread on CPUs, and every
+    loop on one thread for small CPU lattices; all are run here on the CPU and must
+    give the same field bit for bit, for every peak rule and for a batch."""
     from taichi_heaplets.kernels import avalanche as av
     fields = []
-    for rows, layout in ((True, av.ROWS), (True, av.SERIAL), (False, av.SITES)):
-        sim = th.Simulation(shape, th.ModelParams(tapping_intensity=16.8), seed=6)
-        sim._rows, sim._layout = rows, layout
+    for layout in (av.ROWS, av.SERIAL, av.SITES):
+        sim = th.Simulation(shape, th.ModelParams(tapping_intensity=16.8, peak_rule=rule), seed=6,
+                            replicas=replicas)
+        sim._layout = layout
         h = sim.run(taps=3)
         fields.append((sim.heights(), h["iterations"], h["unstable_fraction"], h["peaks"]))
     for other in fields[1:]:

@@ -20,19 +20,16 @@ n_t is its result and the replica is skipped from then on, so when it stops does
 depend on how many iterations are fused into one launch or on the other replicas of
 a batch. The host looks at the ``done`` flags only between launches.
 
-Loops (``layout``). ``ROWS`` (CPUs): a thread walks a whole row with a sliding window
-of three columns, so each site loads three values and computes three faces.
-``SERIAL`` (CPUs, small lattices): the same walk, all rows on the launching thread, so
-an iteration costs no dispatch to the thread pool (on two cores a dispatch costs about
-as much as a sweep of 40 x 40 sites). ``SITES`` (GPUs): a thread takes one site and
-computes its four faces. All three give the same field bit for bit.
+Loops (``layout``, see kernels.lattice). ``ROWS`` (CPUs): a thread walks a whole row
+with a sliding window of three columns, so each site loads three values and computes
+three faces. ``SERIAL``: the same walk, all rows on the launching thread. ``SITES``
+(GPUs): a thread takes one site and computes its four faces. The per-replica
+bookkeeping between sweeps runs serially on CPUs: as a parallel loop it cost a thread
+pool dispatch per iteration, which at 80 x 80 was twice the sweep itself.
 """
 import taichi as ti
 
-from .lattice import ARR1, ARR3, down, up
-
-SITES, ROWS, SERIAL = 0, 1, 2
-LAYOUT_NAMES = {SITES: "sites", ROWS: "rows", SERIAL: "serial"}
+from .lattice import ARR1, ARR3, LAYOUT_NAMES, ROWS, SERIAL, SITES, down, up  # noqa: F401 (layouts re-exported)
 
 
 @ti.func
@@ -142,9 +139,11 @@ def step_factor(s2, beta, safety):
 
 @ti.func
 def bookkeeping(s2now: ti.template(), done: ti.template(), iters: ti.template(), last2: ti.template(),
-                step: ti.template(), where: ti.template(), parity: ti.template(), beta, thr2, safety):
+                step: ti.template(), where: ti.template(), parity: ti.template(), layout: ti.template(),
+                beta, thr2, safety):
     """Per replica after a sweep of src (buffer ``parity``): relaxed? then src is the
     result; else count the iteration and set the next step from src's steepest face."""
+    ti.loop_config(serialize=ti.static(layout != SITES))
     for r in range(s2now.shape[0]):
         if done[r] == 0:
             s2 = s2now[r]
@@ -164,7 +163,7 @@ def start(n: ARR3, s2now: ARR1, done: ARR1, iters: ARR1, last2: ARR1, step: ARR1
           layout: ti.template(), beta: float, sc2: float, safety: float):
     """Before the first iteration: the step from n's own steepest face."""
     R, N, M = n.shape[0], n.shape[1], n.shape[2]
-    ti.loop_config(serialize=True)
+    ti.loop_config(serialize=ti.static(layout != SITES))
     for r in range(R):
         s2now[r] = 0.0
         done[r] = 0
@@ -181,7 +180,7 @@ def start(n: ARR3, s2now: ARR1, done: ARR1, iters: ARR1, last2: ARR1, step: ARR1
     else:
         for r, i, j in ti.ndrange(R, N, M):
             ti.atomic_max(s2now[r], site_slope2(n, r, i, j, beta, sc2))
-    ti.loop_config(serialize=True)
+    ti.loop_config(serialize=ti.static(layout != SITES))
     for r in range(R):
         step[r] = step_factor(s2now[r], beta, safety)
         s2now[r] = 0.0
@@ -196,10 +195,10 @@ def relax_block(a: ARR3, b: ARR3, lo_a: ARR3, lo_b: ARR3, s2now: ARR1, done: ARR
     for t in ti.static(range(K)):
         if ti.static(t % 2 == 0):
             sweep(a, b, lo_a, lo_b, s2now, done, step, layout, beta, sc2, compensated)
-            bookkeeping(s2now, done, iters, last2, step, where, 0, beta, thr2, safety)
+            bookkeeping(s2now, done, iters, last2, step, where, 0, layout, beta, thr2, safety)
         else:
             sweep(b, a, lo_b, lo_a, s2now, done, step, layout, beta, sc2, compensated)
-            bookkeeping(s2now, done, iters, last2, step, where, 1, beta, thr2, safety)
+            bookkeeping(s2now, done, iters, last2, step, where, 1, layout, beta, thr2, safety)
 
 
 @ti.kernel
@@ -212,6 +211,7 @@ def finish(a: ARR3, b: ARR3, where: ARR1, layout: ti.template()):
 
 
 @ti.kernel
-def clear(a: ARR3):
+def clear(a: ARR3, layout: ti.template()):
+    ti.loop_config(serialize=ti.static(layout == SERIAL))
     for r, i, j in ti.ndrange(a.shape[0], a.shape[1], a.shape[2]):
         a[r, i, j] = 0.0

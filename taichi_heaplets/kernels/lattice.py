@@ -1,6 +1,18 @@
-"""Small lattice helpers shared by the kernels: array types, periodic neighbours,
-local maxima, a NaN-proof finiteness test."""
+"""Small lattice helpers shared by the kernels: array types, loop layouts, periodic
+neighbours, local maxima, a NaN-proof finiteness test.
+
+Loop layouts (every kernel takes one as ``layout``): ``SITES`` (GPUs) gives each
+thread one site; ``ROWS`` (CPUs) gives each thread a whole row; ``SERIAL`` (CPUs,
+small lattices) runs every loop on the launching thread. On a CPU each parallel loop
+is a dispatch to Taichi's thread pool, which costs about 0.1 ms on the two-core
+machine of docs/PERFORMANCE.md (about a whole 80 x 80 relaxation iteration), so loops
+over replicas run serially on CPUs in every layout, and small lattices run serially
+throughout. All layouts give the same results bit for bit.
+"""
 import taichi as ti
+
+SITES, ROWS, SERIAL = 0, 1, 2
+LAYOUT_NAMES = {SITES: "sites", ROWS: "rows", SERIAL: "serial"}
 
 # Kernels take Taichi ndarrays: compiled once per dtype, whatever the lattice size, so
 # a new Simulation does not recompile its kernels.

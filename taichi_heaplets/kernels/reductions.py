@@ -5,7 +5,7 @@ and rows added in a fixed order, so the figures are the same on any thread count
 import taichi as ti
 
 from .avalanche import site_slope2
-from .lattice import ARR1, ARR2, ARR3, is_finite, is_local_max
+from .lattice import ARR1, ARR2, ARR3, SERIAL, SITES, is_finite, is_local_max
 
 # columns of the ``out`` field
 MASS, SUM_SQ, SLOPE2, PEAKS, MIN, MAX, NONFINITE = range(7)
@@ -23,10 +23,11 @@ def site_measures(n: ti.template(), mean: ti.template(), r, i, j):
 
 
 @ti.kernel
-def measures(n: ARR3, mean: ARR1, rows_out: ARR3, out: ARR2):
+def measures(n: ARR3, mean: ARR1, rows_out: ARR3, out: ARR2, layout: ti.template()):
     """Row by row into ``rows_out`` (R, N, NCOLS), then each replica's rows in order: the
     sums do not depend on the thread schedule, so the measures are reproducible."""
     R, N, M = n.shape[0], n.shape[1], n.shape[2]
+    ti.loop_config(serialize=ti.static(layout == SERIAL))
     for r, i in ti.ndrange(R, N):
         mass = ti.f64(0.0)
         sq = ti.f64(0.0)
@@ -51,6 +52,7 @@ def measures(n: ARR3, mean: ARR1, rows_out: ARR3, out: ARR2):
         rows_out[r, i, NONFINITE] = ti.cast(bad, ti.f64)
         rows_out[r, i, MIN] = lo
         rows_out[r, i, MAX] = hi
+    ti.loop_config(serialize=ti.static(layout != SITES))
     for r in range(R):
         for c in ti.static(range(NCOLS)):
             out[r, c] = rows_out[r, 0, c]

@@ -11,15 +11,14 @@ down to that unit; the remainder (< 2**-32 grain) stays on its site.
 ``scatter`` reads n, keeps what stays in ``out`` (scratch), then writes the new
 field back into n, so n stays the one buffer that holds the state.
 
-Loops run over blocks of ``W`` sites along a row (``rows=True``: W = a whole row,
-for CPUs; ``rows=False``: one site per thread, for GPUs); counts are reduced per
-block before one atomic add.
+Loops follow ``layout`` (kernels.lattice): on CPUs a thread takes a whole row and
+reduces its count of unstable sites before one atomic add; on GPUs one site each.
 """
 import math
 
 import taichi as ti
 
-from .lattice import ARR1, ARR3
+from .lattice import ARR1, ARR3, SERIAL, SITES
 from .rng import site_key, stream_key, uniform
 
 FIXED_ONE = 2 ** 32
@@ -95,13 +94,16 @@ def redistribute(n: ti.template(), nT: ti.template(), out: ti.template(), acc: t
 
 @ti.kernel
 def scatter(n: ARR3, nT: ARR3, out: ARR3, acc: ARR3, a_eff: ARR1, seed: ARR1, unstable: ARR1,
-            tap_index: ti.u32, hop_scale: float, p_sin: float, screened: ti.template(), rows: ti.template()):
+            tap_index: ti.u32, hop_scale: float, p_sin: float, screened: ti.template(), layout: ti.template()):
     R, N, M = n.shape[0], n.shape[1], n.shape[2]
+    ti.loop_config(serialize=ti.static(layout == SERIAL))
     for r, i, j in ti.ndrange(R, N, M):
         acc[r, i, j] = ti.i64(0)
+    ti.loop_config(serialize=ti.static(layout != SITES))
     for r in range(R):
         unstable[r] = 0
-    if ti.static(rows):
+    if ti.static(layout != SITES):
+        ti.loop_config(serialize=ti.static(layout == SERIAL))
         for r, i in ti.ndrange(R, N):
             count = 0
             for j in range(M):
@@ -112,5 +114,6 @@ def scatter(n: ARR3, nT: ARR3, out: ARR3, acc: ARR3, a_eff: ARR1, seed: ARR1, un
         for r, i, j in ti.ndrange(R, N, M):
             ti.atomic_add(unstable[r], redistribute(n, nT, out, acc, a_eff, seed, r, i, j, tap_index,
                                                     hop_scale, p_sin, screened))
+    ti.loop_config(serialize=ti.static(layout == SERIAL))
     for r, i, j in ti.ndrange(R, N, M):
         n[r, i, j] = ti.cast(ti.cast(out[r, i, j], ti.f64) + ti.cast(acc[r, i, j], ti.f64) * FIXED_UNIT, float)
