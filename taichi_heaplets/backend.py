@@ -34,6 +34,11 @@ class Backend:
         return self.arch not in ("x64", "arm64")
 
     @property
+    def cpu_threads(self) -> int:
+        """The threads a CPU loop runs on (all cores when ``threads`` is None)."""
+        return self.threads if self.threads is not None else (os.cpu_count() or 1)
+
+    @property
     def real(self):
         return ti.f64 if self.precision == "f64" else ti.f32
 

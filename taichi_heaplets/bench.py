@@ -146,22 +146,27 @@ def _field(N: int, rng, dtype) -> np.ndarray:
     return rng.uniform(0, 5, (N, N)).astype(dtype)
 
 
+NEVER = -1.0    # a relaxation threshold g^2 < 0: the field never counts as relaxed
+
+
 def _relax_args(sim) -> tuple:
     s, m = sim.solver, sim.model
     sc = m.critical_slope
-    return (m.beta, sc * sc, -1.0, s.dt_safety)    # threshold < 0: never relaxed
+    return (m.beta, sc * sc, NEVER, s.dt_safety)
 
 
 def bench_avalanche(th, N: int, rng, K: int, numba_iter, reference: bool) -> dict[str, Any]:
-    """Iterations of the relaxation on a field that never relaxes (threshold < 0)."""
+    """Iterations of the relaxation on a field that never relaxes (threshold < 0), as
+    many per launch as a run uses (``check_interval`` = K, or more where a replica's
+    iterations run on one thread)."""
     import taichi as ti
     from .kernels import avalanche as av
-    sim = th.Simulation((N, N), th.ModelParams(tapping_intensity=1.0), initial=_field(N, rng, sim_dtype(th)))
-    beta, sc2, thr2, safety = _relax_args(sim)
-    args = (sim._smax2, sim._done, sim._iters, sim._last2, sim._step, sim._where)
-    av.start(sim._n, *args, sim._layout, beta, sc2, safety)
-    block = (sim._n, sim._m, sim._lo[0], sim._lo[1], *args, K, sim._layout, beta, sc2, thr2, safety, sim._compensated)
-    fns = {"ours": (lambda: av.relax_block(*block), ti.sync)}
+    sim = th.Simulation((N, N), th.ModelParams(tapping_intensity=1.0), initial=_field(N, rng, sim_dtype(th)),
+                        solver=th.SolverParams(check_interval=K))
+    beta, sc2, _thr2, safety = _relax_args(sim)
+    sim._relax_start()
+    K = sim._iterations_per_launch(2 ** 30)
+    fns = {"ours": (lambda: sim._relax_launch(K, NEVER), ti.sync)}
     n0 = _field(N, rng, sim_dtype(th))
     c = n0.dtype.type(0.01)
     if numba_iter is not None:
@@ -170,7 +175,7 @@ def bench_avalanche(th, N: int, rng, K: int, numba_iter, reference: bool) -> dic
     best = side_by_side(fns)
     t = best["ours"] / K
     out = {"N": N, "seconds_per_iteration": t, "site_updates_per_s": N * N / t,
-           "layout": av.LAYOUT_NAMES[sim._layout]}
+           "layout": av.LAYOUT_NAMES[sim._layout], "iterations_per_launch": K}
     out["effective_GB_per_s"] = N * N * 2 * np.dtype(sim_dtype(th)).itemsize / t / 1e9
     if numba_iter is not None:
         out["numba_site_updates_per_s"] = N * N / best["numba"]
@@ -238,20 +243,17 @@ def bench_tap(th, N: int, reference: bool, ref_max_sites: int) -> dict[str, Any]
 
 
 def bench_launches(th, K: int, numba_iter=None) -> dict[str, Any]:
-    """N = 80, one lattice: K iterations fused per launch against one per launch."""
+    """N = 80, one lattice: as many iterations per launch as a run uses (``K`` =
+    check_interval, or more where the iterations run on one thread) against two."""
     import taichi as ti
     from .kernels import avalanche as av
     rng = np.random.default_rng(0)
-    sim = th.Simulation((80, 80), th.ModelParams(tapping_intensity=1.0), initial=_field(80, rng, sim_dtype(th)))
-    beta, sc2, thr2, safety = _relax_args(sim)
-    args = (sim._smax2, sim._done, sim._iters, sim._last2, sim._step, sim._where)
-    av.start(sim._n, *args, sim._layout, beta, sc2, safety)
-
-    def block(k):
-        return (sim._n, sim._m, sim._lo[0], sim._lo[1], *args, k, sim._layout, beta, sc2, thr2, safety,
-                sim._compensated)
-    bk, b2 = block(K), block(2)
-    fns = {"fused": (lambda: av.relax_block(*bk), ti.sync), "two": (lambda: av.relax_block(*b2), ti.sync)}
+    sim = th.Simulation((80, 80), th.ModelParams(tapping_intensity=1.0), initial=_field(80, rng, sim_dtype(th)),
+                        solver=th.SolverParams(check_interval=K))
+    beta, sc2, _thr2, safety = _relax_args(sim)
+    sim._relax_start()
+    K = sim._iterations_per_launch(2 ** 30)
+    fns = {"fused": (lambda: sim._relax_launch(K, NEVER), ti.sync), "two": (lambda: sim._relax_launch(2, NEVER), ti.sync)}
     if numba_iter is not None:
         n0 = _field(80, rng, sim_dtype(th))
         a, b = n0.copy(), np.empty_like(n0)
@@ -273,24 +275,39 @@ def bench_launches(th, K: int, numba_iter=None) -> dict[str, Any]:
 
 
 def bench_batch(th, replicas: int = 10, taps: int = 5) -> dict[str, Any]:
-    """Replicas of 80 x 80 in one Simulation against as many separate Simulations."""
+    """Replicas of 80 x 80 in one Simulation against as many separate Simulations (each
+    built, relaxed from its initial state and run for ``taps``), timed in alternation
+    after a warm-up that compiles both."""
     models = [th.ModelParams(tapping_intensity=a) for a in np.linspace(14.0, 17.6, replicas)]
     seeds = list(range(1, replicas + 1))
-    t0 = time.perf_counter()
-    batch = th.Simulation((80, 80), models, seed=seeds)
-    batch.run(taps)
-    t_batch = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    alone = []
-    for m, s in zip(models, seeds):
-        sim = th.Simulation((80, 80), m, seed=s)
-        sim.run(taps)
-        alone.append(sim.heights())
-    t_alone = time.perf_counter() - t0
-    identical = all(np.array_equal(batch.heights(r), alone[r]) for r in range(replicas))
-    return {"replicas": replicas, "taps": taps, "batch_seconds_per_replica": t_batch / replicas,
-            "separate_seconds_per_replica": t_alone / replicas, "speedup": t_alone / t_batch,
-            "identical": identical}
+    fields: dict[str, list[np.ndarray]] = {}
+
+    def batch(k=taps):
+        sim = th.Simulation((80, 80), models, seed=seeds)
+        sim.run(k)
+        fields["batch"] = [sim.heights(r) for r in range(replicas)]
+
+    def separate(k=taps):
+        fields["separate"] = []
+        for m, s in zip(models, seeds):
+            sim = th.Simulation((80, 80), m, seed=s)
+            sim.run(k)
+            fields["separate"].append(sim.heights())
+
+    batch(1), separate(1)
+    best = side_by_side({"batch": (batch, lambda: None), "separate": (separate, lambda: None)}, rounds=3,
+                        min_time=0.0)
+    identical = all(np.array_equal(a, b) for a, b in zip(fields["batch"], fields["separate"]))
+    return {"replicas": replicas, "taps": taps, "batch_seconds_per_replica": best["batch"] / replicas,
+            "separate_seconds_per_replica": best["separate"] / replicas,
+            "speedup": best["separate"] / best["batch"], "identical": identical,
+            "layout": _layout_name(th, replicas)}
+
+
+def _layout_name(th, replicas: int, N: int = 80) -> str:
+    from .kernels import avalanche as av
+    from .simulation import _loop_layout
+    return av.LAYOUT_NAMES[_loop_layout(th.backend.current(), replicas, N * N)]
 
 
 # ---------------------------------------------------------------- the command

@@ -21,6 +21,7 @@ import taichi as ti
 from . import backend as _backend
 from . import reference as _ref
 from .kernels import avalanche as _av
+from .kernels import lattice as _lattice
 from .kernels import peaks as _pk
 from .kernels import reductions as _red
 from .kernels import tap as _tap
@@ -48,18 +49,45 @@ class Guard:
     mass_drift: float | None = None
 
 
-# Below this many sites (all replicas together) a CPU run keeps every loop on one
-# thread: a dispatch to the thread pool (about 0.1 ms) costs more than a second thread
-# gives (kernels.lattice).
-SERIAL_MAX_SITES = 2 ** 15
+# Loop layouts on CPUs (kernels.lattice), from side-by-side timings on two cores where a
+# dispatch to the thread pool costs about 0.1 ms and a sleeping thread can take
+# milliseconds to join (docs/PERFORMANCE.md). Up to SERIAL_MAX_SITES (all replicas
+# together) every loop stays on the launching thread: a 256 x 256 sweep ran 1.2x faster
+# so, a 362 x 362 one 1.2-1.3x slower. A batch of at least as many replicas as threads,
+# over REPLICA_MIN_SITES in all and each at most REPLICA_MAX_SITES, relaxes a replica
+# per thread: one dispatch per launch instead of one per sweep (10 x 80 x 80: 1.7x the
+# serial rate, rows 1.3x).
+SERIAL_MAX_SITES = 2 ** 16
+# Where a replica's iterations run on one thread (SERIAL, REPLICAS), a launch runs up
+# to this many; each replica stops at its own convergence, so none is wasted.
+IN_THREAD_ITERATIONS = 256
+REPLICA_MIN_SITES = 2 ** 15
+REPLICA_MAX_SITES = 2 ** 18
 
 
-def _loop_layout(backend, sites: int) -> int:
+def _loop_layout(backend, replicas: int, sites: int) -> int:
+    """The kernels' loop layout (kernels.lattice) for ``replicas`` lattices of ``sites``."""
     if backend.is_gpu:
         return _av.SITES
-    if backend.threads == 1 or sites <= SERIAL_MAX_SITES:
+    total = replicas * sites
+    if backend.cpu_threads == 1:
+        return _av.SERIAL
+    if replicas >= backend.cpu_threads and total > REPLICA_MIN_SITES and sites <= REPLICA_MAX_SITES:
+        return _av.REPLICAS
+    if total <= SERIAL_MAX_SITES:
         return _av.SERIAL
     return _av.ROWS
+
+
+
+_NP_DTYPES = {ti.i32: np.int32, ti.i64: np.int64, ti.f32: np.float32, ti.f64: np.float64}
+
+
+def _small(a) -> np.ndarray:
+    """A NumPy copy of a small ndarray (a few values per replica)."""
+    out = np.empty(a.shape, dtype=_NP_DTYPES[a.dtype])
+    (_lattice.copy_out_1d if len(a.shape) == 1 else _lattice.copy_out_2d)(a, out)
+    return out
 
 
 def _shape(shape) -> tuple[int, int]:
@@ -134,7 +162,7 @@ class Simulation:
         self.shape = (R, N, M)
         self.k = 0
         self.backend = _backend.current()
-        self._layout = _loop_layout(self.backend, R * N * M)
+        self._set_layout(_loop_layout(self.backend, R, N * M))
         self._real = self.backend.real
         self._np_real = np.float64 if self.backend.precision == "f64" else np.float32
         self._allocate()
@@ -146,6 +174,14 @@ class Simulation:
             self.relax()
         else:
             self.set_heights(initial)
+
+    def _set_layout(self, layout: int) -> None:
+        """The kernels' loop layout and the matching spreads (kernels.lattice)."""
+        R, N, _M = self.shape
+        self._layout = layout
+        self._row_spread = _lattice.spread(layout, R * N)
+        self._relax_spread = _lattice.spread(layout, R, replicas=True) if layout == _av.REPLICAS \
+            else self._row_spread
 
     # ------------------------------------------------------------ allocation
     def _allocate(self):
@@ -255,26 +291,21 @@ class Simulation:
         top = self._top if self._screened else self._n
         p_sin = self.model.screening * math.sin(self.model.angle_of_repose)
         _tap.scatter(self._n, top, self._m, self._acc, self._a_eff, self._seed, self._unstable,
-                     self.k & 0xFFFFFFFF, self.model.hop_scale, p_sin, self._screened, self._layout)
+                     self.k & 0xFFFFFFFF, self.model.hop_scale, p_sin, self._screened, self._layout,
+                     self._row_spread)
 
     def relax(self) -> int | np.ndarray:
         """Relax until no face slope exceeds s_c + slope_tolerance. Returns the iterations
         (an int, or one per replica)."""
         s = self.solver
         sc = self.model.critical_slope
-        K = s.check_interval + (s.check_interval % 2)    # even: a -> b -> a
-        beta = self.model.beta
-        _av.start(self._n, self._smax2, self._done, self._iters, self._last2, self._step, self._where, self._layout,
-                  beta, sc * sc, s.dt_safety)
-        if self._compensated:
-            _av.clear(self._lo[0], self._layout)
+        self._relax_start()
         total = 0
         while True:
-            _av.relax_block(self._n, self._m, self._lo[0], self._lo[1], self._smax2, self._done, self._iters,
-                            self._last2, self._step, self._where, K, self._layout, beta, sc * sc,
-                            (sc + s.slope_tolerance) ** 2, s.dt_safety, self._compensated)
-            total += K
-            if self._done.to_numpy().all():
+            count = self._iterations_per_launch(s.max_iterations - total)
+            active = self._relax_launch(count, (sc + s.slope_tolerance) ** 2)
+            total += count
+            if active == 0:
                 break
             if total >= s.max_iterations:
                 warnings.warn(f"relaxation stopped at max_iterations = {s.max_iterations} before every face "
@@ -282,8 +313,37 @@ class Simulation:
                               RelaxationWarning, stacklevel=2)
                 break
         _av.finish(self._n, self._m, self._where, self._layout)
-        self.last_iterations = self._iters.to_numpy().astype(np.int64)
+        self.last_iterations = _small(self._iters).astype(np.int64)
         return self.last_iterations.copy() if self.batched else int(self.last_iterations[0])
+
+    def _relax_start(self) -> None:
+        """Reset the per-replica state; the first step from the field's own steepest face."""
+        sc = self.model.critical_slope
+        _av.start(self._n, self._smax2, self._done, self._iters, self._last2, self._step, self._where, self._layout,
+                  self._row_spread, self.model.beta, sc * sc, self.solver.dt_safety)
+        if self._compensated:
+            _av.clear(self._lo[0], self._layout)
+
+    def _iterations_per_launch(self, left: int) -> int:
+        """Even. ``check_interval`` where every sweep is a loop of its own; where a
+        replica's iterations run on one thread, which checks each of them, up to
+        IN_THREAD_ITERATIONS (and no more than ``left`` before max_iterations)."""
+        if self._layout in (_av.SERIAL, _av.REPLICAS):
+            count = max(2, min(IN_THREAD_ITERATIONS, left))
+        else:
+            count = self.solver.check_interval
+        return count + count % 2
+
+    def _relax_launch(self, count: int, thr2: float) -> int:
+        """``count`` iterations (even) in one launch; replicas whose steepest face has
+        g^2 <= thr2 stop. Returns how many replicas are not relaxed yet."""
+        sc = self.model.critical_slope
+        args = (self._n, self._m, self._lo[0], self._lo[1], self._smax2, self._done, self._iters, self._last2,
+                self._step, self._where, count, self._layout, self._relax_spread, self.model.beta, sc * sc, thr2,
+                self.solver.dt_safety, self._compensated)
+        if self._layout in (_av.SERIAL, _av.REPLICAS):
+            return _av.relax_in_thread(*args)
+        return _av.relax_block(*args)
 
     def step(self) -> int | np.ndarray:
         """One tap and its relaxation. Returns the relaxation iterations."""
@@ -293,8 +353,8 @@ class Simulation:
     # ------------------------------------------------------------ measures
     def measure(self) -> dict[str, np.ndarray]:
         """The measures of the current field, one value per replica (always arrays)."""
-        _red.measures(self._n, self._mean, self._out_rows, self._out, self._layout)
-        o = self._out.to_numpy()
+        _red.measures(self._n, self._mean, self._out_rows, self._out, self._layout, self._row_spread)
+        o = _small(self._out)
         mass = o[:, _red.MASS]
         with np.errstate(invalid="ignore", divide="ignore"):
             l = np.where(mass > 0, o[:, _red.SUM_SQ] / np.where(mass > 0, mass, 1), 0.0)
@@ -304,7 +364,7 @@ class Simulation:
 
     def _record(self, seconds: float, m: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         R, N, M = self.shape
-        self.last_unstable = unstable = self._unstable.to_numpy().astype(np.int64)
+        self.last_unstable = unstable = _small(self._unstable).astype(np.int64)
         return {"k": np.full(R, self.k, dtype=np.int64), "mass": m["mass"], "l": m["l"], "V": m["V"],
                 "max_slope": m["max_slope"], "unstable_fraction": unstable / (N * M), "peaks": m["peaks"],
                 "iterations": self.last_iterations.copy(), "seconds": np.full(R, seconds)}

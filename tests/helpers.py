@@ -28,14 +28,9 @@ def random_field(rng, shape, kind="smooth", dtype=np.float32, scale=5.0):
 def one_iteration(sim: th.Simulation) -> bool:
     """Run exactly one avalanche iteration of ``sim`` on the device (its step from the
     field's own steepest face). Returns whether the field was relaxed already."""
-    model, solver = sim.model, sim.solver
-    sc = model.critical_slope
-    args = (sim._smax2, sim._done, sim._iters, sim._last2, sim._step, sim._where)
-    av.start(sim._n, *args, sim._layout, model.beta, sc * sc, solver.dt_safety)
-    if sim._compensated:
-        av.clear(sim._lo[0], sim._layout)
-    av.relax_block(sim._n, sim._m, sim._lo[0], sim._lo[1], *args, 1, sim._layout, model.beta, sc * sc,
-                   (sc + solver.slope_tolerance) ** 2, solver.dt_safety, sim._compensated)
+    sc = sim.model.critical_slope
+    sim._relax_start()
+    sim._relax_launch(1, (sc + sim.solver.slope_tolerance) ** 2)
     av.finish(sim._n, sim._m, sim._where, sim._layout)
     return bool(sim._done.to_numpy()[0])
 

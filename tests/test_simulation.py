@@ -168,10 +168,10 @@ def test_loop_layouts_give_the_same_field(shape, rule, replicas):
     give the same field bit for bit, for every peak rule and for a batch."""
     from taichi_heaplets.kernels import avalanche as av
     fields = []
-    for layout in (av.ROWS, av.SERIAL, av.SITES):
+    for layout in (av.ROWS, av.SERIAL, av.SITES, av.REPLICAS):
         sim = th.Simulation(shape, th.ModelParams(tapping_intensity=16.8, peak_rule=rule), seed=6,
                             replicas=replicas)
-        sim._layout = layout
+        sim._set_layout(layout)
         h = sim.run(taps=3)
         fields.append((sim.heights(), h["iterations"], h["unstable_fraction"], h["peaks"]))
     for other in fields[1:]:
@@ -180,15 +180,32 @@ def test_loop_layouts_give_the_same_field(shape, rule, replicas):
             np.testing.assert_array_equal(a, b)
 
 
-def test_small_cpu_lattices_relax_on_one_thread():
+def test_cpu_loop_layouts_follow_the_size():
+    """Small lattices run on one thread, large ones a row per thread, batches of small
+    lattices a replica per thread; the loops over rows or replicas are padded so that
+    Taichi cuts them into a chunk per thread at least."""
     from taichi_heaplets.kernels import avalanche as av
-    from taichi_heaplets.simulation import SERIAL_MAX_SITES
-    small = th.Simulation((16, 16), th.ModelParams(tapping_intensity=1.0))
-    assert small._layout == av.SERIAL
+    from taichi_heaplets.kernels.lattice import TAICHI_MIN_CHUNK, loop_chunks
+    from taichi_heaplets.simulation import REPLICA_MIN_SITES, SERIAL_MAX_SITES
+    if th.backend.current().cpu_threads < 2:
+        pytest.skip("one CPU thread: every layout is serial")
+    flat = th.ModelParams(tapping_intensity=1.0)
+
+    def layout(shape, replicas=None):
+        n = np.ones(shape if replicas is None else (replicas, *shape), dtype=np.float32)
+        return th.Simulation(shape, flat, replicas=replicas, initial=n)
+
+    assert layout((16, 16))._layout == av.SERIAL
     n = int(SERIAL_MAX_SITES ** 0.5) + 1
-    large = th.Simulation((n, n), th.ModelParams(tapping_intensity=1.0),
-                          initial=np.ones((n, n), dtype=np.float32))
+    large = layout((n, n))
     assert large._layout == av.ROWS
+    assert n * large._row_spread >= TAICHI_MIN_CHUNK * loop_chunks(av.ROWS)
+    assert layout((16, 16), replicas=4)._layout == av.SERIAL
+    side = int((REPLICA_MIN_SITES / 4) ** 0.5) + 1
+    batch = layout((side, side), replicas=4)
+    assert batch._layout == av.REPLICAS
+    assert 4 * batch._relax_spread >= TAICHI_MIN_CHUNK * loop_chunks(av.REPLICAS, replicas=True)
+    assert layout((n, n), replicas=1)._layout == av.ROWS
 
 
 def test_measures_do_not_depend_on_the_thread_count():

@@ -29,7 +29,8 @@ pool dispatch per iteration, which at 80 x 80 was twice the sweep itself.
 """
 import taichi as ti
 
-from .lattice import ARR1, ARR3, LAYOUT_NAMES, ROWS, SERIAL, SITES, down, up  # noqa: F401 (layouts re-exported)
+from .lattice import (ARR1, ARR3, LAYOUT_NAMES, REPLICAS, ROWS, SERIAL, SITES, down, loop_chunks,  # noqa: F401
+                      spread_out, up)
 
 
 @ti.func
@@ -80,36 +81,48 @@ def store(dst: ti.template(), lo_src: ti.template(), lo_dst: ti.template(), r, i
 
 
 @ti.func
+def walk_row(src: ti.template(), dst: ti.template(), lo_src: ti.template(), lo_dst: ti.template(), r, i, c,
+             beta, sc2, compensated: ti.template()):
+    """Row i of replica r, src -> dst, with a sliding window of three columns; returns
+    the steepest face g^2 of src met on the way."""
+    N, M = src.shape[1], src.shape[2]
+    ip = up(i, N)
+    im = down(i, N)
+    # columns j-1 (m), j (0), j+1 (1) of rows im (u), i (c), ip (d)
+    um, cm, dm = src[r, im, M - 1], src[r, i, M - 1], src[r, ip, M - 1]
+    u0, c0, d0 = src[r, im, 0], src[r, i, 0], src[r, ip, 0]
+    fs, _gs = face(c0 - cm, dm - um, d0 - u0, beta, sc2, c)   # the face (j-1, j) for j = 0
+    local = 0.0
+    for j in range(M):
+        jp = up(j, M)
+        u1, c1, d1 = src[r, im, jp], src[r, i, jp], src[r, ip, jp]
+        fe, ge = face(d0 - c0, c1 - cm, d1 - dm, beta, sc2, c)
+        fw, _gw = face(c0 - u0, u1 - um, c1 - cm, beta, sc2, c)
+        fn, gn = face(c1 - c0, d0 - u0, d1 - u1, beta, sc2, c)
+        store(dst, lo_src, lo_dst, r, i, j, c0, (fe - fw) + (fn - fs), compensated)
+        local = larger(local, larger(ge, gn))
+        um, cm, dm = u0, c0, d0
+        u0, c0, d0 = u1, c1, d1
+        fs = fn
+    return local
+
+
+@ti.func
 def sweep(src: ti.template(), dst: ti.template(), lo_src: ti.template(), lo_dst: ti.template(),
           s2now: ti.template(), done: ti.template(), step: ti.template(), layout: ti.template(),
-          beta, sc2, compensated: ti.template()):
+          spread, beta, sc2, compensated: ti.template()):
     """One iteration src -> dst for every replica not yet relaxed; the steepest face of
     src goes into s2now."""
     R, N, M = src.shape[0], src.shape[1], src.shape[2]
     if ti.static(layout != SITES):
-        ti.loop_config(serialize=ti.static(layout == SERIAL))
-        for r, i in ti.ndrange(R, N):
+        ti.loop_config(parallelize=ti.static(loop_chunks(layout)))
+        for t in range(R * N * spread):
+            q = spread_out(t, spread)
+            if q < 0:
+                continue
+            r, i = q // N, q % N
             if done[r] == 0:
-                c = step[r]
-                ip = up(i, N)
-                im = down(i, N)
-                # columns j-1 (m), j (0), j+1 (1) of rows im (u), i (c), ip (d)
-                um, cm, dm = src[r, im, M - 1], src[r, i, M - 1], src[r, ip, M - 1]
-                u0, c0, d0 = src[r, im, 0], src[r, i, 0], src[r, ip, 0]
-                fs, _gs = face(c0 - cm, dm - um, d0 - u0, beta, sc2, c)   # the face (j-1, j) for j = 0
-                local = 0.0
-                for j in range(M):
-                    jp = up(j, M)
-                    u1, c1, d1 = src[r, im, jp], src[r, i, jp], src[r, ip, jp]
-                    fe, ge = face(d0 - c0, c1 - cm, d1 - dm, beta, sc2, c)
-                    fw, _gw = face(c0 - u0, u1 - um, c1 - cm, beta, sc2, c)
-                    fn, gn = face(c1 - c0, d0 - u0, d1 - u1, beta, sc2, c)
-                    store(dst, lo_src, lo_dst, r, i, j, c0, (fe - fw) + (fn - fs), compensated)
-                    local = larger(local, larger(ge, gn))
-                    um, cm, dm = u0, c0, d0
-                    u0, c0, d0 = u1, c1, d1
-                    fs = fn
-                ti.atomic_max(s2now[r], local)
+                ti.atomic_max(s2now[r], walk_row(src, dst, lo_src, lo_dst, r, i, step[r], beta, sc2, compensated))
     else:
         for r, i, j in ti.ndrange(R, N, M):
             if done[r] == 0:
@@ -145,22 +158,43 @@ def bookkeeping(s2now: ti.template(), done: ti.template(), iters: ti.template(),
     result; else count the iteration and set the next step from src's steepest face."""
     ti.loop_config(serialize=ti.static(layout != SITES))
     for r in range(s2now.shape[0]):
-        if done[r] == 0:
-            s2 = s2now[r]
-            last2[r] = s2
-            if s2 <= thr2:
-                done[r] = 1
-                where[r] = parity
-            else:
-                iters[r] += 1
-                step[r] = step_factor(s2, beta, safety)
-                where[r] = 1 - parity
-        s2now[r] = 0.0
+        account(s2now, done, iters, last2, step, where, parity, r, beta, thr2, safety)
+
+
+@ti.func
+def account(s2now: ti.template(), done: ti.template(), iters: ti.template(), last2: ti.template(),
+            step: ti.template(), where: ti.template(), parity, r, beta, thr2, safety):
+    """The bookkeeping of replica r."""
+    if done[r] == 0:
+        s2 = s2now[r]
+        last2[r] = s2
+        if s2 <= thr2:
+            done[r] = 1
+            where[r] = parity
+        else:
+            iters[r] += 1
+            step[r] = step_factor(s2, beta, safety)
+            where[r] = 1 - parity
+    s2now[r] = 0.0
+
+
+@ti.func
+def relax_replica(src: ti.template(), dst: ti.template(), lo_src: ti.template(), lo_dst: ti.template(),
+                  s2now: ti.template(), done: ti.template(), iters: ti.template(), last2: ti.template(),
+                  step: ti.template(), where: ti.template(), parity, r, beta, sc2, thr2, safety,
+                  compensated: ti.template()):
+    """One iteration of replica r alone, src -> dst, and its bookkeeping (``REPLICAS``)."""
+    if done[r] == 0:
+        local = 0.0
+        for i in range(src.shape[1]):
+            local = larger(local, walk_row(src, dst, lo_src, lo_dst, r, i, step[r], beta, sc2, compensated))
+        s2now[r] = local
+    account(s2now, done, iters, last2, step, where, parity, r, beta, thr2, safety)
 
 
 @ti.kernel
 def start(n: ARR3, s2now: ARR1, done: ARR1, iters: ARR1, last2: ARR1, step: ARR1, where: ARR1,
-          layout: ti.template(), beta: float, sc2: float, safety: float):
+          layout: ti.template(), spread: ti.i32, beta: float, sc2: float, safety: float):
     """Before the first iteration: the step from n's own steepest face."""
     R, N, M = n.shape[0], n.shape[1], n.shape[2]
     ti.loop_config(serialize=ti.static(layout != SITES))
@@ -171,8 +205,12 @@ def start(n: ARR3, s2now: ARR1, done: ARR1, iters: ARR1, last2: ARR1, step: ARR1
         last2[r] = 0.0
         where[r] = 0
     if ti.static(layout != SITES):
-        ti.loop_config(serialize=ti.static(layout == SERIAL))
-        for r, i in ti.ndrange(R, N):
+        ti.loop_config(parallelize=ti.static(loop_chunks(layout)))
+        for t in range(R * N * spread):
+            q = spread_out(t, spread)
+            if q < 0:
+                continue
+            r, i = q // N, q % N
             local = 0.0
             for j in range(M):
                 local = larger(local, site_slope2(n, r, i, j, beta, sc2))
@@ -188,23 +226,64 @@ def start(n: ARR3, s2now: ARR1, done: ARR1, iters: ARR1, last2: ARR1, step: ARR1
 
 @ti.kernel
 def relax_block(a: ARR3, b: ARR3, lo_a: ARR3, lo_b: ARR3, s2now: ARR1, done: ARR1, iters: ARR1, last2: ARR1,
-                step: ARR1, where: ARR1, K: ti.template(), layout: ti.template(), beta: float, sc2: float,
-                thr2: float, safety: float, compensated: ti.template()):
-    """K iterations in one launch, a -> b -> a -> ... (K even). ``where[r]`` tells which
-    buffer holds replica r's latest field (0: a, 1: b); ``finish`` brings it to a."""
+                step: ARR1, where: ARR1, K: ti.template(), layout: ti.template(), spread: ti.i32, beta: float,
+                sc2: float, thr2: float, safety: float, compensated: ti.template()) -> ti.i32:
+    """K iterations in one launch, a -> b -> a -> ... (K even), each sweep a loop of its
+    own (layouts ``ROWS`` and ``SITES``). ``where[r]`` tells which buffer holds replica
+    r's latest field (0: a, 1: b); ``finish`` brings it to a. Returns how many replicas
+    are not relaxed yet (a scalar return is far cheaper to read than an ndarray, whose
+    ``to_numpy`` is a parallel kernel of its own). ``spread``: see kernels.lattice."""
     for t in ti.static(range(K)):
         if ti.static(t % 2 == 0):
-            sweep(a, b, lo_a, lo_b, s2now, done, step, layout, beta, sc2, compensated)
+            sweep(a, b, lo_a, lo_b, s2now, done, step, layout, spread, beta, sc2, compensated)
             bookkeeping(s2now, done, iters, last2, step, where, 0, layout, beta, thr2, safety)
         else:
-            sweep(b, a, lo_b, lo_a, s2now, done, step, layout, beta, sc2, compensated)
+            sweep(b, a, lo_b, lo_a, s2now, done, step, layout, spread, beta, sc2, compensated)
             bookkeeping(s2now, done, iters, last2, step, where, 1, layout, beta, thr2, safety)
+    return active_replicas(done, layout)
+
+
+@ti.kernel
+def relax_in_thread(a: ARR3, b: ARR3, lo_a: ARR3, lo_b: ARR3, s2now: ARR1, done: ARR1, iters: ARR1, last2: ARR1,
+                    step: ARR1, where: ARR1, count: ti.i32, layout: ti.template(), spread: ti.i32, beta: float,
+                    sc2: float, thr2: float, safety: float, compensated: ti.template()) -> ti.i32:
+    """Up to ``count`` iterations (even, to go on) of each replica in one launch, a replica's
+    iterations all on one thread, which stops as soon as its replica is relaxed (layouts
+    ``SERIAL``: every replica on the launching thread, and ``REPLICAS``: one loop over
+    the replicas, so the thread pool is dispatched once per launch, not once per
+    sweep). The same iterations as ``relax_block``, bit for bit; returns the same."""
+    ti.loop_config(parallelize=ti.static(loop_chunks(layout, replicas=True)))
+    for t in range(a.shape[0] * spread):
+        r = spread_out(t, spread)
+        if r < 0:
+            continue
+        for _t in range(count // 2):
+            if done[r] != 0:
+                break
+            relax_replica(a, b, lo_a, lo_b, s2now, done, iters, last2, step, where, 0, r, beta, sc2, thr2,
+                          safety, compensated)
+            relax_replica(b, a, lo_b, lo_a, s2now, done, iters, last2, step, where, 1, r, beta, sc2, thr2,
+                          safety, compensated)
+        if count % 2 == 1:      # a single launch only: the next one would start from a again
+            relax_replica(a, b, lo_a, lo_b, s2now, done, iters, last2, step, where, 0, r, beta, sc2, thr2,
+                          safety, compensated)
+    return active_replicas(done, layout)
+
+
+@ti.func
+def active_replicas(done: ti.template(), layout: ti.template()):
+    """How many replicas are not relaxed yet."""
+    active = 0
+    ti.loop_config(serialize=ti.static(layout != SITES))
+    for r in range(done.shape[0]):
+        active += 1 - done[r]
+    return active
 
 
 @ti.kernel
 def finish(a: ARR3, b: ARR3, where: ARR1, layout: ti.template()):
     """Copy the replicas whose latest field is in b back into a."""
-    ti.loop_config(serialize=ti.static(layout == SERIAL))
+    ti.loop_config(parallelize=ti.static(loop_chunks(layout)))
     for r, i, j in ti.ndrange(a.shape[0], a.shape[1], a.shape[2]):
         if where[r] == 1:
             a[r, i, j] = b[r, i, j]
@@ -212,6 +291,6 @@ def finish(a: ARR3, b: ARR3, where: ARR1, layout: ti.template()):
 
 @ti.kernel
 def clear(a: ARR3, layout: ti.template()):
-    ti.loop_config(serialize=ti.static(layout == SERIAL))
+    ti.loop_config(parallelize=ti.static(loop_chunks(layout)))
     for r, i, j in ti.ndrange(a.shape[0], a.shape[1], a.shape[2]):
         a[r, i, j] = 0.0

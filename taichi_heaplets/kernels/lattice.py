@@ -3,16 +3,53 @@ neighbours, local maxima, a NaN-proof finiteness test.
 
 Loop layouts (every kernel takes one as ``layout``): ``SITES`` (GPUs) gives each
 thread one site; ``ROWS`` (CPUs) gives each thread a whole row; ``SERIAL`` (CPUs,
-small lattices) runs every loop on the launching thread. On a CPU each parallel loop
-is a dispatch to Taichi's thread pool, which costs about 0.1 ms on the two-core
-machine of docs/PERFORMANCE.md (about a whole 80 x 80 relaxation iteration), so loops
-over replicas run serially on CPUs in every layout, and small lattices run serially
+small lattices) runs every loop on the launching thread; ``REPLICAS`` (CPUs, batches
+of small lattices) is ``ROWS`` except in the relaxation, where each thread takes whole
+replicas through all the iterations of a launch. On a CPU each parallel loop is a
+dispatch to Taichi's thread pool, which costs about 0.1 ms on the two-core machine of
+docs/PERFORMANCE.md (about a whole 80 x 80 relaxation iteration), so loops over
+replicas run serially on CPUs in every layout, and small lattices run serially
 throughout. All layouts give the same results bit for bit.
+
+Chunks and spread. Taichi 1.7 cuts a parallel CPU loop into as many chunks as the
+loop's ``parallelize`` (default: the threads), each of at least 512 indices, which the
+pool's threads take in turn: a loop over 256 rows (or 10 replicas) would run on one
+thread. CPU loops are therefore cut into ``CHUNKS_PER_THREAD`` chunks per thread (a
+thread that wakes late, which on a virtual machine can take milliseconds, then still
+finds work; 1024 x 1024 sweeps ran 1.1x faster with 4 than with 1), the relaxation's
+loop over replicas into one chunk per thread (faster there, by 1.1-1.3x), and the loops
+over rows or replicas run over ``spread`` indices per row (replica), only the first of
+which does the work (``spread_out``).
 """
 import taichi as ti
 
-SITES, ROWS, SERIAL = 0, 1, 2
-LAYOUT_NAMES = {SITES: "sites", ROWS: "rows", SERIAL: "serial"}
+from .. import backend as _backend
+
+SITES, ROWS, SERIAL, REPLICAS = 0, 1, 2, 3
+LAYOUT_NAMES = {SITES: "sites", ROWS: "rows", SERIAL: "serial", REPLICAS: "replicas"}
+
+CHUNKS_PER_THREAD = 4
+TAICHI_MIN_CHUNK = 512      # loop indices per chunk, at least (seen in Taichi 1.7's generated code)
+
+
+def loop_chunks(layout: int, replicas: bool = False):
+    """The ``parallelize`` of a loop in this layout (``replicas``: the relaxation's loop
+    over replicas), read when a kernel compiles: 1 (on the launching thread) for SERIAL,
+    None (Taichi's default) for GPUs."""
+    if layout == SERIAL:
+        return 1
+    if layout == SITES:
+        return None
+    return (1 if replicas and layout == REPLICAS else CHUNKS_PER_THREAD) * _backend.current().cpu_threads
+
+
+def spread(layout: int, units: int, replicas: bool = False) -> int:
+    """Loop indices per row or replica so that a CPU loop over ``units`` of them is cut
+    into ``loop_chunks(layout, replicas)`` chunks."""
+    chunks = loop_chunks(layout, replicas)
+    if chunks is None or chunks == 1:
+        return 1
+    return max(1, -(-TAICHI_MIN_CHUNK * chunks // units))
 
 # Kernels take Taichi ndarrays: compiled once per dtype, whatever the lattice size, so
 # a new Simulation does not recompile its kernels.
@@ -21,6 +58,30 @@ ARR2 = ti.types.ndarray(ndim=2)
 ARR3 = ti.types.ndarray(ndim=3)
 
 NEIGHBOURS = ((-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1, 1))
+
+
+@ti.kernel
+def copy_out_1d(src: ARR1, dst: ARR1):
+    """src -> dst (a NumPy array of the same shape) on the launching thread: for arrays
+    of a few values per replica, where ``to_numpy`` would cost a thread-pool dispatch."""
+    ti.loop_config(serialize=True)
+    for i in range(src.shape[0]):
+        dst[i] = src[i]
+
+
+@ti.kernel
+def copy_out_2d(src: ARR2, dst: ARR2):
+    """As ``copy_out_1d``, for (replicas, columns) arrays."""
+    ti.loop_config(serialize=True)
+    for i, j in ti.ndrange(src.shape[0], src.shape[1]):
+        dst[i, j] = src[i, j]
+
+
+@ti.func
+def spread_out(t, spread):
+    """The unit (row or replica) of loop index t when each has ``spread`` indices, or -1
+    for the indices that only pad the loop."""
+    return t // spread if t % spread == 0 else -1
 
 
 @ti.func

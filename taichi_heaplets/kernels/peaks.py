@@ -12,7 +12,7 @@ loop runs on the thread pool.
 """
 import taichi as ti
 
-from .lattice import ARR3, NEIGHBOURS, SERIAL, is_local_max, wrap
+from .lattice import ARR3, NEIGHBOURS, is_local_max, loop_chunks, wrap
 
 # the four sides of the square ring of radius rho, walked by t = 0 .. 2*rho:
 # (dx, dy) = (cx_r*rho + cx_t*t, cy_r*rho + cy_t*t)
@@ -21,7 +21,7 @@ RING_SIDES = ((-1, 1, -1, 0), (-1, 1, 1, 0), (-1, 0, -1, 1), (1, 0, -1, 1))
 
 @ti.kernel
 def mark_local_maxima(n: ARR3, peak: ARR3, layout: ti.template()):
-    ti.loop_config(serialize=ti.static(layout == SERIAL))
+    ti.loop_config(parallelize=ti.static(loop_chunks(layout)))
     for r, i, j in ti.ndrange(n.shape[0], n.shape[1], n.shape[2]):
         peak[r, i, j] = ti.i8(1) if is_local_max(n, r, i, j) else ti.i8(0)
 
@@ -31,7 +31,7 @@ def nearest_peak_height(n: ARR3, peak: ARR3, nT: ARR3, layout: ti.template()):
     N = n.shape[1]
     M = n.shape[2]
     max_rho = ti.max(N, M)
-    ti.loop_config(serialize=ti.static(layout == SERIAL))
+    ti.loop_config(parallelize=ti.static(loop_chunks(layout)))
     for r, i, j in ti.ndrange(n.shape[0], n.shape[1], n.shape[2]):
         best_d2 = 2 * max_rho * max_rho + 1
         best_h = n[r, i, j]
@@ -57,7 +57,7 @@ def nearest_peak_height(n: ARR3, peak: ARR3, nT: ARR3, layout: ti.template()):
 def window_max(n: ARR3, nT: ARR3, radius: ti.i32, layout: ti.template()):
     N = n.shape[1]
     M = n.shape[2]
-    ti.loop_config(serialize=ti.static(layout == SERIAL))
+    ti.loop_config(parallelize=ti.static(loop_chunks(layout)))
     for r, i, j in ti.ndrange(n.shape[0], n.shape[1], n.shape[2]):
         h = n[r, i, j]
         for di in range(-radius, radius + 1):
@@ -70,7 +70,7 @@ def window_max(n: ARR3, nT: ARR3, radius: ti.i32, layout: ti.template()):
 def ascent_pointers(n: ARR3, ptr: ARR3, layout: ti.template()):
     N = n.shape[1]
     M = n.shape[2]
-    ti.loop_config(serialize=ti.static(layout == SERIAL))
+    ti.loop_config(parallelize=ti.static(loop_chunks(layout)))
     for r, i, j in ti.ndrange(n.shape[0], n.shape[1], n.shape[2]):
         best = i * M + j
         h = n[r, i, j]
@@ -86,7 +86,7 @@ def ascent_pointers(n: ARR3, ptr: ARR3, layout: ti.template()):
 @ti.kernel
 def jump_pointers(src: ARR3, dst: ARR3, layout: ti.template()):
     M = src.shape[2]
-    ti.loop_config(serialize=ti.static(layout == SERIAL))
+    ti.loop_config(parallelize=ti.static(loop_chunks(layout)))
     for r, i, j in ti.ndrange(src.shape[0], src.shape[1], src.shape[2]):
         p = src[r, i, j]
         dst[r, i, j] = src[r, p // M, p % M]
@@ -95,7 +95,7 @@ def jump_pointers(src: ARR3, dst: ARR3, layout: ti.template()):
 @ti.kernel
 def gather_by_pointer(n: ARR3, ptr: ARR3, nT: ARR3, layout: ti.template()):
     M = n.shape[2]
-    ti.loop_config(serialize=ti.static(layout == SERIAL))
+    ti.loop_config(parallelize=ti.static(loop_chunks(layout)))
     for r, i, j in ti.ndrange(n.shape[0], n.shape[1], n.shape[2]):
         p = ptr[r, i, j]
         nT[r, i, j] = n[r, p // M, p % M]

@@ -18,7 +18,7 @@ import math
 
 import taichi as ti
 
-from .lattice import ARR1, ARR3, SERIAL, SITES
+from .lattice import ARR1, ARR3, SITES, loop_chunks, spread_out
 from .rng import site_key, stream_key, uniform
 
 FIXED_ONE = 2 ** 32
@@ -94,17 +94,22 @@ def redistribute(n: ti.template(), nT: ti.template(), out: ti.template(), acc: t
 
 @ti.kernel
 def scatter(n: ARR3, nT: ARR3, out: ARR3, acc: ARR3, a_eff: ARR1, seed: ARR1, unstable: ARR1,
-            tap_index: ti.u32, hop_scale: float, p_sin: float, screened: ti.template(), layout: ti.template()):
+            tap_index: ti.u32, hop_scale: float, p_sin: float, screened: ti.template(), layout: ti.template(),
+            spread: ti.i32):
     R, N, M = n.shape[0], n.shape[1], n.shape[2]
-    ti.loop_config(serialize=ti.static(layout == SERIAL))
+    ti.loop_config(parallelize=ti.static(loop_chunks(layout)))
     for r, i, j in ti.ndrange(R, N, M):
         acc[r, i, j] = ti.i64(0)
     ti.loop_config(serialize=ti.static(layout != SITES))
     for r in range(R):
         unstable[r] = 0
     if ti.static(layout != SITES):
-        ti.loop_config(serialize=ti.static(layout == SERIAL))
-        for r, i in ti.ndrange(R, N):
+        ti.loop_config(parallelize=ti.static(loop_chunks(layout)))
+        for t in range(R * N * spread):
+            q = spread_out(t, spread)
+            if q < 0:
+                continue
+            r, i = q // N, q % N
             count = 0
             for j in range(M):
                 count += redistribute(n, nT, out, acc, a_eff, seed, r, i, j, tap_index, hop_scale, p_sin,
@@ -114,6 +119,6 @@ def scatter(n: ARR3, nT: ARR3, out: ARR3, acc: ARR3, a_eff: ARR1, seed: ARR1, un
         for r, i, j in ti.ndrange(R, N, M):
             ti.atomic_add(unstable[r], redistribute(n, nT, out, acc, a_eff, seed, r, i, j, tap_index,
                                                     hop_scale, p_sin, screened))
-    ti.loop_config(serialize=ti.static(layout == SERIAL))
+    ti.loop_config(parallelize=ti.static(loop_chunks(layout)))
     for r, i, j in ti.ndrange(R, N, M):
         n[r, i, j] = ti.cast(ti.cast(out[r, i, j], ti.f64) + ti.cast(acc[r, i, j], ti.f64) * FIXED_UNIT, float)
