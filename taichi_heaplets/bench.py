@@ -11,9 +11,10 @@ scatter     grains per second of one tap's hops (peer: the NumPy reference).
 peaks       sites per second of the n_T search (peer: the NumPy reference, small N).
 tap         whole taps (scatter + relaxation) per second (peer: the NumPy reference,
             run for the same number of relaxation iterations).
-launches    at N = 80 (one lattice): an iteration with ``check_interval`` iterations
-            fused per launch, against one launch per iteration, and the share of time
-            spent in launches.
+launches    at N = 80 (one lattice): an iteration with as many iterations per launch as
+            a run uses (``check_interval``, or up to 256 where a replica's iterations run
+            on one thread), against two per launch, and the share of time spent in
+            launches.
 batch       10 replicas of 80 x 80 in one Simulation against 10 separate ones: time per
             replica, and whether each replica's field is identical to its separate run.
 
@@ -363,7 +364,8 @@ def run_bench(sizes=DEFAULT_SIZES, *, arch: str = "auto", precision: str = "f32"
              f"{r.get('numpy_tap_seconds', math.nan):>11.2f} {_x(r.get('tap_ratio_vs_numpy'))}")
     r = results["launches"] = bench_launches(th, check_interval, numba_iter)
     echo(f"\nlaunches at N = 80: {r['seconds_per_iteration_fused'] * 1e6:.1f} us per iteration with "
-         f"{check_interval} fused, {r['seconds_per_iteration_two_per_launch'] * 1e6:.1f} us with 2 per launch; "
+         f"{r['fused_iterations']} per launch ({r['layout']} layout), "
+         f"{r['seconds_per_iteration_two_per_launch'] * 1e6:.1f} us with 2 per launch; "
          f"a launch costs {r['launch_seconds'] * 1e6:.1f} us = {100 * r['launch_share_fused']:.1f} % of the fused time")
     if numba_iter is not None:
         echo(f"numba at N = 80: {r['numba_seconds_per_iteration'] * 1e6:.1f} us per iteration; "
@@ -397,7 +399,8 @@ def add_parser(subparsers) -> None:
     p.add_argument("--threads", type=int, default=None, help="CPU threads (default: all cores)")
     p.add_argument("--tap-sizes", type=lambda s: [int(x) for x in s.split(",")], default=None,
                    help="sizes of the whole-tap benchmark (default: --sizes; a tap at 4096 takes minutes on a CPU)")
-    p.add_argument("--check-interval", type=int, default=16, help="iterations fused per launch (default 16)")
+    p.add_argument("--check-interval", type=int, default=16,
+                   help="iterations fused per launch where each sweep is a loop of its own (default 16)")
     p.add_argument("--reference-max", type=int, default=512,
                    help="largest N at which whole taps of the NumPy reference are timed (default 512)")
     p.add_argument("--no-numba", action="store_true", help="leave out the numba peer")

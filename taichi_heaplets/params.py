@@ -153,8 +153,11 @@ class SolverParams(_Params):
                         Relaxed heaps are steeper by up to this much (V of a heap is about
                         2 % high at 1e-2, 0.1 % at 1e-3).
     check_interval      iterations fused into one kernel launch between host checks of
-                        convergence (each check is one small device-to-host copy); >= 1,
-                        rounded up to an even number. Results do not depend on it.
+                        convergence (each check reads one integer back); >= 1, rounded
+                        up to an even number. Where a replica's iterations run on one
+                        CPU thread (small lattices, batches of small lattices) a launch
+                        runs up to 256 and every replica stops at its own convergence,
+                        so this does not apply there. Results do not depend on it.
     max_iterations      cap on iterations of one relaxation; a relaxation that hits it
                         warns (RelaxationWarning) and leaves the field where it got to.
     """

@@ -58,11 +58,14 @@ class Guard:
 # per thread: one dispatch per launch instead of one per sweep (10 x 80 x 80: 1.7x the
 # serial rate, rows 1.3x).
 SERIAL_MAX_SITES = 2 ** 16
-# Where a replica's iterations run on one thread (SERIAL, REPLICAS), a launch runs up
-# to this many; each replica stops at its own convergence, so none is wasted.
-IN_THREAD_ITERATIONS = 256
 REPLICA_MIN_SITES = 2 ** 15
 REPLICA_MAX_SITES = 2 ** 18
+# Where a replica's iterations run on one thread (SERIAL, REPLICAS), a launch runs up to
+# IN_THREAD_ITERATIONS and about IN_THREAD_WORK site updates per thread (some 30 ms, so
+# that an interrupt or a progress bar is not held up), but no fewer than check_interval;
+# each replica stops at its own convergence, so no iteration is wasted.
+IN_THREAD_ITERATIONS = 256
+IN_THREAD_WORK = 2 ** 22
 
 
 def _loop_layout(backend, replicas: int, sites: int) -> int:
@@ -77,7 +80,6 @@ def _loop_layout(backend, replicas: int, sites: int) -> int:
     if total <= SERIAL_MAX_SITES:
         return _av.SERIAL
     return _av.ROWS
-
 
 
 _NP_DTYPES = {ti.i32: np.int32, ti.i64: np.int64, ti.f32: np.float32, ti.f64: np.float64}
@@ -326,12 +328,15 @@ class Simulation:
 
     def _iterations_per_launch(self, left: int) -> int:
         """Even. ``check_interval`` where every sweep is a loop of its own; where a
-        replica's iterations run on one thread, which checks each of them, up to
-        IN_THREAD_ITERATIONS (and no more than ``left`` before max_iterations)."""
+        replica's iterations run on one thread, which checks each of them, more (see
+        IN_THREAD_ITERATIONS), but no more than ``left`` before max_iterations."""
+        count = self.solver.check_interval
         if self._layout in (_av.SERIAL, _av.REPLICAS):
-            count = max(2, min(IN_THREAD_ITERATIONS, left))
-        else:
-            count = self.solver.check_interval
+            R, N, M = self.shape
+            threads = 1 if self._layout == _av.SERIAL else self.backend.cpu_threads
+            per_thread = -(-R // threads) * N * M
+            count = max(count, min(IN_THREAD_ITERATIONS, IN_THREAD_WORK // per_thread))
+            count = max(1, min(count, left))
         return count + count % 2
 
     def _relax_launch(self, count: int, thr2: float) -> int:

@@ -82,7 +82,8 @@ def test_iteration_cap_warns_and_keeps_mass():
     sim = th.Simulation(n.shape, th.ModelParams(tapping_intensity=1.0),
                         th.SolverParams(max_iterations=20, check_interval=4), initial=n)
     with pytest.warns(th.RelaxationWarning, match="max_iterations = 20"):
-        sim.relax()
+        iterations = sim.relax()
+    assert iterations == 20
     assert sim.heights().astype(np.float64).sum() == pytest.approx(500.0, rel=1e-6)
 
 

@@ -18,14 +18,19 @@ Stop. An iteration reads n_t, writes n_{t+1} and measures the steepest face of n
 on the way. A replica whose n_t has no face steeper than s_c + tolerance is relaxed:
 n_t is its result and the replica is skipped from then on, so when it stops does not
 depend on how many iterations are fused into one launch or on the other replicas of
-a batch. The host looks at the ``done`` flags only between launches.
+a batch. A launch returns how many replicas are still running; the host reads nothing
+else between launches.
 
-Loops (``layout``, see kernels.lattice). ``ROWS`` (CPUs): a thread walks a whole row
-with a sliding window of three columns, so each site loads three values and computes
-three faces. ``SERIAL``: the same walk, all rows on the launching thread. ``SITES``
-(GPUs): a thread takes one site and computes its four faces. The per-replica
-bookkeeping between sweeps runs serially on CPUs: as a parallel loop it cost a thread
-pool dispatch per iteration, which at 80 x 80 was twice the sweep itself.
+Loops (``layout``, see kernels.lattice). Every row is walked with a sliding window of
+three columns, so each site loads three values and computes three faces, except on
+GPUs (``SITES``), where a thread takes one site and computes its four faces.
+``relax_block`` runs K sweeps, each a loop of its own (``ROWS``: a row per thread;
+``SITES``). ``relax_in_thread`` runs each replica's iterations on one thread, all
+replicas on the launching thread (``SERIAL``) or a replica per thread (``REPLICAS``),
+so the thread pool is dispatched once per launch instead of once per sweep. All give
+the same field bit for bit. The per-replica bookkeeping between sweeps runs serially
+on CPUs: as a parallel loop it cost a thread-pool dispatch per iteration, which at
+80 x 80 was twice the sweep itself.
 """
 import taichi as ti
 
