@@ -52,12 +52,13 @@ class Guard:
 # Loop layouts on CPUs (kernels.lattice), from side-by-side timings on two cores where a
 # dispatch to the thread pool costs about 0.1 ms and a sleeping thread can take
 # milliseconds to join (docs/PERFORMANCE.md). Up to SERIAL_MAX_SITES (all replicas
-# together) every loop stays on the launching thread: a 256 x 256 sweep ran 1.2x faster
-# so, a 362 x 362 one 1.2-1.3x slower. A batch of at least as many replicas as threads,
+# together) every loop stays on the launching thread: whole taps at 160 x 160 ran as
+# fast so as with a row per thread (0.070 against 0.077 s), at 256 x 256 1.4x slower
+# (0.205 against 0.142 s). A batch of at least as many replicas as threads,
 # over REPLICA_MIN_SITES in all and each at most REPLICA_MAX_SITES, relaxes a replica
 # per thread: one dispatch per launch instead of one per sweep (10 x 80 x 80: 1.7x the
 # serial rate, rows 1.3x).
-SERIAL_MAX_SITES = 2 ** 16
+SERIAL_MAX_SITES = 2 ** 15
 REPLICA_MIN_SITES = 2 ** 15
 REPLICA_MAX_SITES = 2 ** 18
 # Where a replica's iterations run on one thread (SERIAL, REPLICAS), a launch runs up to
