@@ -230,15 +230,17 @@ def bench_tap(th, N: int, reference: bool, ref_max_sites: int) -> dict[str, Any]
         t_ref_tap_scatter = time.perf_counter() - t0
         out["numpy_grains_per_s"] = grains / t_ref_tap_scatter
         out["scatter_ratio_vs_numpy"] = t_ref_tap_scatter / (t_scatter + t_peaks)
-        # the reference tap relaxed for as many iterations as ours took
+        # the reference relaxation timed per iteration (it may converge sooner than the
+        # cap of as many iterations as ours took per tap) and counted for as many as ours
         its = max(1, int(round(iters / taps)))
         solver = sim.solver.replace(max_iterations=its)
         t0 = time.perf_counter()
-        ref.relax(n1, model, solver)
-        t_ref_relax = time.perf_counter() - t0
-        out["numpy_tap_seconds"] = t_ref_tap_scatter + t_ref_relax
-        out["numpy_relax_seconds"] = t_ref_relax
-        out["relax_ratio_vs_numpy"] = t_ref_relax / max(t_tap - t_scatter - t_peaks, 1e-12)
+        _n, ref_its = ref.relax(n1, model, solver)
+        per_iteration_ref = (time.perf_counter() - t0) / max(ref_its, 1)
+        per_iteration_ours = max(t_tap - t_scatter - t_peaks, 1e-12) / max(iters / taps, 1)
+        out["numpy_relax_seconds"] = per_iteration_ref * its
+        out["numpy_tap_seconds"] = t_ref_tap_scatter + out["numpy_relax_seconds"]
+        out["relax_ratio_vs_numpy"] = per_iteration_ref / per_iteration_ours
         out["tap_ratio_vs_numpy"] = out["numpy_tap_seconds"] / t_tap
     return out
 
