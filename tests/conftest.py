@@ -1,12 +1,21 @@
 """Shared fixtures: headless matplotlib, a seeded rng, the CPU backend, the `slow` mark."""
+import atexit
 import os
+import shutil
 import sys
+import tempfile
 import zlib
 
 import numpy as np
 import pytest
 
 os.environ.setdefault("MPLBACKEND", "Agg")
+# Taichi's on-disk kernel cache of this test session only (shared with the tests'
+# subprocesses through the environment): the tests never load kernels compiled by
+# another version of the code.
+if "TI_OFFLINE_CACHE_FILE_PATH" not in os.environ:
+    os.environ["TI_OFFLINE_CACHE_FILE_PATH"] = tempfile.mkdtemp(prefix="heaplets-tests-ticache-")
+    atexit.register(shutil.rmtree, os.environ["TI_OFFLINE_CACHE_FILE_PATH"], ignore_errors=True)
 sys.path.insert(0, os.path.dirname(__file__))   # tests/helpers.py
 
 import taichi_heaplets as th  # noqa: E402
