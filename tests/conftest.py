@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 os.environ.setdefault("MPLBACKEND", "Agg")
-# Taichi's on-disk kernel cache of this test session only (shared with the tests'
+# Taichi's on-disk kernel cache of this pytest run only (shared with the tests'
 # subprocesses through the environment): the tests never load kernels compiled by
 # another version of the code.
 if "TI_OFFLINE_CACHE_FILE_PATH" not in os.environ:
