@@ -188,6 +188,8 @@ def test_cpu_loop_layouts_follow_the_size():
     from taichi_heaplets.kernels import avalanche as av
     from taichi_heaplets.kernels.lattice import TAICHI_MIN_CHUNK, loop_chunks
     from taichi_heaplets.simulation import REPLICA_MIN_SITES, SERIAL_MAX_SITES
+    if th.backend.current().is_gpu:
+        pytest.skip("GPU: one site per thread at every size")
     if th.backend.current().cpu_threads < 2:
         pytest.skip("one CPU thread: every layout is serial")
     flat = th.ModelParams(tapping_intensity=1.0)
