@@ -5,11 +5,20 @@ backend and reports the arch actually obtained: ``TI_ARCH`` in the environment
 overrides the argument, and "auto" falls back to the CPU when no GPU is present.
 Calling it again with the same settings does nothing; other settings reset Taichi
 (every field allocated before is then gone, so build Simulations after init).
+
+``ndarray`` allocates the package's Taichi ndarrays. Taichi 1.7.4 frees an ndarray
+through whatever runtime is current when its Python object dies; after a reset that is
+the new runtime, which then frees one of its own live ndarrays if it happens to sit at
+the old one's address (its next kernel launch fails with "argument not found", or
+worse). Before a reset, ``init`` therefore collects the garbage while the old runtime
+still exists and detaches the ndarrays still alive, so that they never free anything.
 """
 from __future__ import annotations
 
+import gc
 import logging
 import os
+import weakref
 from dataclasses import dataclass
 
 import taichi as ti
@@ -45,6 +54,28 @@ class Backend:
 
 _current: Backend | None = None
 _settings: tuple | None = None
+_ndarrays: "weakref.WeakSet" = weakref.WeakSet()     # the live ndarrays of the current runtime
+_detached_classes: dict[type, type] = {}
+
+
+def ndarray(dtype, shape):
+    """``ti.ndarray(dtype, shape)``, registered so that a later ``init`` that resets the
+    runtime detaches it (module docstring)."""
+    a = ti.ndarray(dtype, shape=shape)
+    _ndarrays.add(a)
+    return a
+
+
+def _detach_ndarrays() -> None:
+    """Before a reset: free the dead ndarrays under their own runtime, and make the live
+    ones forget it (their memory goes with the old runtime; using them is an error)."""
+    gc.collect()
+    for a in list(_ndarrays):
+        cls = type(a)
+        if cls not in _detached_classes:
+            _detached_classes[cls] = type(f"Detached{cls.__name__}", (cls,), {"__del__": lambda self: None})
+        a.__class__ = _detached_classes[cls]
+    _ndarrays.clear()
 
 
 def _arch_of(name: str):
@@ -71,6 +102,7 @@ def init(arch: str = "auto", precision: str = "f32", threads: int | None = None,
     if _current is not None and settings == _settings:
         return _current
     if _current is not None:
+        _detach_ndarrays()
         ti.reset()
     kwargs = dict(default_fp=ti.f64 if precision == "f64" else ti.f32, default_ip=ti.i32, fast_math=False,
                   debug=debug, log_level=ti.WARN)

@@ -190,33 +190,33 @@ class Simulation:
     def _allocate(self):
         R, N, M = self.shape
         real = self._real
-        self._n = ti.ndarray(real, shape=self.shape)
-        self._m = ti.ndarray(real, shape=self.shape)       # second buffer; the scatter's scratch
-        self._acc = ti.ndarray(ti.i64, shape=self.shape)
+        self._n = _backend.ndarray(real, shape=self.shape)
+        self._m = _backend.ndarray(real, shape=self.shape)       # second buffer; the scatter's scratch
+        self._acc = _backend.ndarray(ti.i64, shape=self.shape)
         # float32 relaxations carry their rounding remainders (see kernels.avalanche)
         self._compensated = self.backend.precision == "f32"
-        self._lo = (ti.ndarray(real, shape=self.shape), ti.ndarray(real, shape=self.shape)) \
+        self._lo = (_backend.ndarray(real, shape=self.shape), _backend.ndarray(real, shape=self.shape)) \
             if self._compensated else (self._n, self._m)
         self._screened = self.model.screening > 0
         rule = self.model.peak_rule
-        self._top = ti.ndarray(real, shape=self.shape) if self._screened else None
-        self._peak = ti.ndarray(ti.i8, shape=self.shape) if self._screened and rule == "nearest" else None
+        self._top = _backend.ndarray(real, shape=self.shape) if self._screened else None
+        self._peak = _backend.ndarray(ti.i8, shape=self.shape) if self._screened and rule == "nearest" else None
         if self._screened and rule == "ascent":
-            self._ptr = (ti.ndarray(ti.i32, shape=self.shape), ti.ndarray(ti.i32, shape=self.shape))
+            self._ptr = (_backend.ndarray(ti.i32, shape=self.shape), _backend.ndarray(ti.i32, shape=self.shape))
         else:
             self._ptr = None
-        self._a_eff = ti.ndarray(real, shape=R)
-        self._mean = ti.ndarray(real, shape=R)
-        self._seed = ti.ndarray(ti.u32, shape=R)
-        self._unstable = ti.ndarray(ti.i32, shape=R)
-        self._smax2 = ti.ndarray(real, shape=R)
-        self._step = ti.ndarray(real, shape=R)
-        self._where = ti.ndarray(ti.i32, shape=R)
-        self._done = ti.ndarray(ti.i32, shape=R)
-        self._iters = ti.ndarray(ti.i32, shape=R)
-        self._last2 = ti.ndarray(real, shape=R)
-        self._out = ti.ndarray(ti.f64, shape=(R, _red.NCOLS))
-        self._out_rows = ti.ndarray(ti.f64, shape=(R, N, _red.NCOLS))
+        self._a_eff = _backend.ndarray(real, shape=R)
+        self._mean = _backend.ndarray(real, shape=R)
+        self._seed = _backend.ndarray(ti.u32, shape=R)
+        self._unstable = _backend.ndarray(ti.i32, shape=R)
+        self._smax2 = _backend.ndarray(real, shape=R)
+        self._step = _backend.ndarray(real, shape=R)
+        self._where = _backend.ndarray(ti.i32, shape=R)
+        self._done = _backend.ndarray(ti.i32, shape=R)
+        self._iters = _backend.ndarray(ti.i32, shape=R)
+        self._last2 = _backend.ndarray(real, shape=R)
+        self._out = _backend.ndarray(ti.f64, shape=(R, _red.NCOLS))
+        self._out_rows = _backend.ndarray(ti.f64, shape=(R, N, _red.NCOLS))
         self._seed.from_numpy(np.asarray(self.seeds, dtype=np.uint32))
 
     # ------------------------------------------------------------ state

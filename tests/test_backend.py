@@ -26,6 +26,32 @@ def test_same_settings_are_harmless_and_other_settings_reinitialise():
     assert sim.heights().dtype.name == "float32"
 
 
+@on_host
+def test_ndarrays_that_outlive_a_reset_leave_the_new_runtime_alone():
+    """Taichi 1.7.4 frees an ndarray through the runtime current when its Python object
+    dies; without the detach in ``init`` about one of these 200 new ndarrays was freed
+    by an old one sharing its address, and its launch failed ("argument not found")."""
+    import gc
+
+    import numpy as np
+    import taichi as ti
+    from taichi_heaplets.kernels.lattice import copy_out_2d
+    old = [backend.ndarray(ti.f32, (7, 5)) for _ in range(200)]
+    th.init(arch="cpu", precision="f64")
+    try:
+        new = [backend.ndarray(ti.f64, (7, 5)) for _ in range(200)]
+        for i, a in enumerate(new):
+            a.from_numpy(np.full((7, 5), float(i)))
+        del old
+        gc.collect()
+        out = np.empty((7, 5))
+        for i, a in enumerate(new):
+            copy_out_2d(a, out)
+            assert (out == i).all()
+    finally:
+        th.init(arch="cpu", precision="f32")
+
+
 @pytest.mark.parametrize("kwargs, message", [
     (dict(arch="tpu"), "arch = 'tpu' is not allowed; choose one of 'auto', 'cpu', 'gpu', 'cuda', 'vulkan'"),
     (dict(precision="f16"), "precision = 'f16' is not allowed; choose 'f32' or 'f64'"),
