@@ -183,7 +183,7 @@ def bench_avalanche(th, N: int, rng, K: int, numba_iter, reference: bool) -> dic
         out["ratio_vs_numba"] = best["numba"] / t
     if reference:
         from . import reference as ref
-        tr = timeit(lambda: ref.avalanche_iteration(n0, beta, sc2, -1.0, safety), min_time=0.2, repeats=1)
+        tr = timeit(lambda: ref.avalanche_iteration(n0, beta, sc2, NEVER, safety), min_time=0.2, repeats=1)
         out["numpy_site_updates_per_s"] = N * N / tr
         out["ratio_vs_numpy"] = tr / t
     return out
@@ -253,7 +253,7 @@ def bench_launches(th, K: int, numba_iter=None) -> dict[str, Any]:
     rng = np.random.default_rng(0)
     sim = th.Simulation((80, 80), th.ModelParams(tapping_intensity=1.0), initial=_field(80, rng, sim_dtype(th)),
                         solver=th.SolverParams(check_interval=K))
-    beta, sc2, _thr2, safety = _relax_args(sim)
+    beta, sc2, _thr2, _safety = _relax_args(sim)
     sim._relax_start()
     K = sim._iterations_per_launch(2 ** 30)
     fns = {"fused": (lambda: sim._relax_launch(K, NEVER), ti.sync), "two": (lambda: sim._relax_launch(2, NEVER), ti.sync)}

@@ -67,6 +67,7 @@ REPLICA_MAX_SITES = 2 ** 18
 # each replica stops at its own convergence, so no iteration is wasted.
 IN_THREAD_ITERATIONS = 256
 IN_THREAD_WORK = 2 ** 22
+IN_THREAD_LAYOUTS = (_av.SERIAL, _av.REPLICAS)
 
 
 def _loop_layout(backend, replicas: int, sites: int) -> int:
@@ -332,7 +333,7 @@ class Simulation:
         replica's iterations run on one thread, which checks each of them, more (see
         IN_THREAD_ITERATIONS), but no more than ``left`` before max_iterations."""
         count = self.solver.check_interval
-        if self._layout in (_av.SERIAL, _av.REPLICAS):
+        if self._layout in IN_THREAD_LAYOUTS:
             R, N, M = self.shape
             threads = 1 if self._layout == _av.SERIAL else self.backend.cpu_threads
             per_thread = -(-R // threads) * N * M
@@ -347,7 +348,7 @@ class Simulation:
         args = (self._n, self._m, self._lo[0], self._lo[1], self._smax2, self._done, self._iters, self._last2,
                 self._step, self._where, count, self._layout, self._relax_spread, self.model.beta, sc * sc, thr2,
                 self.solver.dt_safety, self._compensated)
-        if self._layout in (_av.SERIAL, _av.REPLICAS):
+        if self._layout in IN_THREAD_LAYOUTS:
             return _av.relax_in_thread(*args)
         return _av.relax_block(*args)
 

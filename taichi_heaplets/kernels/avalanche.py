@@ -35,7 +35,7 @@ on CPUs: as a parallel loop it cost a thread-pool dispatch per iteration, which 
 import taichi as ti
 
 from .lattice import (ARR1, ARR3, LAYOUT_NAMES, REPLICAS, ROWS, SERIAL, SITES, down, loop_chunks,  # noqa: F401
-                      spread_out, up)
+                      spread_out, spread_row, up)
 
 
 @ti.func
@@ -122,10 +122,9 @@ def sweep(src: ti.template(), dst: ti.template(), lo_src: ti.template(), lo_dst:
     if ti.static(layout != SITES):
         ti.loop_config(parallelize=ti.static(loop_chunks(layout)))
         for t in range(R * N * spread):
-            q = spread_out(t, spread)
-            if q < 0:
+            r, i = spread_row(t, spread, N)
+            if r < 0:
                 continue
-            r, i = q // N, q % N
             if done[r] == 0:
                 ti.atomic_max(s2now[r], walk_row(src, dst, lo_src, lo_dst, r, i, step[r], beta, sc2, compensated))
     else:
@@ -212,10 +211,9 @@ def start(n: ARR3, s2now: ARR1, done: ARR1, iters: ARR1, last2: ARR1, step: ARR1
     if ti.static(layout != SITES):
         ti.loop_config(parallelize=ti.static(loop_chunks(layout)))
         for t in range(R * N * spread):
-            q = spread_out(t, spread)
-            if q < 0:
+            r, i = spread_row(t, spread, N)
+            if r < 0:
                 continue
-            r, i = q // N, q % N
             local = 0.0
             for j in range(M):
                 local = larger(local, site_slope2(n, r, i, j, beta, sc2))

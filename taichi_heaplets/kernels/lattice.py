@@ -19,7 +19,7 @@ thread that wakes late, which on a virtual machine can take milliseconds, then s
 finds work; 1024 x 1024 sweeps ran 1.1x faster with 4 than with 1), the relaxation's
 loop over replicas into one chunk per thread (faster there, by 1.1-1.3x), and the loops
 over rows or replicas run over ``spread`` indices per row (replica), only the first of
-which does the work (``spread_out``).
+which does the work (``spread_out``, ``spread_row``).
 """
 import taichi as ti
 
@@ -82,6 +82,17 @@ def spread_out(t, spread):
     """The unit (row or replica) of loop index t when each has ``spread`` indices, or -1
     for the indices that only pad the loop."""
     return t // spread if t % spread == 0 else -1
+
+
+@ti.func
+def spread_row(t, spread, N):
+    """(replica, row) of loop index t over R * N rows of ``spread`` indices each;
+    replica -1 for the indices that only pad the loop."""
+    q = spread_out(t, spread)
+    r, i = -1, 0
+    if q >= 0:
+        r, i = q // N, q % N
+    return r, i
 
 
 @ti.func

@@ -5,7 +5,7 @@ and rows added in a fixed order, so the figures are the same on any thread count
 import taichi as ti
 
 from .avalanche import site_slope2
-from .lattice import ARR1, ARR2, ARR3, SITES, is_finite, is_local_max, loop_chunks, spread_out
+from .lattice import ARR1, ARR2, ARR3, SITES, is_finite, is_local_max, loop_chunks, spread_row
 
 # columns of the ``out`` field
 MASS, SUM_SQ, SLOPE2, PEAKS, MIN, MAX, NONFINITE = range(7)
@@ -29,10 +29,9 @@ def measures(n: ARR3, mean: ARR1, rows_out: ARR3, out: ARR2, layout: ti.template
     R, N, M = n.shape[0], n.shape[1], n.shape[2]
     ti.loop_config(parallelize=ti.static(loop_chunks(layout)))
     for t in range(R * N * spread):
-        q = spread_out(t, spread)
-        if q < 0:
+        r, i = spread_row(t, spread, N)
+        if r < 0:
             continue
-        r, i = q // N, q % N
         mass = ti.f64(0.0)
         sq = ti.f64(0.0)
         s2 = 0.0

@@ -18,7 +18,7 @@ import math
 
 import taichi as ti
 
-from .lattice import ARR1, ARR3, SITES, loop_chunks, spread_out
+from .lattice import ARR1, ARR3, SITES, loop_chunks, spread_row
 from .rng import site_key, stream_key, uniform
 
 FIXED_ONE = 2 ** 32
@@ -106,10 +106,9 @@ def scatter(n: ARR3, nT: ARR3, out: ARR3, acc: ARR3, a_eff: ARR1, seed: ARR1, un
     if ti.static(layout != SITES):
         ti.loop_config(parallelize=ti.static(loop_chunks(layout)))
         for t in range(R * N * spread):
-            q = spread_out(t, spread)
-            if q < 0:
+            r, i = spread_row(t, spread, N)
+            if r < 0:
                 continue
-            r, i = q // N, q % N
             count = 0
             for j in range(M):
                 count += redistribute(n, nT, out, acc, a_eff, seed, r, i, j, tap_index, hop_scale, p_sin,
