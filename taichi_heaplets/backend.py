@@ -51,6 +51,12 @@ class Backend:
     def real(self):
         return ti.f64 if self.precision == "f64" else ti.f32
 
+    @property
+    def lanes(self) -> int:
+        """Lanes of the CPU relaxation's vectors (kernels.avalanche): 512 bits of reals,
+        one AVX-512 register or two AVX2 ones; 0 on GPUs, which take a site per thread."""
+        return 0 if self.is_gpu else (8 if self.precision == "f64" else 16)
+
 
 _current: Backend | None = None
 _settings: tuple | None = None
@@ -104,8 +110,10 @@ def init(arch: str = "auto", precision: str = "f32", threads: int | None = None,
     if _current is not None:
         _detach_ndarrays()
         ti.reset()
+    # real_matrix_scalarize=False: Taichi vectors stay LLVM vectors, i.e. SIMD
+    # instructions on CPUs (the relaxation's lanes); no other kernel uses vectors.
     kwargs = dict(default_fp=ti.f64 if precision == "f64" else ti.f32, default_ip=ti.i32, fast_math=False,
-                  debug=debug, log_level=ti.WARN)
+                  real_matrix_scalarize=False, debug=debug, log_level=ti.WARN)
     if threads is not None:
         kwargs["cpu_max_num_threads"] = int(threads)
     if arch == "auto" and "TI_ARCH" not in os.environ:

@@ -61,22 +61,55 @@ class Guard:
 SERIAL_MAX_SITES = 2 ** 15
 REPLICA_MIN_SITES = 2 ** 15
 REPLICA_MAX_SITES = 2 ** 18
+# A relaxation on lanes (kernels.avalanche) sweeps 5-9x faster, so a dispatch per sweep
+# pays off only on larger lattices. Per iteration, in-thread on one thread against a row
+# per thread on two: 40 against 234 us at 256 x 256, 194 against 427 at 512 x 512, 810
+# against 812 at 1024 x 1024, 5.1 against 3.2 ms at 2048 x 2048 (in f32 a site moves 16
+# bytes per iteration with its rounding remainder, so 1024 x 1024 is near the copy
+# bandwidth on one core already); a replica per thread against one thread: 6.1 against
+# 8.6 us for 4 x 48 x 48, 2.0 against 1.1 us for 4 x 16 x 16, 839 against 916 us (rows)
+# for 2 x 1024 x 1024. Where a row per thread, launches of LANES_BLOCK sweeps: LLVM took
+# 1.2 s to compile two fused sweeps of lane code, 15 s for 8 and a minute for 16, while a
+# launch of 2 ran as fast as one of 4 or 8 at 1024 x 1024.
+LANES_SERIAL_MAX_SITES = 2 ** 20
+LANES_REPLICA_MIN_SITES = 2 ** 13
+LANES_BLOCK = 2
 # Where a replica's iterations run on one thread (SERIAL, REPLICAS), a launch runs up to
 # IN_THREAD_ITERATIONS and about IN_THREAD_WORK site updates per thread (some 30 ms, so
-# that an interrupt or a progress bar is not held up), but no fewer than check_interval;
-# each replica stops at its own convergence, so no iteration is wasted.
+# that an interrupt or a progress bar is not held up; on lanes IN_THREAD_LANES_WORK),
+# but no fewer than check_interval; each replica stops at its own convergence, so no
+# iteration is wasted.
 IN_THREAD_ITERATIONS = 256
 IN_THREAD_WORK = 2 ** 22
+IN_THREAD_LANES_WORK = 2 ** 25
 IN_THREAD_LAYOUTS = (_av.SERIAL, _av.REPLICAS)
+# The relaxation runs on vectors of lanes where it can (kernels.avalanche): at least
+# MIN_LANES of them.
+MIN_LANES = 2
 
 
-def _loop_layout(backend, replicas: int, sites: int) -> int:
-    """The kernels' loop layout (kernels.lattice) for ``replicas`` lattices of ``sites``."""
+def _lanes(backend, rows: int) -> int:
+    """The lanes W of the relaxation (kernels.avalanche): the most, up to
+    ``backend.lanes``, that divide the rows into W stripes; 0 (no vectors) on GPUs or
+    when no MIN_LANES or more do."""
+    W = backend.lanes
+    while W >= MIN_LANES and rows % W:
+        W //= 2
+    return W if W >= MIN_LANES else 0
+
+
+def _loop_layout(backend, replicas: int, sites: int, lanes: int = 0) -> int:
+    """The kernels' loop layout (kernels.lattice) for ``replicas`` lattices of ``sites``;
+    ``lanes``: the layout of a relaxation on that many lanes."""
     if backend.is_gpu:
         return _av.SITES
     total = replicas * sites
     if backend.cpu_threads == 1:
         return _av.SERIAL
+    if lanes:
+        if replicas >= backend.cpu_threads and total > LANES_REPLICA_MIN_SITES:
+            return _av.REPLICAS
+        return _av.SERIAL if total <= LANES_SERIAL_MAX_SITES else _av.ROWS
     if replicas >= backend.cpu_threads and total > REPLICA_MIN_SITES and sites <= REPLICA_MAX_SITES:
         return _av.REPLICAS
     if total <= SERIAL_MAX_SITES:
@@ -166,7 +199,8 @@ class Simulation:
         self.shape = (R, N, M)
         self.k = 0
         self.backend = _backend.current()
-        self._set_layout(_loop_layout(self.backend, R, N * M))
+        lanes = _lanes(self.backend, N)
+        self._set_layout(_loop_layout(self.backend, R, N * M), _loop_layout(self.backend, R, N * M, lanes), lanes)
         self._real = self.backend.real
         self._np_real = np.float64 if self.backend.precision == "f64" else np.float32
         self._allocate()
@@ -179,13 +213,20 @@ class Simulation:
         else:
             self.set_heights(initial)
 
-    def _set_layout(self, layout: int) -> None:
-        """The kernels' loop layout and the matching spreads (kernels.lattice)."""
+    def _set_layout(self, layout: int, relax: int | None = None, lanes: int | None = None) -> None:
+        """The kernels' loop layout and the matching spreads (kernels.lattice): ``layout``
+        for the tap and the measures, ``relax`` for the relaxation (None: the same), whose
+        lanes are ``lanes`` (None: by ``_lanes``; none in the ``SITES`` layout)."""
         R, N, _M = self.shape
+        relax = layout if relax is None else relax
         self._layout = layout
+        self._relax_layout = relax
+        self._lanes = (0 if relax == _av.SITES else _lanes(self.backend, N)) if lanes is None else lanes
         self._row_spread = _lattice.spread(layout, R * N)
-        self._relax_spread = _lattice.spread(layout, R, replicas=True) if layout == _av.REPLICAS \
-            else self._row_spread
+        self._start_spread = _lattice.spread(relax, R * N)
+        self._relax_spread = _lattice.spread(relax, R, replicas=True) if relax == _av.REPLICAS \
+            else _lattice.spread(relax, R * (N // self._lanes if self._lanes else N))
+        self._buffers = None
 
     # ------------------------------------------------------------ allocation
     def _allocate(self):
@@ -196,8 +237,6 @@ class Simulation:
         self._acc = _backend.ndarray(ti.i64, shape=self.shape)
         # float32 relaxations carry their rounding remainders (see kernels.avalanche)
         self._compensated = self.backend.precision == "f32"
-        self._lo = (_backend.ndarray(real, shape=self.shape), _backend.ndarray(real, shape=self.shape)) \
-            if self._compensated else (self._n, self._m)
         self._screened = self.model.screening > 0
         rule = self.model.peak_rule
         self._top = _backend.ndarray(real, shape=self.shape) if self._screened else None
@@ -316,28 +355,59 @@ class Simulation:
                               f"slope fell below s_c + {s.slope_tolerance:g} (tap k = {self.k})",
                               RelaxationWarning, stacklevel=2)
                 break
-        _av.finish(self._n, self._m, self._where, self._layout)
+        self._relax_finish()
         self.last_iterations = _small(self._iters).astype(np.int64)
         return self.last_iterations.copy() if self.batched else int(self.last_iterations[0])
 
+    def _relax_buffers(self) -> tuple:
+        """(a, b, lo_a, lo_b) of the relaxation (kernels.avalanche): the field and the
+        scratch buffer, or with lanes two lifted copies; the rounding remainders where
+        compensated (else a and b again, unused). Allocated on first use."""
+        if self._buffers is None:
+            R, N, M = self.shape
+            W = self._lanes
+            if W:
+                def alloc():
+                    return _backend.ndarray(ti.types.vector(W, self._real), shape=(R, N // W, M))
+                a, b = alloc(), alloc()
+            else:
+                def alloc():
+                    return _backend.ndarray(self._real, shape=self.shape)
+                a, b = self._n, self._m
+            self._buffers = (a, b, alloc(), alloc()) if self._compensated else (a, b, a, b)
+        return self._buffers
+
     def _relax_start(self) -> None:
-        """Reset the per-replica state; the first step from the field's own steepest face."""
+        """Reset the per-replica state; the first step from the field's own steepest face;
+        with lanes, the field lifted."""
         sc = self.model.critical_slope
-        _av.start(self._n, self._smax2, self._done, self._iters, self._last2, self._step, self._where, self._layout,
-                  self._row_spread, self.model.beta, sc * sc, self.solver.dt_safety)
+        _av.start(self._n, self._smax2, self._done, self._iters, self._last2, self._step, self._where, self._relax_layout,
+                  self._start_spread, self.model.beta, sc * sc, self.solver.dt_safety)
+        a, _b, lo_a, _lo_b = self._relax_buffers()
+        if self._lanes:
+            _av.lift(self._n, a, self._relax_layout)
         if self._compensated:
-            _av.clear(self._lo[0], self._layout)
+            _av.clear(lo_a, self._relax_layout)
+
+    def _relax_finish(self) -> None:
+        """The relaxed field into the field buffer."""
+        a, b, _lo_a, _lo_b = self._relax_buffers()
+        if self._lanes:
+            _av.unlift(a, b, self._where, self._n, self._relax_layout)
+        else:
+            _av.finish(a, b, self._where, self._relax_layout)
 
     def _iterations_per_launch(self, left: int) -> int:
         """Even. ``check_interval`` where every sweep is a loop of its own; where a
         replica's iterations run on one thread, which checks each of them, more (see
         IN_THREAD_ITERATIONS), but no more than ``left`` before max_iterations."""
         count = self.solver.check_interval
-        if self._layout in IN_THREAD_LAYOUTS:
+        if self._relax_layout in IN_THREAD_LAYOUTS:
             R, N, M = self.shape
-            threads = 1 if self._layout == _av.SERIAL else self.backend.cpu_threads
+            threads = 1 if self._relax_layout == _av.SERIAL else self.backend.cpu_threads
             per_thread = -(-R // threads) * N * M
-            count = max(count, min(IN_THREAD_ITERATIONS, IN_THREAD_WORK // per_thread))
+            work = IN_THREAD_LANES_WORK if self._lanes else IN_THREAD_WORK
+            count = max(count, min(IN_THREAD_ITERATIONS, work // per_thread))
             count = max(1, min(count, left))
         return count + count % 2
 
@@ -345,12 +415,19 @@ class Simulation:
         """``count`` iterations (even) in one launch; replicas whose steepest face has
         g^2 <= thr2 stop. Returns how many replicas are not relaxed yet."""
         sc = self.model.critical_slope
-        args = (self._n, self._m, self._lo[0], self._lo[1], self._smax2, self._done, self._iters, self._last2,
-                self._step, self._where, count, self._layout, self._relax_spread, self.model.beta, sc * sc, thr2,
-                self.solver.dt_safety, self._compensated)
-        if self._layout in IN_THREAD_LAYOUTS:
-            return _av.relax_in_thread(*args)
-        return _av.relax_block(*args)
+        state = (*self._relax_buffers(), self._smax2, self._done, self._iters, self._last2, self._step, self._where)
+        rest = (self._relax_layout, self._relax_spread, self.model.beta, sc * sc, thr2, self.solver.dt_safety,
+                self._compensated)
+        if self._relax_layout in IN_THREAD_LAYOUTS:
+            return _av.relax_in_thread(*state, count, *rest)
+        if not self._lanes:
+            return _av.relax_block(*state, count, *rest)
+        # on lanes, launches of LANES_BLOCK sweeps (see there)
+        for first in range(0, count, LANES_BLOCK):
+            active = _av.relax_block(*state, min(LANES_BLOCK, count - first), *rest)
+            if active == 0:
+                break
+        return active
 
     def step(self) -> int | np.ndarray:
         """One tap and its relaxation. Returns the relaxation iterations."""

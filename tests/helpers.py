@@ -31,7 +31,7 @@ def one_iteration(sim: th.Simulation) -> bool:
     sc = sim.model.critical_slope
     sim._relax_start()
     sim._relax_launch(1, (sc + sim.solver.slope_tolerance) ** 2)
-    av.finish(sim._n, sim._m, sim._where, sim._layout)
+    sim._relax_finish()
     return bool(sim._done.to_numpy()[0])
 
 

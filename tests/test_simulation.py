@@ -181,13 +181,49 @@ def test_loop_layouts_give_the_same_field(shape, rule, replicas):
             np.testing.assert_array_equal(a, b)
 
 
+@pytest.mark.parametrize("precision", ["f32", "f64"])
+@pytest.mark.parametrize("shape, replicas", [((16, 12), None), ((32, 20), None), ((6, 5), None), ((12, 10), 3),
+                                             ((80, 16), 4)])
+def test_lanes_give_the_same_field(shape, replicas, precision):
+    """The relaxation on lanes (stripes of rows side by side in vectors; here 16, 8, 4 and
+    2 lanes, stripes of one row to ten, a batch, every in-thread and row layout) gives
+    the plain relaxation's field and iteration counts bit for bit, in both precisions
+    (f32 with its rounding remainders)."""
+    from taichi_heaplets.kernels import avalanche as av
+    th.init(arch="cpu", precision=precision)
+    try:
+        runs = []
+        for relax, lanes in [(av.SERIAL, 0), (av.SERIAL, None), (av.ROWS, None), (av.REPLICAS, None)]:
+            sim = th.Simulation(shape, th.ModelParams(tapping_intensity=16.8), seed=2, replicas=replicas)
+            sim._set_layout(sim._layout, relax, lanes)
+            assert (sim._lanes > 0) == (lanes is None)
+            h = sim.run(taps=3)
+            runs.append((sim.heights(), h["iterations"], h["mass"]))
+        for other in runs[1:]:
+            for a, b in zip(runs[0], other):
+                np.testing.assert_array_equal(a, b)
+    finally:
+        th.init(arch="cpu", precision="f32")
+
+
+def test_lanes_follow_the_rows():
+    """The most lanes (up to the backend's) that divide the rows; none when no two do."""
+    from taichi_heaplets.simulation import _lanes
+    b = th.backend.current()
+    if b.is_gpu:
+        pytest.skip("GPU: no lanes")
+    assert b.lanes == 16
+    assert [_lanes(b, N) for N in (80, 96, 20, 6, 7, 1, 1024)] == [16, 16, 4, 2, 0, 0, 16]
+
+
 def test_cpu_loop_layouts_follow_the_size():
     """Small lattices run on one thread, large ones a row per thread, batches of small
     lattices a replica per thread; the loops over rows or replicas are padded so that
     Taichi cuts them into a chunk per thread at least."""
     from taichi_heaplets.kernels import avalanche as av
     from taichi_heaplets.kernels.lattice import TAICHI_MIN_CHUNK, loop_chunks
-    from taichi_heaplets.simulation import REPLICA_MIN_SITES, SERIAL_MAX_SITES
+    from taichi_heaplets.simulation import (LANES_REPLICA_MIN_SITES, LANES_SERIAL_MAX_SITES, REPLICA_MIN_SITES,
+                                            SERIAL_MAX_SITES)
     if th.backend.current().is_gpu:
         pytest.skip("GPU: one site per thread at every size")
     if th.backend.current().cpu_threads < 2:
@@ -209,6 +245,14 @@ def test_cpu_loop_layouts_follow_the_size():
     assert batch._layout == av.REPLICAS
     assert 4 * batch._relax_spread >= TAICHI_MIN_CHUNK * loop_chunks(av.REPLICAS, replicas=True)
     assert layout((n, n), replicas=1)._layout == av.ROWS
+    # the relaxation on lanes: in-thread up to far larger lattices, a replica per thread
+    # for smaller batches
+    assert large._lanes and large._relax_layout == av.SERIAL
+    side = 16 * (int(LANES_SERIAL_MAX_SITES ** 0.5) // 16 + 1)
+    assert th.simulation._loop_layout(th.backend.current(), 1, side * side, 16) == av.ROWS
+    side = int((LANES_REPLICA_MIN_SITES / 4) ** 0.5) + 1
+    assert layout((side, side), replicas=4)._relax_layout == av.REPLICAS
+    assert layout((16, 16), replicas=4)._relax_layout == av.SERIAL
 
 
 def test_measures_do_not_depend_on_the_thread_count():

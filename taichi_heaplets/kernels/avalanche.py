@@ -31,6 +31,16 @@ so the thread pool is dispatched once per launch instead of once per sweep. All 
 the same field bit for bit. The per-replica bookkeeping between sweeps runs serially
 on CPUs: as a parallel loop it cost a thread-pool dispatch per iteration, which at
 80 x 80 was twice the sweep itself.
+
+Lanes. Taichi's CPU code is scalar unless it computes on vectors, so on CPUs the
+relaxation runs on a lifted copy of the field: with W lanes dividing the N rows into
+W stripes of H = N / W rows, element (r, h, j) of the lifted array is a vector whose
+lane k holds site (k H + h, j) (``lift``, ``unlift``). Walking row h of the lifted
+array walks row h of every stripe at once with the very same scalar expressions, one
+lane each; only the first and last row of a stripe find a neighbour row in the next
+stripe, which is the lane beside (``rotate``). Each lane computes exactly what the
+plain walk computes for its site, so the field is the same bit for bit (fast-math is
+off); the sweep runs 5-9x faster per core (docs/PERFORMANCE.md).
 """
 import taichi as ti
 
@@ -85,22 +95,48 @@ def store(dst: ti.template(), lo_src: ti.template(), lo_dst: ti.template(), r, i
         dst[r, i, j] = h + d
 
 
+def lanes_of(a) -> int:
+    """Inside a kernel (``ti.static``): the lanes of a lifted array's elements, 0 for a
+    plain array of heights."""
+    shape = a.element_shape()
+    return shape[0] if shape else 0
+
+
+@ti.func
+def rotate(v, by: ti.template(), W: ti.template()):
+    """The W lanes of v moved by ``by`` (+1: lane k takes lane k + 1's value), cyclically."""
+    return ti.Vector([v[(k + by) % W] for k in ti.static(range(W))])
+
+
+@ti.func
+def column(src: ti.template(), r, i, j, edge: ti.template()):
+    """Sites (i - 1, j), (i, j), (i + 1, j) of replica r: values for a plain array; for a
+    lifted one, row i of the stripes and its neighbours (``edge``: i may be the first or
+    last row of a stripe, whose neighbours lie in the next stripe's lane)."""
+    N = src.shape[1]
+    u, c, d = src[r, down(i, N), j], src[r, i, j], src[r, up(i, N), j]
+    if ti.static(edge):
+        if i == 0:
+            u = rotate(u, -1, ti.static(lanes_of(src)))
+        if i == N - 1:
+            d = rotate(d, 1, ti.static(lanes_of(src)))
+    return u, c, d
+
+
 @ti.func
 def walk_row(src: ti.template(), dst: ti.template(), lo_src: ti.template(), lo_dst: ti.template(), r, i, c,
-             beta, sc2, compensated: ti.template()):
+             beta, sc2, compensated: ti.template(), edge: ti.template()):
     """Row i of replica r, src -> dst, with a sliding window of three columns; returns
-    the steepest face g^2 of src met on the way."""
-    N, M = src.shape[1], src.shape[2]
-    ip = up(i, N)
-    im = down(i, N)
-    # columns j-1 (m), j (0), j+1 (1) of rows im (u), i (c), ip (d)
-    um, cm, dm = src[r, im, M - 1], src[r, i, M - 1], src[r, ip, M - 1]
-    u0, c0, d0 = src[r, im, 0], src[r, i, 0], src[r, ip, 0]
+    the steepest face g^2 of src met on the way. On a lifted array (``lanes_of``) the
+    row is a row of every stripe at once, one lane each."""
+    M = src.shape[2]
+    # columns j-1 (m), j (0), j+1 (1) of rows i-1 (u), i (c), i+1 (d)
+    um, cm, dm = column(src, r, i, M - 1, edge)
+    u0, c0, d0 = column(src, r, i, 0, edge)
     fs, _gs = face(c0 - cm, dm - um, d0 - u0, beta, sc2, c)   # the face (j-1, j) for j = 0
-    local = 0.0
+    local = ti.zero(c0)
     for j in range(M):
-        jp = up(j, M)
-        u1, c1, d1 = src[r, im, jp], src[r, i, jp], src[r, ip, jp]
+        u1, c1, d1 = column(src, r, i, up(j, M), edge)
         fe, ge = face(d0 - c0, c1 - cm, d1 - dm, beta, sc2, c)
         fw, _gw = face(c0 - u0, u1 - um, c1 - cm, beta, sc2, c)
         fn, gn = face(c1 - c0, d0 - u0, d1 - u1, beta, sc2, c)
@@ -109,7 +145,30 @@ def walk_row(src: ti.template(), dst: ti.template(), lo_src: ti.template(), lo_d
         um, cm, dm = u0, c0, d0
         u0, c0, d0 = u1, c1, d1
         fs = fn
-    return local
+    steepest = 0.0
+    if ti.static(lanes_of(src)):
+        steepest = local[0]
+        for k in ti.static(range(1, lanes_of(src))):
+            steepest = larger(steepest, local[k])
+    else:
+        steepest = local
+    return steepest
+
+
+@ti.func
+def walk(src: ti.template(), dst: ti.template(), lo_src: ti.template(), lo_dst: ti.template(), r, i, c,
+         beta, sc2, compensated: ti.template()):
+    """``walk_row``; on a lifted array, the stripes' first and last rows (whose neighbours
+    lie in other lanes) take the general path, every other row the plain one."""
+    steepest = 0.0
+    if ti.static(lanes_of(src)):
+        if i == 0 or i == src.shape[1] - 1:
+            steepest = walk_row(src, dst, lo_src, lo_dst, r, i, c, beta, sc2, compensated, True)
+        else:
+            steepest = walk_row(src, dst, lo_src, lo_dst, r, i, c, beta, sc2, compensated, False)
+    else:
+        steepest = walk_row(src, dst, lo_src, lo_dst, r, i, c, beta, sc2, compensated, False)
+    return steepest
 
 
 @ti.func
@@ -126,7 +185,7 @@ def sweep(src: ti.template(), dst: ti.template(), lo_src: ti.template(), lo_dst:
             if r < 0:
                 continue
             if done[r] == 0:
-                ti.atomic_max(s2now[r], walk_row(src, dst, lo_src, lo_dst, r, i, step[r], beta, sc2, compensated))
+                ti.atomic_max(s2now[r], walk(src, dst, lo_src, lo_dst, r, i, step[r], beta, sc2, compensated))
     else:
         for r, i, j in ti.ndrange(R, N, M):
             if done[r] == 0:
@@ -191,7 +250,7 @@ def relax_replica(src: ti.template(), dst: ti.template(), lo_src: ti.template(),
     if done[r] == 0:
         local = 0.0
         for i in range(src.shape[1]):
-            local = larger(local, walk_row(src, dst, lo_src, lo_dst, r, i, step[r], beta, sc2, compensated))
+            local = larger(local, walk(src, dst, lo_src, lo_dst, r, i, step[r], beta, sc2, compensated))
         s2now[r] = local
     account(s2now, done, iters, last2, step, where, parity, r, beta, thr2, safety)
 
@@ -260,16 +319,15 @@ def relax_in_thread(a: ARR3, b: ARR3, lo_a: ARR3, lo_b: ARR3, s2now: ARR1, done:
         r = spread_out(t, spread)
         if r < 0:
             continue
-        for _t in range(count // 2):
+        for it in range(count):     # an odd count only in a single launch: the next would start from a
             if done[r] != 0:
                 break
-            relax_replica(a, b, lo_a, lo_b, s2now, done, iters, last2, step, where, 0, r, beta, sc2, thr2,
-                          safety, compensated)
-            relax_replica(b, a, lo_b, lo_a, s2now, done, iters, last2, step, where, 1, r, beta, sc2, thr2,
-                          safety, compensated)
-        if count % 2 == 1:      # a single launch only: the next one would start from a again
-            relax_replica(a, b, lo_a, lo_b, s2now, done, iters, last2, step, where, 0, r, beta, sc2, thr2,
-                          safety, compensated)
+            if it % 2 == 0:
+                relax_replica(a, b, lo_a, lo_b, s2now, done, iters, last2, step, where, 0, r, beta, sc2, thr2,
+                              safety, compensated)
+            else:
+                relax_replica(b, a, lo_b, lo_a, s2now, done, iters, last2, step, where, 1, r, beta, sc2, thr2,
+                              safety, compensated)
     return active_replicas(done, layout)
 
 
@@ -296,4 +354,29 @@ def finish(a: ARR3, b: ARR3, where: ARR1, layout: ti.template()):
 def clear(a: ARR3, layout: ti.template()):
     ti.loop_config(parallelize=ti.static(loop_chunks(layout)))
     for r, i, j in ti.ndrange(a.shape[0], a.shape[1], a.shape[2]):
-        a[r, i, j] = 0.0
+        a[r, i, j] = ti.zero(a[r, i, j])
+
+
+@ti.kernel
+def lift(n: ARR3, a: ARR3, layout: ti.template()):
+    """n (R, N, M) -> a (R, N / W, M) of W lanes: lane k of a[r, h, j] is n[r, k N / W + h, j],
+    so that each lane holds a stripe of N / W whole rows."""
+    W = ti.static(lanes_of(a))
+    H = a.shape[1]
+    ti.loop_config(parallelize=ti.static(loop_chunks(layout)))
+    for r, h, j in ti.ndrange(a.shape[0], H, a.shape[2]):
+        a[r, h, j] = ti.Vector([n[r, k * H + h, j] for k in ti.static(range(W))])
+
+
+@ti.kernel
+def unlift(a: ARR3, b: ARR3, where: ARR1, n: ARR3, layout: ti.template()):
+    """``lift`` undone, from a or b as ``where`` says of each replica (0: a, 1: b)."""
+    W = ti.static(lanes_of(a))
+    H = a.shape[1]
+    ti.loop_config(parallelize=ti.static(loop_chunks(layout)))
+    for r, h, j in ti.ndrange(a.shape[0], H, a.shape[2]):
+        v = a[r, h, j]
+        if where[r] == 1:
+            v = b[r, h, j]
+        for k in ti.static(range(W)):
+            n[r, k * H + h, j] = v[k]
