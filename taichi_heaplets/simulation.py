@@ -217,12 +217,13 @@ class Simulation:
         """The kernels' loop layout and the matching spreads (kernels.lattice): ``layout``
         for the tap and the measures, ``relax`` for the relaxation (None: the same), whose
         lanes are ``lanes`` (None: by ``_lanes``; none in the ``SITES`` layout)."""
-        R, N, _M = self.shape
+        R, N, M = self.shape
         relax = layout if relax is None else relax
         self._layout = layout
         self._relax_layout = relax
         self._lanes = (0 if relax == _av.SITES else _lanes(self.backend, N)) if lanes is None else lanes
         self._row_spread = _lattice.spread(layout, R * N)
+        self._column_spread = _lattice.spread(layout, R * M)
         self._start_spread = _lattice.spread(relax, R * N)
         self._relax_spread = _lattice.spread(relax, R, replicas=True) if relax == _av.REPLICAS \
             else _lattice.spread(relax, R * (N // self._lanes if self._lanes else N))
@@ -240,7 +241,10 @@ class Simulation:
         self._screened = self.model.screening > 0
         rule = self.model.peak_rule
         self._top = _backend.ndarray(real, shape=self.shape) if self._screened else None
-        self._peak = _backend.ndarray(ti.i8, shape=self.shape) if self._screened and rule == "nearest" else None
+        nearest = self._screened and rule == "nearest"
+        self._peak = _backend.ndarray(ti.i8, shape=self.shape) if nearest else None
+        self._gaps = (_backend.ndarray(ti.i32, shape=self.shape), _backend.ndarray(real, shape=self.shape)) \
+            if nearest else None
         if self._screened and rule == "ascent":
             self._ptr = (_backend.ndarray(ti.i32, shape=self.shape), _backend.ndarray(ti.i32, shape=self.shape))
         else:
@@ -311,7 +315,8 @@ class Simulation:
         rule = self.model.peak_rule
         if rule == "nearest":
             _pk.mark_local_maxima(self._n, self._peak, self._layout)
-            _pk.nearest_peak_height(self._n, self._peak, self._top, self._layout)
+            _pk.column_gaps(self._n, self._peak, *self._gaps, self._layout, self._column_spread)
+            _pk.nearest_peak_height(self._n, *self._gaps, self._top, self._layout)
         elif rule == "window":
             _pk.window_max(self._n, self._top, self.model.peak_radius, self._layout)
         else:

@@ -42,6 +42,40 @@ def test_nearest_peak_is_really_the_nearest():
     assert top[2, 3] == 5.0 and top[6, 7] == 3.0 and top[0, 0] == 0.0
 
 
+def cones(shape, tops):
+    """Cones of slope 1 on the torus, one per (i, j, height): their tips are the only maxima."""
+    N, M = shape
+    ii, jj = np.indices(shape)
+    n = np.zeros(shape)
+    for i, j, h in tops:
+        di = np.minimum(np.abs(ii - i), N - np.abs(ii - i))
+        dj = np.minimum(np.abs(jj - j), M - np.abs(jj - j))
+        n = np.maximum(n, h - np.sqrt(di ** 2 + dj ** 2))
+    return n.astype(np.float32)
+
+
+@pytest.mark.parametrize("tops", [
+    [(3, 4, 40.0)],                                      # one peak: most columns hold none
+    [(0, 0, 30.0), (20, 30, 28.0), (47, 39, 25.0)],      # tips on the edges: gaps wrap both ways
+    [(10, 10, 30.0), (10, 20, 29.0), (30, 15, 29.5)],    # a column of sites equidistant from two tips
+])
+def test_nearest_peak_of_sparse_peaks_matches_reference(tops):
+    """Few peaks far apart (late heaps): the column gaps and the row search must reach
+    across most of the lattice, wrap on the torus, and break ties by height."""
+    n = cones((48, 40), tops)
+    sim = make(n.shape, n)
+    np.testing.assert_array_equal(sim.peak_heights(), ref.peak_heights(n, "nearest"))
+
+
+def test_nearest_peak_of_a_batch_matches_reference(rng):
+    fields = np.stack([cones((24, 30), [(5, 5, 20.0), (18, 22, 19.0)]), random_field(rng, (24, 30), "smooth"),
+                       cones((24, 30), [(12, 29, 15.0)])])
+    sim = th.Simulation((24, 30), th.ModelParams(tapping_intensity=10.0), replicas=3, initial=fields)
+    got = sim.peak_heights()
+    for r in range(3):
+        np.testing.assert_array_equal(got[r], ref.peak_heights(fields[r], "nearest"))
+
+
 @pytest.mark.parametrize("shape", SHAPES)
 @pytest.mark.parametrize("reading", ["figures", "printed"])
 def test_take_off_velocity_matches_reference(rng, shape, reading):

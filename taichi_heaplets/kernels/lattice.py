@@ -125,10 +125,12 @@ def is_local_max(n: ti.template(), r, i, j):
     """n[r, i, j] >= each of its 8 neighbours (periodic). Plateaus count as maxima."""
     N = n.shape[1]
     M = n.shape[2]
+    rows = (down(i, N), i, up(i, N))
+    cols = (down(j, M), j, up(j, M))
     h = n[r, i, j]
     ok = True
     for di, dj in ti.static(NEIGHBOURS):
-        if n[r, wrap(i + di, N), wrap(j + dj, M)] > h:
+        if n[r, rows[di + 1], cols[dj + 1]] > h:
             ok = False
     return ok
 

@@ -2,8 +2,14 @@
 
 nearest  the height of the nearest local maximum (8-neighbour, plateaus included) by
          Euclidean distance on the torus; ties go to the higher peak; n_T >= n.
-         Found exactly by searching square rings of growing radius until no ring can
-         hold a nearer maximum, so the cost per site grows with its distance to a peak.
+         Found exactly in two passes: each column's scan gives every site the
+         vertical gap g to the nearest maximum in its column (and that maximum's
+         height, the higher of two at the same gap), then each site looks along its
+         row, columns at |dx| = 0, 1, 2, ..., for the least dx^2 + g^2, stopping once
+         dx^2 alone exceeds the best found. The nearest maximum in 2-D is the
+         vertically nearest of its own column, so nothing nearer is missed, ties
+         included. The cost per site grows with its distance d to a peak as d (the
+         search of square rings it replaces grew as d^2).
 window   the largest n in the square of half-width r around the site.
 ascent   each site points to its highest strictly higher neighbour (ties: the first in
          row-major neighbour order); pointer jumping p <- p[p] gives every site its top.
@@ -12,11 +18,9 @@ loop runs on the thread pool.
 """
 import taichi as ti
 
-from .lattice import ARR3, NEIGHBOURS, is_local_max, loop_chunks, wrap
+from .lattice import ARR3, NEIGHBOURS, is_local_max, loop_chunks, spread_out, wrap
 
-# the four sides of the square ring of radius rho, walked by t = 0 .. 2*rho:
-# (dx, dy) = (cx_r*rho + cx_t*t, cy_r*rho + cy_t*t)
-RING_SIDES = ((-1, 1, -1, 0), (-1, 1, 1, 0), (-1, 0, -1, 1), (1, 0, -1, 1))
+NO_PEAK = 2 ** 15       # the gap of a column without a maximum: g^2 + dx^2 stays < 2^31 (N, M <= 2^15)
 
 
 @ti.kernel
@@ -27,29 +31,64 @@ def mark_local_maxima(n: ARR3, peak: ARR3, layout: ti.template()):
 
 
 @ti.kernel
-def nearest_peak_height(n: ARR3, peak: ARR3, nT: ARR3, layout: ti.template()):
-    N = n.shape[1]
+def column_gaps(n: ARR3, peak: ARR3, gap: ARR3, gtop: ARR3, layout: ti.template(), spread: ti.i32):
+    """Each site's gap to the nearest local maximum of its column (rows on a ring), and
+    that maximum's height (the higher of the two at the same gap); NO_PEAK where the
+    column has none. A column per loop index (``spread``: see kernels.lattice), scanned
+    down and then up twice round the ring, so that the gaps wrap."""
+    R, N, M = n.shape[0], n.shape[1], n.shape[2]
+    ti.loop_config(parallelize=ti.static(loop_chunks(layout)))
+    for t in range(R * M * spread):
+        q = spread_out(t, spread)
+        if q < 0:
+            continue
+        r, j = q // M, q % M
+        last = -1                       # the last maximum met, as a step of the scan
+        for s in range(2 * N):          # down: the nearest maximum at or above
+            i = s - N if s >= N else s
+            if peak[r, i, j] == 1:
+                last = s
+            if s >= N:
+                if last >= 0:
+                    gap[r, i, j] = s - last
+                    gtop[r, i, j] = n[r, last - N if last >= N else last, j]
+                else:
+                    gap[r, i, j] = NO_PEAK
+                    gtop[r, i, j] = 0.0
+        last = -1
+        for u in range(2 * N):          # up: the nearest maximum at or below
+            s = 2 * N - 1 - u
+            i = s - N if s >= N else s
+            if peak[r, i, j] == 1:
+                last = s
+            if s < N and last >= 0:
+                g = last - s
+                h = n[r, last - N if last >= N else last, j]
+                if g < gap[r, i, j] or (g == gap[r, i, j] and h > gtop[r, i, j]):
+                    gap[r, i, j] = g
+                    gtop[r, i, j] = h
+
+
+@ti.kernel
+def nearest_peak_height(n: ARR3, gap: ARR3, gtop: ARR3, nT: ARR3, layout: ti.template()):
+    """n_T from the column gaps: the least dx^2 + g^2 along the row (ties: the higher)."""
     M = n.shape[2]
-    max_rho = ti.max(N, M)
     ti.loop_config(parallelize=ti.static(loop_chunks(layout)))
     for r, i, j in ti.ndrange(n.shape[0], n.shape[1], n.shape[2]):
-        best_d2 = 2 * max_rho * max_rho + 1
+        best_d2 = 2 ** 31 - 1
         best_h = n[r, i, j]
-        rho = 0
-        while rho <= max_rho and rho * rho <= best_d2:
-            for t in range(2 * rho + 1):
-                for cx_r, cx_t, cy_r, cy_t in ti.static(RING_SIDES):
-                    dx = cx_r * rho + cx_t * t
-                    dy = cy_r * rho + cy_t * t
-                    a = wrap(i + dx, N)
-                    b = wrap(j + dy, M)
-                    if peak[r, a, b] == 1:
-                        d2 = dx * dx + dy * dy
-                        h = n[r, a, b]
-                        if d2 < best_d2 or (d2 == best_d2 and h > best_h):
-                            best_d2 = d2
-                            best_h = h
-            rho += 1
+        for k in range(M // 2 + 1):
+            if k * k > best_d2:
+                break
+            for side in ti.static((1, -1)):
+                b = wrap(j + side * k, M)
+                g = gap[r, i, b]
+                if g != NO_PEAK:
+                    d2 = k * k + g * g
+                    h = gtop[r, i, b]
+                    if d2 < best_d2 or (d2 == best_d2 and h > best_h):
+                        best_d2 = d2
+                        best_h = h
         nT[r, i, j] = ti.max(best_h, n[r, i, j])
 
 
