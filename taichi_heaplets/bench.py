@@ -7,6 +7,9 @@ avalanche   iterations of the relaxation: site updates per second, and an effect
             one write; 16 in float64); peers: the NumPy reference and, when numba is
             installed, a plain single-threaded ``numba.njit`` loop of the same face-flux
             iteration; and the machine's copy bandwidth (a NumPy copy of a large array).
+            The layout column names the relaxation's loop layout and its lanes
+            (kernels.lattice, kernels.avalanche). A float32 relaxation moves 16 bytes per
+            site, its rounding remainders included: twice the effective figure.
 scatter     grains per second of one tap's hops (peer: the NumPy reference).
 peaks       sites per second of the n_T search (peer: the NumPy reference, small N).
 tap         whole taps (scatter + relaxation) per second (peer: the NumPy reference,
@@ -176,7 +179,7 @@ def bench_avalanche(th, N: int, rng, K: int, numba_iter, reference: bool) -> dic
     best = side_by_side(fns)
     t = best["ours"] / K
     out = {"N": N, "seconds_per_iteration": t, "site_updates_per_s": N * N / t,
-           "layout": av.LAYOUT_NAMES[sim._layout], "iterations_per_launch": K}
+           "layout": av.LAYOUT_NAMES[sim._relax_layout], "lanes": sim._lanes, "iterations_per_launch": K}
     out["effective_GB_per_s"] = N * N * 2 * np.dtype(sim_dtype(th)).itemsize / t / 1e9
     if numba_iter is not None:
         out["numba_site_updates_per_s"] = N * N / best["numba"]
@@ -270,7 +273,7 @@ def bench_launches(th, K: int, numba_iter=None) -> dict[str, Any]:
            "seconds_per_iteration_two_per_launch": single, "launch_seconds": launch,
            "launch_share_fused": launch / K / fused if fused > 0 else math.nan,
            "site_updates_per_s_fused": 6400 / fused,
-           "layout": av.LAYOUT_NAMES[sim._layout]}
+           "layout": av.LAYOUT_NAMES[sim._relax_layout], "lanes": sim._lanes}
     if numba_iter is not None:
         out["numba_seconds_per_iteration"] = best["numba"]
         out["ratio_vs_numba"] = best["numba"] / fused
@@ -308,9 +311,11 @@ def bench_batch(th, replicas: int = 10, taps: int = 5) -> dict[str, Any]:
 
 
 def _layout_name(th, replicas: int, N: int = 80) -> str:
+    """The layout of the relaxation of ``replicas`` lattices of N x N."""
     from .kernels import avalanche as av
-    from .simulation import _loop_layout
-    return av.LAYOUT_NAMES[_loop_layout(th.backend.current(), replicas, N * N)]
+    from .simulation import _lanes, _loop_layout
+    backend = th.backend.current()
+    return av.LAYOUT_NAMES[_loop_layout(backend, replicas, N * N, _lanes(backend, N))]
 
 
 # ---------------------------------------------------------------- the command
@@ -343,14 +348,15 @@ def run_bench(sizes=DEFAULT_SIZES, *, arch: str = "auto", precision: str = "f32"
         echo("numba is not installed: pip install 'taichi_heaplets[bench]' for the numba peer")
     rng = np.random.default_rng(0)
     echo("\navalanche iteration (site updates/s)")
-    echo(f"{'N':>6} {'ours':>10} {'GB/s':>7} {'of copy':>8} {'numba':>10} {'ours/numba':>10} "
+    echo(f"{'N':>6} {'layout':>10} {'ours':>10} {'GB/s':>7} {'of copy':>8} {'numba':>10} {'ours/numba':>10} "
          f"{'numpy':>10} {'ours/numpy':>10}")
     for N in sizes:
         r = bench_avalanche(th, N, rng, check_interval, numba_iter, reference=N <= reference_max * 2)
         r["share_of_copy_bandwidth"] = r["effective_GB_per_s"] / bw
         results["avalanche"].append(r)
         save()
-        echo(f"{N:>6} {r['site_updates_per_s'] / 1e6:>9.1f}M {r['effective_GB_per_s']:>7.2f} "
+        layout = f"{r['layout']}/{r['lanes']}" if r["lanes"] else r["layout"]
+        echo(f"{N:>6} {layout:>10} {r['site_updates_per_s'] / 1e6:>9.1f}M {r['effective_GB_per_s']:>7.2f} "
              f"{100 * r['share_of_copy_bandwidth']:>7.1f}% "
              f"{_m(r.get('numba_site_updates_per_s'))} {_x(r.get('ratio_vs_numba'))} "
              f"{_m(r.get('numpy_site_updates_per_s'))} {_x(r.get('ratio_vs_numpy'))}")
