@@ -22,9 +22,10 @@ ROOT = Path(__file__).resolve().parent.parent
 
 
 def time_per_tap(th, sizes, taps: int, budget: float) -> list[dict]:
-    th.Simulation((8, 8), th.ModelParams(tapping_intensity=16.8)).step()   # compile outside the timing
     out = []
     for N in sizes:
+        # compile this size's loop layouts outside the timing: a tap of an empty layer
+        th.Simulation((N, N), th.ModelParams(tapping_intensity=16.8), initial=np.zeros((N, N))).step()
         t0 = time.perf_counter()
         sim = th.Simulation((N, N), th.ModelParams(tapping_intensity=16.8), seed=1)
         t_init = time.perf_counter() - t0

@@ -152,12 +152,14 @@ class SolverParams(_Params):
     slope_tolerance     relaxed when no face slope exceeds s_c by more than this; > 0.
                         Relaxed heaps are steeper by up to this much (V of a heap is about
                         2 % high at 1e-2, 0.1 % at 1e-3).
-    check_interval      iterations fused into one kernel launch between host checks of
-                        convergence (each check reads one integer back); >= 1, rounded
-                        up to an even number. Where a replica's iterations run on one
-                        CPU thread (small lattices, batches of small lattices) a launch
-                        runs up to 256 and every replica stops at its own convergence,
-                        so this does not apply there. Results do not depend on it.
+    check_interval      iterations between host checks of convergence (each check
+                        reads one integer back); >= 1, rounded up to an even number. On
+                        GPUs they are fused into one launch; on CPUs, where a lattice
+                        relaxes a row per thread, they run in launches of two. Where a
+                        replica's iterations run on one CPU thread (lattices up to 2^20
+                        sites, 2^15 for odd N; batches) a launch runs up to 256 and every replica stops
+                        at its own convergence, so this does not apply there. Results
+                        do not depend on it.
     max_iterations      cap on iterations of one relaxation; a relaxation that hits it
                         warns (RelaxationWarning) and leaves the field where it got to.
     """

@@ -61,7 +61,7 @@ class Guard:
 SERIAL_MAX_SITES = 2 ** 15
 REPLICA_MIN_SITES = 2 ** 15
 REPLICA_MAX_SITES = 2 ** 18
-# A relaxation on lanes (kernels.avalanche) sweeps 5-9x faster, so a dispatch per sweep
+# A relaxation on lanes (kernels.avalanche) sweeps up to 12x faster, so a dispatch per sweep
 # pays off only on larger lattices. Per iteration, in-thread on one thread against a row
 # per thread on two: 40 against 234 us at 256 x 256, 194 against 427 at 512 x 512, 810
 # against 812 at 1024 x 1024, 5.1 against 3.2 ms at 2048 x 2048 (in f32 a site moves 16

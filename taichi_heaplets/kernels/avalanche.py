@@ -40,7 +40,8 @@ array walks row h of every stripe at once with the very same scalar expressions,
 lane each; only the first and last row of a stripe find a neighbour row in the next
 stripe, which is the lane beside (``rotate``). Each lane computes exactly what the
 plain walk computes for its site, so the field is the same bit for bit (fast-math is
-off); the sweep runs 5-9x faster per core (docs/PERFORMANCE.md).
+off); the sweep runs 2x (2 lanes) to 12x (16 lanes) faster per core
+(docs/PERFORMANCE.md).
 """
 import taichi as ti
 
