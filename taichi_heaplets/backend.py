@@ -110,10 +110,8 @@ def init(arch: str = "auto", precision: str = "f32", threads: int | None = None,
     if _current is not None:
         _detach_ndarrays()
         ti.reset()
-    # real_matrix_scalarize=False: Taichi vectors stay LLVM vectors, i.e. SIMD
-    # instructions on CPUs (the relaxation's lanes); no other kernel uses vectors.
     kwargs = dict(default_fp=ti.f64 if precision == "f64" else ti.f32, default_ip=ti.i32, fast_math=False,
-                  real_matrix_scalarize=False, debug=debug, log_level=ti.WARN)
+                  debug=debug, log_level=ti.WARN)
     if threads is not None:
         kwargs["cpu_max_num_threads"] = int(threads)
     if arch == "auto" and "TI_ARCH" not in os.environ:
@@ -122,6 +120,11 @@ def init(arch: str = "auto", precision: str = "f32", threads: int | None = None,
         requested = ti.cuda if _cuda_device() else ti.cpu
     else:
         requested = _arch_of(arch) or ti.cpu
+    on_cpu = os.environ["TI_ARCH"] in ("x64", "arm64") if "TI_ARCH" in os.environ else requested == ti.cpu
+    if on_cpu:
+        # Taichi vectors stay LLVM vectors, i.e. SIMD instructions: the CPU relaxation's
+        # lanes (kernels.avalanche); no other kernel uses vectors, and GPUs need none.
+        kwargs["real_matrix_scalarize"] = False
     ti.init(arch=requested, **kwargs)
     got = str(ti.lang.impl.current_cfg().arch).split(".")[-1]
     _current = Backend(arch=got, precision=precision, threads=threads, requested=arch)

@@ -190,6 +190,8 @@ def test_lanes_give_the_same_field(shape, replicas, precision):
     the plain relaxation's field and iteration counts bit for bit, in both precisions
     (f32 with its rounding remainders)."""
     from taichi_heaplets.kernels import avalanche as av
+    if th.backend.current().is_gpu:
+        pytest.skip("GPU: no lanes")
     th.init(arch="cpu", precision=precision)
     try:
         runs = []
