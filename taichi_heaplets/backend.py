@@ -53,8 +53,8 @@ class Backend:
 
     @property
     def lanes(self) -> int:
-        """Lanes of the CPU relaxation's vectors (kernels.avalanche): 512 bits of reals,
-        one AVX-512 register or two AVX2 ones; 0 on GPUs, which take a site per thread."""
+        """Lanes of the CPU relaxation's vectors (kernels.avalanche): 512 bits of reals
+        (one AVX-512 register, two AVX2 ones); 0 on GPUs, which take a site per thread."""
         return 0 if self.is_gpu else (8 if self.precision == "f64" else 16)
 
 
