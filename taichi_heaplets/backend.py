@@ -37,6 +37,7 @@ class Backend:
     precision: str     # "f32" or "f64"
     threads: int | None
     requested: str     # the arch asked for
+    vectors: bool = False   # Taichi vectors compile to vector instructions (real_matrix_scalarize off)
 
     @property
     def is_gpu(self) -> bool:
@@ -54,8 +55,11 @@ class Backend:
     @property
     def lanes(self) -> int:
         """Lanes of the CPU relaxation's vectors (kernels.avalanche): 512 bits of reals
-        (one AVX-512 register, two AVX2 ones); 0 on GPUs, which take a site per thread."""
-        return 0 if self.is_gpu else (8 if self.precision == "f64" else 16)
+        (one AVX-512 register, two AVX2 ones); 0 on GPUs, which take a site per thread,
+        and on a CPU that Taichi fell back to from a GPU arch (vectors not enabled)."""
+        if self.is_gpu or not self.vectors:
+            return 0
+        return 8 if self.precision == "f64" else 16
 
 
 _current: Backend | None = None
@@ -127,7 +131,7 @@ def init(arch: str = "auto", precision: str = "f32", threads: int | None = None,
         kwargs["real_matrix_scalarize"] = False
     ti.init(arch=requested, **kwargs)
     got = str(ti.lang.impl.current_cfg().arch).split(".")[-1]
-    _current = Backend(arch=got, precision=precision, threads=threads, requested=arch)
+    _current = Backend(arch=got, precision=precision, threads=threads, requested=arch, vectors=on_cpu)
     _settings = settings
     if "TI_ARCH" in os.environ:
         log.warning("TI_ARCH=%s overrides arch=%r", os.environ["TI_ARCH"], arch)

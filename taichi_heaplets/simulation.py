@@ -222,6 +222,8 @@ class Simulation:
         self._layout = layout
         self._relax_layout = relax
         self._lanes = (0 if relax == _av.SITES else _lanes(self.backend, N)) if lanes is None else lanes
+        if self._lanes and (N % self._lanes or relax == _av.SITES):
+            raise ValueError(f"lanes = {self._lanes} must divide N = {N} and needs a CPU layout")
         self._row_spread = _lattice.spread(layout, R * N)
         self._column_spread = _lattice.spread(layout, R * M)
         self._start_spread = _lattice.spread(relax, R * N)
@@ -403,9 +405,11 @@ class Simulation:
             _av.finish(a, b, self._where, self._relax_layout)
 
     def _iterations_per_launch(self, left: int) -> int:
-        """Even. ``check_interval`` where every sweep is a loop of its own; where a
-        replica's iterations run on one thread, which checks each of them, more (see
-        IN_THREAD_ITERATIONS), but no more than ``left`` before max_iterations."""
+        """``check_interval`` where every sweep is a loop of its own; where a replica's
+        iterations run on one thread, which checks each of them, more (see
+        IN_THREAD_ITERATIONS). Even, so that the next launch starts from the first
+        buffer again, but never more than ``left`` before max_iterations (the last
+        launch of a capped relaxation may be odd)."""
         count = self.solver.check_interval
         if self._relax_layout in IN_THREAD_LAYOUTS:
             R, N, M = self.shape
@@ -413,12 +417,12 @@ class Simulation:
             per_thread = -(-R // threads) * N * M
             work = IN_THREAD_LANES_WORK if self._lanes else IN_THREAD_WORK
             count = max(count, min(IN_THREAD_ITERATIONS, work // per_thread))
-            count = max(1, min(count, left))
-        return count + count % 2
+        count += count % 2
+        return max(1, min(count, left))
 
     def _relax_launch(self, count: int, thr2: float) -> int:
-        """``count`` iterations (even) in one launch; replicas whose steepest face has
-        g^2 <= thr2 stop. Returns how many replicas are not relaxed yet."""
+        """``count`` iterations (even unless the last) in one launch; replicas whose
+        steepest face has g^2 <= thr2 stop. Returns how many replicas are not relaxed yet."""
         sc = self.model.critical_slope
         state = (*self._relax_buffers(), self._smax2, self._done, self._iters, self._last2, self._step, self._where)
         rest = (self._relax_layout, self._relax_spread, self.model.beta, sc * sc, thr2, self.solver.dt_safety,

@@ -87,6 +87,26 @@ def test_iteration_cap_warns_and_keeps_mass():
     assert sim.heights().astype(np.float64).sum() == pytest.approx(500.0, rel=1e-6)
 
 
+@pytest.mark.parametrize("cap", [1, 3, 7])
+def test_iteration_cap_is_exact_in_every_layout(cap):
+    """A relaxation capped at max_iterations runs exactly that many iterations, odd caps
+    included, and stops at the same field in every loop layout, with and without lanes."""
+    from taichi_heaplets.kernels import avalanche as av
+    n = np.zeros((3, 32, 20), np.float32)
+    n[:, 16, 10] = [500.0, 300.0, 200.0]
+    fields = []
+    for relax, lanes in [(av.SERIAL, 0), (av.SERIAL, None), (av.ROWS, 0), (av.ROWS, None), (av.REPLICAS, None),
+                         (av.SITES, None)]:
+        sim = th.Simulation((32, 20), th.ModelParams(tapping_intensity=1.0),
+                            th.SolverParams(max_iterations=cap, check_interval=4), replicas=3, initial=n)
+        sim._set_layout(sim._layout, relax, lanes)
+        with pytest.warns(th.RelaxationWarning, match=f"max_iterations = {cap}"):
+            np.testing.assert_array_equal(sim.relax(), [cap] * 3)
+        fields.append(sim.heights())
+    for other in fields[1:]:
+        np.testing.assert_array_equal(fields[0], other)
+
+
 def test_result_does_not_depend_on_the_check_interval(rng):
     n = random_field(rng, (20, 20), "uniform", scale=10)
     out = []
@@ -216,6 +236,12 @@ def test_lanes_follow_the_rows():
         pytest.skip("GPU: no lanes")
     assert b.lanes == 16
     assert [_lanes(b, N) for N in (80, 96, 20, 6, 7, 1, 1024)] == [16, 16, 4, 2, 0, 0, 16]
+    # a CPU that Taichi fell back to from a GPU arch runs without vectors: no lanes
+    assert th.backend.Backend(arch="x64", precision="f32", threads=None, requested="gpu").lanes == 0
+    sim = th.Simulation((32, 20), th.ModelParams(tapping_intensity=1.0), initial=np.ones((32, 20)))
+    with pytest.raises(ValueError) as e:
+        sim._set_layout(sim._layout, sim._relax_layout, 3)
+    assert str(e.value) == "lanes = 3 must divide N = 32 and needs a CPU layout"
 
 
 def test_cpu_loop_layouts_follow_the_size():

@@ -113,7 +113,8 @@ def rotate(v, by: ti.template(), W: ti.template()):
 def column(src: ti.template(), r, i, j, edge: ti.template()):
     """Sites (i - 1, j), (i, j), (i + 1, j) of replica r: values for a plain array; for a
     lifted one, row i of the stripes and its neighbours (``edge``: i may be the first or
-    last row of a stripe, whose neighbours lie in the next stripe's lane)."""
+    last row of a stripe, whose neighbour row lies in the previous or the next stripe's
+    lane)."""
     N = src.shape[1]
     u, c, d = src[r, down(i, N), j], src[r, i, j], src[r, up(i, N), j]
     if ti.static(edge):
@@ -291,9 +292,10 @@ def start(n: ARR3, s2now: ARR1, done: ARR1, iters: ARR1, last2: ARR1, step: ARR1
 def relax_block(a: ARR3, b: ARR3, lo_a: ARR3, lo_b: ARR3, s2now: ARR1, done: ARR1, iters: ARR1, last2: ARR1,
                 step: ARR1, where: ARR1, K: ti.template(), layout: ti.template(), spread: ti.i32, beta: float,
                 sc2: float, thr2: float, safety: float, compensated: ti.template()) -> ti.i32:
-    """K iterations in one launch, a -> b -> a -> ... (K even), each sweep a loop of its
-    own (layouts ``ROWS`` and ``SITES``). ``where[r]`` tells which buffer holds replica
-    r's latest field (0: a, 1: b); ``finish`` brings it to a. Returns how many replicas
+    """K iterations in one launch, a -> b -> a -> ... (K even, to go on; odd only in the
+    last launch of a relaxation), each sweep a loop of its own (layouts ``ROWS`` and
+    ``SITES``). ``where[r]`` tells which buffer holds replica r's latest field (0: a,
+    1: b); ``finish`` (``unlift`` on lanes) takes it from there. Returns how many replicas
     are not relaxed yet (a scalar return is far cheaper to read than an ndarray, whose
     ``to_numpy`` is a parallel kernel of its own). ``spread``: see kernels.lattice."""
     for t in ti.static(range(K)):
@@ -320,7 +322,7 @@ def relax_in_thread(a: ARR3, b: ARR3, lo_a: ARR3, lo_b: ARR3, s2now: ARR1, done:
         r = spread_out(t, spread)
         if r < 0:
             continue
-        for it in range(count):     # an odd count only in a single launch: the next would start from a
+        for it in range(count):     # an odd count only in the last launch: the next would start from a
             if done[r] != 0:
                 break
             if it % 2 == 0:

@@ -13,8 +13,8 @@ nearest  the height of the nearest local maximum (8-neighbour, plateaus included
 window   the largest n in the square of half-width r around the site.
 ascent   each site points to its highest strictly higher neighbour (ties: the first in
          row-major neighbour order); pointer jumping p <- p[p] gives every site its top.
-One site per loop index in every layout; ``layout`` (kernels.lattice) says whether the
-loop runs on the thread pool.
+One site per loop index in every layout (``column_gaps``: one column); ``layout``
+(kernels.lattice) says whether the loop runs on the thread pool.
 """
 import taichi as ti
 
