@@ -406,9 +406,10 @@ def add_parser(subparsers) -> None:
     p.add_argument("--precision", default="f32", choices=("f32", "f64"))
     p.add_argument("--threads", type=int, default=None, help="CPU threads (default: all cores)")
     p.add_argument("--tap-sizes", type=lambda s: [int(x) for x in s.split(",")], default=None,
-                   help="sizes of the whole-tap benchmark (default: --sizes; a tap at 4096 takes minutes on a CPU)")
+                   help="sizes of the whole-tap benchmark (default: --sizes; a tap at 4096 takes about 10 s on 2 CPU cores)")
     p.add_argument("--check-interval", type=int, default=16,
-                   help="iterations fused per launch where each sweep is a loop of its own (default 16)")
+                   help="iterations fused per launch where each sweep is a loop of its own "
+                        "(GPUs; CPU lattices without SIMD lanes; default 16)")
     p.add_argument("--reference-max", type=int, default=512,
                    help="largest N at which whole taps of the NumPy reference are timed (default 512)")
     p.add_argument("--no-numba", action="store_true", help="leave out the numba peer")

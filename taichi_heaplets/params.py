@@ -153,14 +153,15 @@ class SolverParams(_Params):
                         Relaxed heaps are steeper by up to this much (V of a heap is about
                         2 % high at 1e-2, 0.1 % at 1e-3).
     check_interval      iterations between host checks of convergence (each check
-                        reads one integer back); >= 1, rounded up to an even number.
-                        Where every sweep is a loop of its own (GPUs; CPU lattices that
-                        relax a row per thread) they are fused into one launch, or run
-                        in launches of two on SIMD lanes. Where a replica's iterations
-                        run on one CPU thread (in all up to 2^20 sites, 2^15 for odd N;
-                        batches of at least as many replicas as threads) a launch runs
-                        up to 256 and every replica stops at its own convergence, so
-                        this does not apply there. Results do not depend on it.
+                        reads one integer back); >= 1, rounded up to an even number,
+                        fused into one launch where every sweep is a loop of its own
+                        (GPUs; CPU lattices with odd N that relax a row per thread).
+                        It does not apply on CPU SIMD lanes, where launches of two
+                        sweeps each check, nor where a replica's iterations run on one
+                        CPU thread (in all up to 2^20 sites, 2^15 for odd N; batches of
+                        at least as many replicas as threads): a launch runs up to 256
+                        there and every replica stops at its own convergence. Results
+                        do not depend on it.
     max_iterations      cap on iterations of one relaxation; a relaxation that hits it
                         warns (RelaxationWarning) and leaves the field where it got to.
     """

@@ -106,15 +106,11 @@ def _loop_layout(backend, replicas: int, sites: int, lanes: int = 0) -> int:
     total = replicas * sites
     if backend.cpu_threads == 1:
         return _av.SERIAL
-    if lanes:
-        if replicas >= backend.cpu_threads and total > LANES_REPLICA_MIN_SITES:
-            return _av.REPLICAS
-        return _av.SERIAL if total <= LANES_SERIAL_MAX_SITES else _av.ROWS
-    if replicas >= backend.cpu_threads and total > REPLICA_MIN_SITES and sites <= REPLICA_MAX_SITES:
+    serial_max, replica_min, replica_max = (LANES_SERIAL_MAX_SITES, LANES_REPLICA_MIN_SITES, None) if lanes \
+        else (SERIAL_MAX_SITES, REPLICA_MIN_SITES, REPLICA_MAX_SITES)
+    if replicas >= backend.cpu_threads and total > replica_min and (replica_max is None or sites <= replica_max):
         return _av.REPLICAS
-    if total <= SERIAL_MAX_SITES:
-        return _av.SERIAL
-    return _av.ROWS
+    return _av.SERIAL if total <= serial_max else _av.ROWS
 
 
 _NP_DTYPES = {ti.i32: np.int32, ti.i64: np.int64, ti.f32: np.float32, ti.f64: np.float64}

@@ -45,25 +45,25 @@ def column_gaps(n: ARR3, peak: ARR3, gap: ARR3, gtop: ARR3, layout: ti.template(
         r, j = q // M, q % M
         last = -1                       # the last maximum met, as a step of the scan
         for s in range(2 * N):          # down: the nearest maximum at or above
-            i = s - N if s >= N else s
+            i = wrap(s, N)
             if peak[r, i, j] == 1:
                 last = s
             if s >= N:
                 if last >= 0:
                     gap[r, i, j] = s - last
-                    gtop[r, i, j] = n[r, last - N if last >= N else last, j]
+                    gtop[r, i, j] = n[r, wrap(last, N), j]
                 else:
                     gap[r, i, j] = NO_PEAK
                     gtop[r, i, j] = 0.0
         last = -1
         for u in range(2 * N):          # up: the nearest maximum at or below
             s = 2 * N - 1 - u
-            i = s - N if s >= N else s
+            i = wrap(s, N)
             if peak[r, i, j] == 1:
                 last = s
             if s < N and last >= 0:
                 g = last - s
-                h = n[r, last - N if last >= N else last, j]
+                h = n[r, wrap(last, N), j]
                 if g < gap[r, i, j] or (g == gap[r, i, j] and h > gtop[r, i, j]):
                     gap[r, i, j] = g
                     gtop[r, i, j] = h
