@@ -147,6 +147,12 @@ def run_ensemble(ctx: Context, path: Path, N: int, As: Sequence[float], seeds: S
         lock.unlink(missing_ok=True)
 
 
+def being_run(path: Path) -> int | None:
+    """The pid of another live process that is running the ensemble ``path``, or None."""
+    path = Path(path)
+    return _running(path.with_name(path.stem + ".lock"))
+
+
 def _running(lock: Path) -> int | None:
     """The pid in a lock file when that process is alive and not this one."""
     try:

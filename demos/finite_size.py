@@ -13,7 +13,9 @@ seed's A_c is the midpoint between the largest A of the grid that formed a patte
 and the next one; the error bar is the standard error over seeds (with the grid's
 step). The N = 80 runs are the first --taps taps of the shared ensemble of Figs. 3
 and 4 (OUT/data/ensemble_80.npz, with the seeds of ensemble_80_extra.npz when that
-holds them too), used only when it holds them. The hop-range
+holds them too); an ensemble file that is not there is run here (ensemble_80_extra.npz
+when more than 3 seeds are asked for N = 80), one that another process is running is
+used as far as it is saved. The hop-range
 argument (a flat layer of thickness nbar has dv = A and hops up to xi A^2; the
 threshold is where that reaches about 0.85 N) predicts A_c = sqrt(0.85 N / xi).
 
@@ -93,14 +95,19 @@ def thresholds(ctx, sizes, taps, nseeds) -> tuple[list[list], list[list]]:
     ens_path = ctx.data / "ensemble_80.npz"
     for N in sizes:
         if N == spec["N"] and not ctx.quick:
-            if common.saved_taps(ens_path) < taps:
-                ctx.log(f"N = {N}: the shared ensemble does not hold {taps} taps yet; left out")
+            # the shared ensemble's first ``taps`` taps: run (or continued) here when it is not saved,
+            # unless another process is running it and has not saved them yet
+            if common.saved_taps(ens_path) < taps and common.being_run(ens_path):
+                ctx.log(f"N = {N}: the shared ensemble is being run by process {common.being_run(ens_path)} "
+                        f"and does not hold {taps} taps yet; left out")
                 continue
             data = common.run_ensemble(ctx, ens_path, spec["N"], spec["As"], spec["seeds"], taps)
-            if common.saved_taps(ctx.data / "ensemble_80_extra.npz") >= taps:   # seeds 4-10 of the full one
+            extra_path = ctx.data / "ensemble_80_extra.npz"
+            # seeds 4-10 of the full ensemble: used when saved, run when more than 3 seeds are asked
+            if common.saved_taps(extra_path) >= taps or (nseeds[N] > 3 and not common.being_run(extra_path)):
                 extra = common.ensemble_spec(ctx.quick, True, "extra")
                 data = common.merge_ensembles(data, common.run_ensemble(
-                    ctx, ctx.data / "ensemble_80_extra.npz", extra["N"], extra["As"], extra["seeds"], taps))
+                    ctx, extra_path, extra["N"], extra["As"], extra["seeds"], taps))
             keep = np.flatnonzero(np.asarray(data["A"]) >= 16.0)
         else:
             data = threshold_runs(ctx, N, grid(N), nseeds[N], taps)
@@ -153,9 +160,14 @@ def main(argv: list[str] | None = None) -> int:
     spec = common.ensemble_spec(ctx.quick)
     ens_path = ctx.data / "ensemble_80.npz"
     ens = None
-    if common.saved_taps(ens_path) >= 12:
+    saved = common.saved_taps(ens_path)
+    if saved >= 12 or not common.being_run(ens_path):
+        # as far as it is saved (12 taps at least), else run to its full length here
         ens = common.run_ensemble(ctx, ens_path, spec["N"], spec["As"], spec["seeds"],
-                                  min(common.saved_taps(ens_path), spec["taps"]))
+                                  min(saved, spec["taps"]) if saved >= 12 else spec["taps"])
+    else:
+        ctx.log(f"{ens_path.name} is being run by process {common.being_run(ens_path)} and holds {saved} taps; "
+                f"its curves are left out")
     sameA = 8.0 if ctx.quick else args.same_A
     if ens is not None:
         idx = np.flatnonzero(np.asarray(ens["A"]) == sameA)

@@ -132,6 +132,9 @@ def test_finite_size_quick(out):
 
 def test_finite_size_adds_seeds_to_a_saved_run(tmp_path):
     assert quick("finite_size", tmp_path, "--seeds", "1") == 0
+    # a fresh folder holds no shared ensemble: finite_size runs it, and its V(k) curve is drawn
+    assert common_saved_taps(tmp_path / "data" / "ensemble_80.npz") == 12
+    assert {int(r["N"]) for r in rows(tmp_path / "data" / "finite_size_curves.csv")} == {16, 20}
     before = (tmp_path / "data" / "finite_size_12.npz").stat().st_mtime_ns
     assert quick("finite_size", tmp_path, "--seeds", "2") == 0
     assert (tmp_path / "data" / "finite_size_12.npz").stat().st_mtime_ns == before      # kept, not rerun
@@ -145,6 +148,10 @@ def test_finite_size_adds_seeds_to_a_saved_run(tmp_path):
     key = lambda r: (int(r["N"]), float(r["A"]), int(r["seed"]))  # noqa: E731
     assert rows(one / "data" / "finite_size_Ac.csv") == ac
     assert sorted(rows(one / "data" / "finite_size_runs.csv"), key=key) == sorted(runs, key=key)
+
+
+def common_saved_taps(path: Path) -> int:
+    return load("common").saved_taps(path)
 
 
 def test_performance_quick(tmp_path):
