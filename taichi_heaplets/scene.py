@@ -32,8 +32,10 @@ with every default filled in (the "scene as run" of a run folder).
 from __future__ import annotations
 
 import difflib
+import logging
 import math
-import tomllib
+import re
+import sys
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any, Callable
@@ -41,13 +43,21 @@ from typing import Any, Callable
 import numpy as np
 
 from .backend import ARCHS, PRECISIONS
-from .params import ModelParams, SolverParams, check_choice, check_heights, check_int, check_range
+from .params import ModelParams, SolverParams, check_choice, check_heights, check_int
+from .params import check_range as _check_range
 from .recorders.schedule import SCHEDULE_KEYS, Schedule
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:                                       # Python 3.10: the same parser, as the tomli package
+    import tomli as tomllib
+
+log = logging.getLogger("taichi_heaplets")
 
 TABLES = ("name", "description", "lattice", "model", "solver", "backend", "run", "initial", "record")
 RECORDER_KINDS = ("metrics", "snapshots", "movie", "stills")
 SATURATION_MEASURES = ("V", "l", "peaks", "max_slope")
-STYLE_KEYS = ("colormap", "range", "tap_counter", "scale", "replica")
+STYLE_KEYS = ("colormap", "range", "tap_counter", "scale", "replica")   # and every other FrameStyle field
 
 
 class SceneError(ValueError):
@@ -97,6 +107,27 @@ class _Table:
             close = difflib.get_close_matches(key, allowed, n=1)
             hint = f" (did you mean {close[0]!r}?)" if close else ""
             self.fail(f"unknown key {key!r}{hint}; allowed: {', '.join(allowed)}")
+
+
+def _number(name: str, value: Any) -> Any:
+    """Refuse a string where a number belongs (TOML's "12" is text, not 12)."""
+    if isinstance(value, str):
+        raise ValueError(f"{name} = {value!r} is not allowed: it is a string; give a number (without quotes)")
+    return value
+
+
+def check_range(name: str, value: Any, **limits) -> float:
+    """``params.check_range`` for scene values: a number (never a string) in the range."""
+    return _check_range(name, _number(name, value), **limits)
+
+
+def _numbers_of(cls, values: dict[str, Any]) -> None:
+    """Every float field of the parameter dataclass ``cls`` given in ``values`` is a number."""
+    for f in fields(cls):
+        if f.name in values and f.type in ("float", float):
+            v = values[f.name]
+            for x in (v if isinstance(v, list) else [v]):
+                _number(f.name, x)
 
 
 def _bool(name: str, value: Any) -> bool:
@@ -192,13 +223,32 @@ INITIAL_KINDS = ("random", "file", *CONSTRUCTIONS)
 
 def load_heights(path: Path, key: str = "heights") -> np.ndarray:
     """A height field from a .npy file, or the array ``key`` of a .npz file (a snapshot
-    of a run works: its ``heights`` is (R, N, M))."""
-    if path.suffix == ".npz":
-        with np.load(path, allow_pickle=False) as f:
-            if key not in f.files:
-                raise ValueError(f"{path} holds no array {key!r}; it holds {', '.join(f.files)}")
-            return np.asarray(f[key])
-    return np.load(path, allow_pickle=False)
+    of a run works: its ``heights`` is (R, N, M)). A file that is not such an array (a
+    pickle, text, a damaged or truncated file) raises ValueError naming the file."""
+    path = Path(path)
+    kind = "a .npz archive of arrays" if path.suffix == ".npz" else "a .npy array"
+    try:
+        a = np.load(path, allow_pickle=False)
+        if path.suffix == ".npz":
+            if isinstance(a, np.ndarray):
+                raise ValueError("it holds one array in .npy format, not an archive; name it .npy")
+            with a as f:
+                if key not in f.files:
+                    raise ValueError(f"{path} holds no array {key!r}; it holds {', '.join(f.files) or 'none'}")
+                return np.asarray(f[key])
+        if not isinstance(a, np.ndarray):
+            a.close()
+            raise ValueError("it is an archive of arrays in .npz format; name it .npz (and give key)")
+        return a
+    except OSError as e:
+        raise ValueError(f"{path}: cannot read it ({e.strerror or e})") from None
+    except Exception as e:      # numpy's, zipfile's and zlib's many ways to say "not this format"
+        if isinstance(e, ValueError) and str(e).startswith(f"{path} holds no array"):
+            raise
+        reason = str(e) or type(e).__name__
+        if "pickle" in reason:
+            reason = "it is not in NumPy's format, as numpy.save writes it"
+        raise ValueError(f"{path} is not {kind} ({reason})") from None
 
 
 # ---------------------------------------------------------------- the scene
@@ -247,6 +297,22 @@ class Scene:
 
     def recorders_of(self, kind: str) -> list[RecorderSpec]:
         return [r for r in self.recorders if r.kind == kind]
+
+    def unreached(self) -> list[str]:
+        """One message per recorder whose ``at`` lists taps after the run's last tap
+        (``run.taps``): nothing is recorded at those taps."""
+        if self.taps is None:
+            return []
+        out = []
+        for kind in RECORDER_KINDS:
+            specs = self.recorders_of(kind)
+            for i, r in enumerate(specs):
+                late = [k for k in r.schedule.at if k > self.taps]
+                if late:
+                    where = f"record.{kind}[{i}]" if kind in ("movie", "stills") else f"record.{kind}"
+                    out.append(f"{self.source}: [{where}] at = {late} lies beyond the run's last tap "
+                               f"(run.taps = {self.taps}): nothing is recorded there")
+        return out
 
     # ------------------------------------------------------------ building
     def init_backend(self):
@@ -333,6 +399,7 @@ def _model(t: _Table, replicas: int | None) -> tuple[tuple[ModelParams, ...], in
             t.fail(f"tapping_intensity lists {len(As)} values but [lattice] replicas = {replicas}; "
                    "give one value per replica or a single value")
     try:
+        _numbers_of(ModelParams, {"tapping_intensity": As, **d})
         models = tuple(ModelParams(tapping_intensity=a, **d) for a in As)
     except ValueError as e:
         t.fail(str(e))
@@ -346,6 +413,7 @@ def _model(t: _Table, replicas: int | None) -> tuple[tuple[ModelParams, ...], in
 def _solver(t: _Table) -> SolverParams:
     t.done(tuple(f.name for f in fields(SolverParams)))
     try:
+        _numbers_of(SolverParams, t.data)
         return SolverParams(**t.data)
     except ValueError as e:
         t.fail(str(e))
@@ -375,8 +443,8 @@ def _initial(t: _Table, base: Path, shape: tuple[int, int] | None, replicas: int
         out["key"] = t.get("key", "heights", _str)
         try:
             a = load_heights(path, out["key"])
-        except (ValueError, OSError) as e:
-            t.fail(str(e))
+        except ValueError as e:
+            t.fail(f"path = {str(path)!r}" + str(e).removeprefix(str(path)))
         lattice = tuple(a.shape[-2:]) if a.ndim in (2, 3) else None
         ok_lead = a.ndim == 2 or (a.ndim == 3 and a.shape[0] in (1, replicas or 1))
         if lattice is None or not ok_lead or (shape is not None and lattice != shape):
@@ -399,9 +467,13 @@ def _initial(t: _Table, base: Path, shape: tuple[int, int] | None, replicas: int
 
 def _style(t: _Table) -> Any:
     from .render import FrameStyle
-    kwargs = {k: t.data[k] for k in STYLE_KEYS if k in t.data}
-    t.used.update(STYLE_KEYS)
+    keys = tuple(f.name for f in fields(FrameStyle))
+    kwargs = {k: t.data[k] for k in keys if k in t.data}
+    t.used.update(keys)
     try:
+        if isinstance(kwargs.get("range"), list):
+            for i, value in enumerate(kwargs["range"]):
+                _number(f"range[{i}]", value)
         style = FrameStyle(**kwargs)
         style.check()
     except ValueError as e:
@@ -416,6 +488,10 @@ def _recorder(kind: str, t: _Table, replicas: int | None) -> RecorderSpec:
         schedule = Schedule(every=1)
     else:
         try:
+            geometric = t.data.get("geometric")
+            if isinstance(geometric, dict):
+                for key, value in geometric.items():
+                    _number(f"geometric.{key}", value)
             schedule = Schedule.from_spec(t.data)
         except ValueError as e:
             t.fail(str(e))
@@ -503,15 +579,22 @@ def parse_scene(raw: dict[str, Any], source: str = "<scene>", base: Path | None 
                  initial=initial, recorders=recorders, source=source)
 
 
-def load_scene(path, overrides: dict[str, Any] | None = None) -> Scene:
+def load_scene(path, overrides: dict[str, Any] | None = None, *, warn: bool = True) -> Scene:
     """Read and check a scene file. ``overrides`` replaces dotted keys first
-    (``{"run.taps": 5, "lattice.size": 32}``)."""
+    (``{"run.taps": 5, "lattice.size": 32}``). With ``warn``, a recorder scheduled
+    after the run's last tap is logged as a warning (``Scene.unreached``)."""
     path = Path(path)
     try:
         text = path.read_text(encoding="utf-8")
     except OSError as e:
         raise SceneError(f"{path}: cannot read the scene file ({e.strerror})") from None
-    return loads_scene(text, str(path), overrides, base=path.parent)
+    except UnicodeDecodeError as e:
+        raise SceneError(f"{path}: not a scene file: not UTF-8 text ({e.reason} at byte {e.start})") from None
+    scene = loads_scene(text, str(path), overrides, base=path.parent)
+    if warn:
+        for message in scene.unreached():
+            log.warning("%s", message)
+    return scene
 
 
 def loads_scene(text: str, source: str = "<scene>", overrides: dict[str, Any] | None = None,
@@ -525,16 +608,29 @@ def loads_scene(text: str, source: str = "<scene>", overrides: dict[str, Any] | 
 
 
 # ---------------------------------------------------------------- overrides
+_BARE_WORD = re.compile(r"[A-Za-z_][A-Za-z0-9_.+/-]*")
+
+
 def parse_override(text: str) -> tuple[str, Any]:
-    """``"run.taps=5"`` -> ("run.taps", 5). The value is read as TOML; a bare word is a string."""
+    """``"run.taps=5"`` -> ("run.taps", 5). The value is read as TOML (``5``, ``1e-3``,
+    ``true``, ``"a string"``, ``[32, 48]``, ``{start = 1, factor = 2}``); a bare word that
+    TOML does not read (``cpu``, ``per_frame``, ``viridis``) is that string. Anything else
+    that is not valid TOML (``[1, 2``, ``12,5``, ``'x``) is a SceneError naming it."""
     key, sep, value = text.partition("=")
-    key = key.strip()
+    key, value = key.strip(), value.strip()
     if not sep or not key:
         raise SceneError(f"--set {text!r}: give KEY=VALUE, e.g. --set run.taps=10 or --set lattice.size=[32,32]")
+    if not value:
+        raise SceneError(f"--set {text!r}: {key} has no value; give KEY=VALUE, e.g. --set run.taps=10")
     try:
-        return key, tomllib.loads(f"v = {value.strip()}")["v"]
-    except tomllib.TOMLDecodeError:
-        return key, value.strip()
+        return key, tomllib.loads(f"v = {value}")["v"]
+    except tomllib.TOMLDecodeError as e:
+        if _BARE_WORD.fullmatch(value):
+            return key, value
+        reason = str(e).split(" (at ")[0]
+        raise SceneError(f"--set {text!r}: the value {value!r} of {key} is not valid TOML ({reason}); give a "
+                         "number, true or false, a list such as [32, 48], or a string in double quotes "
+                         "(--set 'KEY=\"text\"')") from None
 
 
 def apply_overrides(raw: dict[str, Any], overrides: dict[str, Any], source: str = "<scene>") -> dict[str, Any]:

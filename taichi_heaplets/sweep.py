@@ -50,7 +50,9 @@ A run's id is a readable label of its varied parameters and seed (``A16_N32_M32_
 and a hash of its scene as run (``5f0c9e1a2b``), so a run whose scene changed is run
 again. Each result is written as soon as its run ends (atomically: a temporary file,
 then rename); running the sweep again skips every run
-whose result is there and retries the failed ones. A run that raises is reported with
+whose result is there and retries the failed ones. The scene of every run is checked
+before any run starts: a bad value at any point (``A = [8.0, -3]``) stops the sweep
+with the points and their errors, and nothing is run. A run that raises is reported with
 its error and parameters while the others go on; the run of a worker process that dies
 is given to another worker (Dask's ``allowed-failures``, ``--retries``).
 
@@ -79,12 +81,16 @@ import socket
 import sys
 import threading
 import time
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Iterable
 
 import numpy as np
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:                                       # Python 3.10: the same parser, as the tomli package
+    import tomli as tomllib
 
 log = logging.getLogger("taichi_heaplets")
 
@@ -631,18 +637,13 @@ def run_sweep(sweep: Sweep, directory, *, serial: bool = False, scheduler: Any =
     t0 = time.monotonic()
     directory = Path(directory)
     fn = task_function or run_task
+    check_runs(sweep)
     if not serial:
         import_distributed()
     _prepare_folder(sweep, directory)
     results_dir, failed_dir = directory / RUNS, directory / FAILED
     todo, skipped, failures = [], 0, []
     for run in sweep.runs:
-        if run.scene is None:
-            f = Failure(run.id, run.params, run.seed, run.error)
-            failures.append(f)
-            _write_json(failed_dir / f"{run.id}.json", {"id": run.id, "params": run.params, "seed": run.seed,
-                                                         "status": "failed", "error": run.error, "scene": None})
-            continue
         if not force and read_result(directory, run) is not None:
             skipped += 1
             continue
@@ -692,6 +693,23 @@ def run_sweep(sweep: Sweep, directory, *, serial: bool = False, scheduler: Any =
                          time.monotonic() - t0, table, summary)
     result.text = format_summary(sweep, result)
     return result
+
+
+def check_runs(sweep: Sweep) -> None:
+    """Raise SweepError, before any work, when the scene of any run does not check: the
+    message names each bad parameter point (its values) and what is wrong there."""
+    bad: dict[int, Run] = {}
+    for run in sweep.runs:
+        if run.scene is None:
+            bad.setdefault(run.point, run)
+    if not bad:
+        return
+    n_runs = sum(1 for r in sweep.runs if r.scene is None)
+    lines = [f"{', '.join(f'{k} = {_fmt(v)}' for k, v in r.params.items())}: {r.error}"
+             for r in list(bad.values())[:5]]
+    more = f"; and {len(bad) - 5} more points" if len(bad) > 5 else ""
+    raise SweepError(f"{sweep.source}: {n_runs} of {len(sweep.runs)} runs ({len(bad)} of {len(sweep.points)} "
+                     f"parameter points) cannot run, so nothing was run: " + "; ".join(lines) + more)
 
 
 def _prepare_folder(sweep: Sweep, directory: Path) -> None:

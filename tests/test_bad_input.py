@@ -16,7 +16,7 @@ import taichi_heaplets as th
 from helpers import heaplets, tiny_scene, write_scene
 from taichi_heaplets.recorders import list_snapshots, read_checkpoint
 from taichi_heaplets.runner import CHECKPOINT, SNAPSHOTS, STATUS_FILE, resume_run, start_run
-from taichi_heaplets.scene import SceneError, load_scene
+from taichi_heaplets.scene import SceneError, load_scene, tomllib
 from taichi_heaplets.simulation import MAX_MASS
 
 SCENE = tiny_scene(size=8, taps=6, snapshots_every=1)
@@ -149,7 +149,7 @@ def test_bad_scene_values_stop_the_command_before_it_writes(scene_file, tmp_path
     # the same through the library: SceneError is a ValueError
     key, _, value = override.partition("=")
     with pytest.raises(ValueError) as e:
-        load_scene(scene_file, {key: __import__("tomllib").loads(f"v = {value}")["v"]})
+        load_scene(scene_file, {key: tomllib.loads(f"v = {value}")["v"]})
     assert isinstance(e.value, SceneError) and str(e.value) == f"{scene_file}: {message}"
 
 
@@ -169,6 +169,52 @@ def test_bad_initial_file_stops_the_command_before_it_writes(scene_file, tmp_pat
     err = capsys.readouterr().err
     sep = ": " if message.startswith("heights") else " "
     assert err == f"heaplets: error: {scene_file}: [initial] path = {str(tmp_path / name)!r}{sep}{message}\n"
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("name, content, message", [
+    ("text.npy", b"1 2 3\n4 5 6\n", "is not a .npy array (it is not in NumPy's format, as numpy.save writes it)"),
+    ("pickle.npy", __import__("pickle").dumps(np.ones((8, 8))),
+     "is not a .npy array (it is not in NumPy's format, as numpy.save writes it)"),
+    ("empty.npy", b"", "is not a .npy array"),
+    ("zip.npy", None, "is not a .npy array (it is an archive of arrays in .npz format; name it .npz"),
+    ("cut.npz", b"PK\x03\x04 not really", "is not a .npz archive of arrays"),
+])
+def test_an_initial_file_that_is_not_an_array_is_named(scene_file, tmp_path, capsys, name, content, message):
+    if content is None:
+        np.savez(tmp_path / "z.npz", heights=np.ones((8, 8)))
+        content = (tmp_path / "z.npz").read_bytes()
+    (tmp_path / name).write_bytes(content)
+    scene_file.write_text(scene_file.read_text() + f'\n[initial]\nkind = "file"\npath = "{name}"\n')
+    out = tmp_path / "never"
+    assert heaplets("run", scene_file, "-o", out) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"heaplets: error: {scene_file}: [initial] path = {str(tmp_path / name)!r} {message}")
+    assert err.count("\n") == 1 and not out.exists()
+
+
+@pytest.mark.parametrize("override, message", [
+    ('model.tapping_intensity="12"', "[model] tapping_intensity = '12' is not allowed: it is a string; give a "
+                                     "number (without quotes)"),
+    ("record.snapshots.every='2'", "[record.snapshots] every must be an integer, got '2'"),
+])
+def test_set_values_keep_their_toml_type(scene_file, tmp_path, capsys, override, message):
+    out = tmp_path / "never"
+    assert heaplets("run", scene_file, "-o", out, "--set", override) == 2
+    assert capsys.readouterr().err == f"heaplets: error: {scene_file}: {message}\n"
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("command", ["run", "resume", "sweep"])
+def test_a_malformed_set_value_is_an_error_naming_it(scene_file, tmp_path, capsys, command):
+    out = tmp_path / "never"
+    target = tmp_path if command == "resume" else scene_file
+    assert heaplets(command, target, *(["-o", out] if command != "resume" else []),
+                    "--set", "lattice.size=[8, 8") == 2
+    assert capsys.readouterr().err == ("heaplets: error: --set 'lattice.size=[8, 8': the value '[8, 8' of "
+                                       "lattice.size is not valid TOML (Unclosed array); give a number, true or "
+                                       "false, a list such as [32, 48], or a string in double quotes "
+                                       "(--set 'KEY=\"text\"')\n")
     assert not out.exists()
 
 

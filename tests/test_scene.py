@@ -3,8 +3,9 @@ overrides, initial states, and every scene of assets/scenes run in a shortened f
 from __future__ import annotations
 
 import math
+import subprocess
+import sys
 import textwrap
-import tomllib
 from pathlib import Path
 
 import numpy as np
@@ -14,6 +15,7 @@ import taichi_heaplets as th
 from taichi_heaplets import scene as sc
 from taichi_heaplets.recorders import read_metrics
 from taichi_heaplets.runner import start_run
+from taichi_heaplets.scene import tomllib     # tomllib, or tomli on Python 3.10
 
 SCENES = sorted((Path(__file__).parent.parent / "assets" / "scenes").glob("*.toml"))
 BASE = """
@@ -178,6 +180,91 @@ def test_overrides_reach_every_entry_of_an_array_of_tables():
         scene_of(overrides={"runn.taps": 1})
     with pytest.raises(sc.SceneError, match="give KEY=VALUE"):
         sc.parse_override("run.taps")
+
+
+@pytest.mark.parametrize("text, value", [
+    ("backend.arch=cpu", "cpu"), ("record.movie.range=per_frame", "per_frame"),
+    ("initial.path=heights.npy", "heights.npy"), ("record.movie.colormap=\"magma\"", "magma"),
+    ("run.wall_time=1e3", 1000.0), ("run.guard=false", False), ("model.hop_scale=nan", None),
+    ("record.stills.geometric={start = 1, factor = 2}", {"start": 1, "factor": 2}),
+])
+def test_set_values_are_toml_and_a_bare_word_is_a_string(text, value):
+    key, got = sc.parse_override(text)
+    assert key == text.partition("=")[0]
+    assert (math.isnan(got) if value is None else got == value and type(got) is type(value))
+
+
+@pytest.mark.parametrize("text", ["lattice.size=[32, 48", "model.tapping_intensity=12,5",
+                                  "model.tapping_intensity=12a", "initial.path=\"heights.npy",
+                                  "initial.path=../h.npy", "run.taps=1 2", "run.taps="])
+def test_malformed_set_values_are_errors_that_name_them(text):
+    key, _, value = text.partition("=")
+    with pytest.raises(sc.SceneError) as e:
+        sc.parse_override(text)
+    assert str(e.value).startswith(f"--set {text!r}: ")
+    assert (f"the value {value!r} of {key} is not valid TOML" in str(e.value)) if value else "has no value" in str(e.value)
+
+
+@pytest.mark.parametrize("key, value, message", [
+    ("model.tapping_intensity", '"12"', "[model] tapping_intensity = '12' is not allowed: it is a string; "
+                                        "give a number (without quotes)"),
+    ("model.tapping_intensity", '[6.0, "12"]', "[model] tapping_intensity = '12' is not allowed: it is a string"),
+    ("model.hop_scale", '"0.2"', "[model] hop_scale = '0.2' is not allowed: it is a string"),
+    ("solver.dt_safety", '"1"', "[solver] dt_safety = '1' is not allowed: it is a string"),
+    ("solver.check_interval", '"16"', "[solver] check_interval must be an integer, got '16'"),
+    ("run.wall_time", '"60"', "[run] wall_time = '60' is not allowed: it is a string"),
+    ("run.taps", '"3"', "[run] taps must be an integer, got '3'"),
+    ("record.movie.fps", '"5"', "[record.movie[0]] fps = '5' is not allowed: it is a string"),
+    ("record.movie.range", '["0", 5]', "[record.movie[0]] range[0] = '0' is not allowed: it is a string"),
+    ("record.movie.geometric", '{start = "1", factor = 2}',
+     "[record.movie[0]] geometric.start = '1' is not allowed: it is a string"),
+    ("initial.background", '"2"', "[initial] background = '2' is not allowed: it is a string"),
+])
+def test_a_string_where_a_number_belongs_is_refused(key, value, message):
+    text = BASE + '[initial]\nkind = "two_heaps"\n[[record.movie]]\nevery = 1\n'
+    with pytest.raises(sc.SceneError) as e:
+        scene_of(text, overrides=dict([sc.parse_override(f"{key}={value}")]))
+    assert str(e.value).startswith(f"test.toml: {message}")
+
+
+def test_no_module_needs_tomllib_of_python_311(tmp_path):
+    """On Python 3.10 (no tomllib) the package reads scenes and sweeps with tomli."""
+    code = textwrap.dedent("""
+        import sys, importlib.abc
+        class NoTomllib(importlib.abc.MetaPathFinder):
+            def find_spec(self, name, path=None, target=None):
+                if name == "tomllib":
+                    raise ModuleNotFoundError("No module named 'tomllib'")
+        sys.modules.pop("tomllib", None)
+        sys.meta_path.insert(0, NoTomllib())
+        sys.version_info = (3, 10, 0)            # as Python 3.10 reports itself
+        import tomli
+        from taichi_heaplets import scene, sweep, cli
+        assert scene.tomllib is tomli and sweep.tomllib is tomli
+        s = scene.loads_scene('[lattice]\\nsize = 8\\n[model]\\ntapping_intensity = 1.0\\n[run]\\ntaps = 2\\n')
+        w = sweep.loads_sweep('[base]\\nlattice.size = 8\\nrun.taps = 2\\n[axes]\\nA = [1.0, 2.0]\\n')
+        assert s.shape == (8, 8) and len(w.runs) == 2 and "tomllib" not in sys.modules
+        print("ok")
+        """)
+    pytest.importorskip("tomli")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0 and r.stdout.strip().endswith("ok"), r.stderr[-2000:]
+
+
+def test_recorders_scheduled_after_the_last_tap_are_warned_of(tmp_path, caplog):
+    path = tmp_path / "late.toml"
+    path.write_text(BASE + "[record.stills]\nat = [2, 3, 5, 9]\n[[record.movie]]\nat = [1, 2]\n"
+                           "[record.snapshots]\nat = [4]\n")
+    with caplog.at_level("WARNING", logger="taichi_heaplets"):
+        s = sc.load_scene(path)
+    assert s.unreached() == [
+        f"{path}: [record.snapshots] at = [4] lies beyond the run's last tap (run.taps = 3): nothing is recorded there",
+        f"{path}: [record.stills[0]] at = [5, 9] lies beyond the run's last tap (run.taps = 3): nothing is "
+        "recorded there"]
+    assert [r.getMessage() for r in caplog.records] == s.unreached()
+    caplog.clear()
+    assert sc.load_scene(path, {"run.taps": 9}).unreached() == [] and caplog.records == []
+    assert sc.load_scene(path, warn=False) == s and caplog.records == []
 
 
 def test_toml_writer_round_trips():

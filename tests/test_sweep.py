@@ -300,7 +300,7 @@ def test_dask_gives_exactly_the_serial_table_and_reruns_only_the_missing_run(cli
     assert table_without_seconds(out / "results.csv") == table_without_seconds(tmp_path / "serial" / "results.csv")
 
 
-def test_a_task_with_bad_parameters_fails_alone_with_its_message(client, tmp_path):
+def test_a_task_that_fails_in_its_worker_fails_alone_with_its_message(client, tmp_path):
     path = write(tmp_path, """
         name = "bad"
         [base]
@@ -309,24 +309,42 @@ def test_a_task_with_bad_parameters_fails_alone_with_its_message(client, tmp_pat
         backend.arch = "cpu"
         initial.kind = "two_heaps"
         [axes]
-        A = [12.0, -1.0]
+        A = 12.0
         "initial.background" = [1.0, 1e9]
         """)
     out = tmp_path / "out"
     r = sw.run_sweep(sw.load_sweep(path), out, scheduler=client, progress=False)
-    assert r.exit_code == 1 and r.done == 1 and len(r.failed) == 3
-    by = {(f.params["A"], f.params["initial.background"]): f for f in r.failed}
-    assert set(by) == {(-1.0, 1.0), (-1.0, 1e9), (12.0, 1e9)}
-    assert "tapping_intensity (A) = -1.0 is out of range" in by[(-1.0, 1.0)].error       # checked before it runs
-    assert "total mass" in by[(12.0, 1e9)].error and "exceeds the allowed" in by[(12.0, 1e9)].error  # in the worker
-    stored = json.loads((out / "failed" / f"{by[(12.0, 1e9)].id}.json").read_text())
+    assert r.exit_code == 1 and r.done == 1 and len(r.failed) == 1
+    (f,) = r.failed
+    assert f.params["initial.background"] == 1e9
+    assert "total mass" in f.error and "exceeds the allowed" in f.error      # found when the worker builds it
+    stored = json.loads((out / "failed" / f"{f.id}.json").read_text())
     assert stored["params"]["initial.background"] == 1e9 and "Traceback" in stored["traceback"]
     assert "A = 12, N = 16, M = 16, initial.background = 1e+09, seed 0: ValueError: heights: total mass" in r.text
     table = sw.read_table(out / "results.csv")
     assert set(table["A"]) == {12.0} and set(table["initial.background"]) == {1.0} and len(table["k"]) == 5
-    # a rerun retries the failed runs and skips the finished one
+    # a rerun retries the failed run and skips the finished one
     again = sw.run_sweep(sw.load_sweep(path), out, scheduler=client, progress=False)
-    assert again.computed == [] and again.skipped == 1 and len(again.failed) == 3
+    assert again.computed == [] and again.skipped == 1 and len(again.failed) == 1
+
+
+def test_a_bad_value_at_any_point_stops_the_sweep_before_any_run(tmp_path, capsys):
+    path = write(tmp_path, GRID.replace("A = [12.0, 16.0]", "A = [8.0, -3]"))
+    out = tmp_path / "out"
+    sweep = sw.load_sweep(path)             # reading it works: --list shows the bad runs
+    assert [r.scene is None for r in sweep.runs] == [False, False, True, True]
+    ran = []
+    with pytest.raises(sw.SweepError) as e:
+        sw.run_sweep(sweep, out, serial=True, progress=False, task_function=lambda t: ran.append(t) or [])
+    assert str(e.value) == (f"{path}: 2 of 4 runs (1 of 2 parameter points) cannot run, so nothing was run: "
+                            "A = -3, N = 16, M = 16: [model] tapping_intensity (A) = -3 is out of range; "
+                            "allowed: [0, inf]")
+    assert ran == [] and not out.exists()
+    assert cli.main(["sweep", str(path), "-o", str(out), "--serial", "-q"]) == 2
+    err = capsys.readouterr().err
+    assert err == f"heaplets: error: {e.value}\n" and not out.exists()
+    assert cli.main(["sweep", str(path), "-o", str(out), "--list"]) == 0
+    assert "bad: [model] tapping_intensity (A) = -3 is out of range" in capsys.readouterr().out
 
 
 def _die_once(task, marker):
