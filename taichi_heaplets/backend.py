@@ -2,9 +2,14 @@
 
 ``init(arch="auto", precision="f32", threads=None)`` starts Taichi on the asked
 backend and reports the arch actually obtained: ``TI_ARCH`` in the environment
-overrides the argument, and "auto" falls back to the CPU when no GPU is present.
+overrides the argument, and "auto" falls back to the CPU when no GPU is present (and
+says so in the log, and in ``Backend.fallback``). An arch named explicitly ("cuda",
+"vulkan", "gpu", or a GPU in ``TI_ARCH``) that this machine does not have is an error
+(``ArchUnavailable``): Taichi itself would run on the CPU instead, or crash.
 Calling it again with the same settings does nothing; other settings reset Taichi
-(every field allocated before is then gone, so build Simulations after init).
+(every field allocated before is then gone, so build Simulations after init). Each
+reset starts a new ``generation()``; a Simulation made under an earlier one raises
+``BackendResetError`` when it is used.
 
 ``ndarray`` allocates the package's Taichi ndarrays. Taichi 1.7.4 frees an ndarray
 through whatever runtime is current when its Python object dies; after a reset that is
@@ -27,6 +32,15 @@ log = logging.getLogger("taichi_heaplets")
 
 ARCHS = ("auto", "cpu", "gpu", "cuda", "vulkan")
 PRECISIONS = ("f32", "f64")
+CPU_ARCHS = ("x64", "arm64")
+
+
+class ArchUnavailable(ValueError):
+    """An arch named explicitly is not present on this machine."""
+
+
+class BackendResetError(RuntimeError):
+    """An object made before ``init`` re-initialised Taichi is used after it."""
 
 
 @dataclass(frozen=True)
@@ -38,10 +52,11 @@ class Backend:
     threads: int | None
     requested: str     # the arch asked for
     vectors: bool = False   # Taichi vectors compile to vector instructions (real_matrix_scalarize off)
+    fallback: str | None = None   # why "auto" runs on the CPU (None: it got what it asked for)
 
     @property
     def is_gpu(self) -> bool:
-        return self.arch not in ("x64", "arm64")
+        return self.arch not in CPU_ARCHS
 
     @property
     def cpu_threads(self) -> int:
@@ -66,6 +81,23 @@ _current: Backend | None = None
 _settings: tuple | None = None
 _ndarrays: "weakref.WeakSet" = weakref.WeakSet()     # the live ndarrays of the current runtime
 _detached_classes: dict[type, type] = {}
+_generation = 0     # how many times Taichi was started in this process
+
+
+def generation() -> int:
+    """A number that changes whenever ``init`` (re)starts Taichi: what a Simulation
+    compares at its entry points to find that its fields were freed by a reset."""
+    return _generation
+
+
+def check_generation(made: int, what: str = "this Simulation") -> None:
+    """Raise BackendResetError when Taichi was re-initialised since generation ``made``."""
+    if made != _generation:
+        now = f" (now {_current.arch}, {_current.precision})" if _current is not None else ""
+        raise BackendResetError(
+            f"{what} was made before taichi_heaplets.init() re-initialised the backend{now}, which freed "
+            "its fields; make a new one after init (keep Simulation.state() from before the init to "
+            "continue it with Simulation.from_state)")
 
 
 def ndarray(dtype, shape):
@@ -100,51 +132,108 @@ def init(arch: str = "auto", precision: str = "f32", threads: int | None = None,
     precision  "f32" (default) or "f64": the type of the height field and its arithmetic.
     threads    CPU threads (None: all cores). Sweep workers should set it.
     """
-    global _current, _settings
+    global _current, _settings, _generation
     if arch not in ARCHS:
         raise ValueError(f"arch = {arch!r} is not allowed; choose one of {', '.join(map(repr, ARCHS))}")
     if precision not in PRECISIONS:
         raise ValueError(f"precision = {precision!r} is not allowed; choose 'f32' or 'f64'")
     if threads is not None and (isinstance(threads, bool) or int(threads) != threads or threads < 1):
         raise ValueError(f"threads = {threads!r} is out of range; allowed: None or an integer >= 1")
-    _check_ti_arch()
+    check_ti_arch()
     settings = (arch, precision, threads, debug, os.environ.get("TI_ARCH"))
     if _current is not None and settings == _settings:
         return _current
+    requested, named, fallback = _resolve(arch)       # ArchUnavailable before Taichi is touched
     if _current is not None:
         _detach_ndarrays()
         ti.reset()
+        _current = _settings = None
     kwargs = dict(default_fp=ti.f64 if precision == "f64" else ti.f32, default_ip=ti.i32, fast_math=False,
                   debug=debug, log_level=ti.WARN)
     if threads is not None:
         kwargs["cpu_max_num_threads"] = int(threads)
-    if arch == "auto" and "TI_ARCH" not in os.environ:
-        # Probe for a CUDA device through the driver itself: asking Taichi for ti.gpu
-        # on a machine without one can crash the process (seen with Taichi 1.7.4).
-        requested = ti.cuda if _cuda_device() else ti.cpu
-    else:
-        requested = _arch_of(arch) or ti.cpu
-    on_cpu = os.environ["TI_ARCH"] in ("x64", "arm64") if "TI_ARCH" in os.environ else requested == ti.cpu
+    on_cpu = os.environ["TI_ARCH"] in CPU_ARCHS if "TI_ARCH" in os.environ else requested == ti.cpu
     if on_cpu:
         # Taichi vectors stay LLVM vectors, i.e. SIMD instructions: the CPU relaxation's
         # lanes (kernels.avalanche); no other kernel uses vectors, and GPUs need none.
         kwargs["real_matrix_scalarize"] = False
+    _generation += 1
     ti.init(arch=requested, **kwargs)
     got = str(ti.lang.impl.current_cfg().arch).split(".")[-1]
-    _current = Backend(arch=got, precision=precision, threads=threads, requested=arch, vectors=on_cpu)
+    if named is not None and not _obtained(named, got):
+        # Taichi fell back to the CPU (it does so with only a warning of its own)
+        ti.reset()
+        raise ArchUnavailable(f"{_named_text(arch, named)} is not available on this machine: Taichi could not "
+                              f"start it and would run on {got}; archs present: {', '.join(available_archs())}; "
+                              "use arch = 'auto' to run on what there is")
+    if named is None and got in CPU_ARCHS and requested != ti.cpu:
+        fallback = f"Taichi could not start {requested.name}"
+    _current = Backend(arch=got, precision=precision, threads=threads, requested=arch, vectors=on_cpu,
+                       fallback=fallback if got in CPU_ARCHS else None)
     _settings = settings
     if "TI_ARCH" in os.environ:
         log.warning("TI_ARCH=%s overrides arch=%r", os.environ["TI_ARCH"], arch)
+    if _current.fallback:
+        log.warning("arch = 'auto' runs on the CPU (%s): %s", got, _current.fallback)
     log.info("taichi_heaplets running on arch=%s (asked %s), precision=%s, threads=%s",
              got, arch, precision, threads or "all")
     return _current
 
 
+def _named_text(arch: str, named: str) -> str:
+    return f"TI_ARCH = {named!r}" if "TI_ARCH" in os.environ else f"arch = {arch!r}"
+
+
+def _obtained(named: str, got: str) -> bool:
+    """Whether Taichi's arch ``got`` is the one named ("gpu": any GPU)."""
+    if named == "cpu":
+        return got in CPU_ARCHS
+    if named == "gpu":
+        return got not in CPU_ARCHS
+    return got == named
+
+
+def _resolve(arch: str):
+    """(the Taichi arch to ask for, the arch named explicitly or None for "auto", why
+    "auto" takes the CPU or None). Raises ArchUnavailable for a named arch that the
+    drivers say is absent: asking Taichi for it would fall back to the CPU, and on a
+    machine without a GPU ``ti.gpu`` can crash the process (Taichi 1.7.4)."""
+    env = os.environ.get("TI_ARCH")
+    if env is not None:
+        named = "cpu" if env in CPU_ARCHS else env
+        if named == "cuda" and not _cuda_device():
+            raise ArchUnavailable(f"TI_ARCH = 'cuda' is not available on this machine: no CUDA device found "
+                                  f"(libcuda.so.1 missing or reporting none); archs present: "
+                                  f"{', '.join(available_archs())}")
+        return ti.cpu, named, None      # Taichi takes the arch from TI_ARCH
+    if arch == "auto":
+        # Probe for a CUDA device through the driver itself (see above).
+        if _cuda_device():
+            return ti.cuda, None, None
+        return ti.cpu, None, "no CUDA GPU found"
+    if arch == "cpu":
+        return ti.cpu, "cpu", None
+    present = available_archs()
+    if arch == "gpu":
+        if "cuda" in present:
+            return ti.cuda, "gpu", None
+        if "vulkan" in present:
+            return ti.vulkan, "gpu", None
+    elif arch in present:
+        return _arch_of(arch), arch, None
+    why = {"cuda": "no CUDA device found (libcuda.so.1 missing or reporting none)",
+           "vulkan": "no Vulkan loader (libvulkan.so.1) found",
+           "gpu": "no CUDA device or Vulkan loader found"}[arch]
+    raise ArchUnavailable(f"arch = {arch!r} is not available on this machine: {why}; archs present: "
+                          f"{', '.join(present)}; use arch = 'auto' to run on what there is")
+
+
 TI_ARCH_NAMES = ("x64", "arm64", "cuda", "vulkan", "metal", "opengl", "gles", "amdgpu", "dx11", "dx12")
 
 
-def _check_ti_arch() -> None:
-    """Taichi aborts the process on an unknown TI_ARCH: check it first; "cpu" means the host CPU."""
+def check_ti_arch() -> None:
+    """Taichi aborts the process on an unknown TI_ARCH: check it first; "cpu" means the host CPU.
+    Raises ValueError naming the value and the names allowed."""
     name = os.environ.get("TI_ARCH")
     if name is None:
         return
@@ -153,6 +242,9 @@ def _check_ti_arch() -> None:
         os.environ["TI_ARCH"] = name = "arm64" if platform.machine() in ("aarch64", "arm64") else "x64"
     if name not in TI_ARCH_NAMES:
         raise ValueError(f"TI_ARCH = {name!r} is not a Taichi arch; use one of {', '.join(TI_ARCH_NAMES)} or cpu")
+
+
+_check_ti_arch = check_ti_arch
 
 
 def current() -> Backend:

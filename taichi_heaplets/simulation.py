@@ -28,6 +28,7 @@ from .kernels import tap as _tap
 from .params import ModelParams, SolverParams, check_heights, check_int
 
 MEASURES = ("k", "mass", "l", "V", "max_slope", "unstable_fraction", "peaks", "iterations", "seconds")
+STATE_KEYS = ("heights", "k", "seeds", "models", "solver", "batched")     # what from_state needs
 MAX_MASS = 2.0 ** 30   # grains per replica: the fixed-point scatter holds 2**31 on one site
 
 
@@ -133,12 +134,23 @@ def _shape(shape) -> tuple[int, int]:
     return (check_int("shape[0] (N)", N, lo=1, hi=2 ** 15), check_int("shape[1] (M)", M, lo=1, hi=2 ** 15))
 
 
+def _listed(value) -> list | None:
+    """A list of the items of a sequence (list, tuple, array, ...); None for anything else."""
+    if isinstance(value, (str, bytes, dict)) or value is None:
+        return None
+    try:
+        return list(value)
+    except TypeError:
+        return None
+
+
 def _models(model, R: int | None) -> list[ModelParams]:
     if isinstance(model, ModelParams):
         return [model] * (R or 1)
-    models = list(model)
+    models = _listed(model)
     if not models or not all(isinstance(m, ModelParams) for m in models):
-        raise ValueError("model must be a ModelParams or a non-empty sequence of them")
+        raise ValueError(f"model = {model!r} is not allowed; give a ModelParams or a non-empty list of them "
+                         "(one per replica)")
     if R is not None and len(models) != R:
         raise ValueError(f"model: {len(models)} ModelParams given for replicas = {R}")
     first = models[0].replace(tapping_intensity=0.0)
@@ -153,7 +165,11 @@ def _seeds(seed, R: int) -> list[int]:
     if isinstance(seed, (int, np.integer)) and not isinstance(seed, bool):
         seeds = [int(seed) + r for r in range(R)]
     else:
-        seeds = [int(s) for s in seed]
+        seeds = _listed(seed)
+        if seeds is None or not all(isinstance(s, (int, np.integer)) and not isinstance(s, bool) for s in seeds):
+            raise ValueError(f"seed = {seed!r} is not allowed; give an integer in [0, 2**32) or a list of "
+                             "them (one per replica)")
+        seeds = [int(s) for s in seeds]
         if len(seeds) != R:
             raise ValueError(f"seed: {len(seeds)} seeds given for {R} replicas")
     for s in seeds:
@@ -181,9 +197,9 @@ class Simulation:
         if replicas is not None:
             replicas = check_int("replicas", replicas, lo=1, hi=2 ** 16)
         if replicas is None and not isinstance(model, ModelParams):
-            replicas = len(list(model))
+            replicas = len(_models(model, None))
         if replicas is None and not isinstance(seed, (int, np.integer)):
-            replicas = len(list(seed))
+            replicas = len(_seeds(seed, len(_listed(seed) or [])))
         self.batched = replicas is not None
         R = replicas or 1
         self.models = _models(model, R)
@@ -195,6 +211,7 @@ class Simulation:
         self.shape = (R, N, M)
         self.k = 0
         self.backend = _backend.current()
+        self._generation = _backend.generation()
         lanes = _lanes(self.backend, N)
         self._set_layout(_loop_layout(self.backend, R, N * M), _loop_layout(self.backend, R, N * M, lanes), lanes)
         self._real = self.backend.real
@@ -537,13 +554,53 @@ class Simulation:
 
     @classmethod
     def from_state(cls, state: dict[str, Any]) -> "Simulation":
-        models = [ModelParams(**m) for m in state["models"]]
+        """A Simulation that continues exactly from ``state`` (``Simulation.state()``, or
+        the state of ``recorders.read_checkpoint``). Raises ValueError naming a missing
+        or bad entry."""
+        if not isinstance(state, dict):
+            raise ValueError(f"state must be a dict from Simulation.state(), got {type(state).__name__}")
+        missing = [key for key in STATE_KEYS if key not in state]
+        if missing:
+            raise ValueError(f"state is missing {', '.join(map(repr, missing))}; a state holds "
+                             f"{', '.join(STATE_KEYS)} (from Simulation.state() or read_checkpoint)")
         heights = np.asarray(state["heights"])
+        if heights.ndim != 3 or 0 in heights.shape:
+            raise ValueError(f"state['heights'] has shape {heights.shape}; it must be (R, N, M)")
+        try:
+            models = [ModelParams(**m) for m in state["models"]]
+            solver = SolverParams(**state["solver"])
+        except TypeError as e:
+            raise ValueError(f"state['models'] or state['solver']: {e}") from None
+        if len(models) != heights.shape[0]:
+            raise ValueError(f"state['models'] has {len(models)} entries for {heights.shape[0]} replicas")
+        seeds = np.asarray(state["seeds"])
+        if seeds.shape != (heights.shape[0],) or seeds.dtype.kind not in "iu":
+            raise ValueError(f"state['seeds'] = {state['seeds']!r} must hold one integer per replica "
+                             f"({heights.shape[0]})")
         batched = bool(state["batched"])
-        sim = cls(heights.shape[1:], models if batched else models[0], SolverParams(**state["solver"]),
+        sim = cls(heights.shape[1:], models if batched else models[0], solver,
                   seed=[int(s) for s in state["seeds"]] if batched else int(state["seeds"][0]),
                   initial=heights if batched else heights[0])
         if "mean_thickness" in state:
             sim.set_heights(heights if batched else heights[0], mean_thickness=state["mean_thickness"])
         sim.k = int(state["k"])
         return sim
+
+
+# ---------------------------------------------------------------- a re-initialised backend
+def _checked(method):
+    """``method``, first checking that Taichi was not re-initialised since the
+    Simulation was made (one integer comparison per call; kernels are not touched)."""
+    import functools
+
+    @functools.wraps(method)
+    def entry(self, *args, **kwargs):
+        if self._generation != _backend._generation:
+            _backend.check_generation(self._generation)
+        return method(self, *args, **kwargs)
+    return entry
+
+
+for _name in ("tap", "relax", "step", "run", "measure", "heights", "set_heights", "state", "peak_heights"):
+    setattr(Simulation, _name, _checked(getattr(Simulation, _name)))
+del _name
