@@ -30,8 +30,17 @@ COMMANDS: list[tuple[str, str]] = [
 log = logging.getLogger("taichi_heaplets")
 
 
+class Parser(argparse.ArgumentParser):
+    """An argument parser whose errors are one line, ``heaplets: error: ...`` (exit 2),
+    as every other error of the command; subcommands' parsers are of this class too."""
+
+    def error(self, message: str):
+        command = self.prog.removeprefix("heaplets").strip()
+        self.exit(2, f"heaplets: error: {command + ': ' if command else ''}{message} (see `{self.prog} --help`)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = Parser(
         prog="heaplets",
         description="The Goh & Jacobs model of tapped granular layers (coarsening heaplets) on Taichi.",
         epilog="Run `heaplets COMMAND --help` for the options of each command.")
@@ -63,20 +72,35 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     setup_logging(getattr(args, "verbose", False))
-    from .runner import RunError
-    from .scene import SceneError
-    from .simulation import SimulationError
     try:
         return int(args.func(args) or 0)
-    except SceneError as e:
-        print(f"heaplets: error: {e}", file=sys.stderr)
-        return 2
-    except (RunError, SimulationError, ValueError, OSError) as e:
-        print(f"heaplets: error: {e}", file=sys.stderr)
-        return 1
     except KeyboardInterrupt:
         print("heaplets: aborted", file=sys.stderr)
         return 130
+    except Exception as e:
+        code = error_code(e)
+        if code is None:
+            raise
+        print(f"heaplets: error: {e}", file=sys.stderr)
+        return code
+
+
+def error_code(e: BaseException) -> int | None:
+    """The exit code of an error the user can act on (2: a bad scene or sweep, 1: a run
+    that cannot go on, a bad value, a file that cannot be read or written); None for a
+    fault of the package (its traceback is shown). The error classes are looked up only
+    in modules already imported, so that a command that needs no Taichi imports none
+    (``heaplets info --json`` prints nothing but its JSON to stdout)."""
+    def classes(module: str, *names: str) -> tuple[type, ...]:
+        mod = sys.modules.get(f"taichi_heaplets.{module}")
+        return tuple(getattr(mod, n) for n in names) if mod is not None else ()
+
+    if isinstance(e, classes("scene", "SceneError") + classes("sweep", "SweepError")):
+        return 2
+    if isinstance(e, classes("runner", "RunError") + classes("simulation", "SimulationError")
+                  + (ValueError, OSError)):
+        return 1
+    return None
 
 
 if __name__ == "__main__":

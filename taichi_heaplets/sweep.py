@@ -30,7 +30,7 @@ is a list of values, or one value. Without ``scene`` the ``[base]`` table must g
 least the lattice size, the taps and A (or an A axis).
 
 A run is a plain metrics-only run of the scene: the scene's recorders are dropped (no
-movies, frames, stills or snapshots; matplotlib and imageio are not imported), it runs
+movies, frames, stills or snapshots; matplotlib, Pillow and imageio-ffmpeg are not imported), it runs
 ``run.taps`` taps (``wall_time`` and ``saturation`` are not used: the runs of one point
 must have the same length) and returns its history: V(k) and the other measures.
 

@@ -121,7 +121,7 @@ def test_console_script_and_module_entry_point():
     out = subprocess.run([str(script) if script.exists() else "heaplets", "info", "--json"],
                          capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
-    info = json.loads(out.stdout[out.stdout.index("{"):])
+    info = json.loads(out.stdout)               # stdout holds the JSON alone (Taichi's banner: stderr)
     assert info["taichi"].startswith("1.") and "cpu" in info["archs"] and info["auto picks"] in info["archs"]
     mod = subprocess.run([sys.executable, "-m", "taichi_heaplets", "--help"], capture_output=True, text=True,
                          timeout=120)
@@ -147,6 +147,7 @@ def test_bad_scene_fails_before_any_work(scene_file, tmp_path, capsys):
 
 
 # ---------------------------------------------------------------- a run folder
+@pytest.mark.ffmpeg
 def test_run_writes_one_folder(scene_file, tmp_path, capsys):
     out = tmp_path / "run"
     assert heaplets("run", scene_file, "-o", out, "--taps", 6, "--set", "record.stills.at=[3, 6]") == 0
@@ -180,11 +181,12 @@ def test_run_refuses_an_occupied_folder_unless_forced(scene_file, tmp_path, caps
     assert "is not a run folder" in capsys.readouterr().err and (other / "keep.txt").exists()
 
 
+@pytest.mark.ffmpeg
 def test_movie_from_snapshots(scene_file, tmp_path, capsys):
     out = tmp_path / "run"
     assert heaplets("run", scene_file, "-o", out, "--set", "record.snapshots.every=1", "--taps", 4) == 0
     assert heaplets("movie", out, "-o", tmp_path / "again.gif", "--range", 0, 10, "--no-tap-counter") == 0
-    assert "(5 frames)" in capsys.readouterr().out
+    assert "(5 frames, from the snapshots)" in capsys.readouterr().out
     from PIL import Image
     with Image.open(tmp_path / "again.gif") as im:
         assert im.n_frames == 5 and im.size[0] % 2 == 0
@@ -194,7 +196,73 @@ def test_movie_from_snapshots(scene_file, tmp_path, capsys):
     assert "'.avi' is not allowed" in capsys.readouterr().err
 
 
+@pytest.mark.parametrize("options, message", [
+    (["--quality", 99], "--quality 99 is out of range; allowed: [1, 10]"),
+    (["--quality", 0.5], "--quality 0.5 is out of range; allowed: [1, 10]"),
+    (["--fps", 0], "--fps 0 is out of range; allowed: (0, 120]"),
+    (["--fps", -1], "--fps -1 is out of range; allowed: (0, 120]"),
+    (["--fps", "nan"], "--fps nan is out of range; allowed: (0, 120]"),
+    (["--scale", 0], "--scale 0 is out of range; allowed: integers in [1, 64]"),
+    (["--replica", -1], "--replica -1 is out of range; allowed: integers in [0, 65536]"),
+    (["--range", 3, 3], "--range 3 3 is not allowed; give LO HI, finite, with LO < HI"),
+])
+def test_movie_options_are_checked_before_any_work(tmp_path, capsys, options, message):
+    (tmp_path / "run").mkdir()
+    assert heaplets("movie", tmp_path / "run", "-o", tmp_path / "m.gif", *options) == 1
+    assert capsys.readouterr().err == f"heaplets: error: {message}\n"
+    assert not (tmp_path / "m.gif").exists()
+
+
+def test_movie_range_and_per_frame_exclude_each_other_in_one_line(tmp_path, capsys):
+    with pytest.raises(SystemExit) as e:
+        heaplets("movie", tmp_path, "-o", tmp_path / "m.gif", "--range", 0, 5, "--per-frame")
+    assert e.value.code == 2
+    assert capsys.readouterr().err == ("heaplets: error: movie: argument --per-frame: not allowed with argument "
+                                       "--range (see `heaplets movie --help`)\n")
+
+
+def test_movie_help_states_the_defaults_it_uses(capsys):
+    with pytest.raises(SystemExit):
+        heaplets("movie", "--help")
+    text = " ".join(capsys.readouterr().out.split())
+    from taichi_heaplets.commands import movie
+    assert (movie.DEFAULT_FPS, movie.DEFAULT_QUALITY) == (10.0, 7.0)
+    assert "(default: the scene's first movie's, else 10)" in text and "else 7; a GIF has none)" in text
+
+
+@pytest.mark.ffmpeg
+def test_movie_from_the_kept_frames_of_a_run_without_snapshots(tmp_path, capsys):
+    scene = write_scene(tmp_path, tiny_scene(size=16, taps=4, snapshots_every=1, extra="""
+        [[record.movie]]
+        file = "run.gif"
+        every = 1
+        fps = 5
+        """).replace("[record.snapshots]\nevery = 1\n", ""))
+    out = tmp_path / "run"
+    assert heaplets("run", scene, "-o", out) == 0
+    assert not (out / "snapshots").exists() and len(list((out / "frames" / "run_gif").glob("k*.npy"))) == 5
+    capsys.readouterr()
+    assert heaplets("movie", out, "-o", tmp_path / "again.gif") == 0
+    assert f"(5 frames, from {out / 'frames' / 'run_gif'})" in capsys.readouterr().out
+    assert (tmp_path / "again.gif").read_bytes() == (out / "run.gif").read_bytes()      # the same movie
+    assert heaplets("movie", out, "-o", tmp_path / "gray.gif", "--colormap", "gray", "--no-tap-counter",
+                    "--fps", 20) == 0
+    from PIL import Image
+    with Image.open(tmp_path / "gray.gif") as im:
+        assert im.n_frames == 5 and im.info["duration"] == 50
+    for option in (["--range", 0, 9], ["--per-frame"], ["--replica", 0]):
+        assert heaplets("movie", out, "-o", tmp_path / "no.gif", *option) == 1
+        err = capsys.readouterr().err
+        assert err.startswith(f"heaplets: error: {out} has no snapshots, and its movie frames") and \
+            f"{option[0]} cannot apply to them" in err and err.count("\n") == 1
+    assert not (tmp_path / "no.gif").exists()
+    shutil.rmtree(out / "frames")
+    assert heaplets("movie", out, "-o", tmp_path / "no.gif") == 1
+    assert "no snapshots and no kept movie frames" in capsys.readouterr().err
+
+
 # ---------------------------------------------------------------- interruption
+@pytest.mark.ffmpeg
 def test_ctrl_c_writes_a_checkpoint_and_resume_gives_the_same_result(scene_file, tmp_path, capsys):
     scene = load_scene(scene_file)
     whole = start_run(scene, tmp_path / "whole")
@@ -214,6 +282,7 @@ def test_ctrl_c_writes_a_checkpoint_and_resume_gives_the_same_result(scene_file,
     assert "nothing to do" in capsys.readouterr().err
 
 
+@pytest.mark.ffmpeg
 def test_killed_run_resumes_from_its_last_snapshot(scene_file, tmp_path):
     scene = load_scene(scene_file)
     start_run(scene, tmp_path / "whole")
@@ -230,6 +299,7 @@ def test_killed_run_resumes_from_its_last_snapshot(scene_file, tmp_path):
     assert_same_run(tmp_path / "whole", tmp_path / "cut")
 
 
+@pytest.mark.ffmpeg
 def test_sigterm_to_the_command_then_resume(tmp_path):
     """A real `heaplets run` process gets SIGTERM part-way, exits with 128 + 15 after
     writing a checkpoint; `heaplets resume` then matches an uninterrupted run."""
