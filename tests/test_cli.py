@@ -348,3 +348,39 @@ def test_stop_rules_end_a_run_and_resume_goes_on(scene_file, tmp_path, capsys):
     assert "keeps the model it started with" in capsys.readouterr().err
     assert (tmp_path / "flat" / "scene.toml").read_text() == before
     assert json.loads((tmp_path / "flat" / "run.json").read_text())["status"] == "stopped"
+
+
+# ---------------------------------------------------------------- packaging
+DISTRIBUTION_OF = {"PIL": "pillow", "imageio_ffmpeg": "imageio-ffmpeg", "distributed": "dask", "dask": "dask"}
+
+
+def _third_party_imports() -> set[str]:
+    """The top-level modules outside the standard library that the package imports."""
+    import ast
+    found = set()
+    for path in (Path(cli.__file__).parent).rglob("*.py"):
+        for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+            if isinstance(node, ast.Import):
+                found.update(a.name.split(".")[0] for a in node.names)
+            elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+                found.add(node.module.split(".")[0])
+    return {m for m in found if m not in sys.stdlib_module_names and m not in ("taichi_heaplets", "__future__")}
+
+
+def test_the_declared_dependencies_are_what_the_package_imports():
+    import re
+
+    from taichi_heaplets.scene import tomllib
+    project = tomllib.loads((Path(__file__).parents[1] / "pyproject.toml").read_text())["project"]
+
+    def names(reqs):
+        return {re.match(r"[A-Za-z0-9_.-]+", r).group(0).lower().replace("_", "-") for r in reqs}
+    required = names(project["dependencies"])
+    extras = {k: names(v) for k, v in project["optional-dependencies"].items()}
+    imported = {DISTRIBUTION_OF.get(m, m).lower().replace("_", "-") for m in _third_party_imports()}
+    optional = set().union(*(extras[k] for k in ("bench", "dist", "parquet")))
+    assert imported - required - optional == set()              # nothing imported that is not declared
+    assert required - imported == set()                         # nothing declared that is never imported
+    assert extras["parquet"] == {"pyarrow"} and "pyarrow" in imported and "pillow" in required
+    assert "imageio" not in required and any(r.startswith("tomli") and "python_version < '3.11'" in r
+                                             for r in project["dependencies"])
