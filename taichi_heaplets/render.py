@@ -1,17 +1,26 @@
 """Frames from the height field: colour indices through a lookup table, no pyplot.
 
 A frame is a uint8 image of colour indices: 0..253 map the field through a colormap
-(``colormap_lut``), 254 and 255 are black and white for the tap counter. MP4 frames
-are ``lut[index]`` (RGB); GIF frames are palette images with the same table, so both
-show exactly the same colours. matplotlib (for the colormap tables), Pillow and
-imageio-ffmpeg are imported only when a frame or a movie is made.
+(``colormap_lut``), 254 and 255 are black and white for the tap counter and the colour
+bar. MP4 frames are ``lut[index]`` (RGB); GIF frames are palette images with the same
+table, so both show exactly the same colours. A ``style = "relief"`` frame is RGB: the
+colormap's colour of each site, lit by a hill shading of the heights (``hillshade``).
+matplotlib (for the colormap tables), Pillow and the ffmpeg of imageio-ffmpeg are used
+only when a frame or a movie is made; the figures (panel.png, metrics.png) are drawn
+in ``plots``.
 """
 from __future__ import annotations
 
+import contextlib
 import functools
 import logging
 import math
-from dataclasses import dataclass
+import os
+import subprocess
+import sys
+import tempfile
+from dataclasses import dataclass, replace
+from fractions import Fraction
 from pathlib import Path
 from typing import Iterable, Iterator
 
@@ -27,6 +36,10 @@ BLACK, WHITE = 254, 255   # palette entries of the tap counter
 AUTO_FRAME = 512          # "auto" scale: small lattices are enlarged to about this many pixels
 MAX_FRAME = 2048          # larger lattices are averaged down to at most this many pixels
 MOVIE_FORMATS = (".mp4", ".gif")
+SHADINGS = ("flat", "relief")
+COLORBAR_LABEL = "n (grains per site)"
+LIGHT_AZIMUTH = 315.0     # relief: the light comes from the upper left (north-west), in degrees
+LIGHT_ALTITUDE = 45.0     # ... at this angle above the horizon
 
 
 # ---------------------------------------------------------------- colours
@@ -75,6 +88,9 @@ class FrameStyle:
     scale        "auto" (enlarge small lattices to about 512 pixels) or an integer
                  pixel size of one site; lattices over 2048 sites are averaged down.
     replica      which replica of a batch is shown.
+    colorbar     draw a colour bar with its range (n, grains per site) at the right edge.
+    style        "flat" (the colormap alone) or "relief" (the colormap lit by a hill
+                 shading of the heights, light from the upper left: heaps look like heaps).
     """
 
     colormap: str = "viridis"
@@ -82,6 +98,8 @@ class FrameStyle:
     tap_counter: bool = True
     scale: str | int = "auto"
     replica: int = 0
+    colorbar: bool = False
+    style: str = "flat"
 
     def __post_init__(self):
         if not isinstance(self.colormap, str):
@@ -104,6 +122,17 @@ class FrameStyle:
         if self.scale != "auto":
             object.__setattr__(self, "scale", check_int("scale", self.scale, lo=1, hi=64))
         object.__setattr__(self, "replica", check_int("replica", self.replica, lo=0))
+        if not isinstance(self.colorbar, bool):
+            raise ValueError(f"colorbar = {self.colorbar!r} is not allowed; give true or false")
+        if self.style not in SHADINGS:
+            raise ValueError(f"style = {self.style!r} is not allowed; choose one of "
+                             + ", ".join(f'"{x}"' for x in SHADINGS))
+
+    @property
+    def needs_field(self) -> bool:
+        """True when a frame needs the field itself, not only its colour indices (relief
+        shading, or a colour bar labelled with the frame's range)."""
+        return self.style == "relief" or self.colorbar
 
     def check(self) -> None:
         """Check what needs the optional libraries (the colormap name)."""
@@ -111,7 +140,8 @@ class FrameStyle:
 
     def to_spec(self) -> dict:
         return {"colormap": self.colormap, "range": self.range if isinstance(self.range, str) else list(self.range),
-                "tap_counter": self.tap_counter, "scale": self.scale, "replica": self.replica}
+                "tap_counter": self.tap_counter, "scale": self.scale, "replica": self.replica,
+                "colorbar": self.colorbar, "style": self.style}
 
     @property
     def lut(self) -> np.ndarray:
@@ -143,25 +173,92 @@ def field_levels(field: np.ndarray, style: FrameStyle) -> np.ndarray:
     return color_indices(f, *color_range(f, style.range))
 
 
-def compose(levels: np.ndarray, k: int | None, style: FrameStyle, shape: tuple[int, int] | None = None
-            ) -> np.ndarray:
-    """Enlarge the colour indices, make the size even (for H.264) and draw the tap counter.
-    ``shape`` is the lattice's shape (for the scale); by default that of ``levels``."""
-    enlarge, _ = pixel_scale(shape or levels.shape, style.scale)
-    img = np.repeat(np.repeat(levels, enlarge, axis=0), enlarge, axis=1)
-    img = np.pad(img, ((0, img.shape[0] % 2), (0, img.shape[1] % 2)), mode="wrap")
+def frame_data(field: np.ndarray, style: FrameStyle) -> np.ndarray:
+    """What a movie keeps of one field until it is encoded (``compose`` makes the frame):
+    the colour indices (uint8) or, when the style needs the field itself (relief, colour
+    bar), the field averaged down to the frame's resolution (float32)."""
+    if not style.needs_field:
+        return field_levels(field, style)
+    _, shrink = pixel_scale(field.shape, style.scale)
+    return shrink_field(np.asarray(field, dtype=np.float64), shrink).astype(np.float32)
+
+
+def hillshade(field: np.ndarray, spacing: float = 1.0, azimuth: float = LIGHT_AZIMUTH,
+              altitude: float = LIGHT_ALTITUDE) -> np.ndarray:
+    """The lit fraction of a periodic height field, in [0, 1]: the cosine between the
+    surface normal and the direction of the light (``azimuth`` degrees clockwise from the
+    top of the image, ``altitude`` degrees above the horizon). Heights and ``spacing``
+    (the distance between sites) are in the same unit, so slopes are drawn at their true
+    angle; a flat surface gets sin(altitude)."""
+    h = np.asarray(field, dtype=np.float64)
+    east = (np.roll(h, -1, axis=1) - np.roll(h, 1, axis=1)) / (2 * spacing)     # dh/dx, x to the right
+    south = (np.roll(h, -1, axis=0) - np.roll(h, 1, axis=0)) / (2 * spacing)    # dh/dy, y downwards
+    az, alt = math.radians(azimuth), math.radians(altitude)
+    lx, ly, lz = math.cos(alt) * math.sin(az), -math.cos(alt) * math.cos(az), math.sin(alt)
+    lit = (-east * lx - south * ly + lz) / np.sqrt(1.0 + east ** 2 + south ** 2)
+    return np.clip(lit, 0.0, 1.0)
+
+
+def shade_rgb(rgb: np.ndarray, lit: np.ndarray, altitude: float = LIGHT_ALTITUDE) -> np.ndarray:
+    """Blend colours (..., 3) with the hill shading ``lit`` (...): slopes facing the light
+    are lightened towards white, slopes facing away darkened, flat ground keeps its colour."""
+    flat = math.sin(math.radians(altitude))
+    lit = np.asarray(lit, dtype=np.float64)[..., None]
+    c = rgb.astype(np.float64)
+    up = c + (255.0 - c) * (0.5 * np.clip((lit - flat) / (1.0 - flat), 0.0, 1.0))
+    down = c * (1.0 - 0.6 * np.clip((flat - lit) / flat, 0.0, 1.0))
+    return np.clip(np.round(np.where(lit >= flat, up, down)), 0, 255).astype(np.uint8)
+
+
+def compose(data: np.ndarray, k: int | None, style: FrameStyle, shape: tuple[int, int] | None = None,
+            vrange: tuple[float, float] | None = None) -> np.ndarray:
+    """Make the frame: enlarge, make the size even (for H.264), shade (relief), draw the
+    tap counter and the colour bar. ``data`` is what ``frame_data`` keeps: colour indices
+    (uint8) or the field (float). ``shape`` is the lattice's shape (for the scale); by
+    default that of ``data``. ``vrange`` overrides the style's colour range (a panel's
+    shared range). Returns colour indices (H, W), or RGB (H, W, 3) for relief."""
+    shape = shape or data.shape
+    enlarge, shrink = pixel_scale(shape, style.scale)
+    if data.dtype == np.uint8:
+        levels, lohi, lit = data, None, None          # colour indices: no field to label or shade
+    else:
+        lohi = vrange or color_range(data, style.range)
+        levels = color_indices(data, *lohi)
+        lit = hillshade(data, spacing=shrink) if style.style == "relief" else None
+
+    def big(a):
+        a = np.repeat(np.repeat(a, enlarge, axis=0), enlarge, axis=1)
+        return np.pad(a, ((0, a.shape[0] % 2), (0, a.shape[1] % 2)), mode="wrap")
+
+    img = big(levels)
+    lut = style.lut if lit is not None else None
+    if lit is not None:
+        img = shade_rgb(lut[img], big(lit))
     if style.tap_counter and k is not None:
-        draw_label(img, f"k = {k}")
+        if lut is None:
+            draw_label(img, f"k = {k}")
+        else:
+            draw_label(img, f"k = {k}", fg=lut[WHITE], bg=lut[BLACK])
+    if style.colorbar:
+        bar = colorbar_strip(img.shape[0], lohi)
+        img = np.concatenate([img, bar if lut is None else lut[bar]], axis=1)
     return np.ascontiguousarray(img)
 
 
-def frame(field: np.ndarray, k: int | None, style: FrameStyle) -> np.ndarray:
-    """The colour-index frame of a field (N, M) at tap k."""
-    return compose(field_levels(field, style), k, style, field.shape)
+def frame(field: np.ndarray, k: int | None, style: FrameStyle,
+          vrange: tuple[float, float] | None = None) -> np.ndarray:
+    """The frame of a field (N, M) at tap k: colour indices, or RGB for relief.
+    ``vrange`` overrides the style's colour range."""
+    data = frame_data(field, style)
+    if vrange is not None and data.dtype == np.uint8:
+        _, shrink = pixel_scale(field.shape, style.scale)
+        data = color_indices(shrink_field(np.asarray(field, dtype=np.float64), shrink), *vrange)
+    return compose(data, k, style, field.shape, vrange)
 
 
-def to_rgb(index_image: np.ndarray, lut: np.ndarray) -> np.ndarray:
-    return lut[index_image]
+def to_rgb(image: np.ndarray, lut: np.ndarray) -> np.ndarray:
+    """The RGB image of a frame: ``lut[index]`` for colour indices; RGB frames as they are."""
+    return image if image.ndim == 3 else lut[image]
 
 
 def panel(images: list[np.ndarray], gap: int = 8) -> np.ndarray:
@@ -175,7 +272,7 @@ def panel(images: list[np.ndarray], gap: int = 8) -> np.ndarray:
     return np.concatenate(parts, axis=1)
 
 
-# ---------------------------------------------------------------- the tap counter
+# ---------------------------------------------------------------- the tap counter and the colour bar
 _GLYPHS = {
     "0": ("01110", "10001", "10011", "10101", "11001", "10001", "01110"),
     "1": ("00100", "01100", "00100", "00100", "00100", "00100", "01110"),
@@ -188,28 +285,116 @@ _GLYPHS = {
     "8": ("01110", "10001", "10001", "01110", "10001", "10001", "01110"),
     "9": ("01110", "10001", "10001", "01111", "00001", "00010", "01100"),
     "k": ("10000", "10000", "10010", "10100", "11000", "10100", "10010"),
+    "n": ("00000", "00000", "10110", "11001", "10001", "10001", "10001"),
     "=": ("00000", "00000", "11111", "00000", "11111", "00000", "00000"),
+    "-": ("000", "000", "000", "111", "000", "000", "000"),
+    ".": ("00", "00", "00", "00", "00", "11", "11"),
     " ": ("000", "000", "000", "000", "000", "000", "000"),
 }
 
 
-def draw_label(img: np.ndarray, text: str, fg: int = WHITE, bg: int = BLACK) -> None:
+def text_scale(height: int) -> int:
+    """The pixel size of one glyph cell for a frame ``height`` pixels high (glyphs about 1/24 of it)."""
+    return max(1, height // (24 * 7))
+
+
+def text_width(text: str, s: int) -> int:
+    return (sum(len(_GLYPHS[ch][0]) + 1 for ch in text) - 1) * s if text else 0
+
+
+def draw_text(img: np.ndarray, text: str, y0: int, x0: int, s: int, fg) -> None:
+    """Draw ``text`` with its top-left corner at (y0, x0), glyph cells ``s`` pixels, in place."""
+    x = x0
+    for ch in text:
+        g = np.array([[c == "1" for c in row] for row in _GLYPHS[ch]])
+        cells = np.kron(g, np.ones((s, s), dtype=bool))
+        region = img[y0:y0 + cells.shape[0], x:x + cells.shape[1]]
+        region[cells[:region.shape[0], :region.shape[1]]] = fg
+        x += (g.shape[1] + 1) * s
+
+
+def draw_label(img: np.ndarray, text: str, fg=WHITE, bg=BLACK) -> None:
     """Draw ``text`` (digits, "k", "=", " ") in the top-left corner, on a dark box, in place.
-    The glyphs are 5x7 pixel cells enlarged to about 1/24 of the frame height."""
-    s = max(1, img.shape[0] // (24 * 7))
-    glyphs = [np.array([[c == "1" for c in row] for row in _GLYPHS[ch]]) for ch in text]
-    width = sum(g.shape[1] + 1 for g in glyphs) - 1
-    box_h, box_w = (7 + 2) * s, (width + 2) * s
+    The glyphs are 5x7 pixel cells enlarged to about 1/24 of the frame height. ``fg`` and
+    ``bg`` are colour indices, or RGB colours for an RGB frame."""
+    s = text_scale(img.shape[0])
+    box_h, box_w = (7 + 2) * s, text_width(text, s) + 2 * s
     y0 = x0 = s
     if y0 + box_h > img.shape[0] or x0 + box_w > img.shape[1]:
         return          # the frame is too small to hold it
     img[y0:y0 + box_h, x0:x0 + box_w] = bg
-    x = x0 + s
-    for g in glyphs:
-        big = np.kron(g, np.ones((s, s), dtype=bool))
-        region = img[y0 + s:y0 + s + big.shape[0], x:x + big.shape[1]]
-        region[big] = fg
-        x += (g.shape[1] + 1) * s
+    draw_text(img, text, y0 + s, x0 + s, s, fg)
+
+
+LABEL_CHARS = 6           # the colour bar's labels: at most this many characters ("-12.34", "0.0125")
+
+
+def nice_ticks(lo: float, hi: float, most: int = 6) -> tuple[list[float], int]:
+    """Round values within [lo, hi] for a colour bar: the multiples of a step of 1, 2, 2.5
+    or 5 times a power of ten, at most ``most`` of them; and the decimals their labels need."""
+    span = hi - lo
+    if not span > 0 or not math.isfinite(span):
+        return [lo], 0
+    for e in range(math.floor(math.log10(span)) - 2, math.floor(math.log10(span)) + 2):
+        for m in (1, 2, 2.5, 5):
+            step = m * 10.0 ** e
+            first, last = math.ceil(lo / step - 1e-9), math.floor(hi / step + 1e-9)
+            if last - first + 1 <= most:
+                digits = max(0, -e + (1 if m == 2.5 else 0))
+                return [i * step for i in range(first, last + 1)], digits
+    return [lo, hi], 0
+
+
+def tick_text(values, digits: int) -> list[str]:
+    """Labels of colour-bar ticks with ``digits`` decimals (fewer if one would be longer
+    than LABEL_CHARS characters); no "-0"."""
+    while True:
+        out = []
+        for v in values:
+            t = f"{v:.{digits}f}"
+            out.append(f"{0:.{digits}f}" if float(t) == 0 else t)
+        if digits == 0 or max(len(t) for t in out) <= LABEL_CHARS:
+            return out
+        digits -= 1
+
+
+def colorbar_strip(height: int, lohi: tuple[float, float] | None, ticks: int = 6) -> np.ndarray:
+    """A colour bar as colour indices (height, width), on white: the levels from the top
+    (hi) to the bottom (lo), framed in black, with at most ``ticks`` round values of the
+    range ``lohi`` marked and labelled (no labels when it is None) and "n" (grains per
+    site) above it. Its width
+    depends on ``height`` only, and is even."""
+    s = text_scale(height)
+    pad = max(2, height // 64)
+    top, bottom = pad + 9 * s + pad, pad + 4 * s          # room for "n" above and half a label below
+    bar_w = max(6, height // 24)
+    y0, y1 = top, height - bottom                          # rows of the bar
+    values: list[float] = []
+    labels: list[str] = []
+    if lohi is not None:
+        lo, hi = lohi
+        values, digits = nice_ticks(lo, hi, ticks)
+        labels = tick_text(values, digits)
+    label_w = text_width("0" * LABEL_CHARS, s)          # the same width whatever the range
+    width = pad + bar_w + 2 * s + s + label_w + pad
+    width += width % 2
+    strip = np.full((height, width), WHITE, dtype=np.uint8)
+    if y1 - y0 < 8:
+        return strip                                       # no room for a bar
+    x0, x1 = pad, pad + bar_w
+    rows = np.arange(y0, y1)
+    lv = np.round((y1 - 1 - rows) * ((NCOLORS - 1) / max(1, y1 - 1 - y0))).astype(np.uint8)
+    strip[y0:y1, x0:x1] = lv[:, None]
+    strip[y0 - 1, x0 - 1:x1 + 1] = BLACK
+    strip[y1, x0 - 1:x1 + 1] = BLACK
+    strip[y0 - 1:y1 + 1, x0 - 1] = BLACK
+    strip[y0 - 1:y1 + 1, x1] = BLACK
+    draw_text(strip, "n", pad, x0, s, BLACK)
+    for v, t in zip(values, labels):
+        y = round(y1 - 1 - (y1 - 1 - y0) * ((v - lo) / (hi - lo) if hi > lo else 0.5))
+        strip[y:y + max(1, s // 2), x1:x1 + 2 * s] = BLACK
+        draw_text(strip, t, max(0, y - (7 * s) // 2), x1 + 3 * s, s, BLACK)
+    return strip
 
 
 # ---------------------------------------------------------------- files
@@ -245,45 +430,90 @@ def check_movie_path(path) -> None:
 
 def write_movie(path, frames: Iterable[np.ndarray], lut: np.ndarray, fps: float = 10,
                 quality: float = 7) -> Path:
-    """Encode colour-index frames (same size, even width and height) as MP4 (H.264,
-    yuv420p, through imageio-ffmpeg) or GIF (palette frames, through Pillow), atomically.
-    Without an ffmpeg an MP4 falls back to a GIF next to it (with a warning). Returns
-    the path written."""
+    """Encode frames (colour indices, or RGB for relief; all of one even width and height)
+    as MP4 (H.264, yuv420p, through the ffmpeg of imageio-ffmpeg) or GIF (palette frames,
+    through Pillow). The movie is written under a temporary name next to ``path`` and
+    renamed onto ``path`` only once the encoder has finished without error, so a failed
+    encoding (a full disk, a killed ffmpeg) leaves no movie under its final name, and an
+    older movie there stays as it was. Without an ffmpeg an MP4 falls back to a GIF next
+    to it (with a warning). Returns the path written."""
     path = Path(path)
     check_movie_path(path)
     if path.suffix.lower() == ".mp4":
-        if ffmpeg_exe() is None:
+        exe = ffmpeg_exe()
+        if exe is None:
             gif = path.with_suffix(".gif")
             log.warning("no ffmpeg found (imageio-ffmpeg bundles one: pip install imageio-ffmpeg, or set "
                         "IMAGEIO_FFMPEG_EXE); writing %s instead of %s", gif, path)
             return write_movie(gif, frames, lut, fps, quality)
-        _write_mp4(path, iter(frames), lut, fps, quality)
+        _write_mp4(path, iter(frames), lut, fps, quality, exe)
     else:
         _write_gif(path, iter(frames), lut, fps)
     return path
 
 
-def _write_mp4(path: Path, frames: Iterator[np.ndarray], lut, fps, quality) -> None:
-    import imageio_ffmpeg
+class MovieError(OSError):
+    """A movie that could not be encoded (an OSError); the message names the file and says
+    what the encoder said."""
+
+    def __str__(self) -> str:
+        return str(self.args[0]) if self.args else ""
+
+
+def ffmpeg_command(exe: str, size: tuple[int, int], fps: float, quality: float, out) -> list[str]:
+    """The ffmpeg command that encodes raw RGB frames from stdin as H.264 (yuv420p):
+    the command of ``imageio_ffmpeg.write_frames`` for these settings, so movies are the
+    same bytes as before. ``quality`` 1..10 maps to the crf 51 * (1 - quality / 10)."""
+    crf = int((1 - quality / 10.0) * 51)
+    return [exe, "-y", "-f", "rawvideo", "-vcodec", "rawvideo", "-s", f"{size[0]:d}x{size[1]:d}",
+            "-pix_fmt", "rgb24", "-r", str(Fraction(fps).limit_denominator()), "-i", "-", "-an",
+            "-vcodec", "libx264", "-pix_fmt", "yuv420p", "-crf", str(crf), "-v", "error", str(out)]
+
+
+def _write_mp4(path: Path, frames: Iterator[np.ndarray], lut, fps, quality, exe: str) -> None:
     first = next(frames, None)
     if first is None:
         raise ValueError(f"{path}: no frames to write")
-    H, W = first.shape
+    H, W = first.shape[:2]
     if H % 2 or W % 2:
         raise ValueError(f"{path}: frame size {W}x{H} must be even for H.264 with yuv420p")
-    with atomic_path(path) as tmp:
-        writer = imageio_ffmpeg.write_frames(str(tmp), (W, H), fps=fps, codec="libx264", pix_fmt_in="rgb24",
-                                             pix_fmt_out="yuv420p", quality=quality, macro_block_size=2,
-                                             ffmpeg_log_level="error")
-        writer.send(None)
+    with atomic_path(path) as tmp, tempfile.TemporaryFile() as errors:
+        # ffmpeg in its own session: a Ctrl-C at the terminal reaches the run, which then
+        # stops ffmpeg itself; its messages go to a file (no pipe to fill up)
+        kw = {"creationflags": 0x00000200} if sys.platform.startswith("win") else {"start_new_session": True}
+        proc = subprocess.Popen(ffmpeg_command(exe, (W, H), fps, quality, tmp), stdin=subprocess.PIPE,
+                                stdout=subprocess.DEVNULL, stderr=errors, **kw)
         try:
-            writer.send(np.ascontiguousarray(lut[first]))
-            for img in frames:
-                if img.shape != (H, W):
-                    raise ValueError(f"{path}: frame size {img.shape[1]}x{img.shape[0]} differs from {W}x{H}")
-                writer.send(np.ascontiguousarray(lut[img]))
+            try:
+                proc.stdin.write(np.ascontiguousarray(to_rgb(first, lut)).tobytes())
+                for img in frames:
+                    if img.shape[:2] != (H, W):
+                        raise ValueError(f"{path}: frame size {img.shape[1]}x{img.shape[0]} differs from {W}x{H}")
+                    proc.stdin.write(np.ascontiguousarray(to_rgb(img, lut)).tobytes())
+                proc.stdin.close()
+            except (BrokenPipeError, ConnectionResetError):
+                pass                # ffmpeg stopped early: its exit status and message say why
+            rc = proc.wait()
+        except BaseException:
+            proc.kill()
+            proc.wait()
+            raise
         finally:
-            writer.close()
+            with contextlib.suppress(OSError):
+                proc.stdin.close()
+        if rc != 0:
+            errors.seek(0)
+            said = [ln.strip() for ln in errors.read().decode("utf-8", "replace").splitlines() if ln.strip()]
+            why = f"exit status {rc}" if rc > 0 else f"killed by signal {-rc}"
+            raise MovieError(f"{path}: ffmpeg failed ({why}" + (f": {said[-1]}" if said else "")
+                          + f"); the movie was not written (a full disk? {path.parent} needs room for it)")
+
+
+def _rgb_palette_image(img: np.ndarray):
+    """A palette image of an RGB frame (a relief frame in a GIF): Pillow's median cut, no dithering."""
+    from PIL import Image
+    return Image.fromarray(np.ascontiguousarray(img)).quantize(256, method=Image.Quantize.MEDIANCUT,
+                                                                  dither=Image.Dither.NONE)
 
 
 def _write_gif(path: Path, frames: Iterator[np.ndarray], lut, fps) -> None:
@@ -291,6 +521,9 @@ def _write_gif(path: Path, frames: Iterator[np.ndarray], lut, fps) -> None:
     palette = lut.reshape(-1).tolist()
     images = []
     for img in frames:
+        if img.ndim == 3:
+            images.append(_rgb_palette_image(img))
+            continue
         im = Image.fromarray(img)
         im.putpalette(palette)
         images.append(im)

@@ -283,12 +283,103 @@ def test_movie_recorder_keeps_frames_and_resumes(tmp_path):
 
 
 def test_stills_and_panel(tmp_path):
+    """Each still is the frame of its tap (its own range by default); panel.png is a figure
+    of all of them, redrawn from the fields kept in fields_dir."""
     sim = small_sim()
-    sim.run(3, [Stills(tmp_path, at(1, 3), render.FrameStyle(scale=4), panel=True)])
-    one = render.read_png(tmp_path / "k0000001.png")
-    panel = render.read_png(tmp_path / "panel.png")
-    assert one.shape == (64, 64, 3) and panel.shape == (64, 2 * 64 + 8, 3)
-    np.testing.assert_array_equal(panel[:, :64], one)
+    style = render.FrameStyle(scale=4)
+    stills = Stills(tmp_path / "stills", at(1, 3), style, panel=True, fields_dir=tmp_path / "fields")
+    sim.run(1, [stills])
+    one_field = sim.heights().copy()
+    sim.run(2, [stills])
+    one = render.read_png(tmp_path / "stills" / "k0000001.png")
+    assert one.shape == (64, 64, 3)
+    np.testing.assert_array_equal(one, render.to_rgb(render.frame(one_field, 1, style), style.lut))
+    assert sorted(p.name for p in (tmp_path / "fields").iterdir()) == ["k0000001.npy", "k0000003.npy"]
+    np.testing.assert_allclose(np.load(tmp_path / "fields" / "k0000001.npy"), one_field, rtol=1e-6)
+    panel = render.read_png(tmp_path / "stills" / "panel.png")
+    assert panel.shape[1] > 2 * 64 and panel.shape[0] > 64          # a figure: titles and a colour bar
+    again = Stills(tmp_path / "stills", at(1, 3), style, panel=True, fields_dir=tmp_path / "fields")
+    again.resume_at(1)          # a resume from k = 1 drops the still and the field of k = 3
+    assert [k for k, _ in again.stills()] == [1] and [k for k, _ in again.fields()] == [1]
+
+
+def _fake_ffmpeg(tmp_path, monkeypatch, script: str) -> None:
+    exe = tmp_path / "ffmpeg"
+    exe.write_text("#!/bin/sh\n" + script)
+    exe.chmod(0o755)
+    monkeypatch.setenv("IMAGEIO_FFMPEG_EXE", str(exe))
+    monkeypatch.setattr(render, "ffmpeg_exe", lambda: str(exe))
+
+
+@pytest.mark.parametrize("script, said", [
+    # a full disk: ffmpeg has written part of the file, then fails with a message
+    ('for last; do :; done\nhead -c 1000 > "$last"\necho "Error writing trailer: No space left on device" >&2\n'
+     'exit 1\n', "exit status 1: Error writing trailer: No space left on device"),
+    # killed while writing (e.g. a file-size limit)
+    ('for last; do :; done\nhead -c 1000 > "$last"\nkill -9 $$\n', "killed by signal 9"),
+])
+def test_failed_mp4_leaves_nothing_under_its_name(tmp_path, monkeypatch, script, said):
+    """The movie is renamed into place only when ffmpeg ends without error: a failed
+    encoding leaves no (corrupt) file under the final name, keeps an older movie there,
+    and says what ffmpeg said."""
+    style = render.FrameStyle(scale=2)
+    frames = [render.frame(np.random.default_rng(i).uniform(0, 5, (16, 16)), i, style) for i in range(40)]
+    _fake_ffmpeg(tmp_path, monkeypatch, script)
+    out = tmp_path / "movies" / "m.mp4"
+    with pytest.raises(OSError, match=f"m.mp4: ffmpeg failed \\({said}\\); the movie was not written"):
+        render.write_movie(out, frames, style.lut, fps=6)
+    assert list((tmp_path / "movies").iterdir()) == []
+    out.write_bytes(b"an older movie")
+    with pytest.raises(OSError):
+        render.write_movie(out, frames, style.lut, fps=6)
+    assert out.read_bytes() == b"an older movie" and sorted(p.name for p in out.parent.iterdir()) == ["m.mp4"]
+
+
+def test_movie_recorder_failure_leaves_no_movie(tmp_path, monkeypatch):
+    """A run whose movie cannot be encoded raises OSError and leaves no movie file; the
+    frames stay, so the movie can be encoded again."""
+    _fake_ffmpeg(tmp_path, monkeypatch, 'for last; do :; done\necho junk > "$last"\nexit 1\n')
+    sim = small_sim()
+    movie = Movie(tmp_path / "run" / "m.mp4", every(1), frames_dir=tmp_path / "run" / "frames")
+    with pytest.raises(OSError, match="ffmpeg failed"):
+        sim.run(3, [movie])
+    assert sorted(p.name for p in (tmp_path / "run").iterdir()) == ["frames"]
+    assert len(list((tmp_path / "run" / "frames").iterdir())) == 4
+
+
+def test_failed_gif_leaves_nothing_under_its_name(tmp_path, monkeypatch):
+    from PIL import Image
+    style = render.FrameStyle(scale=2)
+    frames = [render.frame(np.random.default_rng(i).uniform(0, 5, (16, 16)), i, style) for i in range(3)]
+    real = Image.Image.save
+
+    def full_disk(self, fp, *a, **kw):
+        real(self, fp, *a, **kw)         # the file is there, then the disk fills up
+        raise OSError(28, "No space left on device")
+    monkeypatch.setattr(Image.Image, "save", full_disk)
+    with pytest.raises(OSError, match="No space left on device"):
+        render.write_movie(tmp_path / "m.gif", frames, style.lut, fps=5)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_mp4_bytes_are_those_of_imageio_ffmpeg(tmp_path):
+    """The movie's ffmpeg command is the one imageio-ffmpeg builds for these settings: the
+    same bytes as a movie written through imageio_ffmpeg.write_frames."""
+    if render.ffmpeg_exe() is None:
+        pytest.skip("no ffmpeg")
+    import imageio_ffmpeg
+    style = render.FrameStyle()
+    frames = [render.frame(np.random.default_rng(i).uniform(0, 5, (12, 14)), i, style) for i in range(5)]
+    render.write_movie(tmp_path / "ours.mp4", frames, style.lut, fps=12, quality=7)
+    H, W = frames[0].shape
+    w = imageio_ffmpeg.write_frames(str(tmp_path / "theirs.mp4"), (W, H), fps=12.0, codec="libx264",
+                                    pix_fmt_in="rgb24", pix_fmt_out="yuv420p", quality=7.0, macro_block_size=2,
+                                    ffmpeg_log_level="error")
+    w.send(None)
+    for f in frames:
+        w.send(np.ascontiguousarray(style.lut[f]))
+    w.close()
+    assert (tmp_path / "ours.mp4").read_bytes() == (tmp_path / "theirs.mp4").read_bytes()
 
 
 # ---------------------------------------------------------------- files and progress

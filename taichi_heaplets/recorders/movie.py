@@ -1,12 +1,16 @@
-"""Movies and still images of the field.
+"""Movies, still images and the metrics figure of a run.
 
-``Movie`` keeps the colour indices of each scheduled tap (N x M bytes, under
-``frames_dir`` when given, so an interrupted run continues its movie exactly) and
-encodes them at the end of the run: MP4 (H.264, yuv420p) or GIF, by the file's suffix.
-``Stills`` writes one PNG per scheduled tap, and optionally all of them side by side.
+``Movie`` keeps the colour indices of each scheduled tap (N x M bytes; the field itself,
+as float32, for a relief style or a colour bar), under ``frames_dir`` when given, so an
+interrupted run continues its movie exactly, and encodes them at the end of the run:
+MP4 (H.264, yuv420p) or GIF, by the file's suffix. ``Stills`` writes one PNG per
+scheduled tap, and optionally ``panel.png``: all of them side by side on one colour
+range, with a colour bar. ``MetricsFigure`` draws ``metrics.png`` (V(k), l(k), the
+iterations per tap) at the end of each run.
 """
 from __future__ import annotations
 
+import logging
 import re
 from pathlib import Path
 
@@ -15,7 +19,11 @@ import numpy as np
 from .. import render
 from .base import Recorder, host_field
 from .files import write_npy
+from .metrics import Metrics
 from .schedule import Schedule
+
+log = logging.getLogger("taichi_heaplets")
+METRICS_FIGURE = "metrics.png"
 
 _FRAME = re.compile(r"^k(\d+)\.(npy|png)$")
 
@@ -35,7 +43,8 @@ class Movie(Recorder):
     """A movie of the field at scheduled taps.
 
     path        the movie file: ``.mp4`` (H.264, yuv420p, even frame size) or ``.gif``.
-    style       a render.FrameStyle (colormap, fixed or per-frame range, tap counter, scale).
+    style       a render.FrameStyle (colormap, fixed or per-frame range, tap counter, scale,
+                colour bar, flat or relief).
     fps         frames per second; quality: 1..10 (the H.264 quality of imageio-ffmpeg).
     frames_dir  where the frames are kept until the movie is encoded (None: in memory).
     """
@@ -60,14 +69,14 @@ class Movie(Recorder):
             self.frames_dir.mkdir(parents=True, exist_ok=True)
 
     def handle(self, sim, record) -> None:
-        levels = render.field_levels(host_field(sim, self.style.replica), self.style)
+        data = render.frame_data(host_field(sim, self.style.replica), self.style)
         if self.frames_dir is None:
-            self._memory.append((sim.k, levels))
+            self._memory.append((sim.k, data))
         else:
-            write_npy(self.frames_dir / f"k{sim.k:07d}.npy", levels)
+            write_npy(self.frames_dir / f"k{sim.k:07d}.npy", data)
 
     def frames(self) -> list[tuple[int, np.ndarray]]:
-        """(k, colour indices before enlarging) of every frame so far."""
+        """(k, ``render.frame_data``: colour indices or the field, before enlarging) of every frame so far."""
         if self.frames_dir is None:
             return list(self._memory)
         return [(k, np.load(p)) for k, p in _listed(self.frames_dir, "npy")]
@@ -93,41 +102,119 @@ class Movie(Recorder):
 class Stills(Recorder):
     """PNG images of the field at scheduled taps: ``directory/k0000012.png``.
 
-    panel   also write ``directory/panel.png``: every still side by side (like the
-            paper's figures), rewritten at the end of each run.
+    panel       also write ``directory/panel.png``: every still side by side (like the
+                paper's figures) on one colour range (the style's fixed range, or the
+                lowest to the highest n of all the stills) with a colour bar labelled
+                n (grains per site), rewritten at the end of each run.
+    fields_dir  where the panel's fields are kept (float32, at the stills' resolution)
+                until it is drawn (None: in memory, for this recorder's runs only).
     """
 
     def __init__(self, directory, schedule: Schedule, style: render.FrameStyle | None = None, *,
-                 panel: bool = False, start: bool = True):
+                 panel: bool = False, fields_dir=None, start: bool = True):
         super().__init__(schedule, start=start)
         self.directory = Path(directory)
         self.style = style or render.FrameStyle()
         self.panel = panel
+        self.fields_dir = Path(fields_dir) if fields_dir is not None else None
+        self._memory: dict[int, np.ndarray] = {}
+        self._lattice: tuple[int, int] | None = None
 
     def open(self, sim) -> None:
         self.style.check()
+        self._lattice = sim.lattice
         self.directory.mkdir(parents=True, exist_ok=True)
+        if self.panel and self.fields_dir is not None:
+            self.fields_dir.mkdir(parents=True, exist_ok=True)
 
     def handle(self, sim, record) -> None:
-        img = render.frame(host_field(sim, self.style.replica), sim.k, self.style)
+        field = host_field(sim, self.style.replica)
+        img = render.frame(field, sim.k, self.style)
         render.write_png(self.directory / f"k{sim.k:07d}.png", render.to_rgb(img, self.style.lut))
+        if self.panel:
+            _, shrink = render.pixel_scale(field.shape, self.style.scale)
+            kept = render.shrink_field(np.asarray(field, dtype=np.float64), shrink).astype(np.float32)
+            if self.fields_dir is None:
+                self._memory[sim.k] = kept
+            else:
+                write_npy(self.fields_dir / f"k{sim.k:07d}.npy", kept)
 
     def stills(self) -> list[tuple[int, Path]]:
         return _listed(self.directory, "png")
 
+    def fields(self) -> list[tuple[int, np.ndarray]]:
+        """(k, field at the stills' resolution) of every still of the panel so far."""
+        if self.fields_dir is None:
+            return sorted(self._memory.items())
+        return [(k, np.load(p)) for k, p in _listed(self.fields_dir, "npy")]
+
     def finalize(self, sim) -> None:
-        stills = self.stills()
-        if self.panel and stills:
-            render.write_png(self.directory / "panel.png", render.panel([render.read_png(p) for _, p in stills]))
+        if not self.panel:
+            return
+        fields = self.fields()
+        missing = sorted({k for k, _ in self.stills()} - {k for k, _ in fields})
+        if missing:
+            log.warning("%s: stills at k = %s have no field kept; panel.png leaves them out",
+                        self.directory, ", ".join(map(str, missing)))
+        if fields:
+            from .. import plots
+            plots.panel_figure(self.directory / "panel.png", fields, self.style, self._lattice or sim.lattice)
 
     def resume_at(self, k: int) -> None:
         super().resume_at(k)
-        for kk, p in self.stills():
+        for kk, p in self.stills() + (_listed(self.fields_dir, "npy") if self.fields_dir else []):
             if kk > k:
                 p.unlink()
 
     def outputs(self) -> list[str]:
         return [str(self.directory)]
+
+
+class MetricsFigure(Recorder):
+    """``metrics.png`` at the end of each run: V(k) and l(k) on log-log axes (with the
+    power-law fit of V, ``analysis``) and the relaxation's iterations per tap, drawn from
+    the metrics table ``table``.
+
+    keep_table  write that table too, every tap (for a run whose scene records no metrics);
+                otherwise another recorder (``Metrics``, listed first) writes it.
+    A figure that cannot be drawn is a warning, not a failed run.
+    """
+
+    def __init__(self, path, table, *, keep_table: bool = False, title: str | None = None, start: bool = True):
+        super().__init__(Schedule(every=1), start=start)
+        self.path = Path(path)
+        self.table = Path(table)
+        self.title = title
+        self._metrics = Metrics(self.table, start=start) if keep_table else None
+
+    def initialize(self, sim) -> None:
+        if self._metrics is not None:
+            self._metrics.initialize(sim)
+
+    def due(self, k: int) -> bool:
+        return self._metrics is not None and self._metrics.due(k)
+
+    def handle(self, sim, record) -> None:
+        self._metrics.handle(sim, record)
+
+    def finalize(self, sim) -> None:
+        if self._metrics is not None:
+            self._metrics.finalize(sim)
+        if not self.table.is_file():
+            return
+        try:
+            from .. import plots
+            plots.metrics_figure(self.table, self.path, title=self.title)
+        except Exception as e:      # the figure is a view of the table: the run stands without it
+            log.warning("%s was not drawn: %s: %s", self.path, type(e).__name__, e)
+
+    def resume_at(self, k: int) -> None:
+        super().resume_at(k)
+        if self._metrics is not None:
+            self._metrics.resume_at(k)
+
+    def outputs(self) -> list[str]:
+        return [str(self.path)]
 
 
 def movie_from_snapshots(run_dir, path, style: render.FrameStyle | None = None, *, fps: float = 10,

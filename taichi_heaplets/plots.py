@@ -1,0 +1,359 @@
+"""Figures of runs and sweeps (matplotlib, imported only when a figure is drawn).
+
+    panel_figure(path, fields, style, lattice)    panel.png: stills side by side, one colour range
+    metrics_figure(table, path)                   metrics.png: V(k), l(k) (log-log), iterations per tap
+    sweep_figure(sweep_dir, path)                 sweep.png: mean V(k) with bands per point, z vs a parameter
+    plot_folder(directory, output)                the figure of a run folder or a sweep folder
+
+Every figure is drawn on its own ``matplotlib.figure.Figure`` (no pyplot, so no display
+and no global state) and written atomically. The fits are those of ``analysis``
+(``fit_power_law`` for one curve, ``fit_ensemble`` over the runs or replicas of one
+model); the z of a sweep are those of its ``summary.csv``.
+"""
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from . import render
+from .recorders.files import atomic_path
+
+FIGURE_SUFFIXES = (".png", ".pdf", ".svg")
+RUN_FIGURE = "metrics.png"
+SWEEP_FIGURE = "sweep.png"
+DPI = 120
+
+
+def _figure(width: float, height: float, layout: str | None = None):
+    from matplotlib.figure import Figure
+    return Figure(figsize=(width, height), dpi=DPI, layout=layout)
+
+
+def _save(fig, path) -> Path:
+    path = Path(path)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=DPI, format=path.suffix.lstrip(".").lower() or "png")
+    return path
+
+
+# ---------------------------------------------------------------- panel.png
+def shared_range(fields: list[np.ndarray], style: render.FrameStyle) -> tuple[float, float]:
+    """The colour range of a panel: the style's fixed range, else the lowest to the highest
+    n over all its fields (widened by half a grain either way when they are all flat)."""
+    if not isinstance(style.range, str):
+        return style.range
+    lo = float(min(f.min() for f in fields))
+    hi = float(max(f.max() for f in fields))
+    return (lo, hi) if hi > lo else (lo - 0.5, hi + 0.5)
+
+
+def panel_figure(path, fields: list[tuple[int, np.ndarray]], style: render.FrameStyle,
+                 lattice: tuple[int, int]) -> Path:
+    """Write ``draw_panel`` to ``path``."""
+    return _save(draw_panel(fields, style, lattice), path)
+
+
+def panel_images(fields: list[tuple[int, np.ndarray]], style: render.FrameStyle, lattice: tuple[int, int]
+                 ) -> tuple[list[np.ndarray], tuple[float, float]]:
+    """The RGB images of a panel (as the stills, without tap counter and colour bar, on the
+    shared range) and that range."""
+    lo, hi = shared_range([f for _, f in fields], style)
+    plain = replace(style, tap_counter=False, colorbar=False)
+    return [render.to_rgb(render.compose(np.asarray(f, dtype=np.float64), None, plain, lattice, (lo, hi)),
+                          style.lut) for _, f in fields], (lo, hi)
+
+
+def draw_panel(fields: list[tuple[int, np.ndarray]], style: render.FrameStyle, lattice: tuple[int, int]):
+    """Stills (k, field at the stills' resolution) side by side, each titled k = ..., in
+    the style's colormap and shading on one shared colour range, with one colour bar
+    labelled n (grains per site). Returns the Figure."""
+    from matplotlib.cm import ScalarMappable
+    from matplotlib.colors import Normalize
+    images, (lo, hi) = panel_images(fields, style, lattice)
+    n = len(images)
+    h, w = images[0].shape[:2]
+    side = min(3.2, max(1.6, max(h, w) / DPI))
+    fig = _figure(side * n * w / max(h, w) + 1.2, side * h / max(h, w) + 0.5, layout="constrained")
+    axes = fig.subplots(1, n, squeeze=False)[0]
+    for ax, (k, _), img in zip(axes, fields, images):
+        ax.imshow(img, interpolation="nearest")
+        ax.set_title(f"k = {k}", fontsize=10)
+        ax.set_xticks([])
+        ax.set_yticks([])
+    bar = fig.colorbar(ScalarMappable(Normalize(lo, hi), style.colormap), ax=list(axes), shrink=0.9, aspect=15,
+                       pad=0.01)
+    bar.set_label(render.COLORBAR_LABEL)
+    return fig
+
+
+# ---------------------------------------------------------------- metrics.png
+def _read_toml(path: Path) -> dict[str, Any]:
+    try:
+        import tomllib
+    except ImportError:                 # Python 3.10
+        try:
+            import tomli as tomllib
+        except ImportError:
+            return {}
+    try:
+        return tomllib.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return {}
+
+
+def _one_model(scene_file: Path) -> bool:
+    """True when every replica of the run has the same model (its [model] has no lists)."""
+    model = _read_toml(scene_file).get("model", {})
+    return bool(model) and not any(isinstance(v, list) for v in model.values())
+
+
+def _fit(V: np.ndarray, k: np.ndarray, ensemble: bool):
+    from . import analysis
+    try:
+        return analysis.fit_ensemble(V, k) if ensemble else analysis.fit_power_law(V[0], k)
+    except ValueError:
+        return None
+
+
+def _fit_label(fit) -> str:
+    if fit.z_err is not None and math.isfinite(fit.z_err):
+        return f"fit: z = {fit.z:.3f} ± {fit.z_err:.2g} (k = {fit.k_range[0]:g}..{fit.k_range[1]:g})"
+    return f"fit: z = {fit.z:.3f} (k = {fit.k_range[0]:g}..{fit.k_range[1]:g})"
+
+
+def _draw_fit(ax, fit) -> None:
+    if fit is None or not fit.ok:
+        return
+    kk = np.geomspace(fit.k_range[0], fit.k_range[1], 50)
+    ax.plot(kk, fit.amplitude * kk ** fit.z, "k--", lw=1.5, label=_fit_label(fit))
+
+
+def metrics_figure(table, path, *, title: str | None = None, one_model: bool | None = None) -> Path:
+    """Write ``draw_metrics`` to ``path``."""
+    return _save(draw_metrics(table, title=title, one_model=one_model), path)
+
+
+def draw_metrics(table, *, title: str | None = None, one_model: bool | None = None):
+    """V(k) and l(k) on log-log axes and the iterations per tap, from a metrics table
+    (``metrics.csv``); returns the Figure. Replicas are drawn one line each; V is fitted with k^z (one curve;
+    for a batch of one model the ensemble, with its jackknife error bar, and its mean).
+    ``one_model`` says whether the replicas share a model (None: read from the
+    ``scene.toml`` next to the table, or one folder up)."""
+    from .recorders.metrics import read_metrics
+    table = Path(table)
+    m = read_metrics(table)
+    if "k" not in m or m["k"].size == 0:
+        raise ValueError(f"{table}: no rows to draw")
+    missing = [c for c in ("V", "l", "iterations") if c not in m]
+    if missing:
+        raise ValueError(f"{table}: no column {missing[0]!r}; a metrics table has k, V, l, iterations, ...")
+    rep = m.get("replica", np.zeros_like(m["k"]))
+    replicas = sorted(set(rep.tolist()))
+    curves = []
+    for r in replicas:
+        sel = rep == r
+        order = np.argsort(m["k"][sel], kind="stable")
+        curves.append({c: m[c][sel][order] for c in ("k", "V", "l", "iterations")})
+    if one_model is None:
+        scene = next((p for p in (table.parent / "scene.toml", table.parent.parent / "scene.toml") if p.is_file()),
+                     None)
+        one_model = len(replicas) == 1 or (scene is not None and _one_model(scene))
+    fig = _figure(13.5, 4.2)
+    ax_v, ax_l, ax_i = fig.subplots(1, 3)
+    many = len(curves) > 1
+    for i, c in enumerate(curves):
+        pos = c["k"] > 0
+        label = f"replica {replicas[i]}" if many and len(curves) <= 8 else None
+        kw = {"lw": 1.0, "alpha": 0.45} if many else {"lw": 1.6}
+        ax_v.plot(c["k"][pos], c["V"][pos], label=label if not one_model else None, **kw)
+        ax_l.plot(c["k"][pos], c["l"][pos], label=label, **kw)
+        ax_i.plot(c["k"][pos], c["iterations"][pos], label=label, **kw)
+    T = min(len(c["k"]) for c in curves)
+    k = curves[0]["k"][:T]
+    same_k = all(np.array_equal(c["k"][:T], k) for c in curves)
+    pos = k > 0
+    if same_k and pos.sum() >= 2:
+        V = np.stack([c["V"][:T] for c in curves])[:, pos]
+        if one_model:
+            if many:
+                ax_v.plot(k[pos], V.mean(axis=0), "C3", lw=2.0, label=f"mean of {len(curves)} replicas")
+                ax_l.plot(k[pos], np.stack([c["l"][:T] for c in curves])[:, pos].mean(axis=0), "C3", lw=2.0,
+                          label="mean")
+            _draw_fit(ax_v, _fit(V, k[pos], ensemble=many))
+        elif len(curves) <= 4:
+            for r, row in enumerate(V):
+                fit = _fit(row[None], k[pos], ensemble=False)
+                if fit is not None and fit.ok:
+                    kk = np.geomspace(*fit.k_range, 50)
+                    ax_v.plot(kk, fit.amplitude * kk ** fit.z, "--", color=f"C{r}", lw=1.2,
+                              label=f"replica {replicas[r]}: z = {fit.z:.3f} ± {fit.z_err:.2g}")
+    for ax, name in ((ax_v, "V = l³"), (ax_l, "l = Σn² / Σn")):
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.set_xlabel("taps k")
+        ax.set_ylabel(name)
+        ax.grid(True, which="both", alpha=0.25)
+    ax_v.set_title("heaplet volume V(k)")
+    ax_l.set_title("length l(k)")
+    ax_i.set_xscale("log")
+    ax_i.set_xlabel("taps k")
+    ax_i.set_ylabel("iterations")
+    ax_i.set_title("relaxation iterations per tap")
+    ax_i.grid(True, which="both", alpha=0.25)
+    for ax in (ax_v, ax_l, ax_i):
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(fontsize=8)
+    fig.suptitle(title or f"{table.parent.name}: {table.name}", fontsize=11)
+    fig.tight_layout()
+    return fig
+
+
+# ---------------------------------------------------------------- sweep.png
+def _value(v: Any) -> Any:
+    return v.item() if isinstance(v, np.generic) else v
+
+
+def _fmt(v: Any) -> str:
+    v = _value(v)
+    return f"{v:g}" if isinstance(v, float) else str(v)
+
+
+def sweep_figure(directory, path=None) -> Path:
+    """Write ``draw_sweep`` to ``path`` (default DIR/sweep.png)."""
+    return _save(draw_sweep(directory), path or Path(directory) / SWEEP_FIGURE)
+
+
+def draw_sweep(directory):
+    """The figure of a sweep folder: the mean V(k) of each parameter point with a band of
+    ± one standard deviation over its runs (log-log, from ``mean_curves.csv``), and the
+    exponent z ± its error bar against the varied parameter (from ``summary.csv``; one
+    series per value of a second varied parameter). Returns the Figure."""
+    from .sweep import CURVES, MANIFEST, SUMMARY, read_table
+    directory = Path(directory)
+    for name in (CURVES, SUMMARY):
+        if not (directory / name).is_file():
+            raise ValueError(f"{directory}: no {name}; run the sweep first (heaplets sweep SWEEP -o {directory})")
+    try:
+        manifest = json.loads((directory / MANIFEST).read_text(encoding="utf-8"))
+    except (OSError, ValueError) as e:
+        raise ValueError(f"{directory / MANIFEST}: not readable as a sweep manifest ({e})") from None
+    curves, summary = read_table(directory / CURVES), read_table(directory / SUMMARY)
+    if "point" not in summary or len(summary["point"]) == 0:
+        raise ValueError(f"{directory / SUMMARY}: no parameter points to draw")
+    columns = [c for c in manifest.get("columns", []) if c in summary]
+    varied = [c for c in columns if len({_value(v) for v in summary[c]}) > 1]
+    points = [int(p) for p in summary["point"]]
+
+    def label(i: int) -> str:
+        shown = varied or columns[:1]
+        return ", ".join(f"{c} = {_fmt(summary[c][i])}" for c in shown) if shown else f"point {points[i]}"
+
+    fig = _figure(12.5, 4.6)
+    ax_v, ax_z = fig.subplots(1, 2)
+    cp = np.asarray(curves.get("point", []), dtype=np.int64)
+    for i, p in enumerate(points):
+        sel = cp == p
+        if not sel.any():
+            continue
+        k = np.asarray(curves["k"][sel], dtype=np.float64)
+        Vm = np.asarray(curves["V_mean"][sel], dtype=np.float64)
+        Vs = np.asarray(curves["V_std"][sel], dtype=np.float64)
+        pos = (k > 0) & (Vm > 0)
+        color = f"C{i % 10}"
+        runs = int(np.asarray(curves["runs"][sel])[0]) if "runs" in curves else 0
+        ax_v.plot(k[pos], Vm[pos], color=color, lw=1.5, label=f"{label(i)} ({runs} run{'s' if runs != 1 else ''})")
+        low = np.maximum(Vm - Vs, Vm * 1e-3)
+        ax_v.fill_between(k[pos], low[pos], (Vm + Vs)[pos], color=color, alpha=0.2, lw=0)
+    ax_v.set_xscale("log")
+    ax_v.set_yscale("log")
+    ax_v.set_xlabel("taps k")
+    ax_v.set_ylabel("mean V = l³")
+    ax_v.set_title("mean V(k) per point (band: ± 1 sd over runs)")
+    ax_v.grid(True, which="both", alpha=0.25)
+    if len(points) <= 12:
+        ax_v.legend(fontsize=8)
+
+    z = np.array([np.nan if v is None or v == "" else float(v) for v in summary.get("z", [np.nan] * len(points))],
+                 dtype=np.float64)
+    ze = np.array([np.nan if v is None or v == "" else float(v) for v in summary.get("z_err", [np.nan] * len(points))],
+                  dtype=np.float64)
+    x_name = varied[0] if varied else None
+    xs = [_value(v) for v in summary[x_name]] if x_name else points
+    numeric = all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in xs)
+    if not numeric:                       # e.g. precision: one tick per value
+        names = list(dict.fromkeys(map(str, xs)))
+        ax_z.set_xticks(range(len(names)), names)
+        xs = [names.index(str(v)) for v in xs]
+    xs = np.asarray(xs, dtype=np.float64)
+    groups: dict[str, list[int]] = {}
+    for i in range(len(points)):
+        key = ", ".join(f"{c} = {_fmt(summary[c][i])}" for c in varied[1:])
+        groups.setdefault(key, []).append(i)
+    for g, (key, idx) in enumerate(groups.items()):
+        idx = [i for i in idx if math.isfinite(z[i])]
+        if not idx:
+            continue
+        order = sorted(idx, key=lambda i: xs[i])
+        err = np.where(np.isfinite(ze[order]), ze[order], 0.0)
+        ax_z.errorbar(xs[order], z[order], yerr=err, fmt="o-", color=f"C{g % 10}", capsize=3, ms=4,
+                      label=key or None)
+    unfitted = int((~np.isfinite(z)).sum())
+    ax_z.set_xlabel(x_name or "point")
+    ax_z.set_ylabel("z  (V ~ k^z)")
+    ax_z.set_title("exponent z ± error over runs" + (f" ({unfitted} point{'s' if unfitted != 1 else ''} not fitted)"
+                                                     if unfitted else ""))
+    ax_z.grid(True, alpha=0.25)
+    if len(groups) > 1 and ax_z.get_legend_handles_labels()[0]:
+        ax_z.legend(fontsize=8)
+    fig.suptitle(f"sweep {manifest.get('name', directory.name)}", fontsize=11)
+    fig.tight_layout()
+    return fig
+
+
+# ---------------------------------------------------------------- a folder
+def check_figure_path(path) -> None:
+    suffix = Path(path).suffix.lower()
+    if suffix not in FIGURE_SUFFIXES:
+        raise ValueError(f"figure file {str(path)!r}: the suffix {suffix or '(none)'!r} is not allowed; "
+                         f"choose one of {', '.join(FIGURE_SUFFIXES)}")
+
+
+def run_table(directory) -> Path | None:
+    """The metrics table of a run folder: metrics.csv, or the one kept for its figure."""
+    directory = Path(directory)
+    for p in (directory / "metrics.csv", directory / "frames" / "metrics.csv"):
+        if p.is_file():
+            return p
+    return None
+
+
+def plot_folder(directory, output=None) -> Path:
+    """Draw the figure of a run folder (metrics.png, from its metrics table) or of a sweep
+    folder (sweep.png); ``output`` (.png, .pdf, .svg) puts it elsewhere. Returns its path."""
+    directory = Path(directory)
+    if output is not None:
+        check_figure_path(output)
+    if not directory.is_dir():
+        raise ValueError(f"{directory}: no such folder; give a run folder (heaplets run) or a sweep folder "
+                         "(heaplets sweep)")
+    if (directory / "sweep.json").is_file():
+        return sweep_figure(directory, output)
+    table = run_table(directory)
+    if table is None:
+        if (directory / "run.json").is_file():
+            raise ValueError(f"{directory}: the run has no metrics table (metrics.csv): its scene records no "
+                             "metrics ([record.metrics]) and no movie or stills")
+        raise ValueError(f"{directory} is neither a run folder (run.json, metrics.csv) nor a sweep folder "
+                         "(sweep.json)")
+    title = None
+    try:
+        status = json.loads((directory / "run.json").read_text(encoding="utf-8"))
+        title = f"{status.get('scene', directory.name)}: k = {status.get('k', '?')} ({status.get('status', '?')})"
+    except (OSError, ValueError):
+        pass
+    return metrics_figure(table, output or directory / RUN_FIGURE, title=title)
