@@ -192,6 +192,12 @@ def test_movie_from_snapshots(scene_file, tmp_path, capsys):
         assert im.n_frames == 5 and im.size[0] % 2 == 0
     assert heaplets("movie", out, "-o", tmp_path / "again.mp4", "--colormap", "magma", "--fps", 4) == 0
     assert (tmp_path / "again.mp4").stat().st_size > 0
+    assert heaplets("movie", out, "-o", tmp_path / "relief.gif", "--style", "relief", "--colorbar") == 0
+    with Image.open(tmp_path / "relief.gif") as im, Image.open(tmp_path / "again.gif") as flat:
+        assert im.n_frames == 5 and im.size[0] > flat.size[0]          # the colour bar widens the frame
+    from taichi_heaplets import render
+    from taichi_heaplets.commands import movie
+    assert movie.SHADINGS == render.SHADINGS
     assert heaplets("movie", out, "-o", tmp_path / "bad.avi") == 1
     assert "'.avi' is not allowed" in capsys.readouterr().err
 
@@ -250,11 +256,12 @@ def test_movie_from_the_kept_frames_of_a_run_without_snapshots(tmp_path, capsys)
     from PIL import Image
     with Image.open(tmp_path / "gray.gif") as im:
         assert im.n_frames == 5 and im.info["duration"] == 50
-    for option in (["--range", 0, 9], ["--per-frame"], ["--replica", 0]):
+    for option in (["--range", 0, 9], ["--per-frame"], ["--replica", 0], ["--colorbar"], ["--style", "relief"]):
         assert heaplets("movie", out, "-o", tmp_path / "no.gif", *option) == 1
         err = capsys.readouterr().err
         assert err.startswith(f"heaplets: error: {out} has no snapshots, and its movie frames") and \
-            f"{option[0]} cannot apply to them" in err and err.count("\n") == 1
+            f"{option[0] if option[0] != '--style' else '--style relief'} cannot apply to them" in err and \
+            err.count("\n") == 1
     assert not (tmp_path / "no.gif").exists()
     shutil.rmtree(out / "frames")
     assert heaplets("movie", out, "-o", tmp_path / "no.gif") == 1

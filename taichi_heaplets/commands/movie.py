@@ -9,6 +9,7 @@ FPS_RANGE = (0.0, 120.0)            # (lo, hi]: as a scene's record.movie fps
 QUALITY_RANGE = (1.0, 10.0)         # [lo, hi]: imageio-ffmpeg's H.264 quality
 SCALE_RANGE = (1, 64)
 DEFAULT_FPS, DEFAULT_QUALITY = 10.0, 7.0
+SHADINGS = ("flat", "relief")       # render.SHADINGS (render is imported when the command runs)
 
 
 def add_parser(sub) -> argparse.ArgumentParser:
@@ -16,10 +17,11 @@ def add_parser(sub) -> argparse.ArgumentParser:
                        description="Encode the snapshots of a run folder as a movie: MP4 (H.264, yuv420p) "
                                    "or GIF, by the suffix of FILE. A run without snapshots that recorded a "
                                    "movie keeps its frames (frames/): the movie is then made from the frames "
-                                   "of the scene's first movie, whose colour range is fixed in them (--range "
-                                   "and --per-frame do not apply, nor --replica). The style, fps and quality "
-                                   "default to those of the scene's first movie; the options below override "
-                                   "them.")
+                                   "of the scene's first movie, which hold one replica (--replica does not "
+                                   "apply) and, unless that movie has a colour bar or relief, their colours "
+                                   "(--range, --per-frame, --colorbar and --style relief do not apply). The "
+                                   "style, fps and quality default to those of the scene's first movie; the "
+                                   "options below override them.")
     p.add_argument("run_dir", type=Path, metavar="RUN_DIR", help="the run folder")
     p.add_argument("-o", "--output", type=Path, required=True, metavar="FILE", help="the movie (.mp4 or .gif)")
     p.add_argument("--colormap", help="a matplotlib colormap name (e.g. viridis, magma, gray)")
@@ -41,6 +43,14 @@ def add_parser(sub) -> argparse.ArgumentParser:
     g.add_argument("--tap-counter", dest="tap_counter", action="store_true", default=None,
                    help="draw k = ... into each frame (default: as the scene's first movie, else on)")
     g.add_argument("--no-tap-counter", dest="tap_counter", action="store_false")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--colorbar", dest="colorbar", action="store_true", default=None,
+                   help="draw a colour bar of n (grains per site) at the right edge (default: as the scene's "
+                        "first movie, else off)")
+    g.add_argument("--no-colorbar", dest="colorbar", action="store_false")
+    p.add_argument("--style", choices=SHADINGS,
+                   help="flat (the colormap alone) or relief (hill-shaded heights) (default: the scene's first "
+                        "movie's, else flat)")
     p.set_defaults(func=main)
     return p
 
@@ -93,7 +103,8 @@ def main(args) -> int:
             style, fps, quality = o["style"], o["fps"], o["quality"]
             frames_dir = run_dir / FRAMES / o["file"].replace(".", "_")
     changes = {"colormap": args.colormap, "tap_counter": args.tap_counter, "scale": args.scale,
-               "replica": args.replica, "range": tuple(args.range) if args.range else None}
+               "replica": args.replica, "range": tuple(args.range) if args.range else None,
+               "colorbar": args.colorbar, "style": args.style}
     if args.per_frame:
         changes["range"] = "per_frame"
     style = replace(style, **{k: v for k, v in changes.items() if v is not None})
@@ -112,7 +123,8 @@ def main(args) -> int:
                          "needs [record.snapshots] or a [[record.movie]])")
     from .. import render
     fixed = frames[0][1].dtype == "uint8"        # colour indices: the colour range is in the frames
-    given = {"--range": args.range is not None, "--per-frame": args.per_frame, "--replica": args.replica is not None}
+    given = {"--range": args.range is not None, "--per-frame": args.per_frame, "--replica": args.replica is not None,
+             "--colorbar": bool(args.colorbar), "--style relief": args.style == "relief"}
     refused = [name for name, on in given.items() if on and (fixed or name == "--replica")]
     if refused:
         raise ValueError(f"{run_dir} has no snapshots, and its movie frames ({frames_dir}) are already "
