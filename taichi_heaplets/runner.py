@@ -2,23 +2,39 @@
 
     RUN_DIR/
       scene.toml       the scene as run (every default filled in, overrides applied)
-      run.json         status (running, completed, stopped, interrupted), tap k, backend, times
+      run.json         status (running, completed, stopped, interrupted, failed), reason, tap k,
+                       backend, times; a failure's error
       run.log          the log of every segment of the run (a start, each resume)
       metrics.csv      the metrics table (when the scene records metrics)
       snapshots/       k0000012.npz: field, k, scene, random state (they are checkpoints)
-      checkpoint.npz   the state at the end of the last segment (same format)
+      checkpoint.npz   the state at the end of the last segment, and every
+                       ``run.checkpoint_every`` seconds (default 60) while it runs (same format)
       frames/          the movies' frames (colour indices), from which the movies are encoded
       stills/          PNG stills (and panel.png)
       movie.mp4 ...    the movies
 
 Ctrl-C or SIGTERM lets the current tap finish, then writes ``checkpoint.npz`` and the
 other files and returns with status "interrupted"; a second signal aborts at once.
-``resume_run`` continues from the newest checkpoint or snapshot and gives the same
-result as a run that was never interrupted. Every file but the log is written
-atomically (a temporary file, then rename).
+``resume_run`` continues from the newest readable checkpoint or snapshot (a damaged one
+is named and passed over; with none readable it refuses and changes nothing) and gives
+the same result as a run that was never interrupted. Every file but the log is written
+atomically (a temporary file, then rename); a resume removes the temporary files that a
+killed run left.
+
+Before a folder is made or touched, ``start_run`` and ``resume_run`` check what can be
+checked: TI_ARCH and the arch (Taichi is started), the memory the scene needs against
+the memory available (``taichi_heaplets.memory``; ``allow_large`` overrides), and the
+mass of the initial state. While a run goes on, its process holds an exclusive lock
+(``flock``) on the folder, so a second run or resume of it is refused at once.
+
+A run that fails records status "failed" with a reason ("disk_full", "os_error" or
+"error") and the error; an OSError (a full disk, a folder that cannot be written) is
+raised as a RunError that names the file and says how to continue
+(``heaplets resume RUN_DIR``).
 """
 from __future__ import annotations
 
+import errno
 import json
 import logging
 import os
@@ -34,11 +50,13 @@ from typing import Any, Iterable
 import numpy as np
 
 from . import __version__
+from . import memory as _memory
 from .recorders import Metrics, Movie, Progress, Snapshots, Stills
-from .recorders.files import write_text
-from .recorders.snapshots import checkpoint_tap, list_snapshots, read_checkpoint, write_checkpoint
+from .recorders.files import remove_stray_temporaries, write_text
+from .recorders.snapshots import (CheckpointError, TimedCheckpoints, list_snapshots, read_checkpoint,
+                                  write_checkpoint)
 from .scene import Scene, SceneError, load_scene
-from .simulation import Guard, Simulation
+from .simulation import MAX_MASS, Guard, Simulation
 
 log = logging.getLogger("taichi_heaplets")
 
@@ -206,35 +224,137 @@ def build_recorders(scene: Scene, directory: Path, *, extra: Any = None, resume_
 
 
 def read_status(directory) -> dict[str, Any]:
+    """The run.json of a run folder; RunError naming the file when it is missing or damaged."""
     path = Path(directory) / STATUS_FILE
     if not path.is_file():
         raise RunError(f"{directory} is not a run folder (no {STATUS_FILE})")
-    return json.loads(path.read_text(encoding="utf-8"))
+    try:
+        status = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, ValueError) as e:
+        raise RunError(f"{path}: not a readable run status ({getattr(e, 'strerror', None) or e}); "
+                       "replace the run with `heaplets run --force`") from None
+    if not isinstance(status, dict):
+        raise RunError(f"{path}: not a readable run status (a JSON object was expected, got "
+                       f"{type(status).__name__}); replace the run with `heaplets run --force`")
+    return status
+
+
+@dataclass
+class Checkpoint:
+    """The newest readable checkpoint or snapshot of a run folder, as read."""
+
+    k: int
+    path: Path
+    data: tuple[dict[str, Any], str, dict]       # read_checkpoint's (state, scene text, extra)
+    damaged: list[str]                           # the newer files that could not be read, and why
+
+
+def find_checkpoint(directory) -> Checkpoint | None:
+    """The newest readable checkpoint.npz or snapshot of a run folder (checkpoint.npz
+    first at equal k), read in full; None when there is none. Damaged files are passed
+    over and listed; RunError when there are files and none of them can be read."""
+    directory = Path(directory)
+    damaged: list[str] = []
+    found: list[tuple[int, bool, Path, Any]] = [(k, False, p, None) for k, p in list_snapshots(directory / SNAPSHOTS)]
+    path = directory / CHECKPOINT
+    if path.is_file():
+        try:
+            data = read_checkpoint(path)
+            found.append((data[0]["k"], True, path, data))
+        except CheckpointError as e:
+            damaged.append(str(e))
+    for k, _, path, data in sorted(found, key=lambda f: (f[0], f[1]), reverse=True):
+        try:
+            data = data or read_checkpoint(path)
+            if data[0]["k"] != k:
+                raise CheckpointError(f"{path}: not a readable checkpoint (it holds tap k = {data[0]['k']}, "
+                                      f"its name says {k})")
+        except CheckpointError as e:
+            damaged.append(str(e))
+            continue
+        return Checkpoint(k, path, data, damaged)
+    if damaged:
+        raise RunError(f"{directory}: no readable checkpoint or snapshot to resume from: {'; '.join(damaged)}; "
+                       f"the run folder is left as it was (start it again with `heaplets run --force`)")
+    return None
 
 
 def latest_checkpoint(directory) -> tuple[int, Path] | None:
-    """(k, path) of the newest checkpoint.npz or snapshot in a run folder, or None."""
-    directory = Path(directory)
-    found = list_snapshots(directory / SNAPSHOTS)
-    if (directory / CHECKPOINT).is_file():
-        found.append((checkpoint_tap(directory / CHECKPOINT), directory / CHECKPOINT))
-    return max(found, key=lambda kp: (kp[0], kp[1].name == CHECKPOINT)) if found else None
+    """(k, path) of the newest readable checkpoint.npz or snapshot in a run folder, or None
+    (see ``find_checkpoint``)."""
+    found = find_checkpoint(directory)
+    return (found.k, found.path) if found else None
 
 
-def _pid_alive(pid: int) -> bool:
+@contextmanager
+def folder_lock(directory: Path):
+    """Hold an exclusive ``flock`` on the run folder itself (no lock file) while the
+    block runs; RunError at once when another process holds it. The lock goes with the
+    process, however it ends."""
+    import fcntl
+    fd = os.open(directory, os.O_RDONLY | getattr(os, "O_DIRECTORY", 0))
     try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            who = ""
+            try:
+                status = read_status(directory)
+                if status.get("pid"):
+                    who = f" (pid {status['pid']} on {status.get('host', '?')})"
+            except RunError:
+                pass
+            raise RunError(f"{directory} is in use by another heaplets process{who}; wait for it to end, "
+                           f"or stop it (Ctrl-C or kill) and then `heaplets resume {directory}`") from None
+        except OSError as e:     # a file system without locks: go on unguarded
+            log.warning("%s: cannot lock the run folder (%s); make sure no other process runs it",
+                        directory, e.strerror)
+        yield
+    finally:
+        os.close(fd)
 
 
-def _check_not_running(directory: Path, status: dict) -> None:
-    if status.get("status") == "running" and status.get("host") == socket.gethostname() \
-            and status.get("pid") not in (None, os.getpid()) and _pid_alive(int(status["pid"])):
-        raise RunError(f"{directory} is in use by a running process (pid {status['pid']})")
+def preflight(scene: Scene, *, allow_large: bool = False, initial: bool = True):
+    """Everything that can refuse a scene before its run folder is touched: TI_ARCH, the
+    arch (Taichi is started as the scene asks), the memory (``allow_large`` skips that
+    check), and, when ``initial``, the mass of the initial state. Returns the Backend."""
+    be = scene.init_backend()
+    try:
+        _memory.check(scene, be, allow_large)
+    except _memory.MemoryRefused as e:
+        raise RunError(str(e)) from None
+    if initial:
+        _check_initial_mass(scene)
+    return be
+
+
+def _check_initial_mass(scene: Scene) -> None:
+    """The initial state's grains per replica against what the fixed-point scatter holds."""
+    N, M = scene.shape
+    kind = scene.initial["kind"]
+    if kind == "random":
+        mass = 2.5 * N * M         # uniform in [0, 5]: the mean, within a part in sqrt(N M)
+    else:
+        a = scene.initial_heights()
+        mass = float(np.asarray(a, dtype=np.float64).sum(axis=(-2, -1)).max())
+    if mass > MAX_MASS:
+        where = f"[initial] path = {scene.initial['path']!r} holds" if kind == "file" else \
+            f"[initial] kind = {kind!r} gives" if kind != "random" else \
+            f"[lattice] size = {N} x {M}: the random initial state (mean 2.5 per site) holds about"
+        raise SceneError(f"{scene.source}: {where} {mass:.4g} grains in one replica; allowed: at most "
+                         f"{MAX_MASS:.4g} (2**30, the range of the exact fixed-point scatter)")
+
+
+def _disk_full(e: BaseException) -> bool:
+    seen = set()
+    while e is not None and id(e) not in seen:
+        seen.add(id(e))
+        if isinstance(e, OSError) and e.errno in (errno.ENOSPC, getattr(errno, "EDQUOT", errno.ENOSPC)):
+            return True
+        if "No space left on device" in str(e):
+            return True
+        e = e.__cause__ or e.__context__
+    return False
 
 
 class _Segment:
@@ -247,6 +367,7 @@ class _Segment:
         self.t0 = time.monotonic()
         self.status: dict[str, Any] = {}
         self.rewrite_scene = False      # a resume with changes writes scene.toml once the checkpoint fits
+        self.sim: Simulation | None = None
 
     # ------------------------------------------------------------ files
     def write_status(self, **changes) -> None:
@@ -275,7 +396,7 @@ class _Segment:
             handler.close()
 
     # ------------------------------------------------------------ running
-    def execute(self, resume_from: Path | None) -> RunResult:
+    def execute(self, resume_from: Checkpoint | None) -> RunResult:
         before = dict(self.status)
         try:
             return self._execute(resume_from)
@@ -287,10 +408,29 @@ class _Segment:
             self.write_status(status="interrupted", reason="aborted")
             raise
         except Exception as e:
-            self.write_status(status="failed", error=f"{type(e).__name__}: {e}")
+            self._failed(e)
             raise
 
-    def _execute(self, resume_from: Path | None) -> RunResult:
+    def _failed(self, e: Exception) -> None:
+        """Record a failure in run.json (best effort: the disk may be full); an OSError
+        becomes a RunError that names the file and says how to continue."""
+        full = _disk_full(e)
+        reason = "disk_full" if full else ("os_error" if isinstance(e, OSError) else "error")
+        k = self.sim.k if self.sim is not None else self.status.get("k", 0)
+        unwritten = ""
+        try:
+            self.write_status(status="failed", reason=reason, error=f"{type(e).__name__}: {e}", failed_at_k=k)
+        except OSError as e2:
+            unwritten = f" ({STATUS_FILE} could not be updated: {e2.strerror or e2})"
+        log.error("failed at tap k = %d: %s: %s%s", k, type(e).__name__, e, unwritten)
+        if full or isinstance(e, OSError):
+            what = "no space left on device" if full else (getattr(e, "strerror", None) or str(e))
+            where = f" while writing {e.filename}" if getattr(e, "filename", None) else ""
+            fix = "free some space" if full else "fix that"
+            raise RunError(f"{self.directory}: {what}{where}; the run stopped at tap k = {k}{unwritten}; {fix}, "
+                           f"then continue it with `heaplets resume {self.directory}`") from e
+
+    def _execute(self, resume_from: Checkpoint | None) -> RunResult:
         scene = self.scene
         interrupt = Interrupt()
         rules: list[Any] = [interrupt]
@@ -301,8 +441,12 @@ class _Segment:
         stops = StopRules(rules)
         with self.logging_to_file(), interrupt.installed():
             be = scene.init_backend()
+            self.status.pop("error", None)
+            self.status.pop("failed_at_k", None)
             self.write_status(backend={"arch": be.arch, "precision": be.precision, "threads": be.threads},
-                              pid=os.getpid(), host=socket.gethostname(), status="running")
+                              pid=os.getpid(), host=socket.gethostname(), status="running", reason=None)
+            log.info("backend: arch=%s (asked %s), precision=%s, threads=%s%s", be.arch, scene.arch, be.precision,
+                     be.threads or "all", f"; arch 'auto' runs on the CPU: {be.fallback}" if be.fallback else "")
             if resume_from is None:
                 log.info("scene %s: %d x %d, %s replicas, A = %s, seed %d; building the initial state (%s)",
                          scene.name, *scene.shape, scene.replicas or 1,
@@ -311,9 +455,13 @@ class _Segment:
                 sim = scene.build_simulation()
                 resume_k = None
             else:
+                for why in resume_from.damaged:
+                    log.info("passed over: %s", why)
                 sim = self._restore(resume_from, stops)
                 resume_k = sim.k
-                log.info("resuming scene %s at tap k = %d from %s", scene.name, sim.k, resume_from.name)
+                log.info("resuming scene %s at tap k = %d from %s", scene.name, sim.k,
+                         resume_from.path.relative_to(self.directory))
+            self.sim = sim
             if self.rewrite_scene:
                 write_text(self.directory / SCENE_FILE, scene.to_toml())
             k_start = sim.k
@@ -324,6 +472,10 @@ class _Segment:
                                  time.monotonic() - self.t0, [], interrupt.signum)
             recorders = build_recorders(scene, self.directory, extra=lambda: {"stops": stops.state()},
                                         resume_k=resume_k, extra_recorders=self.extra_recorders)
+            recorders.append(TimedCheckpoints(     # last: every other recorder has its tap on disk first
+                self.directory / CHECKPOINT, scene.checkpoint_every, scene=scene.to_toml(),
+                extra=lambda: {"stops": stops.state()},
+                before_write=[r.flush for r in recorders if isinstance(r, Metrics)]))
             target = scene.taps if scene.taps is not None else FOREVER
             progress = Progress(scene.taps, initial=sim.k, enabled=self.progress, desc=scene.name)
             sim.run(max(0, target - sim.k), recorders, progress=progress, guard=Guard(enabled=scene.guard),
@@ -340,12 +492,16 @@ class _Segment:
             return RunResult(self.directory, status, reason, sim.k, sim.k - k_start, seconds, outputs,
                              interrupt.signum)
 
-    def _restore(self, path: Path, stops: StopRules):
-        state, _, extra = read_checkpoint(path)
+    def _restore(self, found: Checkpoint, stops: StopRules):
+        path = found.path
+        state, _, extra = found.data
         if state.get("precision", self.scene.precision) != self.scene.precision:
             raise RunError(f"{path}: the checkpoint is in {state['precision']}, the scene asks for "
                            f"{self.scene.precision}; a run continues in its own precision")
-        sim = Simulation.from_state(state)
+        try:
+            sim = Simulation.from_state(state)
+        except ValueError as e:
+            raise RunError(f"{path}: not a readable checkpoint ({e})") from None
         if tuple(sim.models) != tuple(self.scene.models) or sim.lattice != self.scene.shape:
             raise RunError(f"{path}: the checkpoint's lattice or model differs from {SCENE_FILE}; "
                            "a resumed run keeps the model it started with")
@@ -353,52 +509,73 @@ class _Segment:
         return sim
 
 
+def _occupied(directory: Path, force: bool) -> bool:
+    """Whether ``directory`` holds an earlier run to replace (RunError unless ``force``)."""
+    if directory.exists() and not directory.is_dir():
+        raise RunError(f"{directory} exists and is not a folder; choose another output folder")
+    if not directory.exists() or not any(directory.iterdir()):
+        return False
+    if not (directory / STATUS_FILE).is_file():
+        raise RunError(f"{directory} exists and is not a run folder; choose another output folder")
+    if not force:
+        status = read_status(directory)
+        raise RunError(f"{directory} already holds a run ({status.get('status')} at k = {status.get('k', 0)}); "
+                       f"choose another output folder, replace it with --force, or continue it with "
+                       f"`heaplets resume {directory}`")
+    return True
+
+
 def start_run(scene: Scene, directory, *, force: bool = False, progress: bool | None = None,
-              extra_recorders: Iterable[Any] = ()) -> RunResult:
-    """Run a scene into a new run folder. ``force`` replaces an earlier run there."""
+              extra_recorders: Iterable[Any] = (), allow_large: bool = False) -> RunResult:
+    """Run a scene into a new run folder. ``force`` replaces an earlier run there;
+    ``allow_large`` runs a scene that needs more memory than is available."""
     directory = Path(directory)
-    if directory.exists() and any(directory.iterdir()):
-        if not (directory / STATUS_FILE).is_file():
-            raise RunError(f"{directory} exists and is not a run folder; choose another output folder")
-        if not force:
-            status = read_status(directory)
-            raise RunError(f"{directory} already holds a run ({status.get('status')} at k = {status.get('k', 0)}); "
-                           f"choose another output folder, replace it with --force, or continue it with "
-                           f"`heaplets resume {directory}`")
-        _check_not_running(directory, read_status(directory))
-        import shutil
-        shutil.rmtree(directory)
+    _occupied(directory, force)
+    preflight(scene, allow_large=allow_large)
     directory.mkdir(parents=True, exist_ok=True)
-    write_text(directory / SCENE_FILE, scene.to_toml())
-    segment = _Segment(scene, directory, progress, extra_recorders)
-    segment.write_status(version=__version__, scene=scene.name, status="starting", k=0, taps=scene.taps)
-    return segment.execute(None)
+    with folder_lock(directory):
+        if _occupied(directory, force):         # again, now that no other process can start here
+            import shutil
+            for p in list(directory.iterdir()):
+                shutil.rmtree(p) if p.is_dir() and not p.is_symlink() else p.unlink()
+        write_text(directory / SCENE_FILE, scene.to_toml())
+        segment = _Segment(scene, directory, progress, extra_recorders)
+        segment.write_status(version=__version__, scene=scene.name, status="starting", k=0, taps=scene.taps)
+        return segment.execute(None)
 
 
 def resume_run(directory, *, taps: int | None = None, overrides: dict[str, Any] | None = None,
-               progress: bool | None = None, extra_recorders: Iterable[Any] = ()) -> RunResult | None:
-    """Continue a run folder from its newest checkpoint (or from the start when it has none).
-    ``taps`` sets a new total; ``overrides`` may change how it runs (e.g. backend.arch), not
-    the model. Returns None when there is nothing left to do."""
+               progress: bool | None = None, extra_recorders: Iterable[Any] = (),
+               allow_large: bool = False) -> RunResult | None:
+    """Continue a run folder from its newest readable checkpoint (or from the start when it
+    has none). ``taps`` sets a new total; ``overrides`` may change how it runs (e.g.
+    backend.arch), not the model; ``allow_large`` as for ``start_run``. Returns None when
+    there is nothing left to do."""
     directory = Path(directory)
-    status = read_status(directory)
-    _check_not_running(directory, status)
-    changes = dict(overrides or {})
-    if taps is not None:
-        changes["run.taps"] = taps
-    try:
-        scene = load_scene(directory / SCENE_FILE, changes)
-    except SceneError as e:
-        raise RunError(str(e)) from None
-    latest = latest_checkpoint(directory)
-    k = latest[0] if latest else 0
-    done = status.get("status") == "completed" or (status.get("status") == "stopped"
-                                                     and status.get("reason") == "saturation")
-    if (scene.taps is not None and k >= scene.taps) or (done and taps is None):
-        log.warning("%s: nothing to do: the run is %s at k = %d%s", directory, status.get("status"), k,
-                    "" if taps is not None else "; give --taps to continue further")
-        return None
-    segment = _Segment(scene, directory, progress, extra_recorders)
-    segment.status = status
-    segment.rewrite_scene = bool(changes)
-    return segment.execute(latest[1] if latest else None)
+    read_status(directory)
+    with folder_lock(directory):
+        status = read_status(directory)
+        changes = dict(overrides or {})
+        if taps is not None:
+            changes["run.taps"] = taps
+        try:
+            scene = load_scene(directory / SCENE_FILE, changes)
+        except SceneError as e:
+            raise RunError(str(e)) from None
+        latest = find_checkpoint(directory)
+        k = latest.k if latest else 0
+        done = status.get("status") == "completed" or (status.get("status") == "stopped"
+                                                         and status.get("reason") == "saturation")
+        if (scene.taps is not None and k >= scene.taps) or (done and taps is None):
+            log.warning("%s: nothing to do: the run is %s at k = %d%s", directory, status.get("status"), k,
+                        "" if taps is not None else "; give --taps to continue further")
+            return None
+        preflight(scene, allow_large=allow_large, initial=latest is None)
+        for why in (latest.damaged if latest else []):
+            log.warning("%s; resuming from %s instead", why, latest.path.relative_to(directory))
+        for p in remove_stray_temporaries(directory):
+            log.info("removed %s, left by an interrupted write", p.relative_to(directory))
+        segment = _Segment(scene, directory, progress, extra_recorders)
+        segment.status = status
+        segment.rewrite_scene = bool(changes)
+        return segment.execute(latest)

@@ -289,6 +289,7 @@ class Scene:
     initial: dict[str, Any]
     recorders: tuple[RecorderSpec, ...]
     source: str = "<scene>"
+    checkpoint_every: float = 60.0      # [run] checkpoint_every: seconds of wall time between checkpoints
 
     # ------------------------------------------------------------ derived
     @property
@@ -366,6 +367,8 @@ class Scene:
         if self.saturation is not None:
             run["saturation"] = dict(self.saturation)
         run.update(guard=self.guard, progress=self.progress)
+        if self.checkpoint_every != 60.0:
+            run["checkpoint_every"] = self.checkpoint_every
         record: dict[str, Any] = {}
         for r in self.recorders:
             spec = r.to_spec()
@@ -562,10 +565,11 @@ def parse_scene(raw: dict[str, Any], source: str = "<scene>", base: Path | None 
     seed = run.get("seed", 0, lambda n, v: check_int(n, v, lo=0, hi=2 ** 32 - 1 - (replicas or 1)))
     taps = run.get("taps", None, lambda n, v: check_int(n, v, lo=0))
     wall_time = run.get("wall_time", None, _positive)
+    checkpoint_every = run.get("checkpoint_every", 60.0, _positive)
     saturation = _saturation(run.table("saturation")) if run.has("saturation") else None
     guard = run.get("guard", True, _bool)
     progress = run.get("progress", "auto", _progress)
-    run.done(("seed", "taps", "wall_time", "saturation", "guard", "progress"))
+    run.done(("seed", "taps", "wall_time", "saturation", "guard", "progress", "checkpoint_every"))
     if taps is None and wall_time is None and saturation is None:
         run.fail("needs a length: taps = K, wall_time = seconds, or saturation = {measure, window, tolerance}")
 
@@ -576,7 +580,7 @@ def parse_scene(raw: dict[str, Any], source: str = "<scene>", base: Path | None 
     return Scene(name=name, description=description, shape=shape, replicas=replicas, models=models,
                  solver=solver, arch=arch, precision=precision, threads=threads, seed=seed, taps=taps,
                  wall_time=wall_time, saturation=saturation, guard=guard, progress=progress,
-                 initial=initial, recorders=recorders, source=source)
+                 initial=initial, recorders=recorders, source=source, checkpoint_every=checkpoint_every)
 
 
 def load_scene(path, overrides: dict[str, Any] | None = None, *, warn: bool = True) -> Scene:

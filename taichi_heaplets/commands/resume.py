@@ -5,6 +5,7 @@ import argparse
 from pathlib import Path
 
 from . import ARCH_CHOICES, add_progress_flags, progress_choice, report
+from .run import add_allow_large_flag
 
 
 def add_parser(sub) -> argparse.ArgumentParser:
@@ -18,6 +19,7 @@ def add_parser(sub) -> argparse.ArgumentParser:
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="change how the run goes on, e.g. --set run.wall_time=3600 (the model and the "
                         "lattice stay those of the run)")
+    add_allow_large_flag(p)
     add_progress_flags(p)
     p.set_defaults(func=main)
     return p
@@ -31,4 +33,5 @@ def main(args) -> int:
         overrides["backend.arch"] = args.arch
     if args.threads is not None:
         overrides["backend.threads"] = args.threads
-    return report(resume_run(args.run_dir, taps=args.taps, overrides=overrides, progress=progress_choice(args)))
+    return report(resume_run(args.run_dir, taps=args.taps, overrides=overrides, progress=progress_choice(args),
+                             allow_large=args.allow_large))

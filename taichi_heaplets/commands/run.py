@@ -25,9 +25,18 @@ def add_parser(sub) -> argparse.ArgumentParser:
                    help="override any scene key, e.g. --set lattice.size=64 --set model.tapping_intensity=6 "
                         "(the value is read as TOML; repeat for more)")
     p.add_argument("--force", action="store_true", help="replace an earlier run in the output folder")
+    add_allow_large_flag(p)
     add_progress_flags(p)
     p.set_defaults(func=main)
     return p
+
+
+def add_allow_large_flag(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--allow-large", action="store_true",
+                   help="run even when the scene needs more memory than is available (before any folder is "
+                        "made, the memory of the lattice's fields and the host's working copies is estimated "
+                        "and held against MemAvailable, and on a CUDA GPU against its free memory; a scene "
+                        "that does not fit is refused, naming both figures)")
 
 
 def overrides_of(args) -> dict:
@@ -47,4 +56,5 @@ def main(args) -> int:
     from ..scene import load_scene
     scene = load_scene(args.scene, overrides_of(args))
     out = args.output or Path("runs") / scene.name
-    return report(start_run(scene, out, force=args.force, progress=progress_choice(args)))
+    return report(start_run(scene, out, force=args.force, progress=progress_choice(args),
+                            allow_large=args.allow_large))

@@ -1,10 +1,14 @@
 """Atomic file writes: every output goes to a temporary file in the same folder and is
 renamed into place once complete, so an interrupted or killed run never leaves a
-half-written file behind (at worst a stray ``.*.tmp*`` file, removed on the next write)."""
+half-written file behind (at worst a stray ``.*.tmp*`` file: ``remove_stray_temporaries``
+deletes those of a run folder when the run is resumed). An OSError raised while writing
+names the file it was writing (``OSError.filename``), so that "[Errno 28] No space
+left on device" says where."""
 from __future__ import annotations
 
 import contextlib
 import os
+import re
 from pathlib import Path
 from typing import Iterator
 
@@ -21,10 +25,27 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
         with open(tmp, "rb") as f:
             os.fsync(f.fileno())
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as e:
         with contextlib.suppress(FileNotFoundError):
             tmp.unlink()
+        if isinstance(e, OSError) and e.filename is None:
+            e.filename = str(path)
         raise
+
+
+TEMPORARY = re.compile(r"^\..+\.tmp\d*(\.[^.]+)?$")     # what atomic_path writes first
+
+
+def remove_stray_temporaries(directory: str | os.PathLike) -> list[Path]:
+    """Delete the temporary files that atomic writes killed part-way left in ``directory``
+    and below (call only while no process writes there). Returns those removed."""
+    removed = []
+    for p in sorted(Path(directory).rglob(".*")):
+        if p.is_file() and TEMPORARY.match(p.name):
+            with contextlib.suppress(FileNotFoundError):
+                p.unlink()
+                removed.append(p)
+    return removed
 
 
 def write_text(path: str | os.PathLike, text: str) -> None:

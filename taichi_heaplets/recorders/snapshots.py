@@ -5,11 +5,19 @@ Each file holds ``heights`` (R, N, M), ``k``, ``seeds``, the rest of
 random state. The random numbers are a counter-based hash of (seed, tap, site, grain),
 so the seeds and k are the whole random state: a run continued from a snapshot draws
 exactly the numbers the uninterrupted run would have drawn.
+
+``read_checkpoint`` reads every entry in full (the zip's CRC checks each one), so a
+truncated, empty or altered file raises ``CheckpointError`` naming it.
+``TimedCheckpoints`` writes ``checkpoint.npz`` every so many seconds of wall time, so
+that a killed run loses at most that much work.
 """
 from __future__ import annotations
 
 import json
 import re
+import time
+import zipfile
+import zlib
 from pathlib import Path
 from typing import Any, Callable, Iterable
 
@@ -17,7 +25,7 @@ import numpy as np
 
 from .base import Recorder, host_state
 from .files import write_npz
-from .schedule import Schedule
+from .schedule import Schedule, every
 
 RNG = "counter-based: hash(seed, tap k, site, grain); the seeds and k are the whole random state"
 _NAME = re.compile(r"^k(\d+)\.npz$")
@@ -37,23 +45,55 @@ def write_checkpoint(path, state: dict[str, Any], scene: str = "", extra: dict |
               extra_json=np.array(json.dumps(extra or {})))
 
 
+class CheckpointError(ValueError):
+    """A snapshot or checkpoint that cannot be read (truncated, empty, altered); names the file."""
+
+
+_DAMAGE = (zipfile.BadZipFile, zlib.error, EOFError, OSError, ValueError, KeyError, TypeError)
+REQUIRED = ("heights", "seeds", "k", "state_json")
+
+
+def _damaged(path, e: BaseException) -> CheckpointError:
+    why = str(e) or type(e).__name__
+    if isinstance(e, KeyError):
+        why = f"no entry {e}"
+    elif isinstance(e, OSError) and e.strerror:
+        why = e.strerror
+    if Path(path).is_file() and Path(path).stat().st_size == 0:
+        why = "the file is empty"
+    return CheckpointError(f"{path}: not a readable checkpoint ({why})")
+
+
 def read_checkpoint(path) -> tuple[dict[str, Any], str, dict]:
-    """Read a snapshot or checkpoint: (state for ``Simulation.from_state``, scene text, extra)."""
-    with np.load(path, allow_pickle=False) as f:
-        meta = json.loads(str(f["state_json"]))
-        reserved = {"k", "state_json", "scene", "rng", "extra_json"}
-        state = {key: f[key] for key in f.files if key not in reserved}
-        state.update(meta)
-        state["k"] = int(f["k"])
-        scene = str(f["scene"]) if "scene" in f.files else ""
-        extra = json.loads(str(f["extra_json"])) if "extra_json" in f.files else {}
+    """Read a snapshot or checkpoint: (state for ``Simulation.from_state``, scene text, extra).
+    Raises CheckpointError, naming the file, when it is damaged."""
+    try:
+        with np.load(path, allow_pickle=False) as f:
+            missing = [key for key in REQUIRED if key not in f.files]
+            if missing:
+                raise ValueError(f"no entry {', '.join(map(repr, missing))}")
+            meta = json.loads(str(f["state_json"]))
+            reserved = {"k", "state_json", "scene", "rng", "extra_json"}
+            state = {key: f[key] for key in f.files if key not in reserved}
+            state.update(meta)
+            state["k"] = int(f["k"])
+            scene = str(f["scene"]) if "scene" in f.files else ""
+            extra = json.loads(str(f["extra_json"])) if "extra_json" in f.files else {}
+    except _DAMAGE as e:
+        raise _damaged(path, e) from None
+    if not isinstance(meta, dict) or not isinstance(extra, dict) or np.ndim(state["heights"]) != 3:
+        raise CheckpointError(f"{path}: not a readable checkpoint (entries of the wrong kind)")
     return state, scene, extra
 
 
 def checkpoint_tap(path) -> int:
-    """The tap k of a snapshot or checkpoint (reads only that entry)."""
-    with np.load(path, allow_pickle=False) as f:
-        return int(f["k"])
+    """The tap k of a snapshot or checkpoint (reads only that entry; CheckpointError when
+    it cannot be read)."""
+    try:
+        with np.load(path, allow_pickle=False) as f:
+            return int(f["k"])
+    except _DAMAGE as e:
+        raise _damaged(path, e) from None
 
 
 def list_snapshots(directory) -> list[tuple[int, Path]]:
@@ -107,3 +147,38 @@ class Snapshots(Recorder):
 
     def outputs(self) -> list[str]:
         return [str(self.directory)]
+
+
+class TimedCheckpoints(Recorder):
+    """Write the state to ``path`` (``checkpoint.npz``) at the end of the first tap after
+    each ``seconds`` of wall time, so that a run killed without warning (``kill -9``,
+    a power cut) continues from there. Takes ``scene``, ``extra``, ``before_write`` and
+    ``compress`` as Snapshots does; ``clock`` is the time source (``time.monotonic``).
+    """
+
+    def __init__(self, path, seconds: float, *, scene: str = "", compress: bool = True,
+                 extra: Callable[[], dict] | None = None, before_write: Iterable[Callable[[], None]] = (),
+                 clock: Callable[[], float] = time.monotonic):
+        super().__init__(every(1), start=False)
+        if not seconds > 0:
+            raise ValueError(f"checkpoint_every = {seconds!r} is out of range; allowed: seconds > 0")
+        self.path = Path(path)
+        self.seconds = float(seconds)
+        self.scene, self.compress, self.extra = scene, compress, extra
+        self.before_write = list(before_write)
+        self.clock = clock
+        self.last = clock()
+        self.count = 0
+
+    def open(self, sim) -> None:
+        self.last = self.clock()
+
+    def due(self, k: int) -> bool:
+        return self.clock() - self.last >= self.seconds
+
+    def handle(self, sim, record) -> None:
+        for hook in self.before_write:
+            hook()
+        write_checkpoint(self.path, host_state(sim), self.scene, self.extra() if self.extra else None, self.compress)
+        self.count += 1
+        self.last = self.clock()

@@ -1,0 +1,149 @@
+"""What a scene needs in memory, estimated before anything is allocated.
+
+``estimate(scene, backend)`` gives the bytes of the device fields (the Taichi ndarrays a
+``Simulation`` allocates, counted exactly from their types and shapes) and the host's
+peak working memory (NumPy copies: the initial state is drawn in float64, every tap a
+recorder is due on copies the field, checkpoints compress it, movies and stills colour
+and enlarge it), from per-site figures measured as the peak resident memory of runs of
+1024 x 1024 and 2048 x 2048 lattices (metrics only: 14 B/site in f32, 22 B/site in f64
+beyond the fields; with a movie: 40 and 33; the constants below round these up).
+
+On a CPU the device fields live in host memory too, so both figures together are held
+against the memory available (``MemAvailable`` of /proc/meminfo). On a CUDA GPU the
+device figure is held against the memory the driver reports free on the device (its
+total when no context can be asked) and the host figure against ``MemAvailable``. On
+other GPUs the device figure is not checked (no way to ask).
+
+``check(scene, backend)`` raises ``MemoryRefused`` with both figures when a scene does
+not fit; ``heaplets run --allow-large`` (``start_run(..., allow_large=True)``) runs it
+anyway.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+HOST_BYTES_PER_SITE = 24        # NumPy working copies of any run (measured 14 f32, 22 f64)
+PICTURE_BYTES_PER_SITE = 24     # more for movies and stills (measured 26 f32, 11 f64)
+HOST_BASE = 64 * 2 ** 20        # more kernels compiled, buffers of the writers (35 MB measured at 16 x 16)
+
+
+class MemoryRefused(RuntimeError):
+    """A scene needs more memory than this machine has available."""
+
+
+@dataclass(frozen=True)
+class Estimate:
+    device: int          # bytes of the Taichi fields
+    host: int            # bytes of the host's working memory (beyond the device fields on a CPU)
+    on_cpu: bool         # the device fields are in host memory
+    pictures: bool = False   # movies or stills are drawn
+
+    @property
+    def total_host(self) -> int:
+        """Host memory needed: the working memory, and the fields when they are on the CPU."""
+        return self.host + (self.device if self.on_cpu else 0)
+
+
+def gib(n: float) -> str:
+    return f"{n / 2 ** 30:.3g} GiB" if n >= 2 ** 30 else f"{n / 2 ** 20:.3g} MiB"
+
+
+def device_bytes(shape: tuple[int, int], replicas: int, precision: str, model, lanes: int) -> int:
+    """Bytes of the ndarrays of a ``Simulation`` of ``replicas`` lattices ``shape`` (the
+    fields of ``Simulation._allocate`` and its relaxation buffers)."""
+    N, M = shape
+    sites = replicas * N * M
+    real = 8 if precision == "f64" else 4
+    per_site = 2 * real + 8                      # the field, its second buffer, the scatter's i64 accumulator
+    if model.screening > 0:
+        per_site += real                         # n_T
+        if model.peak_rule == "nearest":
+            per_site += 1 + 4 + real             # peak marks, column gaps (index and height)
+        elif model.peak_rule == "ascent":
+            per_site += 4 + 4                    # two pointer fields
+    if lanes:
+        per_site += 2 * real                     # the relaxation's lifted copies
+    if precision == "f32":
+        per_site += 2 * real                     # the relaxation's rounding remainders
+    from .kernels.reductions import NCOLS
+    per_row = NCOLS * 8                          # row partial sums of the measures
+    return sites * per_site + replicas * N * per_row + replicas * 256
+
+
+def estimate(scene, backend) -> Estimate:
+    """The memory ``scene`` needs on ``backend`` (a ``backend.Backend``)."""
+    from .simulation import _lanes
+    R = scene.replicas or 1
+    N, M = scene.shape
+    lanes = _lanes(backend, N)
+    device = device_bytes(scene.shape, R, scene.precision, scene.models[0], lanes)
+    pictures = bool(scene.recorders_of("movie") or scene.recorders_of("stills"))
+    per_site = HOST_BYTES_PER_SITE + (PICTURE_BYTES_PER_SITE if pictures else 0)
+    return Estimate(device=device, host=HOST_BASE + per_site * R * N * M, on_cpu=not backend.is_gpu,
+                    pictures=pictures)
+
+
+def available_host() -> int | None:
+    """MemAvailable of /proc/meminfo in bytes (None where there is none)."""
+    try:
+        with open("/proc/meminfo", encoding="ascii") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        return None
+    return None
+
+
+def available_device(backend) -> tuple[int | None, str]:
+    """(bytes the GPU can still give, where the figure comes from); (None, why) when it
+    cannot be asked."""
+    if not backend.is_gpu:
+        return available_host(), "MemAvailable"
+    if backend.arch != "cuda":
+        return None, f"no memory query on {backend.arch}"
+    try:
+        import ctypes
+        lib = ctypes.CDLL("libcuda.so.1")
+        free, total = ctypes.c_size_t(0), ctypes.c_size_t(0)
+        ctx = ctypes.c_void_p(0)
+        if lib.cuCtxGetCurrent(ctypes.byref(ctx)) == 0 and ctx.value and \
+                lib.cuMemGetInfo_v2(ctypes.byref(free), ctypes.byref(total)) == 0:
+            return int(free.value), "free on the CUDA device"
+        dev = ctypes.c_int(0)
+        if lib.cuInit(0) == 0 and lib.cuDeviceGet(ctypes.byref(dev), 0) == 0 and \
+                lib.cuDeviceTotalMem_v2(ctypes.byref(total), dev) == 0:
+            return int(total.value), "total of the CUDA device"
+    except (OSError, AttributeError):
+        pass
+    return None, "the CUDA driver gave no figure"
+
+
+def check(scene, backend, allow_large: bool = False) -> Estimate:
+    """Raise MemoryRefused when ``scene`` needs more memory than is available (unless
+    ``allow_large``); return the estimate."""
+    est = estimate(scene, backend)
+    if allow_large:
+        return est
+    N, M = scene.shape
+    what = f"lattice.size = {N} x {M}" + (f" x {scene.replicas} replicas" if scene.replicas else "") + \
+        f" ({scene.precision}" + (", with movies or stills" if est.pictures else "") + ")"
+    fix = ("use a smaller lattice.size (or fewer replicas), or give --allow-large to run anyway")
+    host_free = available_host()
+    if est.on_cpu:
+        if host_free is not None and est.total_host > host_free:
+            raise MemoryRefused(
+                f"{scene.source}: {what} needs about {gib(est.device)} of device memory (the fields, on the "
+                f"CPU: host memory) and {gib(est.host)} of host working memory, {gib(est.total_host)} in "
+                f"all; this machine has {gib(host_free)} available (MemAvailable); {fix}")
+        return est
+    dev_free, source = available_device(backend)
+    too_much_device = dev_free is not None and est.device > dev_free
+    too_much_host = host_free is not None and est.host > host_free
+    if too_much_device or too_much_host:
+        raise MemoryRefused(
+            f"{scene.source}: {what} needs about {gib(est.device)} of device memory ({backend.arch}: "
+            f"{gib(dev_free) if dev_free is not None else 'unknown'} available, {source}) and "
+            f"{gib(est.host)} of host memory ({gib(host_free) if host_free is not None else 'unknown'} "
+            f"available, MemAvailable); {fix}")
+    return est
