@@ -3,6 +3,7 @@
     heaplets run SCENE [-o DIR] [--arch ARCH] [--taps N] [--set KEY=VALUE ...]
     heaplets resume RUN_DIR [--taps N]
     heaplets movie RUN_DIR -o FILE
+    heaplets plot DIR [-o FILE]
     heaplets info
 
 Subcommands are listed in ``COMMANDS`` as (name, module); each module has
@@ -21,6 +22,7 @@ COMMANDS: list[tuple[str, str]] = [
     ("run", "taichi_heaplets.commands.run"),
     ("resume", "taichi_heaplets.commands.resume"),
     ("movie", "taichi_heaplets.commands.movie"),
+    ("plot", "taichi_heaplets.commands.plot"),
     ("info", "taichi_heaplets.commands.info"),
     ("sweep", "taichi_heaplets.sweep"),
     ("bench", "taichi_heaplets.bench"),

@@ -11,6 +11,7 @@
                        ``run.checkpoint_every`` seconds (default 60) while it runs (same format)
       frames/          the movies' frames (colour indices), from which the movies are encoded
       stills/          PNG stills (and panel.png)
+      metrics.png      V(k), l(k) and the iterations per tap (when the scene records movies or stills)
       movie.mp4 ...    the movies
 
 Ctrl-C or SIGTERM lets the current tap finish, then writes ``checkpoint.npz`` and the
@@ -53,6 +54,7 @@ from . import __version__
 from . import memory as _memory
 from .recorders import Metrics, Movie, Progress, Snapshots, Stills
 from .recorders.files import remove_stray_temporaries, write_text
+from .recorders.movie import METRICS_FIGURE, MetricsFigure
 from .recorders.snapshots import (CheckpointError, TimedCheckpoints, list_snapshots, read_checkpoint,
                                   write_checkpoint)
 from .scene import Scene, SceneError, load_scene
@@ -211,7 +213,12 @@ def build_recorders(scene: Scene, directory: Path, *, extra: Any = None, resume_
                           frames_dir=directory / FRAMES / o["file"].replace(".", "_"), start=start))
     for r in scene.recorders_of("stills"):
         recs.append(Stills(directory / r.options["folder"], r.schedule, r.options["style"],
-                           panel=r.options["panel"], start=start))
+                           panel=r.options["panel"], fields_dir=directory / FRAMES / "stills" / r.options["folder"],
+                           start=start))
+    if scene.recorders_of("movie") or scene.recorders_of("stills"):     # metrics.png, from metrics.csv
+        table = directory / METRICS if metrics else directory / FRAMES / METRICS
+        recs.append(MetricsFigure(directory / METRICS_FIGURE, table, keep_table=not metrics, title=scene.name,
+                                  start=start))
     recs += list(extra_recorders)
     for r in scene.recorders_of("snapshots"):
         recs.append(Snapshots(directory / SNAPSHOTS, r.schedule, scene=text, compress=r.options["compress"],
