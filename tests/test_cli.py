@@ -154,7 +154,7 @@ def test_run_writes_one_folder(scene_file, tmp_path, capsys):
     assert "completed at tap k = 6" in capsys.readouterr().out
     names = {p.name for p in out.iterdir()}
     assert names == {"scene.toml", "run.json", "run.log", "metrics.csv", "snapshots", "checkpoint.npz", "frames",
-                     "tiny.mp4", "tiny.gif", "stills"}
+                     "tiny.mp4", "tiny.gif", "stills", "metrics.png"}
     as_run = load_scene(out / "scene.toml")
     assert as_run.taps == 6 and as_run.recorders_of("stills")[0].schedule.at == (3, 6)
     status = json.loads((out / "run.json").read_text())
