@@ -96,6 +96,12 @@ def test_fig1_quick(out):
     with np.load(out / "data" / "fig1_fields.npz") as z:
         # both intensities start from the same initial state
         assert np.array_equal(z["fig1_ridges_A6_figures_k0"], z["fig1_heaplets_A16.8_figures_k0"])
+
+
+@pytest.mark.ffmpeg
+def test_fig1_quick_writes_its_movies(out):
+    if not (out / "data" / "fig1_metrics.csv").is_file():
+        assert quick("fig1", out) == 0
     for name in ("fig1_ridges_A6", "fig1_heaplets_A16.8"):
         assert (out / "movies" / f"{name}.mp4").stat().st_size > 0
 
@@ -106,6 +112,12 @@ def test_fig2_quick(out):
     rs = rows(out / "data" / "fig2_metrics.csv")
     mass = np.array([float(r["mass_left"]) + float(r["mass_right"]) for r in rs])
     assert np.allclose(mass, mass[0], rtol=1e-4)      # the layer keeps its grains
+
+
+@pytest.mark.ffmpeg
+def test_fig2_quick_writes_its_movie(out):
+    if not (out / "data" / "fig2_metrics.csv").is_file():
+        assert quick("fig2", out) == 0
     assert (out / "movies" / "fig2_merge_A16.mp4").stat().st_size > 0
 
 

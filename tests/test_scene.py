@@ -71,7 +71,8 @@ def test_scenes_say_what_the_paper_says():
     assert len(large.recorders_of("snapshots")[0].schedule.taps(large.taps)) <= 5
 
 
-@pytest.mark.parametrize("path", SCENES, ids=lambda p: p.stem)
+@pytest.mark.parametrize("path", [pytest.param(p, marks=[pytest.mark.ffmpeg] * ("record.movie" in p.read_text()))
+                                  for p in SCENES], ids=lambda p: p.stem)
 def test_each_scene_runs_in_a_shortened_form(path, tmp_path):
     taps = 3
     s = sc.load_scene(path, {"lattice.size": 16, "run.taps": taps, "backend.arch": "cpu",
