@@ -312,11 +312,14 @@ def _fake_ffmpeg(tmp_path, monkeypatch, script: str) -> None:
 
 
 @pytest.mark.parametrize("script, said", [
-    # a full disk: ffmpeg has written part of the file, then fails with a message
-    ('for last; do :; done\nhead -c 1000 > "$last"\necho "Error writing trailer: No space left on device" >&2\n'
-     'exit 1\n', "exit status 1: Error writing trailer: No space left on device"),
-    # killed while writing (e.g. a file-size limit)
-    ('for last; do :; done\nhead -c 1000 > "$last"\nkill -9 $$\n', "killed by signal 9"),
+    # a full disk: ffmpeg reads every frame, has written part of the file, fails at the end
+    ('for last; do :; done\ncat > "$last"\necho "Error writing trailer: No space left on device" >&2\nexit 1\n',
+     "exit status 1: Error writing trailer: No space left on device"),
+    # killed after the last frame (e.g. by a file-size limit)
+    ('for last; do :; done\ncat > "$last"\nkill -9 $$\n', "killed by signal 9"),
+    # stops reading part-way (the frames meet a closed pipe)
+    ('for last; do :; done\nhead -c 1000 > "$last"\necho "Conversion failed!" >&2\nexit 1\n',
+     "exit status 1: Conversion failed!"),
 ])
 def test_failed_mp4_leaves_nothing_under_its_name(tmp_path, monkeypatch, script, said):
     """The movie is renamed into place only when ffmpeg ends without error: a failed
@@ -333,6 +336,32 @@ def test_failed_mp4_leaves_nothing_under_its_name(tmp_path, monkeypatch, script,
     with pytest.raises(OSError):
         render.write_movie(out, frames, style.lut, fps=6)
     assert out.read_bytes() == b"an older movie" and sorted(p.name for p in out.parent.iterdir()) == ["m.mp4"]
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="RLIMIT_FSIZE as a full disk")
+def test_real_ffmpeg_on_a_full_disk_leaves_no_movie(tmp_path):
+    """The real ffmpeg under a file-size limit (a stand-in for a full disk): it cannot
+    finish the file; the write raises, naming it, and no movie is left under its name."""
+    if render.ffmpeg_exe() is None:
+        pytest.skip("no ffmpeg")
+    code = textwrap.dedent(f"""
+        import resource, numpy as np
+        from taichi_heaplets import render
+        resource.setrlimit(resource.RLIMIT_FSIZE, (20000, 20000))
+        style = render.FrameStyle()
+        frames = [render.frame(np.random.default_rng(i).uniform(0, 5, (32, 32)), i, style) for i in range(30)]
+        try:
+            render.write_movie({str(tmp_path / "m.mp4")!r}, frames, style.lut, fps=6)
+            print("written")
+        except OSError as e:
+            print("error:", e)
+    """)
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    said = out.stdout.strip().splitlines()[-1]
+    assert said.startswith(f"error: {tmp_path / 'm.mp4'}: ffmpeg failed ("), said
+    assert said.endswith("the movie was not written (a full disk? " + f"{tmp_path} needs room for it)")
+    assert list(tmp_path.iterdir()) == []
 
 
 def test_movie_recorder_failure_leaves_no_movie(tmp_path, monkeypatch):
