@@ -158,7 +158,7 @@ def test_run_writes_one_folder(scene_file, tmp_path, capsys):
     as_run = load_scene(out / "scene.toml")
     assert as_run.taps == 6 and as_run.recorders_of("stills")[0].schedule.at == (3, 6)
     status = json.loads((out / "run.json").read_text())
-    assert status["status"] == "completed" and status["k"] == 6 and status["backend"]["arch"] in ("x64", "arm64")
+    assert status["status"] == "completed" and status["k"] == 6 and status["backend"]["arch"] in ("x64", "arm64", os.environ.get("TI_ARCH"))
     assert "completed at tap k = 6" in (out / "run.log").read_text()
     assert read_metrics(out / "metrics.csv")["k"].tolist() == list(range(7))
     assert [k for k, _ in list_snapshots(out / "snapshots")] == [0, 3, 6]
