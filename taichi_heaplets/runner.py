@@ -307,7 +307,7 @@ def folder_lock(directory: Path):
             who = ""
             try:
                 status = read_status(directory)
-                if status.get("pid"):
+                if status.get("status") == "running" and status.get("pid"):
                     who = f" (pid {status['pid']} on {status.get('host', '?')})"
             except RunError:
                 pass
@@ -429,7 +429,7 @@ class _Segment:
             self.write_status(status="failed", reason=reason, error=f"{type(e).__name__}: {e}", failed_at_k=k)
         except OSError as e2:
             unwritten = f" ({STATUS_FILE} could not be updated: {e2.strerror or e2})"
-        log.error("failed at tap k = %d: %s: %s%s", k, type(e).__name__, e, unwritten)
+        log.info("failed at tap k = %d: %s: %s%s", k, type(e).__name__, e, unwritten)     # run.log; stderr gets the error
         if full or isinstance(e, OSError):
             what = "no space left on device" if full else (getattr(e, "strerror", None) or str(e))
             where = f" while writing {e.filename}" if getattr(e, "filename", None) else ""

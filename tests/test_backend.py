@@ -2,6 +2,7 @@ import os
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 import taichi_heaplets as th
@@ -86,3 +87,25 @@ def test_unknown_ti_arch_is_a_clear_error():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env)
     assert out.returncode == 1
     assert "ValueError: TI_ARCH = 'tpu' is not a Taichi arch" in out.stderr
+
+
+@on_host
+def test_a_simulation_made_before_a_reinit_says_the_backend_was_reinitialised():
+    """Before: an empty TaichiIndexError (or worse) from the freed fields."""
+    sim = th.Simulation((8, 8), th.ModelParams(tapping_intensity=12.0), seed=1)
+    before = backend.generation()
+    th.init(arch="cpu", precision="f64")
+    try:
+        assert backend.generation() == before + 1
+        for use in (sim.tap, sim.relax, sim.step, sim.heights, sim.measure, sim.state, lambda: sim.run(1),
+                    lambda: sim.set_heights(np.zeros((8, 8)))):
+            with pytest.raises(backend.BackendResetError) as e:
+                use()
+            assert str(e.value).startswith("this Simulation was made before taichi_heaplets.init() re-initialised "
+                                           "the backend (now x64, f64)") or "(now arm64, f64)" in str(e.value)
+        fresh = th.Simulation((8, 8), th.ModelParams(tapping_intensity=12.0), seed=1)
+        fresh.step()
+        assert th.init(arch="cpu", precision="f64") is backend.current() and backend.generation() == before + 1
+        fresh.step()                                # the same settings again: no reset, the fields live on
+    finally:
+        th.init(arch="cpu", precision="f32")

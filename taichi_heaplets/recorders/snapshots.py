@@ -49,7 +49,7 @@ class CheckpointError(ValueError):
     """A snapshot or checkpoint that cannot be read (truncated, empty, altered); names the file."""
 
 
-_DAMAGE = (zipfile.BadZipFile, zlib.error, EOFError, OSError, ValueError, KeyError, TypeError)
+_DAMAGE = (zipfile.BadZipFile, zlib.error, EOFError, OSError, ValueError, KeyError, TypeError, AttributeError)
 REQUIRED = ("heights", "seeds", "k", "state_json")
 
 
@@ -72,13 +72,14 @@ def read_checkpoint(path) -> tuple[dict[str, Any], str, dict]:
             missing = [key for key in REQUIRED if key not in f.files]
             if missing:
                 raise ValueError(f"no entry {', '.join(map(repr, missing))}")
-            meta = json.loads(str(f["state_json"]))
-            reserved = {"k", "state_json", "scene", "rng", "extra_json"}
-            state = {key: f[key] for key in f.files if key not in reserved}
-            state.update(meta)
-            state["k"] = int(f["k"])
-            scene = str(f["scene"]) if "scene" in f.files else ""
-            extra = json.loads(str(f["extra_json"])) if "extra_json" in f.files else {}
+            entries = {key: f[key] for key in f.files}      # every entry read: each one's CRC is checked
+        meta = json.loads(str(entries["state_json"]))
+        reserved = {"k", "state_json", "scene", "rng", "extra_json"}
+        state = {key: value for key, value in entries.items() if key not in reserved}
+        state.update(meta)
+        state["k"] = int(entries["k"])
+        scene = str(entries["scene"]) if "scene" in entries else ""
+        extra = json.loads(str(entries["extra_json"])) if "extra_json" in entries else {}
     except _DAMAGE as e:
         raise _damaged(path, e) from None
     if not isinstance(meta, dict) or not isinstance(extra, dict) or np.ndim(state["heights"]) != 3:

@@ -1,0 +1,464 @@
+"""Faults and damage: every one ends in one clear `heaplets: error:` line, and nothing that was
+good is damaged. Damaged checkpoints and snapshots, a full disk, memory, a killed run, two
+resumes at once, errors found before any work, a damaged run.json, the API's messages."""
+from __future__ import annotations
+
+import errno
+import fcntl
+import json
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import taichi_heaplets as th
+from helpers import heaplets, tiny_scene, write_scene
+from taichi_heaplets import backend, memory
+from taichi_heaplets.recorders import read_checkpoint, read_metrics
+from taichi_heaplets.recorders.files import write_npz
+from taichi_heaplets.recorders.snapshots import CheckpointError, TimedCheckpoints
+from taichi_heaplets.runner import CHECKPOINT, resume_run, start_run
+from taichi_heaplets.scene import load_scene
+
+REPO = Path(__file__).resolve().parents[1]
+SCENE = tiny_scene(size=16, taps=8, snapshots_every=3)
+
+
+class SignalAt:
+    """A recorder that sends this process a signal at tap k, as Ctrl-C, `kill` or `kill -9` would."""
+
+    def __init__(self, k: int, signum=signal.SIGINT):
+        self.k, self.signum = k, signum
+
+    def initialize(self, sim):
+        pass
+
+    def due(self, k):
+        return k == self.k
+
+    def handle(self, sim, record):
+        os.kill(os.getpid(), self.signum)
+
+    def finalize(self, sim):
+        pass
+
+
+@pytest.fixture
+def scene_file(tmp_path):
+    return write_scene(tmp_path, SCENE)
+
+
+@pytest.fixture
+def whole(scene_file, tmp_path):
+    """The run never interrupted."""
+    start_run(load_scene(scene_file), tmp_path / "whole")
+    return tmp_path / "whole"
+
+
+@pytest.fixture
+def cut(scene_file, tmp_path):
+    """A run interrupted at k = 5: snapshots at 0 and 3, checkpoint.npz at 5."""
+    result = start_run(load_scene(scene_file), tmp_path / "cut", extra_recorders=[SignalAt(5)])
+    assert (result.status, result.k) == ("interrupted", 5)
+    return tmp_path / "cut"
+
+
+def same_result(a: Path, b: Path) -> None:
+    ma, mb = read_metrics(a / "metrics.csv"), read_metrics(b / "metrics.csv")
+    for key in ma:
+        if key != "seconds":
+            np.testing.assert_array_equal(ma[key], mb[key], err_msg=key)
+    ca, cb = read_checkpoint(a / CHECKPOINT)[0], read_checkpoint(b / CHECKPOINT)[0]
+    assert ca["k"] == cb["k"]
+    np.testing.assert_array_equal(ca["heights"], cb["heights"])
+
+
+def one_error_line(err: str) -> str:
+    assert err.startswith("heaplets: error: ") and err.endswith("\n"), err
+    lines = [line for line in err.splitlines() if not line.startswith("[Taichi]")]
+    assert len([line for line in lines if line.startswith("heaplets: error:")]) == 1 and "Traceback" not in err, err
+    return lines[-1]
+
+
+# ---------------------------------------------------------------- damaged checkpoints
+def damage(path: Path, how: str) -> None:
+    data = path.read_bytes()
+    if how == "truncated":
+        path.write_bytes(data[: len(data) // 2])
+    elif how == "empty":
+        path.write_bytes(b"")
+    else:                                   # one bit flipped in the middle (the heights' entry)
+        b = bytearray(data)
+        b[len(b) // 2] ^= 0x10
+        path.write_bytes(bytes(b))
+
+
+@pytest.mark.parametrize("how", ["truncated", "empty", "bitflip"])
+def test_damaged_checkpoint_is_read_as_an_error_naming_it(tmp_path, how):
+    path = tmp_path / "c.npz"
+    write_npz(path, heights=np.arange(4096, dtype=np.float32).reshape(1, 64, 64), k=np.int64(3),
+              seeds=np.zeros(1, np.int64), state_json=np.array("{}"))
+    assert read_checkpoint(path)[0]["k"] == 3
+    damage(path, how)
+    with pytest.raises(CheckpointError) as e:
+        read_checkpoint(path)
+    assert str(e.value).startswith(f"{path}: not a readable checkpoint (")
+    if how == "empty":
+        assert str(e.value) == f"{path}: not a readable checkpoint (the file is empty)"
+
+
+@pytest.mark.parametrize("how", ["truncated", "empty", "bitflip"])
+def test_resume_passes_over_a_damaged_checkpoint_to_the_newest_snapshot(cut, whole, how, capsys):
+    damage(cut / CHECKPOINT, how)
+    assert heaplets("resume", cut) == 0
+    err = capsys.readouterr().err
+    assert f"{cut / CHECKPOINT}: not a readable checkpoint" in err and "resuming from snapshots/k0000003.npz" in err
+    assert "resuming scene tiny at tap k = 3 from snapshots/k0000003.npz" in (cut / "run.log").read_text()
+    assert json.loads((cut / "run.json").read_text())["status"] == "completed"
+    same_result(whole, cut)
+
+
+def test_resume_refuses_when_nothing_is_readable_and_changes_nothing(cut, capsys):
+    damage(cut / CHECKPOINT, "truncated")
+    damage(cut / "snapshots" / "k0000003.npz", "bitflip")
+    damage(cut / "snapshots" / "k0000000.npz", "empty")
+    before = {p: p.read_bytes() for p in cut.rglob("*") if p.is_file()}
+    assert heaplets("resume", cut) == 1
+    line = one_error_line(capsys.readouterr().err)
+    assert line.startswith(f"heaplets: error: {cut}: no readable checkpoint or snapshot to resume from: ")
+    for name in (CHECKPOINT, "snapshots/k0000003.npz", "snapshots/k0000000.npz"):
+        assert f"{cut / name}: not a readable checkpoint" in line
+    assert {p: p.read_bytes() for p in cut.rglob("*") if p.is_file()} == before     # run.json as it was too
+    assert json.loads((cut / "run.json").read_text())["status"] == "interrupted"
+
+
+# ---------------------------------------------------------------- a full disk
+def full_disk_from(k_first: int, monkeypatch, text_too: bool = False):
+    """Every .npz (and with ``text_too`` every text) write from tap ``k_first`` on fails with ENOSPC."""
+    savez = np.savez_compressed
+    state = {"full": False}
+
+    def savez_full(f, **arrays):
+        if "k" in arrays and int(arrays["k"]) >= k_first:
+            state["full"] = True
+        if state["full"]:
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        return savez(f, **arrays)
+    monkeypatch.setattr(np, "savez_compressed", savez_full)
+    if text_too:
+        write_text = Path.write_text
+
+        def write_text_full(self, *args, **kwargs):
+            if state["full"]:
+                raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+            return write_text(self, *args, **kwargs)
+        monkeypatch.setattr(Path, "write_text", write_text_full)
+
+
+def test_a_full_disk_records_the_failure_and_says_how_to_resume(scene_file, whole, tmp_path, monkeypatch, capsys):
+    out = tmp_path / "full"
+    full_disk_from(6, monkeypatch)
+    assert heaplets("run", scene_file, "-o", out) == 1
+    line = one_error_line(capsys.readouterr().err)
+    assert line == (f"heaplets: error: {out}: no space left on device while writing {out / 'snapshots' / 'k0000006.npz'}; "
+                    f"the run stopped at tap k = 6; free some space, then continue it with `heaplets resume {out}`")
+    status = json.loads((out / "run.json").read_text())
+    assert (status["status"], status["reason"], status["failed_at_k"]) == ("failed", "disk_full", 6)
+    assert "No space left on device" in status["error"]
+    assert not list(out.rglob(".*tmp*")) and not (out / "snapshots" / "k0000006.npz").exists()
+    monkeypatch.undo()
+    assert heaplets("resume", out) == 0
+    assert "resuming scene tiny at tap k = 3 from snapshots/k0000003.npz" in (out / "run.log").read_text()
+    status = json.loads((out / "run.json").read_text())
+    assert status["status"] == "completed" and "error" not in status
+    same_result(whole, out)
+
+
+def test_a_disk_too_full_for_run_json_says_so(scene_file, tmp_path, monkeypatch, capsys):
+    out = tmp_path / "full"
+    full_disk_from(6, monkeypatch, text_too=True)
+    assert heaplets("run", scene_file, "-o", out) == 1
+    line = one_error_line(capsys.readouterr().err)
+    assert "the run stopped at tap k = 6 (run.json could not be updated: No space left on device)" in line
+    assert line.endswith(f"free some space, then continue it with `heaplets resume {out}`")
+    assert json.loads((out / "run.json").read_text())["status"] == "running"      # the old file, whole
+    monkeypatch.undo()
+    assert heaplets("resume", out) == 0         # no live process holds the folder: it goes on
+
+
+# ---------------------------------------------------------------- memory
+def ndarray_bytes(sim) -> int:
+    seen, total = set(), 0
+    for value in vars(sim).values():
+        for a in value if isinstance(value, tuple) else (value,):
+            if type(a).__name__.endswith("Ndarray") and id(a) not in seen:
+                seen.add(id(a))
+                total += a.to_numpy().nbytes
+    return total
+
+
+@pytest.mark.parametrize("precision", ["f32", "f64"])
+@pytest.mark.parametrize("shape, replicas, model", [
+    ((32, 48), None, {}), ((15, 20), 3, {}), ((32, 32), None, {"screening": 0.0}),
+    ((16, 24), 2, {"peak_rule": "window"}), ((20, 16), None, {"peak_rule": "ascent"}),
+])
+def test_the_estimate_counts_the_device_fields_a_simulation_allocates(precision, shape, replicas, model):
+    be = th.init(arch="cpu", precision=precision)
+    try:
+        m = th.ModelParams(tapping_intensity=12.0, **model)
+        sim = th.Simulation(shape, [m] * replicas if replicas else m, seed=1)
+        sim.step()
+        R = replicas or 1
+        est = memory.device_bytes(shape, R, precision, m, sim._lanes)
+        actual = ndarray_bytes(sim)
+        assert actual <= est <= actual + 256 * R
+    finally:
+        th.init(arch="cpu", precision="f32")
+
+
+def test_a_scene_larger_than_memory_is_refused_before_any_folder(scene_file, tmp_path, monkeypatch, capsys):
+    monkeypatch.setattr(memory, "available_host", lambda: 24 * 2 ** 30)
+    out = tmp_path / "big"
+    assert heaplets("run", scene_file, "-o", out, "--set", "lattice.size=32768") == 1
+    line = one_error_line(capsys.readouterr().err)
+    assert line == (f"heaplets: error: {scene_file}: lattice.size = 32768 x 32768 (f32) needs about 45 GiB of device "
+                    "memory (the fields, on the CPU: host memory) and 24.1 GiB of host working memory, 69.1 GiB in "
+                    "all; this machine has 24 GiB available (MemAvailable); use a smaller lattice.size (or fewer "
+                    "replicas), or give --allow-large to run anyway")
+    assert not out.exists()
+
+
+def test_allow_large_overrides_the_refusal(scene_file, tmp_path, monkeypatch, capsys):
+    monkeypatch.setattr(memory, "available_host", lambda: 2 ** 20)
+    assert heaplets("run", scene_file, "-o", tmp_path / "r", "--taps", 2) == 1
+    assert "needs about" in capsys.readouterr().err and not (tmp_path / "r").exists()
+    assert heaplets("run", scene_file, "-o", tmp_path / "r", "--taps", 2, "--allow-large") == 0
+    assert heaplets("resume", tmp_path / "r", "--taps", 3) == 1
+    assert "needs about" in capsys.readouterr().err
+    assert json.loads((tmp_path / "r" / "run.json").read_text())["k"] == 2
+    assert heaplets("resume", tmp_path / "r", "--taps", 3, "--allow-large") == 0
+    assert json.loads((tmp_path / "r" / "run.json").read_text())["k"] == 3
+
+
+def test_on_a_cuda_gpu_both_figures_are_held_against_their_memories(scene_file, monkeypatch):
+    scene = load_scene(scene_file, {"lattice.size": 8192})
+    gpu = backend.Backend(arch="cuda", precision="f32", threads=None, requested="cuda")
+    monkeypatch.setattr(memory, "available_host", lambda: 64 * 2 ** 30)
+    monkeypatch.setattr(memory, "available_device", lambda be: (2 * 2 ** 30, "free on the CUDA device"))
+    with pytest.raises(memory.MemoryRefused) as e:
+        memory.check(scene, gpu)
+    assert "needs about 2.31 GiB of device memory (cuda: 2 GiB available, free on the CUDA device) and " \
+           "1.56 GiB of host memory (64 GiB available, MemAvailable)" in str(e.value)
+    monkeypatch.setattr(memory, "available_device", lambda be: (3 * 2 ** 30, "free on the CUDA device"))
+    assert memory.check(scene, gpu).device == memory.device_bytes((8192, 8192), 1, "f32", scene.models[0], 0)
+
+
+# ---------------------------------------------------------------- a killed run
+def test_timed_checkpoints_follow_the_clock(tmp_path):
+    now = [0.0]
+    sim = th.Simulation((8, 8), th.ModelParams(tapping_intensity=12.0), seed=2)
+    rec = TimedCheckpoints(tmp_path / CHECKPOINT, 10.0, clock=lambda: now[0])
+    rec.initialize(sim)
+    sim.step()
+    assert not rec.due(sim.k) and not (tmp_path / CHECKPOINT).exists()
+    now[0] = 10.0
+    assert rec.due(sim.k)
+    rec.handle(sim, None)
+    assert read_checkpoint(tmp_path / CHECKPOINT)[0]["k"] == 1 and not rec.due(2)
+    with pytest.raises(ValueError, match=r"checkpoint_every = 0 is out of range; allowed: seconds > 0"):
+        TimedCheckpoints(tmp_path / CHECKPOINT, 0)
+
+
+def test_kill_9_loses_at_most_the_checkpoint_interval(scene_file, whole, tmp_path):
+    scene_file.write_text(scene_file.read_text().replace("every = 3", "every = 100")
+                          .replace("progress = false", "progress = false\ncheckpoint_every = 1e-9"))
+    killed = tmp_path / "killed"
+    code = textwrap.dedent(f"""
+        import os, signal
+        from taichi_heaplets.runner import start_run
+        from taichi_heaplets.scene import load_scene
+
+        class KillAt6:
+            def initialize(self, sim): pass
+            def due(self, k): return k == 6
+            def handle(self, sim, record): os.kill(os.getpid(), signal.SIGKILL)
+            def finalize(self, sim): pass
+        start_run(load_scene({str(scene_file)!r}), {str(killed)!r}, extra_recorders=[KillAt6()])
+        """)
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == -signal.SIGKILL, out.stderr
+    assert json.loads((killed / "run.json").read_text())["status"] == "running"
+    assert read_checkpoint(killed / CHECKPOINT)[0]["k"] == 5          # the tap before the kill
+    result = resume_run(killed)
+    assert result.status == "completed" and result.taps == 3
+    assert "resuming scene tiny at tap k = 5 from checkpoint.npz" in (killed / "run.log").read_text()
+    same_result(whole, killed)
+
+
+def test_a_resume_removes_stray_temporary_files(cut):
+    stray = [cut / ".metrics.tmp4242.csv", cut / "snapshots" / ".k0000006.tmp4242.npz", cut / ".run.tmp7.json"]
+    kept = [cut / "notes.txt", cut / ".hidden", cut / "snapshots" / "tmp.npz"]
+    for p in stray + kept:
+        p.write_text("x")
+    assert resume_run(cut).status == "completed"
+    assert not any(p.exists() for p in stray) and all(p.exists() for p in kept)
+    assert not list(cut.rglob(".*tmp*"))
+
+
+# ---------------------------------------------------------------- two processes on one folder
+def test_a_folder_locked_by_another_process_is_refused(cut, capsys):
+    before = (cut / "run.json").read_bytes()
+    fd = os.open(cut, os.O_RDONLY)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        assert heaplets("resume", cut) == 1
+        line = one_error_line(capsys.readouterr().err)
+        assert line.startswith(f"heaplets: error: {cut} is in use by another heaplets process")
+        assert heaplets("run", cut / "scene.toml", "-o", cut, "--force") == 1
+        assert "is in use by another heaplets process" in capsys.readouterr().err
+    finally:
+        os.close(fd)
+    assert (cut / "run.json").read_bytes() == before and (cut / CHECKPOINT).exists()
+    assert resume_run(cut).status == "completed"
+
+
+def test_two_resumes_started_together_one_runs_one_is_refused(scene_file, tmp_path):
+    scene_file.write_text(scene_file.read_text().replace("taps = 8", "taps = 1000000"))
+    cut = tmp_path / "cut"
+    start_run(load_scene(scene_file), cut, extra_recorders=[SignalAt(2)])
+    cmd = [sys.executable, "-m", "taichi_heaplets", "resume", str(cut), "-q"]
+    procs = [subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for _ in range(2)]
+    try:
+        deadline = time.monotonic() + 120
+        while all(p.poll() is None for p in procs) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        done = [p for p in procs if p.poll() is not None]
+        assert len(done) == 1, "both resumes are running"
+        loser, winner = done[0], next(p for p in procs if p is not done[0])
+        assert loser.returncode == 1
+        assert f"heaplets: error: {cut} is in use by another heaplets process" in loser.stderr.read()
+        while json.loads((cut / "run.json").read_text()).get("pid") != winner.pid and winner.poll() is None:
+            time.sleep(0.1)         # until it runs (its Ctrl-C handler is in place)
+        winner.send_signal(signal.SIGINT)
+        assert winner.wait(timeout=60) == 128 + signal.SIGINT
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
+                p.wait()
+    assert json.loads((cut / "run.json").read_text())["status"] == "interrupted"
+
+
+# ---------------------------------------------------------------- found before any folder is made
+def test_a_bad_ti_arch_leaves_no_folder(scene_file, tmp_path, monkeypatch, capsys):
+    monkeypatch.setenv("TI_ARCH", "tpu")
+    assert heaplets("run", scene_file, "-o", tmp_path / "r") == 1
+    assert one_error_line(capsys.readouterr().err).startswith("heaplets: error: TI_ARCH = 'tpu' is not a Taichi arch")
+    assert not (tmp_path / "r").exists()
+
+
+@pytest.mark.skipif("cuda" in backend.available_archs(), reason="a CUDA device is present")
+def test_a_named_arch_that_is_absent_is_an_error_before_any_folder(scene_file, tmp_path, capsys):
+    for arch in ("cuda", "gpu"):
+        assert heaplets("run", scene_file, "-o", tmp_path / "r", "--arch", arch) == 1
+        line = one_error_line(capsys.readouterr().err)
+        assert line.startswith(f"heaplets: error: arch = {arch!r} is not available on this machine: no CUDA device")
+        assert line.endswith("use arch = 'auto' to run on what there is")
+        assert not (tmp_path / "r").exists()
+    was = backend.current()
+    with pytest.raises(backend.ArchUnavailable, match="arch = 'cuda' is not available"):
+        th.init(arch="cuda")
+    assert th.init(arch="cpu", precision="f32") is was           # Taichi was not touched
+
+
+@pytest.mark.skipif("cuda" in backend.available_archs(), reason="a CUDA device is present")
+def test_taichi_falling_back_from_a_named_arch_is_an_error_and_auto_says_it_takes_the_cpu():
+    code = textwrap.dedent("""
+        import logging, taichi_heaplets as th
+        from taichi_heaplets import backend
+        logging.basicConfig(level=logging.WARNING, format="%(message)s")
+        backend.available_archs = lambda: ["cpu", "vulkan"]      # a loader, but no device Taichi can start
+        try:
+            th.init("vulkan")
+        except backend.ArchUnavailable as e:
+            print("REFUSED", e)
+        b = th.init("auto")
+        print("AUTO", b.arch, b.fallback)
+        """)
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
+                         env={k: v for k, v in os.environ.items() if k != "TI_ARCH"})
+    assert out.returncode == 0, out.stderr
+    assert "REFUSED arch = 'vulkan' is not available on this machine: Taichi could not start it and would run " \
+           "on x64" in out.stdout or "on arm64" in out.stdout
+    assert "AUTO x64 no CUDA GPU found" in out.stdout or "AUTO arm64 no CUDA GPU found" in out.stdout
+    assert "arch = 'auto' runs on the CPU (" in out.stderr and "): no CUDA GPU found" in out.stderr
+
+
+def test_an_initial_file_with_too_many_grains_leaves_no_folder(scene_file, tmp_path, capsys):
+    np.save(tmp_path / "heavy.npy", np.full((16, 16), 5e6, dtype=np.float32))
+    scene_file.write_text(scene_file.read_text() + '\n[initial]\nkind = "file"\npath = "heavy.npy"\n')
+    assert heaplets("run", scene_file, "-o", tmp_path / "r") == 2
+    line = one_error_line(capsys.readouterr().err)
+    assert line == (f"heaplets: error: {scene_file}: [initial] path = {str(tmp_path / 'heavy.npy')!r} holds 1.28e+09 "
+                    "grains in one replica; allowed: at most 1.074e+09 (2**30, the range of the exact fixed-point "
+                    "scatter)")
+    assert not (tmp_path / "r").exists()
+
+
+def test_a_random_initial_state_too_heavy_for_the_scatter_is_refused(scene_file, tmp_path, capsys):
+    assert heaplets("run", scene_file, "-o", tmp_path / "r", "--set", "lattice.size=[21000, 21000]",
+                    "--allow-large") == 2
+    assert "[lattice] size = 21000 x 21000: the random initial state (mean 2.5 per site) holds about 1.102e+09 " \
+           "grains in one replica; allowed: at most 1.074e+09" in one_error_line(capsys.readouterr().err)
+    assert not (tmp_path / "r").exists()
+
+
+# ---------------------------------------------------------------- run.json
+@pytest.mark.parametrize("text", ["", "{\"status\": \"interr", "[1, 2]"])
+def test_a_damaged_run_json_is_an_error_naming_it(cut, scene_file, text, capsys):
+    (cut / "run.json").write_text(text)
+    assert heaplets("resume", cut) == 1
+    line = one_error_line(capsys.readouterr().err)
+    assert line.startswith(f"heaplets: error: {cut / 'run.json'}: not a readable run status (")
+    assert line.endswith("replace the run with `heaplets run --force`")
+    assert heaplets("run", scene_file, "-o", cut) == 1
+    assert f"{cut / 'run.json'}: not a readable run status" in capsys.readouterr().err
+    assert heaplets("run", scene_file, "-o", cut, "--force", "--taps", 2) == 0
+    assert json.loads((cut / "run.json").read_text())["status"] == "completed"
+
+
+# ---------------------------------------------------------------- the API names the parameter
+@pytest.mark.parametrize("args, kwargs, message", [
+    (((8, 8), None), {}, "model = None is not allowed; give a ModelParams or a non-empty list of them"),
+    (((8, 8), "A"), {}, "model = 'A' is not allowed; give a ModelParams or a non-empty list of them"),
+    (((8, 8), th.ModelParams(tapping_intensity=1.0)), {"seed": "a"},
+     "seed = 'a' is not allowed; give an integer in [0, 2**32) or a list of them"),
+    (((8, 8), th.ModelParams(tapping_intensity=1.0)), {"seed": [1, 2.5]},
+     "seed = [1, 2.5] is not allowed; give an integer in [0, 2**32) or a list of them"),
+])
+def test_simulation_arguments_are_named(args, kwargs, message):
+    with pytest.raises(ValueError) as e:
+        th.Simulation(*args, **kwargs)
+    assert str(e.value).startswith(message)
+
+
+def test_from_state_names_what_is_missing_or_wrong():
+    with pytest.raises(ValueError) as e:
+        th.Simulation.from_state({"heights": 1})
+    assert str(e.value) == ("state is missing 'k', 'seeds', 'models', 'solver', 'batched'; a state holds heights, "
+                            "k, seeds, models, solver, batched (from Simulation.state() or read_checkpoint)")
+    good = th.Simulation((8, 8), th.ModelParams(tapping_intensity=12.0), seed=3).state()
+    for change, message in [({"heights": np.zeros((8, 8))}, "state['heights'] has shape (8, 8); it must be (R, N, M)"),
+                            ({"models": [{"tapping_intensity": 1.0, "colour": 2}]}, "state['models'] or state['solver']: "),
+                            ({"seeds": np.array([1, 2])}, "state['seeds'] = array([1, 2]) must hold one integer per replica"),
+                            ({"models": []}, "state['models'] has 0 entries for 1 replicas")]:
+        with pytest.raises(ValueError) as e:
+            th.Simulation.from_state({**good, **change})
+        assert str(e.value).startswith(message)
+    np.testing.assert_array_equal(th.Simulation.from_state(good).heights(), good["heights"][0])
