@@ -112,6 +112,14 @@ def _one_model(scene_file: Path) -> bool:
     return bool(model) and not any(isinstance(v, list) for v in model.values())
 
 
+def _replica_names(scene_file: Path | None, replicas: list[int]) -> dict[int, str]:
+    """"replica r", with its A when the replicas have their own (a list of A in [model])."""
+    A = _read_toml(scene_file).get("model", {}).get("tapping_intensity") if scene_file is not None else None
+    if isinstance(A, list) and len(A) == len(replicas):
+        return {r: f"replica {r} (A = {a:g})" for r, a in zip(replicas, A)}
+    return {r: f"replica {r}" for r in replicas}
+
+
 def _fit(V: np.ndarray, k: np.ndarray, ensemble: bool):
     from . import analysis
     try:
@@ -159,16 +167,16 @@ def draw_metrics(table, *, title: str | None = None, one_model: bool | None = No
         sel = rep == r
         order = np.argsort(m["k"][sel], kind="stable")
         curves.append({c: m[c][sel][order] for c in ("k", "V", "l", "iterations")})
+    scene = next((p for p in (table.parent / "scene.toml", table.parent.parent / "scene.toml") if p.is_file()), None)
     if one_model is None:
-        scene = next((p for p in (table.parent / "scene.toml", table.parent.parent / "scene.toml") if p.is_file()),
-                     None)
         one_model = len(replicas) == 1 or (scene is not None and _one_model(scene))
+    names = _replica_names(scene, replicas)
     fig = _figure(13.5, 4.2)
     ax_v, ax_l, ax_i = fig.subplots(1, 3)
     many = len(curves) > 1
     for i, c in enumerate(curves):
         pos = c["k"] > 0
-        label = f"replica {replicas[i]}" if many and len(curves) <= 8 else None
+        label = names[replicas[i]] if many and len(curves) <= 8 else None
         kw = {"lw": 1.0, "alpha": 0.45} if many else {"lw": 1.6}
         ax_v.plot(c["k"][pos], c["V"][pos], label=label if not one_model else None, **kw)
         ax_l.plot(c["k"][pos], c["l"][pos], label=label, **kw)
@@ -191,7 +199,7 @@ def draw_metrics(table, *, title: str | None = None, one_model: bool | None = No
                 if fit is not None and fit.ok:
                     kk = np.geomspace(*fit.k_range, 50)
                     ax_v.plot(kk, fit.amplitude * kk ** fit.z, "--", color=f"C{r}", lw=1.2,
-                              label=f"replica {replicas[r]}: z = {fit.z:.3f} ± {fit.z_err:.2g}")
+                              label=f"{names[replicas[r]]}: z = {fit.z:.3f} ± {fit.z_err:.2g}")
     for ax, name in ((ax_v, "V = l³"), (ax_l, "l = Σn² / Σn")):
         ax.set_xscale("log")
         ax.set_yscale("log")
