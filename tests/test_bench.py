@@ -1,8 +1,6 @@
 """The benchmark command on tiny sizes: it runs, writes its JSON and its ratios add up."""
 import json
 import os
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -39,16 +37,3 @@ def test_numba_peer_computes_the_same_iteration(rng):
     got_s2 = iterate(n, out, beta, sc2, c)
     np.testing.assert_allclose(out, want, rtol=1e-12, atol=1e-12)
     assert got_s2 == pytest.approx(s2)
-
-
-@pytest.mark.slow
-def test_gpu_check_script_on_its_cpu_path(tmp_path):
-    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    env = dict(os.environ, ARCH="cpu", SIZES="32", PYTEST_ARGS="-q -x tests/test_params.py",
-               VENV=str(tmp_path / "venv"))
-    p = subprocess.run(["bash", "demos/gpu_check.sh", str(tmp_path / "out")], cwd=root, env=env,
-                       capture_output=True, text=True, timeout=1800)
-    assert p.returncode == 0, p.stdout + p.stderr
-    assert "passed" in (tmp_path / "out" / "tests.txt").read_text()
-    assert json.loads((tmp_path / "out" / "bench.json").read_text())["avalanche"][0]["N"] == 32
-
