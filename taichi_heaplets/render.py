@@ -15,11 +15,10 @@ import contextlib
 import functools
 import logging
 import math
-import os
 import subprocess
 import sys
 import tempfile
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from fractions import Fraction
 from pathlib import Path
 from typing import Iterable, Iterator
