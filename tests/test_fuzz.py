@@ -86,7 +86,7 @@ def place(tmp_path_factory):
 
 
 def _heaplets(argv: list[str]) -> tuple[int, str]:
-    """Run the command in this process; (exit code, stderr). An exception that escapes
+    """Run the command in this process; (exit code, stderr, stdout). An exception that escapes
     (a traceback) fails the test."""
     err, out = io.StringIO(), io.StringIO()
     with contextlib.redirect_stderr(err), contextlib.redirect_stdout(out):
@@ -94,7 +94,7 @@ def _heaplets(argv: list[str]) -> tuple[int, str]:
             code = cli.main(argv)
         except SystemExit as e:                     # argparse: usage errors
             code = e.code if isinstance(e.code, int) else 1
-    return code, err.getvalue()
+    return code, err.getvalue(), out.getvalue()
 
 
 def _check_outcome(code: int, err: str, argv: list[str]) -> None:
@@ -153,17 +153,34 @@ def _short(pairs) -> bool:
     return True
 
 
+SWEEP = textwrap.dedent("""
+    name = "fz"
+    [base]
+    lattice.size = 8
+    run.taps = 2
+    backend.arch = "cpu"
+    [axes]
+    A = [8.0, 12.0]
+    [tasks]
+    threads = 1
+    """)
+AXES = ["A", "size", "runs", "seeds", "xi", "model.hop_scale", "initial.background", "solver.dt_safety",
+        "run.taps", "run.seed", "lattice.replicas", "backend.threads", "record.metrics.every", "bogus"]
+axes = st.lists(st.tuples(st.sampled_from(AXES), st.sampled_from(VALUES)), max_size=2)
+
 counter = itertools.count()
 
 
 @settings(max_examples=int(os.environ.get("HEAPLETS_FUZZ_EXAMPLES", 40)), deadline=None, suppress_health_check=[HealthCheck.too_slow])
-@given(command=st.sampled_from(["run", "run", "run-existing", "resume", "movie"]), sets=overrides,
+@given(command=st.sampled_from(["run", "run", "run-existing", "resume", "movie", "sweep"]), sets=overrides,
+       sweep_axes=axes,
        extra=flags, edits=text_edits, movie_opts=st.lists(st.sampled_from(
            [("--fps", "0"), ("--fps", "5"), ("--quality", "99"), ("--quality", "3"), ("--scale", "0"),
             ("--scale", "2"), ("--range", "0", "5"), ("--range", "5", "0"), ("--per-frame",), ("--replica", "1"),
             ("--colormap", "nope"), ("--colormap", "gray"), ("--no-tap-counter",)]), max_size=3),
        movie_name=st.sampled_from(["m.gif", "m.mp4", "m.avi", "m"]))
-def test_every_case_is_a_run_or_one_error_line(place, command, sets, extra, edits, movie_opts, movie_name):
+def test_every_case_is_a_run_or_one_error_line(place, command, sets, sweep_axes, extra, edits, movie_opts,
+                                               movie_name):
     root, done_digest = place
     flat_extra = [x for f in extra for x in f]
     if not _short(sets) or not _short([(f[0].replace("--taps", "run.taps"), f[1]) for f in extra if len(f) == 2]):
@@ -184,19 +201,32 @@ def test_every_case_is_a_run_or_one_error_line(place, command, sets, extra, edit
         shutil.copytree(root / "done", out)
         argv = ["resume", str(out), "-q", *set_args,
                 *[x for f in extra if f[0] not in ("--seed", "--precision") for x in f]]
+    elif command == "sweep":
+        if any(k in ("runs", "run.taps") and v not in ("0", "1", "2", "3") and v.lstrip("-").isdigit()
+               for k, v in sweep_axes):
+            return                                  # a few runs of a few taps only
+        text = SWEEP.replace("[tasks]", "".join(f"{k} = {v}\n" for k, v in sweep_axes) + "[tasks]")
+        (case / "sweep.toml").write_text(text)
+        out = case / "out"
+        argv = ["sweep", str(case / "sweep.toml"), "-o", str(out), "--serial", "-q",
+                *[x for f in extra if f[0] in ("--set", "--bogus", "--threads") for x in f]]
     else:
         out = root / "done"
         argv = ["movie", str(out), "-o", str(case / movie_name), *[x for o in movie_opts for x in o]]
-    code, err = _heaplets(argv)
+    code, err, stdout = _heaplets(argv)
     event(f"{command}: exit {code}")
+    if command == "sweep" and code == 1 and "failed runs (" in stdout:
+        code = 0                                    # a sweep whose runs failed in their worker: a run
     if os.environ.get("HEAPLETS_FUZZ_LOG"):                 # every case and its messages, to read
         with open(os.environ["HEAPLETS_FUZZ_LOG"], "a", encoding="utf-8") as f:
             f.write(f"{code} {' '.join(argv)}\n{err}\n")
     _check_outcome(code, err, argv)
     if command in ("run-existing", "movie") or (command == "resume" and code != 0):
         assert _digest(out) == done_digest, (argv, err)          # the run folder there is as it was
-    if command == "run" and code == 2:
-        assert not out.exists(), (argv, err)                      # a refused scene writes nothing
+    if command in ("run", "sweep") and code == 2:
+        assert not out.exists(), (argv, err)                      # a refused scene or sweep writes nothing
+    if command == "sweep" and code == 0:
+        assert (out / "results.csv").is_file() and (out / "summary.csv").is_file(), (argv, stdout)
     if code == 0 and command in ("run", "resume"):
         status = __import__("json").loads((out / "run.json").read_text())["status"]
         assert status in ("completed", "stopped"), (argv, status)
