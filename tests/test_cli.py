@@ -391,3 +391,23 @@ def test_the_declared_dependencies_are_what_the_package_imports():
     assert extras["parquet"] == {"pyarrow"} and "pyarrow" in imported and "pillow" in required
     assert "imageio" not in required and any(r.startswith("tomli") and "python_version < '3.11'" in r
                                              for r in project["dependencies"])
+
+
+@pytest.mark.parametrize("damage", ["truncate", "empty", "flip"])
+def test_movie_names_a_damaged_snapshot(scene_file, tmp_path, capsys, damage):
+    out = tmp_path / "run"
+    assert heaplets("run", scene_file, "-o", out, "--taps", 3, "-q") == 0
+    snap = list_snapshots(out / "snapshots")[-1][1]
+    data = snap.read_bytes()
+    if damage == "flip":                        # a byte of the heights (the frames' entry) changed
+        import zipfile
+        with zipfile.ZipFile(snap) as z:
+            info = z.getinfo("heights.npy")
+        at = info.header_offset + 30 + len(info.filename) + info.compress_size // 2
+        data = data[:at] + bytes([data[at] ^ 0xFF]) + data[at + 1:]
+    snap.write_bytes({"truncate": data[: len(data) // 2], "empty": b""}.get(damage, data))
+    capsys.readouterr()
+    assert heaplets("movie", out, "-o", tmp_path / "m.gif") == 1
+    err = capsys.readouterr().err
+    assert err.startswith(f"heaplets: error: {snap}: not a readable checkpoint") and err.count("\n") == 1
+    assert not (tmp_path / "m.gif").exists()

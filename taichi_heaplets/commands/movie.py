@@ -112,9 +112,16 @@ def main(args) -> int:
     fps = args.fps if args.fps is not None else fps
     quality = args.quality if args.quality is not None else quality
 
-    if list_snapshots(run_dir / SNAPSHOTS):
+    snapshots = list_snapshots(run_dir / SNAPSHOTS)
+    if snapshots:
         from ..recorders.movie import movie_from_snapshots
-        n, path = movie_from_snapshots(run_dir, args.output, style, fps=fps, quality=quality)
+        from ..recorders.snapshots import _DAMAGE, read_checkpoint
+        try:
+            n, path = movie_from_snapshots(run_dir, args.output, style, fps=fps, quality=quality)
+        except _DAMAGE as e:
+            for _, snap in snapshots:                   # name the damaged snapshot
+                read_checkpoint(snap)
+            raise ValueError(f"{run_dir / SNAPSHOTS}: a snapshot cannot be read ({e})") from None
         print(f"wrote {path} ({n} frames, from the snapshots)")
         return 0
     frames = _frames(frames_dir)
