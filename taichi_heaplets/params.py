@@ -13,6 +13,7 @@ from typing import Any
 import numpy as np
 
 PEAK_RULES = ("nearest", "window", "ascent")
+SCHEMES = ("explicit", "rkl2")
 INTENSITY_READINGS = ("figures", "printed")
 
 
@@ -164,12 +165,17 @@ class SolverParams(_Params):
                         do not depend on it.
     max_iterations      cap on iterations of one relaxation; a relaxation that hits it
                         warns (RelaxationWarning) and leaves the field where it got to.
+    scheme              "explicit": one explicit step per stencil pass (the reference);
+                        "rkl2": super time steps of Runge-Kutta-Legendre stages in the
+                        near-critical tail (kernels.rkl), the same stop rule, far fewer
+                        passes; iterations count stencil passes in both.
     """
 
     dt_safety: float = 1.0
     slope_tolerance: float = 1e-3
     check_interval: int = 16
     max_iterations: int = 200_000
+    scheme: str = "explicit"
 
     def __post_init__(self):
         set_ = object.__setattr__
@@ -178,6 +184,7 @@ class SolverParams(_Params):
                                                   lo=0, lo_open=True))
         set_(self, "check_interval", check_int("check_interval", self.check_interval, lo=1, hi=256))
         set_(self, "max_iterations", check_int("max_iterations", self.max_iterations, lo=1))
+        check_choice("scheme", self.scheme, SCHEMES)
 
 
 def check_heights(a, shape: tuple[int, ...], name: str = "heights") -> np.ndarray:

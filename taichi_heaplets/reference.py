@@ -239,7 +239,10 @@ def avalanche_iteration(n: np.ndarray, beta: float, sc2: float, thr2: float, saf
 
 def relax(n: np.ndarray, model, solver) -> tuple[np.ndarray, int]:
     """Relax until no face slope exceeds s_c + tolerance. Returns (field, iterations).
-    Each step takes eta*dt from the steepest face of the field before (as the kernel)."""
+    Each step takes eta*dt from the steepest face of the field before (as the kernel);
+    ``solver.scheme`` "rkl2": see ``relax_rkl2``."""
+    if getattr(solver, "scheme", "explicit") == "rkl2":
+        return relax_rkl2(n, model, solver)
     sc = model.critical_slope
     args = (model.beta, sc * sc, (sc + solver.slope_tolerance) ** 2, solver.dt_safety)
     iterations = 0
@@ -252,6 +255,57 @@ def relax(n: np.ndarray, model, solver) -> tuple[np.ndarray, int]:
         n = new
         iterations += 1
     return n, iterations
+
+
+def _steepest(n: np.ndarray):
+    return max(g2.max() for _, g2 in _face_gradients(n))
+
+
+def _pass(n: np.ndarray, beta: float, sc2: float, c):
+    """One stencil pass: (c * div of the capped face fluxes of n, steepest g^2 of n)."""
+    dt = n.dtype.type
+    gradients = _face_gradients(n)
+    fx, fy = _face_fluxes(gradients, beta, sc2, c, dt)
+    return (fx - np.roll(fx, 1, axis=0)) + (fy - np.roll(fy, 1, axis=1)), max(g2.max() for _, g2 in gradients)
+
+
+def relax_rkl2(n: np.ndarray, model, solver) -> tuple[np.ndarray, int]:
+    """The super-time-step relaxation of kernels.rkl, operation for operation: returns
+    (field, stencil passes)."""
+    from .kernels import rkl
+    dt = n.dtype.type
+    sc = model.critical_slope
+    beta, sc2, thr2 = model.beta, sc * sc, dt((sc + solver.slope_tolerance) ** 2)
+    bounds = [dt(b) for b in rkl.excess_bounds(sc)]
+    table = rkl.stage_table().astype(n.dtype)
+    explicit_safety = solver.dt_safety * rkl.EXPLICIT_SHARE
+    sts_safety = solver.dt_safety * 2 * rkl.STS_SAFETY
+    lag2 = _steepest(n)
+    passes = 0
+    while passes < solver.max_iterations:
+        k = rkl.stage_row(lag2, bounds)
+        if k < 0:
+            stages, c = 1, step_factor(lag2, beta, explicit_safety, n.dtype)
+        else:
+            stages = rkl.STAGE_TABLE[k][1]
+            tau = step_factor(lag2, beta, sts_safety, n.dtype) * table[k, 0, 0]
+            c = table[k, 1, 0] * tau
+        d1, s2 = _pass(n, beta, sc2, c)
+        if s2 <= thr2:
+            break
+        passes += 1
+        lag2 = s2
+        older = last = d1
+        for j in range(2, stages + 1):
+            if passes >= solver.max_iterations:
+                break
+            mt, mu, nu, g = table[k, j]
+            d, s2 = _pass(n + last, beta, sc2, mt * tau)
+            older, last = last, ((mu * last + nu * older) + g * d1) + d
+            passes += 1
+            lag2 = s2
+        n = n + last
+    return n, passes
 
 
 # ---------------------------------------------------------------- measures

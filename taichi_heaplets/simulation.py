@@ -24,6 +24,7 @@ from .kernels import avalanche as _av
 from .kernels import lattice as _lattice
 from .kernels import peaks as _pk
 from .kernels import reductions as _red
+from .kernels import rkl as _rkl
 from .kernels import tap as _tap
 from .params import ModelParams, SolverParams, check_heights, check_int
 
@@ -243,6 +244,7 @@ class Simulation:
         self._relax_spread = _lattice.spread(relax, R, replicas=True) if relax == _av.REPLICAS \
             else _lattice.spread(relax, R * (N // self._lanes if self._lanes else N))
         self._buffers = None
+        self._rkl = None
 
     # ------------------------------------------------------------ allocation
     def _allocate(self):
@@ -362,23 +364,85 @@ class Simulation:
         (an int, or one per replica)."""
         s = self.solver
         sc = self.model.critical_slope
-        self._relax_start()
-        total = 0
-        while True:
-            count = self._iterations_per_launch(s.max_iterations - total)
-            active = self._relax_launch(count, (sc + s.slope_tolerance) ** 2)
-            total += count
-            if active == 0:
-                break
-            if total >= s.max_iterations:
-                warnings.warn(f"relaxation stopped at max_iterations = {s.max_iterations} before every face "
-                              f"slope fell below s_c + {s.slope_tolerance:g} (tap k = {self.k})",
-                              RelaxationWarning, stacklevel=2)
-                break
-        self._relax_finish()
+        if s.scheme == "rkl2":
+            capped = self._relax_rkl2((sc + s.slope_tolerance) ** 2)
+        else:
+            self._relax_start()
+            total = 0
+            while True:
+                count = self._iterations_per_launch(s.max_iterations - total)
+                active = self._relax_launch(count, (sc + s.slope_tolerance) ** 2)
+                total += count
+                if active == 0:
+                    break
+                if total >= s.max_iterations:
+                    break
+            capped = active != 0
+            self._relax_finish()
+        if capped:
+            warnings.warn(f"relaxation stopped at max_iterations = {s.max_iterations} before every face "
+                          f"slope fell below s_c + {s.slope_tolerance:g} (tap k = {self.k})",
+                          RelaxationWarning, stacklevel=2)
         self.last_iterations = _small(self._iters).astype(np.int64)
         return self.last_iterations.copy() if self.batched else int(self.last_iterations[0])
 
+    def _rkl_state(self) -> dict:
+        """The buffers and per-replica arrays of the rkl2 relaxation (kernels.rkl): the
+        field (with lanes a lifted copy) and four increments, the stage table and the
+        excess bounds. Allocated on first use."""
+        if self._rkl is None:
+            R, N, M = self.shape
+            W = self._lanes
+            real = self._real
+            if W:
+                a, b, _lo_a, _lo_b = self._relax_buffers()
+                fields = [a, b, *[_backend.ndarray(ti.types.vector(W, real), shape=(R, N // W, M)) for _ in range(3)]]
+            else:
+                fields = [self._n, self._m, *[_backend.ndarray(real, shape=self.shape) for _ in range(3)]]
+            table = _backend.ndarray(real, shape=(len(_rkl.STAGE_TABLE), _rkl.MAX_STAGES + 1, 4))
+            table.from_numpy(_rkl.stage_table().astype(self._np_real))
+            bounds = _backend.ndarray(real, shape=len(_rkl.STAGE_TABLE))
+            bounds.from_numpy(np.asarray(_rkl.excess_bounds(self.model.critical_slope), dtype=self._np_real))
+            self._rkl = {"field": fields[0], "increments": fields[1:], "table": table, "bounds": bounds,
+                         "stages": _backend.ndarray(ti.i32, shape=R), "row": _backend.ndarray(ti.i32, shape=R),
+                         "tau": _backend.ndarray(real, shape=R), "weights": _backend.ndarray(real, shape=(R, 3)),
+                         "spread": _lattice.spread(self._relax_layout, R * (N // W if W else N))}
+        return self._rkl
+
+    def _relax_rkl2(self, thr2: float) -> bool:
+        """The rkl2 relaxation (kernels.rkl): super steps of one launch per stage and one
+        to add the increment, the host reading one integer per super step (the most
+        stages any replica takes next). Returns whether max_iterations stopped it before
+        every replica was relaxed."""
+        st = self._rkl_state()
+        y0, (d1, *rest) = st["field"], st["increments"]
+        s = self.solver
+        sc = self.model.critical_slope
+        layout, spread, beta, sc2 = self._relax_layout, st["spread"], self.model.beta, sc * sc
+        per = (self._smax2, self._done, self._iters, self._last2, st["stages"], st["row"], st["tau"], self._step)
+        _rkl.start(self._n, self._smax2, self._done, self._iters, self._last2, layout, beta, sc2)
+        if self._lanes:
+            _av.lift(self._n, y0, layout)
+        total = 0
+        while total < s.max_iterations:
+            most = _rkl.first_stage(y0, d1, *per, st["bounds"], st["table"], layout, spread, beta, sc2, thr2,
+                                    s.dt_safety * _rkl.EXPLICIT_SHARE, s.dt_safety * 2 * _rkl.STS_SAFETY)
+            if most == 0:
+                break
+            total += 1
+            older, last = d1, d1
+            for j in range(2, most + 1):
+                if total >= s.max_iterations:
+                    break
+                dst = next(b for b in rest if b is not last and b is not older)
+                _rkl.next_stage(y0, last, dst, older, d1, st["weights"], *per, st["table"], j, layout, spread,
+                                beta, sc2)
+                older, last = last, dst
+                total += 1
+            _rkl.commit(y0, last, self._done, layout)
+        if self._lanes:
+            _av.unlift(y0, y0, self._where, self._n, layout)
+        return _small(self._done).min() == 0
     def _relax_buffers(self) -> tuple:
         """(a, b, lo_a, lo_b) of the relaxation (kernels.avalanche): the field and the
         scratch buffer, or with lanes two lifted copies; the rounding remainders where

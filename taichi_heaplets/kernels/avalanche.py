@@ -96,6 +96,31 @@ def store(dst: ti.template(), lo_src: ti.template(), lo_dst: ti.template(), r, i
         dst[r, i, j] = h + d
 
 
+@ti.func
+def put(dst: ti.template(), lo_src: ti.template(), lo_dst: ti.template(), r, i, j, h, d,
+        compensated: ti.template(), mix: ti.template()):
+    """``store``, or a stage of kernels.rkl: ``mix`` = ("increment",) writes dst = d;
+    ``mix`` = (base, src, older, first, w) writes dst = ((w0 src + w1 older) + w2 first) + d
+    (w: per-replica weights (R, 3); the stencil then reads base + src, see ``load``)."""
+    if ti.static(len(mix) == 1):
+        dst[r, i, j] = d
+    elif ti.static(len(mix) == 5):
+        w = ti.static(mix[4])
+        dst[r, i, j] = ((w[r, 0] * mix[1][r, i, j] + w[r, 1] * mix[2][r, i, j]) + w[r, 2] * mix[3][r, i, j]) + d
+    else:
+        store(dst, lo_src, lo_dst, r, i, j, h, d, compensated)
+
+
+@ti.func
+def load(src: ti.template(), r, i, j, edge: ti.template(), mix: ti.template()):
+    """``column`` of src, or of base + src for a later stage of kernels.rkl (see ``put``)."""
+    u, c, d = column(src, r, i, j, edge)
+    if ti.static(len(mix) == 5):
+        bu, bc, bd = column(mix[0], r, i, j, edge)
+        u, c, d = bu + u, bc + c, bd + d
+    return u, c, d
+
+
 def lanes_of(a) -> int:
     """Inside a kernel (``ti.static``): the lanes of a lifted array's elements, 0 for a
     plain array of heights."""
@@ -107,6 +132,15 @@ def lanes_of(a) -> int:
 def rotate(v, by: ti.template(), W: ti.template()):
     """The W lanes of v moved by ``by`` (+1: lane k takes lane k + 1's value), cyclically."""
     return ti.Vector([v[(k + by) % W] for k in ti.static(range(W))])
+
+
+@ti.func
+def value(src: ti.template(), r, i, j, mix: ti.template()):
+    """src[r, i, j], or base + src for a later stage of kernels.rkl (see ``put``)."""
+    v = src[r, i, j]
+    if ti.static(len(mix) == 5):
+        v = mix[0][r, i, j] + v
+    return v
 
 
 @ti.func
@@ -127,22 +161,22 @@ def column(src: ti.template(), r, i, j, edge: ti.template()):
 
 @ti.func
 def walk_row(src: ti.template(), dst: ti.template(), lo_src: ti.template(), lo_dst: ti.template(), r, i, c,
-             beta, sc2, compensated: ti.template(), edge: ti.template()):
+             beta, sc2, compensated: ti.template(), edge: ti.template(), mix: ti.template()):
     """Row i of replica r, src -> dst, with a sliding window of three columns; returns
     the steepest face g^2 of src met on the way. On a lifted array (``lanes_of``) the
     row is a row of every stripe at once, one lane each."""
     M = src.shape[2]
     # columns j-1 (m), j (0), j+1 (1) of rows i-1 (u), i (c), i+1 (d)
-    um, cm, dm = column(src, r, i, M - 1, edge)
-    u0, c0, d0 = column(src, r, i, 0, edge)
+    um, cm, dm = load(src, r, i, M - 1, edge, mix)
+    u0, c0, d0 = load(src, r, i, 0, edge, mix)
     fs, _gs = face(c0 - cm, dm - um, d0 - u0, beta, sc2, c)   # the face (j-1, j) for j = 0
     local = ti.zero(c0)
     for j in range(M):
-        u1, c1, d1 = column(src, r, i, up(j, M), edge)
+        u1, c1, d1 = load(src, r, i, up(j, M), edge, mix)
         fe, ge = face(d0 - c0, c1 - cm, d1 - dm, beta, sc2, c)
         fw, _gw = face(c0 - u0, u1 - um, c1 - cm, beta, sc2, c)
         fn, gn = face(c1 - c0, d0 - u0, d1 - u1, beta, sc2, c)
-        store(dst, lo_src, lo_dst, r, i, j, c0, (fe - fw) + (fn - fs), compensated)
+        put(dst, lo_src, lo_dst, r, i, j, c0, (fe - fw) + (fn - fs), compensated, mix)
         local = larger(local, larger(ge, gn))
         um, cm, dm = u0, c0, d0
         u0, c0, d0 = u1, c1, d1
@@ -159,26 +193,27 @@ def walk_row(src: ti.template(), dst: ti.template(), lo_src: ti.template(), lo_d
 
 @ti.func
 def walk(src: ti.template(), dst: ti.template(), lo_src: ti.template(), lo_dst: ti.template(), r, i, c,
-         beta, sc2, compensated: ti.template()):
+         beta, sc2, compensated: ti.template(), mix: ti.template()):
     """``walk_row``; on a lifted array, the stripes' first and last rows (whose neighbours
     lie in other lanes) take the general path, every other row the plain one."""
     steepest = 0.0
     if ti.static(lanes_of(src)):
         if i == 0 or i == src.shape[1] - 1:
-            steepest = walk_row(src, dst, lo_src, lo_dst, r, i, c, beta, sc2, compensated, True)
+            steepest = walk_row(src, dst, lo_src, lo_dst, r, i, c, beta, sc2, compensated, True, mix)
         else:
-            steepest = walk_row(src, dst, lo_src, lo_dst, r, i, c, beta, sc2, compensated, False)
+            steepest = walk_row(src, dst, lo_src, lo_dst, r, i, c, beta, sc2, compensated, False, mix)
     else:
-        steepest = walk_row(src, dst, lo_src, lo_dst, r, i, c, beta, sc2, compensated, False)
+        steepest = walk_row(src, dst, lo_src, lo_dst, r, i, c, beta, sc2, compensated, False, mix)
     return steepest
 
 
 @ti.func
 def sweep(src: ti.template(), dst: ti.template(), lo_src: ti.template(), lo_dst: ti.template(),
           s2now: ti.template(), done: ti.template(), step: ti.template(), layout: ti.template(),
-          spread, beta, sc2, compensated: ti.template()):
+          spread, beta, sc2, compensated: ti.template(), mix: ti.template()):
     """One iteration src -> dst for every replica not yet relaxed; the steepest face of
-    src goes into s2now."""
+    src goes into s2now. ``mix``: () for an explicit step, else a stage of kernels.rkl
+    (see ``put``)."""
     R, N, M = src.shape[0], src.shape[1], src.shape[2]
     if ti.static(layout != SITES):
         ti.loop_config(parallelize=ti.static(loop_chunks(layout)))
@@ -187,7 +222,7 @@ def sweep(src: ti.template(), dst: ti.template(), lo_src: ti.template(), lo_dst:
             if r < 0:
                 continue
             if done[r] == 0:
-                ti.atomic_max(s2now[r], walk(src, dst, lo_src, lo_dst, r, i, step[r], beta, sc2, compensated))
+                ti.atomic_max(s2now[r], walk(src, dst, lo_src, lo_dst, r, i, step[r], beta, sc2, compensated, mix))
     else:
         for r, i, j in ti.ndrange(R, N, M):
             if done[r] == 0:
@@ -196,16 +231,16 @@ def sweep(src: ti.template(), dst: ti.template(), lo_src: ti.template(), lo_dst:
                 im = down(i, N)
                 jp = up(j, M)
                 jm = down(j, M)
-                h = src[r, i, j]
-                fe, ge = face(src[r, ip, j] - h, src[r, i, jp] - src[r, i, jm], src[r, ip, jp] - src[r, ip, jm],
-                              beta, sc2, c)
-                fw, _gw = face(h - src[r, im, j], src[r, im, jp] - src[r, im, jm], src[r, i, jp] - src[r, i, jm],
-                               beta, sc2, c)
-                fn, gn = face(src[r, i, jp] - h, src[r, ip, j] - src[r, im, j], src[r, ip, jp] - src[r, im, jp],
-                              beta, sc2, c)
-                fs, _gs = face(h - src[r, i, jm], src[r, ip, jm] - src[r, im, jm], src[r, ip, j] - src[r, im, j],
-                               beta, sc2, c)
-                store(dst, lo_src, lo_dst, r, i, j, h, (fe - fw) + (fn - fs), compensated)
+                h = value(src, r, i, j, mix)
+                e, w, n, s = value(src, r, ip, j, mix), value(src, r, im, j, mix), value(src, r, i, jp, mix), \
+                    value(src, r, i, jm, mix)
+                ne, se, nw, sw = value(src, r, ip, jp, mix), value(src, r, ip, jm, mix), value(src, r, im, jp, mix), \
+                    value(src, r, im, jm, mix)
+                fe, ge = face(e - h, n - s, ne - se, beta, sc2, c)
+                fw, _gw = face(h - w, nw - sw, n - s, beta, sc2, c)
+                fn, gn = face(n - h, e - w, ne - nw, beta, sc2, c)
+                fs, _gs = face(h - s, se - sw, e - w, beta, sc2, c)
+                put(dst, lo_src, lo_dst, r, i, j, h, (fe - fw) + (fn - fs), compensated, mix)
                 ti.atomic_max(s2now[r], larger(ge, gn))
 
 
@@ -252,7 +287,7 @@ def relax_replica(src: ti.template(), dst: ti.template(), lo_src: ti.template(),
     if done[r] == 0:
         local = 0.0
         for i in range(src.shape[1]):
-            local = larger(local, walk(src, dst, lo_src, lo_dst, r, i, step[r], beta, sc2, compensated))
+            local = larger(local, walk(src, dst, lo_src, lo_dst, r, i, step[r], beta, sc2, compensated, ()))
         s2now[r] = local
     account(s2now, done, iters, last2, step, where, parity, r, beta, thr2, safety)
 
@@ -300,10 +335,10 @@ def relax_block(a: ARR3, b: ARR3, lo_a: ARR3, lo_b: ARR3, s2now: ARR1, done: ARR
     ``to_numpy`` is a parallel kernel of its own). ``spread``: see kernels.lattice."""
     for t in ti.static(range(K)):
         if ti.static(t % 2 == 0):
-            sweep(a, b, lo_a, lo_b, s2now, done, step, layout, spread, beta, sc2, compensated)
+            sweep(a, b, lo_a, lo_b, s2now, done, step, layout, spread, beta, sc2, compensated, ())
             bookkeeping(s2now, done, iters, last2, step, where, 0, layout, beta, thr2, safety)
         else:
-            sweep(b, a, lo_b, lo_a, s2now, done, step, layout, spread, beta, sc2, compensated)
+            sweep(b, a, lo_b, lo_a, s2now, done, step, layout, spread, beta, sc2, compensated, ())
             bookkeeping(s2now, done, iters, last2, step, where, 1, layout, beta, thr2, safety)
     return active_replicas(done, layout)
 

@@ -1,0 +1,188 @@
+"""The relaxation by super time steps: Runge-Kutta-Legendre (RKL2) stages of the same
+face-flux stencil (SolverParams(scheme="rkl2")).
+
+Why. Near the critical slope the relaxation is a slow diffusion of the excess slope
+along heap flanks, and an explicit step cannot be longer than the stencil's fastest
+mode allows: most of the sweeps go into that tail. An s-stage RKL2 super step
+(Meyer, Balsara & Aslam, J. Comput. Phys. 257, 594, 2014) is stable for a step
+(s^2 + s - 2) / 4 times the explicit bound at the cost of s stencil passes, and is
+second-order accurate: the smooth modes that decide the relaxed state are followed
+as the explicit scheme follows them, only the stiff ones are damped differently.
+
+Schedule. Each super step reads the steepest face g^2 of the last pass (as the
+explicit scheme takes its step from the previous iteration) and takes s stages from
+the excess e = sqrt(g^2) - s_c by ``STAGE_TABLE``; where e >= 0.5 (right after a tap,
+with spikes of landed grains) s = 1: an explicit step at half the explicit scheme's
+dt_safety, because there the path still changes the relaxed state. The super step's
+length is tau = (s^2 + s - 2) / 4 * 2 * STS_SAFETY * dt_e with eta*dt_e = c / (4 max(3
+beta g^2 - 1, 2)). Every stage uses the explicit flux with its weight cap, so no face
+moves more than a quarter of its difference in one stage.
+
+Stages. Y0 is the field; Y1 = Y0 + mt1 tau L(Y0) (an explicit sweep); for j >= 2
+Y_j = mu_j Y_{j-1} + nu_j Y_{j-2} + (1 - mu_j - nu_j) Y0 + mt_j tau L(Y_{j-1})
++ gt_j tau L(Y0), with tau L(Y0) = (Y1 - Y0) / mt1, so a stage is one stencil pass
+over Y_{j-1} that also reads Y_{j-2}, Y0 and Y1 at the site (``avalanche.put``). The
+weights of Y add up to 1 and L is a divergence of face fluxes: mass is conserved to
+round-off. The field after the super step is Y_s.
+
+Stop. Convergence is checked at the first stage of each super step, on Y0, with the
+explicit scheme's rule (no face above s_c + tolerance), so the relaxed field meets
+exactly the same test. ``iterations`` counts stencil passes.
+
+Batches. A super step is a series of launches, one per stage, for the most stages any
+replica takes; a replica with fewer copies its field through the remaining ones, bit
+for bit, so every replica gets what it would alone. Replicas that are relaxed are
+skipped; ``where`` names the buffer holding each one's result.
+"""
+import numpy as np
+import taichi as ti
+
+from .avalanche import site_slope2, step_factor, sweep
+from .lattice import ARR1, ARR2, ARR3, SITES, loop_chunks
+
+#: super steps of s stages where the excess slope e = s - s_c is below each bound;
+#: s = 1 (an explicit step) above the first
+STAGE_TABLE = ((0.5, 4), (0.2, 8), (0.05, 12), (0.01, 16), (0.003, 24))
+MAX_STAGES = max(s for _e, s in STAGE_TABLE)
+#: the super step's share of the stability bound 2 dt_e of its stages
+STS_SAFETY = 0.9
+#: the explicit steps' dt_safety, as a share of SolverParams.dt_safety
+EXPLICIT_SHARE = 0.5
+
+
+def excess_bounds(critical_slope: float) -> list[float]:
+    """The squared slopes (s_c + e)^2 of STAGE_TABLE's bounds, in float64."""
+    return [(critical_slope + e) ** 2 for e, _s in STAGE_TABLE]
+
+
+def stage_row(s2, bounds) -> int:
+    """The row of STAGE_TABLE for a super step from steepest face g^2 (``bounds``: excess_bounds
+    in the field's dtype), or -1 for an explicit step."""
+    row = -1
+    for k, b in enumerate(bounds):
+        if s2 < b:
+            row = k
+    return row
+
+
+def _b(k: int) -> float:
+    return 1.0 / 3.0 if k < 2 else (k * k + k - 2.0) / (2.0 * k * (k + 1.0))
+
+
+def stage_table() -> np.ndarray:
+    """float64 (len(STAGE_TABLE), MAX_STAGES + 1, 4): [k, 0, 0] = (s^2 + s - 2) / 4 (the super
+    step in units of 2 dt_e), [k, 1, 0] = mt1, and [k, j] = (mt_j, mu_j, nu_j, g_j) for
+    j = 2 ... s, with g_j = gt_j / mt1 (Meyer, Balsara & Aslam 2014): stage j's increment is
+    D_j = ((mu_j D_{j-1} + nu_j D_{j-2}) + g_j D_1) + mt_j tau L(Y0 + D_{j-1}), D_0 = 0."""
+    t = np.zeros((len(STAGE_TABLE), MAX_STAGES + 1, 4))
+    for k, (_e, s) in enumerate(STAGE_TABLE):
+        w1 = 4.0 / (s * s + s - 2.0)
+        mt1 = _b(1) * w1
+        t[k, 0, 0] = (s * s + s - 2.0) / 4.0
+        t[k, 1, 0] = mt1
+        for j in range(2, s + 1):
+            mu = (2.0 * j - 1.0) / j * _b(j) / _b(j - 1)
+            nu = -(j - 1.0) / j * _b(j) / _b(j - 2) if j > 2 else 0.0     # D_0 = 0
+            mt = mu * w1
+            t[k, j] = (mt, mu, nu, -(1.0 - _b(j - 1)) * mt / mt1)
+    return t
+
+
+@ti.kernel
+def start(n: ARR3, s2now: ARR1, done: ARR1, iters: ARR1, lag2: ARR1, layout: ti.template(), beta: float,
+          sc2: float):
+    """Before the first super step: each replica's steepest face g^2 of n into lag2."""
+    R, N, M = n.shape[0], n.shape[1], n.shape[2]
+    ti.loop_config(serialize=ti.static(layout != SITES))
+    for r in range(R):
+        s2now[r] = 0.0
+        done[r] = 0
+        iters[r] = 0
+    for r, i, j in ti.ndrange(R, N, M):
+        ti.atomic_max(s2now[r], site_slope2(n, r, i, j, beta, sc2))
+    ti.loop_config(serialize=ti.static(layout != SITES))
+    for r in range(R):
+        lag2[r] = s2now[r]
+        s2now[r] = 0.0
+
+
+@ti.kernel
+def first_stage(y0: ARR3, d1: ARR3, s2now: ARR1, done: ARR1, iters: ARR1, lag2: ARR1, stages: ARR1,
+                row: ARR1, tau: ARR1, step: ARR1, bounds: ARR1, table: ARR3, layout: ti.template(),
+                spread: ti.i32, beta: float, sc2: float, thr2: float, explicit_safety: float,
+                sts_safety: float) -> ti.i32:
+    """Stage 1 of every running replica's next super step, planned from lag2: d1 = the
+    increment of y0. A replica whose y0 has no face above thr2 is relaxed. Returns the
+    most stages of the super steps of the replicas still running (0: all relaxed)."""
+    R = y0.shape[0]
+    ti.loop_config(serialize=ti.static(layout != SITES))
+    for r in range(R):
+        if done[r] == 0:
+            s2 = lag2[r]
+            k = -1
+            n_stages = 1
+            for b in ti.static(range(len(STAGE_TABLE))):
+                if s2 < bounds[b]:
+                    k = b
+                    n_stages = STAGE_TABLE[b][1]
+            row[r] = k
+            stages[r] = n_stages
+            if k < 0:
+                step[r] = step_factor(s2, beta, explicit_safety)
+            else:
+                t = step_factor(s2, beta, sts_safety) * table[k, 0, 0]
+                tau[r] = t
+                step[r] = table[k, 1, 0] * t
+    sweep(y0, d1, y0, d1, s2now, done, step, layout, spread, beta, sc2, False, ("increment",))
+    most = 0
+    ti.loop_config(serialize=ti.static(layout != SITES))
+    for r in range(R):
+        if done[r] == 0:
+            s2 = s2now[r]
+            if s2 <= thr2:
+                done[r] = 1
+            else:
+                iters[r] += 1
+                lag2[r] = s2
+                most = ti.max(most, stages[r])
+        s2now[r] = 0.0
+    return most
+
+
+@ti.kernel
+def next_stage(y0: ARR3, src: ARR3, dst: ARR3, older: ARR3, d1: ARR3, weights: ARR2, s2now: ARR1, done: ARR1,
+               iters: ARR1, lag2: ARR1, stages: ARR1, row: ARR1, tau: ARR1, step: ARR1, table: ARR3,
+               j: ti.i32, layout: ti.template(), spread: ti.i32, beta: float, sc2: float):
+    """Stage j >= 2 of every running replica's super step: dst = D_j from src = D_{j-1},
+    older = D_{j-2} and d1 = D_1, the stencil reading y0 + src (``avalanche.put``); a
+    replica whose super step has fewer stages copies src into dst."""
+    R = src.shape[0]
+    ti.loop_config(serialize=ti.static(layout != SITES))
+    for r in range(R):
+        if done[r] == 0:
+            if j <= stages[r]:
+                k = row[r]
+                step[r] = table[k, j, 0] * tau[r]
+                for q in ti.static(range(3)):
+                    weights[r, q] = table[k, j, q + 1]
+            else:
+                step[r] = 0.0
+                weights[r, 0] = 1.0
+                weights[r, 1] = 0.0
+                weights[r, 2] = 0.0
+    sweep(src, dst, src, dst, s2now, done, step, layout, spread, beta, sc2, False, (y0, src, older, d1, weights))
+    ti.loop_config(serialize=ti.static(layout != SITES))
+    for r in range(R):
+        if done[r] == 0 and j <= stages[r]:
+            iters[r] += 1
+            lag2[r] = s2now[r]
+        s2now[r] = 0.0
+
+
+@ti.kernel
+def commit(y0: ARR3, d: ARR3, done: ARR1, layout: ti.template()):
+    """The end of a super step: y0 += d for every running replica."""
+    ti.loop_config(parallelize=ti.static(loop_chunks(layout)))
+    for r, i, j in ti.ndrange(y0.shape[0], y0.shape[1], y0.shape[2]):
+        if done[r] == 0:
+            y0[r, i, j] = y0[r, i, j] + d[r, i, j]

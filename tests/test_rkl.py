@@ -1,0 +1,181 @@
+"""The rkl2 relaxation (super time steps, kernels.rkl): its NumPy twin bit for bit, the
+relaxed-field invariants, identity across loop layouts, lanes, thread counts and
+batches, and fewer stencil passes than the explicit scheme."""
+import math
+
+import numpy as np
+import pytest
+
+import taichi_heaplets as th
+from taichi_heaplets import reference as ref
+from taichi_heaplets.kernels import rkl
+
+RKL2 = th.SolverParams(scheme="rkl2")
+
+
+def tapped_state(shape=(24, 24), A=12.0, taps=6, seed=4):
+    """A field right after a tap, with heaps, as every relaxation of a run starts."""
+    sim = th.Simulation(shape, th.ModelParams(tapping_intensity=A), seed=seed)
+    for _ in range(taps):
+        sim.step()
+    sim.tap()
+    return sim.heights()
+
+
+def test_scheme_is_validated():
+    with pytest.raises(ValueError, match="scheme = 'implicit' is not allowed"):
+        th.SolverParams(scheme="implicit")
+    assert th.SolverParams().scheme == "explicit"
+
+
+def test_stage_table_is_rkl2():
+    """The weights of each stage add up to one (mass), and the super step's stability
+    polynomial is second order: on a linear mode L y = -lam y, one super step of the
+    table's recurrence multiplies y by 1 - z + z^2/2 + O(z^3), z = lam tau."""
+    t = rkl.stage_table()
+    for k, (_e, s) in enumerate(rkl.STAGE_TABLE):
+        z = 1e-3
+        mt1 = t[k, 1, 0]
+        d_prev, d = 0.0, -mt1 * z                 # increments of y0 = 1, tau = 1
+        for j in range(2, s + 1):
+            mt, mu, nu, g = t[k, j]
+            d_prev, d = d, (mu * d + nu * d_prev) + g * (-mt1 * z) + mt * (-z * (1 + d))
+        assert 1 + d == pytest.approx(1 - z + z * z / 2, abs=1e-8)
+        # stable wherever the explicit step (z = lam dt <= 2) is: z up to 2 (s^2 + s - 2) / 4
+        amp = []
+        for z in np.linspace(0, 2 * t[k, 0, 0], 400):
+            d_prev, d = 0.0, -mt1 * z
+            for j in range(2, s + 1):
+                mt, mu, nu, g = t[k, j]
+                d_prev, d = d, (mu * d + nu * d_prev) + g * (-mt1 * z) + mt * (-z * (1 + d))
+            amp.append(abs(1 + d))
+        assert max(amp) <= 1.0 + 1e-12
+
+
+@pytest.mark.parametrize("precision", ["f32", "f64"])
+@pytest.mark.parametrize("cap", [None, 1, 9, 40])
+def test_matches_the_numpy_twin_bit_for_bit(precision, cap):
+    th.init(arch="cpu", precision=precision)
+    try:
+        n = tapped_state()
+        solver = th.SolverParams(scheme="rkl2", max_iterations=cap or 200_000)
+        sim = th.Simulation(n.shape, th.ModelParams(tapping_intensity=12.0), solver, initial=n)
+        with np.errstate(all="ignore"):
+            import warnings
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", th.RelaxationWarning)
+                iterations = sim.relax()
+        twin, twin_iterations = ref.relax(n.copy(), sim.model, solver)
+        assert iterations == twin_iterations
+        np.testing.assert_array_equal(sim.heights(), twin)
+        if cap is not None:
+            assert iterations == cap
+    finally:
+        th.init(arch="cpu", precision="f32")
+
+
+@pytest.mark.parametrize("precision, drift", [("f32", 1e-7), ("f64", 1e-13)])
+def test_relaxed_field_invariants(precision, drift):
+    """Mass to round-off, n >= 0, no face above s_c + tolerance, the maximum not raised,
+    and fewer stencil passes than the explicit scheme from the same tapped field."""
+    th.init(arch="cpu", precision=precision)
+    try:
+        n = tapped_state((40, 40), A=12.0, taps=10)
+        model = th.ModelParams(tapping_intensity=12.0)
+        sim = th.Simulation(n.shape, model, RKL2, initial=n)
+        passes = sim.relax()
+        h = sim.heights()
+        assert ref.max_slope(h) <= model.critical_slope + RKL2.slope_tolerance
+        assert h.min() >= 0 and h.max() <= n.max()
+        m0 = n.astype(np.float64).sum()
+        assert abs(h.astype(np.float64).sum() - m0) / m0 < drift
+        explicit = th.Simulation(n.shape, model, initial=n).relax()
+        assert passes < explicit / 2
+    finally:
+        th.init(arch="cpu", precision="f32")
+
+
+def test_lone_column_relaxes_round():
+    N = 121
+    n = np.zeros((N, N), np.float32)
+    n[60, 60] = 3000.0
+    sim = th.Simulation(n.shape, th.ModelParams(tapping_intensity=1.0), RKL2, initial=n)
+    sim.relax()
+    h = sim.heights()
+    half = h.max() / 2
+
+    def radius(profile):
+        k = int(np.argmax(profile < half))
+        return k - 1 + (profile[k - 1] - half) / (profile[k - 1] - profile[k])
+
+    c = 60
+    axis = np.mean([radius(h[c, c:]), radius(h[c, c::-1]), radius(h[c:, c]), radius(h[c::-1, c])])
+    d = np.arange(N - c)
+    diag = math.sqrt(2) * np.mean([radius(h[c + d, c + d]), radius(h[c - d, c - d]),
+                                   radius(h[c + d, c - d]), radius(h[c - d, c + d])])
+    assert diag / axis == pytest.approx(1.0, abs=0.10)
+    assert ref.max_slope(h) <= sim.model.critical_slope + RKL2.slope_tolerance
+    assert h.astype(np.float64).sum() == pytest.approx(3000.0, rel=1e-6)
+
+
+@pytest.mark.parametrize("precision", ["f32", "f64"])
+def test_layouts_lanes_and_batches_give_the_same_field(precision):
+    """Every loop layout, with and without lanes, gives the same fields and pass counts bit
+    for bit; a batch of replicas with different A (so different super steps) gives each
+    replica what it gets alone."""
+    from taichi_heaplets.kernels import avalanche as av
+    th.init(arch="cpu", precision=precision)
+    try:
+        models = [th.ModelParams(tapping_intensity=a) for a in (6.0, 12.0, 16.8)]
+        seeds = [3, 8, 21]
+        runs = []
+        for relax, lanes in [(av.SERIAL, 0), (av.SERIAL, None), (av.ROWS, 0), (av.ROWS, None), (av.REPLICAS, None),
+                             (av.SITES, None)]:
+            sim = th.Simulation((32, 20), models, RKL2, seed=seeds)
+            sim._set_layout(sim._layout, relax, lanes)
+            h = sim.run(taps=3)
+            runs.append((sim.heights(), h["iterations"], h["mass"]))
+        for other in runs[1:]:
+            for a, b in zip(runs[0], other):
+                np.testing.assert_array_equal(a, b)
+        for r, (m, s) in enumerate(zip(models, seeds)):
+            alone = th.Simulation((32, 20), m, RKL2, seed=s)
+            ha = alone.run(taps=3)
+            np.testing.assert_array_equal(runs[0][0][r], alone.heights())
+            np.testing.assert_array_equal(runs[0][1][:, r], ha["iterations"])
+    finally:
+        th.init(arch="cpu", precision="f32")
+
+
+def test_fields_do_not_depend_on_the_thread_count():
+    code = """
+import json, sys, taichi_heaplets as th
+th.init(arch="cpu", threads={threads})
+sim = th.Simulation((64, 48), th.ModelParams(tapping_intensity=12.0), th.SolverParams(scheme="rkl2"), seed=3)
+h = sim.run(taps=2)
+sys.stdout.write(json.dumps([float(sim.heights().astype("float64").sum()), sim.heights().tobytes().hex()[:4000],
+                             h["iterations"].tolist()]))
+"""
+    import json
+    import subprocess
+    import sys
+    out = [json.loads(subprocess.run([sys.executable, "-c", code.format(threads=t)], capture_output=True, text=True,
+                                     check=True).stdout.strip().splitlines()[-1]) for t in (1, 2)]
+    assert out[0] == out[1]
+
+
+def test_stiff_spike_and_flat_layer():
+    """A tall spike on an empty lattice (the steepest start, explicit steps first) and a
+    layer already relaxed (no pass at all)."""
+    n = np.zeros((33, 33), np.float32)
+    n[16, 16] = 1e4
+    sim = th.Simulation(n.shape, th.ModelParams(tapping_intensity=1.0), RKL2, initial=n)
+    sim.relax()
+    h = sim.heights()
+    assert np.isfinite(h).all() and h.min() >= 0
+    assert ref.max_slope(h) <= sim.model.critical_slope + RKL2.slope_tolerance
+    assert h.astype(np.float64).sum() == pytest.approx(1e4, rel=1e-6)
+    flat = np.full((16, 16), 2.5, np.float32)
+    sim = th.Simulation(flat.shape, th.ModelParams(tapping_intensity=1.0), RKL2, initial=flat)
+    assert sim.relax() == 0
+    np.testing.assert_array_equal(sim.heights(), flat)
