@@ -411,3 +411,38 @@ def test_movie_names_a_damaged_snapshot(scene_file, tmp_path, capsys, damage):
     err = capsys.readouterr().err
     assert err.startswith(f"heaplets: error: {snap}: not a readable checkpoint") and err.count("\n") == 1
     assert not (tmp_path / "m.gif").exists()
+
+
+# ---------------------------------------------------------------- the README
+README = Path(__file__).parents[1] / "README.md"
+
+
+def test_the_readme_table_lists_every_command_with_all_its_flags():
+    rows = {}
+    for line in README.read_text(encoding="utf-8").splitlines():
+        if line.startswith("| `heaplets "):
+            usage = line.split("`")[1]
+            rows[usage.split()[1]] = usage
+    parser = cli.build_parser()
+    sub = next(a for a in parser._actions if isinstance(a, __import__("argparse")._SubParsersAction))
+    assert set(rows) == {name for name, _ in cli.COMMANDS}
+    import re
+    for name, p in sub.choices.items():
+        written = set(re.findall(r"--?[a-z][a-z-]*", rows[name]))
+        missing = sorted(max(a.option_strings, key=len) for a in p._actions
+                         if a.option_strings and a.dest != "help" and not written & set(a.option_strings))
+        assert missing == [], f"README's row of heaplets {name} lacks {missing}"
+
+
+def test_the_readme_error_example_is_what_the_command_prints(tmp_path, capsys, monkeypatch):
+    text = README.read_text(encoding="utf-8")
+    example = text[text.index("`heaplets: error: demo.toml: "):].split("`")[1]
+    scene = tmp_path / "demo.toml"
+    scene.write_text((Path(__file__).parents[1] / "assets" / "scenes" / "demo.toml").read_text()
+                     .replace("fps = 12", "fsp = 12"))
+    monkeypatch.chdir(tmp_path)
+    assert heaplets("run", "demo.toml", "-o", tmp_path / "never") == 2
+    err = capsys.readouterr().err
+    assert err.startswith(example.removesuffix("...")) and not (tmp_path / "never").exists()
+    assert "`run.guard`" in text and "checkpoint_every" in text
+    assert "the same metrics (but for the `seconds` column" in text
