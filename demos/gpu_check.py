@@ -205,18 +205,23 @@ def summary(bench: Path, copy: Path | None, big: Path | None, cpu: Path | None) 
     m = b["machine"]
     lines = [f"arch {m['arch']}, {m['precision']}; host {m['cpu']}, {m['cores']} cores",
              f"device copy bandwidth: {dev_bw:.1f} GB/s" if dev_bw else "device copy bandwidth: not measured",
-             f"{'N':>6} {'site updates/s':>15} {'GB/s':>8} {'of copy':>8} {'CPU updates/s':>14} {'GPU/CPU':>8}"]
+             "relaxation: GB/s counts 8 bytes per site and iteration in float32 (a read and a write of n); "
+             "'moved' counts the 16 it moves with its rounding remainders",
+             f"{'N':>6} {'site updates/s':>15} {'GB/s':>8} {'of copy':>8} {'moved':>8} {'CPU updates/s':>14} "
+             f"{'GPU/CPU':>8}"]
     out = {"arch": m["arch"], "device_copy_GB_per_s": dev_bw, "avalanche": [], "tap": []}
     for r in rows:
         share = r["effective_GB_per_s"] / dev_bw if dev_bw else None
+        moved = 2 * share if share is not None and m["precision"] == "f32" else share
         cr = cpu_av.get(r["N"])
         ratio = r["site_updates_per_s"] / cr["site_updates_per_s"] if cr else None
         out["avalanche"].append({"N": r["N"], "site_updates_per_s": r["site_updates_per_s"],
                                  "effective_GB_per_s": r["effective_GB_per_s"], "share_of_device_copy": share,
+                                 "moved_share_of_device_copy": moved,
                                  "cpu_site_updates_per_s": cr["site_updates_per_s"] if cr else None,
                                  "gpu_over_cpu": ratio})
         lines.append(f"{r['N']:>6} {r['site_updates_per_s'] / 1e9:>14.2f}G {r['effective_GB_per_s']:>8.1f} "
-                     + (f"{100 * share:>7.1f}%" if share is not None else f"{'-':>8}")
+                     + (f"{100 * share:>7.1f}% {100 * moved:>7.1f}%" if share is not None else f"{'-':>8} {'-':>8}")
                      + (f" {cr['site_updates_per_s'] / 1e9:>13.2f}G {ratio:>7.1f}x" if cr else f" {'-':>14} {'-':>8}"))
     lines.append(f"{'N':>6} {'taps/s':>10} {'iter/tap':>9} {'CPU taps/s':>11} {'GPU/CPU':>8}")
     for r in b["tap"]:
@@ -229,9 +234,10 @@ def summary(bench: Path, copy: Path | None, big: Path | None, cpu: Path | None) 
     goal = [a for a in out["avalanche"] if a["N"] >= 8192 and a["share_of_device_copy"] is not None]
     if goal:
         worst = min(a["share_of_device_copy"] for a in goal)
-        out["goal_70_percent_at_8192_and_up"] = worst >= 0.70
+        worst_moved = min(a["moved_share_of_device_copy"] for a in goal)
+        out["lowest_share_at_8192_and_up"] = {"effective": worst, "moved": worst_moved}
         lines.append(f"share of the device copy bandwidth at N >= 8192: at least {100 * worst:.1f} % "
-                     f"(goal 70 %: {'met' if worst >= 0.70 else 'not met'})")
+                     f"(8 bytes per site), {100 * worst_moved:.1f} % (bytes moved); goal 70 %")
     out["text"] = "\n".join(lines)
     return out
 

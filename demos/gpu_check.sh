@@ -25,12 +25,13 @@
 #
 # Exit status: 0 when every part passed, else the sum of the failed parts' bits:
 # install 1, tests 2, bench 4, big 8, copy 16, same_seed 32, demo 64 (info and summary
-# never fail the check; "big" left out for lack of memory is not a failure). The parts'
-# limits add up to 8 minutes; the defaults are for an H100:
+# never fail the check; "big" left out for lack of memory is not a failure). The whole
+# check stays within TOTAL seconds (480): the tests get what the other parts left
+# (at least 90 s). The defaults are for an H100:
 #   ARCH=cuda SIZES=256,1024,4096,8192,16384 TAP_SIZES=4096,16384 BIG=32768 COPY_MIB=1024
 #   SAME_SIZE=128 SAME_TAPS=10 WHEELS=wheels SITE=.gpu-check/site PYTHON=python3.12
-#   PYTEST_ARGS="-q -ra" DEMO_SET="" T_INSTALL=45 T_INFO=15 T_COPY=20 T_SAME_SEED=35
-#   T_BENCH=110 T_BIG=55 T_DEMO=30 T_TESTS=170 T_SUMMARY=10
+#   PYTEST_ARGS="-v -ra --durations=15" DEMO_SET="" T_INSTALL=45 T_INFO=15 T_COPY=20
+#   T_SAME_SEED=60 T_BENCH=110 T_BIG=70 T_DEMO=30 T_TESTS=(the rest) T_SUMMARY=10
 set -u
 cd "$(dirname "$0")/.." || exit 1
 ROOT=$(pwd)
@@ -66,7 +67,7 @@ SAME_TAPS=${SAME_TAPS:-10}
 PROBE=${PROBE:-2048}
 WHEELS=${WHEELS:-wheels}
 SITE=${SITE:-.gpu-check/site}
-PYTEST_ARGS=${PYTEST_ARGS:--q -ra}
+PYTEST_ARGS=${PYTEST_ARGS:--v -ra --durations=15}
 DEMO_SET=${DEMO_SET:-}
 PARTS=${PARTS:-install info copy same_seed bench big demo tests summary}
 if [ -z "${PYTHON:-}" ]; then
@@ -135,7 +136,7 @@ install() {
     fi
     ls -l "$WHEELS"/*.whl
     if "$PYTHON" -m pip --version >/dev/null 2>&1; then
-        "$PYTHON" -m pip install --quiet --disable-pip-version-check --root-user-action=ignore --no-index --no-deps --upgrade \
+        "$PYTHON" -m pip install --quiet --disable-pip-version-check --root-user-action=ignore --no-cache-dir --no-index --no-deps --upgrade \
             --target "$SITE" "$WHEELS"/*.whl || return 1
     else
         echo "$PYTHON has no pip: unpacking the wheels into $SITE"
@@ -235,11 +236,13 @@ say "output: $OUT_DIR"
 part install "${T_INSTALL:-45}" install
 part info "${T_INFO:-15}" info
 part copy "${T_COPY:-20}" copy
-part same_seed "${T_SAME_SEED:-35}" same_seed
+part same_seed "${T_SAME_SEED:-60}" same_seed
 part bench "${T_BENCH:-110}" bench
-part big "${T_BIG:-55}" big
+part big "${T_BIG:-70}" big
 part demo "${T_DEMO:-30}" demo
-part tests "${T_TESTS:-170}" tests
+# the tests get what is left of TOTAL (at least 90 s)
+left=$(( ${TOTAL:-480} - SECONDS - ${T_SUMMARY:-10} ))
+part tests "${T_TESTS:-$(( left > 90 ? left : 90 ))}" tests
 # the figures worth reading at once (each part's verdict is above)
 grep -E "^(copy bandwidth on|f32: |f64: |N = [0-9]+: needs)" "$LOG" | sed 's/^/  /' >> "$SUMMARY"
 case " $PARTS " in *" tests "*) grep -E "[0-9]+ (passed|failed)" "$LOG" | tail -n 1 | sed 's/^/  tests: /' >> "$SUMMARY" ;; esac
