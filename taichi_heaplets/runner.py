@@ -431,8 +431,10 @@ class _Segment:
             unwritten = f" ({STATUS_FILE} could not be updated: {e2.strerror or e2})"
         log.info("failed at tap k = %d: %s: %s%s", k, type(e).__name__, e, unwritten)     # run.log; stderr gets the error
         if full or isinstance(e, OSError):
-            what = "no space left on device" if full else (getattr(e, "strerror", None) or str(e))
-            where = f" while writing {e.filename}" if getattr(e, "filename", None) else ""
+            named = getattr(e, "filename", None)
+            what = ("no space left on device" + ("" if named else f" ({e})")) if full else \
+                (getattr(e, "strerror", None) or str(e) if named else str(e))
+            where = f" while writing {named}" if named else ""
             fix = "free some space" if full else "fix that"
             raise RunError(f"{self.directory}: {what}{where}; the run stopped at tap k = {k}{unwritten}; {fix}, "
                            f"then continue it with `heaplets resume {self.directory}`") from e

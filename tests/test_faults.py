@@ -192,6 +192,24 @@ def test_a_disk_too_full_for_run_json_says_so(scene_file, tmp_path, monkeypatch,
     assert heaplets("resume", out) == 0         # no live process holds the folder: it goes on
 
 
+def test_a_movie_the_full_disk_stopped_is_a_disk_full_failure(scene_file, tmp_path, monkeypatch, capsys):
+    from taichi_heaplets import render
+    scene_file.write_text(scene_file.read_text() + '\n[[record.movie]]\nfile = "m.gif"\nevery = 2\n')
+    out = tmp_path / "m"
+
+    def no_room(path, *args, **kwargs):
+        raise render.MovieError(f"{path}: ffmpeg failed (exit status 1: No space left on device); the movie was "
+                                "not written")
+    monkeypatch.setattr(render, "write_movie", no_room)
+    assert heaplets("run", scene_file, "-o", out) == 1
+    line = one_error_line(capsys.readouterr().err)
+    assert line == (f"heaplets: error: {out}: no space left on device ({out / 'm.gif'}: ffmpeg failed (exit status 1: "
+                    "No space left on device); the movie was not written); the run stopped at tap k = 8; free some "
+                    f"space, then continue it with `heaplets resume {out}`")
+    status = json.loads((out / "run.json").read_text())
+    assert (status["status"], status["reason"]) == ("failed", "disk_full")
+
+
 # ---------------------------------------------------------------- memory
 def ndarray_bytes(sim) -> int:
     seen, total = set(), 0

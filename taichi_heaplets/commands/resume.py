@@ -10,8 +10,12 @@ from .run import add_allow_large_flag
 
 def add_parser(sub) -> argparse.ArgumentParser:
     p = sub.add_parser("resume", help="continue a run folder from its last checkpoint",
-                       description="Continue a run from its newest checkpoint (checkpoint.npz or a snapshot). "
-                                   "The result is the same as that of a run never interrupted.")
+                       description="Continue a run from its newest readable checkpoint (checkpoint.npz, "
+                                   "written every run.checkpoint_every seconds and at each stop, or a "
+                                   "snapshot); a damaged one is named and passed over, and with none "
+                                   "readable the folder is left as it was. The result is the same as that "
+                                   "of a run never interrupted. A folder that another process is running "
+                                   "is refused.")
     p.add_argument("run_dir", type=Path, metavar="RUN_DIR", help="the run folder")
     p.add_argument("--taps", type=int, metavar="N", help="a new total number of taps (to run further)")
     p.add_argument("--arch", choices=ARCH_CHOICES, help="continue on another backend")

@@ -12,7 +12,8 @@ def add_parser(sub) -> argparse.ArgumentParser:
                        description="Run a scene (TOML) and write one folder: the scene as run, run.json, "
                                    "run.log, metrics.csv, snapshots/, movies and stills. Ctrl-C or SIGTERM "
                                    "finishes the tap, writes a checkpoint and exits (status 128 + signal); "
-                                   "`heaplets resume` continues it.")
+                                   "`heaplets resume` continues it. The arch, the memory the scene needs and "
+                                   "its initial state are checked before the folder is made.")
     p.add_argument("scene", type=Path, help="the scene file (e.g. assets/scenes/demo.toml)")
     p.add_argument("-o", "--output", type=Path, metavar="DIR",
                    help="the run folder (default: runs/<scene name>)")
