@@ -232,7 +232,8 @@ def main(argv: list[str] | None = None) -> int:
             ax.plot(ens["k"], np.nanmean(ens["LS"][:, idx], axis=1) / 10, "--", color=c, label=f"A = {a:g}: L_S / 10")
         ax.set_xscale("log")
         ax.set_yscale("log")
-        ax.legend(fontsize=7, ncol=2)
+        if ax.lines:
+            ax.legend(fontsize=7, ncol=2)
     ax.set_xlabel("taps k")
     ax.set_ylabel("length")
     ax.set_title(f"l and the structure-factor length L_S ({spec['N']}x{spec['N']})", fontsize=10)

@@ -206,3 +206,21 @@ def test_the_full_ensemble_is_the_saved_one_and_what_full_adds():
     A = sorted(set(a for a, _ in every))
     assert all(every.count((a, s)) == 1 for a in A for s in range(1, 11)) and len(every) == 10 * len(A)
     assert A[0] == 2.0 and A[-1] == 20.0 and max(np.diff(A)) <= 1.0
+
+
+def test_finite_size_runs_the_shared_ensemble_when_it_is_not_saved(tmp_path, monkeypatch):
+    """The thresholds on the shared ensemble's lattice (80 x 80; here 12 x 12, two A) and
+    its V(k) curve: into an empty folder, finite_size runs the ensemble and saves it
+    (the thresholds' taps, then on to its full length for the curves) instead of
+    leaving that lattice out."""
+    fs = load("finite_size")
+    small = {"N": 12, "As": [8.0, 16.8], "seeds": [1, 1], "taps": 12}
+    monkeypatch.setattr(fs.common, "ensemble_spec", lambda quick, full=False, part="all": dict(small))
+    assert fs.main(["--sizes", "12", "--taps", "10", "--seeds", "1", "--curve-sizes", "--same-A", "8",
+                    "--threads", "1", "--out", str(tmp_path)]) == 0
+    assert common_saved_taps(tmp_path / "data" / "ensemble_80.npz") == 12
+    ac = rows(tmp_path / "data" / "finite_size_Ac.csv")
+    assert [(int(r["N"]), int(r["taps"])) for r in ac] == [(12, 10)]
+    runs = rows(tmp_path / "data" / "finite_size_runs.csv")
+    assert [(float(r["A"]), int(r["seed"])) for r in runs] == [(16.8, 1)]     # the ensemble's A >= 16
+    assert {int(r["N"]) for r in rows(tmp_path / "data" / "finite_size_curves.csv")} == {12}
