@@ -431,8 +431,8 @@ def _saturation(t: _Table) -> dict[str, Any]:
     return out
 
 
-def _initial(t: _Table, base: Path, shape: tuple[int, int] | None, replicas: int | None
-             ) -> tuple[dict[str, Any], tuple[int, int] | None]:
+def _initial(t: _Table, base: Path, shape: tuple[int, int] | None, replicas: int | None,
+             read_file: bool = True) -> tuple[dict[str, Any], tuple[int, int] | None]:
     kind = t.get("kind", "random", lambda n, v: check_choice(n, v, INITIAL_KINDS))
     out: dict[str, Any] = {"kind": kind}
     if kind == "file":
@@ -440,6 +440,12 @@ def _initial(t: _Table, base: Path, shape: tuple[int, int] | None, replicas: int
         path = path if path.is_absolute() else (base / path)
         if path.suffix not in (".npy", ".npz"):
             t.fail(f"path = {str(path)!r} is not allowed; give a .npy or .npz file")
+        if not read_file and shape is not None:          # the state is not built: the file is not needed
+            out["path"] = str(path.resolve())
+            out["key"] = t.get("key", "heights", _str)
+            out["relax"] = t.get("relax", True, _bool)
+            t.done(("kind", "path", "key", "relax"))
+            return out, shape
         if not path.is_file():
             t.fail(f"path = {str(path)!r}: no such file")
         out["path"] = str(path.resolve())
@@ -536,9 +542,12 @@ def _record(t: _Table, replicas: int | None) -> tuple[RecorderSpec, ...]:
     return tuple(out)
 
 
-def parse_scene(raw: dict[str, Any], source: str = "<scene>", base: Path | None = None) -> Scene:
+def parse_scene(raw: dict[str, Any], source: str = "<scene>", base: Path | None = None, *,
+                read_initial: bool = True) -> Scene:
     """Check a scene dict (as read from TOML) and return the Scene. ``base`` is the folder
-    relative file paths are taken from (the scene file's folder)."""
+    relative file paths are taken from (the scene file's folder). ``read_initial=False``
+    leaves an initial file unread (it need not exist) when the lattice size is given: for
+    what needs the scene but not its initial state (a movie of a finished run)."""
     base = base or (Path(source).parent if source != "<scene>" else Path.cwd())
     top = _Table(raw, "", source)
     top.done(TABLES)
@@ -573,7 +582,7 @@ def parse_scene(raw: dict[str, Any], source: str = "<scene>", base: Path | None 
     if taps is None and wall_time is None and saturation is None:
         run.fail("needs a length: taps = K, wall_time = seconds, or saturation = {measure, window, tolerance}")
 
-    initial, shape = _initial(top.table("initial"), base, shape, replicas)
+    initial, shape = _initial(top.table("initial"), base, shape, replicas, read_initial)
     if shape is None:
         lattice.fail("size is required (N or [N, M])")
     recorders = _record(top.table("record"), replicas)
@@ -583,10 +592,12 @@ def parse_scene(raw: dict[str, Any], source: str = "<scene>", base: Path | None 
                  initial=initial, recorders=recorders, source=source, checkpoint_every=checkpoint_every)
 
 
-def load_scene(path, overrides: dict[str, Any] | None = None, *, warn: bool = True) -> Scene:
+def load_scene(path, overrides: dict[str, Any] | None = None, *, warn: bool = True,
+               read_initial: bool = True) -> Scene:
     """Read and check a scene file. ``overrides`` replaces dotted keys first
     (``{"run.taps": 5, "lattice.size": 32}``). With ``warn``, a recorder scheduled
-    after the run's last tap is logged as a warning (``Scene.unreached``)."""
+    after the run's last tap is logged as a warning (``Scene.unreached``);
+    ``read_initial`` as for ``parse_scene``."""
     path = Path(path)
     try:
         text = path.read_text(encoding="utf-8")
@@ -594,7 +605,7 @@ def load_scene(path, overrides: dict[str, Any] | None = None, *, warn: bool = Tr
         raise SceneError(f"{path}: cannot read the scene file ({e.strerror})") from None
     except UnicodeDecodeError as e:
         raise SceneError(f"{path}: not a scene file: not UTF-8 text ({e.reason} at byte {e.start})") from None
-    scene = loads_scene(text, str(path), overrides, base=path.parent)
+    scene = loads_scene(text, str(path), overrides, base=path.parent, read_initial=read_initial)
     if warn:
         for message in scene.unreached():
             log.warning("%s", message)
@@ -602,13 +613,13 @@ def load_scene(path, overrides: dict[str, Any] | None = None, *, warn: bool = Tr
 
 
 def loads_scene(text: str, source: str = "<scene>", overrides: dict[str, Any] | None = None,
-                base: Path | None = None) -> Scene:
+                base: Path | None = None, *, read_initial: bool = True) -> Scene:
     """Check a scene given as TOML text."""
     try:
         raw = tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
         raise SceneError(f"{source}: not valid TOML: {e}") from None
-    return parse_scene(apply_overrides(raw, overrides or {}, source), source, base)
+    return parse_scene(apply_overrides(raw, overrides or {}, source), source, base, read_initial=read_initial)
 
 
 # ---------------------------------------------------------------- overrides

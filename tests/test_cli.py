@@ -393,6 +393,16 @@ def test_the_declared_dependencies_are_what_the_package_imports():
                                              for r in project["dependencies"])
 
 
+def test_movie_of_a_run_whose_initial_file_has_gone(tmp_path, capsys):
+    np.save(tmp_path / "start.npy", np.full((8, 8), 2.0))
+    scene = write_scene(tmp_path, tiny_scene(size=8, taps=2, snapshots_every=1,
+                                             extra='[initial]\nkind = "file"\npath = "start.npy"\n'))
+    assert heaplets("run", scene, "-o", tmp_path / "run", "-q") == 0
+    (tmp_path / "start.npy").unlink()
+    assert heaplets("movie", tmp_path / "run", "-o", tmp_path / "m.gif") == 0
+    assert "(3 frames, from the snapshots)" in capsys.readouterr().out
+
+
 @pytest.mark.parametrize("damage", ["truncate", "empty", "flip"])
 def test_movie_names_a_damaged_snapshot(scene_file, tmp_path, capsys, damage):
     out = tmp_path / "run"

@@ -316,3 +316,19 @@ def test_random_initial_state_is_the_simulations_own():
     a = s.build_simulation()
     b = th.Simulation((16, 16), th.ModelParams(tapping_intensity=12.0), seed=5)
     np.testing.assert_array_equal(a.heights(), b.heights())
+
+
+def test_an_initial_file_need_not_be_there_for_what_does_not_build_the_state(tmp_path):
+    np.save(tmp_path / "start.npy", np.full((16, 16), 2.0))
+    path = tmp_path / "s.toml"
+    path.write_text(BASE + '[initial]\nkind = "file"\npath = "start.npy"\nrelax = false\n')
+    full = sc.load_scene(path)
+    (tmp_path / "start.npy").unlink()
+    with pytest.raises(sc.SceneError, match=r"\[initial\] path = '.*start.npy': no such file"):
+        sc.load_scene(path)
+    light = sc.load_scene(path, read_initial=False)
+    assert light == full and light.initial == {"kind": "file", "path": str(tmp_path / "start.npy"),
+                                               "key": "heights", "relax": False}
+    path.write_text(path.read_text().replace("size = 16", ""))      # the lattice then comes from the file
+    with pytest.raises(sc.SceneError, match="no such file"):
+        sc.load_scene(path, read_initial=False)

@@ -95,7 +95,7 @@ def main(args) -> int:
     style, fps, quality, frames_dir, shape = FrameStyle(), DEFAULT_FPS, DEFAULT_QUALITY, None, None
     scene_file = run_dir / SCENE_FILE
     if scene_file.is_file():
-        scene = load_scene(scene_file, warn=False)
+        scene = load_scene(scene_file, warn=False, read_initial=False)     # the initial file may be gone
         shape = scene.shape
         movies = scene.recorders_of("movie")
         if movies:
