@@ -116,6 +116,21 @@ def test_a_command_is_added_by_one_registry_entry(monkeypatch, capsys):
     assert "example 9" in capsys.readouterr().out
 
 
+@pytest.mark.parametrize("argv, message", [
+    (["run", "s.toml", "--bogus"], "run: unrecognized arguments: --bogus (see `heaplets run --help`)"),
+    (["run", "s.toml", "--taps", "x"], "run: argument --taps: invalid int value: 'x' (see `heaplets run --help`)"),
+    (["resume"], "resume: the following arguments are required: RUN_DIR (see `heaplets resume --help`)"),
+    (["sweep", "s.toml", "--serial", "--scheduler", "tcp://h:1"],
+     "sweep: argument --scheduler: not allowed with argument --serial (see `heaplets sweep --help`)"),
+    (["nope"], "argument COMMAND: invalid choice: 'nope' (choose from "
+               + ", ".join(repr(n) for n, _ in cli.COMMANDS) + ") (see `heaplets --help`)"),
+])
+def test_command_line_errors_are_one_line(capsys, argv, message):
+    with pytest.raises(SystemExit) as e:
+        heaplets(*argv)
+    assert e.value.code == 2 and capsys.readouterr().err == f"heaplets: error: {message}\n"
+
+
 def test_console_script_and_module_entry_point():
     script = Path(sys.executable).with_name("heaplets")
     out = subprocess.run([str(script) if script.exists() else "heaplets", "info", "--json"],
