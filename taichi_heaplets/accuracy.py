@@ -59,7 +59,7 @@ from typing import Any, Callable, Iterable, Sequence
 
 import numpy as np
 
-from .params import ModelParams, SolverParams
+from .params import SCHEMES, ModelParams, SolverParams
 
 log = logging.getLogger("taichi_heaplets")
 
@@ -108,7 +108,8 @@ class Setting:
     @property
     def label(self) -> str:
         s = self.solver
-        return f"{self.precision} c={s.dt_safety:g} tol={s.slope_tolerance:g} K={s.check_interval}"
+        scheme = "" if s.scheme == "explicit" else f" {s.scheme}"
+        return f"{self.precision} c={s.dt_safety:g} tol={s.slope_tolerance:g} K={s.check_interval}{scheme}"
 
 
 @dataclass(frozen=True)
@@ -181,11 +182,13 @@ def problem_from_scene(scene, taps: int = DEFAULT_TAPS, start_tap: int = DEFAULT
 
 def grid(dt_safety: Sequence[float] = DT_SAFETY, slope_tolerance: Sequence[float] = SLOPE_TOLERANCE,
          check_interval: Sequence[int] = CHECK_INTERVAL, precisions: Sequence[str] = PRECISIONS,
-         full: bool = False, extra: Iterable[SolverParams] = ()) -> list[Setting]:
-    """The settings of a study, for each precision: every (dt_safety, slope_tolerance)
-    pair at the default check_interval, and every check_interval at the default dt_safety
-    and tolerance (``full``: the whole product of the three). The defaults, SolverParams(),
-    are always included (role "default"); ``extra`` adds more solver settings (role "scene")."""
+         full: bool = False, extra: Iterable[SolverParams] = (),
+         schemes: Sequence[str] = ("explicit",)) -> list[Setting]:
+    """The settings of a study, for each precision and each relaxation scheme
+    (SolverParams.scheme): every (dt_safety, slope_tolerance) pair at the default
+    check_interval, and every check_interval at the default dt_safety and tolerance
+    (``full``: the whole product of the three). The defaults, SolverParams(), are always
+    included (role "default"); ``extra`` adds more solver settings (role "scene")."""
     d = SolverParams()
     combos: list[tuple[float, float, int]] = []
     if full:
@@ -198,8 +201,9 @@ def grid(dt_safety: Sequence[float] = DT_SAFETY, slope_tolerance: Sequence[float
     out: list[Setting] = []
     for precision in precisions:
         seen: set[SolverParams] = set()
-        for c, t, k in combos:
-            s = SolverParams(dt_safety=c, slope_tolerance=t, check_interval=k, max_iterations=d.max_iterations)
+        for scheme, (c, t, k) in product(schemes, combos):
+            s = SolverParams(dt_safety=c, slope_tolerance=t, check_interval=k, max_iterations=d.max_iterations,
+                             scheme=scheme)
             if s not in seen:
                 seen.add(s)
                 out.append(Setting(precision, s, "default" if s == d else ""))
@@ -352,7 +356,7 @@ class Report:
         return {(r.setting.precision, r.case, m): r.front.get(m, False) for r in self.defaults() for m in METRICS}
 
     # ------------------------------------------------------------ output
-    COLUMNS = ("case", "precision", "dt_safety", "slope_tolerance", "check_interval", "role", "seconds",
+    COLUMNS = ("case", "precision", "scheme", "dt_safety", "slope_tolerance", "check_interval", "role", "seconds",
                "cpu_seconds", "compile_seconds", "iterations", "L1", "Linf", "V_rel", "mass_drift", "converged", "V",
                "front_L1", "front_Linf", "front_V_rel", "front_joint")
 
@@ -361,7 +365,7 @@ class Report:
         joint = self.joint_front()
         for r in self.rows:
             s = r.setting.solver
-            out.append({"case": r.case, "precision": r.setting.precision, "dt_safety": s.dt_safety,
+            out.append({"case": r.case, "precision": r.setting.precision, "scheme": s.scheme, "dt_safety": s.dt_safety,
                         "slope_tolerance": s.slope_tolerance, "check_interval": s.check_interval,
                         "role": r.setting.role, "seconds": r.seconds, "cpu_seconds": r.cpu_seconds,
                         "compile_seconds": r.compile_seconds,
@@ -397,7 +401,7 @@ class Report:
                  + (f"the state after {p.start_tap} taps (f64, SolverParams())" if p.start_tap
                     else "the reference's relaxed initial state"),
                  f"reference: {self.reference.label}"]
-        head = (f"{'':2} {'prec':4} {'c':>5} {'tol':>7} {'K':>3} {'seconds':>9} {'cpu s':>9} {'iters':>7} "
+        head = (f"{'':2} {'prec':4} {'scheme':8} {'c':>5} {'tol':>7} {'K':>3} {'seconds':>9} {'cpu s':>9} {'iters':>7} "
                 f"{'L1':>9} {'Linf':>9} {'V_rel':>9} {'drift':>9} front")
         for case in CASES:
             rows = sorted(self.rows_of(case, with_reference=True), key=lambda r: r.cost(self.cost))
@@ -408,7 +412,7 @@ class Report:
                 tag = {"default": "D", "reference": "R", "reference check": "r", "scene": "S"}.get(r.setting.role, "")
                 front = "".join("*" if r.front.get(m) else "." for m in METRICS)
                 conv = "" if r.converged else "  (hit max_iterations)"
-                lines.append(f"{tag:2} {r.setting.precision:4} {s.dt_safety:5g} {s.slope_tolerance:7.0e} "
+                lines.append(f"{tag:2} {r.setting.precision:4} {s.scheme:8} {s.dt_safety:5g} {s.slope_tolerance:7.0e} "
                              f"{s.check_interval:3d} {r.seconds:9.4f} {r.cpu_seconds:9.4f} {r.iterations:7d} "
                              f"{r.L1:9.2e} {r.Linf:9.2e} "
                              f"{r.V_rel:9.2e} {r.mass_drift:9.2e} {front}{conv}")
@@ -447,16 +451,17 @@ class Report:
         FigureCanvasAgg(fig)
         axes = fig.subplots(len(CASES), len(METRICS), squeeze=False)
         colours = {"f64": "tab:blue", "f32": "tab:orange"}
+        markers = dict(zip(SCHEMES, "o^sD"))
         for i, case in enumerate(CASES):
             rows = self.rows_of(case)
             for j, m in enumerate(METRICS):
                 ax = axes[i][j]
                 floor = _floor([getattr(r, m) for r in rows])
-                for prec in PRECISIONS:
-                    pts = [r for r in rows if r.setting.precision == prec]
+                for prec, scheme in product(PRECISIONS, SCHEMES):
+                    pts = [r for r in rows if r.setting.precision == prec and r.setting.solver.scheme == scheme]
                     if pts:
                         ax.scatter([r.cost(self.cost) for r in pts], [max(getattr(r, m), floor) for r in pts], s=18,
-                                   color=colours[prec], alpha=0.75, label=prec)
+                                   color=colours[prec], marker=markers[scheme], alpha=0.75, label=f"{prec} {scheme}")
                 check = self.reference_error(case)
                 if check is not None and getattr(check, m) > 0:
                     ax.axhline(getattr(check, m), color="grey", ls=":", lw=1,
@@ -675,6 +680,14 @@ def _ints(text: str) -> list[int]:
         raise argparse.ArgumentTypeError(f"{text!r}: give comma-separated integers, e.g. 4,16,64") from None
 
 
+def _schemes(text: str) -> list[str]:
+    out = [t.strip() for t in text.split(",") if t.strip()]
+    bad = [t for t in out if t not in SCHEMES]
+    if not out or bad:
+        raise argparse.ArgumentTypeError(f"{text!r}: choose from {', '.join(SCHEMES)}, comma-separated")
+    return out
+
+
 def _precisions(text: str) -> list[str]:
     out = [x.strip() for x in text.split(",") if x.strip()]
     bad = [x for x in out if x not in PRECISIONS]
@@ -712,6 +725,9 @@ def add_parser(sub) -> argparse.ArgumentParser:
                    help=f"slope tolerances (default {','.join(f'{t:g}' for t in SLOPE_TOLERANCE)})")
     p.add_argument("--check-interval", type=_ints, default=list(CHECK_INTERVAL), metavar="LIST",
                    help=f"check intervals (default {','.join(map(str, CHECK_INTERVAL))})")
+    p.add_argument("--scheme", type=_schemes, default=["explicit"], metavar="LIST",
+                   help=f"relaxation schemes to study, of {','.join(SCHEMES)} (default explicit); each runs the "
+                        "whole grid")
     p.add_argument("--precision", type=_precisions, default=list(PRECISIONS), metavar="LIST",
                    help="precisions to study: f64,f32 (default), f64 or f32")
     p.add_argument("--full", action="store_true",
@@ -760,7 +776,7 @@ def main(args) -> int:
         arch = args.arch or "cpu"
         threads = args.threads
     settings = grid(args.dt_safety, args.tolerance, args.check_interval, args.precision, full=args.full,
-                    extra=extra)
+                    extra=extra, schemes=args.scheme)
     out = args.output or Path("runs") / f"accuracy-{problem.name}"
     if args.repeats < 1:
         raise ValueError(f"--repeats = {args.repeats} is out of range; allowed: integers >= 1")

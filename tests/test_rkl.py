@@ -179,3 +179,65 @@ def test_stiff_spike_and_flat_layer():
     sim = th.Simulation(flat.shape, th.ModelParams(tapping_intensity=1.0), RKL2, initial=flat)
     assert sim.relax() == 0
     np.testing.assert_array_equal(sim.heights(), flat)
+
+
+def _stiff_fields():
+    N = 16
+    ii, jj = np.indices((N, N))
+    step = np.zeros((32, 32), np.float32)
+    step[:, :16] = 1000
+    col = np.full((32, 32), 1.0, np.float32)
+    col[16, 16] = 1e3
+    big = np.full((64, 64), 1.0, np.float32)
+    big[32, 32] = 1e5
+    return {"column 1e3": (col, th.ModelParams(1.0)), "column 1e5": (big, th.ModelParams(1.0)),
+            "checkerboard 0/100": ((100.0 * ((ii + jj) % 2)).astype(np.float32), th.ModelParams(1.0)),
+            "step 1000": (step, th.ModelParams(1.0)),
+            "s_c = 1/20": (ref.initial_heights((32, 32), 1, np.float32),
+                           th.ModelParams(1.0, angle_of_repose=math.atan(0.05)))}
+
+
+@pytest.mark.parametrize("precision", ["f32", "f64"])
+@pytest.mark.parametrize("case", list(_stiff_fields()))
+def test_stiff_set(case, precision):
+    """The stiff relaxations of tests/test_stiff.py under rkl2: finite, n >= 0, the maximum
+    not raised, mass to round-off, no face above s_c + tolerance; at most twice explicit's
+    passes and one super step (where the excess slope stays above 0.5, as on the
+    checkerboard, every pass is an explicit step of half the explicit scheme's, and the
+    last super step runs to its end)."""
+    th.init(arch="cpu", precision=precision)
+    try:
+        n0, model = _stiff_fields()[case]
+        n0 = n0.astype(np.float64 if precision == "f64" else np.float32)
+        sim = th.Simulation(n0.shape, model, RKL2, initial=n0)
+        import warnings
+        with warnings.catch_warnings():
+            warnings.simplefilter("error", th.RelaxationWarning)
+            passes = sim.relax()
+        h = sim.heights()
+        m0 = n0.astype(np.float64).sum()
+        assert np.isfinite(h).all() and h.min() >= 0 and h.max() <= n0.max()
+        assert abs(h.astype(np.float64).sum() - m0) / m0 < (1e-6 if precision == "f32" else 1e-12)
+        assert ref.max_slope(h) <= model.critical_slope + RKL2.slope_tolerance + 1e-6
+        assert passes <= 2 * th.Simulation(n0.shape, model, initial=n0).relax() + rkl.MAX_STAGES
+    finally:
+        th.init(arch="cpu", precision="f32")
+
+
+def test_accuracy_study_has_a_scheme_axis(tmp_path, capsys):
+    import csv
+    from taichi_heaplets import cli
+    out = tmp_path / "acc"
+    assert cli.main(["accuracy", "--size", "12", "--precision", "f64", "--scheme", "explicit,rkl2", "-o", str(out),
+                     "--taps", "1", "--from-tap", "2", "--dt-safety", "1", "--tolerance", "1e-3",
+                     "--check-interval", "16", "--repeats", "1"]) == 0
+    stdout = capsys.readouterr().out
+    assert " rkl2 " in stdout
+    table = list(csv.DictReader((out / "accuracy.csv").open()))
+    schemes = {(r["scheme"], r["role"]) for r in table}
+    assert ("explicit", "default") in schemes and ("rkl2", "") in schemes
+    rkl_tap = [r for r in table if r["scheme"] == "rkl2" and r["case"] == "tap"]
+    assert rkl_tap and all(float(r["L1"]) >= 0 and r["converged"] == "True" for r in rkl_tap)
+    assert (out / "accuracy.png").stat().st_size > 0
+    with pytest.raises(SystemExit):
+        cli.main(["accuracy", "--scheme", "implicit"])
