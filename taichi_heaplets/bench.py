@@ -248,6 +248,32 @@ def bench_tap(th, N: int, reference: bool, ref_max_sites: int) -> dict[str, Any]
     return out
 
 
+def bench_schemes(th, N: int, schemes=("explicit", "rkl2"), taps: int = 3, rounds: int = 2) -> dict[str, Any]:
+    """Whole taps (tap + relaxation) from one developed layer under each relaxation scheme
+    (SolverParams.scheme), side by side: the same taps, rounds interleaved, the best
+    round counts; stencil passes per tap beside the wall time."""
+    import taichi as ti
+    state = _developed(th, N).state()
+    for scheme in schemes:                      # compile each scheme's kernels before timing
+        warm = th.Simulation((8, 8), th.ModelParams(tapping_intensity=16.8), th.SolverParams(scheme=scheme), seed=1)
+        warm.step()
+    best: dict[str, float] = {}
+    passes: dict[str, float] = {}
+    for _ in range(rounds):
+        for scheme in schemes:
+            sim = th.Simulation.from_state(state)
+            sim.solver = sim.solver.replace(scheme=scheme)
+            t0 = time.perf_counter()
+            its = sum(int(np.sum(sim.step())) for _ in range(taps))
+            ti.sync()
+            best[scheme] = min(best.get(scheme, math.inf), (time.perf_counter() - t0) / taps)
+            passes[scheme] = its / taps
+    base = schemes[0]
+    return {"N": N, "taps": taps, "schemes": list(schemes),
+            "tap_seconds": best, "passes_per_tap": passes,
+            "speedup_vs_" + base: {k: best[base] / v for k, v in best.items()}}
+
+
 def bench_launches(th, K: int, numba_iter=None) -> dict[str, Any]:
     """N = 80, one lattice: as many iterations per launch as a run uses (``K`` =
     check_interval, or more where the iterations run on one thread) against two."""
@@ -321,9 +347,12 @@ def _layout_name(th, replicas: int, N: int = 80) -> str:
 # ---------------------------------------------------------------- the command
 def run_bench(sizes=DEFAULT_SIZES, *, arch: str = "auto", precision: str = "f32", threads: int | None = None,
               check_interval: int = 16, reference_max: int = 512, numba: bool = True, batch: bool = True,
-              tap_sizes=None,
+              tap_sizes=None, schemes=("explicit", "rkl2"), scheme_sizes=None,
               out: str | Path | None = "bench.json", echo: Callable[[str], None] = print) -> dict[str, Any]:
     import taichi_heaplets as th
+    from .params import SCHEMES, check_choice
+    for scheme in schemes:
+        check_choice("--schemes", scheme, SCHEMES)
     b = th.init(arch=arch, precision=precision, threads=threads)
     info = machine()
     info.update({"arch": b.arch, "precision": precision, "threads": threads or info["cores"]})
@@ -370,6 +399,18 @@ def run_bench(sizes=DEFAULT_SIZES, *, arch: str = "auto", precision: str = "f32"
         echo(f"{N:>6} {r['grains_per_s'] / 1e6:>9.1f}M {r['peak_sites_per_s'] / 1e6:>9.1f}M "
              f"{r['taps_per_s']:>8.2f} {r['iterations_per_tap']:>8.0f} "
              f"{r.get('numpy_tap_seconds', math.nan):>11.2f} {_x(r.get('tap_ratio_vs_numpy'))}")
+    if len(schemes) > 1:
+        results["schemes"] = []
+        echo(f"\nwhole taps by relaxation scheme (A = 16.8, after 3 taps; best of 2 rounds of 3 taps)")
+        echo(f"{'N':>6} " + " ".join(f"{s + ' s/tap':>14} {'passes':>7}" for s in schemes) + " "
+             + " ".join(f"{s + '/' + schemes[0]:>16}" for s in schemes[1:]))
+        for N in (scheme_sizes or (sizes if tap_sizes is None else tap_sizes)):
+            r = bench_schemes(th, N, schemes)
+            results["schemes"].append(r)
+            save()
+            speed = r["speedup_vs_" + schemes[0]]
+            echo(f"{N:>6} " + " ".join(f"{r['tap_seconds'][s]:>14.4f} {r['passes_per_tap'][s]:>7.0f}" for s in schemes)
+                 + " " + " ".join(f"{speed[s]:>15.2f}x" for s in schemes[1:]))
     r = results["launches"] = bench_launches(th, check_interval, numba_iter)
     echo(f"\nlaunches at N = 80: {r['seconds_per_iteration_fused'] * 1e6:.1f} us per iteration with "
          f"{r['fused_iterations']} per launch ({r['layout']} layout), "
@@ -412,6 +453,12 @@ def add_parser(subparsers) -> None:
                         "(GPUs; CPU lattices without SIMD lanes; default 16)")
     p.add_argument("--reference-max", type=int, default=512,
                    help="largest N at which whole taps of the NumPy reference are timed (default 512)")
+    p.add_argument("--schemes", type=lambda s: [x.strip() for x in s.split(",") if x.strip()],
+                   default=["explicit", "rkl2"],
+                   help="relaxation schemes whose whole taps are timed side by side, the first the baseline "
+                        "(default explicit,rkl2; one name leaves the comparison out)")
+    p.add_argument("--scheme-sizes", type=lambda s: [int(x) for x in s.split(",")], default=None,
+                   help="sizes of the scheme comparison (default: the tap sizes)")
     p.add_argument("--no-numba", action="store_true", help="leave out the numba peer")
     p.add_argument("--no-batch", action="store_true", help="leave out the batched-replica comparison")
     p.add_argument("-o", "--output", default="bench.json", help="JSON file of the results (default bench.json)")
@@ -421,5 +468,6 @@ def add_parser(subparsers) -> None:
 def _main(args) -> int:
     run_bench(args.sizes, arch=args.arch, precision=args.precision, threads=args.threads,
               check_interval=args.check_interval, reference_max=args.reference_max, numba=not args.no_numba,
-              batch=not args.no_batch, out=args.output, tap_sizes=args.tap_sizes)
+              batch=not args.no_batch, out=args.output, tap_sizes=args.tap_sizes, schemes=args.schemes,
+              scheme_sizes=args.scheme_sizes)
     return 0

@@ -21,6 +21,13 @@ def test_bench_writes_figures_and_ratios(tmp_path):
         assert row["grains_per_s"] > 0 and row["iterations_per_tap"] > 0 and row["numpy_tap_seconds"] > 0
     assert r["batch"]["identical"] is True
     assert 0 <= r["launches"]["launch_share_fused"] < 1
+    for row in r["schemes"]:                # whole taps by scheme, side by side
+        assert row["schemes"] == ["explicit", "rkl2"]
+        assert all(row["tap_seconds"][s] > 0 and row["passes_per_tap"][s] > 0 for s in row["schemes"])
+        assert row["speedup_vs_explicit"]["explicit"] == 1.0
+    assert any(line.startswith("whole taps by relaxation scheme") for line in [x.strip() for x in lines])
+    with pytest.raises(ValueError, match="--schemes = 'implicit' is not allowed"):
+        bench.run_bench([16], arch="cpu", schemes=("explicit", "implicit"), out=None, echo=lines.append)
 
 
 def test_numba_peer_computes_the_same_iteration(rng):
