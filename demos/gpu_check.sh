@@ -222,7 +222,8 @@ bench() {
 summarize() {
     [ -f "$OUT_DIR/bench.json" ] || { echo "no bench.json"; return 1; }
     "$PYTHON" demos/gpu_check.py summary --bench "$OUT_DIR/bench.json" --copy "$OUT_DIR/copy.json" \
-        --big "$OUT_DIR/bench_$BIG.json" --json "$OUT_DIR/summary.json" | tee -a "$SUMMARY"
+        --big "$OUT_DIR/bench_$BIG.json" --json "$OUT_DIR/summary.json" > "$OUT_DIR/figures.txt" || return 1
+    cat "$OUT_DIR/figures.txt"
 }
 
 if [ -n "${INNER:-}" ]; then
@@ -244,9 +245,11 @@ part demo "${T_DEMO:-30}" demo
 left=$(( ${TOTAL:-480} - SECONDS - ${T_SUMMARY:-10} ))
 part tests "${T_TESTS:-$(( left > 90 ? left : 90 ))}" tests
 # the figures worth reading at once (each part's verdict is above)
-grep -E "^(copy bandwidth on|f32: |f64: |N = [0-9]+: needs)" "$LOG" | sed 's/^/  /' >> "$SUMMARY"
-case " $PARTS " in *" tests "*) grep -E "[0-9]+ (passed|failed)" "$LOG" | tail -n 1 | sed 's/^/  tests: /' >> "$SUMMARY" ;; esac
+grep -E "^(copy bandwidth on|f32: |f64: |N = [0-9]+: needs)" "$LOG" | sed 's/^/  /' | tee -a "$SUMMARY"
+case " $PARTS " in *" tests "*) grep -E "[0-9]+ (passed|failed)" "$LOG" | tail -n 1 | sed 's/^/  tests: /' | tee -a "$SUMMARY" ;; esac
+rm -f "$OUT_DIR/figures.txt"
 part summary "${T_SUMMARY:-10}" summarize
+[ -f "$OUT_DIR/figures.txt" ] && tee -a "$SUMMARY" < "$OUT_DIR/figures.txt"
 if [ "$status" = 0 ]; then
     say "gpu_check: every part passed (exit 0); log $LOG"
 else
