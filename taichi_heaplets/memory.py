@@ -9,10 +9,13 @@ and enlarge it), from per-site figures measured as the peak resident memory of r
 beyond the fields; with a movie: 40 and 33; the constants below round these up).
 
 On a CPU the device fields live in host memory too, so both figures together are held
-against the memory available (``MemAvailable`` of /proc/meminfo). On a CUDA GPU the
-device figure is held against the memory the driver reports free on the device (its
-total when no context can be asked) and the host figure against ``MemAvailable``. On
-other GPUs the device figure is not checked (no way to ask).
+against the memory available (``MemAvailable`` of /proc/meminfo, or what the memory
+limit of the process's cgroup leaves, when that is less). On a CUDA GPU the
+device figure is held against the device's total memory as the driver reports it
+(cuDeviceTotalMem of device 0, the one Taichi takes; not the free memory, which Taichi's
+own memory pool, taken when it starts, makes smaller than what a run can use), and the
+host figure against ``MemAvailable``. On other GPUs the device figure is not checked
+(there is no driver query to ask).
 
 ``check(scene, backend)`` raises ``MemoryRefused`` with both figures when a scene does
 not fit; ``heaplets run --allow-large`` (``start_run(..., allow_large=True)``) runs it
@@ -83,21 +86,53 @@ def estimate(scene, backend) -> Estimate:
                     pictures=pictures)
 
 
-def available_host() -> int | None:
-    """MemAvailable of /proc/meminfo in bytes (None where there is none)."""
+def _read_int(path: str) -> int | None:
+    try:
+        with open(path, encoding="ascii") as f:
+            text = f.read().strip()
+        return None if text == "max" else int(text)
+    except (OSError, ValueError):
+        return None
+
+
+def _cgroup_room() -> int | None:
+    """What the memory limit of this process's cgroup (a container's) leaves: limit - usage
+    (cgroup v2 memory.max - memory.current, or v1 limit_in_bytes - usage_in_bytes); None
+    without a limit."""
+    for limit, usage in (("/sys/fs/cgroup/memory.max", "/sys/fs/cgroup/memory.current"),
+                         ("/sys/fs/cgroup/memory/memory.limit_in_bytes", "/sys/fs/cgroup/memory/memory.usage_in_bytes")):
+        lim, use = _read_int(limit), _read_int(usage)
+        if lim is not None and use is not None and lim < 2 ** 60:
+            return max(0, lim - use)
+    return None
+
+
+def host_memory() -> tuple[int | None, str]:
+    """(bytes of host memory available, where the figure comes from): MemAvailable of
+    /proc/meminfo, or what a cgroup memory limit leaves when that is less; (None, ...)
+    where neither can be read."""
+    avail = None
     try:
         with open("/proc/meminfo", encoding="ascii") as f:
             for line in f:
                 if line.startswith("MemAvailable:"):
-                    return int(line.split()[1]) * 1024
+                    avail = int(line.split()[1]) * 1024
     except (OSError, ValueError, IndexError):
-        return None
-    return None
+        pass
+    room = _cgroup_room()
+    if room is not None and (avail is None or room < avail):
+        return room, "the cgroup memory limit"
+    return avail, "MemAvailable"
+
+
+def available_host() -> int | None:
+    """Bytes of host memory available (``host_memory``)."""
+    return host_memory()[0]
 
 
 def available_device(backend) -> tuple[int | None, str]:
-    """(bytes the GPU can still give, where the figure comes from); (None, why) when it
-    cannot be asked."""
+    """(bytes the device has for a run, where the figure comes from); (None, why) when it
+    cannot be asked (module docstring)."""
     if not backend.is_gpu:
         return available_host(), "MemAvailable"
     if backend.arch != "cuda":
@@ -105,15 +140,10 @@ def available_device(backend) -> tuple[int | None, str]:
     try:
         import ctypes
         lib = ctypes.CDLL("libcuda.so.1")
-        free, total = ctypes.c_size_t(0), ctypes.c_size_t(0)
-        ctx = ctypes.c_void_p(0)
-        if lib.cuCtxGetCurrent(ctypes.byref(ctx)) == 0 and ctx.value and \
-                lib.cuMemGetInfo_v2(ctypes.byref(free), ctypes.byref(total)) == 0:
-            return int(free.value), "free on the CUDA device"
-        dev = ctypes.c_int(0)
+        total, dev = ctypes.c_size_t(0), ctypes.c_int(0)
         if lib.cuInit(0) == 0 and lib.cuDeviceGet(ctypes.byref(dev), 0) == 0 and \
                 lib.cuDeviceTotalMem_v2(ctypes.byref(total), dev) == 0:
-            return int(total.value), "total of the CUDA device"
+            return int(total.value), "the CUDA device's total"
     except (OSError, AttributeError):
         pass
     return None, "the CUDA driver gave no figure"
@@ -130,12 +160,13 @@ def check(scene, backend, allow_large: bool = False) -> Estimate:
         f" ({scene.precision}" + (", with movies or stills" if est.pictures else "") + ")"
     fix = ("use a smaller lattice.size (or fewer replicas), or give --allow-large to run anyway")
     host_free = available_host()
+    host_source = host_memory()[1]
     if est.on_cpu:
         if host_free is not None and est.total_host > host_free:
             raise MemoryRefused(
                 f"{scene.source}: {what} needs about {gib(est.device)} of device memory (the fields, on the "
                 f"CPU: host memory) and {gib(est.host)} of host working memory, {gib(est.total_host)} in "
-                f"all; this machine has {gib(host_free)} available (MemAvailable); {fix}")
+                f"all; this machine has {gib(host_free)} available ({host_source}); {fix}")
         return est
     dev_free, source = available_device(backend)
     too_much_device = dev_free is not None and est.device > dev_free
@@ -145,5 +176,5 @@ def check(scene, backend, allow_large: bool = False) -> Estimate:
             f"{scene.source}: {what} needs about {gib(est.device)} of device memory ({backend.arch}: "
             f"{gib(dev_free) if dev_free is not None else 'unknown'} available, {source}) and "
             f"{gib(est.host)} of host memory ({gib(host_free) if host_free is not None else 'unknown'} "
-            f"available, MemAvailable); {fix}")
+            f"available, {host_source}); {fix}")
     return est

@@ -268,13 +268,21 @@ def test_on_a_cuda_gpu_both_figures_are_held_against_their_memories(scene_file, 
     scene = load_scene(scene_file, {"lattice.size": 8192})
     gpu = backend.Backend(arch="cuda", precision="f32", threads=None, requested="cuda")
     monkeypatch.setattr(memory, "available_host", lambda: 64 * 2 ** 30)
-    monkeypatch.setattr(memory, "available_device", lambda be: (2 * 2 ** 30, "free on the CUDA device"))
+    monkeypatch.setattr(memory, "available_device", lambda be: (2 * 2 ** 30, "the CUDA device's total"))
     with pytest.raises(memory.MemoryRefused) as e:
         memory.check(scene, gpu)
-    assert "needs about 2.31 GiB of device memory (cuda: 2 GiB available, free on the CUDA device) and " \
+    assert "needs about 2.31 GiB of device memory (cuda: 2 GiB available, the CUDA device's total) and " \
            "1.56 GiB of host memory (64 GiB available, MemAvailable)" in str(e.value)
-    monkeypatch.setattr(memory, "available_device", lambda be: (3 * 2 ** 30, "free on the CUDA device"))
+    monkeypatch.setattr(memory, "available_device", lambda be: (3 * 2 ** 30, "the CUDA device's total"))
     assert memory.check(scene, gpu).device == memory.device_bytes((8192, 8192), 1, "f32", scene.models[0], 0)
+
+
+def test_a_cgroup_memory_limit_counts_when_it_leaves_less(monkeypatch):
+    files = {"/sys/fs/cgroup/memory.max": 2 ** 30, "/sys/fs/cgroup/memory.current": 2 ** 28}
+    monkeypatch.setattr(memory, "_read_int", files.get)
+    assert memory.host_memory() == (3 * 2 ** 28, "the cgroup memory limit")
+    files["/sys/fs/cgroup/memory.max"] = None            # "max": no limit
+    assert memory.host_memory()[1] == "MemAvailable"
 
 
 # ---------------------------------------------------------------- a killed run
