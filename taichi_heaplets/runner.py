@@ -352,6 +352,14 @@ def _check_initial_mass(scene: Scene) -> None:
                          f"{MAX_MASS:.4g} (2**30, the range of the exact fixed-point scatter)")
 
 
+def _out_of_memory(e: BaseException) -> bool:
+    """A MemoryError, or Taichi failing to allocate (host pool or CUDA)."""
+    text = str(e).lower()
+    return isinstance(e, MemoryError) or (isinstance(e, RuntimeError) and (
+        ("allocation" in text and ("memory" in text or "failed" in text)) or "out of memory" in text
+        or "out_of_memory" in text))
+
+
 def _disk_full(e: BaseException) -> bool:
     seen = set()
     while e is not None and id(e) not in seen:
@@ -422,7 +430,8 @@ class _Segment:
         """Record a failure in run.json (best effort: the disk may be full); an OSError
         becomes a RunError that names the file and says how to continue."""
         full = _disk_full(e)
-        reason = "disk_full" if full else ("os_error" if isinstance(e, OSError) else "error")
+        oom = not full and _out_of_memory(e)
+        reason = "disk_full" if full else "out_of_memory" if oom else ("os_error" if isinstance(e, OSError) else "error")
         k = self.sim.k if self.sim is not None else self.status.get("k", 0)
         unwritten = ""
         try:
@@ -430,6 +439,11 @@ class _Segment:
         except OSError as e2:
             unwritten = f" ({STATUS_FILE} could not be updated: {e2.strerror or e2})"
         log.info("failed at tap k = %d: %s: %s%s", k, type(e).__name__, e, unwritten)     # run.log; stderr gets the error
+        if oom:
+            raise RunError(f"{self.directory}: out of memory ({type(e).__name__}: {str(e).strip()}); the run stopped "
+                           f"at tap k = {k}{unwritten}; the scene needs more memory than this machine gave (see the "
+                           f"estimate without --allow-large); continue it with `heaplets resume {self.directory}` "
+                           "where there is more") from e
         if full or isinstance(e, OSError):
             named = getattr(e, "filename", None)
             what = ("no space left on device" + ("" if named else f" ({e})")) if full else \

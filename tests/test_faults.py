@@ -264,6 +264,20 @@ def test_allow_large_overrides_the_refusal(scene_file, tmp_path, monkeypatch, ca
     assert json.loads((tmp_path / "r" / "run.json").read_text())["k"] == 3
 
 
+def test_running_out_of_memory_anyway_is_one_error_line(scene_file, tmp_path, monkeypatch, capsys):
+    def no_memory(self):
+        raise RuntimeError("[host_memory_pool.cpp:allocate_raw_memory@62] Virtual memory allocation (4294967296 B) "
+                           "failed.")
+    monkeypatch.setattr(th.Simulation, "_allocate", no_memory)
+    out = tmp_path / "r"
+    assert heaplets("run", scene_file, "-o", out, "--allow-large") == 1
+    line = one_error_line(capsys.readouterr().err)
+    assert line.startswith(f"heaplets: error: {out}: out of memory (RuntimeError: [host_memory_pool.cpp:")
+    assert line.endswith(f"continue it with `heaplets resume {out}` where there is more")
+    status = json.loads((out / "run.json").read_text())
+    assert (status["status"], status["reason"]) == ("failed", "out_of_memory")
+
+
 def test_on_a_cuda_gpu_both_figures_are_held_against_their_memories(scene_file, monkeypatch):
     scene = load_scene(scene_file, {"lattice.size": 8192})
     gpu = backend.Backend(arch="cuda", precision="f32", threads=None, requested="cuda")
