@@ -58,7 +58,7 @@ from .recorders.movie import METRICS_FIGURE, MetricsFigure
 from .recorders.snapshots import (CheckpointError, TimedCheckpoints, list_snapshots, read_checkpoint,
                                   write_checkpoint)
 from .scene import Scene, SceneError, load_scene
-from .simulation import MAX_MASS, Guard, Simulation
+from .simulation import MAX_MASS, STATE_KEYS, Guard, Simulation
 
 log = logging.getLogger("taichi_heaplets")
 
@@ -276,6 +276,9 @@ def find_checkpoint(directory) -> Checkpoint | None:
             if data[0]["k"] != k:
                 raise CheckpointError(f"{path}: not a readable checkpoint (it holds tap k = {data[0]['k']}, "
                                       f"its name says {k})")
+            missing = [key for key in STATE_KEYS if key not in data[0]]
+            if missing:
+                raise CheckpointError(f"{path}: not a readable checkpoint (no {', '.join(missing)} in its state)")
         except CheckpointError as e:
             damaged.append(str(e))
             continue
