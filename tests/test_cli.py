@@ -386,7 +386,8 @@ def _third_party_imports() -> set[str]:
                 found.update(a.name.split(".")[0] for a in node.names)
             elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
                 found.add(node.module.split(".")[0])
-    return {m for m in found if m not in sys.stdlib_module_names and m not in ("taichi_heaplets", "__future__")}
+    stdlib = sys.stdlib_module_names | {"tomllib"}      # tomllib: Python 3.11's, imported there only
+    return {m for m in found if m not in stdlib and m not in ("taichi_heaplets", "__future__")}
 
 
 def test_the_declared_dependencies_are_what_the_package_imports():
