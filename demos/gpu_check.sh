@@ -5,7 +5,7 @@
 # fills wheels/ beforehand; wheels/ is ignored by git, so carry it with the tree).
 #
 #   demos/gpu_check.sh [OUT_DIR]          # OUT_DIR: default $OUT, else gpu_check_out
-#   demos/gpu_check.sh --dry-run [OUT_DIR] # the same steps on the CPU, small (seconds)
+#   demos/gpu_check.sh --dry-run [OUT_DIR] # the same steps on the CPU, small (about a minute)
 #
 # Steps ("parts"), each with its own time limit (seconds, T_<PART>), each appending its
 # output to OUT/gpu_check.log and one line to OUT/summary.txt:
@@ -15,7 +15,8 @@
 #   copy       the device's copy bandwidth (demos/gpu_check.py copy): the limit
 #   same_seed  one seed on the CPU and on ARCH, the fields after each of 10 taps
 #              compared (equal, or within the tolerance stated in demos/gpu_check.py)
-#   bench      heaplets bench --sizes SIZES (up to 16384), whole taps at TAP_SIZES
+#   bench      heaplets bench --sizes SIZES (up to 16384), whole taps at TAP_SIZES, the
+#              relaxation schemes side by side at SCHEME_SIZES
 #   big        heaplets bench at BIG = 32768 (the relaxation), when it fits the memory
 #   demo       assets/scenes/demo.toml on ARCH without its movie (stills, metrics)
 #   tests      the test suite on ARCH (TI_ARCH=ARCH overrides every arch the tests ask
@@ -28,7 +29,8 @@
 # never fail the check; "big" left out for lack of memory is not a failure). The whole
 # check stays within TOTAL seconds (480): the tests get what the other parts left
 # (at least 90 s). The defaults are for an H100:
-#   ARCH=cuda SIZES=256,1024,4096,8192,16384 TAP_SIZES=4096,16384 BIG=32768 COPY_MIB=1024
+#   ARCH=cuda SIZES=256,1024,4096,8192,16384 TAP_SIZES=4096,16384 SCHEME_SIZES=4096
+#   BIG=32768 COPY_MIB=1024
 #   SAME_SIZE=128 SAME_TAPS=10 WHEELS=wheels SITE=.gpu-check/site PYTHON=python3.12
 #   PYTEST_ARGS="-v -ra --durations=15" DEMO_SET="" T_INSTALL=45 T_INFO=15 T_COPY=20
 #   T_SAME_SEED=60 T_BENCH=110 T_BIG=70 T_DEMO=30 T_TESTS=(the rest) T_SUMMARY=10
@@ -53,13 +55,14 @@ else
 fi
 if [ "$DRY" = 1 ]; then
     : "${ARCH:=cpu}" "${SIZES:=32,64}" "${TAP_SIZES:=32}" "${BIG:=128}" "${COPY_MIB:=16}"
-    : "${SAME_SIZE:=32}" "${SAME_TAPS:=10}" "${PROBE:=64}"
+    : "${SAME_SIZE:=32}" "${SAME_TAPS:=10}" "${PROBE:=64}" "${SCHEME_SIZES:=32}"
     : "${DEMO_SET:=--set lattice.size=32 --set run.taps=6 --set record.stills.at=[2,6]}"
     : "${PYTEST_ARGS:=-q -ra tests/test_backend.py tests/test_demos.py::test_fig2_quick tests/test_demos.py::test_fig2_quick_writes_its_movie}"
 fi
 ARCH=${ARCH:-cuda}
 SIZES=${SIZES:-256,1024,4096,8192,16384}
 TAP_SIZES=${TAP_SIZES:-4096,16384}
+SCHEME_SIZES=${SCHEME_SIZES:-4096}
 BIG=${BIG-32768}
 COPY_MIB=${COPY_MIB:-1024}
 SAME_SIZE=${SAME_SIZE:-128}
@@ -86,7 +89,7 @@ if [ -z "${INNER:-}" ]; then
     # Taichi's kernel cache: one for the parts of this check (the tests keep their own)
     export TI_OFFLINE_CACHE_FILE_PATH=${TI_OFFLINE_CACHE_FILE_PATH:-$ROOT/.gpu-check/ticache}
     unset TI_ARCH
-    export DRY ARCH SIZES TAP_SIZES BIG COPY_MIB SAME_SIZE SAME_TAPS PROBE WHEELS SITE PYTEST_ARGS DEMO_SET PYTHON
+    export DRY ARCH SIZES TAP_SIZES SCHEME_SIZES BIG COPY_MIB SAME_SIZE SAME_TAPS PROBE WHEELS SITE PYTEST_ARGS DEMO_SET PYTHON
 fi
 export GPU_CHECK_OUT=$OUT_DIR
 LOG=$OUT_DIR/gpu_check.log
@@ -185,7 +188,7 @@ big() {
     "$PYTHON" demos/gpu_check.py fits --arch "$ARCH" --size "$BIG" --probe "$PROBE" || return $?
     # the relaxation alone at BIG (a whole tap there is left to the long runs)
     "$PYTHON" -m taichi_heaplets bench --arch "$ARCH" --sizes "$BIG" --tap-sizes "$(echo "$SIZES" | cut -d, -f1)" \
-        --no-numba --no-batch -o "$OUT_DIR/bench_$BIG.json"
+        --schemes explicit --no-numba --no-batch -o "$OUT_DIR/bench_$BIG.json"
 }
 
 demo() {
@@ -215,8 +218,8 @@ same_seed() {
 }
 
 bench() {
-    "$PYTHON" -m taichi_heaplets bench --arch "$ARCH" --sizes "$SIZES" --tap-sizes "$TAP_SIZES" --no-numba \
-        -o "$OUT_DIR/bench.json"
+    "$PYTHON" -m taichi_heaplets bench --arch "$ARCH" --sizes "$SIZES" --tap-sizes "$TAP_SIZES" \
+        --scheme-sizes "$SCHEME_SIZES" --no-numba -o "$OUT_DIR/bench.json"
 }
 
 summarize() {
