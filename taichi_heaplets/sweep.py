@@ -51,8 +51,9 @@ and a hash of its scene as run (``5f0c9e1a2b``), so a run whose scene changed is
 again. Each result is written as soon as its run ends (atomically: a temporary file,
 then rename); running the sweep again skips every run
 whose result is there and retries the failed ones. The scene of every run is checked
-before any run starts: a bad value at any point (``A = [8.0, -3]``) stops the sweep
-with the points and their errors, and nothing is run. A run that raises is reported with
+before any run starts, with the mass of its initial state: a bad value at any point
+(``A = [8.0, -3]``, ``initial.background = 1e9``) stops the sweep with the points and
+their errors, and nothing is run. A run that raises is reported with
 its error and parameters while the others go on; the run of a worker process that dies
 is given to another worker (Dask's ``allowed-failures``, ``--retries``).
 
@@ -430,6 +431,8 @@ def _make_run(scene_raw, over, seed, scene_source, scene_base, columns, parse_sc
         scene = parse_scene(raw, scene_source, scene_base)
         if scene.taps is None:
             raise SceneError(f"{scene_source}: [run] taps is required: a sweep run is a fixed number of taps")
+        from .runner import _check_initial_mass      # as a run checks it before its folder is made
+        _check_initial_mass(scene)
     except SceneError as e:
         params = _params_from_overrides({**_flatten_scene(scene_raw), **over}, columns)
         error = str(e).removeprefix(f"{scene_source}: ")

@@ -300,6 +300,15 @@ def test_dask_gives_exactly_the_serial_table_and_reruns_only_the_missing_run(cli
     assert table_without_seconds(out / "results.csv") == table_without_seconds(tmp_path / "serial" / "results.csv")
 
 
+def _heavy_for_A16(task):
+    """The worker builds the runs at A = 16 on a layer of 1e9 grains a site (more than the
+    scatter holds), so they fail there, in the worker, with a real traceback."""
+    for run in task["runs"]:
+        if run["id"].startswith("A16"):
+            run["scene"] = run["scene"].replace("background = 1.0", "background = 1000000000.0")
+    return sw.run_task(task)
+
+
 def test_a_task_that_fails_in_its_worker_fails_alone_with_its_message(client, tmp_path):
     path = write(tmp_path, """
         name = "bad"
@@ -309,22 +318,23 @@ def test_a_task_that_fails_in_its_worker_fails_alone_with_its_message(client, tm
         backend.arch = "cpu"
         initial.kind = "two_heaps"
         [axes]
-        A = 12.0
-        "initial.background" = [1.0, 1e9]
+        A = [12.0, 16.0]
         """)
     out = tmp_path / "out"
-    r = sw.run_sweep(sw.load_sweep(path), out, scheduler=client, progress=False)
+    import cloudpickle          # send _heavy_for_A16 itself, so workers need not import this file
+    cloudpickle.register_pickle_by_value(sys.modules[__name__])
+    r = sw.run_sweep(sw.load_sweep(path), out, scheduler=client, progress=False, task_function=_heavy_for_A16)
     assert r.exit_code == 1 and r.done == 1 and len(r.failed) == 1
     (f,) = r.failed
-    assert f.params["initial.background"] == 1e9
+    assert f.params["A"] == 16.0
     assert "total mass" in f.error and "exceeds the allowed" in f.error      # found when the worker builds it
     stored = json.loads((out / "failed" / f"{f.id}.json").read_text())
-    assert stored["params"]["initial.background"] == 1e9 and "Traceback" in stored["traceback"]
-    assert "A = 12, N = 16, M = 16, initial.background = 1e+09, seed 0: ValueError: heights: total mass" in r.text
+    assert stored["params"]["A"] == 16.0 and "Traceback" in stored["traceback"]
+    assert "A = 16, N = 16, M = 16, seed 0: ValueError: heights: total mass" in r.text
     table = sw.read_table(out / "results.csv")
-    assert set(table["A"]) == {12.0} and set(table["initial.background"]) == {1.0} and len(table["k"]) == 5
+    assert set(table["A"]) == {12.0} and len(table["k"]) == 5
     # a rerun retries the failed run and skips the finished one
-    again = sw.run_sweep(sw.load_sweep(path), out, scheduler=client, progress=False)
+    again = sw.run_sweep(sw.load_sweep(path), out, scheduler=client, progress=False, task_function=_heavy_for_A16)
     assert again.computed == [] and again.skipped == 1 and len(again.failed) == 1
 
 
@@ -345,6 +355,15 @@ def test_a_bad_value_at_any_point_stops_the_sweep_before_any_run(tmp_path, capsy
     assert err == f"heaplets: error: {e.value}\n" and not out.exists()
     assert cli.main(["sweep", str(path), "-o", str(out), "--list"]) == 0
     assert "bad: [model] tapping_intensity (A) = -3 is out of range" in capsys.readouterr().out
+    # the initial state's mass too, as a run checks it before its folder is made
+    heavy = write(tmp_path, GRID.replace("A = [12.0, 16.0]", "A = 12.0\n\"initial.background\" = [1.0, 1e9]")
+                  .replace("[axes]", "initial.kind = \"two_heaps\"\n[axes]"), name="heavy.toml")
+    with pytest.raises(sw.SweepError, match=r"2 of 4 runs \(1 of 2 parameter points\) cannot run, so nothing "
+                                            r"was run: A = 12, N = 16, M = 16, initial.background = 1e\+09: "
+                                            r"\[initial\] kind = 'two_heaps' gives [0-9.e+]+ grains in one "
+                                            r"replica; allowed: at most"):
+        sw.run_sweep(sw.load_sweep(heavy), out, serial=True, progress=False)
+    assert not out.exists()
 
 
 def _die_once(task, marker):
