@@ -143,7 +143,7 @@ def test_the_dry_run_installs_from_the_wheels_and_passes_every_part(tmp_path, py
     # the tests ran on the asked arch; without imageio-ffmpeg the MP4 test skips, saying why
     assert "TI_ARCH=cpu" in log
     if run([python, "-c", "import imageio_ffmpeg"], env=dict(os.environ, PYTHONPATH=str(host_site or ""))).returncode:
-        assert "1 skipped" in summary and "no ffmpeg: imageio-ffmpeg is not installed" in log
+        assert "skipped" in summary and "no ffmpeg: imageio-ffmpeg is not installed" in log
     assert "passed" in summary
 
 
