@@ -240,6 +240,8 @@ def test_the_estimate_counts_the_device_fields_a_simulation_allocates(precision,
         th.init(arch="cpu", precision="f32")
 
 
+@pytest.mark.skipif(os.environ.get("TI_ARCH", "cpu") not in ("cpu", "x64", "arm64"),
+                    reason="the fields are on a GPU: the message gives the figures apart")
 def test_a_scene_larger_than_memory_is_refused_before_any_folder(scene_file, tmp_path, monkeypatch, capsys):
     monkeypatch.setattr(memory, "available_host", lambda: 24 * 2 ** 30)
     out = tmp_path / "big"
