@@ -179,6 +179,7 @@ info() {
 tests() {
     set -f                      # PYTEST_ARGS is split into words, never globbed
     echo "TI_ARCH=$ARCH $PYTHON -m pytest $PYTEST_ARGS"
+    unset TI_OFFLINE_CACHE_FILE_PATH      # the tests make a kernel cache of their own (tests/conftest.py)
     # shellcheck disable=SC2086
     TI_ARCH=$ARCH "$PYTHON" -m pytest $PYTEST_ARGS
 }
