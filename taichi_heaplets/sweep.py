@@ -185,6 +185,18 @@ def _flatten(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
     return out
 
 
+def _dotted(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    """An axes table with its dotted keys joined again: TOML reads ``model.hop_scale = [..]``
+    as ``{"model": {"hop_scale": [..]}}``, the same axis as ``"model.hop_scale" = [..]``."""
+    out: dict[str, Any] = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update(_dotted(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
 def _axis_key(key: str, source: str, where: str) -> str:
     """The dotted scene key of an axis name; checked against the scene's tables and fields."""
     from dataclasses import fields as dc_fields
@@ -344,13 +356,14 @@ def loads_sweep(text: str, source: str = "<sweep>", *, base: Path | None = None,
         workers = _int_value(source, "tasks", "workers", workers)
 
     # ---- axes and grids
-    axes = raw.get("axes", {})
+    axes = _dotted(raw.get("axes", {}))
     grids_raw = raw.get("grid", [{}])
     if not isinstance(grids_raw, list) or not grids_raw or not all(isinstance(g, dict) for g in grids_raw):
         _fail(source, "", "grid must be an array of tables ([[grid]])")
     grids = []
     for gi, g in enumerate(grids_raw):
         where = "axes" if "grid" not in raw else f"grid[{gi}]"
+        g = _dotted(g)
         merged = {**axes, **g}
         if "runs" in g and "seeds" in axes and "seeds" not in g:
             merged.pop("seeds")

@@ -387,3 +387,13 @@ def test_the_run_of_a_killed_worker_is_retried(client, tmp_path):
     serial = sw.run_sweep(sw.load_sweep(path), tmp_path / "serial", serial=True, progress=False)
     assert table_without_seconds(tmp_path / "out" / "results.csv") == \
         table_without_seconds(tmp_path / "serial" / "results.csv") and serial.done == 1
+
+
+def test_a_dotted_axis_key_needs_no_quotes(tmp_path):
+    quoted = sw.load_sweep(write(tmp_path, GRID.replace("runs = 2", '"model.hop_scale" = [0.1, 0.2]'), "q.toml"))
+    bare = sw.load_sweep(write(tmp_path, GRID.replace("runs = 2", "model.hop_scale = [0.1, 0.2]\n"
+                                                                  "initial.kind = \"two_heaps\""), "b.toml"))
+    assert [r.params["hop_scale"] for r in quoted.runs] == [0.1, 0.2, 0.1, 0.2] and len(bare.runs) == 4
+    assert [(r.params["A"], r.params["hop_scale"]) for r in bare.runs] == \
+        [(r.params["A"], r.params["hop_scale"]) for r in quoted.runs]
+    assert all("kind = \"two_heaps\"" in r.scene for r in bare.runs)
