@@ -51,9 +51,10 @@ def gib(n: float) -> str:
     return f"{n / 2 ** 30:.3g} GiB" if n >= 2 ** 30 else f"{n / 2 ** 20:.3g} MiB"
 
 
-def device_bytes(shape: tuple[int, int], replicas: int, precision: str, model, lanes: int) -> int:
+def device_bytes(shape: tuple[int, int], replicas: int, precision: str, model, lanes: int,
+                 scheme: str = "explicit") -> int:
     """Bytes of the ndarrays of a ``Simulation`` of ``replicas`` lattices ``shape`` (the
-    fields of ``Simulation._allocate`` and its relaxation buffers)."""
+    fields of ``Simulation._allocate`` and the buffers of its relaxation ``scheme``)."""
     N, M = shape
     sites = replicas * N * M
     real = 8 if precision == "f64" else 4
@@ -68,6 +69,8 @@ def device_bytes(shape: tuple[int, int], replicas: int, precision: str, model, l
         per_site += 2 * real                     # the relaxation's lifted copies
     if precision == "f32":
         per_site += 2 * real                     # the relaxation's rounding remainders
+    if scheme == "rkl2":
+        per_site += 3 * real                     # the super steps' increments, at most (an upper bound)
     from .kernels.reductions import NCOLS
     per_row = NCOLS * 8                          # row partial sums of the measures
     return sites * per_site + replicas * N * per_row + replicas * 256
@@ -79,7 +82,8 @@ def estimate(scene, backend) -> Estimate:
     R = scene.replicas or 1
     N, M = scene.shape
     lanes = _lanes(backend, N)
-    device = device_bytes(scene.shape, R, scene.precision, scene.models[0], lanes)
+    device = device_bytes(scene.shape, R, scene.precision, scene.models[0], lanes,
+                          getattr(scene.solver, "scheme", "explicit"))
     pictures = bool(scene.recorders_of("movie") or scene.recorders_of("stills"))
     per_site = HOST_BYTES_PER_SITE + (PICTURE_BYTES_PER_SITE if pictures else 0)
     return Estimate(device=device, host=HOST_BASE + per_site * R * N * M, on_cpu=not backend.is_gpu,

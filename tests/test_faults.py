@@ -225,17 +225,19 @@ def ndarray_bytes(sim) -> int:
 @pytest.mark.parametrize("shape, replicas, model", [
     ((32, 48), None, {}), ((15, 20), 3, {}), ((32, 32), None, {"screening": 0.0}),
     ((16, 24), 2, {"peak_rule": "window"}), ((20, 16), None, {"peak_rule": "ascent"}),
+    ((32, 48), None, {"scheme": "rkl2"}), ((15, 20), 3, {"scheme": "rkl2"}),
 ])
 def test_the_estimate_counts_the_device_fields_a_simulation_allocates(precision, shape, replicas, model):
-    be = th.init(arch="cpu", precision=precision)
+    th.init(arch="cpu", precision=precision)
     try:
+        scheme = model.pop("scheme", "explicit")
         m = th.ModelParams(tapping_intensity=12.0, **model)
-        sim = th.Simulation(shape, [m] * replicas if replicas else m, seed=1)
+        sim = th.Simulation(shape, [m] * replicas if replicas else m, th.SolverParams(scheme=scheme), seed=1)
         sim.step()
         R = replicas or 1
-        est = memory.device_bytes(shape, R, precision, m, sim._lanes)
+        est = memory.device_bytes(shape, R, precision, m, sim._lanes, scheme)
         actual = ndarray_bytes(sim)
-        assert actual <= est <= actual + 256 * R
+        assert actual <= est <= actual + 256 * R or (scheme == "rkl2" and actual <= est)    # rkl2: a bound
     finally:
         th.init(arch="cpu", precision="f32")
 
