@@ -1,21 +1,26 @@
 """What a scene needs in memory, estimated before anything is allocated.
 
 ``estimate(scene, backend)`` gives the bytes of the device fields (the Taichi ndarrays a
-``Simulation`` allocates, counted exactly from their types and shapes) and the host's
-peak working memory (NumPy copies: the initial state is drawn in float64, every tap a
-recorder is due on copies the field, checkpoints compress it, movies and stills colour
-and enlarge it), from per-site figures measured as the peak resident memory of runs of
-1024 x 1024 and 2048 x 2048 lattices (metrics only: 14 B/site in f32, 22 B/site in f64
-beyond the fields; with a movie: 40 and 33; the constants below round these up).
+``Simulation`` allocates, counted from their types and shapes: exactly for the explicit
+scheme, an upper bound for rkl2) and the host's peak working memory (NumPy copies: the
+initial state is drawn in float64, every tap a recorder is due on copies the field,
+checkpoints compress it, movies and stills colour and enlarge it), from per-site figures
+measured as the peak resident memory of runs of 1024 x 1024 and 2048 x 2048 lattices
+(metrics only: 14 B/site in f32, 22 B/site in f64 beyond the fields; with a movie: 40
+and 33; the constants below round these up). For the default model (screening, the
+nearest-peak rule, 16 lanes) that is 45 B/site of fields and 69 B/site in all in f32
+(59 measured at 2048 x 2048), 85 in f64 (83 measured); with a movie 93 (85 measured)
+and 109 (94 measured).
 
 On a CPU the device fields live in host memory too, so both figures together are held
 against the memory available (``MemAvailable`` of /proc/meminfo, or what the memory
-limit of the process's cgroup leaves, when that is less). On a CUDA GPU the
-device figure is held against the device's total memory as the driver reports it
-(cuDeviceTotalMem of device 0, the one Taichi takes; not the free memory, which Taichi's
-own memory pool, taken when it starts, makes smaller than what a run can use), and the
-host figure against ``MemAvailable``. On other GPUs the device figure is not checked
-(there is no driver query to ask).
+limit of the process's cgroup leaves, when that is less). On a CUDA GPU the device
+figure is held against the device's total memory as the driver reports it
+(cuDeviceTotalMem of device 0, the one Taichi takes), not its free memory, which would
+count against the run whatever Taichi's own memory pool holds once it has started (not
+measured: this was written on a machine without a GPU); the host figure is held against
+the host's. On other GPUs the device figure is not checked (there is no driver query to
+ask).
 
 ``check(scene, backend)`` raises ``MemoryRefused`` with both figures when a scene does
 not fit; ``heaplets run --allow-large`` (``start_run(..., allow_large=True)``) runs it
