@@ -18,7 +18,7 @@ limit of the process's cgroup leaves, when that is less). On a CUDA GPU the devi
 figure is held against the device's total memory as the driver reports it
 (cuDeviceTotalMem of device 0, the one Taichi takes), not its free memory, which would
 count against the run whatever Taichi's own memory pool holds once it has started (not
-measured: this was written on a machine without a GPU); the host figure is held against
+measured on a GPU); the host figure is held against
 the host's. On other GPUs the device figure is not checked (there is no driver query to
 ask).
 
