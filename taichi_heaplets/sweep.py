@@ -654,6 +654,8 @@ def run_sweep(sweep: Sweep, directory, *, serial: bool = False, scheduler: Any =
     directory = Path(directory)
     fn = task_function or run_task
     check_runs(sweep)
+    if serial or scheduler is None:         # the runs go to this machine: its archs are theirs
+        check_archs(sweep)
     if not serial:
         import_distributed()
     _prepare_folder(sweep, directory)
@@ -726,6 +728,20 @@ def check_runs(sweep: Sweep) -> None:
     more = f"; and {len(bad) - 5} more points" if len(bad) > 5 else ""
     raise SweepError(f"{sweep.source}: {n_runs} of {len(sweep.runs)} runs ({len(bad)} of {len(sweep.points)} "
                      f"parameter points) cannot run, so nothing was run: " + "; ".join(lines) + more)
+
+
+def check_archs(sweep: Sweep) -> None:
+    """Raise SweepError, before any work, when the runs name an arch this machine does not
+    have (as a run checks it before its folder is made; the drivers are asked, Taichi is
+    not started). For sweeps whose runs go to this machine's processes."""
+    from . import backend
+    archs = sorted({tomllib.loads(r.scene)["backend"]["arch"] for r in sweep.runs if r.scene is not None})
+    try:
+        backend.check_ti_arch()
+        for arch in archs:
+            backend._resolve(arch)
+    except ValueError as e:
+        raise SweepError(f"{sweep.source}: {e}") from None
 
 
 def _prepare_folder(sweep: Sweep, directory: Path) -> None:

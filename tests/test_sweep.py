@@ -397,3 +397,16 @@ def test_a_dotted_axis_key_needs_no_quotes(tmp_path):
     assert [(r.params["A"], r.params["hop_scale"]) for r in bare.runs] == \
         [(r.params["A"], r.params["hop_scale"]) for r in quoted.runs]
     assert all("kind = \"two_heaps\"" in r.scene for r in bare.runs)
+
+
+def test_an_arch_that_is_not_there_stops_a_local_sweep_before_any_run(tmp_path, monkeypatch):
+    from taichi_heaplets import backend
+    monkeypatch.delenv("TI_ARCH", raising=False)
+    monkeypatch.setattr(backend, "available_archs", lambda: ["cpu"])
+    path = write(tmp_path, GRID.replace('backend.arch = "cpu"', 'backend.arch = "cpu"\n[[grid]]\n[[grid]]\n'
+                                        'A = 12.0\n"backend.arch" = "vulkan"'))
+    with pytest.raises(sw.SweepError) as e:
+        sw.run_sweep(sw.load_sweep(path), tmp_path / "out", serial=True, progress=False)
+    assert str(e.value) == (f"{path}: arch = 'vulkan' is not available on this machine: no Vulkan loader "
+                            "(libvulkan.so.1) found; archs present: cpu; use arch = 'auto' to run on what there is")
+    assert not (tmp_path / "out").exists()
