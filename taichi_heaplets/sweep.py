@@ -51,9 +51,10 @@ and a hash of its scene as run (``5f0c9e1a2b``), so a run whose scene changed is
 again. Each result is written as soon as its run ends (atomically: a temporary file,
 then rename); running the sweep again skips every run
 whose result is there and retries the failed ones. The scene of every run is checked
-before any run starts, with the mass of its initial state: a bad value at any point
-(``A = [8.0, -3]``, ``initial.background = 1e9``) stops the sweep with the points and
-their errors, and nothing is run. A run that raises is reported with
+before any run starts, with the mass of its initial state and, when the runs go to this
+machine (serial, a local cluster), its arch: a bad value at any point (``A = [8.0, -3]``,
+``initial.background = 1e9``) stops the sweep with the points and their errors, and
+nothing is run. A run that raises is reported with
 its error and parameters while the others go on; the run of a worker process that dies
 is given to another worker (Dask's ``allowed-failures``, ``--retries``).
 
