@@ -281,9 +281,10 @@ def relax_rkl2(n: np.ndarray, model, solver) -> tuple[np.ndarray, int]:
     explicit_safety = solver.dt_safety * rkl.EXPLICIT_SHARE
     sts_safety = solver.dt_safety * 2 * rkl.STS_SAFETY
     lag2 = _steepest(n)
-    passes = 0
+    passes = fallback = 0
     while passes < solver.max_iterations:
-        k = rkl.stage_row(lag2, bounds)
+        k = rkl.stage_row(lag2, bounds) if fallback == 0 else -1
+        fallback = max(0, fallback - 1)
         if k < 0:
             stages, c = 1, step_factor(lag2, beta, explicit_safety, n.dtype)
         else:
@@ -304,7 +305,11 @@ def relax_rkl2(n: np.ndarray, model, solver) -> tuple[np.ndarray, int]:
             older, last = last, ((mu * last + nu * older) + g * d1) + d
             passes += 1
             lag2 = s2
-        n = n + last
+        new = n + last
+        if stages > 1 and new.min() < 0:
+            fallback = rkl.FALLBACK_STEPS
+        else:
+            n = new
     return n, passes
 
 

@@ -406,43 +406,63 @@ class Simulation:
             self._rkl = {"field": fields[0], "increments": fields[1:], "table": table, "bounds": bounds,
                          "stages": _backend.ndarray(ti.i32, shape=R), "row": _backend.ndarray(ti.i32, shape=R),
                          "tau": _backend.ndarray(real, shape=R), "weights": _backend.ndarray(real, shape=(R, 3)),
+                         "stage": _backend.ndarray(ti.i32, shape=R), "fallback": _backend.ndarray(ti.i32, shape=R),
+                         "low": _backend.ndarray(real, shape=R),
                          "spread": _lattice.spread(self._relax_layout, R * (N // W if W else N))}
         return self._rkl
 
     def _relax_rkl2(self, thr2: float) -> bool:
-        """The rkl2 relaxation (kernels.rkl): super steps of one launch per stage and one
-        to add the increment, the host reading one integer per super step (the most
-        stages any replica takes next). Returns whether max_iterations stopped it before
-        every replica was relaxed."""
+        """The rkl2 relaxation (kernels.rkl). Where a replica's passes run on one thread
+        (IN_THREAD_LAYOUTS), launches of many passes, each replica through its own super
+        steps; elsewhere super steps of one launch per stage and one to add the increment,
+        the host reading one integer per super step (the most stages any replica takes
+        next). Returns whether max_iterations stopped it before every replica was relaxed."""
         st = self._rkl_state()
         y0, (d1, *rest) = st["field"], st["increments"]
         s = self.solver
         sc = self.model.critical_slope
-        layout, spread, beta, sc2 = self._relax_layout, st["spread"], self.model.beta, sc * sc
-        per = (self._smax2, self._done, self._iters, self._last2, st["stages"], st["row"], st["tau"], self._step)
-        _rkl.start(self._n, self._smax2, self._done, self._iters, self._last2, layout, beta, sc2)
+        layout, beta, sc2 = self._relax_layout, self.model.beta, sc * sc
+        safeties = (s.dt_safety * _rkl.EXPLICIT_SHARE, s.dt_safety * 2 * _rkl.STS_SAFETY)
+        per = (self._smax2, self._done, self._iters, self._last2, st["stages"], st["row"], st["tau"], self._step,
+               st["fallback"])
+        _rkl.start(self._n, self._smax2, self._done, self._iters, self._last2, st["stage"], st["fallback"], layout,
+                   beta, sc2)
         if self._lanes:
             _av.lift(self._n, y0, layout)
         total = 0
-        while total < s.max_iterations:
-            most = _rkl.first_stage(y0, d1, *per, st["bounds"], st["table"], layout, spread, beta, sc2, thr2,
-                                    s.dt_safety * _rkl.EXPLICIT_SHARE, s.dt_safety * 2 * _rkl.STS_SAFETY)
-            if most == 0:
-                break
-            total += 1
-            older, last = d1, d1
-            for j in range(2, most + 1):
-                if total >= s.max_iterations:
+        if layout in IN_THREAD_LAYOUTS:
+            while total < s.max_iterations:
+                count = self._iterations_per_launch(s.max_iterations - total)
+                active = _rkl.relax_in_thread(y0, d1, *rest, st["weights"], *per, st["stage"], st["bounds"],
+                                              st["table"], count, layout, self._relax_spread, beta, sc2, thr2,
+                                              *safeties)
+                total += count
+                if active == 0:
                     break
-                dst = next(b for b in rest if b is not last and b is not older)
-                _rkl.next_stage(y0, last, dst, older, d1, st["weights"], *per, st["table"], j, layout, spread,
-                                beta, sc2)
-                older, last = last, dst
+            else:
+                _rkl.commit_partial(y0, d1, *rest, self._done, st["stage"], st["stages"], st["fallback"], layout)
+        else:
+            spread = st["spread"]
+            while total < s.max_iterations:
+                most = _rkl.first_stage(y0, d1, *per, st["bounds"], st["table"], layout, spread, beta, sc2, thr2,
+                                        *safeties)
+                if most == 0:
+                    break
                 total += 1
-            _rkl.commit(y0, last, self._done, layout)
+                older, last = d1, d1
+                for j in range(2, most + 1):
+                    if total >= s.max_iterations:
+                        break
+                    dst = next(b for b in rest if b is not last and b is not older)
+                    _rkl.next_stage(y0, last, dst, older, d1, st["weights"], *per, st["table"], j, layout, spread,
+                                    beta, sc2)
+                    older, last = last, dst
+                    total += 1
+                _rkl.commit(y0, last, self._done, st["stages"], st["fallback"], st["low"], layout)
         if self._lanes:
             _av.unlift(y0, y0, self._where, self._n, layout)
         return _small(self._done).min() == 0
+
     def _relax_buffers(self) -> tuple:
         """(a, b, lo_a, lo_b) of the relaxation (kernels.avalanche): the field and the
         scratch buffer, or with lanes two lifted copies; the rounding remainders where

@@ -118,6 +118,27 @@ def test_lone_column_relaxes_round():
     assert h.astype(np.float64).sum() == pytest.approx(3000.0, rel=1e-6)
 
 
+@pytest.mark.parametrize("cap", [45])
+def test_capped_relaxation_is_the_same_in_every_layout(cap):
+    """max_iterations in the middle of a super step: every layout (in-thread launches of
+    many passes, and launches of one stage) stops at the twin's field after exactly cap
+    passes."""
+    from taichi_heaplets.kernels import avalanche as av
+    import warnings
+    n = tapped_state((32, 20))
+    solver = th.SolverParams(scheme="rkl2", max_iterations=cap)
+    model = th.ModelParams(tapping_intensity=12.0)
+    twin, twin_passes = ref.relax(n.copy(), model, solver)
+    assert twin_passes == cap
+    for relax, lanes in [(av.SERIAL, None), (av.ROWS, 0), (av.ROWS, None), (av.SITES, None)]:
+        sim = th.Simulation(n.shape, model, solver, initial=n)
+        sim._set_layout(sim._layout, relax, lanes)
+        with pytest.warns(th.RelaxationWarning, match=f"max_iterations = {cap}"):
+            assert sim.relax() == cap
+        np.testing.assert_array_equal(sim.heights(), twin)
+    del warnings
+
+
 @pytest.mark.parametrize("precision", ["f32", "f64"])
 def test_layouts_lanes_and_batches_give_the_same_field(precision):
     """Every loop layout, with and without lanes, gives the same fields and pass counts bit

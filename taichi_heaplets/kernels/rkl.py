@@ -37,8 +37,8 @@ skipped; ``where`` names the buffer holding each one's result.
 import numpy as np
 import taichi as ti
 
-from .avalanche import site_slope2, step_factor, sweep
-from .lattice import ARR1, ARR2, ARR3, SITES, loop_chunks
+from .avalanche import lanes_of, larger, site_slope2, step_factor, sweep, walk
+from .lattice import ARR1, ARR2, ARR3, SITES, loop_chunks, spread_out
 
 #: super steps of s stages where the excess slope e = s - s_c is below each bound;
 #: s = 1 (an explicit step) above the first
@@ -48,6 +48,9 @@ MAX_STAGES = max(s for _e, s in STAGE_TABLE)
 STS_SAFETY = 0.9
 #: the explicit steps' dt_safety, as a share of SolverParams.dt_safety
 EXPLICIT_SHARE = 0.5
+#: explicit steps taken after a super step that would have made some n negative (and so
+#: was not added)
+FALLBACK_STEPS = 8
 
 
 def excess_bounds(critical_slope: float) -> list[float]:
@@ -89,8 +92,8 @@ def stage_table() -> np.ndarray:
 
 
 @ti.kernel
-def start(n: ARR3, s2now: ARR1, done: ARR1, iters: ARR1, lag2: ARR1, layout: ti.template(), beta: float,
-          sc2: float):
+def start(n: ARR3, s2now: ARR1, done: ARR1, iters: ARR1, lag2: ARR1, stage: ARR1, fallback: ARR1,
+          layout: ti.template(), beta: float, sc2: float):
     """Before the first super step: each replica's steepest face g^2 of n into lag2."""
     R, N, M = n.shape[0], n.shape[1], n.shape[2]
     ti.loop_config(serialize=ti.static(layout != SITES))
@@ -98,6 +101,8 @@ def start(n: ARR3, s2now: ARR1, done: ARR1, iters: ARR1, lag2: ARR1, layout: ti.
         s2now[r] = 0.0
         done[r] = 0
         iters[r] = 0
+        stage[r] = 1
+        fallback[r] = 0
     for r, i, j in ti.ndrange(R, N, M):
         ti.atomic_max(s2now[r], site_slope2(n, r, i, j, beta, sc2))
     ti.loop_config(serialize=ti.static(layout != SITES))
@@ -106,9 +111,46 @@ def start(n: ARR3, s2now: ARR1, done: ARR1, iters: ARR1, lag2: ARR1, layout: ti.
         s2now[r] = 0.0
 
 
+@ti.func
+def plan(r, lag2: ti.template(), stages: ti.template(), row: ti.template(), tau: ti.template(),
+         step: ti.template(), fallback: ti.template(), bounds: ti.template(), table: ti.template(), beta,
+         explicit_safety, sts_safety):
+    """Replica r's next super step from its last steepest face lag2[r]: its stages, its row
+    of the table (-1: an explicit step, also while ``fallback`` counts down), tau and the
+    first stage's step."""
+    s2 = lag2[r]
+    k = -1
+    n_stages = 1
+    if fallback[r] > 0:
+        fallback[r] -= 1
+    else:
+        for b in ti.static(range(len(STAGE_TABLE))):
+            if s2 < bounds[b]:
+                k = b
+                n_stages = STAGE_TABLE[b][1]
+    row[r] = k
+    stages[r] = n_stages
+    if k < 0:
+        step[r] = step_factor(s2, beta, explicit_safety)
+    else:
+        t = step_factor(s2, beta, sts_safety) * table[k, 0, 0]
+        tau[r] = t
+        step[r] = table[k, 1, 0] * t
+
+
+@ti.func
+def weigh(r, j, weights: ti.template(), row: ti.template(), tau: ti.template(), step: ti.template(),
+          table: ti.template()):
+    """The step and the weights of replica r's stage j >= 2."""
+    k = row[r]
+    step[r] = table[k, j, 0] * tau[r]
+    for q in ti.static(range(3)):
+        weights[r, q] = table[k, j, q + 1]
+
+
 @ti.kernel
 def first_stage(y0: ARR3, d1: ARR3, s2now: ARR1, done: ARR1, iters: ARR1, lag2: ARR1, stages: ARR1,
-                row: ARR1, tau: ARR1, step: ARR1, bounds: ARR1, table: ARR3, layout: ti.template(),
+                row: ARR1, tau: ARR1, step: ARR1, fallback: ARR1, bounds: ARR1, table: ARR3, layout: ti.template(),
                 spread: ti.i32, beta: float, sc2: float, thr2: float, explicit_safety: float,
                 sts_safety: float) -> ti.i32:
     """Stage 1 of every running replica's next super step, planned from lag2: d1 = the
@@ -118,21 +160,7 @@ def first_stage(y0: ARR3, d1: ARR3, s2now: ARR1, done: ARR1, iters: ARR1, lag2: 
     ti.loop_config(serialize=ti.static(layout != SITES))
     for r in range(R):
         if done[r] == 0:
-            s2 = lag2[r]
-            k = -1
-            n_stages = 1
-            for b in ti.static(range(len(STAGE_TABLE))):
-                if s2 < bounds[b]:
-                    k = b
-                    n_stages = STAGE_TABLE[b][1]
-            row[r] = k
-            stages[r] = n_stages
-            if k < 0:
-                step[r] = step_factor(s2, beta, explicit_safety)
-            else:
-                t = step_factor(s2, beta, sts_safety) * table[k, 0, 0]
-                tau[r] = t
-                step[r] = table[k, 1, 0] * t
+            plan(r, lag2, stages, row, tau, step, fallback, bounds, table, beta, explicit_safety, sts_safety)
     sweep(y0, d1, y0, d1, s2now, done, step, layout, spread, beta, sc2, False, ("increment",))
     most = 0
     ti.loop_config(serialize=ti.static(layout != SITES))
@@ -151,8 +179,8 @@ def first_stage(y0: ARR3, d1: ARR3, s2now: ARR1, done: ARR1, iters: ARR1, lag2: 
 
 @ti.kernel
 def next_stage(y0: ARR3, src: ARR3, dst: ARR3, older: ARR3, d1: ARR3, weights: ARR2, s2now: ARR1, done: ARR1,
-               iters: ARR1, lag2: ARR1, stages: ARR1, row: ARR1, tau: ARR1, step: ARR1, table: ARR3,
-               j: ti.i32, layout: ti.template(), spread: ti.i32, beta: float, sc2: float):
+               iters: ARR1, lag2: ARR1, stages: ARR1, row: ARR1, tau: ARR1, step: ARR1, fallback: ARR1,
+               table: ARR3, j: ti.i32, layout: ti.template(), spread: ti.i32, beta: float, sc2: float):
     """Stage j >= 2 of every running replica's super step: dst = D_j from src = D_{j-1},
     older = D_{j-2} and d1 = D_1, the stencil reading y0 + src (``avalanche.put``); a
     replica whose super step has fewer stages copies src into dst."""
@@ -161,10 +189,7 @@ def next_stage(y0: ARR3, src: ARR3, dst: ARR3, older: ARR3, d1: ARR3, weights: A
     for r in range(R):
         if done[r] == 0:
             if j <= stages[r]:
-                k = row[r]
-                step[r] = table[k, j, 0] * tau[r]
-                for q in ti.static(range(3)):
-                    weights[r, q] = table[k, j, q + 1]
+                weigh(r, j, weights, row, tau, step, table)
             else:
                 step[r] = 0.0
                 weights[r, 0] = 1.0
@@ -179,10 +204,149 @@ def next_stage(y0: ARR3, src: ARR3, dst: ARR3, older: ARR3, d1: ARR3, weights: A
         s2now[r] = 0.0
 
 
+@ti.func
+def smallest(a: ti.template(), b: ti.template(), r, i, j):
+    """The smallest lane of a[r, i, j] + b[r, i, j] (arrays of lanes), or that sum."""
+    v = a[r, i, j] + b[r, i, j]
+    m = 0.0
+    if ti.static(lanes_of(a)):
+        m = v[0]
+        for k in ti.static(range(1, lanes_of(a))):
+            m = ti.min(m, v[k])
+    else:
+        m = v
+    return m
+
+
 @ti.kernel
-def commit(y0: ARR3, d: ARR3, done: ARR1, layout: ti.template()):
-    """The end of a super step: y0 += d for every running replica."""
+def commit(y0: ARR3, d: ARR3, done: ARR1, stages: ARR1, fallback: ARR1, low: ARR1, layout: ti.template()):
+    """The end of a super step: y0 += d for every running replica, unless a super step of
+    more than one stage would leave a negative n: that replica keeps y0 and takes
+    FALLBACK_STEPS explicit steps next (an explicit step, a convex combination of
+    neighbours, is always added)."""
+    R, H, M = y0.shape[0], y0.shape[1], y0.shape[2]
+    ti.loop_config(serialize=ti.static(layout != SITES))
+    for r in range(R):
+        low[r] = 0.0
     ti.loop_config(parallelize=ti.static(loop_chunks(layout)))
-    for r, i, j in ti.ndrange(y0.shape[0], y0.shape[1], y0.shape[2]):
-        if done[r] == 0:
+    for r, i, j in ti.ndrange(R, H, M):
+        if done[r] == 0 and stages[r] > 1:
+            ti.atomic_min(low[r], smallest(y0, d, r, i, j))
+    ti.loop_config(parallelize=ti.static(loop_chunks(layout)))
+    for r, i, j in ti.ndrange(R, H, M):
+        if done[r] == 0 and low[r] >= 0.0:
             y0[r, i, j] = y0[r, i, j] + d[r, i, j]
+    ti.loop_config(serialize=ti.static(layout != SITES))
+    for r in range(R):
+        if done[r] == 0 and low[r] < 0.0:
+            fallback[r] = FALLBACK_STEPS
+
+
+@ti.func
+def replica_pass(src: ti.template(), dst: ti.template(), r, step: ti.template(), beta, sc2, mix: ti.template()):
+    """One stencil pass of replica r on the calling thread; its steepest face of the field read."""
+    local = 0.0
+    for i in range(src.shape[1]):
+        local = larger(local, walk(src, dst, src, dst, r, i, step[r], beta, sc2, False, mix))
+    return local
+
+
+@ti.func
+def add_into(y0: ti.template(), d: ti.template(), r, fallback: ti.template(), stages: ti.template()):
+    """``commit`` for replica r, on the calling thread."""
+    low = 0.0
+    if stages[r] > 1:
+        for i, j in ti.ndrange(y0.shape[1], y0.shape[2]):
+            low = ti.min(low, smallest(y0, d, r, i, j))
+    if low >= 0.0:
+        for i, j in ti.ndrange(y0.shape[1], y0.shape[2]):
+            y0[r, i, j] = y0[r, i, j] + d[r, i, j]
+    else:
+        fallback[r] = FALLBACK_STEPS
+
+
+@ti.kernel
+def relax_in_thread(y0: ARR3, d1: ARR3, x: ARR3, y: ARR3, z: ARR3, weights: ARR2, s2now: ARR1, done: ARR1,
+                    iters: ARR1, lag2: ARR1, stages: ARR1, row: ARR1, tau: ARR1, step: ARR1, fallback: ARR1,
+                    stage: ARR1,
+                    bounds: ARR1, table: ARR3, count: ti.i32, layout: ti.template(), spread: ti.i32,
+                    beta: float, sc2: float, thr2: float, explicit_safety: float, sts_safety: float) -> ti.i32:
+    """Up to ``count`` stencil passes of each replica in one launch, a replica's passes all
+    on one thread (layouts SERIAL and REPLICAS, as ``avalanche.relax_in_thread``), each
+    replica through its own super steps (``stage``: the next stage of each, kept across
+    launches); the same passes as ``first_stage``, ``next_stage`` and ``commit``, bit for
+    bit. The increments rotate through x, y, z: stage 2 writes x, 3 y, then z, x, y, ...
+    Returns how many replicas are not relaxed yet."""
+    ti.loop_config(parallelize=ti.static(loop_chunks(layout, replicas=True)))
+    for t in range(y0.shape[0] * spread):
+        r = spread_out(t, spread)
+        if r < 0:
+            continue
+        for _it in range(count):
+            if done[r] != 0:
+                break
+            j = stage[r]
+            s2 = 0.0
+            if j == 1:
+                plan(r, lag2, stages, row, tau, step, fallback, bounds, table, beta, explicit_safety, sts_safety)
+                s2 = replica_pass(y0, d1, r, step, beta, sc2, ("increment",))
+                if s2 <= thr2:
+                    done[r] = 1
+                else:
+                    iters[r] += 1
+                    lag2[r] = s2
+                    if stages[r] == 1:
+                        add_into(y0, d1, r, fallback, stages)
+                    else:
+                        stage[r] = 2
+            else:
+                weigh(r, j, weights, row, tau, step, table)
+                last = stages[r] == j
+                if j == 2:
+                    s2 = replica_pass(d1, x, r, step, beta, sc2, (y0, d1, d1, d1, weights))
+                    if last:
+                        add_into(y0, x, r, fallback, stages)
+                elif j == 3:
+                    s2 = replica_pass(x, y, r, step, beta, sc2, (y0, x, d1, d1, weights))
+                    if last:
+                        add_into(y0, y, r, fallback, stages)
+                elif (j - 4) % 3 == 0:
+                    s2 = replica_pass(y, z, r, step, beta, sc2, (y0, y, x, d1, weights))
+                    if last:
+                        add_into(y0, z, r, fallback, stages)
+                elif (j - 4) % 3 == 1:
+                    s2 = replica_pass(z, x, r, step, beta, sc2, (y0, z, y, d1, weights))
+                    if last:
+                        add_into(y0, x, r, fallback, stages)
+                else:
+                    s2 = replica_pass(x, y, r, step, beta, sc2, (y0, x, z, d1, weights))
+                    if last:
+                        add_into(y0, y, r, fallback, stages)
+                iters[r] += 1
+                lag2[r] = s2
+                stage[r] = 1 if last else j + 1
+    active = 0
+    ti.loop_config(serialize=ti.static(layout != SITES))
+    for r in range(done.shape[0]):
+        active += 1 - done[r]
+    return active
+
+
+@ti.kernel
+def commit_partial(y0: ARR3, d1: ARR3, x: ARR3, y: ARR3, z: ARR3, done: ARR1, stage: ARR1, stages: ARR1,
+                   fallback: ARR1, layout: ti.template()):
+    """After max_iterations in the middle of a super step: y0 += the last increment written
+    (that of stage stage[r] - 1), as ``commit`` ends a super step cut short in the block path."""
+    ti.loop_config(serialize=ti.static(layout != SITES))
+    for r in range(y0.shape[0]):
+        if done[r] == 0:
+            j = stage[r] - 1
+            if j == 1:
+                add_into(y0, d1, r, fallback, stages)
+            elif j == 2 or (j >= 4 and (j - 4) % 3 == 1):
+                add_into(y0, x, r, fallback, stages)
+            elif j == 3 or (j >= 4 and (j - 4) % 3 == 2):
+                add_into(y0, y, r, fallback, stages)
+            elif j >= 4:
+                add_into(y0, z, r, fallback, stages)
+            stage[r] = 1
