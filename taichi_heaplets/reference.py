@@ -269,9 +269,10 @@ def _pass(n: np.ndarray, beta: float, sc2: float, c):
     return (fx - np.roll(fx, 1, axis=0)) + (fy - np.roll(fy, 1, axis=1)), max(g2.max() for _, g2 in gradients)
 
 
-def relax_rkl2(n: np.ndarray, model, solver) -> tuple[np.ndarray, int]:
+def relax_rkl2(n: np.ndarray, model, solver, stats: dict | None = None) -> tuple[np.ndarray, int]:
     """The super-time-step relaxation of kernels.rkl, operation for operation: returns
-    (field, stencil passes)."""
+    (field, stencil passes); ``stats``, if given, counts the super steps refused because
+    they would have left a negative n (key "refused")."""
     from .kernels import rkl
     dt = n.dtype.type
     sc = model.critical_slope
@@ -308,6 +309,8 @@ def relax_rkl2(n: np.ndarray, model, solver) -> tuple[np.ndarray, int]:
         new = n + last
         if stages > 1 and new.min() < 0:
             fallback = rkl.FALLBACK_STEPS
+            if stats is not None:
+                stats["refused"] = stats.get("refused", 0) + 1
         else:
             n = new
     return n, passes

@@ -262,3 +262,29 @@ def test_accuracy_study_has_a_scheme_axis(tmp_path, capsys):
     assert (out / "accuracy.png").stat().st_size > 0
     with pytest.raises(SystemExit):
         cli.main(["accuracy", "--scheme", "implicit"])
+
+
+@pytest.mark.parametrize("precision", ["f32", "f64"])
+def test_a_super_step_that_would_leave_a_negative_n_is_refused(precision):
+    """Sparse grains below 1 on empty ground (as a strong tap leaves thin sites): some super
+    step would drain a site below zero; it is not added, explicit steps follow, and the
+    field stays >= 0, bit for bit the twin's, mass to round-off."""
+    th.init(arch="cpu", precision=precision)
+    try:
+        rng = np.random.default_rng(1)
+        dtype = np.float64 if precision == "f64" else np.float32
+        n = (rng.uniform(0, 1.0, (40, 40)) * (rng.random((40, 40)) < 0.3)).astype(dtype)
+        model = th.ModelParams(tapping_intensity=1.0)
+        stats = {}
+        twin, twin_passes = ref.relax_rkl2(n.copy(), model, RKL2, stats)
+        assert stats.get("refused", 0) >= 1
+        sim = th.Simulation(n.shape, model, RKL2, initial=n)
+        assert sim.relax() == twin_passes
+        h = sim.heights()
+        np.testing.assert_array_equal(h, twin)
+        assert h.min() >= 0
+        assert ref.max_slope(h) <= model.critical_slope + RKL2.slope_tolerance
+        m0 = n.astype(np.float64).sum()
+        assert abs(h.astype(np.float64).sum() - m0) / m0 < (1e-6 if precision == "f32" else 1e-12)
+    finally:
+        th.init(arch="cpu", precision="f32")
