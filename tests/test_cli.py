@@ -234,6 +234,14 @@ def test_movie_options_are_checked_before_any_work(tmp_path, capsys, options, me
     assert not (tmp_path / "m.gif").exists()
 
 
+def test_movie_replica_out_of_the_runs_range(tmp_path, capsys):
+    scene = write_scene(tmp_path, tiny_scene(size=8, taps=1, snapshots_every=1))
+    assert heaplets("run", scene, "-o", tmp_path / "run", "-q") == 0
+    assert heaplets("movie", tmp_path / "run", "-o", tmp_path / "m.gif", "--replica", 1) == 1
+    assert capsys.readouterr().err == ("heaplets: error: --replica 1 is out of range; allowed: integers in [0, 0] "
+                                       "(the run's replicas)\n")
+
+
 def test_movie_range_and_per_frame_exclude_each_other_in_one_line(tmp_path, capsys):
     with pytest.raises(SystemExit) as e:
         heaplets("movie", tmp_path, "-o", tmp_path / "m.gif", "--range", 0, 5, "--per-frame")

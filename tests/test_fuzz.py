@@ -141,6 +141,14 @@ def _edit(text: str, edits) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _damage(path: Path, how: str) -> None:
+    data = path.read_bytes()
+    if how == "flip":
+        i = len(data) // 2
+        data = data[:i] + bytes([data[i] ^ 0x5A]) + data[i + 1:]
+    path.write_bytes({"truncate": data[: len(data) // 2], "empty": b""}.get(how, data))
+
+
 def _short(pairs) -> bool:
     """Keep each run a few taps long."""
     for key, value in pairs:
@@ -178,9 +186,13 @@ counter = itertools.count()
            [("--fps", "0"), ("--fps", "5"), ("--quality", "99"), ("--quality", "3"), ("--scale", "0"),
             ("--scale", "2"), ("--range", "0", "5"), ("--range", "5", "0"), ("--per-frame",), ("--replica", "1"),
             ("--colormap", "nope"), ("--colormap", "gray"), ("--no-tap-counter",)]), max_size=3),
-       movie_name=st.sampled_from(["m.gif", "m.mp4", "m.avi", "m"]))
+       movie_name=st.sampled_from(["m.gif", "m.mp4", "m.avi", "m"]),
+       damage=st.one_of(st.none(), st.tuples(st.sampled_from(["run.json", "checkpoint.npz", "scene.toml",
+                                                               "snapshots/k0000002.npz", "snapshots/k0000000.npz",
+                                                               "frames/m_gif/k0000001.npy", "metrics.csv"]),
+                                             st.sampled_from(["truncate", "empty", "flip"]))))
 def test_every_case_is_a_run_or_one_error_line(place, command, sets, sweep_axes, extra, edits, movie_opts,
-                                               movie_name):
+                                               movie_name, damage):
     root, done_digest = place
     flat_extra = [x for f in extra for x in f]
     if not _short(sets) or not _short([(f[0].replace("--taps", "run.taps"), f[1]) for f in extra if len(f) == 2]):
@@ -196,11 +208,17 @@ def test_every_case_is_a_run_or_one_error_line(place, command, sets, sweep_axes,
             shutil.copy(root / name, case / name)
         out = root / "done" if command == "run-existing" else case / "out"
         argv = ["run", str(scene), "-o", str(out), "-q", *set_args, *flat_extra]
-    elif command == "resume":
-        out = case / "run"
+    elif command in ("resume", "movie"):
+        out = case / "run"                          # a copy of the finished run, perhaps with a damaged file
         shutil.copytree(root / "done", out)
-        argv = ["resume", str(out), "-q", *set_args,
-                *[x for f in extra if f[0] not in ("--seed", "--precision") for x in f]]
+        if damage is not None:
+            _damage(out / damage[0], damage[1])
+        done_digest = _digest(out)
+        if command == "resume":
+            argv = ["resume", str(out), "-q", *set_args,
+                    *[x for f in extra if f[0] not in ("--seed", "--precision") for x in f]]
+        else:
+            argv = ["movie", str(out), "-o", str(case / movie_name), *[x for o in movie_opts for x in o]]
     elif command == "sweep":
         if any(k in ("runs", "run.taps") and v not in ("0", "1", "2", "3") and v.lstrip("-").isdigit()
                for k, v in sweep_axes):
@@ -210,9 +228,6 @@ def test_every_case_is_a_run_or_one_error_line(place, command, sets, sweep_axes,
         out = case / "out"
         argv = ["sweep", str(case / "sweep.toml"), "-o", str(out), "--serial", "-q",
                 *[x for f in extra if f[0] in ("--set", "--bogus", "--threads") for x in f]]
-    else:
-        out = root / "done"
-        argv = ["movie", str(out), "-o", str(case / movie_name), *[x for o in movie_opts for x in o]]
     code, err, stdout = _heaplets(argv)
     event(f"{command}: exit {code}")
     if command == "sweep" and code == 1 and "failed runs (" in stdout:
@@ -231,3 +246,35 @@ def test_every_case_is_a_run_or_one_error_line(place, command, sets, sweep_axes,
         status = __import__("json").loads((out / "run.json").read_text())["status"]
         assert status in ("completed", "stopped"), (argv, status)
     shutil.rmtree(case, ignore_errors=True)
+
+
+DAMAGED = ["run.json", "checkpoint.npz", "scene.toml", "snapshots/k0000002.npz", "frames/m_gif/k0000001.npy",
+           "metrics.csv"]
+
+
+@pytest.mark.parametrize("name", DAMAGED)
+@pytest.mark.parametrize("how", ["truncate", "empty", "flip"])
+def test_a_damaged_run_folder_gives_a_run_or_one_error_line(place, tmp_path, name, how):
+    """Every file of a finished run damaged in turn: resume (to a later tap) and movie
+    either work or end in one error line, and a command that fails changes nothing, or
+    (a damage found only while the run goes on, e.g. in a kept movie frame) records the
+    failure in run.json."""
+    root, _ = place
+    for argv in (["resume", "{run}", "--taps", "3", "-q"], ["movie", "{run}", "-o", str(tmp_path / "m.gif")]):
+        run = tmp_path / "run"
+        shutil.rmtree(run, ignore_errors=True)
+        shutil.copytree(root / "done", run)
+        _damage(run / name, how)
+        before = _digest(run)
+        argv = [a.replace("{run}", str(run)) for a in argv]
+        code, err, _ = _heaplets(argv)
+        if os.environ.get("HEAPLETS_FUZZ_LOG"):
+            with open(os.environ["HEAPLETS_FUZZ_LOG"], "a", encoding="utf-8") as f:
+                f.write(f"{code} {name} {how} {' '.join(argv)}\n{err}\n")
+        _check_outcome(code, err, argv)
+        if code != 0:
+            assert name in err, (argv, err)                      # the error names the damaged file
+        if code != 0 and _digest(run) != before:
+            import json
+            status = json.loads((run / "run.json").read_text())
+            assert status["status"] == "failed" and status["error"].partition(": ")[2] in err, (argv, err, status)

@@ -97,6 +97,9 @@ def main(args) -> int:
     if scene_file.is_file():
         scene = load_scene(scene_file, warn=False, read_initial=False)     # the initial file may be gone
         shape = scene.shape
+        if args.replica is not None and args.replica >= (scene.replicas or 1):
+            raise ValueError(f"--replica {args.replica} is out of range; allowed: integers in "
+                             f"[0, {(scene.replicas or 1) - 1}] (the run's replicas)")
         movies = scene.recorders_of("movie")
         if movies:
             o = movies[0].options
@@ -118,10 +121,10 @@ def main(args) -> int:
         from ..recorders.snapshots import _DAMAGE, read_checkpoint
         try:
             n, path = movie_from_snapshots(run_dir, args.output, style, fps=fps, quality=quality)
-        except _DAMAGE as e:
+        except _DAMAGE:
             for _, snap in snapshots:                   # name the damaged snapshot
                 read_checkpoint(snap)
-            raise ValueError(f"{run_dir / SNAPSHOTS}: a snapshot cannot be read ({e})") from None
+            raise                                       # none is: the error is another
         print(f"wrote {path} ({n} frames, from the snapshots)")
         return 0
     frames = _frames(frames_dir)

@@ -39,6 +39,13 @@ def _listed(directory: Path, suffix: str) -> list[tuple[int, Path]]:
     return sorted(out)
 
 
+def _load_frame(path: Path) -> np.ndarray:
+    try:
+        return np.load(path, allow_pickle=False)
+    except (ValueError, OSError, EOFError) as e:
+        raise ValueError(f"{path}: a damaged movie frame ({e})") from None
+
+
 class Movie(Recorder):
     """A movie of the field at scheduled taps.
 
@@ -79,7 +86,7 @@ class Movie(Recorder):
         """(k, ``render.frame_data``: colour indices or the field, before enlarging) of every frame so far."""
         if self.frames_dir is None:
             return list(self._memory)
-        return [(k, np.load(p)) for k, p in _listed(self.frames_dir, "npy")]
+        return [(k, _load_frame(p)) for k, p in _listed(self.frames_dir, "npy")]
 
     def finalize(self, sim) -> None:
         frames = self.frames()
