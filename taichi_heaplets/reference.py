@@ -284,7 +284,7 @@ def relax_rkl2(n: np.ndarray, model, solver, stats: dict | None = None) -> tuple
     lag2 = _steepest(n)
     passes = fallback = 0
     while passes < solver.max_iterations:
-        k = rkl.stage_row(lag2, bounds) if fallback == 0 else -1
+        k = rkl.stage_row(lag2, bounds) if fallback == 0 and passes >= rkl.EXPLICIT_PASSES else -1
         fallback = max(0, fallback - 1)
         if k < 0:
             stages, c = 1, step_factor(lag2, beta, explicit_safety, n.dtype)

@@ -422,7 +422,7 @@ class Simulation:
         s = self.solver
         sc = self.model.critical_slope
         layout, beta, sc2 = self._relax_layout, self.model.beta, sc * sc
-        safeties = (s.dt_safety * _rkl.EXPLICIT_SHARE, s.dt_safety * 2 * _rkl.STS_SAFETY)
+        safeties = (s.dt_safety * _rkl.EXPLICIT_SHARE, s.dt_safety * 2 * _rkl.STS_SAFETY, _rkl.EXPLICIT_PASSES)
         per = (self._smax2, self._done, self._iters, self._last2, st["stages"], st["row"], st["tau"], self._step,
                st["fallback"])
         _rkl.start(self._n, self._smax2, self._done, self._iters, self._last2, st["stage"], st["fallback"], layout,

@@ -265,10 +265,12 @@ def test_accuracy_study_has_a_scheme_axis(tmp_path, capsys):
 
 
 @pytest.mark.parametrize("precision", ["f32", "f64"])
-def test_a_super_step_that_would_leave_a_negative_n_is_refused(precision):
-    """Sparse grains below 1 on empty ground (as a strong tap leaves thin sites): some super
-    step would drain a site below zero; it is not added, explicit steps follow, and the
-    field stays >= 0, bit for bit the twin's, mass to round-off."""
+def test_a_super_step_that_would_leave_a_negative_n_is_refused(precision, monkeypatch):
+    """Sparse grains below 1 on empty ground (as a strong tap leaves thin sites), with super
+    steps from the first pass: some super step would drain a site below zero; it is not
+    added, explicit steps follow, and the field stays >= 0, bit for bit the twin's, mass to
+    round-off."""
+    monkeypatch.setattr(rkl, "EXPLICIT_PASSES", 0)
     th.init(arch="cpu", precision=precision)
     try:
         rng = np.random.default_rng(1)

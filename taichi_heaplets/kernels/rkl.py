@@ -51,6 +51,10 @@ EXPLICIT_SHARE = 0.5
 #: explicit steps taken after a super step that would have made some n negative (and so
 #: was not added)
 FALLBACK_STEPS = 8
+#: every relaxation's first passes are explicit steps: a short relaxation (the scattered
+#: grains on a flat layer, 150-200 passes) is then as accurate as the explicit scheme's,
+#: and the super steps take over the long near-critical tails they are made for
+EXPLICIT_PASSES = 150
 
 
 def excess_bounds(critical_slope: float) -> list[float]:
@@ -113,17 +117,17 @@ def start(n: ARR3, s2now: ARR1, done: ARR1, iters: ARR1, lag2: ARR1, stage: ARR1
 
 @ti.func
 def plan(r, lag2: ti.template(), stages: ti.template(), row: ti.template(), tau: ti.template(),
-         step: ti.template(), fallback: ti.template(), bounds: ti.template(), table: ti.template(), beta,
-         explicit_safety, sts_safety):
+         step: ti.template(), fallback: ti.template(), iters: ti.template(), bounds: ti.template(),
+         table: ti.template(), beta, explicit_safety, sts_safety, explicit_passes):
     """Replica r's next super step from its last steepest face lag2[r]: its stages, its row
-    of the table (-1: an explicit step, also while ``fallback`` counts down), tau and the
-    first stage's step."""
+    of the table (-1: an explicit step, also for the first EXPLICIT_PASSES passes and while
+    ``fallback`` counts down), tau and the first stage's step."""
     s2 = lag2[r]
     k = -1
     n_stages = 1
     if fallback[r] > 0:
         fallback[r] -= 1
-    else:
+    elif iters[r] >= explicit_passes:
         for b in ti.static(range(len(STAGE_TABLE))):
             if s2 < bounds[b]:
                 k = b
@@ -152,7 +156,7 @@ def weigh(r, j, weights: ti.template(), row: ti.template(), tau: ti.template(), 
 def first_stage(y0: ARR3, d1: ARR3, s2now: ARR1, done: ARR1, iters: ARR1, lag2: ARR1, stages: ARR1,
                 row: ARR1, tau: ARR1, step: ARR1, fallback: ARR1, bounds: ARR1, table: ARR3, layout: ti.template(),
                 spread: ti.i32, beta: float, sc2: float, thr2: float, explicit_safety: float,
-                sts_safety: float) -> ti.i32:
+                sts_safety: float, explicit_passes: ti.i32) -> ti.i32:
     """Stage 1 of every running replica's next super step, planned from lag2: d1 = the
     increment of y0. A replica whose y0 has no face above thr2 is relaxed. Returns the
     most stages of the super steps of the replicas still running (0: all relaxed)."""
@@ -160,7 +164,8 @@ def first_stage(y0: ARR3, d1: ARR3, s2now: ARR1, done: ARR1, iters: ARR1, lag2: 
     ti.loop_config(serialize=ti.static(layout != SITES))
     for r in range(R):
         if done[r] == 0:
-            plan(r, lag2, stages, row, tau, step, fallback, bounds, table, beta, explicit_safety, sts_safety)
+            plan(r, lag2, stages, row, tau, step, fallback, iters, bounds, table, beta, explicit_safety, sts_safety,
+                 explicit_passes)
     sweep(y0, d1, y0, d1, s2now, done, step, layout, spread, beta, sc2, False, ("increment",))
     most = 0
     ti.loop_config(serialize=ti.static(layout != SITES))
@@ -270,7 +275,8 @@ def relax_in_thread(y0: ARR3, d1: ARR3, x: ARR3, y: ARR3, z: ARR3, weights: ARR2
                     iters: ARR1, lag2: ARR1, stages: ARR1, row: ARR1, tau: ARR1, step: ARR1, fallback: ARR1,
                     stage: ARR1,
                     bounds: ARR1, table: ARR3, count: ti.i32, layout: ti.template(), spread: ti.i32,
-                    beta: float, sc2: float, thr2: float, explicit_safety: float, sts_safety: float) -> ti.i32:
+                    beta: float, sc2: float, thr2: float, explicit_safety: float, sts_safety: float,
+                    explicit_passes: ti.i32) -> ti.i32:
     """Up to ``count`` stencil passes of each replica in one launch, a replica's passes all
     on one thread (layouts SERIAL and REPLICAS, as ``avalanche.relax_in_thread``), each
     replica through its own super steps (``stage``: the next stage of each, kept across
@@ -288,7 +294,8 @@ def relax_in_thread(y0: ARR3, d1: ARR3, x: ARR3, y: ARR3, z: ARR3, weights: ARR2
             j = stage[r]
             s2 = 0.0
             if j == 1:
-                plan(r, lag2, stages, row, tau, step, fallback, bounds, table, beta, explicit_safety, sts_safety)
+                plan(r, lag2, stages, row, tau, step, fallback, iters, bounds, table, beta, explicit_safety, sts_safety,
+                 explicit_passes)
                 s2 = replica_pass(y0, d1, r, step, beta, sc2, ("increment",))
                 if s2 <= thr2:
                     done[r] = 1
