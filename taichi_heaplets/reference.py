@@ -281,6 +281,8 @@ def relax_rkl2(n: np.ndarray, model, solver, stats: dict | None = None) -> tuple
     table = rkl.stage_table().astype(n.dtype)
     explicit_safety = solver.dt_safety * rkl.EXPLICIT_SHARE
     sts_safety = solver.dt_safety * 2 * rkl.STS_SAFETY
+    compensated = n.dtype == np.float32          # as the kernels: float32 carries its rounding remainders
+    lo = np.zeros_like(n)
     lag2 = _steepest(n)
     passes = fallback = 0
     while passes < solver.max_iterations:
@@ -306,13 +308,17 @@ def relax_rkl2(n: np.ndarray, model, solver, stats: dict | None = None) -> tuple
             older, last = last, ((mu * last + nu * older) + g * d1) + d
             passes += 1
             lag2 = s2
-        new = n + last
-        if stages > 1 and new.min() < 0:
+        if stages > 1 and (n + last).min() < 0:
             fallback = rkl.FALLBACK_STEPS
             if stats is not None:
                 stats["refused"] = stats.get("refused", 0) + 1
+        elif compensated:
+            y = lo + last
+            s = n + y
+            lo = y - (s - n)
+            n = s
         else:
-            n = new
+            n = n + last
     return n, passes
 
 

@@ -394,8 +394,8 @@ class Simulation:
             R, N, M = self.shape
             W = self._lanes
             real = self._real
+            a, b, lo_a, _lo_b = self._relax_buffers()      # lo_a: the remainders where compensated
             if W:
-                a, b, _lo_a, _lo_b = self._relax_buffers()
                 fields = [a, b, *[_backend.ndarray(ti.types.vector(W, real), shape=(R, N // W, M)) for _ in range(3)]]
             else:
                 fields = [self._n, self._m, *[_backend.ndarray(real, shape=self.shape) for _ in range(3)]]
@@ -403,7 +403,8 @@ class Simulation:
             table.from_numpy(_rkl.stage_table().astype(self._np_real))
             bounds = _backend.ndarray(real, shape=len(_rkl.STAGE_TABLE))
             bounds.from_numpy(np.asarray(_rkl.excess_bounds(self.model.critical_slope), dtype=self._np_real))
-            self._rkl = {"field": fields[0], "increments": fields[1:], "table": table, "bounds": bounds,
+            self._rkl = {"field": fields[0], "increments": fields[1:], "remainders": lo_a, "table": table,
+                         "bounds": bounds,
                          "stages": _backend.ndarray(ti.i32, shape=R), "row": _backend.ndarray(ti.i32, shape=R),
                          "tau": _backend.ndarray(real, shape=R), "weights": _backend.ndarray(real, shape=(R, 3)),
                          "stage": _backend.ndarray(ti.i32, shape=R), "fallback": _backend.ndarray(ti.i32, shape=R),
@@ -429,18 +430,22 @@ class Simulation:
                    beta, sc2)
         if self._lanes:
             _av.lift(self._n, y0, layout)
+        lo, comp = st["remainders"], self._compensated
+        if comp:
+            _av.clear(lo, layout)
         total = 0
         if layout in IN_THREAD_LAYOUTS:
             while total < s.max_iterations:
                 count = self._iterations_per_launch(s.max_iterations - total)
-                active = _rkl.relax_in_thread(y0, d1, *rest, st["weights"], *per, st["stage"], st["bounds"],
+                active = _rkl.relax_in_thread(y0, lo, d1, *rest, st["weights"], *per, st["stage"], st["bounds"],
                                               st["table"], count, layout, self._relax_spread, beta, sc2, thr2,
-                                              *safeties)
+                                              *safeties, comp)
                 total += count
                 if active == 0:
                     break
             else:
-                _rkl.commit_partial(y0, d1, *rest, self._done, st["stage"], st["stages"], st["fallback"], layout)
+                _rkl.commit_partial(y0, lo, d1, *rest, self._done, st["stage"], st["stages"], st["fallback"], layout,
+                                    comp)
         else:
             spread = st["spread"]
             while total < s.max_iterations:
@@ -458,7 +463,7 @@ class Simulation:
                                     beta, sc2)
                     older, last = last, dst
                     total += 1
-                _rkl.commit(y0, last, self._done, st["stages"], st["fallback"], st["low"], layout)
+                _rkl.commit(y0, lo, last, self._done, st["stages"], st["fallback"], st["low"], layout, comp)
         if self._lanes:
             _av.unlift(y0, y0, self._where, self._n, layout)
         return _small(self._done).min() == 0

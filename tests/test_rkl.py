@@ -290,3 +290,21 @@ def test_a_super_step_that_would_leave_a_negative_n_is_refused(precision, monkey
         assert abs(h.astype(np.float64).sum() - m0) / m0 < (1e-6 if precision == "f32" else 1e-12)
     finally:
         th.init(arch="cpu", precision="f32")
+
+
+def test_heights_of_ten_million_in_float32_converge():
+    """float32 resolves about 0.004 grains at the 4e4 grains per site a 10^7 column leaves
+    after a tap on 16 x 16: the super steps' sums carry their rounding remainders (as the
+    explicit scheme's do), so the 1e-3 slope tolerance is still reached, mass to 1e-6."""
+    import warnings
+    N = 16
+    n0 = np.zeros((N, N), np.float32)
+    n0[8, 8] = 1e7
+    sim = th.Simulation(n0.shape, th.ModelParams(tapping_intensity=16.8 * N * N * 4), RKL2, initial=n0, seed=5)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", th.RelaxationWarning)
+        history = sim.run(taps=2)
+    assert np.abs(history["mass"] / 1e7 - 1).max() < 1e-6
+    h = sim.heights()
+    assert h.min() >= 0 and np.isfinite(h).all()
+    assert ref.max_slope(h) <= sim.model.critical_slope + RKL2.slope_tolerance + 1e-3

@@ -223,12 +223,27 @@ def smallest(a: ti.template(), b: ti.template(), r, i, j):
     return m
 
 
+@ti.func
+def accumulate(y0: ti.template(), lo: ti.template(), d: ti.template(), r, i, j, compensated: ti.template()):
+    """y0 += d; compensated (float32): Fast2Sum, carrying in lo what the sum loses to
+    rounding, as the explicit scheme does (``avalanche.store``)."""
+    if ti.static(compensated):
+        h = y0[r, i, j]
+        y = lo[r, i, j] + d[r, i, j]
+        s = h + y
+        lo[r, i, j] = y - (s - h)
+        y0[r, i, j] = s
+    else:
+        y0[r, i, j] = y0[r, i, j] + d[r, i, j]
+
+
 @ti.kernel
-def commit(y0: ARR3, d: ARR3, done: ARR1, stages: ARR1, fallback: ARR1, low: ARR1, layout: ti.template()):
-    """The end of a super step: y0 += d for every running replica, unless a super step of
-    more than one stage would leave a negative n: that replica keeps y0 and takes
-    FALLBACK_STEPS explicit steps next (an explicit step, a convex combination of
-    neighbours, is always added)."""
+def commit(y0: ARR3, lo: ARR3, d: ARR3, done: ARR1, stages: ARR1, fallback: ARR1, low: ARR1, layout: ti.template(),
+           compensated: ti.template()):
+    """The end of a super step: y0 += d for every running replica (``accumulate``), unless
+    a super step of more than one stage would leave a negative n: that replica keeps y0
+    and takes FALLBACK_STEPS explicit steps next (an explicit step, a convex combination
+    of neighbours, is always added)."""
     R, H, M = y0.shape[0], y0.shape[1], y0.shape[2]
     ti.loop_config(serialize=ti.static(layout != SITES))
     for r in range(R):
@@ -240,7 +255,7 @@ def commit(y0: ARR3, d: ARR3, done: ARR1, stages: ARR1, fallback: ARR1, low: ARR
     ti.loop_config(parallelize=ti.static(loop_chunks(layout)))
     for r, i, j in ti.ndrange(R, H, M):
         if done[r] == 0 and low[r] >= 0.0:
-            y0[r, i, j] = y0[r, i, j] + d[r, i, j]
+            accumulate(y0, lo, d, r, i, j, compensated)
     ti.loop_config(serialize=ti.static(layout != SITES))
     for r in range(R):
         if done[r] == 0 and low[r] < 0.0:
@@ -257,7 +272,8 @@ def replica_pass(src: ti.template(), dst: ti.template(), r, step: ti.template(),
 
 
 @ti.func
-def add_into(y0: ti.template(), d: ti.template(), r, fallback: ti.template(), stages: ti.template()):
+def add_into(y0: ti.template(), lo: ti.template(), d: ti.template(), r, fallback: ti.template(),
+             stages: ti.template(), compensated: ti.template()):
     """``commit`` for replica r, on the calling thread."""
     low = 0.0
     if stages[r] > 1:
@@ -265,18 +281,18 @@ def add_into(y0: ti.template(), d: ti.template(), r, fallback: ti.template(), st
             low = ti.min(low, smallest(y0, d, r, i, j))
     if low >= 0.0:
         for i, j in ti.ndrange(y0.shape[1], y0.shape[2]):
-            y0[r, i, j] = y0[r, i, j] + d[r, i, j]
+            accumulate(y0, lo, d, r, i, j, compensated)
     else:
         fallback[r] = FALLBACK_STEPS
 
 
 @ti.kernel
-def relax_in_thread(y0: ARR3, d1: ARR3, x: ARR3, y: ARR3, z: ARR3, weights: ARR2, s2now: ARR1, done: ARR1,
+def relax_in_thread(y0: ARR3, lo: ARR3, d1: ARR3, x: ARR3, y: ARR3, z: ARR3, weights: ARR2, s2now: ARR1, done: ARR1,
                     iters: ARR1, lag2: ARR1, stages: ARR1, row: ARR1, tau: ARR1, step: ARR1, fallback: ARR1,
                     stage: ARR1,
                     bounds: ARR1, table: ARR3, count: ti.i32, layout: ti.template(), spread: ti.i32,
                     beta: float, sc2: float, thr2: float, explicit_safety: float, sts_safety: float,
-                    explicit_passes: ti.i32) -> ti.i32:
+                    explicit_passes: ti.i32, compensated: ti.template()) -> ti.i32:
     """Up to ``count`` stencil passes of each replica in one launch, a replica's passes all
     on one thread (layouts SERIAL and REPLICAS, as ``avalanche.relax_in_thread``), each
     replica through its own super steps (``stage``: the next stage of each, kept across
@@ -303,7 +319,7 @@ def relax_in_thread(y0: ARR3, d1: ARR3, x: ARR3, y: ARR3, z: ARR3, weights: ARR2
                     iters[r] += 1
                     lag2[r] = s2
                     if stages[r] == 1:
-                        add_into(y0, d1, r, fallback, stages)
+                        add_into(y0, lo, d1, r, fallback, stages, compensated)
                     else:
                         stage[r] = 2
             else:
@@ -312,23 +328,23 @@ def relax_in_thread(y0: ARR3, d1: ARR3, x: ARR3, y: ARR3, z: ARR3, weights: ARR2
                 if j == 2:
                     s2 = replica_pass(d1, x, r, step, beta, sc2, (y0, d1, d1, d1, weights))
                     if last:
-                        add_into(y0, x, r, fallback, stages)
+                        add_into(y0, lo, x, r, fallback, stages, compensated)
                 elif j == 3:
                     s2 = replica_pass(x, y, r, step, beta, sc2, (y0, x, d1, d1, weights))
                     if last:
-                        add_into(y0, y, r, fallback, stages)
+                        add_into(y0, lo, y, r, fallback, stages, compensated)
                 elif (j - 4) % 3 == 0:
                     s2 = replica_pass(y, z, r, step, beta, sc2, (y0, y, x, d1, weights))
                     if last:
-                        add_into(y0, z, r, fallback, stages)
+                        add_into(y0, lo, z, r, fallback, stages, compensated)
                 elif (j - 4) % 3 == 1:
                     s2 = replica_pass(z, x, r, step, beta, sc2, (y0, z, y, d1, weights))
                     if last:
-                        add_into(y0, x, r, fallback, stages)
+                        add_into(y0, lo, x, r, fallback, stages, compensated)
                 else:
                     s2 = replica_pass(x, y, r, step, beta, sc2, (y0, x, z, d1, weights))
                     if last:
-                        add_into(y0, y, r, fallback, stages)
+                        add_into(y0, lo, y, r, fallback, stages, compensated)
                 iters[r] += 1
                 lag2[r] = s2
                 stage[r] = 1 if last else j + 1
@@ -340,8 +356,8 @@ def relax_in_thread(y0: ARR3, d1: ARR3, x: ARR3, y: ARR3, z: ARR3, weights: ARR2
 
 
 @ti.kernel
-def commit_partial(y0: ARR3, d1: ARR3, x: ARR3, y: ARR3, z: ARR3, done: ARR1, stage: ARR1, stages: ARR1,
-                   fallback: ARR1, layout: ti.template()):
+def commit_partial(y0: ARR3, lo: ARR3, d1: ARR3, x: ARR3, y: ARR3, z: ARR3, done: ARR1, stage: ARR1, stages: ARR1,
+                   fallback: ARR1, layout: ti.template(), compensated: ti.template()):
     """After max_iterations in the middle of a super step: y0 += the last increment written
     (that of stage stage[r] - 1), as ``commit`` ends a super step cut short in the block path."""
     ti.loop_config(serialize=ti.static(layout != SITES))
@@ -349,11 +365,11 @@ def commit_partial(y0: ARR3, d1: ARR3, x: ARR3, y: ARR3, z: ARR3, done: ARR1, st
         if done[r] == 0:
             j = stage[r] - 1
             if j == 1:
-                add_into(y0, d1, r, fallback, stages)
+                add_into(y0, lo, d1, r, fallback, stages, compensated)
             elif j == 2 or (j >= 4 and (j - 4) % 3 == 1):
-                add_into(y0, x, r, fallback, stages)
+                add_into(y0, lo, x, r, fallback, stages, compensated)
             elif j == 3 or (j >= 4 and (j - 4) % 3 == 2):
-                add_into(y0, y, r, fallback, stages)
+                add_into(y0, lo, y, r, fallback, stages, compensated)
             elif j >= 4:
-                add_into(y0, z, r, fallback, stages)
+                add_into(y0, lo, z, r, fallback, stages, compensated)
             stage[r] = 1
