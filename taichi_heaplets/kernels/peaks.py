@@ -1,4 +1,4 @@
-"""n_T, "the altitude of the nearest peak" (Eq. mass), by the three rules of DESIGN 1.1.
+"""n_T, "the altitude of the nearest peak" (Eq. mass), by the three rules of docs/MODEL.md.
 
 nearest  the height of the nearest local maximum (8-neighbour, plateaus included) by
          Euclidean distance on the torus; ties go to the higher peak; n_T >= n.
