@@ -248,12 +248,17 @@ def bench_tap(th, N: int, reference: bool, ref_max_sites: int) -> dict[str, Any]
     return out
 
 
-def bench_schemes(th, N: int, schemes=("explicit", "rkl2"), taps: int = 3, rounds: int = 2) -> dict[str, Any]:
-    """Whole taps (tap + relaxation) from one developed layer under each relaxation scheme
-    (SolverParams.scheme), side by side: the same taps, rounds interleaved, the best
-    round counts; stencil passes per tap beside the wall time."""
+def bench_schemes(th, N: int, schemes=("explicit", "rkl2"), taps: int = 3, rounds: int = 2, A: float = 12.0,
+                  after: int = 15) -> dict[str, Any]:
+    """Whole taps (tap + relaxation) under each relaxation scheme (SolverParams.scheme),
+    side by side, from one coarsening layer (A = 12 after 15 taps: heaps, whose relaxations
+    are the long ones a run spends its time on): the same taps, rounds interleaved, the
+    best round counts; stencil passes per tap beside the wall time."""
     import taichi as ti
-    state = _developed(th, N).state()
+    sim = th.Simulation((N, N), th.ModelParams(tapping_intensity=A), seed=1)
+    for _ in range(after):
+        sim.step()
+    state = sim.state()
     for scheme in schemes:                      # compile each scheme's kernels before timing
         warm = th.Simulation((8, 8), th.ModelParams(tapping_intensity=16.8), th.SolverParams(scheme=scheme), seed=1)
         warm.step()
@@ -270,7 +275,7 @@ def bench_schemes(th, N: int, schemes=("explicit", "rkl2"), taps: int = 3, round
             passes[scheme] = its / taps
     base = schemes[0]
     return {"N": N, "taps": taps, "schemes": list(schemes),
-            "tap_seconds": best, "passes_per_tap": passes,
+            "A": A, "after": after, "tap_seconds": best, "passes_per_tap": passes,
             "speedup_vs_" + base: {k: best[base] / v for k, v in best.items()}}
 
 
@@ -401,10 +406,10 @@ def run_bench(sizes=DEFAULT_SIZES, *, arch: str = "auto", precision: str = "f32"
              f"{r.get('numpy_tap_seconds', math.nan):>11.2f} {_x(r.get('tap_ratio_vs_numpy'))}")
     if len(schemes) > 1:
         results["schemes"] = []
-        echo(f"\nwhole taps by relaxation scheme (A = 16.8, after 3 taps; best of 2 rounds of 3 taps)")
+        echo("\nwhole taps by relaxation scheme (A = 12, after 15 taps; best of 2 rounds of 3 taps)")
         echo(f"{'N':>6} " + " ".join(f"{s + ' s/tap':>14} {'passes':>7}" for s in schemes) + " "
              + " ".join(f"{s + '/' + schemes[0]:>16}" for s in schemes[1:]))
-        for N in (scheme_sizes or (sizes if tap_sizes is None else tap_sizes)):
+        for N in (scheme_sizes or [n for n in (sizes if tap_sizes is None else tap_sizes) if n <= 1024]):
             r = bench_schemes(th, N, schemes)
             results["schemes"].append(r)
             save()
@@ -458,7 +463,8 @@ def add_parser(subparsers) -> None:
                    help="relaxation schemes whose whole taps are timed side by side, the first the baseline "
                         "(default explicit,rkl2; one name leaves the comparison out)")
     p.add_argument("--scheme-sizes", type=lambda s: [int(x) for x in s.split(",")], default=None,
-                   help="sizes of the scheme comparison (default: the tap sizes)")
+                   help="sizes of the scheme comparison (default: the tap sizes up to 1024; each size first "
+                        "runs 15 taps to grow heaps, about 8 s at 1024 and 150 s at 4096 on 2 CPU cores)")
     p.add_argument("--no-numba", action="store_true", help="leave out the numba peer")
     p.add_argument("--no-batch", action="store_true", help="leave out the batched-replica comparison")
     p.add_argument("-o", "--output", default="bench.json", help="JSON file of the results (default bench.json)")
