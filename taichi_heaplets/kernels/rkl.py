@@ -11,28 +11,37 @@ as the explicit scheme follows them, only the stiff ones are damped differently.
 
 Schedule. Each super step reads the steepest face g^2 of the last pass (as the
 explicit scheme takes its step from the previous iteration) and takes s stages from
-the excess e = sqrt(g^2) - s_c by ``STAGE_TABLE``; where e >= 0.5 (right after a tap,
-with spikes of landed grains) s = 1: an explicit step at half the explicit scheme's
-dt_safety, because there the path still changes the relaxed state. The super step's
-length is tau = (s^2 + s - 2) / 4 * 2 * STS_SAFETY * dt_e with eta*dt_e = c / (4 max(3
-beta g^2 - 1, 2)). Every stage uses the explicit flux with its weight cap, so no face
-moves more than a quarter of its difference in one stage.
+the excess e = sqrt(g^2) - s_c by ``STAGE_TABLE``. s = 1, an explicit step at half the
+explicit scheme's dt_safety, for the first EXPLICIT_PASSES passes of a relaxation and
+wherever e >= 0.5 (right after a tap, with spikes of landed grains): there the path
+still decides the relaxed state. The super step's length is tau = (s^2 + s - 2) / 4 *
+2 * STS_SAFETY * dt_e with eta*dt_e = c / (4 max(3 beta g^2 - 1, 2)). Every stage uses
+the explicit flux with its weight cap, so no face moves more than a quarter of its
+difference in one stage.
 
-Stages. Y0 is the field; Y1 = Y0 + mt1 tau L(Y0) (an explicit sweep); for j >= 2
-Y_j = mu_j Y_{j-1} + nu_j Y_{j-2} + (1 - mu_j - nu_j) Y0 + mt_j tau L(Y_{j-1})
-+ gt_j tau L(Y0), with tau L(Y0) = (Y1 - Y0) / mt1, so a stage is one stencil pass
-over Y_{j-1} that also reads Y_{j-2}, Y0 and Y1 at the site (``avalanche.put``). The
-weights of Y add up to 1 and L is a divergence of face fluxes: mass is conserved to
-round-off. The field after the super step is Y_s.
+Stages. Y0 is the field and D_j = Y_j - Y0 the increments: D_1 = mt1 tau L(Y0) (an
+explicit sweep), and for j >= 2 D_j = ((mu_j D_{j-1} + nu_j D_{j-2}) + g_j D_1)
++ mt_j tau L(Y0 + D_{j-1}) (``stage_table``), one stencil pass over Y0 + D_{j-1} that
+also reads D_{j-1}, D_{j-2} and D_1 at the site (``avalanche.put``, ``avalanche.load``).
+The super step ends with Y0 += D_s (float32: with the explicit scheme's compensated sum,
+so the sums keep their rounding remainders). L is a divergence of face fluxes: mass is
+conserved to round-off, and the increments being small, their combinations lose none.
+A super step whose Y0 + D_s would have a negative n is not added: the replica keeps Y0
+and takes FALLBACK_STEPS explicit steps (convex combinations, never negative).
 
 Stop. Convergence is checked at the first stage of each super step, on Y0, with the
 explicit scheme's rule (no face above s_c + tolerance), so the relaxed field meets
-exactly the same test. ``iterations`` counts stencil passes.
+exactly the same test. ``iterations`` counts stencil passes; max_iterations may stop
+a super step part way, which then adds the increment it reached.
 
-Batches. A super step is a series of launches, one per stage, for the most stages any
-replica takes; a replica with fewer copies its field through the remaining ones, bit
-for bit, so every replica gets what it would alone. Replicas that are relaxed are
-skipped; ``where`` names the buffer holding each one's result.
+Launches. Where a replica's passes run on one thread (layouts SERIAL and REPLICAS),
+``relax_in_thread`` runs many passes per launch, each replica through its own super
+steps, the increments rotating through three buffers. Elsewhere (ROWS, SITES) a
+super step is a launch per stage (``first_stage``, ``next_stage``) and one to add the
+increment (``commit``), for the most stages any replica takes; a replica with fewer
+copies its increment through the remaining ones, bit for bit. Either way every
+replica of a batch gets what it gets alone, in every layout, bit for bit, and the
+NumPy twin is ``reference.relax_rkl2``.
 """
 import numpy as np
 import taichi as ti
