@@ -426,8 +426,8 @@ class Simulation:
         safeties = (s.dt_safety * _rkl.EXPLICIT_SHARE, s.dt_safety * 2 * _rkl.STS_SAFETY, _rkl.EXPLICIT_PASSES)
         per = (self._smax2, self._done, self._iters, self._last2, st["stages"], st["row"], st["tau"], self._step,
                st["fallback"])
-        _rkl.start(self._n, self._smax2, self._done, self._iters, self._last2, st["stage"], st["fallback"], layout,
-                   beta, sc2)
+        _av.start(self._n, self._smax2, self._done, self._iters, self._last2, self._step, self._where, layout,
+                  self._start_spread, beta, sc2, s.dt_safety)
         if self._lanes:
             _av.lift(self._n, y0, layout)
         lo, comp = st["remainders"], self._compensated

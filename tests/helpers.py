@@ -73,3 +73,21 @@ def write_scene(folder, text: str, name: str = "tiny.toml"):
     path = folder / name
     path.write_text(textwrap.dedent(text))
     return path
+
+
+def diagonal_over_axis_radius(h, c: int) -> float:
+    """A heap centred at (c, c): its half-height radius along the diagonals over that along
+    the axes (1 for a round heap, about 0.7 for a diamond)."""
+    import math
+    half = h.max() / 2
+
+    def radius(profile):
+        """Distance from the centre where the profile falls through half height."""
+        k = int(np.argmax(profile < half))
+        return k - 1 + (profile[k - 1] - half) / (profile[k - 1] - profile[k])
+
+    axis = np.mean([radius(h[c, c:]), radius(h[c, c::-1]), radius(h[c:, c]), radius(h[c::-1, c])])
+    d = np.arange(h.shape[0] - c)
+    diag = math.sqrt(2) * np.mean([radius(h[c + d, c + d]), radius(h[c - d, c - d]),
+                                   radius(h[c + d, c - d]), radius(h[c - d, c + d])])
+    return float(diag / axis)

@@ -10,6 +10,8 @@ import taichi_heaplets as th
 from taichi_heaplets import reference as ref
 from taichi_heaplets.kernels import rkl
 
+from helpers import diagonal_over_axis_radius
+
 RKL2 = th.SolverParams(scheme="rkl2")
 
 
@@ -102,18 +104,7 @@ def test_lone_column_relaxes_round():
     sim = th.Simulation(n.shape, th.ModelParams(tapping_intensity=1.0), RKL2, initial=n)
     sim.relax()
     h = sim.heights()
-    half = h.max() / 2
-
-    def radius(profile):
-        k = int(np.argmax(profile < half))
-        return k - 1 + (profile[k - 1] - half) / (profile[k - 1] - profile[k])
-
-    c = 60
-    axis = np.mean([radius(h[c, c:]), radius(h[c, c::-1]), radius(h[c:, c]), radius(h[c::-1, c])])
-    d = np.arange(N - c)
-    diag = math.sqrt(2) * np.mean([radius(h[c + d, c + d]), radius(h[c - d, c - d]),
-                                   radius(h[c + d, c - d]), radius(h[c - d, c + d])])
-    assert diag / axis == pytest.approx(1.0, abs=0.10)
+    assert diagonal_over_axis_radius(h, 60) == pytest.approx(1.0, abs=0.10)
     assert ref.max_slope(h) <= sim.model.critical_slope + RKL2.slope_tolerance
     assert h.astype(np.float64).sum() == pytest.approx(3000.0, rel=1e-6)
 

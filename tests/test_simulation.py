@@ -1,6 +1,4 @@
 """Simulation: the quickstart, relaxation invariants, batched replicas, state."""
-import math
-import warnings
 
 import numpy as np
 import pytest
@@ -8,7 +6,7 @@ import pytest
 import taichi_heaplets as th
 from taichi_heaplets import reference as ref
 
-from helpers import random_field
+from helpers import diagonal_over_axis_radius, random_field
 
 
 def test_quickstart():
@@ -60,20 +58,7 @@ def test_relaxed_lone_column_is_round_not_a_diamond():
     n[60, 60] = 3000.0
     sim = th.Simulation(n.shape, th.ModelParams(tapping_intensity=1.0), initial=n)
     sim.relax()
-    h = sim.heights()
-    half = h.max() / 2
-
-    def radius(profile):
-        """Distance from the centre where the profile falls through half height."""
-        k = int(np.argmax(profile < half))
-        return k - 1 + (profile[k - 1] - half) / (profile[k - 1] - profile[k])
-
-    c = 60
-    axis = np.mean([radius(h[c, c:]), radius(h[c, c::-1]), radius(h[c:, c]), radius(h[c::-1, c])])
-    d = np.arange(N - c)
-    diag = math.sqrt(2) * np.mean([radius(h[c + d, c + d]), radius(h[c - d, c - d]),
-                                   radius(h[c + d, c - d]), radius(h[c - d, c + d])])
-    assert diag / axis == pytest.approx(1.0, abs=0.10)
+    assert diagonal_over_axis_radius(sim.heights(), 60) == pytest.approx(1.0, abs=0.10)
 
 
 def test_iteration_cap_warns_and_keeps_mass():

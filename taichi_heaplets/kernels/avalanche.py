@@ -295,7 +295,7 @@ def relax_replica(src: ti.template(), dst: ti.template(), lo_src: ti.template(),
 @ti.kernel
 def start(n: ARR3, s2now: ARR1, done: ARR1, iters: ARR1, last2: ARR1, step: ARR1, where: ARR1,
           layout: ti.template(), spread: ti.i32, beta: float, sc2: float, safety: float):
-    """Before the first iteration: the step from n's own steepest face."""
+    """Before the first iteration: n's own steepest face g^2 into last2 and the step from it."""
     R, N, M = n.shape[0], n.shape[1], n.shape[2]
     ti.loop_config(serialize=ti.static(layout != SITES))
     for r in range(R):
@@ -319,6 +319,7 @@ def start(n: ARR3, s2now: ARR1, done: ARR1, iters: ARR1, last2: ARR1, step: ARR1
             ti.atomic_max(s2now[r], site_slope2(n, r, i, j, beta, sc2))
     ti.loop_config(serialize=ti.static(layout != SITES))
     for r in range(R):
+        last2[r] = s2now[r]
         step[r] = step_factor(s2now[r], beta, safety)
         s2now[r] = 0.0
 

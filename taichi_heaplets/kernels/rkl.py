@@ -46,7 +46,7 @@ NumPy twin is ``reference.relax_rkl2``.
 import numpy as np
 import taichi as ti
 
-from .avalanche import lanes_of, larger, site_slope2, step_factor, sweep, walk
+from .avalanche import lanes_of, larger, step_factor, sweep, walk
 from .lattice import ARR1, ARR2, ARR3, SITES, loop_chunks, spread_out
 
 #: super steps of s stages where the excess slope e = s - s_c is below each bound;
@@ -104,26 +104,6 @@ def stage_table() -> np.ndarray:
     return t
 
 
-@ti.kernel
-def start(n: ARR3, s2now: ARR1, done: ARR1, iters: ARR1, lag2: ARR1, stage: ARR1, fallback: ARR1,
-          layout: ti.template(), beta: float, sc2: float):
-    """Before the first super step: each replica's steepest face g^2 of n into lag2."""
-    R, N, M = n.shape[0], n.shape[1], n.shape[2]
-    ti.loop_config(serialize=ti.static(layout != SITES))
-    for r in range(R):
-        s2now[r] = 0.0
-        done[r] = 0
-        iters[r] = 0
-        stage[r] = 1
-        fallback[r] = 0
-    for r, i, j in ti.ndrange(R, N, M):
-        ti.atomic_max(s2now[r], site_slope2(n, r, i, j, beta, sc2))
-    ti.loop_config(serialize=ti.static(layout != SITES))
-    for r in range(R):
-        lag2[r] = s2now[r]
-        s2now[r] = 0.0
-
-
 @ti.func
 def plan(r, lag2: ti.template(), stages: ti.template(), row: ti.template(), tau: ti.template(),
          step: ti.template(), fallback: ti.template(), iters: ti.template(), bounds: ti.template(),
@@ -134,6 +114,8 @@ def plan(r, lag2: ti.template(), stages: ti.template(), row: ti.template(), tau:
     s2 = lag2[r]
     k = -1
     n_stages = 1
+    if iters[r] == 0:                 # a new relaxation (avalanche.start)
+        fallback[r] = 0
     if fallback[r] > 0:
         fallback[r] -= 1
     elif iters[r] >= explicit_passes:
@@ -318,7 +300,7 @@ def relax_in_thread(y0: ARR3, lo: ARR3, d1: ARR3, x: ARR3, y: ARR3, z: ARR3, wei
                 break
             j = stage[r]
             s2 = 0.0
-            if j == 1:
+            if j <= 1 or iters[r] == 0:           # a super step begins (0: never relaxed yet)
                 plan(r, lag2, stages, row, tau, step, fallback, iters, bounds, table, beta, explicit_safety, sts_safety,
                  explicit_passes)
                 s2 = replica_pass(y0, d1, r, step, beta, sc2, ("increment",))
