@@ -1,8 +1,8 @@
 """What a scene needs in memory, estimated before anything is allocated.
 
 ``estimate(scene, backend)`` gives the bytes of the device fields (the Taichi ndarrays a
-``Simulation`` allocates, counted from their types and shapes: exactly for the explicit
-scheme, an upper bound for rkl2) and the host's peak working memory (NumPy copies: the
+``Simulation`` allocates, counted from their types and shapes, for either relaxation
+scheme) and the host's peak working memory (NumPy copies: the
 initial state is drawn in float64, every tap a recorder is due on copies the field,
 checkpoints compress it, movies and stills colour and enlarge it), from per-site figures
 measured as the peak resident memory of runs of 1024 x 1024 and 2048 x 2048 lattices
@@ -75,10 +75,15 @@ def device_bytes(shape: tuple[int, int], replicas: int, precision: str, model, l
     if precision == "f32":
         per_site += 2 * real                     # the relaxation's rounding remainders
     if scheme == "rkl2":
-        per_site += 3 * real                     # the super steps' increments, at most (an upper bound)
+        per_site += 3 * real                     # three more increments of the super steps (kernels.rkl)
     from .kernels.reductions import NCOLS
     per_row = NCOLS * 8                          # row partial sums of the measures
-    return sites * per_site + replicas * N * per_row + replicas * 256
+    fixed = 0
+    if scheme == "rkl2":                         # the stage table, its bounds; per replica 4 ints and 5 reals
+        from .kernels import rkl
+        fixed = (len(rkl.STAGE_TABLE) * (rkl.MAX_STAGES + 1) * 4 + len(rkl.STAGE_TABLE)) * real
+        fixed += replicas * (16 + 5 * real)
+    return sites * per_site + replicas * N * per_row + replicas * 256 + fixed
 
 
 def estimate(scene, backend) -> Estimate:

@@ -212,12 +212,24 @@ def test_a_movie_the_full_disk_stopped_is_a_disk_full_failure(scene_file, tmp_pa
 
 # ---------------------------------------------------------------- memory
 def ndarray_bytes(sim) -> int:
+    """The bytes of every ndarray a Simulation holds (in attributes, or in tuples, lists and
+    dicts of them, as the rkl2 scheme's state)."""
     seen, total = set(), 0
+
+    def walk(value):
+        nonlocal total
+        if isinstance(value, (tuple, list)):
+            for v in value:
+                walk(v)
+        elif isinstance(value, dict):
+            for v in value.values():
+                walk(v)
+        elif type(value).__name__.endswith("Ndarray") and id(value) not in seen:
+            seen.add(id(value))
+            total += value.to_numpy().nbytes
+
     for value in vars(sim).values():
-        for a in value if isinstance(value, tuple) else (value,):
-            if type(a).__name__.endswith("Ndarray") and id(a) not in seen:
-                seen.add(id(a))
-                total += a.to_numpy().nbytes
+        walk(value)
     return total
 
 
@@ -237,7 +249,7 @@ def test_the_estimate_counts_the_device_fields_a_simulation_allocates(precision,
         R = replicas or 1
         est = memory.device_bytes(shape, R, precision, m, sim._lanes, scheme)
         actual = ndarray_bytes(sim)
-        assert actual <= est <= actual + 256 * R or (scheme == "rkl2" and actual <= est)    # rkl2: a bound
+        assert actual <= est <= actual + 256 * R
     finally:
         th.init(arch="cpu", precision="f32")
 
