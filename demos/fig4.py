@@ -4,13 +4,17 @@ intensity A, with error bars from the spread over runs, and where no pattern for
     python demos/fig4.py            # 80 x 80, 22 values of A in [2, 20], 60 taps
     python demos/fig4.py --full     # the paper's ensemble: 10 runs for every A
     python demos/fig4.py --quick    # 16 x 16, three A, 12 taps (seconds)
+    python demos/fig4.py --from-sweep sweeps/fig4    # the figure and table of a finished
+                                    # `heaplets sweep assets/sweeps/fig4.toml -o sweeps/fig4`
 
 All A and seeds run as one batched Simulation (``demos/common.py: ensemble``; the
 same ensemble gives Fig. 3). z is ``analysis.fit_ensemble`` (the 20-80 % rise window,
 jackknife over runs); a run forms no pattern when V at its end is below twice the
 flat layer's nbar^3 (``analysis.detect_pattern``). The exponent of the
 structure-factor length L_S is fitted the same way to L_S^3, so it compares with z.
-Writes OUT/fig4.png and OUT/data/fig4_z.csv.
+Writes OUT/fig4.png and OUT/data/fig4_z.csv; from a sweep folder OUT/fig4_<taps>.png and
+OUT/data/fig4_z_<taps>.csv (the same columns and a ``taps`` column; the sweep records no
+structure factor, so z_LS is empty there).
 """
 from __future__ import annotations
 
@@ -43,6 +47,51 @@ def analyse(data: dict) -> list[list]:
         rows.append([a, idx.size, fit.z, fit.z_err, fit.z_sys, fit.status, lo, hi, float(formed.mean()),
                      zs, zs_err, float(V[-1].mean())])
     return rows
+
+
+def from_sweep(folder: Path) -> tuple[list[list], int, int, str]:
+    """The rows of ``analyse`` from a sweep folder: its summary.csv (z, its error and fit
+    window per A, from ``heaplets sweep``) and results.csv (V(k) of every run, for the
+    share of runs that formed a pattern). Returns (rows, N, taps, the relaxation scheme)."""
+    import csv
+    import json
+    with open(folder / "summary.csv") as f:
+        summary = list(csv.DictReader(f))
+    runs: dict[str, dict] = {}
+    with open(folder / "results.csv") as f:
+        for r in csv.DictReader(f):
+            run = runs.setdefault(r["run"], {"A": float(r["A"]), "k": [], "V": [], "mass": float(r["mass"]),
+                                              "sites": int(r["N"]) * int(r["M"])})
+            run["k"].append(int(r["k"]))
+            run["V"].append(float(r["V"]))
+    schemes = set()
+    for record in (folder / "runs").glob("*.json"):       # each run keeps the scene it ran
+        scene = json.loads(record.read_text()).get("scene", "")
+        for line in scene.splitlines():
+            if line.startswith("scheme = "):
+                schemes.add(line.split("=", 1)[1].strip().strip('"'))
+    scheme = ", ".join(sorted(schemes)) or "explicit"
+
+    def num(x):
+        return float(x) if x not in ("", None) else math.nan
+
+    rows = []
+    N = taps = 0
+    for point in summary:
+        a = float(point["A"])
+        mine = [r for r in runs.values() if r["A"] == a]
+        formed = []
+        for r in mine:
+            order = np.argsort(r["k"])
+            k = np.asarray(r["k"])[order].astype(np.float64)
+            V = np.asarray(r["V"])[order][:, None]
+            formed.append(bool(common.pattern(V, k, np.array([r["mass"] / r["sites"]]))[0]))
+        N, taps = int(point["N"]), int(point["taps"])
+        rows.append([a, int(point["runs"]), num(point["z"]), num(point["z_err"]), num(point["z_sys"]),
+                     point["fit_status"], num(point["fit_k_lo"]), num(point["fit_k_hi"]),
+                     float(np.mean(formed)) if formed else math.nan, math.nan, math.nan,
+                     num(point["V_final_mean"]), taps])
+    return rows, N, taps, scheme
 
 
 def plot(rows: list[list], path: Path, title: str) -> None:
@@ -81,8 +130,19 @@ def plot(rows: list[list], path: Path, title: str) -> None:
 def main(argv: list[str] | None = None) -> int:
     p = common.parser(__doc__)
     p.add_argument("--full", action="store_true", help="10 runs for every A (the paper's ensemble)")
+    p.add_argument("--from-sweep", type=Path, metavar="DIR",
+                   help="a finished sweep folder of assets/sweeps/fig4.toml: its z(A) instead of a run here")
     args = p.parse_args(argv)
     ctx = common.Context(args)
+    if args.from_sweep is not None:
+        rows, N, T, scheme = from_sweep(args.from_sweep)
+        common.write_csv(ctx.data / f"fig4_z_{T}.csv", COLUMNS + ("taps",), rows)
+        plot(rows, ctx.out / f"fig4_{T}.png",
+             f"z against A, {N}x{N}, {T} taps, xi = 0.2207, peak rule 'nearest', relaxation {scheme}")
+        for r in rows:
+            ctx.log(f"A = {r[0]:5.2f}: z = {r[2]:.3f} +- {r[3]:.3f} ({r[5]}), pattern in {r[8]:.0%} of {r[1]} runs")
+        print(f"wrote {ctx.out / f'fig4_{T}.png'} and {ctx.data / f'fig4_z_{T}.csv'}")
+        return 0
     data = common.ensemble(ctx, full=args.full and not args.quick)
     rows = analyse(data)
     common.write_csv(ctx.data / "fig4_z.csv", COLUMNS, rows)

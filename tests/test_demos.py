@@ -224,3 +224,28 @@ def test_finite_size_runs_the_shared_ensemble_when_it_is_not_saved(tmp_path, mon
     runs = rows(tmp_path / "data" / "finite_size_runs.csv")
     assert [(float(r["A"]), int(r["seed"])) for r in runs] == [(16.8, 1)]     # the ensemble's A >= 16
     assert {int(r["N"]) for r in rows(tmp_path / "data" / "finite_size_curves.csv")} == {12}
+
+
+def test_fig4_from_a_sweep_folder(tmp_path):
+    """fig4.py --from-sweep: z(A) of a finished `heaplets sweep` (here 2 A x 2 runs of 30
+    taps on 16 x 16 under rkl2), written as fig4_z_<taps>.csv with a taps column, and the
+    figure naming the relaxation the runs used."""
+    from taichi_heaplets import cli
+    sweep = tmp_path / "fig4.toml"
+    sweep.write_text('name = "fig4"\n[base]\nlattice.size = 16\nrun.taps = 30\nrun.seed = 1\n'
+                     '[axes]\nA = [4.0, 9.0]\nruns = 2\n')
+    folder = tmp_path / "sweep"
+    assert cli.main(["sweep", str(sweep), "-o", str(folder), "--serial", "-q",
+                     "--set", 'solver.scheme="rkl2"']) == 0
+    out = tmp_path / "fig"
+    assert load("fig4").main(["--from-sweep", str(folder), "--out", str(out)]) == 0
+    rs = rows(out / "data" / "fig4_z_30.csv")
+    assert [float(r["A"]) for r in rs] == [4.0, 9.0]
+    assert all(r["taps"] == "30" and r["runs"] == "2" for r in rs)
+    assert all(0.0 <= float(r["pattern_fraction"]) <= 1.0 for r in rs)
+    for point, row in zip(rows(folder / "summary.csv"), rs):      # z as the sweep fitted it
+        if point["z"]:
+            assert float(row["z"]) == pytest.approx(float(point["z"]), rel=1e-5)
+        else:
+            assert math.isnan(float(row["z"]))
+    assert png(out / "fig4_30.png")
