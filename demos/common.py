@@ -351,3 +351,29 @@ def saved_taps(path: Path) -> int:
             return int(z["state_k"])
     except Exception:
         return 0
+
+
+def read_sweep(folder: Path) -> tuple[dict[str, dict], list[dict], str]:
+    """A finished ``heaplets sweep`` folder: (its runs, each {A, N, k, V, nbar} with k
+    sorted; the rows of summary.csv; the relaxation scheme(s) its runs used, as each run's
+    recorded scene names them)."""
+    folder = Path(folder)
+    with open(folder / "summary.csv", newline="") as f:
+        summary = list(csv.DictReader(f))
+    runs: dict[str, dict] = {}
+    with open(folder / "results.csv", newline="") as f:
+        for r in csv.DictReader(f):
+            run = runs.setdefault(r["run"], {"A": float(r["A"]), "N": int(r["N"]), "k": [], "V": [],
+                                              "nbar": float(r["mass"]) / (int(r["N"]) * int(r["M"]))})
+            run["k"].append(int(r["k"]))
+            run["V"].append(float(r["V"]))
+    for run in runs.values():
+        order = np.argsort(run["k"])
+        run["k"] = np.asarray(run["k"])[order].astype(np.float64)
+        run["V"] = np.asarray(run["V"])[order]
+    schemes = set()
+    for record in (folder / "runs").glob("*.json"):
+        for line in json.loads(record.read_text()).get("scene", "").splitlines():
+            if line.startswith("scheme = "):
+                schemes.add(line.split("=", 1)[1].strip().strip('"'))
+    return runs, summary, ", ".join(sorted(schemes)) or "explicit"

@@ -53,24 +53,7 @@ def from_sweep(folder: Path) -> tuple[list[list], int, int, str]:
     """The rows of ``analyse`` from a sweep folder: its summary.csv (z, its error and fit
     window per A, from ``heaplets sweep``) and results.csv (V(k) of every run, for the
     share of runs that formed a pattern). Returns (rows, N, taps, the relaxation scheme)."""
-    import csv
-    import json
-    with open(folder / "summary.csv") as f:
-        summary = list(csv.DictReader(f))
-    runs: dict[str, dict] = {}
-    with open(folder / "results.csv") as f:
-        for r in csv.DictReader(f):
-            run = runs.setdefault(r["run"], {"A": float(r["A"]), "k": [], "V": [], "mass": float(r["mass"]),
-                                              "sites": int(r["N"]) * int(r["M"])})
-            run["k"].append(int(r["k"]))
-            run["V"].append(float(r["V"]))
-    schemes = set()
-    for record in (folder / "runs").glob("*.json"):       # each run keeps the scene it ran
-        scene = json.loads(record.read_text()).get("scene", "")
-        for line in scene.splitlines():
-            if line.startswith("scheme = "):
-                schemes.add(line.split("=", 1)[1].strip().strip('"'))
-    scheme = ", ".join(sorted(schemes)) or "explicit"
+    runs, summary, scheme = common.read_sweep(folder)
 
     def num(x):
         return float(x) if x not in ("", None) else math.nan
@@ -79,13 +62,8 @@ def from_sweep(folder: Path) -> tuple[list[list], int, int, str]:
     N = taps = 0
     for point in summary:
         a = float(point["A"])
-        mine = [r for r in runs.values() if r["A"] == a]
-        formed = []
-        for r in mine:
-            order = np.argsort(r["k"])
-            k = np.asarray(r["k"])[order].astype(np.float64)
-            V = np.asarray(r["V"])[order][:, None]
-            formed.append(bool(common.pattern(V, k, np.array([r["mass"] / r["sites"]]))[0]))
+        formed = [bool(common.pattern(r["V"][:, None], r["k"], np.array([r["nbar"]]))[0])
+                  for r in runs.values() if r["A"] == a]
         N, taps = int(point["N"]), int(point["taps"])
         rows.append([a, int(point["runs"]), num(point["z"]), num(point["z_err"]), num(point["z_sys"]),
                      point["fit_status"], num(point["fit_k_lo"]), num(point["fit_k_hi"]),

@@ -249,3 +249,26 @@ def test_fig4_from_a_sweep_folder(tmp_path):
         else:
             assert math.isnan(float(row["z"]))
     assert png(out / "fig4_30.png")
+
+
+def test_fig3_from_a_sweep_folder(tmp_path):
+    """fig3.py --from-sweep: mean curves per (N, A) of a finished sweep, the larger lattice
+    last, and the saturation shift between the two lattices at its A."""
+    from taichi_heaplets import cli
+    sweep = tmp_path / "fig3.toml"
+    sweep.write_text('name = "fig3"\n[base]\nrun.taps = 30\nrun.seed = 1\n'
+                     '[[grid]]\nA = [6.0, 9.0]\nsize = 16\nruns = 2\n[[grid]]\nA = 9.0\nsize = 24\nruns = 2\n')
+    folder = tmp_path / "sweep"
+    assert cli.main(["sweep", str(sweep), "-o", str(folder), "--serial", "-q"]) == 0
+    out = tmp_path / "fig"
+    assert load("fig3").main(["--from-sweep", str(folder), "--out", str(out), "--late", "5"]) == 0
+    shift = rows(out / "data" / "fig3_shift_30.csv")
+    assert [(float(r["A"]), int(r["N"]), int(r["runs"])) for r in shift] == [(6.0, 16, 2), (9.0, 16, 2), (9.0, 24, 2)]
+    curves = rows(out / "data" / "fig3_curves_30.csv")
+    small = [float(r["V_mean"]) for r in curves if r["N"] == "16" and r["A"] == "9"]
+    big = [float(r["V_mean"]) for r in curves if r["N"] == "24"]
+    assert len(small) == len(big) == 30
+    expected = math.log10(np.mean(big[-5:]) / np.mean(small[-5:]))
+    assert float(shift[-1]["shift_vs_small"]) == pytest.approx(expected, rel=1e-4)
+    assert float(shift[-1]["expected_2dlog10L"]) == pytest.approx(2 * math.log10(24 / 16), rel=1e-4)
+    assert png(out / "fig3_30.png")
