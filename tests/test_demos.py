@@ -272,3 +272,22 @@ def test_fig3_from_a_sweep_folder(tmp_path):
     assert float(shift[-1]["shift_vs_small"]) == pytest.approx(expected, rel=1e-4)
     assert float(shift[-1]["expected_2dlog10L"]) == pytest.approx(2 * math.log10(24 / 16), rel=1e-4)
     assert png(out / "fig3_30.png")
+
+
+def test_late_exponent_from_a_sweep_folder(tmp_path):
+    """late_exponent.py --from-sweep: the local exponent d ln V / d ln k of the mean curve
+    and its range over the runs, per log-bin, from a finished sweep."""
+    from taichi_heaplets import cli
+    sweep = tmp_path / "late.toml"
+    sweep.write_text('name = "late"\n[base]\nlattice.size = 24\nmodel.tapping_intensity = 9.0\nrun.taps = 60\n'
+                     'run.seed = 1\n[axes]\nruns = 2\n')
+    folder = tmp_path / "sweep"
+    assert cli.main(["sweep", str(sweep), "-o", str(folder), "--serial", "-q"]) == 0
+    out = tmp_path / "fig"
+    assert load("late_exponent").main(["--from-sweep", str(folder), "--out", str(out)]) == 0
+    rs = rows(out / "data" / "late_exponent.csv")
+    k = [float(r["k"]) for r in rs]
+    assert len(rs) >= 3 and k == sorted(k) and 1 <= k[0] and k[-1] <= 60
+    assert finite(rs, "z_local", "z_local_min", "z_local_max", "V_mean")
+    assert all(float(r["z_local_min"]) <= float(r["z_local_max"]) for r in rs)
+    assert png(out / "late_exponent.png")
