@@ -299,3 +299,17 @@ def test_heights_of_ten_million_in_float32_converge():
     h = sim.heights()
     assert h.min() >= 0 and np.isfinite(h).all()
     assert ref.max_slope(h) <= sim.model.critical_slope + RKL2.slope_tolerance + 1e-3
+
+
+def test_state_round_trip_continues_identically():
+    """The state (and so a checkpoint) carries the scheme; a run continued from it gives
+    the field and pass counts of the run never interrupted."""
+    sim = th.Simulation((24, 20), th.ModelParams(tapping_intensity=12.0), RKL2, seed=4)
+    sim.run(taps=2)
+    state = sim.state()
+    assert state["solver"]["scheme"] == "rkl2"
+    copy = th.Simulation.from_state(state)
+    assert copy.solver == RKL2
+    a, b = sim.run(taps=3), copy.run(taps=3)
+    np.testing.assert_array_equal(copy.heights(), sim.heights())
+    np.testing.assert_array_equal(a["iterations"], b["iterations"])
