@@ -680,20 +680,20 @@ def _ints(text: str) -> list[int]:
         raise argparse.ArgumentTypeError(f"{text!r}: give comma-separated integers, e.g. 4,16,64") from None
 
 
-def _schemes(text: str) -> list[str]:
-    out = [t.strip() for t in text.split(",") if t.strip()]
-    bad = [t for t in out if t not in SCHEMES]
-    if not out or bad:
-        raise argparse.ArgumentTypeError(f"{text!r}: choose from {', '.join(SCHEMES)}, comma-separated")
+def _names(text: str, allowed: Sequence[str], hint: str) -> list[str]:
+    """A comma-separated list of names, each one of ``allowed``."""
+    out = [x.strip() for x in text.split(",") if x.strip()]
+    if not out or any(x not in allowed for x in out):
+        raise argparse.ArgumentTypeError(f"{text!r}: {hint}")
     return out
+
+
+def _schemes(text: str) -> list[str]:
+    return _names(text, SCHEMES, f"choose from {', '.join(SCHEMES)}, comma-separated")
 
 
 def _precisions(text: str) -> list[str]:
-    out = [x.strip() for x in text.split(",") if x.strip()]
-    bad = [x for x in out if x not in PRECISIONS]
-    if bad or not out:
-        raise argparse.ArgumentTypeError(f"{text!r}: give f32, f64 or f64,f32")
-    return out
+    return _names(text, PRECISIONS, "give f32, f64 or f64,f32")
 
 
 def add_parser(sub) -> argparse.ArgumentParser:

@@ -226,17 +226,22 @@ def test_finite_size_runs_the_shared_ensemble_when_it_is_not_saved(tmp_path, mon
     assert {int(r["N"]) for r in rows(tmp_path / "data" / "finite_size_curves.csv")} == {12}
 
 
+def finished_sweep(tmp_path, text: str, *extra: str) -> Path:
+    """The folder of a serial ``heaplets sweep`` of the sweep file ``text``."""
+    from taichi_heaplets import cli
+    sweep = tmp_path / "sweep.toml"
+    sweep.write_text(text)
+    folder = tmp_path / "sweep"
+    assert cli.main(["sweep", str(sweep), "-o", str(folder), "--serial", "-q", *extra]) == 0
+    return folder
+
+
 def test_fig4_from_a_sweep_folder(tmp_path):
     """fig4.py --from-sweep: z(A) of a finished `heaplets sweep` (here 2 A x 2 runs of 30
     taps on 16 x 16 under rkl2), written as fig4_z_<taps>.csv with a taps column, and the
     figure naming the relaxation the runs used."""
-    from taichi_heaplets import cli
-    sweep = tmp_path / "fig4.toml"
-    sweep.write_text('name = "fig4"\n[base]\nlattice.size = 16\nrun.taps = 30\nrun.seed = 1\n'
-                     '[axes]\nA = [4.0, 9.0]\nruns = 2\n')
-    folder = tmp_path / "sweep"
-    assert cli.main(["sweep", str(sweep), "-o", str(folder), "--serial", "-q",
-                     "--set", 'solver.scheme="rkl2"']) == 0
+    folder = finished_sweep(tmp_path, 'name = "fig4"\n[base]\nlattice.size = 16\nrun.taps = 30\nrun.seed = 1\n'
+                            '[axes]\nA = [4.0, 9.0]\nruns = 2\n', "--set", 'solver.scheme="rkl2"')
     out = tmp_path / "fig"
     assert load("fig4").main(["--from-sweep", str(folder), "--out", str(out)]) == 0
     rs = rows(out / "data" / "fig4_z_30.csv")
@@ -254,12 +259,8 @@ def test_fig4_from_a_sweep_folder(tmp_path):
 def test_fig3_from_a_sweep_folder(tmp_path):
     """fig3.py --from-sweep: mean curves per (N, A) of a finished sweep, the larger lattice
     last, and the saturation shift between the two lattices at its A."""
-    from taichi_heaplets import cli
-    sweep = tmp_path / "fig3.toml"
-    sweep.write_text('name = "fig3"\n[base]\nrun.taps = 30\nrun.seed = 1\n'
-                     '[[grid]]\nA = [6.0, 9.0]\nsize = 16\nruns = 2\n[[grid]]\nA = 9.0\nsize = 24\nruns = 2\n')
-    folder = tmp_path / "sweep"
-    assert cli.main(["sweep", str(sweep), "-o", str(folder), "--serial", "-q"]) == 0
+    folder = finished_sweep(tmp_path, 'name = "fig3"\n[base]\nrun.taps = 30\nrun.seed = 1\n[[grid]]\n'
+                            'A = [6.0, 9.0]\nsize = 16\nruns = 2\n[[grid]]\nA = 9.0\nsize = 24\nruns = 2\n')
     out = tmp_path / "fig"
     assert load("fig3").main(["--from-sweep", str(folder), "--out", str(out), "--late", "5"]) == 0
     shift = rows(out / "data" / "fig3_shift_30.csv")
@@ -277,12 +278,8 @@ def test_fig3_from_a_sweep_folder(tmp_path):
 def test_late_exponent_from_a_sweep_folder(tmp_path):
     """late_exponent.py --from-sweep: the local exponent d ln V / d ln k of the mean curve
     and its range over the runs, per log-bin, from a finished sweep."""
-    from taichi_heaplets import cli
-    sweep = tmp_path / "late.toml"
-    sweep.write_text('name = "late"\n[base]\nlattice.size = 24\nmodel.tapping_intensity = 9.0\nrun.taps = 60\n'
-                     'run.seed = 1\n[axes]\nruns = 2\n')
-    folder = tmp_path / "sweep"
-    assert cli.main(["sweep", str(sweep), "-o", str(folder), "--serial", "-q"]) == 0
+    folder = finished_sweep(tmp_path, 'name = "late"\n[base]\nlattice.size = 24\nmodel.tapping_intensity = 9.0\n'
+                            'run.taps = 60\nrun.seed = 1\n[axes]\nruns = 2\n')
     out = tmp_path / "fig"
     assert load("late_exponent").main(["--from-sweep", str(folder), "--out", str(out)]) == 0
     rs = rows(out / "data" / "late_exponent.csv")

@@ -46,7 +46,7 @@ NumPy twin is ``reference.relax_rkl2``.
 import numpy as np
 import taichi as ti
 
-from .avalanche import lanes_of, larger, step_factor, sweep, walk
+from .avalanche import active_replicas, lanes_of, larger, step_factor, sweep, walk
 from .lattice import ARR1, ARR2, ARR3, SITES, loop_chunks, spread_out
 
 #: super steps of s stages where the excess slope e = s - s_c is below each bound;
@@ -339,11 +339,7 @@ def relax_in_thread(y0: ARR3, lo: ARR3, d1: ARR3, x: ARR3, y: ARR3, z: ARR3, wei
                 iters[r] += 1
                 lag2[r] = s2
                 stage[r] = 1 if last else j + 1
-    active = 0
-    ti.loop_config(serialize=ti.static(layout != SITES))
-    for r in range(done.shape[0]):
-        active += 1 - done[r]
-    return active
+    return active_replicas(done, layout)
 
 
 @ti.kernel
