@@ -584,11 +584,11 @@ def resume_run(directory, *, taps: int | None = None, overrides: dict[str, Any] 
         changes = dict(overrides or {})
         if taps is not None:
             changes["run.taps"] = taps
-        try:
-            scene = load_scene(directory / SCENE_FILE, changes)
+        latest = find_checkpoint(directory)
+        try:        # from a checkpoint, the initial state's file is no longer needed
+            scene = load_scene(directory / SCENE_FILE, changes, read_initial=latest is None)
         except SceneError as e:
             raise RunError(str(e)) from None
-        latest = find_checkpoint(directory)
         k = latest.k if latest else 0
         done = status.get("status") == "completed" or (status.get("status") == "stopped"
                                                          and status.get("reason") == "saturation")

@@ -518,3 +518,22 @@ def test_from_state_names_what_is_missing_or_wrong():
             th.Simulation.from_state({**good, **change})
         assert str(e.value).startswith(message)
     np.testing.assert_array_equal(th.Simulation.from_state(good).heights(), good["heights"][0])
+
+
+def test_resume_from_a_checkpoint_needs_no_initial_file(tmp_path):
+    """A run started from an initial .npy resumes from its checkpoint after the file has
+    been moved away, and gives the run never interrupted (the file is needed only for a
+    run with no checkpoint, which then says so)."""
+    rng = np.random.default_rng(3)
+    np.save(tmp_path / "start.npy", rng.uniform(0, 5, (16, 16)).astype(np.float32))
+    text = ('[lattice]\nsize = 16\n[model]\ntapping_intensity = 9.0\n[run]\nseed = 2\ntaps = 6\n'
+            '[initial]\nkind = "file"\npath = "start.npy"\n[record.metrics]\nevery = 1\n')
+    scene = tmp_path / "scene.toml"
+    scene.write_text(text)
+    assert heaplets("run", scene, "-o", tmp_path / "whole") == 0
+    assert heaplets("run", scene, "-o", tmp_path / "cut", "--taps", "3") == 0
+    (tmp_path / "start.npy").rename(tmp_path / "moved.npy")
+    assert heaplets("resume", tmp_path / "cut", "--taps", "6") == 0
+    a, b = read_metrics(tmp_path / "whole" / "metrics.csv"), read_metrics(tmp_path / "cut" / "metrics.csv")
+    np.testing.assert_array_equal(a["V"], b["V"])
+    np.testing.assert_array_equal(a["iterations"], b["iterations"])
