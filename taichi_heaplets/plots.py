@@ -325,10 +325,7 @@ def draw_sweep(directory):
 
 # ---------------------------------------------------------------- a folder
 def check_figure_path(path) -> None:
-    suffix = Path(path).suffix.lower()
-    if suffix not in FIGURE_SUFFIXES:
-        raise ValueError(f"figure file {str(path)!r}: the suffix {suffix or '(none)'!r} is not allowed; "
-                         f"choose one of {', '.join(FIGURE_SUFFIXES)}")
+    render.check_suffix(path, "figure", FIGURE_SUFFIXES)
 
 
 def run_table(directory) -> Path | None:

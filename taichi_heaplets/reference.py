@@ -214,7 +214,7 @@ def _face_fluxes(gradients, beta, sc2, c, dt):
 
 def max_slope(n: np.ndarray) -> float:
     """Largest face slope |grad n| (normal difference with the averaged transverse part)."""
-    return float(np.sqrt(max(g2.max() for _, g2 in _face_gradients(n))))
+    return float(np.sqrt(_steepest(n)))
 
 
 def step_factor(s2, beta: float, safety: float, dtype=np.float32):

@@ -420,11 +420,16 @@ def ffmpeg_exe() -> str | None:
         return None
 
 
-def check_movie_path(path) -> None:
+def check_suffix(path, kind: str, allowed) -> None:
+    """A ValueError naming ``path`` unless its suffix is one of ``allowed`` (``kind``: "movie", "figure")."""
     suffix = Path(path).suffix.lower()
-    if suffix not in MOVIE_FORMATS:
-        raise ValueError(f"movie file {str(path)!r}: the suffix {suffix or '(none)'!r} is not allowed; "
-                         f"choose one of {', '.join(MOVIE_FORMATS)}")
+    if suffix not in allowed:
+        raise ValueError(f"{kind} file {str(path)!r}: the suffix {suffix or '(none)'!r} is not allowed; "
+                         f"choose one of {', '.join(allowed)}")
+
+
+def check_movie_path(path) -> None:
+    check_suffix(path, "movie", MOVIE_FORMATS)
 
 
 def write_movie(path, frames: Iterable[np.ndarray], lut: np.ndarray, fps: float = 10,

@@ -2,10 +2,8 @@
 from __future__ import annotations
 
 import numpy as np
-import taichi as ti
 
 import taichi_heaplets as th
-from taichi_heaplets.kernels import avalanche as av
 
 SHAPES = [(1, 1), (2, 3), (7, 5), (16, 16), (12, 20)]
 
@@ -91,3 +89,24 @@ def diagonal_over_axis_radius(h, c: int) -> float:
     diag = math.sqrt(2) * np.mean([radius(h[c + d, c + d]), radius(h[c - d, c - d]),
                                    radius(h[c + d, c - d]), radius(h[c - d, c + d])])
     return float(diag / axis)
+
+
+class SignalAt:
+    """A recorder that sends this process a signal at tap k, as Ctrl-C, `kill` or `kill -9` would."""
+
+    def __init__(self, k: int, signum=None):
+        import signal
+        self.k, self.signum = k, signal.SIGINT if signum is None else signum
+
+    def initialize(self, sim):
+        pass
+
+    def due(self, k):
+        return k == self.k
+
+    def handle(self, sim, record):
+        import os
+        os.kill(os.getpid(), self.signum)
+
+    def finalize(self, sim):
+        pass

@@ -18,7 +18,7 @@ import pytest
 
 from taichi_heaplets import cli
 
-from helpers import heaplets, tiny_scene, write_scene
+from helpers import SignalAt, heaplets, tiny_scene, write_scene
 from taichi_heaplets.recorders import list_snapshots, read_checkpoint, read_metrics
 from taichi_heaplets.runner import CHECKPOINT, resume_run, start_run
 from taichi_heaplets.scene import load_scene
@@ -42,23 +42,6 @@ def scene_file(tmp_path):
     return write_scene(tmp_path, SCENE)
 
 
-class SignalAt:
-    """A recorder that sends this process a signal at tap k, as Ctrl-C or `kill` would."""
-
-    def __init__(self, k: int, signum=signal.SIGINT):
-        self.k, self.signum = k, signum
-
-    def initialize(self, sim):
-        pass
-
-    def due(self, k):
-        return k == self.k
-
-    def handle(self, sim, record):
-        os.kill(os.getpid(), self.signum)
-
-    def finalize(self, sim):
-        pass
 
 
 def assert_same_run(a: Path, b: Path, movies: bool = True):

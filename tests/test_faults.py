@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 
 import taichi_heaplets as th
-from helpers import heaplets, tiny_scene, write_scene
+from helpers import SignalAt, heaplets, tiny_scene, write_scene
 from taichi_heaplets import backend, memory
 from taichi_heaplets.recorders import read_checkpoint, read_metrics
 from taichi_heaplets.recorders.files import write_npz
@@ -30,23 +30,6 @@ REPO = Path(__file__).resolve().parents[1]
 SCENE = tiny_scene(size=16, taps=8, snapshots_every=3)
 
 
-class SignalAt:
-    """A recorder that sends this process a signal at tap k, as Ctrl-C, `kill` or `kill -9` would."""
-
-    def __init__(self, k: int, signum=signal.SIGINT):
-        self.k, self.signum = k, signum
-
-    def initialize(self, sim):
-        pass
-
-    def due(self, k):
-        return k == self.k
-
-    def handle(self, sim, record):
-        os.kill(os.getpid(), self.signum)
-
-    def finalize(self, sim):
-        pass
 
 
 @pytest.fixture
