@@ -15,12 +15,12 @@ __version__ = "0.1.0"
 
 _EXPORTS = {
     "init": "backend", "ModelParams": "params", "SolverParams": "params",
-    "Simulation": "simulation", "Guard": "simulation", "RelaxationWarning": "simulation",
-    "SimulationError": "simulation",
+    "Simulation": "simulation", "Guard": "runloop", "RelaxationWarning": "simulation",
+    "SimulationError": "runloop",
 }
 
 _SUBMODULES = ("analysis", "backend", "params", "reference", "simulation", "kernels", "scene", "recorders",
-               "render", "cli", "runner", "bench", "accuracy", "sweep")
+               "render", "cli", "runner", "runloop", "schema", "bench", "accuracy", "sweep")
 
 __all__ = [*_EXPORTS, "__version__"]
 

@@ -39,10 +39,8 @@ import errno
 import json
 import logging
 import os
-import signal
 import socket
 import time
-import warnings
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -58,7 +56,9 @@ from .recorders.movie import METRICS_FIGURE, MetricsFigure
 from .recorders.snapshots import (CheckpointError, TimedCheckpoints, list_snapshots, read_checkpoint,
                                   write_checkpoint)
 from .scene import Scene, SceneError, load_scene
-from .simulation import MAX_MASS, STATE_KEYS, Guard, Simulation
+from .runloop import Guard, Interrupt, Saturation, StopRules, WallTime  # noqa: F401  (runner.Saturation etc.)
+from .runloop import run as run_loop
+from .simulation import MAX_MASS, STATE_KEYS, Simulation
 
 log = logging.getLogger("taichi_heaplets")
 
@@ -74,109 +74,6 @@ FOREVER = 10 ** 15          # the tap budget of a run that only a stop rule ends
 
 class RunError(RuntimeError):
     """A run folder that cannot be started or resumed as asked."""
-
-
-# ---------------------------------------------------------------- stop rules
-class Saturation:
-    """Stop when ``measure`` has levelled off: the mean over the last ``window`` taps
-    differs from the mean over the ``window`` taps before by less than ``tolerance``
-    (relative), in every replica, at a tap past ``after``."""
-
-    reason = "saturation"
-
-    def __init__(self, measure: str = "V", window: int = 20, tolerance: float = 0.01, after: int = 0):
-        self.measure, self.window, self.tolerance, self.after = measure, window, tolerance, after
-        self.values: list[list[float]] = []
-
-    def __call__(self, sim, record) -> bool:
-        self.values.append([float(x) for x in np.atleast_1d(record[self.measure])])
-        self.values = self.values[-2 * self.window:]
-        if sim.k <= self.after or len(self.values) < 2 * self.window:
-            return False
-        a = np.asarray(self.values)
-        old, new = a[:self.window].mean(axis=0), a[self.window:].mean(axis=0)
-        return bool((np.abs(new - old) <= self.tolerance * np.maximum(np.abs(old), 1e-300)).all())
-
-    def state(self) -> dict:
-        return {"values": self.values}
-
-    def load(self, state: dict) -> None:
-        self.values = [list(v) for v in state.get("values", [])]
-
-
-class WallTime:
-    """Stop after ``seconds`` of wall time in this segment of the run (from its start or resume)."""
-
-    reason = "wall_time"
-
-    def __init__(self, seconds: float):
-        self.seconds = seconds
-        self.t0 = time.monotonic()
-
-    def __call__(self, sim, record) -> bool:
-        return time.monotonic() - self.t0 >= self.seconds
-
-
-class Interrupt:
-    """Turns SIGINT and SIGTERM into a request to stop after the current tap; a second
-    signal raises KeyboardInterrupt at once."""
-
-    reason = "interrupted"
-
-    def __init__(self):
-        self.signum: int | None = None
-        self._previous: dict[int, Any] = {}
-
-    def _handler(self, signum, frame):
-        if self.signum is not None:
-            self.restore()
-            raise KeyboardInterrupt
-        self.signum = signum
-        log.warning("%s received: finishing this tap, then writing a checkpoint (again to abort now)",
-                    signal.Signals(signum).name)
-
-    @contextmanager
-    def installed(self):
-        try:
-            for s in (signal.SIGINT, signal.SIGTERM):
-                self._previous[s] = signal.signal(s, self._handler)
-        except ValueError:      # not the main thread: signals stay as they are
-            self._previous.clear()
-        try:
-            yield self
-        finally:
-            self.restore()
-
-    def restore(self):
-        for s, h in self._previous.items():
-            signal.signal(s, h)
-        self._previous.clear()
-
-    def __call__(self, sim, record) -> bool:
-        return self.signum is not None
-
-
-class StopRules:
-    """Any of the rules ends the run; ``reason`` says which did."""
-
-    def __init__(self, rules: Iterable[Any]):
-        self.rules = list(rules)
-        self.reason: str | None = None
-
-    def __call__(self, sim, record) -> bool:
-        for rule in self.rules:
-            if rule(sim, record):
-                self.reason = rule.reason
-                return True
-        return False
-
-    def state(self) -> dict:
-        return {r.reason: r.state() for r in self.rules if hasattr(r, "state")}
-
-    def load(self, state: dict) -> None:
-        for r in self.rules:
-            if hasattr(r, "load") and r.reason in state:
-                r.load(state[r.reason])
 
 
 # ---------------------------------------------------------------- results
@@ -504,8 +401,7 @@ class _Segment:
                 before_write=[r.flush for r in recorders if isinstance(r, Metrics)]))
             target = scene.taps if scene.taps is not None else FOREVER
             progress = Progress(scene.taps, initial=sim.k, enabled=self.progress, desc=scene.name)
-            sim.run(max(0, target - sim.k), recorders, progress=progress, guard=Guard(enabled=scene.guard),
-                    stop=stops)
+            run_loop(sim, max(0, target - sim.k), [Guard(enabled=scene.guard), *recorders, progress, stops])
             write_checkpoint(self.directory / CHECKPOINT, sim.state(), scene.to_toml(), {"stops": stops.state()})
             reason = stops.reason
             status = "interrupted" if reason == "interrupted" else ("stopped" if reason else "completed")

@@ -10,9 +10,7 @@ tapping intensity and evolves exactly as it would alone.
 from __future__ import annotations
 
 import math
-import time
 import warnings
-from dataclasses import dataclass
 from typing import Any, Callable, Iterable, Sequence
 
 import numpy as np
@@ -27,28 +25,15 @@ from .kernels import reductions as _red
 from .kernels import rkl as _rkl
 from .kernels import tap as _tap
 from .params import ModelParams, SolverParams, check_heights, check_int
+from .runloop import Guard, SimulationError, stop_rule  # noqa: F401  (simulation.SimulationError)
+from .schema import MEASURES  # noqa: F401  (simulation.MEASURES)
 
-MEASURES = ("k", "mass", "l", "V", "max_slope", "unstable_fraction", "peaks", "iterations", "seconds")
 STATE_KEYS = ("heights", "k", "seeds", "models", "solver", "batched")     # what from_state needs
 MAX_MASS = 2.0 ** 30   # grains per replica: the fixed-point scatter holds 2**31 on one site
 
 
 class RelaxationWarning(UserWarning):
     """A relaxation stopped at ``SolverParams.max_iterations`` before it converged."""
-
-
-class SimulationError(RuntimeError):
-    """The run guard found a NaN, a negative height or a mass drift; names the tap."""
-
-
-@dataclass(frozen=True)
-class Guard:
-    """Checks made after every tap of ``run``: heights finite and >= 0, and the relative
-    mass drift from the start of the run below ``mass_drift`` (None: by precision,
-    1e-3 in f32 and 1e-9 in f64)."""
-
-    enabled: bool = True
-    mass_drift: float | None = None
 
 
 # Loop layouts on CPUs (kernels.lattice), from side-by-side timings on two cores where a
@@ -219,7 +204,6 @@ class Simulation:
         self._np_real = np.float64 if self.backend.precision == "f64" else np.float32
         self._allocate()
         self.last_iterations = np.zeros(R, dtype=np.int64)
-        self.last_unstable = np.zeros(R, dtype=np.int64)
         if initial is None:
             start = np.stack([_ref.initial_heights((N, M), s, self._np_real) for s in self.seeds])
             self.set_heights(start if self.batched else start[0])
@@ -557,81 +541,30 @@ class Simulation:
                 "peaks": o[:, _red.PEAKS].astype(np.int64), "min": o[:, _red.MIN], "max": o[:, _red.MAX],
                 "nonfinite": o[:, _red.NONFINITE].astype(np.int64)}
 
-    def _record(self, seconds: float, m: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-        R, N, M = self.shape
-        self.last_unstable = unstable = _small(self._unstable).astype(np.int64)
-        return {"k": np.full(R, self.k, dtype=np.int64), "mass": m["mass"], "l": m["l"], "V": m["V"],
-                "max_slope": m["max_slope"], "unstable_fraction": unstable / (N * M), "peaks": m["peaks"],
-                "iterations": self.last_iterations.copy(), "seconds": np.full(R, seconds)}
-
-    def _check(self, m: dict[str, np.ndarray], start_mass: np.ndarray, guard: Guard) -> None:
-        if not guard.enabled:
-            return
-        limit = guard.mass_drift if guard.mass_drift is not None else (
-            1e-9 if self.backend.precision == "f64" else 1e-3)
-        if (m["nonfinite"] > 0).any():
-            r = int(np.argmax(m["nonfinite"] > 0))
-            raise SimulationError(f"tap k = {self.k}: {int(m['nonfinite'][r])} non-finite height(s) in replica {r}")
-        if (m["min"] < 0).any():
-            r = int(np.argmin(m["min"]))
-            raise SimulationError(f"tap k = {self.k}: negative height {m['min'][r]:.6g} in replica {r}")
-        drift = np.abs(m["mass"] - start_mass) / np.maximum(start_mass, 1e-300)
-        if (drift > limit).any():
-            r = int(np.argmax(drift))
-            raise SimulationError(f"tap k = {self.k}: relative mass drift {drift[r]:.3g} in replica {r} "
-                                  f"exceeds {limit:g}")
+    def unstable_sites(self) -> np.ndarray:
+        """The sites with dv > 0 in the last tap, per replica."""
+        return _small(self._unstable).astype(np.int64)
 
     def run(self, taps: int, recorders: Iterable[Any] = (), *, progress: Any = None,
             guard: Guard | None = None, stop: Callable[["Simulation", dict], bool] | None = None
             ) -> dict[str, np.ndarray]:
-        """Tap and relax ``taps`` times. Returns the history: one record per tap, numpy
-        arrays keyed by measure (``MEASURES``): 1-D for one lattice, (taps, R) for a batch.
+        """Tap and relax ``taps`` times (through ``runloop.run``). Returns the history: one
+        record per tap, numpy arrays keyed by measure (``MEASURES``): 1-D for one lattice,
+        (taps, R) for a batch.
 
         recorders  objects with ``initialize(sim)``, ``handle(sim, record)`` (called when
-                   ``recorder.due(k)``), ``finalize(sim)``: files, frames, progress.
+                   ``recorder.due(k)``), ``finalize(sim)``: files, frames (see recorders).
         progress   an object with ``update(record)`` and ``close()`` (see recorders).
         guard      Guard(): stop with SimulationError on NaN, negative n or mass drift.
         stop       ``stop(sim, record) -> bool``: end the run early (e.g. saturation).
         """
-        taps = check_int("taps", taps, lo=0)
-        guard = guard or Guard()
-        recorders = list(recorders)
-        for rec in recorders:
-            rec.initialize(self)
-        start_mass = self.measure()["mass"] if guard.enabled else None
-        rows: list[dict[str, np.ndarray]] = []
-        try:
-            for _ in range(taps):
-                t0 = time.perf_counter()
-                self.step()
-                m = self.measure()
-                record = self._record(time.perf_counter() - t0, m)
-                self._check(m, start_mass, guard)
-                rows.append(record)
-                for rec in recorders:
-                    if rec.due(self.k):
-                        rec.handle(self, record)
-                if progress is not None:
-                    progress.update(record)
-                if stop is not None and stop(self, record):
-                    break
-        finally:
-            for rec in recorders:
-                rec.finalize(self)
-            if progress is not None:
-                progress.close()
-        return self._stack(rows)
-
-    def _stack(self, rows: list[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
-        R = self.replicas
-        out = {}
-        for key in MEASURES:
-            if rows:
-                a = np.stack([r[key] for r in rows])
-            else:
-                a = np.zeros((0, R))
-            out[key] = a if self.batched else a[:, 0]
-        return out
+        from . import runloop
+        callbacks = [guard or Guard(), *recorders]
+        if progress is not None:
+            callbacks.append(progress if hasattr(progress, "handle") else runloop.ProgressCallback(progress))
+        if stop is not None:
+            callbacks.append(stop_rule(stop))
+        return runloop.run(self, taps, callbacks)
 
     # ------------------------------------------------------------ checkpoints
     def state(self) -> dict[str, Any]:

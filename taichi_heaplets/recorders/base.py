@@ -1,8 +1,9 @@
-"""The recorder protocol of ``Simulation.run`` and what recorders share.
+"""The recorders' share of the run loop's callback protocol (runloop.py) and what
+recorders share.
 
 A recorder has ``initialize(sim)``, ``due(k) -> bool``, ``handle(sim, record)`` and
-``finalize(sim)``. ``record`` holds the tap's measures (numpy arrays, one value per
-replica). Recorders that need the field take it through ``host_state``/``host_field``,
+``finalize(sim)``. ``record`` holds the tap's measures (schema.py: numpy arrays, one
+value per replica). Recorders that need the field take it through ``host_state``/``host_field``,
 which copy it from the device at most once per tap, however many recorders are due.
 """
 from __future__ import annotations
@@ -12,6 +13,7 @@ from typing import Any
 
 import numpy as np
 
+from ..schema import initial_record  # noqa: F401  (re-exported: recorders.initial_record)
 from .schedule import Schedule
 
 _copies: "weakref.WeakKeyDictionary[Any, tuple[int, dict]]" = weakref.WeakKeyDictionary()
@@ -35,27 +37,12 @@ def host_field(sim, replica: int = 0) -> np.ndarray:
     return heights[replica]
 
 
-def forget_host_copy(sim) -> None:
-    """Drop the cached copy (call after changing the field without a tap)."""
-    _copies.pop(sim, None)
-
-
-def initial_record(sim) -> dict[str, np.ndarray]:
-    """The record of the state a run starts from (no tap yet: unstable_fraction and
-    seconds are NaN; iterations are those of the last relaxation)."""
-    m = sim.measure()
-    R = sim.replicas
-    nan = np.full(R, np.nan)
-    return {"k": np.full(R, sim.k, dtype=np.int64), "mass": m["mass"], "l": m["l"], "V": m["V"],
-            "max_slope": m["max_slope"], "unstable_fraction": nan, "peaks": m["peaks"],
-            "iterations": np.asarray(sim.last_iterations, dtype=np.int64).copy(), "seconds": nan.copy()}
-
-
 class Recorder:
     """Base of the recorders: a schedule, and whether to record the starting state.
 
-    start   record the state the run starts from in ``initialize`` when its tap is on
-            the schedule (a resumed run sets it False: that tap was recorded before).
+    start   record the state the run starts from when its tap is on the schedule: the
+            run loop hands that record to every recorder whose ``start`` is true, then
+            sets it False (a resumed run sets it False: that tap was recorded before).
     """
 
     def __init__(self, schedule: Schedule, *, start: bool = True):
@@ -72,9 +59,6 @@ class Recorder:
         if not self._opened:        # a second run() with the same recorder continues, it does not restart
             self.open(sim)
             self._opened = True
-        if self.start and self.due(sim.k):
-            self.handle(sim, initial_record(sim))
-        self.start = False
 
     def open(self, sim) -> None:
         """Prepare for the first run (files, buffers). Called once, by ``initialize``."""

@@ -1,11 +1,12 @@
-"""A progress bar for ``Simulation.run``: taps done, taps/s and the time left (tqdm)."""
+"""A progress bar for the run loop: taps done, taps/s and the time left (tqdm)."""
 from __future__ import annotations
 
 import sys
 
 
 class Progress:
-    """``update(record)`` after each tap, ``close()`` at the end.
+    """``update(record)`` after each tap, ``close()`` at the end (the run loop calls
+    them through ``handle`` and ``finalize``).
 
     total     the tap the run ends at (None when only a stop rule ends it).
     initial   the tap the run starts from (a resumed run starts past 0).
@@ -28,6 +29,14 @@ class Progress:
         self._bar.set_postfix_str(f"V={float(record['V'].mean()):.4g} it={int(record['iterations'].max())}",
                                   refresh=False)
         self._bar.update(1)
+
+    def handle(self, sim, record) -> None:
+        """The run loop's hook (runloop.Callback): ``update``."""
+        self.update(record)
+
+    def finalize(self, sim) -> None:
+        """The run loop's hook: ``close``."""
+        self.close()
 
     def close(self) -> None:
         if self._bar is not None:
