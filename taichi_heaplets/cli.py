@@ -24,9 +24,9 @@ COMMANDS: list[tuple[str, str]] = [
     ("movie", "taichi_heaplets.commands.movie"),
     ("plot", "taichi_heaplets.commands.plot"),
     ("info", "taichi_heaplets.commands.info"),
-    ("sweep", "taichi_heaplets.sweep"),
-    ("bench", "taichi_heaplets.bench"),
-    ("accuracy", "taichi_heaplets.accuracy"),
+    ("sweep", "taichi_heaplets.commands.sweep"),
+    ("bench", "taichi_heaplets.commands.bench"),
+    ("accuracy", "taichi_heaplets.commands.accuracy"),
 ]
 
 log = logging.getLogger("taichi_heaplets")

@@ -194,7 +194,7 @@ def test_table_csv_and_plot(report, tmp_path):
 
 def test_importing_the_module_starts_neither_taichi_nor_matplotlib():
     """The command registry imports every command module to build the parser."""
-    code = ("import argparse, sys, taichi_heaplets.accuracy as a; "
+    code = ("import argparse, sys, taichi_heaplets.accuracy, taichi_heaplets.commands.accuracy as a; "
             "a.add_parser(argparse.ArgumentParser().add_subparsers()); "
             "print('taichi' in sys.modules, 'matplotlib' in sys.modules)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout

@@ -1,0 +1,141 @@
+"""heaplets accuracy [SCENE]: error against wall time of the relaxation's solver settings
+(``taichi_heaplets.accuracy``)."""
+from __future__ import annotations
+
+import argparse
+import logging
+from pathlib import Path
+from typing import Sequence
+
+from ..accuracy import (CHECK_INTERVAL, COSTS, DEFAULT_MODEL, DEFAULT_SEED, DEFAULT_SHAPE, DEFAULT_START_TAP,
+                        DEFAULT_TAPS, DT_SAFETY, PRECISIONS, SLOPE_TOLERANCE, default_problem, grid,
+                        problem_from_scene, run_accuracy)
+from ..params import SCHEMES, SolverParams
+
+log = logging.getLogger("taichi_heaplets")
+
+
+def _floats(text: str) -> list[float]:
+    try:
+        return [float(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: give comma-separated numbers, e.g. 0.5,1,2") from None
+
+
+def _ints(text: str) -> list[int]:
+    try:
+        return [int(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: give comma-separated integers, e.g. 4,16,64") from None
+
+
+def _names(text: str, allowed: Sequence[str], hint: str) -> list[str]:
+    """A comma-separated list of names, each one of ``allowed``."""
+    out = [x.strip() for x in text.split(",") if x.strip()]
+    if not out or any(x not in allowed for x in out):
+        raise argparse.ArgumentTypeError(f"{text!r}: {hint}")
+    return out
+
+
+def _schemes(text: str) -> list[str]:
+    return _names(text, SCHEMES, f"choose from {', '.join(SCHEMES)}, comma-separated")
+
+
+def _precisions(text: str) -> list[str]:
+    return _names(text, PRECISIONS, "give f32, f64 or f64,f32")
+
+
+def add_parser(sub) -> argparse.ArgumentParser:
+    p = sub.add_parser(
+        "accuracy", help="error against wall time of the relaxation's solver settings",
+        description="For one initial state and seed, relax it and run a few whole taps under a grid of "
+                    "solver settings (dt_safety, slope_tolerance, check_interval, f32 and f64); compare each "
+                    "with a tight float64 reference (L1, Linf, relative error of V, mass drift) beside its "
+                    "wall time. Prints the table and writes accuracy.csv and accuracy.png (log-log, Pareto "
+                    "front marked) into the output folder.")
+    p.add_argument("scene", type=Path, nargs="?", metavar="SCENE",
+                   help="a scene file: its lattice, first model, seed and initial state are used (default: "
+                        f"the paper's random state, {DEFAULT_SHAPE[0]} x {DEFAULT_SHAPE[1]}, "
+                        f"A = {DEFAULT_MODEL.tapping_intensity:g}, seed {DEFAULT_SEED})")
+    p.add_argument("-o", "--output", type=Path, metavar="DIR",
+                   help="where accuracy.csv and accuracy.png go (default: runs/accuracy-<scene name>)")
+    p.add_argument("--taps", type=int, default=DEFAULT_TAPS, metavar="K",
+                   help=f"whole taps of the taps case (default {DEFAULT_TAPS})")
+    p.add_argument("--from-tap", type=int, default=DEFAULT_START_TAP, metavar="K0",
+                   help="the tap cases start from the state after K0 taps (float64, default solver; "
+                        f"default {DEFAULT_START_TAP}, when heaps have formed); 0: the relaxed initial state")
+    p.add_argument("--size", type=int, metavar="N", help="an N x N lattice instead of the scene's")
+    p.add_argument("--seed", type=int, help="the seed (overrides the scene's)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a scene key, as in `heaplets run` (e.g. --set model.tapping_intensity=6)")
+    p.add_argument("--dt-safety", type=_floats, default=list(DT_SAFETY), metavar="LIST",
+                   help=f"dt safety factors c (default {','.join(map(str, DT_SAFETY))})")
+    p.add_argument("--tolerance", type=_floats, default=list(SLOPE_TOLERANCE), metavar="LIST",
+                   help=f"slope tolerances (default {','.join(f'{t:g}' for t in SLOPE_TOLERANCE)})")
+    p.add_argument("--check-interval", type=_ints, default=list(CHECK_INTERVAL), metavar="LIST",
+                   help=f"check intervals (default {','.join(map(str, CHECK_INTERVAL))})")
+    p.add_argument("--scheme", type=_schemes, default=["explicit"], metavar="LIST",
+                   help=f"relaxation schemes to study, of {','.join(SCHEMES)} (default explicit); each runs the "
+                        "whole grid")
+    p.add_argument("--precision", type=_precisions, default=list(PRECISIONS), metavar="LIST",
+                   help="precisions to study: f64,f32 (default), f64 or f32")
+    p.add_argument("--full", action="store_true",
+                   help="the whole product of the three lists (default: dt x tolerance, then the check "
+                        "intervals at the default dt and tolerance)")
+    p.add_argument("--repeats", type=int, default=3, metavar="R", help="timed runs per setting; the best counts")
+    p.add_argument("--time-resolution", type=float, default=0.1, metavar="F",
+                   help="relative time differences below F do not count on the Pareto front (default 0.1: "
+                        "timing noise); errors within 1 %% count as equal")
+    p.add_argument("--cost", choices=COSTS, default="wall",
+                   help="what the fronts weigh errors against: wall time (default), the process's CPU time "
+                        "(steadier on a shared machine) or relaxation iterations")
+    p.add_argument("--arch", choices=("auto", "cpu", "gpu", "cuda", "vulkan"), default=None,
+                   help="the backend (default: the scene's, else cpu)")
+    p.add_argument("--threads", type=int, metavar="N", help="CPU threads")
+    p.add_argument("--no-plot", action="store_true", help="write the CSV only")
+    p.add_argument("-v", "--verbose", action="store_true", help="log each setting's result as it finishes")
+    p.set_defaults(func=main)
+    return p
+
+
+def main(args) -> int:
+    scene = None
+    if args.scene is not None:
+        from ..scene import load_scene
+        from .run import overrides_of
+        overrides = overrides_of(argparse.Namespace(set=args.set))
+        if args.size is not None:
+            overrides["lattice.size"] = args.size
+        if args.seed is not None:
+            overrides["run.seed"] = args.seed
+        scene = load_scene(args.scene, overrides)
+        problem = problem_from_scene(scene, args.taps, args.from_tap)
+        extra = [scene.solver] if scene.solver != SolverParams() else []
+        arch = args.arch or scene.arch
+        threads = args.threads if args.threads is not None else scene.threads
+    else:
+        if args.set:
+            raise ValueError("--set needs a SCENE to override")
+        size = args.size if args.size is not None else DEFAULT_SHAPE[0]
+        if size < 1:
+            raise ValueError(f"--size = {size} is out of range; allowed: integers >= 1")
+        problem = default_problem((size, size), args.taps,
+                                  seed=args.seed if args.seed is not None else DEFAULT_SEED, start_tap=args.from_tap)
+        extra = []
+        arch = args.arch or "cpu"
+        threads = args.threads
+    settings = grid(args.dt_safety, args.tolerance, args.check_interval, args.precision, full=args.full,
+                    extra=extra, schemes=args.scheme)
+    out = args.output or Path("runs") / f"accuracy-{problem.name}"
+    if args.repeats < 1:
+        raise ValueError(f"--repeats = {args.repeats} is out of range; allowed: integers >= 1")
+    report = run_accuracy(problem, settings, repeats=args.repeats, arch=arch, threads=threads,
+                          progress=lambda line: log.info("%s", line), time_resolution=args.time_resolution,
+                          cost=args.cost)
+    out.mkdir(parents=True, exist_ok=True)
+    print(report.table())
+    paths = [report.write_csv(out / "accuracy.csv")]
+    if not args.no_plot:
+        paths.append(report.plot(out / "accuracy.png"))
+    print("wrote " + ", ".join(map(str, paths)))
+    return 0

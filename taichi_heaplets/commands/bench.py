@@ -1,0 +1,43 @@
+"""heaplets bench: the kernels against NumPy, numba and the copy bandwidth (``taichi_heaplets.bench``)."""
+from __future__ import annotations
+
+import argparse
+
+from .. import bench
+
+
+def add_parser(subparsers) -> argparse.ArgumentParser:
+    p = subparsers.add_parser("bench", help="benchmark the kernels against NumPy, numba and the copy bandwidth",
+                              description=bench.__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--sizes", type=lambda s: [int(x) for x in s.split(",")], default=list(bench.DEFAULT_SIZES),
+                   help="lattice sizes N, comma-separated (default: %(default)s)")
+    p.add_argument("--arch", default="auto", choices=("auto", "cpu", "gpu", "cuda", "vulkan"))
+    p.add_argument("--precision", default="f32", choices=("f32", "f64"))
+    p.add_argument("--threads", type=int, default=None, help="CPU threads (default: all cores)")
+    p.add_argument("--tap-sizes", type=lambda s: [int(x) for x in s.split(",")], default=None,
+                   help="sizes of the whole-tap benchmark (default: --sizes; a tap at 4096 takes about 10 s on 2 CPU cores)")
+    p.add_argument("--check-interval", type=int, default=16,
+                   help="iterations fused per launch where each sweep is a loop of its own "
+                        "(GPUs; CPU lattices without SIMD lanes; default 16)")
+    p.add_argument("--reference-max", type=int, default=512,
+                   help="largest N at which whole taps of the NumPy reference are timed (default 512)")
+    p.add_argument("--schemes", type=lambda s: [x.strip() for x in s.split(",") if x.strip()],
+                   default=["explicit", "rkl2"],
+                   help="relaxation schemes whose whole taps are timed side by side, the first the baseline "
+                        "(default explicit,rkl2; one name leaves the comparison out)")
+    p.add_argument("--scheme-sizes", type=lambda s: [int(x) for x in s.split(",")], default=None,
+                   help="sizes of the scheme comparison (default: the tap sizes up to 1024; each size first "
+                        "runs 15 taps to grow heaps, about 8 s at 1024 and 150 s at 4096 on 2 CPU cores)")
+    p.add_argument("--no-numba", action="store_true", help="leave out the numba peer")
+    p.add_argument("--no-batch", action="store_true", help="leave out the batched-replica comparison")
+    p.add_argument("-o", "--output", default="bench.json", help="JSON file of the results (default bench.json)")
+    p.set_defaults(func=main)
+    return p
+
+
+def main(args) -> int:
+    bench.run_bench(args.sizes, arch=args.arch, precision=args.precision, threads=args.threads,
+                    check_interval=args.check_interval, reference_max=args.reference_max, numba=not args.no_numba,
+                    batch=not args.no_batch, out=args.output, tap_sizes=args.tap_sizes, schemes=args.schemes,
+                    scheme_sizes=args.scheme_sizes)
+    return 0

@@ -1,0 +1,298 @@
+"""Running a sweep: the checks before any run, the folder, the tasks on Dask or in this
+process, each result written as it comes in, then the tables (``results``).
+
+Workers are spawned processes; each task runs ``tasks.run_task`` (or the
+``task_function`` given), so Taichi is never started before a fork. Running a sweep on
+Dask imports Dask; the progress bar imports tqdm.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import os
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+from .results import (CURVES, FAILED, MANIFEST, RESULTS, RUNS, SUMMARY, _columns_of, build_table, format_summary,
+                      mean_curves, read_result, summarize, write_table)
+from .spec import Run, Sweep, SweepError, _fmt, tomllib
+from .tasks import run_task
+
+log = logging.getLogger("taichi_heaplets")
+
+DASK_MISSING = ("heaplets sweep runs on Dask unless --serial is given, and dask[distributed] is not installed; "
+                "install it with: pip install 'taichi_heaplets[dist]'  (or: pip install 'dask[distributed]'), "
+                "or run the sweep with --serial")
+
+
+@dataclass
+class Failure:
+    """A run that failed: its id, parameters, seed and the error."""
+
+    id: str
+    params: dict[str, Any]
+    seed: int
+    error: str
+
+    def __str__(self) -> str:
+        return f"{', '.join(f'{k} = {_fmt(v)}' for k, v in self.params.items())}, seed {self.seed}: {self.error}"
+
+
+@dataclass
+class SweepResult:
+    """What ``run_sweep`` did: the runs counted, the failures, the tables and the summary
+    (``text``, as printed)."""
+
+    directory: Path
+    total: int                      # runs in the sweep
+    done: int                       # runs with a result now
+    computed: list[str]             # ids of the runs computed (ok) in this call
+    skipped: int                    # runs whose result was already there
+    failed: list[Failure]
+    seconds: float
+    table: dict[str, list[Any]] = field(default_factory=dict)
+    summary: list[dict[str, Any]] = field(default_factory=list)
+    text: str = ""
+
+    @property
+    def exit_code(self) -> int:
+        return 1 if self.failed else 0
+
+
+def import_distributed():
+    """``distributed``, or SweepError with the line that installs it."""
+    try:
+        import distributed
+    except ImportError:
+        raise SweepError(DASK_MISSING) from None
+    return distributed
+
+
+def _write_json(path: Path, data: dict[str, Any]) -> None:
+    from ..recorders.files import write_text
+    write_text(path, json.dumps(data, indent=1, allow_nan=True) + "\n")
+
+
+
+def _tasks(todo: list[Run], batch: int, threads: int) -> list[dict[str, Any]]:
+    groups: dict[str, list[Run]] = {}
+    for r in todo:
+        groups.setdefault(r.group, []).append(r)
+    tasks = []
+    for runs in groups.values():
+        for i in range(0, len(runs), batch):
+            chunk = runs[i:i + batch]
+            tasks.append({"runs": [{"id": r.id, "scene": r.scene} for r in chunk], "threads": threads})
+    tasks.sort(key=lambda t: t["runs"][0]["id"])
+    return tasks
+
+
+def run_sweep(sweep: Sweep, directory, *, serial: bool = False, scheduler: Any = None,
+              workers: int | None = None, retries: int = 2, force: bool = False,
+              progress: bool | None = None, task_function: Callable[[dict], list[dict]] | None = None
+              ) -> SweepResult:
+    """Run every run of ``sweep`` that has no result in ``directory`` yet; write each
+    result as it comes in, then the tables; return what happened.
+
+    serial         run in this process, one task after another, without Dask
+    scheduler      None: start a local Dask cluster (spawned worker processes, one
+                   thread each); an address ("tcp://host:8786"), a ``distributed.Client``
+                   or a cluster: run there
+    workers        worker processes of the local cluster (default: [tasks] workers, or
+                   the CPU count over the threads per run)
+    retries        how often a run is given to another worker when its worker dies
+                   (the local cluster's allowed-failures) or its task cannot run
+    force          run again the runs that have a result
+    progress       a bar over runs: True, False, None (only when stderr is a terminal)
+    task_function  what runs one task (default ``run_task``)
+    """
+    t0 = time.monotonic()
+    directory = Path(directory)
+    fn = task_function or run_task
+    check_runs(sweep)
+    if serial or scheduler is None:         # the runs go to this machine: its archs are theirs
+        check_archs(sweep)
+    if not serial:
+        import_distributed()
+    _prepare_folder(sweep, directory)
+    results_dir, failed_dir = directory / RUNS, directory / FAILED
+    todo, skipped, failures = [], 0, []
+    for run in sweep.runs:
+        if not force and read_result(directory, run) is not None:
+            skipped += 1
+            continue
+        todo.append(run)
+    by_id = {r.id: r for r in sweep.runs}
+    computed: list[str] = []
+    tasks = _tasks(todo, sweep.batch, sweep.threads)
+    bar = _bar(len(todo), progress, sweep.name, skipped)
+    if skipped:
+        bar.say(f"{sweep.name}: {skipped} of {len(sweep.runs)} runs already done in {directory}")
+
+    def handle(result: dict[str, Any]) -> None:
+        run = by_id[result["id"]]
+        meta = {"id": run.id, "sweep": sweep.name, "params": run.params, "seed": run.seed}
+        if result["status"] == "ok":
+            _write_json(results_dir / f"{run.id}.json", {**meta, **result, "scene": run.scene,
+                                                          "finished": time.strftime("%Y-%m-%dT%H:%M:%S%z")})
+            (failed_dir / f"{run.id}.json").unlink(missing_ok=True)
+            computed.append(run.id)
+        else:
+            _write_json(failed_dir / f"{run.id}.json", {**meta, **result, "scene": run.scene})
+            f = Failure(run.id, run.params, run.seed, result["error"])
+            failures.append(f)
+            bar.say(f"heaplets: run failed: {f}")
+        bar.update(1, len(failures))
+
+    try:
+        if not tasks:
+            pass
+        elif serial:
+            _run_serial(tasks, fn, handle)
+        else:
+            _run_dask(tasks, fn, handle, scheduler, workers or sweep.workers or
+                      max(1, (os.cpu_count() or 1) // sweep.threads), retries)
+    finally:
+        bar.close()
+    order = {r.id: r.index for r in sweep.runs}
+    failures.sort(key=lambda f: order[f.id])
+    table = build_table(sweep, directory)
+    write_table(directory / RESULTS, table)
+    curves = mean_curves(sweep, table)
+    write_table(directory / CURVES, curves)
+    summary = summarize(sweep, table, failures)
+    write_table(directory / SUMMARY, _columns_of(summary))
+    done = sum(1 for r in sweep.runs if r.scene is not None and read_result(directory, r) is not None)
+    result = SweepResult(directory, len(sweep.runs), done, computed, skipped, failures,
+                         time.monotonic() - t0, table, summary)
+    result.text = format_summary(sweep, result)
+    return result
+
+
+def check_runs(sweep: Sweep) -> None:
+    """Raise SweepError, before any work, when the scene of any run does not check: the
+    message names each bad parameter point (its values) and what is wrong there."""
+    bad: dict[int, Run] = {}
+    for run in sweep.runs:
+        if run.scene is None:
+            bad.setdefault(run.point, run)
+    if not bad:
+        return
+    n_runs = sum(1 for r in sweep.runs if r.scene is None)
+    lines = [f"{', '.join(f'{k} = {_fmt(v)}' for k, v in r.params.items())}: {r.error}"
+             for r in list(bad.values())[:5]]
+    more = f"; and {len(bad) - 5} more points" if len(bad) > 5 else ""
+    raise SweepError(f"{sweep.source}: {n_runs} of {len(sweep.runs)} runs ({len(bad)} of {len(sweep.points)} "
+                     f"parameter points) cannot run, so nothing was run: " + "; ".join(lines) + more)
+
+
+def check_archs(sweep: Sweep) -> None:
+    """Raise SweepError, before any work, when the runs name an arch this machine does not
+    have (as a run checks it before its folder is made; the drivers are asked, Taichi is
+    not started). For sweeps whose runs go to this machine's processes."""
+    from .. import backend
+    archs = sorted({tomllib.loads(r.scene)["backend"]["arch"] for r in sweep.runs if r.scene is not None})
+    try:
+        backend.check_ti_arch()
+        for arch in archs:
+            backend._resolve(arch)
+    except ValueError as e:
+        raise SweepError(f"{sweep.source}: {e}") from None
+
+
+def _prepare_folder(sweep: Sweep, directory: Path) -> None:
+    if directory.exists() and not directory.is_dir():
+        raise SweepError(f"{directory} is not a folder")
+    if directory.is_dir() and any(directory.iterdir()) and not (directory / MANIFEST).is_file():
+        raise SweepError(f"{directory} exists and is not a sweep folder (no {MANIFEST}); choose another output folder")
+    (directory / RUNS).mkdir(parents=True, exist_ok=True)
+    (directory / FAILED).mkdir(exist_ok=True)
+    from .. import __version__
+    _write_json(directory / MANIFEST, {
+        "name": sweep.name, "description": sweep.description, "source": sweep.source, "version": __version__,
+        "threads": sweep.threads, "batch": sweep.batch, "columns": list(sweep.columns),
+        "runs": [{"id": r.id, "point": r.point, "params": r.params, "seed": r.seed} for r in sweep.runs],
+        "sweep_file": sweep.text, "updated": time.strftime("%Y-%m-%dT%H:%M:%S%z")})
+
+
+def _run_serial(tasks, fn, handle) -> None:
+    from .. import backend
+    before = backend._current
+    try:
+        for task in tasks:
+            for result in fn(task):
+                handle(result)
+    finally:
+        if before is not None and backend._current != before:
+            backend.init(arch=before.requested, precision=before.precision, threads=before.threads)
+
+
+def _run_dask(tasks, fn, handle, scheduler, workers: int, retries: int) -> None:
+    distributed = import_distributed()
+    import dask
+    from contextlib import ExitStack
+    with ExitStack() as stack:
+        if scheduler is None:
+            stack.enter_context(dask.config.set({"distributed.worker.multiprocessing-method": "spawn",
+                                                 "distributed.scheduler.allowed-failures": retries}))
+            cluster = stack.enter_context(distributed.LocalCluster(
+                n_workers=min(workers, len(tasks)), threads_per_worker=1, processes=True,
+                dashboard_address=None, silence_logs=logging.ERROR))
+            client = stack.enter_context(distributed.Client(cluster))
+        elif isinstance(scheduler, distributed.Client):
+            client = scheduler
+        elif isinstance(scheduler, str):
+            client = stack.enter_context(distributed.Client(scheduler))
+        else:
+            client = stack.enter_context(distributed.Client(scheduler))
+        futures = {client.submit(fn, task, key=f"heaplets-{task['runs'][0]['id']}-{len(task['runs'])}",
+                                 pure=False, retries=retries): task for task in tasks}
+        try:
+            for fut in distributed.as_completed(futures):
+                task = futures[fut]
+                try:
+                    results = fut.result()
+                except Exception as e:      # the worker died more than `retries` times, or the task could not run
+                    err = f"{type(e).__name__}: {e}"
+                    results = [{"id": r["id"], "status": "failed", "error": err} for r in task["runs"]]
+                for r in results:
+                    handle(r)
+                fut.release()
+        except BaseException:
+            client.cancel(list(futures))
+            raise
+
+
+class _bar:
+    """A tqdm bar over runs (only when asked or on a terminal); ``say`` prints above it."""
+
+    def __init__(self, total: int, enabled: bool | None, desc: str, skipped: int):
+        self.enabled = sys.stderr.isatty() if enabled is None else bool(enabled)
+        self._bar = None
+        if self.enabled and total:
+            from tqdm import tqdm
+            self._bar = tqdm(total=total, desc=desc, unit="run", file=sys.stderr, dynamic_ncols=True)
+
+    def update(self, n: int, failed: int) -> None:
+        if self._bar is not None:
+            if failed:
+                self._bar.set_postfix_str(f"failed={failed}", refresh=False)
+            self._bar.update(n)
+
+    def say(self, text: str) -> None:
+        if self._bar is not None:
+            self._bar.write(text, file=sys.stderr)
+        elif self.enabled:
+            print(text, file=sys.stderr)
+        elif text.startswith("heaplets: run failed"):
+            log.warning("%s", text.removeprefix("heaplets: "))
+        else:
+            log.info("%s", text)
+
+    def close(self) -> None:
+        if self._bar is not None:
+            self._bar.close()
+            self._bar = None
