@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 import taichi_heaplets as th
-from taichi_heaplets import cli
+from taichi_heaplets import cli, schema
 from taichi_heaplets import sweep as sw
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -154,6 +154,8 @@ def test_serial_sweep_writes_each_result_at_once_and_reruns_only_what_is_missing
     table = sw.read_table(out / "results.csv")
     assert list(table)[:6] == ["point", "A", "N", "M", "seed", "k"]
     assert {"V", "l", "mass", "iterations", "seconds", "run"} <= set(table)
+    # every measure of the record, once, between k and run
+    assert sorted(list(table)[6:-1]) == sorted(set(schema.MEASURES) - {"k"}) and list(table)[-1] == "run"
     assert len(table["k"]) == 4 * 5 and list(table["k"][:5]) == [1, 2, 3, 4, 5]
     np.testing.assert_allclose(table["V"], table["l"] ** 3, rtol=1e-12)
 

@@ -13,12 +13,16 @@ from typing import TYPE_CHECKING, Any, Iterable
 
 import numpy as np
 
+from ..schema import MEASURES
 from .spec import Run, Sweep, _fmt
 
 if TYPE_CHECKING:
     from .execute import Failure, SweepResult
 
-MEASURE_COLUMNS = ("V", "l", "mass", "iterations", "seconds", "max_slope", "unstable_fraction", "peaks")
+#: the measures of a run's rows in results.csv, in their column order: V, l, mass, iterations and
+#: seconds first, then the other measures of the record (``schema.MEASURES``; k is a column before them)
+_FIRST = ("V", "l", "mass", "iterations", "seconds")
+MEASURE_COLUMNS = (*_FIRST, *(m for m in MEASURES if m not in _FIRST and m != "k"))
 MANIFEST, RUNS, FAILED = "sweep.json", "runs", "failed"
 RESULTS, CURVES, SUMMARY = "results.csv", "mean_curves.csv", "summary.csv"
 

@@ -44,7 +44,8 @@ def _run_runs(runs: list[dict[str, Any]], threads: int | None) -> list[dict[str,
     try:
         from ..backend import init
         from ..scene import loads_scene
-        from ..simulation import Guard, Simulation
+        from ..runloop import Guard
+        from ..simulation import Simulation
         scenes = [loads_scene(r["scene"], r["id"]) for r in runs]
         s0 = scenes[0]
         be = init(arch=s0.arch, precision=s0.precision, threads=threads)
