@@ -366,7 +366,8 @@ def test_bad_input_raises_value_error(call, message):
 def test_module_imports_neither_taichi_nor_matplotlib():
     path = Path(an.__file__)
     code = (f"import importlib.util, sys\n"
-            f"spec = importlib.util.spec_from_file_location('heaplet_analysis', {str(path)!r})\n"
+            f"spec = importlib.util.spec_from_file_location('heaplet_analysis', {str(path)!r}, "
+            f"submodule_search_locations=[{str(path.parent)!r}])\n"
             f"mod = importlib.util.module_from_spec(spec); sys.modules['heaplet_analysis'] = mod\n"
             f"spec.loader.exec_module(mod)\n"
             f"bad = [m for m in ('taichi', 'matplotlib') if m in sys.modules]\n"

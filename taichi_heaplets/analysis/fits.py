@@ -1,82 +1,6 @@
-"""Analysis of coarsening curves: power-law fits of V(k) with error bars, onset and
-saturation, the no-pattern test, and the structure-factor length of a field.
-
-Pure NumPy: this module imports neither Taichi nor matplotlib, so it can analyse
-saved histories anywhere.
-
-Notation (Goh & Jacobs): after k taps the layer has thickness n(x, k); its length
-l = sum n^2 / sum n and the heaplet volume V = l^3. For a batched ``Simulation`` the
-history is laid out (taps, replicas); the functions here take runs first, so pass
-``history["V"].T``. Any positive coarsening measure may be passed in place of V
-(l, or L_S^3 from ``structure_factor_length``); the exponent is then that measure's.
-
-The rule for the fit window
----------------------------
-A curve V(k) has three regions: an early plateau (the layer is still close to its
-random initial state), an intermediate region where V grows roughly like k^z, and a
-late plateau (one heap holds nearly all the grains). The exponent z is measured as
-follows; every threshold is a field of ``WindowRule`` and the defaults are given.
-
-1. **Ensemble curve.** For several runs, the curve analysed is ln <V>, the logarithm
-   of the mean over runs of V at each tap (``average="geometric"`` takes <ln V>
-   instead).
-2. **Log-binning.** ln V is averaged over bins of equal width in log10 k
-   (``bins_per_decade`` = 20); each bin's abscissa is the mean of ln k over its taps.
-   The first bins hold single taps, later bins average many, so every decade of k
-   weighs the same in the fit.
-3. **Plateau levels.** The early level e is the median of the binned ln V over the
-   first ``early_bins`` = 3 bins (for a curve sampled at every tap: taps 1, 2, 3; a
-   curve that rises from the first tap has its early level, and so its onset, there).
-   The late level s is the median over the bins of the
-   last factor ``late_span`` = 2 in k (at least ``late_bins`` = 3 bins).
-   The rise is D = s - e.
-4. **Take-off.** The curve takes off (a pattern forms) if the growth exp(D) is at
-   least ``min_growth`` = 2, i.e. V at the end of the run is at least twice its early
-   value (l has grown by at least 2^(1/3), 26 %). Otherwise there is no
-   intermediate region: z is not defined (status ``"no_takeoff"``).
-5. **Window.** After a running median over 3 bins (against single-bin spikes), the
-   window is the run of bins that lies between ``low`` = 20 % and ``high`` = 80 % of the
-   way from e to s in ln V: it ends just before the first bin at or above
-   e + high*D, and starts just after the last bin, before that, that lies below
-   e + low*D (a "20-80 % rise" rule, as rise times are defined in signal processing).
-   If the window holds fewer than ``min_bins`` = 4 bins (a steep, sudden rise), the
-   bins are made finer (bins per decade doubled) until it holds ``min_bins`` or every
-   bin is a single tap; if it is still too short, status is ``"window_too_short"``.
-6. **Fit.** z is the slope of the ordinary least-squares line through the binned
-   (ln k, ln V) points of the window; the prefactor gives V ~ amplitude * k^z there.
-   ``local_slope`` gives d ln V / d ln k on the same bins, to check by eye that it has
-   a plateau over the window.
-7. **Error bar.** For one curve, the regression standard error of the slope (it assumes
-   independent scatter of the binned points about the line, so it is a lower bound
-   when the noise along one run is correlated). For an ensemble, the spread over runs:
-   the jackknife (leave one run out, default) or the bootstrap (resample runs with
-   replacement) of the whole estimate, with the window kept as found on the full
-   ensemble (``refit_window=True`` re-finds it in every resample, so the error bar also
-   holds the uncertainty of the window). ``z_sys`` is the largest change of z when one
-   end of the window is moved by one bin either way: a systematic error from the rule.
-8. **Saturation.** The curve has saturated if the least-squares slope of ln V over the
-   late bins (the last factor ``late_span`` in k) is below ``saturation_slope`` = 0.25
-   times z (or, without a fit, times the mean slope of the rise): the late plateau then
-   spans at least the last factor of 2 in k.
-9. **Onset and saturation taps** are crossovers: the taps where the fitted power law
-   meets the early level (onset, k_on = exp((e - a)/z) with a the intercept) and the
-   late level (saturation, only if the curve has saturated), clipped to the taps
-   sampled. Without a fit they are the first and last taps of the window.
-
-The no-pattern rule
--------------------
-``detect_pattern`` applies the take-off rule (4): no pattern forms within the run if
-V at the end (the late level) is less than ``min_growth`` = 2 times the reference, the
-early level by default. A flat layer has l = n_mean exactly and any roughness raises l,
-so n_mean^3 is a lower bound of V; pass ``reference=n_mean**3`` to measure growth from
-the flat-layer value instead of the first taps. A run that is still flat at its last
-tap counts as no pattern: the verdict holds for the taps run.
-
-Structure-factor length
------------------------
-``structure_factor_length(n)`` is L_S = 2 pi / <q>, with <q> the first moment of the
-circularly averaged structure factor S(q) = |FFT(n - mean)|^2 / (N M) of a periodic
-N x M lattice (see ``radial_structure_factor`` for the shells).
+"""Power-law fits of coarsening curves V(k): the fit-window rule (``WindowRule``), the
+log-binning, the fits of one curve and of an ensemble with their error bars, and the
+onset and saturation taps. The rule is described in the package's docstring.
 """
 from __future__ import annotations
 
@@ -86,110 +10,16 @@ from typing import Any
 
 import numpy as np
 
-__all__ = [
-    "WindowRule", "PowerLawFit", "Crossovers", "PatternTest",
-    "fit_power_law", "fit_ensemble", "find_crossovers", "detect_pattern",
-    "log_bin", "local_slope", "radial_structure_factor", "structure_factor_length",
-]
+from .checks import _average, _curves, _int, _num
 
 _LN10 = math.log(10.0)
-_FLAT_TOL = 1e-9          # a field whose std is below this times max|n| is flat
 STATUSES = ("ok", "no_takeoff", "window_too_short")
-
-
-# ====================================================================== validation
-def _num(name: str, value: Any) -> float:
-    if isinstance(value, bool):
-        raise ValueError(f"{name} must be a real number, got {value!r}")
-    try:
-        x = float(value)
-    except (TypeError, ValueError):
-        raise ValueError(f"{name} must be a real number, got {value!r}") from None
-    if not math.isfinite(x):
-        raise ValueError(f"{name} must be finite, got {value!r}")
-    return x
-
-
-def _int(name: str, value: Any, lo: int) -> int:
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
-        raise ValueError(f"{name} must be an integer, got {value!r}")
-    if value < lo:
-        raise ValueError(f"{name} must be at least {lo}, got {value!r}")
-    return int(value)
-
-
-def _index(idx) -> str:
-    idx = tuple(int(i) for i in idx)
-    return str(idx[0]) if len(idx) == 1 else str(idx)
-
-
-def _array(name: str, a: Any) -> np.ndarray:
-    try:
-        arr = np.asarray(a, dtype=np.float64)
-    except (TypeError, ValueError):
-        raise ValueError(f"{name} must be an array of real numbers") from None
-    return arr
-
-
-def _finite(name: str, arr: np.ndarray) -> None:
-    bad = ~np.isfinite(arr)
-    if bad.any():
-        at = np.argwhere(bad)[0]
-        raise ValueError(f"{name} must be finite; found {float(arr[tuple(at)])!r} at index {_index(at)}")
-
-
-def _positive(name: str, arr: np.ndarray) -> None:
-    bad = arr <= 0
-    if bad.any():
-        at = np.argwhere(bad)[0]
-        raise ValueError(f"{name} must be positive (its logarithm is taken); "
-                         f"found {arr[tuple(at)]:g} at index {_index(at)}")
-
-
-def _curves(V: Any, k: Any, ndim: int | tuple[int, ...], need: int,
-            why: str = " (early_bins + min_bins + late_bins of the rule)") -> tuple[np.ndarray, np.ndarray]:
-    """Validate V (1-D, or 2-D runs x taps) and k; return float64 arrays (V as 2-D)."""
-    V = _array("V", V)
-    allowed = (ndim,) if isinstance(ndim, int) else ndim
-    if V.ndim not in allowed:
-        want = " or ".join([{1: "1-D (taps,)", 2: "2-D (runs, taps)"}[d] for d in allowed])
-        raise ValueError(f"V must be {want}, got shape {V.shape}")
-    V2 = V[None, :] if V.ndim == 1 else V
-    if V2.shape[0] < 1:
-        raise ValueError(f"V must hold at least one run, got shape {V.shape}")
-    T = V2.shape[1]
-    if T < need:
-        raise ValueError(f"V has {T} taps; at least {need} are needed{why}")
-    _finite("V", V)
-    _positive("V", V)
-    if k is None:
-        k = np.arange(1, T + 1, dtype=np.float64)
-    else:
-        k = _array("k", k)
-        if k.ndim != 1 or k.shape[0] != T:
-            raise ValueError(f"k must be 1-D with one tap number per sample of V ({T}), got shape {k.shape}")
-        _finite("k", k)
-        _positive("k", k)
-        step = np.diff(k)
-        if (step <= 0).any():
-            i = int(np.argmax(step <= 0)) + 1
-            raise ValueError(f"k must be strictly increasing; k[{i}] = {k[i]:g} follows k[{i - 1}] = {k[i - 1]:g}")
-    return V2, k
-
-
-def _average(V2: np.ndarray, average: str) -> np.ndarray:
-    """ln of the ensemble curve: ln <V> ("mean") or <ln V> ("geometric")."""
-    if average == "mean":
-        return np.log(V2.mean(axis=0))
-    if average == "geometric":
-        return np.log(V2).mean(axis=0)
-    raise ValueError(f"average must be 'mean' or 'geometric', got {average!r}")
 
 
 # ====================================================================== the rule
 @dataclass(frozen=True)
 class WindowRule:
-    """The thresholds of the fit-window rule (see the module docstring for the rule).
+    """The thresholds of the fit-window rule (see the package's docstring for the rule).
 
     low, high         the window spans the part of the rise of ln V between these
                       fractions of the way from the early to the late level [0.2, 0.8]
@@ -329,36 +159,6 @@ class PowerLawFit:
         return (f"PowerLawFit(z={self.z:.4g} ± {self.z_err:.2g} [{self.method}, {runs}], "
                 f"k in [{lo:g}, {hi:g}] ({self.n_bins} bins at {self.bins_per_decade:g}/decade), "
                 f"z_sys={self.z_sys:.2g}, status='ok')")
-
-
-@dataclass(frozen=True, repr=False)
-class PatternTest:
-    """Whether a pattern formed: V grew by at least ``threshold`` over ``reference``.
-
-    pattern    the verdict (for an ensemble: of the ensemble curve)
-    growth     late level of V / reference
-    reference  V that growth is measured from (the early level unless given)
-    late_level V at the end of the run (rule 3)
-    threshold  min_growth of the rule
-    per_run    for an ensemble: the verdict of each run alone; fraction: how many formed one
-    """
-
-    pattern: bool
-    growth: float
-    reference: float
-    late_level: float
-    threshold: float
-    per_run: np.ndarray | None = None
-    fraction: float | None = None
-
-    def __bool__(self) -> bool:
-        return bool(self.pattern)
-
-    def __repr__(self) -> str:
-        verdict = "pattern" if self.pattern else "no pattern"
-        runs = "" if self.per_run is None else f", {int(self.per_run.sum())}/{self.per_run.size} runs formed one"
-        return (f"PatternTest({verdict}: V grew by {self.growth:.3g} "
-                f"({'>=' if self.pattern else '<'} {self.threshold:g}) from {_g(self.reference)}{runs})")
 
 
 # ====================================================================== binning
@@ -530,7 +330,7 @@ def _fit(a: _Analysis, y: np.ndarray, k: np.ndarray, rule: WindowRule, method: s
                        z_runs=z_runs, z_replicates=z_reps)
 
 
-# ====================================================================== public API
+# ====================================================================== the fits
 def log_bin(V: Any, k: Any = None, *, bins_per_decade: float = 20.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Log-bin a curve (rule 2): returns (k_bin, V_bin, counts), with k_bin and V_bin the
     geometric means of k and V over each occupied bin. A 2-D V (runs, taps) is first
@@ -568,7 +368,7 @@ def local_slope(V: Any, k: Any = None, *, bins_per_decade: float = 20.0, smooth:
 
 
 def fit_power_law(V: Any, k: Any = None, *, rule: WindowRule | None = None) -> PowerLawFit:
-    """Fit V ~ k^z to one curve over the window chosen by ``rule`` (module docstring).
+    """Fit V ~ k^z to one curve over the window chosen by ``rule`` (the package's docstring).
 
     V  1-D, V at each sampled tap (positive, finite)
     k  the taps, strictly increasing positive numbers [1, 2, ..., len(V)]
@@ -661,7 +461,7 @@ def fit_ensemble(V: Any, k: Any = None, *, rule: WindowRule | None = None, error
 
 def find_crossovers(V: Any, k: Any = None, *, rule: WindowRule | None = None,
                     average: str = "mean") -> Crossovers:
-    """Onset and saturation of a curve (rules 3, 4, 8, 9 of the module docstring).
+    """Onset and saturation of a curve (rules 3, 4, 8, 9 of the package's docstring).
 
     V is 1-D (one run) or 2-D (runs, taps; the ensemble curve is used). ``onset`` and
     ``saturation`` are sample indices into k, None when the curve never takes off or
@@ -671,123 +471,3 @@ def find_crossovers(V: Any, k: Any = None, *, rule: WindowRule | None = None,
     V2, k = _curves(V, k, (1, 2), rule.min_taps)
     lnk = np.log(k)
     return _crossovers(_analyse(_average(V2, average), lnk, rule), lnk)
-
-
-def detect_pattern(V: Any, k: Any = None, *, reference: float | None = None,
-                   rule: WindowRule | None = None) -> PatternTest:
-    """Did a pattern form? True when V at the end of the run (the late level, rule 3)
-    is at least ``rule.min_growth`` (2) times ``reference``.
-
-    reference  V to measure growth from: the early level (median of the first log-bins)
-               by default; ``n_mean**3`` measures it from the flat layer (l = n_mean),
-               a lower bound of V
-    V          1-D, or 2-D (runs, taps): the verdict is that of the mean curve, and
-               ``per_run``/``fraction`` give each run's own verdict
-    """
-    rule = _rule(rule)
-    V2, k = _curves(V, k, (1, 2), rule.min_taps)
-    if reference is not None:
-        reference = _num("reference", reference)
-        if reference <= 0:
-            raise ValueError(f"reference must be positive, got {reference!r}")
-    lnk = np.log(k)
-
-    def one(y):
-        a = _analyse(y, lnk, rule)
-        ref = a.e if reference is None else math.log(reference)
-        g = math.exp(a.s - ref)
-        return g >= rule.min_growth, g, math.exp(ref), math.exp(a.s)
-
-    pattern, growth, ref, late = one(np.log(V2.mean(axis=0)))
-    per_run = fraction = None
-    if np.ndim(V) == 2:
-        per_run = np.array([one(np.log(v))[0] for v in V2])
-        fraction = float(per_run.mean())
-    return PatternTest(pattern=bool(pattern), growth=growth, reference=ref, late_level=late,
-                       threshold=rule.min_growth, per_run=per_run, fraction=fraction)
-
-
-# ====================================================================== structure factor
-def _field(n: Any) -> np.ndarray:
-    f = _array("field", n)
-    if f.ndim not in (2, 3):
-        raise ValueError(f"field must be a 2-D array (N, M) or a batch (R, N, M), got shape {f.shape}")
-    if f.shape[-2] < 2 or f.shape[-1] < 2 or (f.ndim == 3 and f.shape[0] < 1):
-        raise ValueError(f"field must have at least 2 sites along each lattice axis, got shape {f.shape}")
-    _finite("field", f)
-    return f
-
-
-def _spacing(spacing: Any) -> tuple[float, float]:
-    msg = f"spacing must be a positive number or a pair (dy, dx) of them, got {spacing!r}"
-    try:
-        s = np.asarray(spacing, dtype=np.float64)
-    except (TypeError, ValueError):
-        raise ValueError(msg) from None
-    if s.ndim == 0:
-        s = np.array([s, s])
-    if s.shape != (2,) or not np.isfinite(s).all() or (s <= 0).any():
-        raise ValueError(msg)
-    return float(s[0]), float(s[1])
-
-
-def _shells(f: np.ndarray, spacing: tuple[float, float]):
-    """Per replica and shell: mode count, sum of S, sum of |q| S, sum of |q| (shell 0: q = 0)."""
-    N, M = f.shape[-2:]
-    d0, d1 = spacing
-    g = f.reshape((-1, N, M))
-    dev = g - g.mean(axis=(1, 2), keepdims=True)
-    S = np.abs(np.fft.fft2(dev)) ** 2 / (N * M)
-    q0 = 2 * np.pi * np.fft.fftfreq(N, d0)
-    q1 = 2 * np.pi * np.fft.fftfreq(M, d1)
-    Q = np.hypot(q0[:, None], q1[None, :])
-    dq = 2 * np.pi / max(N * d0, M * d1)
-    shell = np.rint(Q / dq).astype(np.int64).ravel()
-    nsh = int(shell.max()) + 1
-    count = np.bincount(shell, minlength=nsh).astype(np.float64)
-    qsum = np.bincount(shell, weights=Q.ravel(), minlength=nsh)
-    R = g.shape[0]
-    idx = (np.arange(R)[:, None] * nsh + shell[None, :]).ravel()
-    Ssum = np.bincount(idx, weights=S.reshape(R, -1).ravel(), minlength=R * nsh).reshape(R, nsh)
-    QSsum = np.bincount(idx, weights=(S * Q).reshape(R, -1).ravel(), minlength=R * nsh).reshape(R, nsh)
-    scale = np.abs(g).max(axis=(1, 2))
-    flat = dev.std(axis=(1, 2)) <= _FLAT_TOL * scale
-    return count, qsum, Ssum, QSsum, flat
-
-
-def radial_structure_factor(n: Any, *, spacing: Any = 1.0) -> tuple[np.ndarray, np.ndarray]:
-    """The circularly averaged structure factor of a periodic field.
-
-    S(q) = |FFT(n - mean)|^2 / (N M) on the N x M lattice (lattice spacing ``spacing``,
-    one number or (dy, dx) for the two axes), averaged over shells of |q| of width
-    dq = 2 pi / max(N dy, M dx) (the finest wavenumber step; on a non-square lattice
-    some shells hold no mode and are left out). Returns (q, S): q the mean |q| of each
-    occupied shell with q > 0, S the mean of S over its modes; for a batch (R, N, M),
-    S has shape (R, shells).
-    """
-    f = _field(n)
-    count, qsum, Ssum, _, _ = _shells(f, _spacing(spacing))
-    keep = np.flatnonzero(count > 0)
-    keep = keep[keep > 0]
-    S = Ssum[:, keep] / count[keep]
-    return qsum[keep] / count[keep], (S[0] if f.ndim == 2 else S)
-
-
-def structure_factor_length(n: Any, *, spacing: Any = 1.0) -> float | np.ndarray:
-    """L_S = 2 pi / <q>, <q> the first moment of the circularly averaged S(q).
-
-    <q> = sum_shells q_b S_b / sum_shells S_b, with S_b the mean of |FFT(n - mean)|^2
-    over the modes of shell b (see ``radial_structure_factor``) and q_b the mean |q| of
-    those modes weighted by their power, so a single Fourier mode of wavelength lambda,
-    in any direction, gives L_S = lambda exactly. A flat field (std below 1e-9 max|n|)
-    has no length: nan. A batch (R, N, M) gives an array of R lengths.
-    """
-    f = _field(n)
-    count, _, Ssum, QSsum, flat = _shells(f, _spacing(spacing))
-    occ = count > 0
-    occ[0] = False
-    num = (QSsum[:, occ] / count[occ]).sum(axis=1)
-    den = (Ssum[:, occ] / count[occ]).sum(axis=1)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        L = np.where(flat | (den <= 0), np.nan, 2 * np.pi * den / np.where(num > 0, num, 1.0))
-    return float(L[0]) if f.ndim == 2 else L

@@ -1,0 +1,96 @@
+"""The checks of the analysis functions' inputs: each raises ValueError naming the
+argument, the value found (and where, in an array) and what is allowed."""
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+
+
+def _num(name: str, value: Any) -> float:
+    if isinstance(value, bool):
+        raise ValueError(f"{name} must be a real number, got {value!r}")
+    try:
+        x = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be a real number, got {value!r}") from None
+    if not math.isfinite(x):
+        raise ValueError(f"{name} must be finite, got {value!r}")
+    return x
+
+
+def _int(name: str, value: Any, lo: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+        raise ValueError(f"{name} must be an integer, got {value!r}")
+    if value < lo:
+        raise ValueError(f"{name} must be at least {lo}, got {value!r}")
+    return int(value)
+
+
+def _index(idx) -> str:
+    idx = tuple(int(i) for i in idx)
+    return str(idx[0]) if len(idx) == 1 else str(idx)
+
+
+def _array(name: str, a: Any) -> np.ndarray:
+    try:
+        arr = np.asarray(a, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be an array of real numbers") from None
+    return arr
+
+
+def _finite(name: str, arr: np.ndarray) -> None:
+    bad = ~np.isfinite(arr)
+    if bad.any():
+        at = np.argwhere(bad)[0]
+        raise ValueError(f"{name} must be finite; found {float(arr[tuple(at)])!r} at index {_index(at)}")
+
+
+def _positive(name: str, arr: np.ndarray) -> None:
+    bad = arr <= 0
+    if bad.any():
+        at = np.argwhere(bad)[0]
+        raise ValueError(f"{name} must be positive (its logarithm is taken); "
+                         f"found {arr[tuple(at)]:g} at index {_index(at)}")
+
+
+def _curves(V: Any, k: Any, ndim: int | tuple[int, ...], need: int,
+            why: str = " (early_bins + min_bins + late_bins of the rule)") -> tuple[np.ndarray, np.ndarray]:
+    """Validate V (1-D, or 2-D runs x taps) and k; return float64 arrays (V as 2-D)."""
+    V = _array("V", V)
+    allowed = (ndim,) if isinstance(ndim, int) else ndim
+    if V.ndim not in allowed:
+        want = " or ".join([{1: "1-D (taps,)", 2: "2-D (runs, taps)"}[d] for d in allowed])
+        raise ValueError(f"V must be {want}, got shape {V.shape}")
+    V2 = V[None, :] if V.ndim == 1 else V
+    if V2.shape[0] < 1:
+        raise ValueError(f"V must hold at least one run, got shape {V.shape}")
+    T = V2.shape[1]
+    if T < need:
+        raise ValueError(f"V has {T} taps; at least {need} are needed{why}")
+    _finite("V", V)
+    _positive("V", V)
+    if k is None:
+        k = np.arange(1, T + 1, dtype=np.float64)
+    else:
+        k = _array("k", k)
+        if k.ndim != 1 or k.shape[0] != T:
+            raise ValueError(f"k must be 1-D with one tap number per sample of V ({T}), got shape {k.shape}")
+        _finite("k", k)
+        _positive("k", k)
+        step = np.diff(k)
+        if (step <= 0).any():
+            i = int(np.argmax(step <= 0)) + 1
+            raise ValueError(f"k must be strictly increasing; k[{i}] = {k[i]:g} follows k[{i - 1}] = {k[i - 1]:g}")
+    return V2, k
+
+
+def _average(V2: np.ndarray, average: str) -> np.ndarray:
+    """ln of the ensemble curve: ln <V> ("mean") or <ln V> ("geometric")."""
+    if average == "mean":
+        return np.log(V2.mean(axis=0))
+    if average == "geometric":
+        return np.log(V2).mean(axis=0)
+    raise ValueError(f"average must be 'mean' or 'geometric', got {average!r}")
