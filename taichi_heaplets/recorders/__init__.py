@@ -4,18 +4,33 @@
     sim.run(100, [Metrics("metrics.csv"), Movie("m.mp4", every(1))], progress=Progress(100))
 
 Each recorder has ``initialize(sim)``, ``due(k)``, ``handle(sim, record)`` and
-``finalize(sim)`` (the protocol of ``Simulation.run``). Only the recorders a run asks
-for are built, and only they copy the field to the host, on their taps only. The
-movie and still recorders import matplotlib, Pillow and imageio-ffmpeg when they run.
+``finalize(sim)`` (callbacks of the run loop, ``runloop.run``). Only the recorders a run
+asks for are built, and only they copy the field to the host, on their taps only. The
+kinds a scene can configure (``[record.<kind>]``) are registered with their options in
+``registry``. Names are loaded on first use, so that ``recorders.files`` or
+``recorders.schedule`` loads no other module of the package; the movie and still
+recorders import matplotlib, Pillow and imageio-ffmpeg only when they run.
 """
-from .base import Recorder, host_field, host_state, initial_record
-from .metrics import Metrics, read_metrics
-from .movie import Movie, Stills
-from .progress import Progress
-from .schedule import Schedule, at, every, geometric
-from .snapshots import Snapshots, list_snapshots, read_checkpoint, write_checkpoint
+from importlib import import_module
 
-__all__ = ["Recorder", "Metrics", "Snapshots", "Movie", "Stills", "Progress", "Schedule", "every", "at",
-           "geometric", "host_field", "host_state", "initial_record", "read_metrics", "read_checkpoint",
-           "write_checkpoint", "list_snapshots"]
+_EXPORTS = {
+    "Recorder": "base", "host_field": "base", "host_state": "base", "initial_record": "base",
+    "Metrics": "metrics", "read_metrics": "metrics", "Movie": "movie", "Stills": "movie",
+    "Progress": "progress", "Schedule": "schedule", "every": "schedule", "at": "schedule",
+    "geometric": "schedule", "Snapshots": "snapshots", "list_snapshots": "snapshots",
+    "read_checkpoint": "snapshots", "write_checkpoint": "snapshots",
+}
 
+__all__ = list(_EXPORTS)
+
+
+def __getattr__(name):
+    if name in _EXPORTS:
+        value = getattr(import_module(f".{_EXPORTS[name]}", __name__), name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def __dir__():
+    return sorted(list(globals()) + list(_EXPORTS))

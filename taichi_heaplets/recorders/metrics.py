@@ -1,9 +1,10 @@
 """The metrics table: a CSV row per recorded tap (and per replica for a batch).
 
 Columns: k, [replica,] mass, l, V, max_slope, unstable_fraction, peaks, iterations,
-seconds (the measures of ``Simulation.run``; see the paper's Eq. for l and V = l**3).
-The file is rewritten atomically at most every ``flush_seconds``, before every
-checkpoint and at the end of the run, so it is never half-written.
+seconds (the record of a tap, ``schema.MEASURES``; see the paper's Eq. for l and
+V = l**3). ``Table`` is what every CSV a recorder writes shares: the file is rewritten
+atomically at most every ``flush_seconds``, before every checkpoint and at the end of
+the run, so it is never half-written, and a resumed run keeps its rows up to its tap.
 """
 from __future__ import annotations
 
@@ -12,52 +13,57 @@ import io
 import math
 import time
 from pathlib import Path
+from typing import Iterable
 
 import numpy as np
 
-from ..simulation import MEASURES
+from ..schema import INTEGER_MEASURES, MEASURES
 from .base import Recorder
 from .files import write_text
+from .registry import RecorderKind, register
 from .schedule import Schedule
 
-INTEGER_COLUMNS = ("k", "replica", "peaks", "iterations")
+METRICS_FILE = "metrics.csv"
+INTEGER_COLUMNS = (*INTEGER_MEASURES, "replica")
 
 
-def _cell(value) -> str:
+def cell(value) -> str:
+    """A real number as a CSV cell: its shortest exact text, or nan."""
     x = float(value)
     if math.isnan(x):
         return "nan"
     return repr(x)
 
 
-class Metrics(Recorder):
-    """Write the measures of each scheduled tap to a CSV file.
+class Table(Recorder):
+    """A CSV file of rows whose first column is the tap k, written by a recorder.
 
     path           the CSV file.
-    schedule       when to write a row (default every tap).
+    schedule       when to add rows.
     flush_seconds  rewrite the file at most this often while running.
+
+    Subclasses give ``columns(sim)`` (the header) and ``rows(sim, record)`` (the cells
+    of the tap's rows).
     """
 
-    def __init__(self, path, schedule: Schedule | None = None, *, flush_seconds: float = 2.0,
-                 start: bool = True):
-        super().__init__(schedule or Schedule(every=1), start=start)
+    def __init__(self, path, schedule: Schedule, *, flush_seconds: float = 2.0, start: bool = True):
+        super().__init__(schedule, start=start)
         self.path = Path(path)
         self.flush_seconds = float(flush_seconds)
         self._lines: list[str] = []
         self._header: str | None = None
         self._dirty = False
         self._last_flush = 0.0
-        self._kept: list[str] | None = None     # rows of a resumed run, read in open()
         self._resume_k: int | None = None
 
-    def _columns(self, sim) -> list[str]:
-        cols = list(MEASURES)
-        if sim.batched:
-            cols.insert(1, "replica")
-        return cols
+    def columns(self, sim) -> list[str]:
+        raise NotImplementedError
+
+    def rows(self, sim, record) -> Iterable[list[str]]:
+        raise NotImplementedError
 
     def open(self, sim) -> None:
-        self._header = ",".join(self._columns(sim))
+        self._header = ",".join(self.columns(sim))
         self._last_flush = time.monotonic()
         if self._resume_k is not None and self.path.exists():
             self._lines = self._rows_up_to(self._resume_k)
@@ -71,17 +77,7 @@ class Metrics(Recorder):
         return [line for line in text[1:] if line and int(line.split(",", 1)[0]) <= k]
 
     def handle(self, sim, record) -> None:
-        cols = self._columns(sim)
-        for r in range(sim.replicas):
-            cells = []
-            for c in cols:
-                if c == "replica":
-                    cells.append(str(r))
-                elif c in INTEGER_COLUMNS:
-                    cells.append(str(int(record[c][r])))
-                else:
-                    cells.append(_cell(record[c][r]))
-            self._lines.append(",".join(cells))
+        self._lines.extend(",".join(cells) for cells in self.rows(sim, record))
         self._dirty = True
         if time.monotonic() - self._last_flush >= self.flush_seconds:
             self.flush()
@@ -107,6 +103,38 @@ class Metrics(Recorder):
         return [str(self.path)]
 
 
+class Metrics(Table):
+    """Write the measures of each scheduled tap to a CSV file.
+
+    path           the CSV file.
+    schedule       when to write a row (default every tap).
+    flush_seconds  rewrite the file at most this often while running.
+    """
+
+    def __init__(self, path, schedule: Schedule | None = None, *, flush_seconds: float = 2.0,
+                 start: bool = True):
+        super().__init__(path, schedule or Schedule(every=1), flush_seconds=flush_seconds, start=start)
+
+    def columns(self, sim) -> list[str]:
+        cols = list(MEASURES)
+        if sim.batched:
+            cols.insert(1, "replica")
+        return cols
+
+    def rows(self, sim, record) -> Iterable[list[str]]:
+        cols = self.columns(sim)
+        for r in range(sim.replicas):
+            cells = []
+            for c in cols:
+                if c == "replica":
+                    cells.append(str(r))
+                elif c in INTEGER_COLUMNS:
+                    cells.append(str(int(record[c][r])))
+                else:
+                    cells.append(cell(record[c][r]))
+            yield cells
+
+
 def read_metrics(path) -> dict[str, np.ndarray]:
     """Read a metrics CSV into columns (integers where the column is one)."""
     with open(path, newline="", encoding="utf-8") as f:
@@ -120,3 +148,8 @@ def read_metrics(path) -> dict[str, np.ndarray]:
         out[name] = np.array([int(x) for x in col], dtype=np.int64) if name in INTEGER_COLUMNS \
             else np.array([float(x) for x in col])
     return out
+
+
+register(RecorderKind(
+    "metrics", rank=0, schedule=Schedule(every=1),
+    build=lambda spec, context: Metrics(context.directory / METRICS_FILE, spec.schedule, start=context.start)))

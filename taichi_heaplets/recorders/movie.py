@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import logging
 import re
+from dataclasses import fields
 from pathlib import Path
 
 import numpy as np
@@ -20,6 +21,8 @@ from .. import render
 from .base import Recorder, host_field
 from .files import write_npy
 from .metrics import Metrics
+from .registry import (BuildContext, Option, RecorderKind, RecorderSpec, boolean, check_range, filename, number,
+                       register)
 from .schedule import Schedule
 
 log = logging.getLogger("taichi_heaplets")
@@ -244,3 +247,51 @@ def movie_from_snapshots(run_dir, path, style: render.FrameStyle | None = None, 
 
     written = render.write_movie(path, frames(), style.lut, fps, quality)
     return len(snaps), written
+
+
+# ---------------------------------------------------------------- scene options
+class StyleOption(Option):
+    """The frame style of a movie or stills: every ``render.FrameStyle`` field is a key of
+    the recorder's table (colormap, range, tap_counter, scale, replica, colorbar, style)."""
+
+    def __init__(self):
+        super().__init__(render.FrameStyle())
+
+    def read(self, table, name: str, replicas: int | None) -> render.FrameStyle:
+        keys = tuple(f.name for f in fields(render.FrameStyle))
+        kwargs = {k: table.data[k] for k in keys if k in table.data}
+        table.used.update(keys)
+        try:
+            if isinstance(kwargs.get("range"), list):
+                for i, value in enumerate(kwargs["range"]):
+                    number(f"range[{i}]", value)
+            style = render.FrameStyle(**kwargs)
+            style.check()
+        except ValueError as e:
+            table.fail(str(e))
+        if style.replica >= (replicas or 1):
+            table.fail(f"replica = {style.replica} is out of range; allowed: [0, {(replicas or 1) - 1}]")
+        return style
+
+
+def _movie(spec: RecorderSpec, context: BuildContext) -> Movie:
+    o = spec.options
+    return Movie(context.directory / o["file"], spec.schedule, o["style"], fps=o["fps"], quality=o["quality"],
+                 frames_dir=context.frames / o["file"].replace(".", "_"), start=context.start)
+
+
+def _stills(spec: RecorderSpec, context: BuildContext) -> Stills:
+    o = spec.options
+    return Stills(context.directory / o["folder"], spec.schedule, o["style"], panel=o["panel"],
+                  fields_dir=context.frames / "stills" / o["folder"], start=context.start)
+
+
+register(RecorderKind(
+    "movie", _movie, rank=20, many=True, writes="file", pictures=True,
+    options={"file": Option("movie.mp4", lambda n, v: filename(n, v, render.MOVIE_FORMATS)),
+             "fps": Option(10.0, lambda n, v: check_range(n, v, lo=0, hi=120, lo_open=True)),
+             "quality": Option(7.0, lambda n, v: check_range(n, v, lo=1, hi=10)),
+             "style": StyleOption()}))
+register(RecorderKind(
+    "stills", _stills, rank=30, many=True, writes="folder", pictures=True,
+    options={"folder": Option("stills", filename), "panel": Option(False, boolean), "style": StyleOption()}))

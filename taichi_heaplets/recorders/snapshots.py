@@ -25,8 +25,10 @@ import numpy as np
 
 from .base import Recorder, host_state
 from .files import write_npz
+from .registry import BuildContext, Option, RecorderKind, RecorderSpec, boolean, register
 from .schedule import Schedule, every
 
+SNAPSHOTS_DIR = "snapshots"
 RNG = "counter-based: hash(seed, tap k, site, grain); the seeds and k are the whole random state"
 _NAME = re.compile(r"^k(\d+)\.npz$")
 
@@ -148,6 +150,15 @@ class Snapshots(Recorder):
 
     def outputs(self) -> list[str]:
         return [str(self.directory)]
+
+
+def _snapshots(spec: RecorderSpec, context: BuildContext) -> Snapshots:
+    return Snapshots(context.directory / SNAPSHOTS_DIR, spec.schedule, scene=context.scene,
+                     compress=spec.options["compress"], extra=context.extra, before_write=context.before_write,
+                     start=context.start)
+
+
+register(RecorderKind("snapshots", _snapshots, rank=10, last=True, options={"compress": Option(True, boolean)}))
 
 
 class TimedCheckpoints(Recorder):
