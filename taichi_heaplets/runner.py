@@ -42,7 +42,7 @@ import os
 import socket
 import time
 from contextlib import contextmanager
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Iterable
 
@@ -50,11 +50,13 @@ import numpy as np
 
 from . import __version__
 from . import memory as _memory
-from .recorders import Metrics, Movie, Progress, Snapshots, Stills
+from .recorders import Progress, registry
 from .recorders.files import remove_stray_temporaries, write_text
+from .recorders.metrics import METRICS_FILE, Metrics, Table
 from .recorders.movie import METRICS_FIGURE, MetricsFigure
-from .recorders.snapshots import (CheckpointError, TimedCheckpoints, list_snapshots, read_checkpoint,
-                                  write_checkpoint)
+from .recorders.registry import BuildContext
+from .recorders.snapshots import (SNAPSHOTS_DIR, CheckpointError, TimedCheckpoints, list_snapshots,
+                                  read_checkpoint, write_checkpoint)
 from .scene import Scene, SceneError, load_scene
 from .runloop import Guard, Interrupt, Saturation, StopRules, WallTime  # noqa: F401  (runner.Saturation etc.)
 from .runloop import run as run_loop
@@ -66,8 +68,8 @@ SCENE_FILE = "scene.toml"
 STATUS_FILE = "run.json"
 LOG_FILE = "run.log"
 CHECKPOINT = "checkpoint.npz"
-METRICS = "metrics.csv"
-SNAPSHOTS = "snapshots"
+METRICS = METRICS_FILE
+SNAPSHOTS = SNAPSHOTS_DIR
 FRAMES = "frames"
 FOREVER = 10 ** 15          # the tap budget of a run that only a stop rule ends
 
@@ -97,29 +99,22 @@ class RunResult:
 # ---------------------------------------------------------------- the run folder
 def build_recorders(scene: Scene, directory: Path, *, extra: Any = None, resume_k: int | None = None,
                     extra_recorders: Iterable[Any] = ()) -> list[Any]:
-    """The recorders a scene asks for, writing into ``directory`` (metrics first and
-    snapshots last, so a snapshot is written after every other recorder has its tap)."""
-    text = scene.to_toml()
-    start = resume_k is None
-    recs: list[Any] = []
-    metrics = [Metrics(directory / METRICS, r.schedule, start=start) for r in scene.recorders_of("metrics")]
-    recs += metrics
-    for r in scene.recorders_of("movie"):
-        o = r.options
-        recs.append(Movie(directory / o["file"], r.schedule, o["style"], fps=o["fps"], quality=o["quality"],
-                          frames_dir=directory / FRAMES / o["file"].replace(".", "_"), start=start))
-    for r in scene.recorders_of("stills"):
-        recs.append(Stills(directory / r.options["folder"], r.schedule, r.options["style"],
-                           panel=r.options["panel"], fields_dir=directory / FRAMES / "stills" / r.options["folder"],
-                           start=start))
-    if scene.recorders_of("movie") or scene.recorders_of("stills"):     # metrics.png, from metrics.csv
-        table = directory / METRICS if metrics else directory / FRAMES / METRICS
-        recs.append(MetricsFigure(directory / METRICS_FIGURE, table, keep_table=not metrics, title=scene.name,
-                                  start=start))
+    """The recorders a scene asks for, writing into ``directory``, each built by its kind
+    (``recorders.registry``) in the kinds' order: metrics first; then metrics.png when a
+    recorder draws the field, and ``extra_recorders``; the ``last`` kinds (snapshots) at
+    the end, after every table is flushed, so a snapshot is written after every other
+    recorder has its tap."""
+    context = BuildContext(directory, directory / FRAMES, scene=scene.to_toml(), title=scene.name,
+                           extra=extra, start=resume_k is None)
+    kinds = [(registry.kind(r.kind), r) for r in scene.recorders]
+    recs: list[Any] = [kind.build(r, context) for kind, r in kinds if not kind.last]
+    if any(kind.pictures for kind, _ in kinds):     # metrics.png, from metrics.csv
+        metrics = [rec.path for rec in recs if isinstance(rec, Metrics)]
+        recs.append(MetricsFigure(directory / METRICS_FIGURE, metrics[0] if metrics else context.frames / METRICS,
+                                  keep_table=not metrics, title=scene.name, start=context.start))
+    context = replace(context, before_write=tuple(rec.flush for rec in recs if isinstance(rec, Table)))
     recs += list(extra_recorders)
-    for r in scene.recorders_of("snapshots"):
-        recs.append(Snapshots(directory / SNAPSHOTS, r.schedule, scene=text, compress=r.options["compress"],
-                              extra=extra, before_write=[m.flush for m in metrics], start=start))
+    recs += [kind.build(r, context) for kind, r in kinds if kind.last]
     if resume_k is not None:
         for rec in recs:
             if hasattr(rec, "resume_at"):
@@ -398,7 +393,7 @@ class _Segment:
             recorders.append(TimedCheckpoints(     # last: every other recorder has its tap on disk first
                 self.directory / CHECKPOINT, scene.checkpoint_every, scene=scene.to_toml(),
                 extra=lambda: {"stops": stops.state()},
-                before_write=[r.flush for r in recorders if isinstance(r, Metrics)]))
+                before_write=[r.flush for r in recorders if isinstance(r, Table)]))
             target = scene.taps if scene.taps is not None else FOREVER
             progress = Progress(scene.taps, initial=sim.k, enabled=self.progress, desc=scene.name)
             run_loop(sim, max(0, target - sim.k), [Guard(enabled=scene.guard), *recorders, progress, stops])
