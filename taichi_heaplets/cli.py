@@ -5,8 +5,13 @@
     heaplets movie RUN_DIR -o FILE
     heaplets plot DIR [-o FILE]
     heaplets info
+    heaplets sweep SWEEP [-o DIR] [--serial | --scheduler ADDRESS] [--set KEY=VALUE ...]
+    heaplets bench [--sizes LIST] [--arch ARCH]
+    heaplets accuracy [SCENE] [-o DIR] [--taps K] [--repeats R]
 
-Subcommands are listed in ``COMMANDS`` as (name, module); each module has
+Subcommands are listed in ``COMMANDS`` as (name, module), each a module of
+``taichi_heaplets.commands`` (the work itself is done in the library: ``runner``,
+``sweep``, ``bench``, ``accuracy``, ...); each module has
 ``add_parser(subparsers)``, which adds its parser and sets ``func(args) -> exit code``.
 A new subcommand is one more module and one more line here. Modules are imported when
 the parser is built, so they import heavy packages inside ``func`` only.
