@@ -1,24 +1,28 @@
-"""Shared pieces of the figure demos: command line, output folders, batched ensembles
-that save as they go (and continue where a killed run stopped), and the analysis of
-ensembles (z with its error bar, the no-pattern test, the structure-factor length).
+"""Shared pieces of the figure demos: command line, output folders, ensembles (sweeps
+run in this process, each saved run used again), and the analysis of ensembles (z with
+its error bar, the no-pattern test, the structure-factor length).
 
 Every demo takes ``--quick`` (tiny lattices, few taps: seconds) and writes its figure
 to ``<out>/figN.png`` and its data to ``<out>/data/`` (``<out>`` is ``assets/`` unless
-``--out`` says otherwise).
+``--out`` says otherwise); an ensemble's runs are kept in its sweep folder
+``<out>/data/<name>/``.
 """
 from __future__ import annotations
 
 import argparse
 import csv
+import functools
 import json
 import math
-import os
 import sys
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Sequence
 
 import numpy as np
+
+from taichi_heaplets.runloop import Callback
 
 ROOT = Path(__file__).resolve().parent.parent
 ASSETS = ROOT / "assets"
@@ -33,7 +37,7 @@ def parser(doc: str) -> argparse.ArgumentParser:
     p.add_argument("--arch", default="cpu", help="Taichi arch (cpu; cuda where a GPU is present)")
     p.add_argument("--threads", type=int, default=2, help="CPU threads (2)")
     p.add_argument("--log", type=Path, default=None, help="progress log file (default: stderr)")
-    p.add_argument("--fresh", action="store_true", help="ignore saved ensembles and run them again")
+    p.add_argument("--fresh", action="store_true", help="run the saved ensembles' runs again")
     return p
 
 
@@ -58,142 +62,188 @@ class Context:
 
 
 # ---------------------------------------------------------------- ensembles
-def _meta(N, As, seeds, taps, model_kw, solver_kw) -> str:
-    return json.dumps({"N": int(N), "A": [float(a) for a in As], "seeds": [int(s) for s in seeds],
-                       "taps": int(taps), "model": model_kw, "solver": solver_kw}, sort_keys=True)
+PER_TAP = ("V", "l", "LS", "iterations", "unstable")      # (taps, runs) arrays of an ensemble
 
 
-def run_ensemble(ctx: Context, path: Path, N: int, As: Sequence[float], seeds: Sequence[int], taps: int,
-                 *, model_kw: dict | None = None, solver_kw: dict | None = None, chunk: int = 5,
-                 snap_at: Sequence[int] = ()) -> dict:
-    """Replica r is A = As[r], seed = seeds[r], all on one N x N batched Simulation.
+@dataclass(frozen=True)
+class Ensemble:
+    """Runs on one N x N lattice for ``taps`` taps that differ only in A and seed:
+    ``runs`` holds their (A, seed); ``model`` sets further ModelParams fields of every
+    run (e.g. ``{"peak_rule": "window"}``). ``ensemble`` runs it as the sweep of
+    ``sweep_text`` into OUT/data/<name>/."""
 
-    Saves ``path`` (npz) after every ``chunk`` taps: k (taps,), A, seed (R,), nbar (R,),
-    V, l, LS (structure-factor length), iterations, unstable (taps, R), seconds
-    (taps,), and the state to continue from; a complete file with the same settings
-    is loaded instead of run (``--fresh`` runs it again); a shorter one is continued
-    and a longer one cut to ``taps`` (the runs are deterministic, so both are exact).
-    ``snap_at``: taps whose fields are kept (``field_k<k>``, (R, N, N))."""
+    name: str
+    N: int
+    taps: int
+    runs: tuple[tuple[float, int], ...]
+    model: dict = field(default_factory=dict)
+
+    def sweep_text(self) -> str:
+        """The sweep file (TOML) of the runs: one [[grid]] per set of seeds that some A share."""
+        seeds: dict[float, list[int]] = {}
+        for a, s in self.runs:
+            seeds.setdefault(float(a), []).append(int(s))
+        grids: dict[tuple[int, ...], list[float]] = {}
+        for a, ss in seeds.items():
+            grids.setdefault(tuple(ss), []).append(a)
+        lines = [f'name = "{self.name}"', "", "[base]", f"lattice.size = {int(self.N)}", f"run.taps = {int(self.taps)}"]
+        lines += [f"model.{key} = {json.dumps(value)}" for key, value in self.model.items()]
+        for ss, As in grids.items():
+            lines += ["", "[[grid]]", f"A = [{', '.join(map(repr, As))}]", f"seeds = [{', '.join(map(str, ss))}]"]
+        return "\n".join(lines) + "\n"
+
+
+def ensemble(ctx: Context, ens: Ensemble, *, saved_only: bool = False) -> dict:
+    """The runs of ``ens``: run as a sweep in this process (``sweep.run_sweep``, every run
+    not yet saved in one batched Simulation, through ``Simulation.run``) into the sweep
+    folder OUT/data/<name>/ (sweep.json, runs/, results.csv, mean_curves.csv, summary.csv),
+    whose saved runs are used and not run again (``--fresh`` runs them again); files
+    of the earlier format (``earlier_files``) are read instead when they hold every run.
+    ``saved_only``: run nothing, use the runs saved so far.
+
+    Returns {"N", "k" (taps,), "A", "seed", "nbar" (runs,), "V", "l", "LS" (the
+    structure-factor length), "iterations", "unstable" (the share of sites with dv > 0),
+    each (taps, runs)}, the runs in order of (A, seed)."""
+    from taichi_heaplets import sweep
+    folder = ctx.data / ens.name
+    spec = _sweep(ctx, ens)
+    results = {run.id: sweep.read_result(folder, run) for run in spec.runs}
+    if not ctx.fresh and all(results.values()):
+        ctx.log(f"{ens.name}: loaded ({len(spec.runs)} runs of {ens.taps} taps from {folder})")
+        return _arrays(ens, spec, results)
+    earlier = None if ctx.fresh else earlier_files(ctx.data, ens)
+    if earlier is not None:
+        ctx.log(f"{ens.name}: loaded ({len(spec.runs)} runs of {ens.taps} taps from {ctx.data / ens.name}*.npz)")
+        return earlier
+    if saved_only:
+        if not any(results.values()):
+            raise SystemExit(f"{folder} holds no runs of {ens.name} yet; run demos/fig4.py first")
+        ctx.log(f"{ens.name}: using the {sum(map(bool, results.values()))} of {len(spec.runs)} runs saved so far")
+        return _arrays(ens, spec, results)
+    done = sweep.run_sweep(spec, folder, serial=True, force=ctx.fresh, progress=False,
+                           task_function=functools.partial(_task, say=ctx.log, label=ens.name))
+    if done.failed:
+        raise SystemExit(f"{ens.name}: {len(done.failed)} runs failed: {done.failed[0]}")
+    ctx.log(f"{ens.name}: {len(done.computed)} runs computed, {done.skipped} were saved ({folder})")
+    return _arrays(ens, spec, {run.id: sweep.read_result(folder, run) for run in spec.runs})
+
+
+def saved(ctx: Context, ens: Ensemble) -> bool:
+    """Whether every run of ``ens`` is saved (in its sweep folder or in files of the earlier format)."""
+    from taichi_heaplets.sweep import read_result
+    return all(read_result(ctx.data / ens.name, run) for run in _sweep(ctx, ens).runs) or \
+        earlier_files(ctx.data, ens) is not None
+
+
+def _sweep(ctx: Context, ens: Ensemble):
+    """The checked sweep of ``ens`` on the demo's arch, in f32, on its threads, all runs in one batch."""
+    from taichi_heaplets.sweep import loads_sweep
+    return loads_sweep(ens.sweep_text(), ens.name, threads=ctx.args.threads, batch=max(1, len(ens.runs)),
+                       overrides={"backend.arch": ctx.args.arch, "backend.precision": "f32"})
+
+
+def first_taps(data: dict, taps: int) -> dict:
+    """An ensemble cut to its first ``taps`` taps (the runs are deterministic: the first
+    taps of a longer run are the shorter run)."""
+    return {**data, "k": data["k"][:taps], **{key: data[key][:taps] for key in PER_TAP}}
+
+
+def _arrays(ens: Ensemble, spec, results: dict) -> dict:
+    """The ensemble's arrays from the sweep's run results (those that are there)."""
+    got = sorted((((run.params["A"], run.seed), results[run.id]) for run in spec.runs if results[run.id]),
+                 key=lambda x: x[0])
+    hist = [r["history"] for _, r in got]
+    return {"N": ens.N, "k": np.asarray(hist[0]["k"], dtype=np.float64),
+            "A": np.array([a for (a, _), _ in got]), "seed": np.array([s for (_, s), _ in got]),
+            "nbar": np.array([r["nbar"] for _, r in got]),
+            **{key: np.array([h[name] for h in hist], dtype=np.float64).T
+               for key, name in zip(PER_TAP, ("V", "l", "LS", "iterations", "unstable_fraction"))}}
+
+
+class StructureFactorLength(Callback):
+    """A run-loop callback: the structure-factor length L_S of every replica at every tap
+    (``analysis.structure_factor_length``); ``values`` is (taps, R)."""
+
+    def __init__(self):
+        self.rows: list[np.ndarray] = []
+
+    def handle(self, sim, record) -> None:
+        from taichi_heaplets.analysis import structure_factor_length
+        self.rows.append(np.atleast_1d(structure_factor_length(sim.heights())))
+
+    @property
+    def values(self) -> np.ndarray:
+        return np.asarray(self.rows, dtype=np.float64)
+
+
+class TapLog(Callback):
+    """A run-loop callback: a line every ``every`` taps with the time per tap, the time
+    left and the relaxation's mean iterations."""
+
+    def __init__(self, say, label: str, taps: int, every: int = 5):
+        self.say, self.label, self.taps, self.every = say, label, taps, every
+
+    def initialize(self, sim) -> None:
+        self.t0, self.k0 = time.perf_counter(), sim.k
+
+    def handle(self, sim, record) -> None:
+        if sim.k % self.every and sim.k != self.taps:
+            return
+        el = time.perf_counter() - self.t0
+        per = el / (sim.k - self.k0)
+        self.say(f"{self.label}: k = {sim.k}/{self.taps}, {el:.0f}s, {per:.2f}s/tap, about "
+                 f"{per * (self.taps - sim.k):.0f}s left; iterations {np.mean(record['iterations']):.0f}")
+
+
+def _task(spec: dict, *, say, label: str) -> list[dict]:
+    """One task of an ensemble's sweep (the arguments and results of ``sweep.run_task``):
+    its runs, which differ only in A and seed, as one batched Simulation from the random
+    initial state, through ``Simulation.run`` with the scene's guard; each run's history
+    gains "LS" (``StructureFactorLength``) and its result "nbar" (the flat layer's mean
+    thickness). An error is raised, not returned: the demo stops."""
     import taichi_heaplets as th
-    from taichi_heaplets.analysis import structure_factor_length
-    model_kw = dict(model_kw or {})
-    solver_kw = dict(solver_kw or {})
-    meta = _meta(N, As, seeds, taps, model_kw, solver_kw)
-    path = Path(path)
-    rows: dict[str, list] = {key: [] for key in ("V", "l", "LS", "iterations", "unstable", "seconds")}
-    snaps: dict[str, np.ndarray] = {}
-    models = [th.ModelParams(tapping_intensity=float(a), **model_kw) for a in As]
-    solver = th.SolverParams(**solver_kw)
-    sim = None
-    saved = None
-    lock = path.with_name(path.stem + ".lock")
-    other = _running(lock)
-    if other and path.is_file():
-        # another process is running this ensemble: take what it has saved, run nothing
-        have = saved_taps(path)
-        ctx.log(f"{path.name}: being run by process {other}; using the {min(have, taps)} taps saved so far")
-        taps = min(have, taps)
-    elif other:
-        raise SystemExit(f"{path} is being run by process {other} and holds no taps yet")
-    if path.is_file() and not ctx.fresh:
+    from taichi_heaplets.scene import loads_scene
+    scenes = [loads_scene(r["scene"], r["id"]) for r in spec["runs"]]
+    s0 = scenes[0]
+    th.init(arch=s0.arch, precision=s0.precision, threads=spec["threads"])
+    t0 = time.perf_counter()
+    sim = th.Simulation(s0.shape, [s.models[0] for s in scenes], s0.solver, seed=[s.seed for s in scenes])
+    say(f"{label}: {len(scenes)} replicas of {s0.shape[0]}x{s0.shape[1]}, {s0.taps} taps (start relaxed in "
+        f"{time.perf_counter() - t0:.1f}s)")
+    ls = StructureFactorLength()
+    history = sim.run(s0.taps, [ls, TapLog(say, label, s0.taps)], guard=th.Guard(enabled=s0.guard))
+    seconds = time.perf_counter() - t0
+    say(f"{label}: done in {seconds:.0f}s")
+    return [{"id": run["id"], "status": "ok", "seconds": seconds, "replicas": len(scenes),
+             "nbar": float(sim.mean_thickness[r]),
+             "history": {**{key: v[:, r].tolist() for key, v in history.items()}, "LS": ls.values[:, r].tolist()}}
+            for r, run in enumerate(spec["runs"])]
+
+
+def earlier_files(data: Path, ens: Ensemble) -> dict | None:
+    """The runs of ``ens`` from the ensemble files of the demos' earlier format, when they
+    hold every run (else None): DATA/<name>.npz and DATA/<name>_*.npz (such as
+    ensemble_80_extra.npz or finite_size_160_seeds3-4.npz), each one batch with its
+    settings in ``meta`` (N, A, seeds, model, solver), its saved taps in ``state_k``
+    and (taps, runs) arrays of the names in PER_TAP; cut to ``ens.taps``."""
+    paths = [data / f"{ens.name}.npz", *sorted(data.glob(f"{ens.name}_*.npz"))]
+    columns: dict[tuple[float, int], dict] = {}
+    for path in paths:
+        if not path.is_file() or path.name.endswith((".tmp.npz", ".previous.npz")):
+            continue
         with np.load(path, allow_pickle=False) as z:
-            old = json.loads(str(z["meta"]))
-            same = {**old, "taps": 0} == {**json.loads(meta), "taps": 0}
-            saved = {key: z[key] for key in z.files} if same else None
-        if saved is None:
-            # other settings under the same name: keep that file, never overwrite it
-            keep = path.with_name(f"{path.stem}.previous.npz")
-            path.replace(keep)
-            ctx.log(f"{path.name}: holds other settings; moved to {keep.name}")
-        if saved is not None:
-            k0 = int(saved["state_k"])
-            if k0 >= taps:
-                # the runs are deterministic: the first ``taps`` of a longer run are this run
-                for key in ("V", "l", "LS", "iterations", "unstable", "seconds", "k"):
-                    saved[key] = saved[key][:taps]
-                saved["truncated_from"] = np.array(k0)
-                ctx.log(f"{path.name}: loaded ({k0} taps saved, {taps} used, {len(As)} replicas)")
-                return saved
-            for key in rows:
-                rows[key] = list(saved[key][:k0])
-            snaps = {key: saved[key] for key in saved if key.startswith("field_k")}
-            sim = th.Simulation((N, N), models, solver, seed=list(seeds), initial=saved["state_heights"])
-            sim.set_heights(saved["state_heights"], mean_thickness=saved["nbar"])
-            sim.k = k0
-            ctx.log(f"{path.name}: continuing from k = {k0}")
-    if sim is None:
-        t = time.perf_counter()
-        sim = th.Simulation((N, N), models, solver, seed=list(seeds))
-        ctx.log(f"{path.name}: {len(As)} replicas of {N}x{N}, {taps} taps (start relaxed in "
-                f"{time.perf_counter() - t:.1f}s)")
-    nbar = sim.mean_thickness.copy()
-
-    def save(done: bool):
-        out = {key: np.asarray(v, dtype=np.float64) for key, v in rows.items()}
-        out.update(snaps)
-        out.update(meta=np.array(meta), done=np.array(int(done)), N=np.array(N), A=np.asarray(As, dtype=np.float64),
-                   seed=np.asarray(seeds, dtype=np.int64), nbar=nbar, k=np.arange(1, len(rows["V"]) + 1),
-                   state_k=np.array(sim.k), state_heights=sim.heights() if sim.batched else sim.heights()[None])
-        tmp = path.with_name(path.stem + ".tmp.npz")
-        np.savez_compressed(tmp, **out)
-        tmp.replace(path)
-        return out
-
-    snap_at = set(int(s) for s in snap_at)
-    lock.write_text(str(os.getpid()))
-    try:
-        return _advance(ctx, path, sim, taps, chunk, snap_at, rows, snaps, save, N)
-    finally:
-        lock.unlink(missing_ok=True)
-
-
-def being_run(path: Path) -> int | None:
-    """The pid of another live process that is running the ensemble ``path``, or None."""
-    path = Path(path)
-    return _running(path.with_name(path.stem + ".lock"))
-
-
-def _running(lock: Path) -> int | None:
-    """The pid in a lock file when that process is alive and not this one."""
-    try:
-        pid = int(lock.read_text().strip())
-    except (OSError, ValueError):
+            meta = json.loads(str(z["meta"]))
+            if meta["N"] != ens.N or meta["model"] != ens.model or meta["solver"] or int(z["state_k"]) < ens.taps:
+                continue
+            for r, run in enumerate(zip(meta["A"], meta["seeds"])):
+                columns.setdefault((float(run[0]), int(run[1])),
+                                   {"nbar": float(z["nbar"][r]), **{key: z[key][:ens.taps, r] for key in PER_TAP}})
+    runs = sorted(set((float(a), int(s)) for a, s in ens.runs))
+    if not runs or not all(run in columns for run in runs):
         return None
-    if pid == os.getpid():
-        return None
-    try:
-        os.kill(pid, 0)
-    except OSError:
-        return None
-    return pid
-
-
-def _advance(ctx, path, sim, taps, chunk, snap_at, rows, snaps, save, N):
-    from taichi_heaplets.analysis import structure_factor_length
-    t_start = time.perf_counter()
-    k_start = sim.k
-    while sim.k < taps:
-        n = min(chunk, taps - sim.k)
-        for _ in range(n):
-            t = time.perf_counter()
-            sim.step()
-            m = sim.measure()
-            h = sim.heights()
-            rows["V"].append(m["V"])
-            rows["l"].append(m["l"])
-            rows["LS"].append(structure_factor_length(h))
-            rows["iterations"].append(sim.last_iterations.copy())
-            rows["unstable"].append(sim._unstable.to_numpy() / (N * N))
-            rows["seconds"].append(time.perf_counter() - t)
-            if sim.k in snap_at:
-                snaps[f"field_k{sim.k}"] = h.astype(np.float32)
-        save(False)
-        el = time.perf_counter() - t_start
-        left = el / (sim.k - k_start) * (taps - sim.k)
-        ctx.log(f"{path.name}: k = {sim.k}/{taps}, {el:.0f}s, {el / (sim.k - k_start):.2f}s/tap, about "
-                f"{left:.0f}s left; iterations {np.mean(rows['iterations'][-1]):.0f}")
-    ctx.log(f"{path.name}: done in {time.perf_counter() - t_start:.0f}s")
-    return save(True)
+    return {"N": ens.N, "k": np.arange(1, ens.taps + 1, dtype=np.float64), "A": np.array([a for a, _ in runs]),
+            "seed": np.array([s for _, s in runs]), "nbar": np.array([columns[r]["nbar"] for r in runs]),
+            **{key: np.stack([columns[r][key] for r in runs], axis=1).astype(np.float64) for key in PER_TAP}}
 
 
 # ---------------------------------------------------------------- analysis
@@ -277,80 +327,25 @@ FIG4_A = (2.0, 4.0, 6.0, 8.0, 10.0, 12.0, 13.0, 14.0, 14.4, 14.8, 15.2, 15.6, 16
 FIG4_FILL_A = (3.0, 5.0, 7.0, 9.0, 11.0)      # the full ensemble's steps of 1 below A = 12
 
 
-def ensemble_spec(quick: bool, full: bool = False, part: str = "all") -> dict:
-    """The 80 x 80 ensemble shared by Figs. 3 and 4: every A of FIG4_A, with 10 seeds for
-    the A of Fig. 3 and 3 for the rest, all in one batched Simulation. ``full`` (the
-    paper's ensemble): 10 seeds for every A, and the A of FIG4_FILL_A too, so that the
-    steps in A are at most 1. It is run in parts, each its own batch: "base" (the
-    ensemble without ``full``), "extra" (seeds 4-10 of the A with 3 in "base") and
-    "fill" (FIG4_FILL_A, 10 seeds); ``part="all"`` is their union."""
+SHARED_PARTS = ("base", "extra", "fill")
+
+
+def shared_ensemble(quick: bool, parts: Sequence[str] = ("base",)) -> Ensemble:
+    """The 80 x 80 ensemble shared by Figs. 3 and 4 ("ensemble_80", 60 taps), made of
+    parts: "base" (every A of FIG4_A, with 10 seeds for the A of Fig. 3 and 3 for the
+    rest), "extra" (seeds 4-10 of the A with 3 in "base") and "fill" (FIG4_FILL_A, 10
+    seeds); all of SHARED_PARTS is the paper's ensemble (10 seeds for every A, steps in A
+    of at most 1). Every part runs in the one sweep folder, so a larger ensemble runs
+    only the runs it adds. ``quick``: 16 x 16, 12 taps, a small "base" and no other part."""
     if quick:
         N, taps = 16, 12
-        base = [(a, s) for a in (5.0, 8.0, 12.0) for s in (1, 2)]
-        extra, fill = [], []
+        runs = {"base": [(a, s) for a in (5.0, 8.0, 12.0) for s in (1, 2)], "extra": [], "fill": []}
     else:
         N, taps = 80, 60
-        base = [(a, s) for a in FIG4_A for s in range(1, 11 if a in FIG3_A else 4)]
-        extra = [(a, s) for a in FIG4_A if a not in FIG3_A for s in range(4, 11)]
-        fill = [(a, s) for a in FIG4_FILL_A for s in range(1, 11)]
-    parts = {"base": base, "extra": extra if full else [], "fill": fill if full else []}
-    runs = sorted(base + parts["extra"] + parts["fill"]) if part == "all" else parts[part]
-    return dict(N=N, As=[a for a, _ in runs], seeds=[s for _, s in runs], taps=taps)
-
-
-PER_REPLICA = ("V", "l", "LS", "iterations", "unstable")
-
-
-def merge_ensembles(a: dict, b: dict) -> dict:
-    """Two ensembles of the same N and taps as one: each replica of a batched
-    Simulation runs as it would alone (bit for bit), so a + b is the ensemble run in
-    one batch."""
-    if int(a["N"]) != int(b["N"]) or not np.array_equal(a["k"], b["k"]):
-        raise ValueError("ensembles of different lattices or lengths cannot be merged")
-    out = dict(a)
-    for key in PER_REPLICA:
-        out[key] = np.concatenate([a[key], b[key]], axis=1)
-    for key in ("A", "seed", "nbar"):
-        out[key] = np.concatenate([a[key], b[key]])
-    for key in [k for k in a if k.startswith("field_k") and k in b] + ["state_heights"]:
-        out[key] = np.concatenate([a[key], b[key]], axis=0)
-    out["seconds"] = np.asarray(a["seconds"]) + np.asarray(b["seconds"])
-    return out
-
-
-def ensemble(ctx: Context, full: bool = False, saved_only: bool = False) -> dict:
-    """The shared ensemble (run, continued or loaded). ``saved_only``: never run it,
-    use the taps saved so far (another process may be running it). ``full`` runs the
-    runs it adds as two more ensembles (``ensemble_80_extra.npz``, ``ensemble_80_fill.npz``)
-    and merges the three."""
-    parts = [("base", "ensemble_80.npz")]
-    if full and not ctx.quick:
-        parts += [("extra", "ensemble_80_extra.npz"), ("fill", "ensemble_80_fill.npz")]
-    data = None
-    for part, name in parts:
-        spec = ensemble_spec(ctx.quick, full, part)
-        taps = spec["taps"]
-        if saved_only:
-            have = saved_taps(ctx.data / name)
-            if have == 0:
-                raise SystemExit(f"{ctx.data / name} holds no taps yet; run demos/fig4.py first")
-            taps = min(taps, have)
-        got = run_ensemble(ctx, ctx.data / name, spec["N"], spec["As"], spec["seeds"], taps,
-                           snap_at=(10, 30, spec["taps"]) if not ctx.quick else ())
-        data = got if data is None else merge_ensembles(data, got)
-    return data
-
-
-def saved_taps(path: Path) -> int:
-    """Taps saved in an ensemble file (0 when there is none)."""
-    path = Path(path)
-    if not path.is_file():
-        return 0
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            return int(z["state_k"])
-    except Exception:
-        return 0
+        runs = {"base": [(a, s) for a in FIG4_A for s in range(1, 11 if a in FIG3_A else 4)],
+                "extra": [(a, s) for a in FIG4_A if a not in FIG3_A for s in range(4, 11)],
+                "fill": [(a, s) for a in FIG4_FILL_A for s in range(1, 11)]}
+    return Ensemble("ensemble_80", N, taps, tuple(sorted(r for part in parts for r in runs[part])))
 
 
 def read_sweep(folder: Path) -> tuple[dict[str, dict], list[dict], str]:

@@ -9,8 +9,9 @@ paper: 0.360 measured, 2 log10(120/80) = 0.352 expected).
     python demos/fig3.py --from-sweep sweeps/fig3    # the curves of a finished
                                       # `heaplets sweep assets/sweeps/fig3.toml -o sweeps/fig3`
 
-The 80 x 80 curves are those of the ensemble of Fig. 4 (``common.ensemble``: all A
-and seeds in one batched Simulation, saved in OUT/data/ensemble_80.npz and reused).
+The 80 x 80 curves are those of the ensemble of Fig. 4 (``common.shared_ensemble``: all
+A and seeds as one sweep in one batched Simulation, kept in OUT/data/ensemble_80/ and
+reused; the 120 x 120 runs in OUT/data/fig3_120/).
 The saturation level of a curve is the mean of its ensemble mean <V> over the last
 ``--late`` taps; the curve is called saturated when ``analysis.find_crossovers``
 says so (the late slope is below a quarter of z). Writes OUT/fig3.png,
@@ -37,8 +38,8 @@ def curves(ctx, args) -> tuple[list[dict], dict]:
     N2 = 24 if ctx.quick else 120
     taps2 = 12 if ctx.quick else args.taps2
     A2 = 12.0 if ctx.quick else 17.6
-    big = common.run_ensemble(ctx, ctx.data / f"fig3_{N2}.npz", N2, [A2] * 5, [101 + i for i in range(5)], taps2)
-    data = common.ensemble(ctx, saved_only=args.saved_only)
+    big = common.ensemble(ctx, common.Ensemble(f"fig3_{N2}", N2, taps2, tuple((A2, 101 + i) for i in range(5))))
+    data = common.ensemble(ctx, common.shared_ensemble(ctx.quick), saved_only=args.saved_only)
     out = []
     for d, label_N in ((data, int(data["N"])), (big, N2)):
         k = np.asarray(d["k"], dtype=float)
@@ -100,7 +101,7 @@ def main(argv: list[str] | None = None) -> int:
     p = common.parser(__doc__)
     p.add_argument("--taps2", type=int, default=100, help="taps of the 120 x 120 runs (100)")
     p.add_argument("--saved-only", action="store_true",
-                   help="use the 80 x 80 ensemble as far as it is saved; never run it")
+                   help="use the runs of the 80 x 80 ensemble that are saved; never run it")
     p.add_argument("--late", type=int, default=10, help="taps at the end that give the saturation level (10)")
     p.add_argument("--from-sweep", type=Path, metavar="DIR",
                    help="a finished sweep folder of assets/sweeps/fig3.toml: its curves instead of runs here")

@@ -7,8 +7,8 @@ intensity A, with error bars from the spread over runs, and where no pattern for
     python demos/fig4.py --from-sweep sweeps/fig4    # the figure and table of a finished
                                     # `heaplets sweep assets/sweeps/fig4.toml -o sweeps/fig4`
 
-All A and seeds run as one batched Simulation (``demos/common.py: ensemble``; the
-same ensemble gives Fig. 3). z is ``analysis.fit_ensemble`` (the 20-80 % rise window,
+All A and seeds run as one sweep in one batched Simulation (``common.shared_ensemble``,
+kept in OUT/data/ensemble_80/; the same ensemble gives Fig. 3). z is ``analysis.fit_ensemble`` (the 20-80 % rise window,
 jackknife over runs); a run forms no pattern when V at its end is below twice the
 flat layer's nbar^3 (``analysis.detect_pattern``). The exponent of the
 structure-factor length L_S is fitted the same way to L_S^3, so it compares with z.
@@ -121,7 +121,8 @@ def main(argv: list[str] | None = None) -> int:
             ctx.log(f"A = {r[0]:5.2f}: z = {r[2]:.3f} +- {r[3]:.3f} ({r[5]}), pattern in {r[8]:.0%} of {r[1]} runs")
         print(f"wrote {ctx.out / f'fig4_{T}.png'} and {ctx.data / f'fig4_z_{T}.csv'}")
         return 0
-    data = common.ensemble(ctx, full=args.full and not args.quick)
+    parts = common.SHARED_PARTS if args.full and not args.quick else ("base",)
+    data = common.ensemble(ctx, common.shared_ensemble(ctx.quick, parts))
     rows = analyse(data)
     common.write_csv(ctx.data / "fig4_z.csv", COLUMNS, rows)
     N, T = int(data["N"]), len(data["k"])

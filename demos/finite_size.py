@@ -6,21 +6,20 @@ the structure-factor length depend on the lattice.
         --curve-sizes 160 320 640                     # the runs in docs/RESULTS.md
     python demos/finite_size.py --quick               # N = 12, 16, 12 taps (seconds)
 
-A_c: for each N, a grid of A (one batched Simulation per N) with several seeds; a
+A_c: for each N, a grid of A with several seeds (the sweep OUT/data/finite_size_N/, in
+one batched Simulation; asking for more seeds than it holds runs only the added ones); a
 run forms no pattern when V at its last tap is below twice the flat layer's nbar^3
 (``analysis.detect_pattern``), so A_c is "no pattern within --taps taps". Each
 seed's A_c is the midpoint between the largest A of the grid that formed a pattern
 and the next one; the error bar is the standard error over seeds (with the grid's
 step). The N = 80 runs are the first --taps taps of the shared ensemble of Figs. 3
-and 4 (OUT/data/ensemble_80.npz, with the seeds of ensemble_80_extra.npz when that
-holds them too); an ensemble file that is not there is run here (ensemble_80_extra.npz
-when more than 3 seeds are asked for N = 80), one that another process is running is
-used as far as it is saved. The hop-range
+and 4 (OUT/data/ensemble_80/, with the seeds 4-10 of its "extra" part when those are
+saved or more than 3 seeds are asked for N = 80), run here when it is not saved. The hop-range
 argument (a flat layer of thickness nbar has dv = A and hops up to xi A^2; the
 threshold is where that reaches about 0.85 N) predicts A_c = sqrt(0.85 N / xi).
 
-V(k) against L: the same A (--same-A, 14.4) on each lattice of --curve-sizes.
-Lengths: l = sum n^2 / sum n beside the structure-factor length L_S (``analysis.
+V(k) against L: the same A (--same-A, 14.4) on each lattice of --curve-sizes
+(OUT/data/same_A_<A>_<N>/). Lengths: l = sum n^2 / sum n beside the structure-factor length L_S (``analysis.
 structure_factor_length``) through the 80 x 80 ensemble.
 
 Writes OUT/finite_size.png and OUT/data/finite_size_Ac.csv, finite_size_runs.csv,
@@ -28,9 +27,9 @@ finite_size_curves.csv.
 """
 from __future__ import annotations
 
-import json
 import math
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -64,50 +63,23 @@ def grid(N: int) -> list[float]:
     return [round(float(x), 1) for x in np.linspace(min(18.0, 0.75 * c), 1.2 * c, 5)]
 
 
-def _runs(As, seeds) -> tuple[list[float], list[int]]:
-    return [a for a in As for _ in seeds], [s for _ in As for s in seeds]
-
-
 def threshold_runs(ctx, N: int, As: list[float], nseeds: int, taps: int) -> dict:
-    """Seeds 1 ... nseeds at every A of the grid, one batch per file: when
-    finite_size_N.npz holds seeds 1 ... s of the same grid and taps (s < nseeds), it is
-    kept and seeds s+1 ... nseeds run as finite_size_N_seeds<s+1>-<nseeds>.npz, then
-    merged (a replica runs in a batch as it would alone)."""
-    path = ctx.data / f"finite_size_{N}.npz"
-    saved = nseeds
-    if path.is_file() and not ctx.fresh:
-        with np.load(path, allow_pickle=False) as z:
-            meta = json.loads(str(z["meta"]))
-        s0 = len(set(meta["seeds"]))
-        if s0 < nseeds and meta["taps"] == taps and (meta["A"], meta["seeds"]) == _runs(As, range(1, s0 + 1)):
-            saved = s0
-    data = common.run_ensemble(ctx, path, N, *_runs(As, range(1, saved + 1)), taps)
-    if saved < nseeds:
-        more = common.run_ensemble(ctx, ctx.data / f"finite_size_{N}_seeds{saved + 1}-{nseeds}.npz", N,
-                                   *_runs(As, range(saved + 1, nseeds + 1)), taps)
-        data = common.merge_ensembles(data, more)
-    return data
+    """Seeds 1 ... nseeds at every A of the grid, as the ensemble finite_size_N: when its
+    sweep folder holds seeds 1 ... s of the same grid and taps (s < nseeds), those are
+    kept and only seeds s+1 ... nseeds are run (a replica runs in a batch as it would alone)."""
+    return common.ensemble(ctx, common.Ensemble(f"finite_size_{N}", N, taps,
+                                                tuple((a, s) for a in As for s in range(1, nseeds + 1))))
 
 
 def thresholds(ctx, sizes, taps, nseeds) -> tuple[list[list], list[list]]:
     rows, runs = [], []
-    spec = common.ensemble_spec(ctx.quick)
-    ens_path = ctx.data / "ensemble_80.npz"
     for N in sizes:
-        if N == spec["N"] and not ctx.quick:
-            # the shared ensemble's first ``taps`` taps: run (or continued) here when it is not saved,
-            # unless another process is running it and has not saved them yet
-            if common.saved_taps(ens_path) < taps and common.being_run(ens_path):
-                ctx.log(f"N = {N}: the shared ensemble is being run by process {common.being_run(ens_path)} "
-                        f"and does not hold {taps} taps yet; left out")
-                continue
-            data = common.run_ensemble(ctx, ens_path, spec["N"], spec["As"], spec["seeds"], taps)
-            extra_path = ctx.data / "ensemble_80_extra.npz"
-            # seeds 4-10 of the full ensemble: used when saved, run when more than 3 seeds are asked
-            if common.saved_taps(extra_path) >= taps or (nseeds[N] > 3 and not common.being_run(extra_path)):
-                extra = common.ensemble_spec(ctx.quick, True, "extra")
-                data = common.merge_ensembles(data, common.run_ensemble(
-                    ctx, extra_path, extra["N"], extra["As"], extra["seeds"], taps))
+        if N == common.shared_ensemble(ctx.quick).N and not ctx.quick:
+            # the shared ensemble's first ``taps`` taps (run here when it is not saved), with
+            # seeds 4-10 of its "extra" part when those are saved or more than 3 seeds are asked
+            extra = nseeds[N] > 3 or common.saved(ctx, common.shared_ensemble(ctx.quick, ("extra",)))
+            shared = common.shared_ensemble(ctx.quick, ("base", "extra") if extra else ("base",))
+            data = common.first_taps(common.ensemble(ctx, replace(shared, taps=max(shared.taps, taps))), taps)
             keep = np.flatnonzero(np.asarray(data["A"]) >= 16.0)
         else:
             data = threshold_runs(ctx, N, grid(N), nseeds[N], taps)
@@ -129,8 +101,8 @@ def main(argv: list[str] | None = None) -> int:
     p = common.parser(__doc__)
     p.add_argument("--sizes", type=int, nargs="+", default=[40, 80, 160])
     p.add_argument("--seeds", type=int, nargs="+", default=None,
-                   help="seeds per A for the threshold: one number, or one per size (2); more seeds than a "
-                        "saved run holds are run apart and merged with it")
+                   help="seeds per A for the threshold: one number, or one per size (2); of more seeds than "
+                        "are saved only the added ones run")
     p.add_argument("--taps", type=int, default=40, help="taps of the threshold runs (40)")
     p.add_argument("--same-A", type=float, default=14.4)
     p.add_argument("--curve-sizes", type=int, nargs="*", default=[160])
@@ -157,25 +129,15 @@ def main(argv: list[str] | None = None) -> int:
 
     # V(k) at one A against the lattice size
     curves = []
-    spec = common.ensemble_spec(ctx.quick)
-    ens_path = ctx.data / "ensemble_80.npz"
-    ens = None
-    saved = common.saved_taps(ens_path)
-    if saved >= 12 or not common.being_run(ens_path):
-        # as far as it is saved (12 taps at least), else run to its full length here
-        ens = common.run_ensemble(ctx, ens_path, spec["N"], spec["As"], spec["seeds"],
-                                  min(saved, spec["taps"]) if saved >= 12 else spec["taps"])
-    else:
-        ctx.log(f"{ens_path.name} is being run by process {common.being_run(ens_path)} and holds {saved} taps; "
-                f"its curves are left out")
+    shared = common.shared_ensemble(ctx.quick)
+    ens = common.ensemble(ctx, shared)
     sameA = 8.0 if ctx.quick else args.same_A
-    if ens is not None:
-        idx = np.flatnonzero(np.asarray(ens["A"]) == sameA)
-        if idx.size:
-            curves.append((spec["N"], ens["k"], ens["V"][:, idx], ens["l"][:, idx], ens["LS"][:, idx]))
+    idx = np.flatnonzero(np.asarray(ens["A"]) == sameA)
+    if idx.size:
+        curves.append((shared.N, ens["k"], ens["V"][:, idx], ens["l"][:, idx], ens["LS"][:, idx]))
     for N in ([20] if ctx.quick else args.curve_sizes):
-        d = common.run_ensemble(ctx, ctx.data / f"same_A_{sameA:g}_{N}.npz", N, [sameA] * args.curve_seeds,
-                                [201 + i for i in range(args.curve_seeds)], 12 if ctx.quick else args.curve_taps)
+        d = common.ensemble(ctx, common.Ensemble(f"same_A_{sameA:g}_{N}", N, 12 if ctx.quick else args.curve_taps,
+                                                 tuple((sameA, 201 + i) for i in range(args.curve_seeds))))
         curves.append((N, d["k"], d["V"], d["l"], d["LS"]))
     crow = []
     for N, k, V, l, LS in curves:
@@ -222,21 +184,20 @@ def main(argv: list[str] | None = None) -> int:
     ax.set_title(f"V(k) at A = {sameA:g} on several lattices", fontsize=10)
     ax.legend(fontsize=8)
     ax = axes[2]
-    if ens is not None:
-        for j, a in enumerate((5.0, 8.0, 12.0) if ctx.quick else (12.0, 14.4, 16.0, 17.6)):
-            idx = np.flatnonzero(np.asarray(ens["A"]) == a)
-            if not idx.size:
-                continue
-            c = f"C{j}"
-            ax.plot(ens["k"], ens["l"][:, idx].mean(axis=1), color=c, label=f"A = {a:g}: l")
-            ax.plot(ens["k"], np.nanmean(ens["LS"][:, idx], axis=1) / 10, "--", color=c, label=f"A = {a:g}: L_S / 10")
-        ax.set_xscale("log")
-        ax.set_yscale("log")
-        if ax.lines:
-            ax.legend(fontsize=7, ncol=2)
+    for j, a in enumerate((5.0, 8.0, 12.0) if ctx.quick else (12.0, 14.4, 16.0, 17.6)):
+        idx = np.flatnonzero(np.asarray(ens["A"]) == a)
+        if not idx.size:
+            continue
+        c = f"C{j}"
+        ax.plot(ens["k"], ens["l"][:, idx].mean(axis=1), color=c, label=f"A = {a:g}: l")
+        ax.plot(ens["k"], np.nanmean(ens["LS"][:, idx], axis=1) / 10, "--", color=c, label=f"A = {a:g}: L_S / 10")
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    if ax.lines:
+        ax.legend(fontsize=7, ncol=2)
     ax.set_xlabel("taps k")
     ax.set_ylabel("length")
-    ax.set_title(f"l and the structure-factor length L_S ({spec['N']}x{spec['N']})", fontsize=10)
+    ax.set_title(f"l and the structure-factor length L_S ({shared.N}x{shared.N})", fontsize=10)
     fig.tight_layout()
     fig.savefig(ctx.out / "finite_size.png", dpi=110)
     plt.close(fig)

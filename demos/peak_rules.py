@@ -7,10 +7,10 @@
     python demos/peak_rules.py --quick          # 16 x 16, 12 taps (seconds)
 
 The "nearest" runs are the first taps of the shared 80 x 80 ensemble (same A, same
-seeds: ``common.ensemble``, the full one when it is saved) when it holds them, so
-they are not run twice. Each other
-rule is one batched Simulation (the rule is a model parameter; replicas of one
-Simulation differ only in A). Writes OUT/peak_rules.png and OUT/data/peak_rules.csv.
+seeds: ``common.shared_ensemble``, the full one when it is saved) when it holds them,
+so they are not run twice. Each other rule is one sweep in one batched Simulation
+(OUT/data/peak_rule_<rule>_<N>/; the rule is a model parameter, and replicas of one
+Simulation differ only in A and seed). Writes OUT/peak_rules.png and OUT/data/peak_rules.csv.
 """
 from __future__ import annotations
 
@@ -37,27 +37,21 @@ def main(argv: list[str] | None = None) -> int:
     taps = 12 if ctx.quick else args.taps
     As = [5.0, 8.0] if ctx.quick else args.intensities
     seeds = list(range(1, 1 + (2 if ctx.quick else args.seeds)))
-    # the full ensemble (10 seeds of every A) when all its parts are saved, else the base one
-    full = not ctx.quick and all(common.saved_taps(ctx.data / name) >= common.ensemble_spec(False)["taps"]
-                                 for name in ("ensemble_80.npz", "ensemble_80_extra.npz", "ensemble_80_fill.npz"))
-    spec = common.ensemble_spec(ctx.quick, full)
-    ens_path = ctx.data / "ensemble_80.npz"
+    # the full ensemble (10 seeds of every A) when all its runs are saved, else the base one
+    full = common.shared_ensemble(False, common.SHARED_PARTS)
+    shared = full if not ctx.quick and common.saved(ctx, full) else common.shared_ensemble(ctx.quick)
     curves = {}
     for rule in RULES:
-        data = None
-        if rule == "nearest" and common.saved_taps(ens_path) >= taps and taps <= spec["taps"] and \
-                all(sum(1 for a, s in zip(spec["As"], spec["seeds"]) if a == A and s in seeds) == len(seeds)
-                    for A in As) and spec["N"] == N:
-            ens = common.ensemble(ctx, full=full, saved_only=True)
-            ens = {**ens, **{key: ens[key][:taps] for key in ("V", "LS", "k")}}
+        if rule == "nearest" and shared.N == N and taps <= shared.taps and \
+                all((A, s) in shared.runs for A in As for s in seeds) and common.saved(ctx, shared):
+            ens = common.first_taps(common.ensemble(ctx, shared), taps)
             pick = [i for i, (a, s) in enumerate(zip(ens["A"], ens["seed"])) if a in As and s in seeds]
             data = {key: (ens[key][:, pick] if np.ndim(ens[key]) == 2 else ens[key]) for key in ("V", "LS", "k")}
             data.update(A=ens["A"][pick], nbar=ens["nbar"][pick])
-        if data is None:
-            A_list = [a for a in As for _ in seeds]
-            S_list = [s for _ in As for s in seeds]
-            data = common.run_ensemble(ctx, ctx.data / f"peak_rule_{rule}_{N}.npz", N, A_list, S_list, taps,
-                                       model_kw={"peak_rule": rule})
+        else:
+            data = common.ensemble(ctx, common.Ensemble(f"peak_rule_{rule}_{N}", N, taps,
+                                                        tuple((a, s) for a in As for s in seeds),
+                                                        {"peak_rule": rule}))
         curves[rule] = data
     rows = []
     plt = common.pyplot()

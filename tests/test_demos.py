@@ -3,7 +3,10 @@ from __future__ import annotations
 
 import csv
 import importlib.util
+import json
 import math
+import sys
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -17,6 +20,7 @@ def load(name: str):
     path = DEMOS / f"{name}.py"
     spec = importlib.util.spec_from_file_location(f"demo_{name}", path)
     module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module         # where dataclasses look up a module's names
     spec.loader.exec_module(module)
     return module
 
@@ -63,10 +67,12 @@ def test_fig4_quick(out):
     assert all(0.0 <= float(r["pattern_fraction"]) <= 1.0 for r in rs)
     assert all(r["status"] in ("ok", "no_takeoff", "window_too_short") for r in rs)
     assert finite(rs, "V_end") and all(int(r["runs"]) == 2 for r in rs)
-    # the ensemble file holds one curve per replica and tap, all finite and positive
-    with np.load(out / "data" / "ensemble_80.npz") as z:
-        assert z["V"].shape == (12, 6) and np.isfinite(z["V"]).all() and (z["V"] > 0).all()
-        assert np.allclose(z["nbar"], z["nbar"][0], rtol=0.2)
+    # the ensemble's sweep folder holds one curve per replica and tap, all finite and positive
+    runs, _, _ = load("common").read_sweep(out / "data" / "ensemble_80")
+    V = np.stack([r["V"] for r in runs.values()], axis=1)
+    nbar = np.array([r["nbar"] for r in runs.values()])
+    assert V.shape == (12, 6) and np.isfinite(V).all() and (V > 0).all()
+    assert np.allclose(nbar, nbar[0], rtol=0.2)
 
 
 def test_fig4_reuses_a_saved_ensemble(out, capsys):
@@ -145,12 +151,14 @@ def test_finite_size_quick(out):
 def test_finite_size_adds_seeds_to_a_saved_run(tmp_path):
     assert quick("finite_size", tmp_path, "--seeds", "1") == 0
     # a fresh folder holds no shared ensemble: finite_size runs it, and its V(k) curve is drawn
-    assert common_saved_taps(tmp_path / "data" / "ensemble_80.npz") == 12
+    assert saved_taps(tmp_path / "data" / "ensemble_80") == 12
     assert {int(r["N"]) for r in rows(tmp_path / "data" / "finite_size_curves.csv")} == {16, 20}
-    before = (tmp_path / "data" / "finite_size_12.npz").stat().st_mtime_ns
+    saved = tmp_path / "data" / "finite_size_12" / "runs"
+    before = {p.name: p.stat().st_mtime_ns for p in saved.glob("*.json")}
     assert quick("finite_size", tmp_path, "--seeds", "2") == 0
-    assert (tmp_path / "data" / "finite_size_12.npz").stat().st_mtime_ns == before      # kept, not rerun
-    assert (tmp_path / "data" / "finite_size_12_seeds2-2.npz").is_file()
+    after = {p.name: p.stat().st_mtime_ns for p in saved.glob("*.json")}
+    assert {name: after[name] for name in before} == before      # kept, not rerun
+    assert {json.loads((saved / name).read_text())["seed"] for name in set(after) - set(before)} == {2}
     runs = rows(tmp_path / "data" / "finite_size_runs.csv")
     assert {(r["N"], r["seed"]) for r in runs} == {(n, s) for n in ("12", "16") for s in ("1", "2")}
     ac = rows(tmp_path / "data" / "finite_size_Ac.csv")
@@ -162,8 +170,12 @@ def test_finite_size_adds_seeds_to_a_saved_run(tmp_path):
     assert sorted(rows(one / "data" / "finite_size_runs.csv"), key=key) == sorted(runs, key=key)
 
 
-def common_saved_taps(path: Path) -> int:
-    return load("common").saved_taps(path)
+def saved_taps(folder: Path) -> int:
+    """The taps of the runs saved in an ensemble's sweep folder (0 when it holds none)."""
+    if not (folder / "results.csv").is_file():
+        return 0
+    runs, _, _ = load("common").read_sweep(folder)
+    return min((len(r["k"]) for r in runs.values()), default=0)
 
 
 def test_performance_quick(tmp_path):
@@ -180,32 +192,74 @@ def test_performance_quick(tmp_path):
     assert (tmp_path / "perf_iterations_vs_k.png").stat().st_size > 1000
 
 
-def test_merged_ensembles_are_the_ensemble_run_in_one_batch(tmp_path):
-    """The full Fig. 4 ensemble is the saved one plus the seeds it adds, run apart and
-    merged: that must be what one batch of all of them gives."""
+def context(tmp_path: Path, *extra: str):
     common = load("common")
-    ctx = common.Context(common.parser("x").parse_args(["--threads", "1", "--out", str(tmp_path)]))
-    As, seeds = [5.0, 8.0, 12.0, 8.0], [1, 1, 2, 3]
-    one = common.run_ensemble(ctx, tmp_path / "one.npz", 12, As, seeds, 6, snap_at=(3, 6))
-    a = common.run_ensemble(ctx, tmp_path / "a.npz", 12, As[:2], seeds[:2], 6, snap_at=(3, 6))
-    b = common.run_ensemble(ctx, tmp_path / "b.npz", 12, As[2:], seeds[2:], 6, snap_at=(3, 6))
-    merged = common.merge_ensembles(a, b)
-    for key in (*common.PER_REPLICA, "A", "seed", "nbar", "field_k3", "field_k6", "state_heights"):
+    return common, common.Context(common.parser("x").parse_args(["--threads", "1", "--out", str(tmp_path), *extra]))
+
+
+def test_an_ensemble_run_in_parts_is_the_ensemble_run_in_one_batch(tmp_path, capsys):
+    """The full Fig. 4 ensemble is the saved one plus the seeds it adds: a sweep folder
+    that holds some of an ensemble's runs runs only the others, as a batch of their own;
+    that must be what one batch of all of them gives. An ensemble of another length is
+    run anew, never made of saved runs."""
+    common, ctx = context(tmp_path)
+    runs = ((5.0, 1), (8.0, 1), (12.0, 2), (8.0, 3))
+    one = common.ensemble(ctx, common.Ensemble("one", 12, 6, runs))
+    common.ensemble(ctx, common.Ensemble("parts", 12, 6, runs[:2]))
+    capsys.readouterr()
+    merged = common.ensemble(ctx, common.Ensemble("parts", 12, 6, runs))
+    assert "parts: 2 runs computed, 2 were saved" in capsys.readouterr().err
+    for key in (*common.PER_TAP, "k", "A", "seed", "nbar"):
         np.testing.assert_array_equal(merged[key], one[key], err_msg=key)
-    with pytest.raises(ValueError, match="cannot be merged"):
-        common.merge_ensembles(a, common.run_ensemble(ctx, tmp_path / "c.npz", 12, As[2:], seeds[2:], 4))
+    short = common.ensemble(ctx, common.Ensemble("parts", 12, 4, runs[2:]))
+    assert "parts: 2 runs computed, 0 were saved" in capsys.readouterr().err
+    first = common.first_taps(one, 4)
+    for key in common.PER_TAP:        # (8, 3) and (12, 2): the last two runs of one, in order of (A, seed)
+        np.testing.assert_array_equal(short[key], first[key][:, 2:], err_msg=key)
+
+
+def test_ensembles_saved_in_the_earlier_format_are_read(tmp_path):
+    """Ensemble files of the demos' earlier format (one .npz per batch, with its settings
+    in meta; added seeds in a second file) that hold every run are read instead of
+    running it; other settings or fewer taps are not, and --fresh runs it."""
+    common, ctx = context(tmp_path)
+    rng = np.random.default_rng(3)
+    old = {key: rng.uniform(1.0, 2.0, (6, 2)) for key in common.PER_TAP}
+    for name, r in (("same_A_8_12.npz", 0), ("same_A_8_12_seeds2-2.npz", 1)):
+        meta = {"N": 12, "A": [8.0], "seeds": [201 + r], "taps": 6, "model": {}, "solver": {}}
+        np.savez(tmp_path / "data" / name, meta=np.array(json.dumps(meta, sort_keys=True)), state_k=np.array(6),
+                 nbar=np.array([2.5 + r]), k=np.arange(1, 7), **{key: v[:, [r]] for key, v in old.items()})
+    ens = common.Ensemble("same_A_8_12", 12, 4, ((8.0, 201), (8.0, 202)))
+    data = common.ensemble(ctx, ens)
+    for key in common.PER_TAP:
+        np.testing.assert_array_equal(data[key], old[key][:4], err_msg=key)
+    assert data["seed"].tolist() == [201, 202] and data["nbar"].tolist() == [2.5, 3.5]
+    assert data["k"].tolist() == [1, 2, 3, 4] and not (tmp_path / "data" / "same_A_8_12").exists()
+    assert common.earlier_files(tmp_path / "data", replace(ens, taps=8)) is None
+    assert common.earlier_files(tmp_path / "data", replace(ens, model={"peak_rule": "window"})) is None
+    assert common.earlier_files(tmp_path / "data", replace(ens, runs=((8.0, 201), (8.0, 203)))) is None
+    common, ctx = context(tmp_path, "--fresh")
+    ran = common.ensemble(ctx, ens)
+    assert (tmp_path / "data" / "same_A_8_12" / "results.csv").is_file() and (ran["V"] != data["V"]).all()
 
 
 def test_the_full_ensemble_is_the_saved_one_and_what_full_adds():
+    from taichi_heaplets.sweep import loads_sweep
     common = load("common")
-    every = list(zip(*(common.ensemble_spec(False, True)[k] for k in ("As", "seeds"))))
-    parts = {p: common.ensemble_spec(False, True, p) for p in ("base", "extra", "fill")}
-    assert parts["base"] == common.ensemble_spec(False, False)
-    union = [(a, s) for d in parts.values() for a, s in zip(d["As"], d["seeds"])]
+    full = common.shared_ensemble(False, common.SHARED_PARTS)
+    every = list(full.runs)
+    parts = {p: common.shared_ensemble(False, (p,)) for p in common.SHARED_PARTS}
+    assert parts["base"] == common.shared_ensemble(False)
+    union = [r for d in parts.values() for r in d.runs]
     assert sorted(union) == sorted(every) and len(set(every)) == len(every)
     A = sorted(set(a for a, _ in every))
     assert all(every.count((a, s)) == 1 for a in A for s in range(1, 11)) and len(every) == 10 * len(A)
     assert A[0] == 2.0 and A[-1] == 20.0 and max(np.diff(A)) <= 1.0
+    # one sweep folder: the saved ensemble's runs are runs of the full one, which runs only the rest
+    ids = {p: {r.id for r in loads_sweep(e.sweep_text()).runs} for p, e in parts.items()}
+    assert ids["base"] | ids["extra"] | ids["fill"] == {r.id for r in loads_sweep(full.sweep_text()).runs}
+    assert len(ids["base"]) + len(ids["extra"]) + len(ids["fill"]) == len(every)
+    assert {e.name for e in parts.values()} == {full.name}
 
 
 def test_finite_size_runs_the_shared_ensemble_when_it_is_not_saved(tmp_path, monkeypatch):
@@ -214,11 +268,11 @@ def test_finite_size_runs_the_shared_ensemble_when_it_is_not_saved(tmp_path, mon
     (the thresholds' taps, then on to its full length for the curves) instead of
     leaving that lattice out."""
     fs = load("finite_size")
-    small = {"N": 12, "As": [8.0, 16.8], "seeds": [1, 1], "taps": 12}
-    monkeypatch.setattr(fs.common, "ensemble_spec", lambda quick, full=False, part="all": dict(small))
+    small = fs.common.Ensemble("ensemble_80", 12, 12, ((8.0, 1), (16.8, 1)))
+    monkeypatch.setattr(fs.common, "shared_ensemble", lambda quick, parts=("base",): small)
     assert fs.main(["--sizes", "12", "--taps", "10", "--seeds", "1", "--curve-sizes", "--same-A", "8",
                     "--threads", "1", "--out", str(tmp_path)]) == 0
-    assert common_saved_taps(tmp_path / "data" / "ensemble_80.npz") == 12
+    assert saved_taps(tmp_path / "data" / "ensemble_80") == 12
     ac = rows(tmp_path / "data" / "finite_size_Ac.csv")
     assert [(int(r["N"]), int(r["taps"])) for r in ac] == [(12, 10)]
     runs = rows(tmp_path / "data" / "finite_size_runs.csv")
