@@ -18,7 +18,7 @@ from taichi_heaplets.recorders import (Metrics, Movie, Progress, Schedule, Snaps
                                        geometric, read_checkpoint, read_metrics, write_checkpoint)
 from taichi_heaplets.recorders.files import atomic_path, write_text
 from taichi_heaplets.runner import Saturation
-from taichi_heaplets.simulation import MEASURES
+from taichi_heaplets.schema import MEASURES
 
 MODEL = th.ModelParams(tapping_intensity=12.0)
 
