@@ -5,7 +5,8 @@
     python demos/coarsening.py --arch cuda --size 512 --intensity 16.8 --headless -o big.gif
 
 ``CoarseningDemo.step()`` taps and relaxes once; ``render()`` gives the RGB frame
-(the colour lookup table of ``taichi_heaplets.render``, with the tap counter). The
+(the colour lookup table of ``taichi_heaplets.render``, with the tap counter);
+headless, the whole run is one ``Simulation.run`` with a ``Frames`` callback. The
 same run as a scene file is ``heaplets run assets/scenes/demo.toml``.
 """
 from __future__ import annotations
@@ -18,6 +19,7 @@ import numpy as np
 
 import taichi_heaplets as th
 from taichi_heaplets import render
+from taichi_heaplets.runloop import Callback
 
 
 class CoarseningDemo:
@@ -28,10 +30,9 @@ class CoarseningDemo:
         self.style = render.FrameStyle(colormap=colormap)
 
     def step(self) -> dict:
-        """One tap and its relaxation; returns the measures."""
-        iterations = self.sim.step()
-        m = self.sim.measure()
-        return {"k": self.sim.k, "V": float(m["V"][0]), "iterations": iterations}
+        """One tap and its relaxation (a run of one tap); returns the measures."""
+        h = self.sim.run(1)
+        return {"k": int(h["k"][0]), "V": float(h["V"][0]), "iterations": int(h["iterations"][0])}
 
     def frame(self) -> np.ndarray:
         """The colour-index frame of the current field."""
@@ -40,6 +41,20 @@ class CoarseningDemo:
     def render(self) -> np.ndarray:
         """The RGB frame (H, W, 3) of the current field."""
         return render.to_rgb(self.frame(), self.style.lut)
+
+
+class Frames(Callback):
+    """A run-loop callback: the demo's frame of the starting state and after every tap,
+    and a line per tap on stderr."""
+
+    def __init__(self, demo: CoarseningDemo):
+        self.demo = demo
+        self.frames = [demo.frame()]
+
+    def handle(self, sim, record) -> None:
+        self.frames.append(self.demo.frame())
+        print(f"k = {sim.k:4d}  V = {float(record['V'][0]):9.2f}  iterations = {int(record['iterations'][0])}",
+              file=sys.stderr)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -56,13 +71,10 @@ def main(argv: list[str] | None = None) -> int:
     th.init(arch=args.arch)
     demo = CoarseningDemo(args.size, args.intensity, args.seed)
     if args.headless:
-        frames = [demo.frame()]
-        for _ in range(args.taps):
-            info = demo.step()
-            frames.append(demo.frame())
-            print(f"k = {info['k']:4d}  V = {info['V']:9.2f}  iterations = {info['iterations']}", file=sys.stderr)
-        written = render.write_movie(args.output, frames, demo.style.lut, fps=12)
-        print(f"wrote {written} ({len(frames)} frames)")
+        frames = Frames(demo)
+        demo.sim.run(args.taps, [frames])
+        written = render.write_movie(args.output, frames.frames, demo.style.lut, fps=12)
+        print(f"wrote {written} ({len(frames.frames)} frames)")
         return 0
 
     import taichi as ti

@@ -41,6 +41,8 @@ from pathlib import Path
 
 import numpy as np
 
+from taichi_heaplets.runloop import Callback
+
 ROOT = Path(__file__).resolve().parent.parent
 TOLERANCE = {"f32": 1e-3, "f64": 1e-9}
 
@@ -101,15 +103,23 @@ def copy_bandwidth(arch: str, mib: int, rounds: int = 5, min_time: float = 0.2) 
 
 
 # ---------------------------------------------------------------- the same seed on two archs
+class Fields(Callback):
+    """A run-loop callback: the field (float64) of the starting state and after every tap."""
+
+    def initialize(self, sim) -> None:
+        self.fields = [sim.heights().astype(np.float64)]
+
+    def handle(self, sim, record) -> None:
+        self.fields.append(sim.heights().astype(np.float64))
+
+
 def _fields(arch: str, precision: str, threads, N: int, taps: int, A: float, seed: int):
     import taichi_heaplets as th
     b = th.init(arch=arch, precision=precision, threads=threads)
     sim = th.Simulation((N, N), th.ModelParams(tapping_intensity=A), seed=seed)
-    fields, iterations = [sim.heights().astype(np.float64)], []
-    for _ in range(taps):
-        iterations.append(int(sim.step()))
-        fields.append(sim.heights().astype(np.float64))
-    return b.arch, fields, iterations
+    fields = Fields()
+    h = sim.run(taps, [fields], guard=th.Guard(enabled=False))     # a difference is reported, not raised
+    return b.arch, fields.fields, [int(i) for i in h["iterations"]]
 
 
 def same_seed(arch: str, N: int, taps: int, A: float, seed: int) -> dict:

@@ -6,8 +6,9 @@
 
 Writes assets/perf_tap_vs_N.png, assets/perf_iterations_vs_k.png and their data in
 assets/data/performance.json. Each size starts from the paper's initial state
-(uniform [0, 5], relaxed) at A = 16.8 and is timed over its first taps; the k sweep
-follows one 128 x 128 run as its heaplets coarsen.
+(uniform [0, 5], relaxed) at A = 16.8 and is timed over its first taps (the run loop's
+wall time per tap, which ends the run after ``--budget`` seconds); the k sweep follows
+one 128 x 128 run as its heaplets coarsen.
 """
 from __future__ import annotations
 
@@ -22,6 +23,7 @@ ROOT = Path(__file__).resolve().parent.parent
 
 
 def time_per_tap(th, sizes, taps: int, budget: float) -> list[dict]:
+    from taichi_heaplets.runloop import WallTime
     out = []
     for N in sizes:
         # compile this size's loop layouts outside the timing: a tap of an empty layer
@@ -29,22 +31,14 @@ def time_per_tap(th, sizes, taps: int, budget: float) -> list[dict]:
         t0 = time.perf_counter()
         sim = th.Simulation((N, N), th.ModelParams(tapping_intensity=16.8), seed=1)
         t_init = time.perf_counter() - t0
-        rows = []
-        start = time.perf_counter()
-        for _ in range(taps):
-            t0 = time.perf_counter()
-            iters = sim.step()
-            rows.append((time.perf_counter() - t0, iters))
-            if time.perf_counter() - start > budget:
-                break
-        sec = np.array([r[0] for r in rows])
-        its = np.array([r[1] for r in rows])
-        out.append({"N": N, "taps": len(rows), "seconds_per_tap": float(sec.mean()),
+        h = sim.run(taps, [WallTime(budget)])
+        sec, its = h["seconds"], h["iterations"]
+        out.append({"N": N, "taps": len(sec), "seconds_per_tap": float(sec.mean()),
                     "iterations_per_tap": float(its.mean()),
                     "seconds_per_iteration": float(sec.sum() / max(its.sum(), 1)),
                     "initial_seconds": t_init})
         print(f"N = {N:5d}: {sec.mean():8.3f} s per tap, {its.mean():6.0f} iterations per tap "
-              f"({len(rows)} taps), {1e6 * sec.sum() / max(its.sum(), 1) / (N * N) * 1e3:.2f} ns per site-iteration")
+              f"({len(sec)} taps), {1e6 * sec.sum() / max(its.sum(), 1) / (N * N) * 1e3:.2f} ns per site-iteration")
     return out
 
 
