@@ -65,11 +65,8 @@ def device_bytes(shape: tuple[int, int], replicas: int, precision: str, model, l
     real = 8 if precision == "f64" else 4
     per_site = 2 * real + 8                      # the field, its second buffer, the scatter's i64 accumulator
     if model.screening > 0:
-        per_site += real                         # n_T
-        if model.peak_rule == "nearest":
-            per_site += 1 + 4 + real             # peak marks, column gaps (index and height)
-        elif model.peak_rule == "ascent":
-            per_site += 4 + 4                    # two pointer fields
+        from .peak_rules import PEAK_RULES
+        per_site += PEAK_RULES[model.peak_rule].site_bytes(real)     # n_T and the peak rule's scratch
     if lanes:
         per_site += 2 * real                     # the relaxation's lifted copies
     if precision == "f32":

@@ -12,8 +12,11 @@ from typing import Any
 
 import numpy as np
 
-PEAK_RULES = ("nearest", "window", "ascent")
+from .peak_rules import PEAK_RULES
+
 SCHEMES = ("explicit", "rkl2")
+ARCHS = ("auto", "cpu", "gpu", "cuda", "vulkan")     # backend.init's arch (here, so scenes check it without Taichi)
+PRECISIONS = ("f32", "f64")
 INTENSITY_READINGS = ("figures", "printed")
 
 
@@ -92,10 +95,11 @@ class ModelParams(_Params):
                         beta = 1 / tan(theta_c)**2.
     avalanche_rate      eta > 0, the rate of the current J (Eq. J); it sets only the
                         relaxation time unit.
-    peak_rule           how n_T, "the altitude of the nearest peak", is found:
-                        "nearest" (height of the nearest 8-neighbour local maximum),
-                        "window" (largest n within the square of half-width
-                        ``peak_radius``), or "ascent" (top reached by steepest ascent).
+    peak_rule           how n_T, "the altitude of the nearest peak", is found, one of
+                        peak_rules.PEAK_RULES: "nearest" (height of the nearest
+                        8-neighbour local maximum), "window" (largest n within the square
+                        of half-width ``peak_radius``), "ascent" (top reached by steepest
+                        ascent) or "none" (n_T = n: no screening term).
     peak_radius         half-width r of the "window" rule; integer >= 1.
     intensity_reading   "figures": dv = A*nbar/n, which reproduces the paper's figures
                         and its transition near A = 18; "printed": dv = A/n as printed.
@@ -119,7 +123,7 @@ class ModelParams(_Params):
                                                   lo=0, hi=math.pi / 2, lo_open=True, hi_open=True))
         set_(self, "avalanche_rate", check_range("avalanche_rate (eta)", self.avalanche_rate,
                                                  lo=0, lo_open=True))
-        check_choice("peak_rule", self.peak_rule, PEAK_RULES)
+        check_choice("peak_rule", self.peak_rule, tuple(PEAK_RULES))
         set_(self, "peak_radius", check_int("peak_radius", self.peak_radius, lo=1, hi=1024))
         check_choice("intensity_reading", self.intensity_reading, INTENSITY_READINGS)
 
@@ -134,10 +138,17 @@ class ModelParams(_Params):
         return 1.0 / math.tan(self.angle_of_repose) ** 2
 
     def effective_intensity(self, mean_thickness: float) -> float:
-        """The numerator of dv: A*nbar ("figures") or A ("printed")."""
+        """A_eff, the numerator of dv in the paper's Eq. dv: A*nbar ("figures") or A
+        ("printed"), nbar the mean thickness (docs/MODEL.md)."""
         if self.intensity_reading == "figures":
             return self.tapping_intensity * mean_thickness
         return self.tapping_intensity
+
+    @property
+    def screening_weight(self) -> float:
+        """p sin(theta_c), the weight of the screening term (n_T - n) p sin(theta_c) of
+        the paper's Eq. dv."""
+        return self.screening * math.sin(self.angle_of_repose)
 
 
 @dataclass(frozen=True)

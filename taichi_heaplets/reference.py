@@ -119,22 +119,29 @@ def peak_ascent(n: np.ndarray) -> np.ndarray:
 
 
 def peak_heights(n: np.ndarray, rule: str = "nearest", radius: int = 1) -> np.ndarray:
-    if rule == "nearest":
-        return peak_nearest(n)
-    if rule == "window":
-        return peak_window(n, radius)
-    if rule == "ascent":
-        return peak_ascent(n)
-    raise ValueError(f"peak_rule = {rule!r} is not allowed; choose 'nearest', 'window' or 'ascent'")
+    """n_T of one lattice under the peak rule ``rule`` (peak_rules.PEAK_RULES)."""
+    from .params import ModelParams
+    from .peak_rules import PEAK_RULES
+    model = ModelParams(tapping_intensity=0.0, peak_rule=rule, peak_radius=radius)
+    return PEAK_RULES[rule].reference(n, model)
 
 
 # ---------------------------------------------------------------- tap
 def take_off_velocity(n: np.ndarray, n_top: np.ndarray, a_eff: float, p_sin: float) -> np.ndarray:
+    """The take-off velocity, the paper's Eq. dv: A_eff/n - (n_T - n) p sin(theta_c) where
+    n > 1, A_eff - (n_T - n) p sin(theta_c) where n <= 1 (A_eff: ModelParams.effective_intensity,
+    p sin(theta_c): ModelParams.screening_weight); the twin of ``kernels.tap.take_off_velocity``."""
     dt = n.dtype.type
     a = dt(a_eff)
     safe = np.where(n > 1, n, dt(1))
     kick = np.where(n > 1, a / safe, a)
     return kick - (n_top - n) * dt(p_sin)
+
+
+def hop_range(hop_scale: float, dv: np.ndarray) -> np.ndarray:
+    """The largest hop, the paper's Eq. R_max: R_max = xi dv^2, in the dtype of ``dv``;
+    the twin of ``kernels.tap.hop_range``."""
+    return dv.dtype.type(hop_scale) * dv * dv
 
 
 def _land(i, dx, size, dtype):
@@ -165,7 +172,7 @@ def scatter(n: np.ndarray, dv: np.ndarray, hop_scale: float, seed: int, tap: int
         g = np.arange(grains.sum()) - np.repeat(np.cumsum(grains) - grains, grains)
         keys = site_key(stream_key(seed, tap), (si * M + sj).astype(np.uint32))[site]
         dvs = dv[si, sj][site]
-        rmax = dtype(hop_scale) * dvs * dvs
+        rmax = hop_range(hop_scale, dvs)
         phi = dtype(2.0 * math.pi) * uniform(keys, (2 * g).astype(np.uint32), dtype)
         hop = rmax * uniform(keys, (2 * g + 1).astype(np.uint32), dtype)
         a = _land(si[site], hop * np.cos(phi), N, dtype)
@@ -178,13 +185,10 @@ def scatter(n: np.ndarray, dv: np.ndarray, hop_scale: float, seed: int, tap: int
 
 def tap(n: np.ndarray, model, seed: int, tap_index: int, mean: float | None = None) -> tuple[np.ndarray, int]:
     """One whole tap of one lattice under ``model`` (a ModelParams)."""
+    from .peak_rules import PEAK_RULES
     mean = float(n.astype(np.float64).mean()) if mean is None else mean
-    if model.screening > 0:
-        top = peak_heights(n, model.peak_rule, model.peak_radius)
-    else:
-        top = n
-    p_sin = model.screening * math.sin(model.angle_of_repose)
-    dv = take_off_velocity(n, top, model.effective_intensity(mean), p_sin)
+    top = PEAK_RULES[model.peak_rule].reference(n, model) if model.screening > 0 else n
+    dv = take_off_velocity(n, top, model.effective_intensity(mean), model.screening_weight)
     return scatter(n, dv, model.hop_scale, seed, tap_index)
 
 
@@ -323,12 +327,23 @@ def relax_rkl2(n: np.ndarray, model, solver, stats: dict | None = None) -> tuple
 
 
 # ---------------------------------------------------------------- measures
+def heap_size(mass, squares) -> tuple[np.ndarray, np.ndarray]:
+    """The size of the heaps, the paper's Eq. length: l = sum n^2 / sum n and V = l^3,
+    from the sums ``mass`` = sum n and ``squares`` = sum n^2 (numbers or one per replica,
+    in float64); l = 0 where there is no mass. Simulation.measure and ``measures`` both
+    take l and V from here."""
+    mass = np.asarray(mass, dtype=np.float64)
+    squares = np.asarray(squares, dtype=np.float64)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        l = np.where(mass > 0, squares / np.where(mass > 0, mass, 1), 0.0)
+    return l, l ** 3
+
+
 def measures(n: np.ndarray, mean: float | None = None) -> dict[str, float]:
-    """mass, l = sum n^2 / sum n, V = l^3, the largest face slope, peaks above ``mean``."""
+    """mass, l and V (``heap_size``), the largest face slope, peaks above ``mean``."""
     d = n.astype(np.float64)
     mass = float(d.sum())
-    sq = float((d * d).sum())
-    l = sq / mass if mass > 0 else 0.0
+    l, V = heap_size(mass, (d * d).sum())
     mean = n.dtype.type(mass / n.size if mean is None else mean)
     peaks = int((local_maxima(n) & (n > mean)).sum())
-    return {"mass": mass, "l": l, "V": l ** 3, "max_slope": max_slope(n), "peaks": peaks}
+    return {"mass": mass, "l": float(l), "V": float(V), "max_slope": max_slope(n), "peaks": peaks}

@@ -9,7 +9,6 @@ tapping intensity and evolves exactly as it would alone.
 """
 from __future__ import annotations
 
-import math
 import warnings
 from typing import Any, Callable, Iterable, Sequence
 
@@ -17,14 +16,15 @@ import numpy as np
 import taichi as ti
 
 from . import backend as _backend
+from . import initial as _initial
 from . import reference as _ref
 from .kernels import avalanche as _av
 from .kernels import lattice as _lattice
-from .kernels import peaks as _pk
 from .kernels import reductions as _red
 from .kernels import rkl as _rkl
 from .kernels import tap as _tap
 from .params import ModelParams, SolverParams, check_heights, check_int
+from .peak_rules import PEAK_RULES
 from .runloop import Guard, SimulationError, stop_rule  # noqa: F401  (simulation.SimulationError)
 from .schema import MEASURES  # noqa: F401  (simulation.MEASURES)
 
@@ -173,12 +173,15 @@ class Simulation:
     seed        int (replica r gets seed + r) or one seed per replica, each in [0, 2**32).
     replicas    None for one lattice, or the number R of replicas in the batch.
     initial     None: the paper's state (uniform in [0, 5] from the seed, then relaxed);
-                or an array (N, M) or (R, N, M) taken as it is.
+                the name of an initial state of ``initial.INITIAL_STATES`` or a dict of
+                its options with ``kind`` ({"kind": "two_heaps", "overlap": 0.5}), built
+                and relaxed unless its relax is false; or an array (N, M) or (R, N, M)
+                taken as it is.
     """
 
     def __init__(self, shape, model: ModelParams | Sequence[ModelParams], solver: SolverParams | None = None,
                  *, seed: int | Sequence[int] = 0, replicas: int | None = None,
-                 initial: np.ndarray | None = None):
+                 initial: np.ndarray | str | dict[str, Any] | None = None):
         N, M = _shape(shape)
         if replicas is not None:
             replicas = check_int("replicas", replicas, lo=1, hi=2 ** 16)
@@ -194,6 +197,7 @@ class Simulation:
         if not isinstance(self.solver, SolverParams):
             raise ValueError("solver must be a SolverParams")
         self.seeds = _seeds(seed, R)
+        spec = _initial.simulation_spec(initial, (N, M), replicas)
         self.shape = (R, N, M)
         self.k = 0
         self.backend = _backend.current()
@@ -204,12 +208,13 @@ class Simulation:
         self._np_real = np.float64 if self.backend.precision == "f64" else np.float32
         self._allocate()
         self.last_iterations = np.zeros(R, dtype=np.int64)
-        if initial is None:
-            start = np.stack([_ref.initial_heights((N, M), s, self._np_real) for s in self.seeds])
-            self.set_heights(start if self.batched else start[0])
-            self.relax()
-        else:
+        if spec is None:
             self.set_heights(initial)
+        else:
+            start = _initial.heights(spec, (N, M), self.model, self.seeds, self._np_real)
+            self.set_heights(start[0] if start.ndim == 3 and not self.batched else start)
+            if spec.get("relax", True):
+                self.relax()
 
     def _set_layout(self, layout: int, relax: int | None = None, lanes: int | None = None) -> None:
         """The kernels' loop layout and the matching spreads (kernels.lattice): ``layout``
@@ -239,17 +244,11 @@ class Simulation:
         self._acc = _backend.ndarray(ti.i64, shape=self.shape)
         # float32 relaxations carry their rounding remainders (see kernels.avalanche)
         self._compensated = self.backend.precision == "f32"
-        self._screened = self.model.screening > 0
-        rule = self.model.peak_rule
-        self._top = _backend.ndarray(real, shape=self.shape) if self._screened else None
-        nearest = self._screened and rule == "nearest"
-        self._peak = _backend.ndarray(ti.i8, shape=self.shape) if nearest else None
-        self._gaps = (_backend.ndarray(ti.i32, shape=self.shape), _backend.ndarray(real, shape=self.shape)) \
-            if nearest else None
-        if self._screened and rule == "ascent":
-            self._ptr = (_backend.ndarray(ti.i32, shape=self.shape), _backend.ndarray(ti.i32, shape=self.shape))
-        else:
-            self._ptr = None
+        # the peak rule (peak_rules) where there is a screening term: its n_T and scratch
+        # buffers; the tap reads n_T where the rule computes one, else n itself
+        self._peak_rule = PEAK_RULES[self.model.peak_rule] if self.model.screening > 0 else None
+        self._screened = self._peak_rule is not None and self._peak_rule.screens
+        self._top, self._peak_scratch = self._peak_rule.allocate(self.shape, real) if self._screened else (None, ())
         self._a_eff = _backend.ndarray(real, shape=R)
         self._mean = _backend.ndarray(real, shape=R)
         self._seed = _backend.ndarray(ti.u32, shape=R)
@@ -305,28 +304,20 @@ class Simulation:
 
     # ------------------------------------------------------------ the model
     def peak_heights(self) -> np.ndarray | None:
-        """Compute n_T into the device field (None when screening = 0) and return a copy."""
-        if not self._screened:
+        """Compute n_T into the device field and return a copy (a copy of n where the peak
+        rule's n_T is n itself; None when screening = 0)."""
+        if self._peak_rule is None:
             return None
+        if not self._screened:
+            return self.heights()
         self._compute_peaks()
         a = self._top.to_numpy()
         return a if self.batched else a[0]
 
     def _compute_peaks(self):
-        rule = self.model.peak_rule
-        if rule == "nearest":
-            _pk.mark_local_maxima(self._n, self._peak, self._layout)
-            _pk.column_gaps(self._n, self._peak, *self._gaps, self._layout, self._column_spread)
-            _pk.nearest_peak_height(self._n, *self._gaps, self._top, self._layout)
-        elif rule == "window":
-            _pk.window_max(self._n, self._top, self.model.peak_radius, self._layout)
-        else:
-            p, q = self._ptr
-            _pk.ascent_pointers(self._n, p, self._layout)
-            for _ in range(_ref.pointer_rounds(self.shape[1] * self.shape[2])):
-                _pk.jump_pointers(p, q, self._layout)
-                p, q = q, p
-            _pk.gather_by_pointer(self._n, p, self._top, self._layout)
+        """n_T of the field into the n_T buffer, by the peak rule's kernels."""
+        self._peak_rule.compute(self._n, self._top, self._peak_scratch, self.model, self._layout,
+                                self._column_spread)
 
     def tap(self) -> None:
         """One tap: every site with dv > 0 sends all its grains on random hops."""
@@ -338,10 +329,9 @@ class Simulation:
     def _scatter(self) -> None:
         """The hops of tap k (n_T computed already)."""
         top = self._top if self._screened else self._n
-        p_sin = self.model.screening * math.sin(self.model.angle_of_repose)
         _tap.scatter(self._n, top, self._m, self._acc, self._a_eff, self._seed, self._unstable,
-                     self.k & 0xFFFFFFFF, self.model.hop_scale, p_sin, self._screened, self._layout,
-                     self._row_spread)
+                     self.k & 0xFFFFFFFF, self.model.hop_scale, self.model.screening_weight, self._screened,
+                     self._layout, self._row_spread)
 
     def relax(self) -> int | np.ndarray:
         """Relax until no face slope exceeds s_c + slope_tolerance. Returns the iterations
@@ -535,9 +525,8 @@ class Simulation:
         _red.measures(self._n, self._mean, self._out_rows, self._out, self._layout, self._row_spread)
         o = _small(self._out)
         mass = o[:, _red.MASS]
-        with np.errstate(invalid="ignore", divide="ignore"):
-            l = np.where(mass > 0, o[:, _red.SUM_SQ] / np.where(mass > 0, mass, 1), 0.0)
-        return {"mass": mass, "l": l, "V": l ** 3, "max_slope": np.sqrt(o[:, _red.SLOPE2]),
+        l, V = _ref.heap_size(mass, o[:, _red.SUM_SQ])
+        return {"mass": mass, "l": l, "V": V, "max_slope": np.sqrt(o[:, _red.SLOPE2]),
                 "peaks": o[:, _red.PEAKS].astype(np.int64), "min": o[:, _red.MIN], "max": o[:, _red.MAX],
                 "nonfinite": o[:, _red.NONFINITE].astype(np.int64)}
 
@@ -617,7 +606,7 @@ def _checked(method):
 
     @functools.wraps(method)
     def entry(self, *args, **kwargs):
-        if self._generation != _backend._generation:
+        if self._generation != _backend.generation():
             _backend.check_generation(self._generation)
         return method(self, *args, **kwargs)
     return entry

@@ -26,7 +26,7 @@ def test_frozen():
     (dict(tapping_intensity=1, avalanche_rate=0), "avalanche_rate (eta) = 0 is out of range; allowed: (0, inf]"),
     (dict(tapping_intensity=1, angle_of_repose=0.0), "angle_of_repose (theta_c) = 0.0 is out of range; allowed: (0, 1.5708)"),
     (dict(tapping_intensity=1, angle_of_repose=2.0), "angle_of_repose (theta_c) = 2.0 is out of range; allowed: (0, 1.5708)"),
-    (dict(tapping_intensity=1, peak_rule="highest"), "peak_rule = 'highest' is not allowed; choose one of 'nearest', 'window', 'ascent'"),
+    (dict(tapping_intensity=1, peak_rule="highest"), "peak_rule = 'highest' is not allowed; choose one of 'nearest', 'window', 'ascent', 'none'"),
     (dict(tapping_intensity=1, intensity_reading="paper"), "intensity_reading = 'paper' is not allowed; choose one of 'figures', 'printed'"),
     (dict(tapping_intensity=1, peak_radius=0), "peak_radius = 0 is out of range; allowed: integers in [1, 1024]"),
     (dict(tapping_intensity="strong"), "tapping_intensity (A) must be a real number, got 'strong'"),

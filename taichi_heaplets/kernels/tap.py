@@ -29,9 +29,16 @@ TWO_PI = 2.0 * math.pi
 
 @ti.func
 def take_off_velocity(h, n_top, a_eff, p_sin):
-    """dv = A_eff/n - (n_T - n) p sin(theta_c) for n > 1, A_eff - (...) for n <= 1."""
+    """The paper's Eq. dv: dv = A_eff/n - (n_T - n) p sin(theta_c) for n > 1, A_eff - (...)
+    for n <= 1 (A_eff: ModelParams.effective_intensity, p sin(theta_c): screening_weight)."""
     kick = a_eff / h if h > 1.0 else a_eff
     return kick - (n_top - h) * p_sin
+
+
+@ti.func
+def hop_range(hop_scale, dv):
+    """The paper's Eq. R_max: R_max = xi dv^2."""
+    return hop_scale * dv * dv
 
 
 @ti.func
@@ -74,7 +81,7 @@ def redistribute(n: ti.template(), nT: ti.template(), out: ti.template(), acc: t
     moved = 0
     if dv > 0.0 and h > 0.0:
         moved = 1
-        rmax = hop_scale * dv * dv
+        rmax = hop_range(hop_scale, dv)
         key = site_key(stream_key(seed[r], tap_index), i * M + j)
         whole = ti.cast(ti.floor(h), ti.i32)
         frac = ti.cast(h, ti.f64) - ti.cast(whole, ti.f64)

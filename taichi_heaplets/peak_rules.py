@@ -1,0 +1,116 @@
+"""The peak rules: how n_T, "the altitude of the nearest peak" (Eq. mass), is found.
+
+A rule is one PeakRule: its name, the kernels that compute n_T (``compute``, which
+launches those of ``kernels.peaks``), the scratch buffers they need (``scratch``, from
+which ``allocate`` makes them and ``site_bytes`` counts them) and its NumPy twin
+(``reference``, in ``taichi_heaplets.reference``). PEAK_RULES holds them by name;
+``ModelParams.peak_rule`` takes its choices from it, the Simulation allocates and
+launches through it, and the memory estimate asks it for its bytes.
+
+    nearest  the height of the nearest local maximum (8-neighbour, plateaus included)
+             by Euclidean distance on the torus; ties go to the higher; n_T >= n
+    window   the largest n in the square of half-width ``peak_radius`` around the site
+    ascent   the top reached by steepest ascent (pointer jumping)
+    none     n_T = n: the screening term (n_T - n) p sin(theta_c) of Eq. dv vanishes,
+             as with screening = 0; nothing is computed and no buffer is held
+
+To add a rule: write its kernels (kernels.peaks) and its twin (reference), and enter a
+PeakRule here. No Taichi is imported here until a rule allocates or computes, so the
+parameters can be checked without it.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Callable
+
+import numpy as np
+
+from . import reference as _ref
+
+SCRATCH_TYPES = ("i8", "i32", "real")
+_INT_BYTES = {"i8": 1, "i32": 4}
+
+
+@dataclass(frozen=True)
+class PeakRule:
+    """One way of finding n_T.
+
+    name       the value of ``ModelParams.peak_rule`` that selects it.
+    doc        one line: what n_T is under this rule.
+    scratch    the types of its per-site scratch buffers ("i8", "i32" or "real", the
+               backend's float), in the order ``compute`` takes them.
+    compute    ``compute(n, top, scratch, model, layout, column_spread)``: n_T of the
+               field ``n`` (R, N, M) into ``top`` (kernels.lattice says what layout and
+               spread are); None where n_T is n itself (no n_T buffer, nothing to launch:
+               the tap then reads n).
+    reference  the NumPy twin: ``reference(n, model) -> n_T`` for one lattice (N, M).
+    """
+
+    name: str
+    doc: str
+    scratch: tuple[str, ...]
+    compute: Callable[..., None] | None
+    reference: Callable[[np.ndarray, Any], np.ndarray]
+
+    def __post_init__(self):
+        bad = [t for t in self.scratch if t not in SCRATCH_TYPES]
+        if bad:
+            raise ValueError(f"peak rule {self.name!r}: scratch type {bad[0]!r} is not allowed; choose one of "
+                             f"{', '.join(map(repr, SCRATCH_TYPES))}")
+
+    @property
+    def screens(self) -> bool:
+        """Whether n_T differs from n, so that the tap reads an n_T buffer."""
+        return self.compute is not None
+
+    def site_bytes(self, real: int) -> int:
+        """Bytes per site of the n_T buffer and the scratch, reals being ``real`` bytes."""
+        if not self.screens:
+            return 0
+        return real + sum(_INT_BYTES.get(t, real) for t in self.scratch)
+
+    def allocate(self, shape: tuple[int, int, int], real) -> tuple[Any, tuple]:
+        """(n_T, scratch): ndarrays of ``shape`` on the current backend, reals of the
+        Taichi type ``real``; (None, ()) where n_T is n itself."""
+        if not self.screens:
+            return None, ()
+        import taichi as ti
+
+        from . import backend
+        types = {"i8": ti.i8, "i32": ti.i32, "real": real}
+        return backend.ndarray(real, shape=shape), tuple(backend.ndarray(types[t], shape=shape) for t in self.scratch)
+
+
+def _nearest(n, top, scratch, model, layout, column_spread) -> None:
+    from .kernels import peaks
+    peak, gap, gtop = scratch
+    peaks.mark_local_maxima(n, peak, layout)
+    peaks.column_gaps(n, peak, gap, gtop, layout, column_spread)
+    peaks.nearest_peak_height(n, gap, gtop, top, layout)
+
+
+def _window(n, top, scratch, model, layout, column_spread) -> None:
+    from .kernels import peaks
+    peaks.window_max(n, top, model.peak_radius, layout)
+
+
+def _ascent(n, top, scratch, model, layout, column_spread) -> None:
+    from .kernels import peaks
+    p, q = scratch
+    peaks.ascent_pointers(n, p, layout)
+    for _ in range(_ref.pointer_rounds(n.shape[1] * n.shape[2])):
+        peaks.jump_pointers(p, q, layout)
+        p, q = q, p
+    peaks.gather_by_pointer(n, p, top, layout)
+
+
+PEAK_RULES: dict[str, PeakRule] = {rule.name: rule for rule in (
+    PeakRule("nearest", "the height of the nearest local maximum (ties: the higher), at least n",
+             ("i8", "i32", "real"), _nearest, lambda n, model: _ref.peak_nearest(n)),
+    PeakRule("window", "the largest n within peak_radius of the site",
+             (), _window, lambda n, model: _ref.peak_window(n, model.peak_radius)),
+    PeakRule("ascent", "the top reached by steepest ascent",
+             ("i32", "i32"), _ascent, lambda n, model: _ref.peak_ascent(n)),
+    PeakRule("none", "n itself: no screening term",
+             (), None, lambda n, model: n.copy()),
+)}
