@@ -12,7 +12,7 @@
     seed = 1
     taps = 40                       # wall_time = seconds, saturation = {...}, progress, guard
     [initial]
-    kind = "random"                 # "file" (path, key, relax) or a construction ("two_heaps")
+    kind = "random"                 # any state of initial.INITIAL_STATES: "file" (path, key, relax), "two_heaps"
     [record.metrics]
     every = 1
     [record.snapshots]
@@ -23,11 +23,14 @@
     [record.stills]
     at = [5, 10, 20, 30]
     panel = true
+    [record.structure_factor]       # any kind of recorders.registry.kinds()
+    every = 10
 
 ``load_scene(path, overrides)`` reads and checks the whole file before any work is
 done: an unknown key or a bad value raises ``SceneError`` naming the file, the table,
 the key, the value and what is allowed. ``Scene.to_toml()`` writes the scene back out
-with every default filled in (the "scene as run" of a run folder).
+with every default filled in (the "scene as run" of a run folder). Reading a scene
+loads no Taichi.
 """
 from __future__ import annotations
 
@@ -36,16 +39,21 @@ import logging
 import math
 import re
 import sys
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any, Callable
 
 import numpy as np
 
-from .backend import ARCHS, PRECISIONS
-from .params import ModelParams, SolverParams, check_choice, check_heights, check_int
-from .params import check_range as _check_range
-from .recorders.schedule import SCHEDULE_KEYS, Schedule
+from . import initial as initial_states
+from .initial import load_heights, two_heaps  # noqa: F401  (scene.load_heights, scene.two_heaps)
+from .params import ARCHS, PRECISIONS, ModelParams, SolverParams, check_choice, check_int
+from .recorders import registry
+from .recorders.registry import RecorderSpec, check_range  # noqa: F401  (scene.RecorderSpec, scene.check_range)
+from .recorders.registry import boolean as _bool
+from .recorders.registry import filename as _filename
+from .recorders.registry import number as _number
+from .recorders.registry import string as _str
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -55,9 +63,7 @@ else:                                       # Python 3.10: the same parser, as t
 log = logging.getLogger("taichi_heaplets")
 
 TABLES = ("name", "description", "lattice", "model", "solver", "backend", "run", "initial", "record")
-RECORDER_KINDS = ("metrics", "snapshots", "movie", "stills")
 SATURATION_MEASURES = ("V", "l", "peaks", "max_slope")
-STYLE_KEYS = ("colormap", "range", "tap_counter", "scale", "replica")   # and every other FrameStyle field
 
 
 class SceneError(ValueError):
@@ -109,18 +115,6 @@ class _Table:
             self.fail(f"unknown key {key!r}{hint}; allowed: {', '.join(allowed)}")
 
 
-def _number(name: str, value: Any) -> Any:
-    """Refuse a string where a number belongs (TOML's "12" is text, not 12)."""
-    if isinstance(value, str):
-        raise ValueError(f"{name} = {value!r} is not allowed: it is a string; give a number (without quotes)")
-    return value
-
-
-def check_range(name: str, value: Any, **limits) -> float:
-    """``params.check_range`` for scene values: a number (never a string) in the range."""
-    return _check_range(name, _number(name, value), **limits)
-
-
 def _numbers_of(cls, values: dict[str, Any]) -> None:
     """Every float field of the parameter dataclass ``cls`` given in ``values`` is a number."""
     for f in fields(cls):
@@ -128,29 +122,6 @@ def _numbers_of(cls, values: dict[str, Any]) -> None:
             v = values[f.name]
             for x in (v if isinstance(v, list) else [v]):
                 _number(f.name, x)
-
-
-def _bool(name: str, value: Any) -> bool:
-    if not isinstance(value, bool):
-        raise ValueError(f"{name} = {value!r} is not allowed; give true or false")
-    return value
-
-
-def _str(name: str, value: Any) -> str:
-    if not isinstance(value, str):
-        raise ValueError(f"{name} = {value!r} is not allowed; give a string")
-    return value
-
-
-def _filename(name: str, value: Any, suffixes: tuple[str, ...] = ()) -> str:
-    value = _str(name, value)
-    p = Path(value)
-    if not value or p.is_absolute() or len(p.parts) != 1 or value in (".", ".."):
-        raise ValueError(f"{name} = {value!r} is not allowed; give a plain file name (it is written "
-                         "inside the run folder)")
-    if suffixes and p.suffix.lower() not in suffixes:
-        raise ValueError(f"{name} = {value!r} is not allowed; the name must end in {' or '.join(suffixes)}")
-    return value
 
 
 def _size(name: str, value: Any) -> tuple[int, int]:
@@ -172,101 +143,7 @@ def _positive(name: str, value: Any) -> float:
     return check_range(name, value, lo=0, lo_open=True)
 
 
-# ---------------------------------------------------------------- initial states
-@dataclass(frozen=True)
-class Construction:
-    """A named initial state: ``build(shape, model, **params) -> heights (N, M)``;
-    ``params`` maps each parameter to (default, check)."""
-
-    build: Callable[..., np.ndarray]
-    params: dict[str, tuple[Any, Callable[[str, Any], Any]]]
-    doc: str
-
-
-def two_heaps(shape: tuple[int, int], model: ModelParams, radii=(0.16, 0.11), overlap: float = 0.3,
-              slope: float = 1.0, background: float = 1.0) -> np.ndarray:
-    """Two conical heaps that touch, side by side along the second axis, on a flat layer
-    (the paper's Fig. 2). radii: base radii as fractions of the lattice's shorter side;
-    overlap: how far the bases overlap, as a fraction of the smaller radius; slope: the
-    flank slope as a fraction of the critical slope tan(theta_c); background: the
-    thickness of the flat layer (grains per site)."""
-    N, M = shape
-    side = min(N, M)
-    r1, r2 = radii[0] * side, radii[1] * side
-    distance = r1 + r2 - overlap * min(r1, r2)
-    ci = (N - 1) / 2
-    c1 = (M - 1) / 2 - distance / 2
-    ii, jj = np.indices((N, M), dtype=np.float64)
-    s = slope * model.critical_slope
-    cones = [s * np.maximum(r - np.hypot(ii - ci, jj - cj), 0.0) for r, cj in ((r1, c1), (r2, c1 + distance))]
-    return background + np.maximum(*cones)
-
-
-def _radii(name: str, value: Any) -> tuple[float, float]:
-    if not isinstance(value, list) or len(value) != 2:
-        raise ValueError(f"{name} = {value!r} is not allowed; give two fractions of the lattice side, "
-                         "e.g. [0.16, 0.11]")
-    return tuple(check_range(f"{name}[{i}]", v, lo=0, hi=0.5, lo_open=True) for i, v in enumerate(value))
-
-
-CONSTRUCTIONS: dict[str, Construction] = {
-    "two_heaps": Construction(
-        two_heaps,
-        {"radii": ((0.16, 0.11), _radii),
-         "overlap": (0.3, lambda n, v: check_range(n, v, lo=0, hi=1)),
-         "slope": (1.0, lambda n, v: check_range(n, v, lo=0, hi=1)),
-         "background": (1.0, lambda n, v: check_range(n, v, lo=0))},
-        "two touching conical heaps on a flat layer (the paper's Fig. 2)"),
-}
-INITIAL_KINDS = ("random", "file", *CONSTRUCTIONS)
-
-
-def load_heights(path: Path, key: str = "heights") -> np.ndarray:
-    """A height field from a .npy file, or the array ``key`` of a .npz file (a snapshot
-    of a run works: its ``heights`` is (R, N, M)). A file that is not such an array (a
-    pickle, text, a damaged or truncated file) raises ValueError naming the file."""
-    path = Path(path)
-    kind = "a .npz archive of arrays" if path.suffix == ".npz" else "a .npy array"
-    try:
-        a = np.load(path, allow_pickle=False)
-        if path.suffix == ".npz":
-            if isinstance(a, np.ndarray):
-                raise ValueError("it holds one array in .npy format, not an archive; name it .npy")
-            with a as f:
-                if key not in f.files:
-                    raise ValueError(f"{path} holds no array {key!r}; it holds {', '.join(f.files) or 'none'}")
-                return np.asarray(f[key])
-        if not isinstance(a, np.ndarray):
-            a.close()
-            raise ValueError("it is an archive of arrays in .npz format; name it .npz (and give key)")
-        return a
-    except OSError as e:
-        raise ValueError(f"{path}: cannot read it ({e.strerror or e})") from None
-    except Exception as e:      # numpy's, zipfile's and zlib's many ways to say "not this format"
-        if isinstance(e, ValueError) and str(e).startswith(f"{path} holds no array"):
-            raise
-        reason = str(e) or type(e).__name__
-        if "pickle" in reason:
-            reason = "it is not in NumPy's format, as numpy.save writes it"
-        raise ValueError(f"{path} is not {kind} ({reason})") from None
-
-
 # ---------------------------------------------------------------- the scene
-@dataclass(frozen=True)
-class RecorderSpec:
-    """One recorder of a scene: its kind, schedule and checked options."""
-
-    kind: str
-    schedule: Schedule
-    options: dict[str, Any] = field(default_factory=dict)
-
-    def to_spec(self) -> dict[str, Any]:
-        out = self.schedule.to_spec()
-        for key, value in self.options.items():
-            out.update(value.to_spec() if key == "style" else {key: value})
-        return out
-
-
 @dataclass(frozen=True)
 class Scene:
     """A checked scene. Build one with ``load_scene`` or ``parse_scene``."""
@@ -305,12 +182,12 @@ class Scene:
         if self.taps is None:
             return []
         out = []
-        for kind in RECORDER_KINDS:
-            specs = self.recorders_of(kind)
+        for kind in registry.kinds():
+            specs = self.recorders_of(kind.name)
             for i, r in enumerate(specs):
                 late = [k for k in r.schedule.at if k > self.taps]
                 if late:
-                    where = f"record.{kind}[{i}]" if kind in ("movie", "stills") else f"record.{kind}"
+                    where = f"record.{kind.name}[{i}]" if kind.many else f"record.{kind.name}"
                     out.append(f"{self.source}: [{where}] at = {late} lies beyond the run's last tap "
                                f"(run.taps = {self.taps}): nothing is recorded there")
         return out
@@ -324,24 +201,17 @@ class Scene:
     def initial_heights(self) -> np.ndarray | None:
         """The initial field before relaxation (None: the paper's random state, which the
         Simulation draws from the seed itself)."""
-        kind = self.initial["kind"]
-        if kind == "random":
+        if initial_states.INITIAL_STATES[self.initial["kind"]].seeded:
             return None
-        if kind == "file":
-            a = load_heights(Path(self.initial["path"]), self.initial["key"])
-            return a[0] if a.ndim == 3 and a.shape[0] == 1 else a      # one field: every replica starts from it
-        params = {k: v for k, v in self.initial.items() if k not in ("kind", "relax")}
-        return CONSTRUCTIONS[kind].build(self.shape, self.models[0], **params)
+        return initial_states.heights(self.initial, self.shape, self.models[0], seeds=None)
 
     def build_simulation(self):
-        """A Simulation in its initial state (relaxed). Call ``init_backend`` first."""
+        """A Simulation in its initial state (relaxed unless [initial] relax = false). Call
+        ``init_backend`` first."""
         from .simulation import Simulation
         model = list(self.models) if self.batched else self.models[0]
-        heights = self.initial_heights()
-        sim = Simulation(self.shape, model, self.solver, seed=self.seed, replicas=self.replicas, initial=heights)
-        if heights is not None and self.initial.get("relax", True):
-            sim.relax()
-        return sim
+        return Simulation(self.shape, model, self.solver, seed=self.seed, replicas=self.replicas,
+                          initial=self.initial)
 
     def with_overrides(self, overrides: dict[str, Any]) -> "Scene":
         """The same scene with dotted keys replaced (``{"run.taps": 5}``), checked again."""
@@ -372,10 +242,10 @@ class Scene:
         record: dict[str, Any] = {}
         for r in self.recorders:
             spec = r.to_spec()
-            if r.kind in ("metrics", "snapshots"):
-                record[r.kind] = spec
-            else:
+            if registry.kind(r.kind).many:
                 record.setdefault(r.kind, []).append(spec)
+            else:
+                record[r.kind] = spec
         return {"name": self.name, "description": self.description, "lattice": lattice, "model": model,
                 "solver": self.solver.to_dict(), "backend": backend, "run": run,
                 "initial": {k: list(v) if isinstance(v, tuple) else v for k, v in self.initial.items()},
@@ -433,109 +303,26 @@ def _saturation(t: _Table) -> dict[str, Any]:
 
 def _initial(t: _Table, base: Path, shape: tuple[int, int] | None, replicas: int | None,
              read_file: bool = True) -> tuple[dict[str, Any], tuple[int, int] | None]:
-    kind = t.get("kind", "random", lambda n, v: check_choice(n, v, INITIAL_KINDS))
-    out: dict[str, Any] = {"kind": kind}
-    if kind == "file":
-        path = Path(t.get("path", check=_str, required=True))
-        path = path if path.is_absolute() else (base / path)
-        if path.suffix not in (".npy", ".npz"):
-            t.fail(f"path = {str(path)!r} is not allowed; give a .npy or .npz file")
-        if not read_file and shape is not None:          # the state is not built: the file is not needed
-            out["path"] = str(path.resolve())
-            out["key"] = t.get("key", "heights", _str)
-            out["relax"] = t.get("relax", True, _bool)
-            t.done(("kind", "path", "key", "relax"))
-            return out, shape
-        if not path.is_file():
-            t.fail(f"path = {str(path)!r}: no such file")
-        out["path"] = str(path.resolve())
-        out["key"] = t.get("key", "heights", _str)
-        try:
-            a = load_heights(path, out["key"])
-        except ValueError as e:
-            t.fail(f"path = {str(path)!r}" + str(e).removeprefix(str(path)))
-        lattice = tuple(a.shape[-2:]) if a.ndim in (2, 3) else None
-        ok_lead = a.ndim == 2 or (a.ndim == 3 and a.shape[0] in (1, replicas or 1))
-        if lattice is None or not ok_lead or (shape is not None and lattice != shape):
-            want = f"{shape[0]} x {shape[1]}" if shape else "N x M"
-            t.fail(f"path = {str(path)!r} holds an array of shape {a.shape}; the lattice needs ({want})"
-                   + (f" or ({replicas}, {want})" if replicas else ""))
-        try:
-            check_heights(a, a.shape, name="heights")
-        except ValueError as e:
-            t.fail(f"path = {str(path)!r}: {e}")
-        shape = shape or lattice
-    elif kind in CONSTRUCTIONS:
-        for key, (default, check) in CONSTRUCTIONS[kind].params.items():
-            out[key] = t.get(key, default, check)
-    if kind != "random":
-        out["relax"] = t.get("relax", True, _bool)
-    t.done(("kind",) + tuple(k for k in out if k != "kind"))
-    return out, shape
-
-
-def _style(t: _Table) -> Any:
-    from .render import FrameStyle
-    keys = tuple(f.name for f in fields(FrameStyle))
-    kwargs = {k: t.data[k] for k in keys if k in t.data}
-    t.used.update(keys)
-    try:
-        if isinstance(kwargs.get("range"), list):
-            for i, value in enumerate(kwargs["range"]):
-                _number(f"range[{i}]", value)
-        style = FrameStyle(**kwargs)
-        style.check()
-    except ValueError as e:
-        t.fail(str(e))
-    return style
-
-
-def _recorder(kind: str, t: _Table, replicas: int | None) -> RecorderSpec:
-    if not any(t.has(k) for k in SCHEDULE_KEYS):
-        if kind != "metrics":
-            t.fail("needs a schedule: every = K, at = [k1, k2, ...] or geometric = {start = 1, factor = 2}")
-        schedule = Schedule(every=1)
-    else:
-        try:
-            geometric = t.data.get("geometric")
-            if isinstance(geometric, dict):
-                for key, value in geometric.items():
-                    _number(f"geometric.{key}", value)
-            schedule = Schedule.from_spec(t.data)
-        except ValueError as e:
-            t.fail(str(e))
-    t.used.update(SCHEDULE_KEYS)
-    options: dict[str, Any] = {}
-    if kind == "snapshots":
-        options["compress"] = t.get("compress", True, _bool)
-    elif kind == "movie":
-        options["file"] = t.get("file", "movie.mp4", lambda n, v: _filename(n, v, (".mp4", ".gif")))
-        options["fps"] = t.get("fps", 10.0, lambda n, v: check_range(n, v, lo=0, hi=120, lo_open=True))
-        options["quality"] = t.get("quality", 7.0, lambda n, v: check_range(n, v, lo=1, hi=10))
-        options["style"] = _style(t)
-    elif kind == "stills":
-        options["folder"] = t.get("folder", "stills", _filename)
-        options["panel"] = t.get("panel", False, _bool)
-        options["style"] = _style(t)
-    if "style" in options and options["style"].replica >= (replicas or 1):
-        t.fail(f"replica = {options['style'].replica} is out of range; allowed: [0, {(replicas or 1) - 1}]")
-    t.done()
-    return RecorderSpec(kind, schedule, options)
+    """The [initial] table, through the registry of initial states (``initial.read``)."""
+    return initial_states.read(t, base, shape, replicas, read_file)
 
 
 def _record(t: _Table, replicas: int | None) -> tuple[RecorderSpec, ...]:
+    """The [record] table: each kind's table (or list of tables), through the registry."""
     out = []
-    for kind in RECORDER_KINDS:
-        value = t.get(kind)
+    kinds = registry.kinds()
+    for kind in kinds:
+        value = t.get(kind.name)
         if value is None:
             continue
-        if isinstance(value, list) and kind in ("metrics", "snapshots"):
-            t.fail(f"{kind}: give one [record.{kind}] table, not a list")
+        if isinstance(value, list) and not kind.many:
+            t.fail(f"{kind.name}: give one [record.{kind.name}] table, not a list")
         for i, item in enumerate(value if isinstance(value, list) else [value]):
-            where = f"{kind}[{i}]" if isinstance(value, list) else kind
-            out.append(_recorder(kind, _Table(item, f"record.{where}", t.source), replicas))
-    t.done(RECORDER_KINDS)
-    names = [r.options.get("file") or r.options.get("folder") for r in out if r.kind in ("movie", "stills")]
+            where = f"{kind.name}[{i}]" if isinstance(value, list) else kind.name
+            out.append(registry.parse(kind, _Table(item, f"record.{where}", t.source), replicas))
+    t.done(tuple(kind.name for kind in kinds))
+    writes = {kind.name: kind.writes for kind in kinds if kind.writes}
+    names = [r.options[writes[r.kind]] for r in out if r.kind in writes]
     clash = sorted({n for n in names if names.count(n) > 1})
     if clash:
         t.fail(f"two recorders write {clash[0]!r}; give each movie its own file and each stills its own folder")
