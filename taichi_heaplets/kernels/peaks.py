@@ -1,4 +1,5 @@
-"""n_T, "the altitude of the nearest peak" (Eq. mass), by the three rules of docs/MODEL.md.
+"""n_T, "the altitude of the nearest peak" (Eq. mass): the kernels of the peak rules of
+``peak_rules.PEAK_RULES``, which launches them (the rule "none" needs none).
 
 nearest  the height of the nearest local maximum (8-neighbour, plateaus included) by
          Euclidean distance on the torus; ties go to the higher peak; n_T >= n.
