@@ -327,7 +327,7 @@ def run_accuracy(problem: Problem, settings: Sequence[Setting] | None = None, *,
     check = Setting("f64", reference.replace(dt_safety=min(3.0, 2 * reference.dt_safety),
                                              slope_tolerance=10 * reference.slope_tolerance),
                     "reference check")
-    previous = _backend._current
+    previous = _backend.current_or_none()
     rows: list[Row] = []
     ref_field: dict[str, np.ndarray] = {}
     ref_V: dict[str, float] = {}

@@ -28,10 +28,10 @@ from dataclasses import dataclass
 
 import taichi as ti
 
+from .params import ARCHS, PRECISIONS
+
 log = logging.getLogger("taichi_heaplets")
 
-ARCHS = ("auto", "cpu", "gpu", "cuda", "vulkan")
-PRECISIONS = ("f32", "f64")
 CPU_ARCHS = ("x64", "arm64")
 
 
@@ -133,8 +133,7 @@ def init(arch: str = "auto", precision: str = "f32", threads: int | None = None,
     threads    CPU threads (None: all cores). Sweep workers should set it.
     """
     global _current, _settings, _generation
-    if arch not in ARCHS:
-        raise ValueError(f"arch = {arch!r} is not allowed; choose one of {', '.join(map(repr, ARCHS))}")
+    _check_arch_name(arch)
     if precision not in PRECISIONS:
         raise ValueError(f"precision = {precision!r} is not allowed; choose 'f32' or 'f64'")
     if threads is not None and (isinstance(threads, bool) or int(threads) != threads or threads < 1):
@@ -178,6 +177,11 @@ def init(arch: str = "auto", precision: str = "f32", threads: int | None = None,
     log.info("taichi_heaplets running on arch=%s (asked %s), precision=%s, threads=%s",
              got, arch, precision, threads or "all")
     return _current
+
+
+def _check_arch_name(arch: str) -> None:
+    if arch not in ARCHS:
+        raise ValueError(f"arch = {arch!r} is not allowed; choose one of {', '.join(map(repr, ARCHS))}")
 
 
 def _named_text(arch: str, named: str) -> str:
@@ -252,6 +256,21 @@ def current() -> Backend:
     if _current is None:
         return init("auto")
     return _current
+
+
+def current_or_none() -> Backend | None:
+    """The Backend in use, or None when ``init`` has not started Taichi; starts nothing
+    (what a caller that re-initialises Taichi keeps, to restore it afterwards)."""
+    return _current
+
+
+def check_available(arch: str) -> None:
+    """Raise ArchUnavailable when ``arch`` (one of ``ARCHS``, or the one ``TI_ARCH`` names)
+    is not present on this machine, as ``init`` would, but asking the drivers only:
+    Taichi is not started."""
+    _check_arch_name(arch)
+    check_ti_arch()
+    _resolve(arch)
 
 
 def available_archs() -> list[str]:

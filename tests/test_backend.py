@@ -64,6 +64,25 @@ def test_bad_settings(kwargs, message):
     assert str(e.value) == message
 
 
+def test_current_or_none_starts_nothing():
+    code = ("from taichi_heaplets import backend as b; none = b.current_or_none(); got = b.init('cpu'); "
+            "print(none is None, b.current_or_none() is got is b.current())")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.split()[-2:] == ["True", "True"]
+
+
+def test_check_available_names_an_arch_that_is_not_there_without_starting_taichi(monkeypatch):
+    monkeypatch.delenv("TI_ARCH", raising=False)
+    monkeypatch.setattr(backend, "available_archs", lambda: ["cpu"])
+    before = backend.generation()
+    backend.check_available("cpu")
+    with pytest.raises(backend.ArchUnavailable, match=r"^arch = 'cuda' is not available on this machine: no CUDA"):
+        backend.check_available("cuda")
+    with pytest.raises(ValueError, match=r"^arch = 'tpu' is not allowed; choose one of 'auto', 'cpu'"):
+        backend.check_available("tpu")
+    assert backend.generation() == before
+
+
 def test_auto_reports_what_it_got():
     code = "import taichi_heaplets as th; b = th.init('auto'); print(b.arch, b.requested)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)

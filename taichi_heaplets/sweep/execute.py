@@ -196,9 +196,8 @@ def check_archs(sweep: Sweep) -> None:
     from .. import backend
     archs = sorted({tomllib.loads(r.scene)["backend"]["arch"] for r in sweep.runs if r.scene is not None})
     try:
-        backend.check_ti_arch()
         for arch in archs:
-            backend._resolve(arch)
+            backend.check_available(arch)
     except ValueError as e:
         raise SweepError(f"{sweep.source}: {e}") from None
 
@@ -220,13 +219,13 @@ def _prepare_folder(sweep: Sweep, directory: Path) -> None:
 
 def _run_serial(tasks, fn, handle) -> None:
     from .. import backend
-    before = backend._current
+    before = backend.current_or_none()
     try:
         for task in tasks:
             for result in fn(task):
                 handle(result)
     finally:
-        if before is not None and backend._current != before:
+        if before is not None and backend.current_or_none() != before:
             backend.init(arch=before.requested, precision=before.precision, threads=before.threads)
 
 
