@@ -184,11 +184,7 @@ def bytes_per_site(arch: str, N: int) -> float:
     th.init(arch=arch, precision="f32")
     sim = th.Simulation((N, N), th.ModelParams(tapping_intensity=16.8), seed=1)
     sim.step()
-    arrays = getattr(th.backend, "_ndarrays", None)
-    if not arrays:
-        return 48.0          # what the arrays of a float32 Simulation came to when this was written
-    total = sum(a.to_numpy().nbytes for a in list(arrays))
-    return total / (N * N)
+    return th.backend.device_bytes() / (N * N)
 
 
 def fits(arch: str, size: int, probe: int) -> tuple[bool, str]:

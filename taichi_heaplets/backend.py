@@ -100,6 +100,11 @@ def check_generation(made: int, what: str = "this Simulation") -> None:
             "continue it with Simulation.from_state)")
 
 
+def device_bytes() -> int:
+    """The bytes of every live array the package has made on the current runtime."""
+    return sum(a.to_numpy().nbytes for a in list(_ndarrays))
+
+
 def ndarray(dtype, shape):
     """``ti.ndarray(dtype, shape)``, registered so that a later ``init`` that resets the
     runtime detaches it (module docstring)."""

@@ -226,11 +226,11 @@ def preflight(scene: Scene, *, allow_large: bool = False, initial: bool = True):
     except _memory.MemoryRefused as e:
         raise RunError(str(e)) from None
     if initial:
-        _check_initial_mass(scene)
+        check_initial_mass(scene)
     return be
 
 
-def _check_initial_mass(scene: Scene) -> None:
+def check_initial_mass(scene: Scene) -> None:
     """The initial state's grains per replica against what the fixed-point scatter holds."""
     N, M = scene.shape
     kind = scene.initial["kind"]

@@ -128,3 +128,17 @@ def test_a_simulation_made_before_a_reinit_says_the_backend_was_reinitialised():
         fresh.step()                                # the same settings again: no reset, the fields live on
     finally:
         th.init(arch="cpu", precision="f32")
+
+
+def test_device_bytes_counts_the_live_arrays():
+    import gc
+    th.init(arch="cpu", precision="f32")
+    gc.collect()
+    before = th.backend.device_bytes()
+    sim = th.Simulation((16, 16), th.ModelParams(tapping_intensity=12.0), seed=1)
+    grown = th.backend.device_bytes() - before
+    assert grown >= 3 * 16 * 16 * 4          # at least the field, its second buffer and the scatter's counts
+    assert grown % 4 == 0
+    del sim
+    gc.collect()
+    assert th.backend.device_bytes() == before

@@ -366,8 +366,8 @@ def _make_run(scene_raw, over, seed, scene_source, scene_base, columns, parse_sc
         scene = parse_scene(raw, scene_source, scene_base)
         if scene.taps is None:
             raise SceneError(f"{scene_source}: [run] taps is required: a sweep run is a fixed number of taps")
-        from ..runner import _check_initial_mass      # as a run checks it before its folder is made
-        _check_initial_mass(scene)
+        from ..runner import check_initial_mass      # as a run checks it before its folder is made
+        check_initial_mass(scene)
     except SceneError as e:
         params = _params_from_overrides({**_flatten_scene(scene_raw), **over}, columns)
         error = str(e).removeprefix(f"{scene_source}: ")
