@@ -107,7 +107,7 @@ def error_code(e: BaseException) -> int | None:
 
     if isinstance(e, classes("scene", "SceneError") + classes("sweep", "SweepError")):
         return 2
-    if isinstance(e, classes("runner", "RunError") + classes("simulation", "SimulationError")
+    if isinstance(e, classes("runner", "RunError") + classes("runloop", "SimulationError")
                   + (ValueError, OSError)):
         return 1
     return None
