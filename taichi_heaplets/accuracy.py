@@ -232,7 +232,7 @@ class _Runner:
         a = start.astype(self.dtype)
         sim = Simulation(p.shape, p.model, setting.solver, seed=p.seed, initial=a)
         sim.set_heights(a, mean_thickness=mean)
-        sim.k = k          # the next tap draws the random numbers of tap k + 1
+        sim.set_tap(k)          # the next tap draws the random numbers of tap k + 1
         return sim
 
     def advance(self, mean: float) -> np.ndarray:

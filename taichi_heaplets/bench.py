@@ -167,9 +167,9 @@ def bench_avalanche(th, N: int, rng, K: int, numba_iter, reference: bool) -> dic
     sim = th.Simulation((N, N), th.ModelParams(tapping_intensity=1.0), initial=_field(N, rng, sim_dtype(th)),
                         solver=th.SolverParams(check_interval=K))
     beta, sc2, _thr2, safety = _relax_args(sim)
-    sim._relax_start()
-    K = sim._iterations_per_launch(2 ** 30)
-    fns = {"ours": (lambda: sim._relax_launch(K, NEVER), ti.sync)}
+    sim.relaxation.start()
+    K = sim.plan.iterations_per_launch(sim.solver.check_interval, 2 ** 30)
+    fns = {"ours": (lambda: sim.relaxation.launch(K, NEVER), ti.sync)}
     n0 = _field(N, rng, sim_dtype(th))
     c = n0.dtype.type(0.01)
     if numba_iter is not None:
@@ -178,7 +178,7 @@ def bench_avalanche(th, N: int, rng, K: int, numba_iter, reference: bool) -> dic
     best = side_by_side(fns)
     t = best["ours"] / K
     out = {"N": N, "seconds_per_iteration": t, "site_updates_per_s": N * N / t,
-           "layout": av.LAYOUT_NAMES[sim._relax_layout], "lanes": sim._lanes, "iterations_per_launch": K}
+           "layout": av.LAYOUT_NAMES[sim.plan.relax_layout], "lanes": sim.plan.lanes, "iterations_per_launch": K}
     out["effective_GB_per_s"] = N * N * 2 * np.dtype(sim_dtype(th)).itemsize / t / 1e9
     if numba_iter is not None:
         out["numba_site_updates_per_s"] = N * N / best["numba"]
@@ -212,8 +212,8 @@ def bench_tap(th, N: int, reference: bool, ref_max_sites: int) -> dict[str, Any]
     n0 = sim.heights()
     grains = float(np.floor(n0).sum() + np.count_nonzero(n0 % 1))
 
-    t_peaks = timeit(sim._compute_peaks, sync=ti.sync, min_time=0.3) if sim._screened else 0.0
-    t_scatter = timeit(sim._scatter, sync=ti.sync, min_time=0.3)
+    t_peaks = timeit(sim.compute_peaks, sync=ti.sync, min_time=0.3) if sim.screened else 0.0
+    t_scatter = timeit(sim.scatter, sync=ti.sync, min_time=0.3)
     sim = th.Simulation.from_state(state)
     t0 = time.perf_counter()
     taps, iters = 0, 0
@@ -287,9 +287,9 @@ def bench_launches(th, K: int, numba_iter=None) -> dict[str, Any]:
     sim = th.Simulation((80, 80), th.ModelParams(tapping_intensity=1.0), initial=_field(80, rng, sim_dtype(th)),
                         solver=th.SolverParams(check_interval=K))
     beta, sc2, _thr2, _safety = _relax_args(sim)
-    sim._relax_start()
-    K = sim._iterations_per_launch(2 ** 30)
-    fns = {"fused": (lambda: sim._relax_launch(K, NEVER), ti.sync), "two": (lambda: sim._relax_launch(2, NEVER), ti.sync)}
+    sim.relaxation.start()
+    K = sim.plan.iterations_per_launch(sim.solver.check_interval, 2 ** 30)
+    fns = {"fused": (lambda: sim.relaxation.launch(K, NEVER), ti.sync), "two": (lambda: sim.relaxation.launch(2, NEVER), ti.sync)}
     if numba_iter is not None:
         n0 = _field(80, rng, sim_dtype(th))
         a, b = n0.copy(), np.empty_like(n0)
@@ -303,7 +303,7 @@ def bench_launches(th, K: int, numba_iter=None) -> dict[str, Any]:
            "seconds_per_iteration_two_per_launch": single, "launch_seconds": launch,
            "launch_share_fused": launch / K / fused if fused > 0 else math.nan,
            "site_updates_per_s_fused": 6400 / fused,
-           "layout": av.LAYOUT_NAMES[sim._relax_layout], "lanes": sim._lanes}
+           "layout": av.LAYOUT_NAMES[sim.plan.relax_layout], "lanes": sim.plan.lanes}
     if numba_iter is not None:
         out["numba_seconds_per_iteration"] = best["numba"]
         out["ratio_vs_numba"] = best["numba"] / fused
@@ -343,9 +343,9 @@ def bench_batch(th, replicas: int = 10, taps: int = 5) -> dict[str, Any]:
 def _layout_name(th, replicas: int, N: int = 80) -> str:
     """The layout of the relaxation of ``replicas`` lattices of N x N."""
     from .kernels import avalanche as av
-    from .simulation import _lanes, _loop_layout
+    from .kernels.launch import lanes_for, loop_layout
     backend = th.backend.current()
-    return av.LAYOUT_NAMES[_loop_layout(backend, replicas, N * N, _lanes(backend, N))]
+    return av.LAYOUT_NAMES[loop_layout(backend, replicas, N * N, lanes_for(backend, N))]
 
 
 # ---------------------------------------------------------------- all of them, as the command runs them

@@ -59,7 +59,8 @@ def gib(n: float) -> str:
 def device_bytes(shape: tuple[int, int], replicas: int, precision: str, model, lanes: int,
                  scheme: str = "explicit") -> int:
     """Bytes of the ndarrays of a ``Simulation`` of ``replicas`` lattices ``shape`` (the
-    fields of ``Simulation._allocate`` and the buffers of its relaxation ``scheme``)."""
+    fields of ``Simulation._allocate`` and the buffers of its relaxation ``scheme``,
+    ``kernels.launch.Relaxation``)."""
     N, M = shape
     sites = replicas * N * M
     real = 8 if precision == "f64" else 4
@@ -73,22 +74,22 @@ def device_bytes(shape: tuple[int, int], replicas: int, precision: str, model, l
         per_site += 2 * real                     # the relaxation's rounding remainders
     if scheme == "rkl2":
         per_site += 3 * real                     # three more increments of the super steps (kernels.rkl)
+    from .kernels.avalanche import NCOUNTS, NREALS
     from .kernels.reductions import NCOLS
     per_row = NCOLS * 8                          # row partial sums of the measures
-    fixed = 0
-    if scheme == "rkl2":                         # the stage table, its bounds; per replica 4 ints and 5 reals
+    fixed = replicas * (NREALS * real + NCOUNTS * 4 + 8)     # the relaxation's per-replica state
+    if scheme == "rkl2":                         # the stage table and its bounds
         from .kernels import rkl
-        fixed = (len(rkl.STAGE_TABLE) * (rkl.MAX_STAGES + 1) * 4 + len(rkl.STAGE_TABLE)) * real
-        fixed += replicas * (16 + 5 * real)
+        fixed += (len(rkl.STAGE_TABLE) * (rkl.MAX_STAGES + 1) * 4 + len(rkl.STAGE_TABLE)) * real
     return sites * per_site + replicas * N * per_row + replicas * 256 + fixed
 
 
 def estimate(scene, backend) -> Estimate:
     """The memory ``scene`` needs on ``backend`` (a ``backend.Backend``)."""
-    from .simulation import _lanes
+    from .kernels.launch import lanes_for
     R = scene.replicas or 1
     N, M = scene.shape
-    lanes = _lanes(backend, N)
+    lanes = lanes_for(backend, N)
     device = device_bytes(scene.shape, R, scene.precision, scene.models[0], lanes,
                           getattr(scene.solver, "scheme", "explicit"))
     pictures = bool(scene.recorders_of("movie") or scene.recorders_of("stills"))

@@ -241,23 +241,28 @@ def avalanche_iteration(n: np.ndarray, beta: float, sc2: float, thr2: float, saf
     return new, False, s2
 
 
-def relax(n: np.ndarray, model, solver) -> tuple[np.ndarray, int]:
+def relax(n: np.ndarray, model, solver, stats: dict | None = None) -> tuple[np.ndarray, int]:
     """Relax until no face slope exceeds s_c + tolerance. Returns (field, iterations).
     Each step takes eta*dt from the steepest face of the field before (as the kernel);
-    ``solver.scheme`` "rkl2": see ``relax_rkl2``."""
+    ``stats``, if given, gets the relaxation time in units where eta = 1, the sum of the
+    steps' eta*dt (key "time"); ``solver.scheme`` "rkl2": see ``relax_rkl2``."""
     if getattr(solver, "scheme", "explicit") == "rkl2":
-        return relax_rkl2(n, model, solver)
+        return relax_rkl2(n, model, solver, stats)
     sc = model.critical_slope
     args = (model.beta, sc * sc, (sc + solver.slope_tolerance) ** 2, solver.dt_safety)
     iterations = 0
     s2_step = None
+    time = 0.0
     while iterations < solver.max_iterations:
         new, done, s2 = avalanche_iteration(n, *args, s2_step=s2_step)
         if done:
             break
+        time += float(step_factor(s2 if s2_step is None else s2_step, model.beta, solver.dt_safety, n.dtype))
         s2_step = s2
         n = new
         iterations += 1
+    if stats is not None:
+        stats["time"] = time
     return n, iterations
 
 
@@ -276,7 +281,9 @@ def _pass(n: np.ndarray, beta: float, sc2: float, c):
 def relax_rkl2(n: np.ndarray, model, solver, stats: dict | None = None) -> tuple[np.ndarray, int]:
     """The super-time-step relaxation of kernels.rkl, operation for operation: returns
     (field, stencil passes); ``stats``, if given, counts the super steps refused because
-    they would have left a negative n (key "refused")."""
+    they would have left a negative n (key "refused") and gets the relaxation time in
+    units where eta = 1 (key "time": the tau of the super steps added, c_j tau of one cut
+    short at stage j, the eta*dt of the explicit steps; kernels.rkl)."""
     from .kernels import rkl
     dt = n.dtype.type
     sc = model.critical_slope
@@ -289,6 +296,7 @@ def relax_rkl2(n: np.ndarray, model, solver, stats: dict | None = None) -> tuple
     lo = np.zeros_like(n)
     lag2 = _steepest(n)
     passes = fallback = 0
+    time = 0.0
     while passes < solver.max_iterations:
         k = rkl.stage_row(lag2, bounds) if fallback == 0 and passes >= rkl.EXPLICIT_PASSES else -1
         fallback = max(0, fallback - 1)
@@ -304,6 +312,7 @@ def relax_rkl2(n: np.ndarray, model, solver, stats: dict | None = None) -> tuple
         passes += 1
         lag2 = s2
         older = last = d1
+        reached = 1
         for j in range(2, stages + 1):
             if passes >= solver.max_iterations:
                 break
@@ -312,17 +321,22 @@ def relax_rkl2(n: np.ndarray, model, solver, stats: dict | None = None) -> tuple
             older, last = last, ((mu * last + nu * older) + g * d1) + d
             passes += 1
             lag2 = s2
+            reached = j
         if stages > 1 and (n + last).min() < 0:
             fallback = rkl.FALLBACK_STEPS
             if stats is not None:
                 stats["refused"] = stats.get("refused", 0) + 1
-        elif compensated:
+            continue
+        time += float(c if k < 0 else tau) * rkl.stage_share(reached, stages)
+        if compensated:
             y = lo + last
             s = n + y
             lo = y - (s - n)
             n = s
         else:
             n = n + last
+    if stats is not None:
+        stats["time"] = time
     return n, passes
 
 

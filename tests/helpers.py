@@ -27,10 +27,10 @@ def one_iteration(sim: th.Simulation) -> bool:
     """Run exactly one avalanche iteration of ``sim`` on the device (its step from the
     field's own steepest face). Returns whether the field was relaxed already."""
     sc = sim.model.critical_slope
-    sim._relax_start()
-    sim._relax_launch(1, (sc + sim.solver.slope_tolerance) ** 2)
-    sim._relax_finish()
-    return bool(sim._done.to_numpy()[0])
+    sim.relaxation.start()
+    active = sim.relaxation.launch(1, (sc + sim.solver.slope_tolerance) ** 2)
+    sim.relaxation.finish()
+    return active == 0
 
 
 def min_image(d, size):

@@ -20,7 +20,7 @@ def mass(a):
 
 def unstable(sim):
     """Sites the last tap emptied (the count the kernel reports)."""
-    return int(np.sum(sim._unstable.to_numpy()))
+    return int(np.sum(sim.unstable_sites()))
 
 
 def test_zero_intensity_moves_nothing_ever():

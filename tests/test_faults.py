@@ -195,8 +195,8 @@ def test_a_movie_the_full_disk_stopped_is_a_disk_full_failure(scene_file, tmp_pa
 
 # ---------------------------------------------------------------- memory
 def ndarray_bytes(sim) -> int:
-    """The bytes of every ndarray a Simulation holds (in attributes, or in tuples, lists and
-    dicts of them, as the rkl2 scheme's state)."""
+    """The bytes of every ndarray a Simulation holds (in attributes, or in tuples, lists,
+    dicts and the package's objects that hold them, as its relaxation)."""
     seen, total = set(), 0
 
     def walk(value):
@@ -210,6 +210,10 @@ def ndarray_bytes(sim) -> int:
         elif type(value).__name__.endswith("Ndarray") and id(value) not in seen:
             seen.add(id(value))
             total += value.to_numpy().nbytes
+        elif type(value).__module__.startswith("taichi_heaplets") and hasattr(value, "__dict__") \
+                and id(value) not in seen:
+            seen.add(id(value))
+            walk(vars(value))
 
     for value in vars(sim).values():
         walk(value)
@@ -230,7 +234,7 @@ def test_the_estimate_counts_the_device_fields_a_simulation_allocates(precision,
         sim = th.Simulation(shape, [m] * replicas if replicas else m, th.SolverParams(scheme=scheme), seed=1)
         sim.step()
         R = replicas or 1
-        est = memory.device_bytes(shape, R, precision, m, sim._lanes, scheme)
+        est = memory.device_bytes(shape, R, precision, m, sim.plan.lanes, scheme)
         actual = ndarray_bytes(sim)
         assert actual <= est <= actual + 256 * R
     finally:

@@ -85,10 +85,15 @@ def test_take_off_velocity_matches_reference(rng, shape, reading):
     sim = th.Simulation(shape, model, initial=n)
     top = sim.peak_heights()
     import taichi as ti
-    dv = ti.ndarray(float, shape=sim.shape)
+
+    def device(a):
+        d = ti.ndarray(ti.f32, shape=a.shape)
+        d.from_numpy(np.ascontiguousarray(a, dtype=np.float32))
+        return d
+    dv = ti.ndarray(ti.f32, shape=sim.shape)
     p_sin = model.screening * math.sin(model.angle_of_repose)
-    tapk.dv_field(sim._n, sim._top, sim._a_eff, dv, p_sin)
     mean = float(n.astype(np.float64).mean())
+    tapk.dv_field(device(n[None]), device(top[None]), device(np.array([model.effective_intensity(mean)])), dv, p_sin)
     want = ref.take_off_velocity(n, top, model.effective_intensity(mean), p_sin)
     np.testing.assert_allclose(dv.to_numpy()[0], want, rtol=2e-6, atol=2e-5)
     peaks = top == n
@@ -143,6 +148,6 @@ def test_scatter_matches_reference(rng, shape):
     sim.tap()
     want, unstable = ref.tap(n, model, seed=7, tap_index=1, mean=float(sim.mean_thickness[0]))
     got = sim.heights()
-    assert sim._unstable.to_numpy()[0] == unstable
+    assert sim.unstable_sites()[0] == unstable
     moved = np.abs(got.astype(np.float64) - want).sum() / 2
     assert moved <= 1e-3 * n.sum() + 1e-4

@@ -123,7 +123,7 @@ def test_capped_relaxation_is_the_same_in_every_layout(cap):
     assert twin_passes == cap
     for relax, lanes in [(av.SERIAL, None), (av.ROWS, 0), (av.ROWS, None), (av.SITES, None)]:
         sim = th.Simulation(n.shape, model, solver, initial=n)
-        sim._set_layout(sim._layout, relax, lanes)
+        sim.set_layout(sim.plan.layout, relax, lanes)
         with pytest.warns(th.RelaxationWarning, match=f"max_iterations = {cap}"):
             assert sim.relax() == cap
         np.testing.assert_array_equal(sim.heights(), twin)
@@ -144,7 +144,7 @@ def test_layouts_lanes_and_batches_give_the_same_field(precision):
         for relax, lanes in [(av.SERIAL, 0), (av.SERIAL, None), (av.ROWS, 0), (av.ROWS, None), (av.REPLICAS, None),
                              (av.SITES, None)]:
             sim = th.Simulation((32, 20), models, RKL2, seed=seeds)
-            sim._set_layout(sim._layout, relax, lanes)
+            sim.set_layout(sim.plan.layout, relax, lanes)
             h = sim.run(taps=3)
             runs.append((sim.heights(), h["iterations"], h["mass"]))
         for other in runs[1:]:
@@ -313,3 +313,45 @@ def test_state_round_trip_continues_identically():
     a, b = sim.run(taps=3), copy.run(taps=3)
     np.testing.assert_array_equal(copy.heights(), sim.heights())
     np.testing.assert_array_equal(a["iterations"], b["iterations"])
+
+
+@pytest.mark.parametrize("precision", ["f32", "f64"])
+@pytest.mark.parametrize("cap", [None, 9, 40])
+def test_relaxation_time_matches_the_twin(precision, cap):
+    """The relaxation time (the tau of the super steps added, c_j tau of one cut short at
+    stage j, the dt of the explicit steps) is the twin's, bit for bit, launched in-thread
+    and stage by stage, with and without lanes."""
+    from taichi_heaplets.kernels import avalanche as av
+    th.init(arch="cpu", precision=precision)
+    try:
+        n = tapped_state()
+        solver = th.SolverParams(scheme="rkl2", max_iterations=cap or 200_000)
+        model = th.ModelParams(tapping_intensity=12.0)
+        stats = {}
+        ref.relax(n.copy(), model, solver, stats)
+        assert stats["time"] > 0
+        for relax, lanes in [(av.SERIAL, None), (av.ROWS, 0), (av.ROWS, None)]:
+            sim = th.Simulation(n.shape, model, solver, initial=n)
+            sim.set_layout(sim.plan.layout, relax, lanes)
+            import warnings
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", th.RelaxationWarning)
+                sim.relax()
+            assert sim.last_relaxation_time == stats["time"]
+    finally:
+        th.init(arch="cpu", precision="f32")
+
+
+def test_stage_share_is_the_stage_time():
+    """c_j of the table's recurrence with L = 1 (dy/dt = 1, so D_j = c_j tau): stage_share."""
+    t = rkl.stage_table()
+    for k, (_e, s) in enumerate(rkl.STAGE_TABLE):
+        mt1 = t[k, 1, 0]
+        c = [0.0, mt1]
+        for j in range(2, s + 1):
+            mt, mu, nu, g = t[k, j]
+            c.append((mu * c[j - 1] + nu * c[j - 2]) + g * mt1 + mt)
+        for j in range(1, s + 1):
+            assert rkl.stage_share(j, s) == pytest.approx(c[j], rel=1e-12)
+        assert rkl.stage_share(s, s) == 1.0
+    assert rkl.stage_share(1, 1) == 1.0

@@ -61,10 +61,10 @@ def test_screened_sites_are_stable_and_a_zero_intensity_moves_nothing():
     top = sim.peak_heights()
     assert (top[[4, 6, 5, 5], [5, 5, 4, 6]] == 9).all() and top[4, 4] == 3
     sim.tap()
-    assert sim._unstable.to_numpy()[0] == 100 - 4
+    assert sim.unstable_sites()[0] == 100 - 4
     sim = th.Simulation(n.shape, th.ModelParams(tapping_intensity=0.0), initial=n)
     sim.tap()
-    assert sim._unstable.to_numpy()[0] == 0
+    assert sim.unstable_sites()[0] == 0
     np.testing.assert_array_equal(sim.heights(), n)
 
 

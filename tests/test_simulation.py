@@ -84,7 +84,7 @@ def test_iteration_cap_is_exact_in_every_layout(cap):
                          (av.SITES, None)]:
         sim = th.Simulation((32, 20), th.ModelParams(tapping_intensity=1.0),
                             th.SolverParams(max_iterations=cap, check_interval=4), replicas=3, initial=n)
-        sim._set_layout(sim._layout, relax, lanes)
+        sim.set_layout(sim.plan.layout, relax, lanes)
         with pytest.warns(th.RelaxationWarning, match=f"max_iterations = {cap}"):
             np.testing.assert_array_equal(sim.relax(), [cap] * 3)
         fields.append(sim.heights())
@@ -177,7 +177,7 @@ def test_loop_layouts_give_the_same_field(shape, rule, replicas):
     for layout in (av.ROWS, av.SERIAL, av.SITES, av.REPLICAS):
         sim = th.Simulation(shape, th.ModelParams(tapping_intensity=16.8, peak_rule=rule), seed=6,
                             replicas=replicas)
-        sim._set_layout(layout)
+        sim.set_layout(layout)
         h = sim.run(taps=3)
         fields.append((sim.heights(), h["iterations"], h["unstable_fraction"], h["peaks"]))
     for other in fields[1:]:
@@ -202,8 +202,8 @@ def test_lanes_give_the_same_field(shape, replicas, precision):
         runs = []
         for relax, lanes in [(av.SERIAL, 0), (av.SERIAL, None), (av.ROWS, None), (av.REPLICAS, None)]:
             sim = th.Simulation(shape, th.ModelParams(tapping_intensity=16.8), seed=2, replicas=replicas)
-            sim._set_layout(sim._layout, relax, lanes)
-            assert (sim._lanes > 0) == (lanes is None)
+            sim.set_layout(sim.plan.layout, relax, lanes)
+            assert (sim.plan.lanes > 0) == (lanes is None)
             h = sim.run(taps=3)
             runs.append((sim.heights(), h["iterations"], h["mass"]))
         for other in runs[1:]:
@@ -215,17 +215,17 @@ def test_lanes_give_the_same_field(shape, replicas, precision):
 
 def test_lanes_follow_the_rows():
     """The most lanes (up to the backend's) that divide the rows; none when no two do."""
-    from taichi_heaplets.simulation import _lanes
+    from taichi_heaplets.kernels.launch import lanes_for
     b = th.backend.current()
     if b.is_gpu:
         pytest.skip("GPU: no lanes")
     assert b.lanes == 16
-    assert [_lanes(b, N) for N in (80, 96, 20, 6, 7, 1, 1024)] == [16, 16, 4, 2, 0, 0, 16]
+    assert [lanes_for(b, N) for N in (80, 96, 20, 6, 7, 1, 1024)] == [16, 16, 4, 2, 0, 0, 16]
     # a CPU that Taichi fell back to from a GPU arch runs without vectors: no lanes
     assert th.backend.Backend(arch="x64", precision="f32", threads=None, requested="gpu").lanes == 0
     sim = th.Simulation((32, 20), th.ModelParams(tapping_intensity=1.0), initial=np.ones((32, 20)))
     with pytest.raises(ValueError) as e:
-        sim._set_layout(sim._layout, sim._relax_layout, 3)
+        sim.set_layout(sim.plan.layout, sim.plan.relax_layout, 3)
     assert str(e.value) == "lanes = 3 must divide N = 32 and needs a CPU layout"
 
 
@@ -235,8 +235,8 @@ def test_cpu_loop_layouts_follow_the_size():
     Taichi cuts them into a chunk per thread at least."""
     from taichi_heaplets.kernels import avalanche as av
     from taichi_heaplets.kernels.lattice import TAICHI_MIN_CHUNK, loop_chunks
-    from taichi_heaplets.simulation import (LANES_REPLICA_MIN_SITES, LANES_SERIAL_MAX_SITES, REPLICA_MIN_SITES,
-                                            SERIAL_MAX_SITES)
+    from taichi_heaplets.kernels.launch import (LANES_REPLICA_MIN_SITES, LANES_SERIAL_MAX_SITES, REPLICA_MIN_SITES,
+                                                SERIAL_MAX_SITES, loop_layout)
     if th.backend.current().is_gpu:
         pytest.skip("GPU: one site per thread at every size")
     if th.backend.current().cpu_threads < 2:
@@ -245,27 +245,27 @@ def test_cpu_loop_layouts_follow_the_size():
 
     def layout(shape, replicas=None):
         n = np.ones(shape if replicas is None else (replicas, *shape), dtype=np.float32)
-        return th.Simulation(shape, flat, replicas=replicas, initial=n)
+        return th.Simulation(shape, flat, replicas=replicas, initial=n).plan
 
-    assert layout((16, 16))._layout == av.SERIAL
+    assert layout((16, 16)).layout == av.SERIAL
     n = int(SERIAL_MAX_SITES ** 0.5) + 1
     large = layout((n, n))
-    assert large._layout == av.ROWS
-    assert n * large._row_spread >= TAICHI_MIN_CHUNK * loop_chunks(av.ROWS)
-    assert layout((16, 16), replicas=4)._layout == av.SERIAL
+    assert large.layout == av.ROWS
+    assert n * large.row_spread >= TAICHI_MIN_CHUNK * loop_chunks(av.ROWS)
+    assert layout((16, 16), replicas=4).layout == av.SERIAL
     side = int((REPLICA_MIN_SITES / 4) ** 0.5) + 1
     batch = layout((side, side), replicas=4)
-    assert batch._layout == av.REPLICAS
-    assert 4 * batch._relax_spread >= TAICHI_MIN_CHUNK * loop_chunks(av.REPLICAS, replicas=True)
-    assert layout((n, n), replicas=1)._layout == av.ROWS
+    assert batch.layout == av.REPLICAS
+    assert 4 * batch.relax_spread >= TAICHI_MIN_CHUNK * loop_chunks(av.REPLICAS, replicas=True)
+    assert layout((n, n), replicas=1).layout == av.ROWS
     # the relaxation on lanes: in-thread up to far larger lattices, a replica per thread
     # for smaller batches
-    assert large._lanes and large._relax_layout == av.SERIAL
+    assert large.lanes and large.relax_layout == av.SERIAL
     side = 16 * (int(LANES_SERIAL_MAX_SITES ** 0.5) // 16 + 1)
-    assert th.simulation._loop_layout(th.backend.current(), 1, side * side, 16) == av.ROWS
+    assert loop_layout(th.backend.current(), 1, side * side, 16) == av.ROWS
     side = int((LANES_REPLICA_MIN_SITES / 4) ** 0.5) + 1
-    assert layout((side, side), replicas=4)._relax_layout == av.REPLICAS
-    assert layout((16, 16), replicas=4)._relax_layout == av.SERIAL
+    assert layout((side, side), replicas=4).relax_layout == av.REPLICAS
+    assert layout((16, 16), replicas=4).relax_layout == av.SERIAL
 
 
 def test_measures_do_not_depend_on_the_thread_count():

@@ -165,3 +165,34 @@ def test_stiff_float32_mass_drift_is_round_off():
     sim.relax()
     m0 = n0.astype(np.float64).sum()
     assert abs(sim.heights().astype(np.float64).sum() - m0) / m0 < 1e-7
+
+
+@pytest.mark.parametrize("scheme", ["explicit", "rkl2"])
+def test_relaxation_time_is_in_units_of_the_avalanche_rate(precision, scheme):
+    """eta sets the time unit: eta = 4 relaxes to the same field in the same iterations in a
+    quarter of the time of eta = 1, for one lattice and for each replica of a batch; the
+    explicit steps' eta*dt are at most dt_safety / 8 each; the twin counts the same time."""
+    n0 = ref.initial_heights((24, 24), 3, dtype_of(precision)) * 4
+    solver = th.SolverParams(scheme=scheme)
+    runs = {}
+    for eta in (1.0, 4.0):
+        sim = th.Simulation(n0.shape, th.ModelParams(1.0, avalanche_rate=eta), solver, initial=n0)
+        assert sim.last_relaxation_time == 0.0
+        iterations = sim.relax()
+        runs[eta] = (sim.heights(), iterations, sim.last_relaxation_time)
+    (h1, it1, t1), (h4, it4, t4) = runs[1.0], runs[4.0]
+    np.testing.assert_array_equal(h1, h4)
+    assert it1 == it4 > 0 and isinstance(t1, float)
+    assert t1 > 0 and t4 == t1 / 4
+    if scheme == "explicit":
+        assert t1 <= it1 * solver.dt_safety / 8
+    stats = {}
+    ref.relax(n0.copy(), th.ModelParams(1.0), solver, stats)
+    assert stats["time"] == pytest.approx(t1, rel=1e-12 if precision == "f64" else 1e-5)
+    batch = th.Simulation(n0.shape, [th.ModelParams(a, avalanche_rate=4.0) for a in (1.0, 2.0)], solver,
+                          initial=np.stack([n0, n0[::-1]]))
+    batch.relax()
+    alone = th.Simulation(n0.shape, th.ModelParams(2.0, avalanche_rate=4.0), solver, initial=n0[::-1])
+    alone.relax()
+    assert batch.last_relaxation_time.shape == (2,)
+    assert batch.last_relaxation_time[0] == t4 and batch.last_relaxation_time[1] == alone.last_relaxation_time

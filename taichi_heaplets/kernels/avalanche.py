@@ -1,5 +1,6 @@
 """The relaxation dn/dt = -div J, J = -eta (beta |grad n|^2 - 1) grad n where
-|grad n| > s_c (Eq. J), as a conservative face-flux stencil, double-buffered.
+|grad n| > s_c (the paper's Eq. J, ``current``), as a conservative face-flux stencil,
+double-buffered.
 
 Faces. Fluxes live on the faces between two sites. The gradient on a face is the
 normal difference plus the transverse gradient averaged over the face's two sites
@@ -12,7 +13,9 @@ previous iteration's field (of the field itself on the first iteration). Each fa
 also caps its own weight w dt = eta (beta g^2 - 1) dt at 1/4, so every update is a
 convex combination of a site and its neighbours: n stays >= 0 and the maximum never
 rises even if slopes steepened since s was measured. With c <= 3 the cap never
-binds unless they did.
+binds unless they did. eta only sets the time unit: the kernels step by eta*dt, and
+each replica's relaxation time in units where eta = 1 (the sum of its eta*dt) is
+kept in ``elapsed``.
 
 Stop. An iteration reads n_t, writes n_{t+1} and measures the steepest face of n_t
 on the way. A replica whose n_t has no face steeper than s_c + tolerance is relaxed:
@@ -20,6 +23,14 @@ n_t is its result and the replica is skipped from then on, so when it stops does
 depend on how many iterations are fused into one launch or on the other replicas of
 a batch. A launch returns how many replicas are still running; the host reads nothing
 else between launches.
+
+Per-replica state. What a relaxation keeps per replica travels as one bundle of three
+arrays (``launch.Replicas``): ``reals`` (R, NREALS) in the field's dtype, columns
+S2NOW (the steepest face g^2 of the sweep under way), STEEPEST (that of the last field
+swept, at the start of the field itself: rkl2 plans its next super step from it), STEP
+(eta*dt of the next sweep) and rkl2's TAU, LOW and three WEIGHTS; ``counts`` (R, NCOUNTS)
+int32, columns DONE, ITERS, WHERE (the buffer holding the latest field, 0: a, 1: b)
+and rkl2's STAGES, ROW, STAGE, FALLBACK; ``elapsed`` (R,) float64.
 
 Loops (``layout``, see kernels.lattice). Every row is walked with a sliding window of
 three columns, so each site loads three values and computes three faces, except on
@@ -29,8 +40,7 @@ GPUs (``SITES``), where a thread takes one site and computes its four faces.
 replicas on the launching thread (``SERIAL``) or a replica per thread (``REPLICAS``),
 so the thread pool is dispatched once per launch instead of once per sweep. All give
 the same field bit for bit. The per-replica bookkeeping between sweeps runs serially
-on CPUs: as a parallel loop it cost a thread-pool dispatch per iteration, which at
-80 x 80 was twice the sweep itself.
+on CPUs: as a parallel loop it would cost a thread-pool dispatch per iteration.
 
 Lanes. Taichi's CPU code is scalar unless it computes on vectors, so on CPUs the
 relaxation runs on a lifted copy of the field: with W lanes dividing the N rows into
@@ -40,33 +50,48 @@ array walks row h of every stripe at once with the very same scalar expressions,
 lane each; only the first and last row of a stripe find a neighbour row in the next
 stripe, which is the lane beside (``rotate``). Each lane computes exactly what the
 plain walk computes for its site, so the field is the same bit for bit (fast-math is
-off); the sweep runs 2x (2 lanes) to 12x (16 lanes) faster per core
-(docs/PERFORMANCE.md).
+off). What the lanes and the other choices here gain: docs/PERFORMANCE.md.
 """
 import taichi as ti
 
-from .lattice import (ARR1, ARR3, LAYOUT_NAMES, REPLICAS, ROWS, SERIAL, SITES, down, loop_chunks,  # noqa: F401
-                      spread_out, spread_row, up)
+from .lattice import (ARR1, ARR2, ARR3, LAYOUT_NAMES, REPLICAS, ROWS, SERIAL, SITES, down,  # noqa: F401
+                      each_row_or_site, loop_chunks, spread_out, up)
+
+#: columns of the per-replica ``reals`` (module docstring); WEIGHTS takes three
+S2NOW, STEEPEST, STEP, TAU, LOW, WEIGHTS = range(6)
+NREALS = WEIGHTS + 3
+#: columns of the per-replica ``counts``
+DONE, ITERS, WHERE, STAGES, ROW, STAGE, FALLBACK = range(7)
+NCOUNTS = 7
 
 
 @ti.func
 def larger(a, b):
-    """max(a, b) as a compare and select. ti.max lowers to LLVM's maxnum, whose NaN rules
-    cost several instructions on x86 without fast-math: the sweep runs about 1.25x
-    faster with this (the same values; a NaN b gives a, as maxnum does)."""
+    """max(a, b) as a compare and select: ti.max lowers to LLVM's maxnum, whose NaN rules
+    cost several instructions on x86 without fast-math (the same values; a NaN b gives
+    a, as maxnum does)."""
     return ti.select(b > a, b, a)
 
 
 @ti.func
-def face(gn, ta, tb, beta, sc2, c):
-    """The flux-times-step of one face, from its normal difference gn and the two
-    central transverse differences ta, tb of its sites; and g^2."""
-    gt = 0.25 * (ta + tb)
-    g2 = gn * gn + gt * gt
+def current(gn, g2, beta, sc2, c):
+    """The current of the paper's Eq. J across one face times the step, c = eta*dt:
+    J dt = c (beta g^2 - 1) gn where g^2 > s_c^2, else 0, from the face's normal
+    difference gn and squared gradient g^2; the weight c (beta g^2 - 1) capped at 1/4
+    (module docstring). The one place of Eq. J: every stencil (explicit, rkl2, on lanes
+    or not) takes its fluxes from here."""
     x = c * (beta * g2 - 1.0)
     # selects, not branches: both sides are cheap and the loop stays branch-free
-    f = ti.select(g2 > sc2, ti.select(x < 0.25, x, 0.25) * gn, 0.0)
-    return f, g2
+    return ti.select(g2 > sc2, ti.select(x < 0.25, x, 0.25) * gn, 0.0)
+
+
+@ti.func
+def face(gn, ta, tb, beta, sc2, c):
+    """The flux-times-step of one face (``current``), from its normal difference gn and
+    the two central transverse differences ta, tb of its sites; and g^2."""
+    gt = 0.25 * (ta + tb)
+    g2 = gn * gn + gt * gt
+    return current(gn, g2, beta, sc2, c), g2
 
 
 @ti.func
@@ -100,13 +125,14 @@ def store(dst: ti.template(), lo_src: ti.template(), lo_dst: ti.template(), r, i
 def put(dst: ti.template(), lo_src: ti.template(), lo_dst: ti.template(), r, i, j, h, d,
         compensated: ti.template(), mix: ti.template()):
     """``store``, or a stage of kernels.rkl: ``mix`` = ("increment",) writes dst = d;
-    ``mix`` = (base, src, older, first, w) writes dst = ((w0 src + w1 older) + w2 first) + d
-    (w: per-replica weights (R, 3); the stencil then reads base + src, see ``load``)."""
+    ``mix`` = (base, src, older, first, reals) writes dst = ((w0 src + w1 older) + w2 first) + d
+    (w: the replica's WEIGHTS in ``reals``; the stencil then reads base + src, see ``load``)."""
     if ti.static(len(mix) == 1):
         dst[r, i, j] = d
     elif ti.static(len(mix) == 5):
         w = ti.static(mix[4])
-        dst[r, i, j] = ((w[r, 0] * mix[1][r, i, j] + w[r, 1] * mix[2][r, i, j]) + w[r, 2] * mix[3][r, i, j]) + d
+        dst[r, i, j] = ((w[r, WEIGHTS] * mix[1][r, i, j] + w[r, WEIGHTS + 1] * mix[2][r, i, j])
+                        + w[r, WEIGHTS + 2] * mix[3][r, i, j]) + d
     else:
         store(dst, lo_src, lo_dst, r, i, j, h, d, compensated)
 
@@ -208,40 +234,48 @@ def walk(src: ti.template(), dst: ti.template(), lo_src: ti.template(), lo_dst: 
 
 
 @ti.func
+def sweep_row(r, i, src: ti.template(), dst: ti.template(), lo_src: ti.template(), lo_dst: ti.template(),
+              reals: ti.template(), counts: ti.template(), beta, sc2, compensated: ti.template(), mix: ti.template()):
+    """Row i of replica r, unless the replica is relaxed (``walk``)."""
+    if counts[r, DONE] == 0:
+        ti.atomic_max(reals[r, S2NOW], walk(src, dst, lo_src, lo_dst, r, i, reals[r, STEP], beta, sc2, compensated,
+                                            mix))
+
+
+@ti.func
+def sweep_site(r, i, j, src: ti.template(), dst: ti.template(), lo_src: ti.template(), lo_dst: ti.template(),
+               reals: ti.template(), counts: ti.template(), beta, sc2, compensated: ti.template(),
+               mix: ti.template()):
+    """Site (i, j) of replica r, unless the replica is relaxed: its four faces (``SITES``)."""
+    if counts[r, DONE] == 0:
+        N, M = src.shape[1], src.shape[2]
+        c = reals[r, STEP]
+        ip = up(i, N)
+        im = down(i, N)
+        jp = up(j, M)
+        jm = down(j, M)
+        h = value(src, r, i, j, mix)
+        e, w, n, s = value(src, r, ip, j, mix), value(src, r, im, j, mix), value(src, r, i, jp, mix), \
+            value(src, r, i, jm, mix)
+        ne, se, nw, sw = value(src, r, ip, jp, mix), value(src, r, ip, jm, mix), value(src, r, im, jp, mix), \
+            value(src, r, im, jm, mix)
+        fe, ge = face(e - h, n - s, ne - se, beta, sc2, c)
+        fw, _gw = face(h - w, nw - sw, n - s, beta, sc2, c)
+        fn, gn = face(n - h, e - w, ne - nw, beta, sc2, c)
+        fs, _gs = face(h - s, se - sw, e - w, beta, sc2, c)
+        put(dst, lo_src, lo_dst, r, i, j, h, (fe - fw) + (fn - fs), compensated, mix)
+        ti.atomic_max(reals[r, S2NOW], larger(ge, gn))
+
+
+@ti.func
 def sweep(src: ti.template(), dst: ti.template(), lo_src: ti.template(), lo_dst: ti.template(),
-          s2now: ti.template(), done: ti.template(), step: ti.template(), layout: ti.template(),
-          spread, beta, sc2, compensated: ti.template(), mix: ti.template()):
+          reals: ti.template(), counts: ti.template(), layout: ti.template(), spread, beta, sc2,
+          compensated: ti.template(), mix: ti.template()):
     """One iteration src -> dst for every replica not yet relaxed; the steepest face of
-    src goes into s2now. ``mix``: () for an explicit step, else a stage of kernels.rkl
+    src goes into S2NOW. ``mix``: () for an explicit step, else a stage of kernels.rkl
     (see ``put``)."""
-    R, N, M = src.shape[0], src.shape[1], src.shape[2]
-    if ti.static(layout != SITES):
-        ti.loop_config(parallelize=ti.static(loop_chunks(layout)))
-        for t in range(R * N * spread):
-            r, i = spread_row(t, spread, N)
-            if r < 0:
-                continue
-            if done[r] == 0:
-                ti.atomic_max(s2now[r], walk(src, dst, lo_src, lo_dst, r, i, step[r], beta, sc2, compensated, mix))
-    else:
-        for r, i, j in ti.ndrange(R, N, M):
-            if done[r] == 0:
-                c = step[r]
-                ip = up(i, N)
-                im = down(i, N)
-                jp = up(j, M)
-                jm = down(j, M)
-                h = value(src, r, i, j, mix)
-                e, w, n, s = value(src, r, ip, j, mix), value(src, r, im, j, mix), value(src, r, i, jp, mix), \
-                    value(src, r, i, jm, mix)
-                ne, se, nw, sw = value(src, r, ip, jp, mix), value(src, r, ip, jm, mix), value(src, r, im, jp, mix), \
-                    value(src, r, im, jm, mix)
-                fe, ge = face(e - h, n - s, ne - se, beta, sc2, c)
-                fw, _gw = face(h - w, nw - sw, n - s, beta, sc2, c)
-                fn, gn = face(n - h, e - w, ne - nw, beta, sc2, c)
-                fs, _gs = face(h - s, se - sw, e - w, beta, sc2, c)
-                put(dst, lo_src, lo_dst, r, i, j, h, (fe - fw) + (fn - fs), compensated, mix)
-                ti.atomic_max(s2now[r], larger(ge, gn))
+    each_row_or_site(src.shape[0], src.shape[1], src.shape[2], layout, spread, sweep_row, sweep_site,
+                     (src, dst, lo_src, lo_dst, reals, counts, beta, sc2, compensated, mix))
 
 
 @ti.func
@@ -251,103 +285,104 @@ def step_factor(s2, beta, safety):
 
 
 @ti.func
-def bookkeeping(s2now: ti.template(), done: ti.template(), iters: ti.template(), last2: ti.template(),
-                step: ti.template(), where: ti.template(), parity: ti.template(), layout: ti.template(),
-                beta, thr2, safety):
+def bookkeeping(reals: ti.template(), counts: ti.template(), elapsed: ti.template(), parity: ti.template(),
+                layout: ti.template(), beta, thr2, safety):
     """Per replica after a sweep of src (buffer ``parity``): relaxed? then src is the
     result; else count the iteration and set the next step from src's steepest face."""
     ti.loop_config(serialize=ti.static(layout != SITES))
-    for r in range(s2now.shape[0]):
-        account(s2now, done, iters, last2, step, where, parity, r, beta, thr2, safety)
+    for r in range(reals.shape[0]):
+        account(reals, counts, elapsed, parity, r, beta, thr2, safety)
 
 
 @ti.func
-def account(s2now: ti.template(), done: ti.template(), iters: ti.template(), last2: ti.template(),
-            step: ti.template(), where: ti.template(), parity, r, beta, thr2, safety):
-    """The bookkeeping of replica r."""
-    if done[r] == 0:
-        s2 = s2now[r]
-        last2[r] = s2
+def account(reals: ti.template(), counts: ti.template(), elapsed: ti.template(), parity, r, beta, thr2, safety):
+    """The bookkeeping of replica r: an iteration that counts adds its eta*dt to ``elapsed``."""
+    if counts[r, DONE] == 0:
+        s2 = reals[r, S2NOW]
         if s2 <= thr2:
-            done[r] = 1
-            where[r] = parity
+            counts[r, DONE] = 1
+            counts[r, WHERE] = parity
         else:
-            iters[r] += 1
-            step[r] = step_factor(s2, beta, safety)
-            where[r] = 1 - parity
-    s2now[r] = 0.0
+            counts[r, ITERS] += 1
+            elapsed[r] += ti.cast(reals[r, STEP], ti.f64)
+            reals[r, STEP] = step_factor(s2, beta, safety)
+            counts[r, WHERE] = 1 - parity
+    reals[r, S2NOW] = 0.0
 
 
 @ti.func
 def relax_replica(src: ti.template(), dst: ti.template(), lo_src: ti.template(), lo_dst: ti.template(),
-                  s2now: ti.template(), done: ti.template(), iters: ti.template(), last2: ti.template(),
-                  step: ti.template(), where: ti.template(), parity, r, beta, sc2, thr2, safety,
-                  compensated: ti.template()):
+                  reals: ti.template(), counts: ti.template(), elapsed: ti.template(), parity, r, beta, sc2, thr2,
+                  safety, compensated: ti.template()):
     """One iteration of replica r alone, src -> dst, and its bookkeeping (``REPLICAS``)."""
-    if done[r] == 0:
+    if counts[r, DONE] == 0:
         local = 0.0
         for i in range(src.shape[1]):
-            local = larger(local, walk(src, dst, lo_src, lo_dst, r, i, step[r], beta, sc2, compensated, ()))
-        s2now[r] = local
-    account(s2now, done, iters, last2, step, where, parity, r, beta, thr2, safety)
+            local = larger(local, walk(src, dst, lo_src, lo_dst, r, i, reals[r, STEP], beta, sc2, compensated, ()))
+        reals[r, S2NOW] = local
+    account(reals, counts, elapsed, parity, r, beta, thr2, safety)
+
+
+@ti.func
+def steepest_row(r, i, n: ti.template(), reals: ti.template(), beta, sc2):
+    """The steepest face g^2 of row i of replica r into S2NOW."""
+    local = 0.0
+    for j in range(n.shape[2]):
+        local = larger(local, site_slope2(n, r, i, j, beta, sc2))
+    ti.atomic_max(reals[r, S2NOW], local)
+
+
+@ti.func
+def steepest_site(r, i, j, n: ti.template(), reals: ti.template(), beta, sc2):
+    """The steepest face g^2 of site (i, j) of replica r into S2NOW."""
+    ti.atomic_max(reals[r, S2NOW], site_slope2(n, r, i, j, beta, sc2))
 
 
 @ti.kernel
-def start(n: ARR3, s2now: ARR1, done: ARR1, iters: ARR1, last2: ARR1, step: ARR1, where: ARR1,
-          layout: ti.template(), spread: ti.i32, beta: float, sc2: float, safety: float):
-    """Before the first iteration: n's own steepest face g^2 into last2 and the step from it."""
+def start(n: ARR3, reals: ARR2, counts: ARR2, elapsed: ARR1, layout: ti.template(), spread: ti.i32, beta: float,
+          sc2: float, safety: float):
+    """Before the first iteration: n's own steepest face g^2 into STEEPEST and the step
+    from it; nothing relaxed, counted or elapsed yet."""
     R, N, M = n.shape[0], n.shape[1], n.shape[2]
     ti.loop_config(serialize=ti.static(layout != SITES))
     for r in range(R):
-        s2now[r] = 0.0
-        done[r] = 0
-        iters[r] = 0
-        last2[r] = 0.0
-        where[r] = 0
-    if ti.static(layout != SITES):
-        ti.loop_config(parallelize=ti.static(loop_chunks(layout)))
-        for t in range(R * N * spread):
-            r, i = spread_row(t, spread, N)
-            if r < 0:
-                continue
-            local = 0.0
-            for j in range(M):
-                local = larger(local, site_slope2(n, r, i, j, beta, sc2))
-            ti.atomic_max(s2now[r], local)
-    else:
-        for r, i, j in ti.ndrange(R, N, M):
-            ti.atomic_max(s2now[r], site_slope2(n, r, i, j, beta, sc2))
+        reals[r, S2NOW] = 0.0
+        counts[r, DONE] = 0
+        counts[r, ITERS] = 0
+        counts[r, WHERE] = 0
+        elapsed[r] = 0.0
+    each_row_or_site(R, N, M, layout, spread, steepest_row, steepest_site, (n, reals, beta, sc2))
     ti.loop_config(serialize=ti.static(layout != SITES))
     for r in range(R):
-        last2[r] = s2now[r]
-        step[r] = step_factor(s2now[r], beta, safety)
-        s2now[r] = 0.0
+        reals[r, STEEPEST] = reals[r, S2NOW]
+        reals[r, STEP] = step_factor(reals[r, S2NOW], beta, safety)
+        reals[r, S2NOW] = 0.0
 
 
 @ti.kernel
-def relax_block(a: ARR3, b: ARR3, lo_a: ARR3, lo_b: ARR3, s2now: ARR1, done: ARR1, iters: ARR1, last2: ARR1,
-                step: ARR1, where: ARR1, K: ti.template(), layout: ti.template(), spread: ti.i32, beta: float,
-                sc2: float, thr2: float, safety: float, compensated: ti.template()) -> ti.i32:
+def relax_block(a: ARR3, b: ARR3, lo_a: ARR3, lo_b: ARR3, reals: ARR2, counts: ARR2, elapsed: ARR1,
+                K: ti.template(), layout: ti.template(), spread: ti.i32, beta: float, sc2: float, thr2: float,
+                safety: float, compensated: ti.template()) -> ti.i32:
     """K iterations in one launch, a -> b -> a -> ... (K even, to go on; odd only in the
     last launch of a relaxation), each sweep a loop of its own (layouts ``ROWS`` and
-    ``SITES``). ``where[r]`` tells which buffer holds replica r's latest field (0: a,
-    1: b); ``finish`` (``unlift`` on lanes) takes it from there. Returns how many replicas
-    are not relaxed yet (a scalar return is far cheaper to read than an ndarray, whose
+    ``SITES``). WHERE tells which buffer holds replica r's latest field (0: a, 1: b);
+    ``finish`` (``unlift`` on lanes) takes it from there. Returns how many replicas are
+    not relaxed yet (a scalar return is far cheaper to read than an ndarray, whose
     ``to_numpy`` is a parallel kernel of its own). ``spread``: see kernels.lattice."""
     for t in ti.static(range(K)):
         if ti.static(t % 2 == 0):
-            sweep(a, b, lo_a, lo_b, s2now, done, step, layout, spread, beta, sc2, compensated, ())
-            bookkeeping(s2now, done, iters, last2, step, where, 0, layout, beta, thr2, safety)
+            sweep(a, b, lo_a, lo_b, reals, counts, layout, spread, beta, sc2, compensated, ())
+            bookkeeping(reals, counts, elapsed, 0, layout, beta, thr2, safety)
         else:
-            sweep(b, a, lo_b, lo_a, s2now, done, step, layout, spread, beta, sc2, compensated, ())
-            bookkeeping(s2now, done, iters, last2, step, where, 1, layout, beta, thr2, safety)
-    return active_replicas(done, layout)
+            sweep(b, a, lo_b, lo_a, reals, counts, layout, spread, beta, sc2, compensated, ())
+            bookkeeping(reals, counts, elapsed, 1, layout, beta, thr2, safety)
+    return active_replicas(counts, layout)
 
 
 @ti.kernel
-def relax_in_thread(a: ARR3, b: ARR3, lo_a: ARR3, lo_b: ARR3, s2now: ARR1, done: ARR1, iters: ARR1, last2: ARR1,
-                    step: ARR1, where: ARR1, count: ti.i32, layout: ti.template(), spread: ti.i32, beta: float,
-                    sc2: float, thr2: float, safety: float, compensated: ti.template()) -> ti.i32:
+def relax_in_thread(a: ARR3, b: ARR3, lo_a: ARR3, lo_b: ARR3, reals: ARR2, counts: ARR2, elapsed: ARR1,
+                    count: ti.i32, layout: ti.template(), spread: ti.i32, beta: float, sc2: float, thr2: float,
+                    safety: float, compensated: ti.template()) -> ti.i32:
     """Up to ``count`` iterations (even, to go on) of each replica in one launch, a replica's
     iterations all on one thread, which stops as soon as its replica is relaxed (layouts
     ``SERIAL``: every replica on the launching thread, and ``REPLICAS``: one loop over
@@ -359,38 +394,37 @@ def relax_in_thread(a: ARR3, b: ARR3, lo_a: ARR3, lo_b: ARR3, s2now: ARR1, done:
         if r < 0:
             continue
         for it in range(count):     # an odd count only in the last launch: the next would start from a
-            if done[r] != 0:
+            if counts[r, DONE] != 0:
                 break
             if it % 2 == 0:
-                relax_replica(a, b, lo_a, lo_b, s2now, done, iters, last2, step, where, 0, r, beta, sc2, thr2,
-                              safety, compensated)
+                relax_replica(a, b, lo_a, lo_b, reals, counts, elapsed, 0, r, beta, sc2, thr2, safety, compensated)
             else:
-                relax_replica(b, a, lo_b, lo_a, s2now, done, iters, last2, step, where, 1, r, beta, sc2, thr2,
-                              safety, compensated)
-    return active_replicas(done, layout)
+                relax_replica(b, a, lo_b, lo_a, reals, counts, elapsed, 1, r, beta, sc2, thr2, safety, compensated)
+    return active_replicas(counts, layout)
 
 
 @ti.func
-def active_replicas(done: ti.template(), layout: ti.template()):
+def active_replicas(counts: ti.template(), layout: ti.template()):
     """How many replicas are not relaxed yet."""
     active = 0
     ti.loop_config(serialize=ti.static(layout != SITES))
-    for r in range(done.shape[0]):
-        active += 1 - done[r]
+    for r in range(counts.shape[0]):
+        active += 1 - counts[r, DONE]
     return active
 
 
 @ti.kernel
-def finish(a: ARR3, b: ARR3, where: ARR1, layout: ti.template()):
-    """Copy the replicas whose latest field is in b back into a."""
+def finish(a: ARR3, b: ARR3, counts: ARR2, layout: ti.template()):
+    """Copy the replicas whose latest field is in b (WHERE) back into a."""
     ti.loop_config(parallelize=ti.static(loop_chunks(layout)))
     for r, i, j in ti.ndrange(a.shape[0], a.shape[1], a.shape[2]):
-        if where[r] == 1:
+        if counts[r, WHERE] == 1:
             a[r, i, j] = b[r, i, j]
 
 
 @ti.kernel
 def clear(a: ARR3, layout: ti.template()):
+    """a = 0 (the rounding remainders before a relaxation)."""
     ti.loop_config(parallelize=ti.static(loop_chunks(layout)))
     for r, i, j in ti.ndrange(a.shape[0], a.shape[1], a.shape[2]):
         a[r, i, j] = ti.zero(a[r, i, j])
@@ -408,14 +442,14 @@ def lift(n: ARR3, a: ARR3, layout: ti.template()):
 
 
 @ti.kernel
-def unlift(a: ARR3, b: ARR3, where: ARR1, n: ARR3, layout: ti.template()):
-    """``lift`` undone, from a or b as ``where`` says of each replica (0: a, 1: b)."""
+def unlift(a: ARR3, b: ARR3, counts: ARR2, n: ARR3, layout: ti.template()):
+    """``lift`` undone, from a or b as WHERE says of each replica (0: a, 1: b)."""
     W = ti.static(lanes_of(a))
     H = a.shape[1]
     ti.loop_config(parallelize=ti.static(loop_chunks(layout)))
     for r, h, j in ti.ndrange(a.shape[0], H, a.shape[2]):
         v = a[r, h, j]
-        if where[r] == 1:
+        if counts[r, WHERE] == 1:
             v = b[r, h, j]
         for k in ti.static(range(W)):
             n[r, k * H + h, j] = v[k]

@@ -1,25 +1,27 @@
-"""Small lattice helpers shared by the kernels: array types, loop layouts, periodic
-neighbours, local maxima, a NaN-proof finiteness test.
+"""Small lattice helpers shared by the kernels: array types, loop layouts and the one
+loop over rows or sites, periodic neighbours, local maxima, a NaN-proof finiteness test.
 
-Loop layouts (every kernel takes one as ``layout``): ``SITES`` (GPUs) gives each
-thread one site; ``ROWS`` (CPUs) gives each thread a whole row; ``SERIAL`` (CPUs,
-small lattices) runs every loop on the launching thread; ``REPLICAS`` (CPUs, batches
-of small lattices) is ``ROWS`` except in the relaxation, where each thread takes whole
-replicas through all the iterations of a launch. On a CPU each parallel loop is a
-dispatch to Taichi's thread pool, which costs about 0.1 ms on the two-core machine of
-docs/PERFORMANCE.md (about a whole 80 x 80 relaxation iteration), so loops over
-replicas run serially on CPUs in every layout, and small lattices run serially
-throughout. All layouts give the same results bit for bit.
+Loop layouts (every kernel takes one as ``layout``; ``kernels.launch`` picks them):
+``SITES`` (GPUs) gives each thread one site; ``ROWS`` (CPUs) gives each thread a whole
+row; ``SERIAL`` (CPUs, small lattices) runs every loop on the launching thread;
+``REPLICAS`` (CPUs, batches of small lattices) is ``ROWS`` except in the relaxation,
+where each thread takes whole replicas through all the iterations of a launch. On a
+CPU each parallel loop is a dispatch to Taichi's thread pool, which costs about as much
+as a whole relaxation iteration of a small lattice, so loops over replicas run
+serially on CPUs in every layout, and small lattices run serially throughout. All
+layouts give the same results bit for bit. ``each_row_or_site`` is the loop of every
+stencil, scatter and reduction kernel: a row per loop index on CPUs, a site per thread
+on GPUs.
 
 Chunks and spread. Taichi 1.7 cuts a parallel CPU loop into as many chunks as the
 loop's ``parallelize`` (default: the threads), each of at least 512 indices, which the
 pool's threads take in turn: a loop over 256 rows (or 10 replicas) would run on one
 thread. CPU loops are therefore cut into ``CHUNKS_PER_THREAD`` chunks per thread (a
 thread that wakes late, which on a virtual machine can take milliseconds, then still
-finds work; 1024 x 1024 sweeps ran 1.1x faster with 4 than with 1), the relaxation's
-loop over replicas into one chunk per thread (faster there, by 1.1-1.3x), and the loops
-over rows or replicas run over ``spread`` indices per row (replica), only the first of
-which does the work (``spread_out``, ``spread_row``).
+finds work), the relaxation's loop over replicas into one chunk per thread, and the
+loops over rows or replicas run over ``spread`` indices per row (replica), only the
+first of which does the work (``spread_out``, ``spread_row``). The timings behind these
+choices: docs/PERFORMANCE.md.
 """
 import taichi as ti
 
@@ -93,6 +95,30 @@ def spread_row(t, spread, N):
     if q >= 0:
         r, i = q // N, q % N
     return r, i
+
+
+@ti.func
+def each_row(R, N, layout: ti.template(), spread, row: ti.template(), args: ti.template()):
+    """``row(r, i, *args)`` for every row i of every replica r: one loop of ``spread``
+    indices per row, cut into ``loop_chunks(layout)`` chunks (a row per thread on CPUs)."""
+    ti.loop_config(parallelize=ti.static(loop_chunks(layout)))
+    for t in range(R * N * spread):
+        r, i = spread_row(t, spread, N)
+        if r >= 0:
+            row(r, i, *args)
+
+
+@ti.func
+def each_row_or_site(R, N, M, layout: ti.template(), spread, row: ti.template(), site: ti.template(),
+                     args: ti.template()):
+    """The loop of a kernel over R replicas of N x M sites: ``each_row`` on CPUs (every
+    layout but ``SITES``), where ``row`` walks its row's M sites; on GPUs (``SITES``)
+    ``site(r, i, j, *args)`` for every site, one per thread."""
+    if ti.static(layout != SITES):
+        each_row(R, N, layout, spread, row, args)
+    else:
+        for r, i, j in ti.ndrange(R, N, M):
+            site(r, i, j, *args)
 
 
 @ti.func

@@ -5,7 +5,7 @@ and rows added in a fixed order, so the figures are the same on any thread count
 import taichi as ti
 
 from .avalanche import site_slope2
-from .lattice import ARR1, ARR2, ARR3, SITES, is_finite, is_local_max, loop_chunks, spread_row
+from .lattice import ARR1, ARR2, ARR3, SITES, each_row, is_finite, is_local_max
 
 # columns of the ``out`` field
 MASS, SUM_SQ, SLOPE2, PEAKS, MIN, MAX, NONFINITE = range(7)
@@ -22,39 +22,40 @@ def site_measures(n: ti.template(), mean: ti.template(), r, i, j):
     return hd, hd * hd, site_slope2(n, r, i, j, 1.0, 0.0), peak, bad
 
 
+@ti.func
+def row_measures(r, i, n: ti.template(), mean: ti.template(), rows_out: ti.template()):
+    """The sums, extremes and counts of row i of replica r into rows_out[r, i]."""
+    mass = ti.f64(0.0)
+    sq = ti.f64(0.0)
+    s2 = 0.0
+    peaks = 0
+    bad = 0
+    lo = ti.cast(n[r, i, 0], ti.f64)
+    hi = lo
+    for j in range(n.shape[2]):
+        a, b, c, d, e = site_measures(n, mean, r, i, j)
+        mass += a
+        sq += b
+        s2 = ti.max(s2, c)
+        peaks += d
+        bad += e
+        lo = ti.min(lo, a)
+        hi = ti.max(hi, a)
+    rows_out[r, i, MASS] = mass
+    rows_out[r, i, SUM_SQ] = sq
+    rows_out[r, i, SLOPE2] = ti.cast(s2, ti.f64)
+    rows_out[r, i, PEAKS] = ti.cast(peaks, ti.f64)
+    rows_out[r, i, NONFINITE] = ti.cast(bad, ti.f64)
+    rows_out[r, i, MIN] = lo
+    rows_out[r, i, MAX] = hi
+
+
 @ti.kernel
 def measures(n: ARR3, mean: ARR1, rows_out: ARR3, out: ARR2, layout: ti.template(), spread: ti.i32):
     """Row by row into ``rows_out`` (R, N, NCOLS), then each replica's rows in order: the
     sums do not depend on the thread schedule, so the measures are reproducible."""
-    R, N, M = n.shape[0], n.shape[1], n.shape[2]
-    ti.loop_config(parallelize=ti.static(loop_chunks(layout)))
-    for t in range(R * N * spread):
-        r, i = spread_row(t, spread, N)
-        if r < 0:
-            continue
-        mass = ti.f64(0.0)
-        sq = ti.f64(0.0)
-        s2 = 0.0
-        peaks = 0
-        bad = 0
-        lo = ti.cast(n[r, i, 0], ti.f64)
-        hi = lo
-        for j in range(M):
-            a, b, c, d, e = site_measures(n, mean, r, i, j)
-            mass += a
-            sq += b
-            s2 = ti.max(s2, c)
-            peaks += d
-            bad += e
-            lo = ti.min(lo, a)
-            hi = ti.max(hi, a)
-        rows_out[r, i, MASS] = mass
-        rows_out[r, i, SUM_SQ] = sq
-        rows_out[r, i, SLOPE2] = ti.cast(s2, ti.f64)
-        rows_out[r, i, PEAKS] = ti.cast(peaks, ti.f64)
-        rows_out[r, i, NONFINITE] = ti.cast(bad, ti.f64)
-        rows_out[r, i, MIN] = lo
-        rows_out[r, i, MAX] = hi
+    R, N = n.shape[0], n.shape[1]
+    each_row(R, N, layout, spread, row_measures, (n, mean, rows_out))
     ti.loop_config(serialize=ti.static(layout != SITES))
     for r in range(R):
         for c in ti.static(range(NCOLS)):

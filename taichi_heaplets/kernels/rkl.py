@@ -34,6 +34,20 @@ explicit scheme's rule (no face above s_c + tolerance), so the relaxed field mee
 exactly the same test. ``iterations`` counts stencil passes; max_iterations may stop
 a super step part way, which then adds the increment it reached.
 
+Time. A super step added advances the replica's relaxation time (``elapsed``, in units
+where eta = 1) by its tau, an explicit step by its eta*dt; one stopped at stage j by
+c_j tau, the stage's own time (``stage_share``); a super step not added, by nothing.
+This is the integrator's time: the super steps follow the smooth modes, but damp the
+stiff ones less per unit time than the flow does, so rkl2 counts more time to the stop
+rule than the explicit scheme (6.7x on a tapped 32 x 32 field, where the explicit
+scheme's time agrees to 1 % between dt_safety 1 and 1/4).
+
+State. The per-replica state is the explicit scheme's bundle (kernels.avalanche:
+``reals``, ``counts``, ``elapsed``), whose STEEPEST is the steepest face of the last
+pass, TAU, LOW and WEIGHTS the super step's length, the smallest n it would leave and
+its stage's weights, and STAGES, ROW, STAGE, FALLBACK its stages, its row of the table,
+the next stage (in-thread launches) and the explicit steps left after a refusal.
+
 Launches. Where a replica's passes run on one thread (layouts SERIAL and REPLICAS),
 ``relax_in_thread`` runs many passes per launch, each replica through its own super
 steps, the increments rotating through three buffers. Elsewhere (ROWS, SITES) a
@@ -46,7 +60,8 @@ NumPy twin is ``reference.relax_rkl2``.
 import numpy as np
 import taichi as ti
 
-from .avalanche import active_replicas, lanes_of, larger, step_factor, sweep, walk
+from .avalanche import (DONE, FALLBACK, ITERS, LOW, ROW, S2NOW, STAGE, STAGES, STEEPEST, STEP, TAU, WEIGHTS,
+                        active_replicas, lanes_of, larger, step_factor, sweep, walk)
 from .lattice import ARR1, ARR2, ARR3, SITES, loop_chunks, spread_out
 
 #: super steps of s stages where the excess slope e = s - s_c is below each bound;
@@ -104,100 +119,117 @@ def stage_table() -> np.ndarray:
     return t
 
 
+def stage_share(j: int, s: int) -> float:
+    """c_j, the share of its super step's tau that stage j of an s-stage super step has
+    advanced (Y_j follows the flow to time c_j tau): 1 at j = s, (j^2 + j - 2) / (s^2 + s - 2)
+    for 2 <= j < s and mt1 = (4/3) / (s^2 + s - 2) at j = 1; in float64, as ``share`` computes it."""
+    if j >= s:
+        return 1.0
+    return (float(j * j + j - 2) if j > 1 else 4.0 / 3.0) / float(s * s + s - 2)
+
+
 @ti.func
-def plan(r, lag2: ti.template(), stages: ti.template(), row: ti.template(), tau: ti.template(),
-         step: ti.template(), fallback: ti.template(), iters: ti.template(), bounds: ti.template(),
-         table: ti.template(), beta, explicit_safety, sts_safety, explicit_passes):
-    """Replica r's next super step from its last steepest face lag2[r]: its stages, its row
+def share(j, s):
+    """``stage_share`` inside a kernel (float64)."""
+    c = ti.f64(1.0)
+    if j < s:
+        top = ti.f64(4.0) / ti.f64(3.0)
+        if j > 1:
+            top = ti.cast(j * j + j - 2, ti.f64)
+        c = top / ti.cast(s * s + s - 2, ti.f64)
+    return c
+
+
+@ti.func
+def plan(r, reals: ti.template(), counts: ti.template(), bounds: ti.template(), table: ti.template(), beta,
+         explicit_safety, sts_safety, explicit_passes):
+    """Replica r's next super step from its last steepest face STEEPEST: its stages, its row
     of the table (-1: an explicit step, also for the first EXPLICIT_PASSES passes and while
-    ``fallback`` counts down), tau and the first stage's step."""
-    s2 = lag2[r]
+    FALLBACK counts down), TAU (an explicit step's: its eta*dt) and the first stage's step."""
+    s2 = reals[r, STEEPEST]
     k = -1
     n_stages = 1
-    if iters[r] == 0:                 # a new relaxation (avalanche.start)
-        fallback[r] = 0
-    if fallback[r] > 0:
-        fallback[r] -= 1
-    elif iters[r] >= explicit_passes:
+    if counts[r, ITERS] == 0:                 # a new relaxation (avalanche.start)
+        counts[r, FALLBACK] = 0
+    if counts[r, FALLBACK] > 0:
+        counts[r, FALLBACK] -= 1
+    elif counts[r, ITERS] >= explicit_passes:
         for b in ti.static(range(len(STAGE_TABLE))):
             if s2 < bounds[b]:
                 k = b
                 n_stages = STAGE_TABLE[b][1]
-    row[r] = k
-    stages[r] = n_stages
+    counts[r, ROW] = k
+    counts[r, STAGES] = n_stages
     if k < 0:
-        step[r] = step_factor(s2, beta, explicit_safety)
+        reals[r, STEP] = step_factor(s2, beta, explicit_safety)
+        reals[r, TAU] = reals[r, STEP]
     else:
         t = step_factor(s2, beta, sts_safety) * table[k, 0, 0]
-        tau[r] = t
-        step[r] = table[k, 1, 0] * t
+        reals[r, TAU] = t
+        reals[r, STEP] = table[k, 1, 0] * t
 
 
 @ti.func
-def weigh(r, j, weights: ti.template(), row: ti.template(), tau: ti.template(), step: ti.template(),
-          table: ti.template()):
+def weigh(r, j, reals: ti.template(), counts: ti.template(), table: ti.template()):
     """The step and the weights of replica r's stage j >= 2."""
-    k = row[r]
-    step[r] = table[k, j, 0] * tau[r]
+    k = counts[r, ROW]
+    reals[r, STEP] = table[k, j, 0] * reals[r, TAU]
     for q in ti.static(range(3)):
-        weights[r, q] = table[k, j, q + 1]
+        reals[r, WEIGHTS + q] = table[k, j, q + 1]
 
 
 @ti.kernel
-def first_stage(y0: ARR3, d1: ARR3, s2now: ARR1, done: ARR1, iters: ARR1, lag2: ARR1, stages: ARR1,
-                row: ARR1, tau: ARR1, step: ARR1, fallback: ARR1, bounds: ARR1, table: ARR3, layout: ti.template(),
+def first_stage(y0: ARR3, d1: ARR3, reals: ARR2, counts: ARR2, bounds: ARR1, table: ARR3, layout: ti.template(),
                 spread: ti.i32, beta: float, sc2: float, thr2: float, explicit_safety: float,
                 sts_safety: float, explicit_passes: ti.i32) -> ti.i32:
-    """Stage 1 of every running replica's next super step, planned from lag2: d1 = the
+    """Stage 1 of every running replica's next super step, planned from STEEPEST: d1 = the
     increment of y0. A replica whose y0 has no face above thr2 is relaxed. Returns the
     most stages of the super steps of the replicas still running (0: all relaxed)."""
     R = y0.shape[0]
     ti.loop_config(serialize=ti.static(layout != SITES))
     for r in range(R):
-        if done[r] == 0:
-            plan(r, lag2, stages, row, tau, step, fallback, iters, bounds, table, beta, explicit_safety, sts_safety,
-                 explicit_passes)
-    sweep(y0, d1, y0, d1, s2now, done, step, layout, spread, beta, sc2, False, ("increment",))
+        if counts[r, DONE] == 0:
+            plan(r, reals, counts, bounds, table, beta, explicit_safety, sts_safety, explicit_passes)
+    sweep(y0, d1, y0, d1, reals, counts, layout, spread, beta, sc2, False, ("increment",))
     most = 0
     ti.loop_config(serialize=ti.static(layout != SITES))
     for r in range(R):
-        if done[r] == 0:
-            s2 = s2now[r]
+        if counts[r, DONE] == 0:
+            s2 = reals[r, S2NOW]
             if s2 <= thr2:
-                done[r] = 1
+                counts[r, DONE] = 1
             else:
-                iters[r] += 1
-                lag2[r] = s2
-                most = ti.max(most, stages[r])
-        s2now[r] = 0.0
+                counts[r, ITERS] += 1
+                reals[r, STEEPEST] = s2
+                most = ti.max(most, counts[r, STAGES])
+        reals[r, S2NOW] = 0.0
     return most
 
 
 @ti.kernel
-def next_stage(y0: ARR3, src: ARR3, dst: ARR3, older: ARR3, d1: ARR3, weights: ARR2, s2now: ARR1, done: ARR1,
-               iters: ARR1, lag2: ARR1, stages: ARR1, row: ARR1, tau: ARR1, step: ARR1, fallback: ARR1,
-               table: ARR3, j: ti.i32, layout: ti.template(), spread: ti.i32, beta: float, sc2: float):
+def next_stage(y0: ARR3, src: ARR3, dst: ARR3, older: ARR3, d1: ARR3, reals: ARR2, counts: ARR2, table: ARR3,
+               j: ti.i32, layout: ti.template(), spread: ti.i32, beta: float, sc2: float):
     """Stage j >= 2 of every running replica's super step: dst = D_j from src = D_{j-1},
     older = D_{j-2} and d1 = D_1, the stencil reading y0 + src (``avalanche.put``); a
     replica whose super step has fewer stages copies src into dst."""
     R = src.shape[0]
     ti.loop_config(serialize=ti.static(layout != SITES))
     for r in range(R):
-        if done[r] == 0:
-            if j <= stages[r]:
-                weigh(r, j, weights, row, tau, step, table)
+        if counts[r, DONE] == 0:
+            if j <= counts[r, STAGES]:
+                weigh(r, j, reals, counts, table)
             else:
-                step[r] = 0.0
-                weights[r, 0] = 1.0
-                weights[r, 1] = 0.0
-                weights[r, 2] = 0.0
-    sweep(src, dst, src, dst, s2now, done, step, layout, spread, beta, sc2, False, (y0, src, older, d1, weights))
+                reals[r, STEP] = 0.0
+                reals[r, WEIGHTS] = 1.0
+                reals[r, WEIGHTS + 1] = 0.0
+                reals[r, WEIGHTS + 2] = 0.0
+    sweep(src, dst, src, dst, reals, counts, layout, spread, beta, sc2, False, (y0, src, older, d1, reals))
     ti.loop_config(serialize=ti.static(layout != SITES))
     for r in range(R):
-        if done[r] == 0 and j <= stages[r]:
-            iters[r] += 1
-            lag2[r] = s2now[r]
-        s2now[r] = 0.0
+        if counts[r, DONE] == 0 and j <= counts[r, STAGES]:
+            counts[r, ITERS] += 1
+            reals[r, STEEPEST] = reals[r, S2NOW]
+        reals[r, S2NOW] = 0.0
 
 
 @ti.func
@@ -229,64 +261,69 @@ def accumulate(y0: ti.template(), lo: ti.template(), d: ti.template(), r, i, j, 
 
 
 @ti.kernel
-def commit(y0: ARR3, lo: ARR3, d: ARR3, done: ARR1, stages: ARR1, fallback: ARR1, low: ARR1, layout: ti.template(),
-           compensated: ti.template()):
-    """The end of a super step: y0 += d for every running replica (``accumulate``), unless
-    a super step of more than one stage would leave a negative n: that replica keeps y0
-    and takes FALLBACK_STEPS explicit steps next (an explicit step, a convex combination
-    of neighbours, is always added)."""
+def commit(y0: ARR3, lo: ARR3, d: ARR3, reals: ARR2, counts: ARR2, elapsed: ARR1, reached: ti.i32,
+           layout: ti.template(), compensated: ti.template()):
+    """The end of a super step whose launches reached stage ``reached``: y0 += d for every
+    running replica (``accumulate``), and its time; unless a super step of more than one
+    stage would leave a negative n: that replica keeps y0 and takes FALLBACK_STEPS
+    explicit steps next (an explicit step, a convex combination of neighbours, is always
+    added)."""
     R, H, M = y0.shape[0], y0.shape[1], y0.shape[2]
     ti.loop_config(serialize=ti.static(layout != SITES))
     for r in range(R):
-        low[r] = 0.0
+        reals[r, LOW] = 0.0
     ti.loop_config(parallelize=ti.static(loop_chunks(layout)))
     for r, i, j in ti.ndrange(R, H, M):
-        if done[r] == 0 and stages[r] > 1:
-            ti.atomic_min(low[r], smallest(y0, d, r, i, j))
+        if counts[r, DONE] == 0 and counts[r, STAGES] > 1:
+            ti.atomic_min(reals[r, LOW], smallest(y0, d, r, i, j))
     ti.loop_config(parallelize=ti.static(loop_chunks(layout)))
     for r, i, j in ti.ndrange(R, H, M):
-        if done[r] == 0 and low[r] >= 0.0:
+        if counts[r, DONE] == 0 and reals[r, LOW] >= 0.0:
             accumulate(y0, lo, d, r, i, j, compensated)
     ti.loop_config(serialize=ti.static(layout != SITES))
     for r in range(R):
-        if done[r] == 0 and low[r] < 0.0:
-            fallback[r] = FALLBACK_STEPS
+        if counts[r, DONE] == 0:
+            if reals[r, LOW] < 0.0:
+                counts[r, FALLBACK] = FALLBACK_STEPS
+            else:
+                s = counts[r, STAGES]
+                elapsed[r] += ti.cast(reals[r, TAU], ti.f64) * share(ti.min(reached, s), s)
 
 
 @ti.func
-def replica_pass(src: ti.template(), dst: ti.template(), r, step: ti.template(), beta, sc2, mix: ti.template()):
+def replica_pass(src: ti.template(), dst: ti.template(), r, reals: ti.template(), beta, sc2, mix: ti.template()):
     """One stencil pass of replica r on the calling thread; its steepest face of the field read."""
     local = 0.0
     for i in range(src.shape[1]):
-        local = larger(local, walk(src, dst, src, dst, r, i, step[r], beta, sc2, False, mix))
+        local = larger(local, walk(src, dst, src, dst, r, i, reals[r, STEP], beta, sc2, False, mix))
     return local
 
 
 @ti.func
-def add_into(y0: ti.template(), lo: ti.template(), d: ti.template(), r, fallback: ti.template(),
-             stages: ti.template(), compensated: ti.template()):
-    """``commit`` for replica r, on the calling thread."""
+def add_into(y0: ti.template(), lo: ti.template(), d: ti.template(), r, reals: ti.template(),
+             counts: ti.template(), elapsed: ti.template(), j, compensated: ti.template()):
+    """``commit`` for replica r, on the calling thread, its super step ending at stage j."""
     low = 0.0
-    if stages[r] > 1:
-        for i, j in ti.ndrange(y0.shape[1], y0.shape[2]):
-            low = ti.min(low, smallest(y0, d, r, i, j))
+    s = counts[r, STAGES]
+    if s > 1:
+        for i, jj in ti.ndrange(y0.shape[1], y0.shape[2]):
+            low = ti.min(low, smallest(y0, d, r, i, jj))
     if low >= 0.0:
-        for i, j in ti.ndrange(y0.shape[1], y0.shape[2]):
-            accumulate(y0, lo, d, r, i, j, compensated)
+        for i, jj in ti.ndrange(y0.shape[1], y0.shape[2]):
+            accumulate(y0, lo, d, r, i, jj, compensated)
+        elapsed[r] += ti.cast(reals[r, TAU], ti.f64) * share(j, s)
     else:
-        fallback[r] = FALLBACK_STEPS
+        counts[r, FALLBACK] = FALLBACK_STEPS
 
 
 @ti.kernel
-def relax_in_thread(y0: ARR3, lo: ARR3, d1: ARR3, x: ARR3, y: ARR3, z: ARR3, weights: ARR2, s2now: ARR1, done: ARR1,
-                    iters: ARR1, lag2: ARR1, stages: ARR1, row: ARR1, tau: ARR1, step: ARR1, fallback: ARR1,
-                    stage: ARR1,
-                    bounds: ARR1, table: ARR3, count: ti.i32, layout: ti.template(), spread: ti.i32,
+def relax_in_thread(y0: ARR3, lo: ARR3, d1: ARR3, x: ARR3, y: ARR3, z: ARR3, reals: ARR2, counts: ARR2,
+                    elapsed: ARR1, bounds: ARR1, table: ARR3, count: ti.i32, layout: ti.template(), spread: ti.i32,
                     beta: float, sc2: float, thr2: float, explicit_safety: float, sts_safety: float,
                     explicit_passes: ti.i32, compensated: ti.template()) -> ti.i32:
     """Up to ``count`` stencil passes of each replica in one launch, a replica's passes all
     on one thread (layouts SERIAL and REPLICAS, as ``avalanche.relax_in_thread``), each
-    replica through its own super steps (``stage``: the next stage of each, kept across
+    replica through its own super steps (STAGE: the next stage of each, kept across
     launches); the same passes as ``first_stage``, ``next_stage`` and ``commit``, bit for
     bit. The increments rotate through x, y, z: stage 2 writes x, 3 y, then z, x, y, ...
     Returns how many replicas are not relaxed yet."""
@@ -296,67 +333,66 @@ def relax_in_thread(y0: ARR3, lo: ARR3, d1: ARR3, x: ARR3, y: ARR3, z: ARR3, wei
         if r < 0:
             continue
         for _it in range(count):
-            if done[r] != 0:
+            if counts[r, DONE] != 0:
                 break
-            j = stage[r]
+            j = counts[r, STAGE]
             s2 = 0.0
-            if j <= 1 or iters[r] == 0:           # a super step begins (0: never relaxed yet)
-                plan(r, lag2, stages, row, tau, step, fallback, iters, bounds, table, beta, explicit_safety, sts_safety,
-                 explicit_passes)
-                s2 = replica_pass(y0, d1, r, step, beta, sc2, ("increment",))
+            if j <= 1 or counts[r, ITERS] == 0:           # a super step begins (0: never relaxed yet)
+                plan(r, reals, counts, bounds, table, beta, explicit_safety, sts_safety, explicit_passes)
+                s2 = replica_pass(y0, d1, r, reals, beta, sc2, ("increment",))
                 if s2 <= thr2:
-                    done[r] = 1
+                    counts[r, DONE] = 1
                 else:
-                    iters[r] += 1
-                    lag2[r] = s2
-                    if stages[r] == 1:
-                        add_into(y0, lo, d1, r, fallback, stages, compensated)
+                    counts[r, ITERS] += 1
+                    reals[r, STEEPEST] = s2
+                    if counts[r, STAGES] == 1:
+                        add_into(y0, lo, d1, r, reals, counts, elapsed, 1, compensated)
                     else:
-                        stage[r] = 2
+                        counts[r, STAGE] = 2
             else:
-                weigh(r, j, weights, row, tau, step, table)
-                last = stages[r] == j
+                weigh(r, j, reals, counts, table)
+                last = counts[r, STAGES] == j
                 if j == 2:
-                    s2 = replica_pass(d1, x, r, step, beta, sc2, (y0, d1, d1, d1, weights))
+                    s2 = replica_pass(d1, x, r, reals, beta, sc2, (y0, d1, d1, d1, reals))
                     if last:
-                        add_into(y0, lo, x, r, fallback, stages, compensated)
+                        add_into(y0, lo, x, r, reals, counts, elapsed, j, compensated)
                 elif j == 3:
-                    s2 = replica_pass(x, y, r, step, beta, sc2, (y0, x, d1, d1, weights))
+                    s2 = replica_pass(x, y, r, reals, beta, sc2, (y0, x, d1, d1, reals))
                     if last:
-                        add_into(y0, lo, y, r, fallback, stages, compensated)
+                        add_into(y0, lo, y, r, reals, counts, elapsed, j, compensated)
                 elif (j - 4) % 3 == 0:
-                    s2 = replica_pass(y, z, r, step, beta, sc2, (y0, y, x, d1, weights))
+                    s2 = replica_pass(y, z, r, reals, beta, sc2, (y0, y, x, d1, reals))
                     if last:
-                        add_into(y0, lo, z, r, fallback, stages, compensated)
+                        add_into(y0, lo, z, r, reals, counts, elapsed, j, compensated)
                 elif (j - 4) % 3 == 1:
-                    s2 = replica_pass(z, x, r, step, beta, sc2, (y0, z, y, d1, weights))
+                    s2 = replica_pass(z, x, r, reals, beta, sc2, (y0, z, y, d1, reals))
                     if last:
-                        add_into(y0, lo, x, r, fallback, stages, compensated)
+                        add_into(y0, lo, x, r, reals, counts, elapsed, j, compensated)
                 else:
-                    s2 = replica_pass(x, y, r, step, beta, sc2, (y0, x, z, d1, weights))
+                    s2 = replica_pass(x, y, r, reals, beta, sc2, (y0, x, z, d1, reals))
                     if last:
-                        add_into(y0, lo, y, r, fallback, stages, compensated)
-                iters[r] += 1
-                lag2[r] = s2
-                stage[r] = 1 if last else j + 1
-    return active_replicas(done, layout)
+                        add_into(y0, lo, y, r, reals, counts, elapsed, j, compensated)
+                counts[r, ITERS] += 1
+                reals[r, STEEPEST] = s2
+                counts[r, STAGE] = 1 if last else j + 1
+    return active_replicas(counts, layout)
 
 
 @ti.kernel
-def commit_partial(y0: ARR3, lo: ARR3, d1: ARR3, x: ARR3, y: ARR3, z: ARR3, done: ARR1, stage: ARR1, stages: ARR1,
-                   fallback: ARR1, layout: ti.template(), compensated: ti.template()):
+def commit_partial(y0: ARR3, lo: ARR3, d1: ARR3, x: ARR3, y: ARR3, z: ARR3, reals: ARR2, counts: ARR2,
+                   elapsed: ARR1, layout: ti.template(), compensated: ti.template()):
     """After max_iterations in the middle of a super step: y0 += the last increment written
-    (that of stage stage[r] - 1), as ``commit`` ends a super step cut short in the block path."""
+    (that of stage STAGE - 1), as ``commit`` ends a super step cut short in the block path."""
     ti.loop_config(serialize=ti.static(layout != SITES))
     for r in range(y0.shape[0]):
-        if done[r] == 0:
-            j = stage[r] - 1
+        if counts[r, DONE] == 0:
+            j = counts[r, STAGE] - 1
             if j == 1:
-                add_into(y0, lo, d1, r, fallback, stages, compensated)
+                add_into(y0, lo, d1, r, reals, counts, elapsed, j, compensated)
             elif j == 2 or (j >= 4 and (j - 4) % 3 == 1):
-                add_into(y0, lo, x, r, fallback, stages, compensated)
+                add_into(y0, lo, x, r, reals, counts, elapsed, j, compensated)
             elif j == 3 or (j >= 4 and (j - 4) % 3 == 2):
-                add_into(y0, lo, y, r, fallback, stages, compensated)
+                add_into(y0, lo, y, r, reals, counts, elapsed, j, compensated)
             elif j >= 4:
-                add_into(y0, lo, z, r, fallback, stages, compensated)
-            stage[r] = 1
+                add_into(y0, lo, z, r, reals, counts, elapsed, j, compensated)
+            counts[r, STAGE] = 1

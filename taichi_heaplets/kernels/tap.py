@@ -11,14 +11,14 @@ down to that unit; the remainder (< 2**-32 grain) stays on its site.
 ``scatter`` reads n, keeps what stays in ``out`` (scratch), then writes the new
 field back into n, so n stays the one buffer that holds the state.
 
-Loops follow ``layout`` (kernels.lattice): on CPUs a thread takes a whole row and
-reduces its count of unstable sites before one atomic add; on GPUs one site each.
+Loops follow ``layout`` (``lattice.each_row_or_site``): on CPUs a thread takes a whole
+row and reduces its count of unstable sites before one atomic add; on GPUs one site each.
 """
 import math
 
 import taichi as ti
 
-from .lattice import ARR1, ARR3, SITES, loop_chunks, spread_row
+from .lattice import ARR1, ARR3, SITES, each_row_or_site, loop_chunks
 from .rng import site_key, stream_key, uniform
 
 FIXED_ONE = 2 ** 32
@@ -68,9 +68,8 @@ def dv_field(n: ARR3, nT: ARR3, a_eff: ARR1, dv: ARR3, p_sin: float):
 
 
 @ti.func
-def redistribute(n: ti.template(), nT: ti.template(), out: ti.template(), acc: ti.template(),
-                 a_eff: ti.template(), seed: ti.template(), r, i, j, tap_index, hop_scale, p_sin,
-                 screened: ti.template()):
+def redistribute(r, i, j, n: ti.template(), nT: ti.template(), out: ti.template(), acc: ti.template(),
+                 a_eff: ti.template(), seed: ti.template(), tap_index, hop_scale, p_sin, screened: ti.template()):
     """Send away the grains of site (i, j) if it is unstable; 1 if it was, else 0."""
     N = n.shape[1]
     M = n.shape[2]
@@ -99,10 +98,32 @@ def redistribute(n: ti.template(), nT: ti.template(), out: ti.template(), acc: t
     return moved
 
 
+@ti.func
+def scatter_row(r, i, unstable: ti.template(), n: ti.template(), nT: ti.template(), out: ti.template(),
+                acc: ti.template(), a_eff: ti.template(), seed: ti.template(), tap_index, hop_scale, p_sin,
+                screened: ti.template()):
+    """``redistribute`` along row i of replica r, then one add of its unstable sites."""
+    count = 0
+    for j in range(n.shape[2]):
+        count += redistribute(r, i, j, n, nT, out, acc, a_eff, seed, tap_index, hop_scale, p_sin, screened)
+    ti.atomic_add(unstable[r], count)
+
+
+@ti.func
+def scatter_site(r, i, j, unstable: ti.template(), n: ti.template(), nT: ti.template(), out: ti.template(),
+                 acc: ti.template(), a_eff: ti.template(), seed: ti.template(), tap_index, hop_scale, p_sin,
+                 screened: ti.template()):
+    """``redistribute`` at one site (a thread of its own)."""
+    ti.atomic_add(unstable[r], redistribute(r, i, j, n, nT, out, acc, a_eff, seed, tap_index, hop_scale, p_sin,
+                                            screened))
+
+
 @ti.kernel
 def scatter(n: ARR3, nT: ARR3, out: ARR3, acc: ARR3, a_eff: ARR1, seed: ARR1, unstable: ARR1,
             tap_index: ti.u32, hop_scale: float, p_sin: float, screened: ti.template(), layout: ti.template(),
             spread: ti.i32):
+    """The hops of one tap (module docstring): n in place, ``out`` and ``acc`` its scratch,
+    ``unstable[r]`` the sites of replica r that sent their grains."""
     R, N, M = n.shape[0], n.shape[1], n.shape[2]
     ti.loop_config(parallelize=ti.static(loop_chunks(layout)))
     for r, i, j in ti.ndrange(R, N, M):
@@ -110,21 +131,8 @@ def scatter(n: ARR3, nT: ARR3, out: ARR3, acc: ARR3, a_eff: ARR1, seed: ARR1, un
     ti.loop_config(serialize=ti.static(layout != SITES))
     for r in range(R):
         unstable[r] = 0
-    if ti.static(layout != SITES):
-        ti.loop_config(parallelize=ti.static(loop_chunks(layout)))
-        for t in range(R * N * spread):
-            r, i = spread_row(t, spread, N)
-            if r < 0:
-                continue
-            count = 0
-            for j in range(M):
-                count += redistribute(n, nT, out, acc, a_eff, seed, r, i, j, tap_index, hop_scale, p_sin,
-                                      screened)
-            ti.atomic_add(unstable[r], count)
-    else:
-        for r, i, j in ti.ndrange(R, N, M):
-            ti.atomic_add(unstable[r], redistribute(n, nT, out, acc, a_eff, seed, r, i, j, tap_index,
-                                                    hop_scale, p_sin, screened))
+    each_row_or_site(R, N, M, layout, spread, scatter_row, scatter_site,
+                     (unstable, n, nT, out, acc, a_eff, seed, tap_index, hop_scale, p_sin, screened))
     ti.loop_config(parallelize=ti.static(loop_chunks(layout)))
     for r, i, j in ti.ndrange(R, N, M):
         n[r, i, j] = ti.cast(ti.cast(out[r, i, j], ti.f64) + ti.cast(acc[r, i, j], ti.f64) * FIXED_UNIT, float)

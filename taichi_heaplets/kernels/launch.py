@@ -1,0 +1,353 @@
+"""How the kernels of a Simulation are launched: the plan (loop layouts, lanes, spreads,
+iterations per launch) and the relaxation's launches (its buffers, its per-replica
+state, the explicit and rkl2 drivers).
+
+The plan. On GPUs every loop gives a thread one site (``SITES``) and there are no lanes.
+On CPUs (kernels.lattice says what each layout does) a parallel loop is a dispatch to
+the thread pool, which costs about as much as a relaxation iteration of a small
+lattice, and a sleeping thread joins late; so lattices of up to SERIAL_MAX_SITES (all
+replicas together) run every loop on the launching thread (``SERIAL``), larger ones a
+row per thread (``ROWS``), and a batch of at least as many replicas as threads, over
+REPLICA_MIN_SITES in all and each of at most REPLICA_MAX_SITES, relaxes a replica per
+thread (``REPLICAS``: one dispatch per launch instead of one per sweep). The relaxation
+runs on vectors of lanes where it can (at least MIN_LANES of them, kernels.avalanche),
+where a sweep is so much cheaper that a dispatch per sweep pays off only on far larger
+lattices: its own thresholds are LANES_SERIAL_MAX_SITES and LANES_REPLICA_MIN_SITES,
+and where a row per thread it launches LANES_BLOCK sweeps at a time (lane code is slow
+to compile, and longer launches ran no faster). Where a replica's iterations run on one
+thread (IN_THREAD_LAYOUTS), a launch runs up to IN_THREAD_ITERATIONS and about
+IN_THREAD_WORK site updates per thread (IN_THREAD_LANES_WORK on lanes), so that an
+interrupt or a progress bar is not held up, but no fewer than check_interval; each
+replica stops at its own convergence, so no iteration is wasted. Every layout gives
+the same field bit for bit. The timings behind each threshold: docs/PERFORMANCE.md
+("The launch plan").
+
+The relaxation. ``Relaxation`` holds the buffers a relaxation sweeps (the field and its
+scratch buffer, or with lanes two lifted copies; float32's rounding remainders; rkl2's
+increments and tables), the per-replica state (``Replicas``, one bundle for both
+schemes) and launches the kernels of kernels.avalanche and kernels.rkl as the plan says.
+Nothing in the plan depends on the scheme: both schemes share the layouts, lanes,
+spreads and the iterations-per-launch rule, and ``Relaxation.relax`` picks the driver
+from the solver of the moment.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, NamedTuple
+
+import numpy as np
+import taichi as ti
+
+from .. import backend as _backend
+from . import avalanche as _av
+from . import lattice as _lattice
+from . import rkl as _rkl
+from .lattice import REPLICAS, ROWS, SERIAL, SITES
+
+SERIAL_MAX_SITES = 2 ** 15
+REPLICA_MIN_SITES = 2 ** 15
+REPLICA_MAX_SITES = 2 ** 18
+LANES_SERIAL_MAX_SITES = 2 ** 20
+LANES_REPLICA_MIN_SITES = 2 ** 13
+LANES_BLOCK = 2
+IN_THREAD_ITERATIONS = 256
+IN_THREAD_WORK = 2 ** 22
+IN_THREAD_LANES_WORK = 2 ** 25
+IN_THREAD_LAYOUTS = (SERIAL, REPLICAS)
+MIN_LANES = 2
+
+_NP_DTYPES = {ti.i32: np.int32, ti.i64: np.int64, ti.f32: np.float32, ti.f64: np.float64}
+
+
+def small(a) -> np.ndarray:
+    """A NumPy copy of a small ndarray (a few values per replica), copied on the launching
+    thread (``to_numpy`` would cost a thread-pool dispatch)."""
+    out = np.empty(a.shape, dtype=_NP_DTYPES[a.dtype])
+    (_lattice.copy_out_1d if len(a.shape) == 1 else _lattice.copy_out_2d)(a, out)
+    return out
+
+
+def lanes_for(backend, rows: int) -> int:
+    """The lanes W of the relaxation (kernels.avalanche): the most, up to
+    ``backend.lanes``, that divide the rows into W stripes; 0 (no vectors) on GPUs or
+    when no MIN_LANES or more do."""
+    W = backend.lanes
+    while W >= MIN_LANES and rows % W:
+        W //= 2
+    return W if W >= MIN_LANES else 0
+
+
+def loop_layout(backend, replicas: int, sites: int, lanes: int = 0) -> int:
+    """The kernels' loop layout (kernels.lattice) for ``replicas`` lattices of ``sites``;
+    ``lanes``: the layout of a relaxation on that many lanes."""
+    if backend.is_gpu:
+        return SITES
+    total = replicas * sites
+    if backend.cpu_threads == 1:
+        return SERIAL
+    serial_max, replica_min, replica_max = (LANES_SERIAL_MAX_SITES, LANES_REPLICA_MIN_SITES, None) if lanes \
+        else (SERIAL_MAX_SITES, REPLICA_MIN_SITES, REPLICA_MAX_SITES)
+    if replicas >= backend.cpu_threads and total > replica_min and (replica_max is None or sites <= replica_max):
+        return REPLICAS
+    return SERIAL if total <= serial_max else ROWS
+
+
+@dataclass(frozen=True)
+class LaunchPlan:
+    """How one Simulation's kernels are launched: ``layout`` for the tap, the peak search
+    and the measures, ``relax_layout`` for the relaxation on ``lanes`` lanes (0: plain
+    rows), the spreads of their loops (kernels.lattice) and the iterations per launch.
+    ``LaunchPlan.build`` gives the plan for a backend and a size (module docstring)."""
+
+    replicas: int
+    rows: int
+    columns: int
+    threads: int            # the backend's CPU threads
+    layout: int
+    relax_layout: int
+    lanes: int
+    row_spread: int         # loops over the R * N rows (tap, measures)
+    column_spread: int      # loops over the R * M columns (peak search)
+    start_spread: int       # the relaxation's first steepest face, over the R * N rows
+    relax_spread: int       # the relaxation's sweeps: over its rows (of stripes), or its replicas
+
+    @classmethod
+    def build(cls, backend, replicas: int, rows: int, columns: int) -> "LaunchPlan":
+        """The plan for ``replicas`` lattices of ``rows`` x ``columns`` on ``backend``."""
+        lanes = lanes_for(backend, rows)
+        sites = rows * columns
+        return cls._of(backend.cpu_threads, replicas, rows, columns, loop_layout(backend, replicas, sites),
+                       loop_layout(backend, replicas, sites, lanes), lanes)
+
+    @classmethod
+    def _of(cls, threads: int, R: int, N: int, M: int, layout: int, relax: int, lanes: int) -> "LaunchPlan":
+        if lanes and (N % lanes or relax == SITES):
+            raise ValueError(f"lanes = {lanes} must divide N = {N} and needs a CPU layout")
+        relax_spread = _lattice.spread(relax, R, replicas=True) if relax == REPLICAS \
+            else _lattice.spread(relax, R * (N // lanes if lanes else N))
+        return cls(R, N, M, threads, layout, relax, lanes, _lattice.spread(layout, R * N),
+                   _lattice.spread(layout, R * M), _lattice.spread(relax, R * N), relax_spread)
+
+    def with_layout(self, backend, layout: int, relax: int | None = None, lanes: int | None = None) -> "LaunchPlan":
+        """This plan in another ``layout`` (every layout gives the same field bit for bit),
+        the relaxation in ``relax`` (None: the same) on ``lanes`` lanes (None: by
+        ``lanes_for``; none in the ``SITES`` layout). Raises ValueError for lanes that do
+        not divide the rows or a GPU layout with lanes."""
+        relax = layout if relax is None else relax
+        if lanes is None:
+            lanes = 0 if relax == SITES else lanes_for(backend, self.rows)
+        return self._of(self.threads, self.replicas, self.rows, self.columns, layout, relax, lanes)
+
+    @property
+    def in_thread(self) -> bool:
+        """Whether a replica's relaxation iterations all run on one thread."""
+        return self.relax_layout in IN_THREAD_LAYOUTS
+
+    def iterations_per_launch(self, check_interval: int, left: int) -> int:
+        """``check_interval`` where every sweep is a loop of its own; where a replica's
+        iterations run on one thread, which checks each of them, more (up to
+        IN_THREAD_ITERATIONS, about IN_THREAD_WORK site updates per thread). Even, so that
+        the next launch starts from the first buffer again, but never more than ``left``
+        before max_iterations (the last launch of a capped relaxation may be odd)."""
+        count = check_interval
+        if self.in_thread:
+            threads = 1 if self.relax_layout == SERIAL else self.threads
+            per_thread = -(-self.replicas // threads) * self.rows * self.columns
+            work = IN_THREAD_LANES_WORK if self.lanes else IN_THREAD_WORK
+            count = max(count, min(IN_THREAD_ITERATIONS, work // per_thread))
+        count += count % 2
+        return max(1, min(count, left))
+
+
+class Replicas(NamedTuple):
+    """The relaxation's per-replica state, one bundle (columns: kernels.avalanche):
+    ``reals`` (R, NREALS) in the field's dtype, ``counts`` (R, NCOUNTS) int32 and
+    ``elapsed`` (R,) float64, the relaxation time in units where eta = 1. A kernel takes
+    them as its three arguments ``reals, counts, elapsed`` (``*replicas``)."""
+
+    reals: Any
+    counts: Any
+    elapsed: Any
+
+    @classmethod
+    def allocate(cls, R: int, real) -> "Replicas":
+        return cls(_backend.ndarray(real, shape=(R, _av.NREALS)), _backend.ndarray(ti.i32, shape=(R, _av.NCOUNTS)),
+                   _backend.ndarray(ti.f64, shape=R))
+
+
+class SuperSteps(NamedTuple):
+    """The rkl2 relaxation's buffers (kernels.rkl): the field it steps (with lanes the
+    lifted copy), four increments, the rounding remainders (float32), the stage table and
+    its excess bounds."""
+
+    field: Any
+    increments: tuple
+    remainders: Any
+    table: Any
+    bounds: Any
+
+
+class Relaxation:
+    """The relaxation of one Simulation's field ``field`` (R, N, M), with ``scratch`` its
+    second buffer, under ``model`` and ``solver`` (which the Simulation may replace),
+    launched as ``plan`` says (module docstring). ``relax`` runs a whole relaxation;
+    ``start``, ``launch`` and ``finish`` are the explicit scheme's steps of one, for
+    benchmarks and tests."""
+
+    def __init__(self, plan: LaunchPlan, field, scratch, model, solver, precision: str):
+        self.plan = plan
+        self.field = field
+        self.scratch = scratch
+        self.model = model
+        self.solver = solver
+        self.real = ti.f64 if precision == "f64" else ti.f32
+        self.np_real = np.float64 if precision == "f64" else np.float32
+        self.compensated = precision == "f32"       # float32 carries its rounding remainders (kernels.avalanche)
+        self.replicas = Replicas.allocate(plan.replicas, self.real)
+        self._buffers = None
+        self._super = None
+
+    def buffers(self) -> tuple:
+        """(a, b, lo_a, lo_b) of the relaxation (kernels.avalanche): the field and the
+        scratch buffer, or with lanes two lifted copies; the rounding remainders where
+        compensated (else a and b again, unused). Allocated on first use."""
+        if self._buffers is None:
+            R, N, M, W = self.plan.replicas, self.plan.rows, self.plan.columns, self.plan.lanes
+            if W:
+                def alloc():
+                    return _backend.ndarray(ti.types.vector(W, self.real), shape=(R, N // W, M))
+                a, b = alloc(), alloc()
+            else:
+                def alloc():
+                    return _backend.ndarray(self.real, shape=(R, N, M))
+                a, b = self.field, self.scratch
+            self._buffers = (a, b, alloc(), alloc()) if self.compensated else (a, b, a, b)
+        return self._buffers
+
+    def _threshold2(self) -> float:
+        """g^2 at which a replica counts as relaxed: (s_c + slope_tolerance)^2."""
+        return (self.model.critical_slope + self.solver.slope_tolerance) ** 2
+
+    def start(self) -> None:
+        """Reset the per-replica state; the first step from the field's own steepest face;
+        with lanes, the field lifted; the remainders cleared."""
+        sc = self.model.critical_slope
+        layout = self.plan.relax_layout
+        _av.start(self.field, *self.replicas, layout, self.plan.start_spread, self.model.beta, sc * sc,
+                  self.solver.dt_safety)
+        a, _b, lo_a, _lo_b = self.buffers()
+        if self.plan.lanes:
+            _av.lift(self.field, a, layout)
+        if self.compensated:
+            _av.clear(lo_a, layout)
+
+    def launch(self, count: int, thr2: float) -> int:
+        """``count`` explicit iterations (even unless the last) in one launch; replicas whose
+        steepest face has g^2 <= thr2 stop. Returns how many replicas are not relaxed yet."""
+        sc = self.model.critical_slope
+        state = (*self.buffers(), *self.replicas)
+        rest = (self.plan.relax_layout, self.plan.relax_spread, self.model.beta, sc * sc, thr2, self.solver.dt_safety,
+                self.compensated)
+        if self.plan.in_thread:
+            return _av.relax_in_thread(*state, count, *rest)
+        if not self.plan.lanes:
+            return _av.relax_block(*state, count, *rest)
+        for first in range(0, count, LANES_BLOCK):      # on lanes, launches of LANES_BLOCK sweeps
+            active = _av.relax_block(*state, min(LANES_BLOCK, count - first), *rest)
+            if active == 0:
+                break
+        return active
+
+    def finish(self) -> None:
+        """The relaxed field into the field buffer."""
+        a, b, _lo_a, _lo_b = self.buffers()
+        if self.plan.lanes:
+            _av.unlift(a, b, self.replicas.counts, self.field, self.plan.relax_layout)
+        else:
+            _av.finish(a, b, self.replicas.counts, self.plan.relax_layout)
+
+    def relax(self) -> tuple[np.ndarray, bool]:
+        """Relax until no face slope exceeds s_c + slope_tolerance or max_iterations.
+        Returns (the iterations per replica, whether max_iterations stopped it before
+        every replica was relaxed)."""
+        thr2 = self._threshold2()
+        if self.solver.scheme == "rkl2":
+            self._relax_rkl2(thr2)
+        else:
+            self._relax_explicit(thr2)
+        counts = small(self.replicas.counts)
+        return counts[:, _av.ITERS].astype(np.int64), bool(counts[:, _av.DONE].min() == 0)
+
+    def elapsed(self) -> np.ndarray:
+        """The last relaxation's time per replica in units where eta = 1 (the sum of its
+        steps' eta*dt; rkl2: of its super steps' tau)."""
+        return small(self.replicas.elapsed)
+
+    def _relax_explicit(self, thr2: float) -> None:
+        s = self.solver
+        self.start()
+        total = 0
+        while total < s.max_iterations:
+            count = self.plan.iterations_per_launch(s.check_interval, s.max_iterations - total)
+            total += count
+            if self.launch(count, thr2) == 0:
+                break
+        self.finish()
+
+    def _super_steps(self) -> SuperSteps:
+        """The rkl2 buffers (``SuperSteps``), allocated on first use."""
+        if self._super is None:
+            R, N, M, W = self.plan.replicas, self.plan.rows, self.plan.columns, self.plan.lanes
+            a, b, lo_a, _lo_b = self.buffers()      # lo_a: the remainders where compensated
+            shape, dtype = ((R, N // W, M), ti.types.vector(W, self.real)) if W else ((R, N, M), self.real)
+            table = _backend.ndarray(self.real, shape=(len(_rkl.STAGE_TABLE), _rkl.MAX_STAGES + 1, 4))
+            table.from_numpy(_rkl.stage_table().astype(self.np_real))
+            bounds = _backend.ndarray(self.real, shape=len(_rkl.STAGE_TABLE))
+            bounds.from_numpy(np.asarray(_rkl.excess_bounds(self.model.critical_slope), dtype=self.np_real))
+            self._super = SuperSteps(a, (b, *[_backend.ndarray(dtype, shape=shape) for _ in range(3)]), lo_a, table,
+                                     bounds)
+        return self._super
+
+    def _relax_rkl2(self, thr2: float) -> None:
+        """The rkl2 relaxation (kernels.rkl). Where a replica's passes run on one thread
+        (IN_THREAD_LAYOUTS), launches of many passes, each replica through its own super
+        steps; elsewhere super steps of one launch per stage and one to add the increment,
+        the host reading one integer per super step (the most stages any replica takes
+        next)."""
+        st = self._super_steps()
+        y0, (d1, *rest), lo = st.field, st.increments, st.remainders
+        s, plan, rep = self.solver, self.plan, self.replicas
+        sc = self.model.critical_slope
+        layout, beta, sc2, comp = plan.relax_layout, self.model.beta, sc * sc, self.compensated
+        safeties = (s.dt_safety * _rkl.EXPLICIT_SHARE, s.dt_safety * 2 * _rkl.STS_SAFETY, _rkl.EXPLICIT_PASSES)
+        self.start()
+        total = 0
+        if plan.in_thread:
+            while total < s.max_iterations:
+                count = plan.iterations_per_launch(s.check_interval, s.max_iterations - total)
+                active = _rkl.relax_in_thread(y0, lo, d1, *rest, *rep, st.bounds, st.table, count, layout,
+                                              plan.relax_spread, beta, sc2, thr2, *safeties, comp)
+                total += count
+                if active == 0:
+                    break
+            else:
+                _rkl.commit_partial(y0, lo, d1, *rest, *rep, layout, comp)
+        else:
+            while total < s.max_iterations:
+                most = _rkl.first_stage(y0, d1, rep.reals, rep.counts, st.bounds, st.table, layout, plan.relax_spread,
+                                        beta, sc2, thr2, *safeties)
+                if most == 0:
+                    break
+                total += 1
+                older, last, reached = d1, d1, 1
+                for j in range(2, most + 1):
+                    if total >= s.max_iterations:
+                        break
+                    dst = next(b for b in rest if b is not last and b is not older)
+                    _rkl.next_stage(y0, last, dst, older, d1, rep.reals, rep.counts, st.table, j, layout,
+                                    plan.relax_spread, beta, sc2)
+                    older, last, reached = last, dst, j
+                    total += 1
+                _rkl.commit(y0, lo, last, *rep, reached, layout, comp)
+        if plan.lanes:
+            _av.unlift(y0, y0, rep.counts, self.field, layout)
