@@ -20,7 +20,7 @@ IN_THREAD_WORK site updates per thread (IN_THREAD_LANES_WORK on lanes), so that 
 interrupt or a progress bar is not held up, but no fewer than check_interval; each
 replica stops at its own convergence, so no iteration is wasted. Every layout gives
 the same field bit for bit. The timings behind each threshold: docs/PERFORMANCE.md
-("The launch plan").
+("The launch plan's thresholds").
 
 The relaxation. ``Relaxation`` holds the buffers a relaxation sweeps (the field and its
 scratch buffer, or with lanes two lifted copies; float32's rounding remainders; rkl2's
