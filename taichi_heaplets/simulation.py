@@ -196,6 +196,12 @@ class Simulation:
         computes one."""
         return self._screened
 
+    @property
+    def field(self):
+        """The device array of n, (R, N, M), for kernels of one's own; a write to it
+        bypasses ``set_heights``' checks (and its mass bookkeeping)."""
+        return self._n
+
     def heights(self, replica: int | None = None) -> np.ndarray:
         """A numpy copy of n(x, k): (N, M) for one lattice, (R, N, M) for a batch."""
         a = self._n.to_numpy()

@@ -237,9 +237,9 @@ def corrupt_after_step(sim, k, change):
     def faulty():
         out = step()
         if sim.k == k:
-            a = sim._n.to_numpy()
+            a = sim.field.to_numpy()
             change(a)
-            sim._n.from_numpy(a)
+            sim.field.from_numpy(a)
         return out
 
     sim.step = faulty

@@ -1,5 +1,6 @@
 """The registry of peak rules (peak_rules.PEAK_RULES) and its rule "none" (n_T = n), on
 the CPU backend."""
+import gc
 import subprocess
 import sys
 
@@ -59,7 +60,17 @@ def test_none_gives_n_itself_on_the_device_and_in_its_twin(rng, shape, kind):
     got = sim.peak_heights()
     np.testing.assert_array_equal(got, ref.peak_heights(n, "none"))
     np.testing.assert_array_equal(got, n)
-    assert sim._top is None and not sim._screened                         # nothing held, nothing launched
+    assert not sim.screened                                               # nothing launched
+    gc.collect()
+    before = th.backend.device_bytes()
+    held = th.Simulation(shape, th.ModelParams(tapping_intensity=10.0, peak_rule="none"), initial=n)
+    with_none = th.backend.device_bytes() - before
+    del held
+    gc.collect()
+    before = th.backend.device_bytes()
+    unscreened = th.Simulation(shape, th.ModelParams(tapping_intensity=10.0, screening=0.0), initial=n)
+    assert with_none == th.backend.device_bytes() - before                 # nothing held: no n_T, no scratch
+    del unscreened
 
 
 def test_none_sends_every_loaded_site_away_where_a_screening_rule_holds_some(rng):
