@@ -11,7 +11,7 @@ import textwrap
 import pytest
 
 HEAVY = ("taichi", "matplotlib", "imageio", "imageio_ffmpeg", "PIL")
-LIGHT = ["scene", "initial", "recorders.schedule", "recorders.registry", "render", "recorders.files", "schema"]
+LIGHT = ["params", "peak_rules", "analysis", "scene", "initial", "recorders.schedule", "recorders.registry", "render", "recorders.files", "schema"]
 
 
 def loaded_after(code: str) -> set[str]:
