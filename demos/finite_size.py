@@ -22,7 +22,8 @@ V(k) against L: the same A (--same-A, 14.4) on each lattice of --curve-sizes
 (OUT/data/same_A_<A>_<N>/). Lengths: l = sum n^2 / sum n beside the structure-factor length L_S (``analysis.
 structure_factor_length``) through the 80 x 80 ensemble.
 
-Writes OUT/finite_size.png and OUT/data/finite_size_Ac.csv, finite_size_runs.csv,
+Writes OUT/finite_size.png and OUT/data/finite_size_Ac.csv (its rows of method "grid";
+the rows of demos/threshold.py, method "bisection", are kept), finite_size_runs.csv,
 finite_size_curves.csv.
 """
 from __future__ import annotations
@@ -121,10 +122,15 @@ def main(argv: list[str] | None = None) -> int:
         rows, runs = [], []
         if (ctx.data / "finite_size_Ac.csv").is_file():
             rows = [[int(r["N"]), float(r["A_c"]), float(r["A_c_err"]), int(r["seeds"]), float(r["predicted"]),
-                     int(r["taps"])] for r in common.read_csv(ctx.data / "finite_size_Ac.csv")]
+                     int(r["taps"])] for r in common.read_csv(ctx.data / "finite_size_Ac.csv")
+                    if r.get("method", "grid") == "grid"]
     else:
         rows, runs = thresholds(ctx, sizes, taps, nseeds)
-        common.write_csv(ctx.data / "finite_size_Ac.csv", ("N", "A_c", "A_c_err", "seeds", "predicted", "taps"), rows)
+        table = ctx.data / "finite_size_Ac.csv"
+        kept = [r for r in common.read_csv(table) if r.get("method") == "bisection"] if table.is_file() else []
+        common.write_csv(table, ("N", "A_c", "A_c_err", "seeds", "predicted", "taps", "method"),
+                         [[*r, "grid"] for r in rows] + [[r[c] for c in ("N", "A_c", "A_c_err", "seeds", "predicted",
+                                                                         "taps", "method")] for r in kept])
         common.write_csv(ctx.data / "finite_size_runs.csv", ("N", "A", "seed", "pattern", "V_end"), runs)
 
     # V(k) at one A against the lattice size

@@ -342,3 +342,38 @@ def test_late_exponent_from_a_sweep_folder(tmp_path):
     assert finite(rs, "z_local", "z_local_min", "z_local_max", "V_mean")
     assert all(float(r["z_local_min"]) <= float(r["z_local_max"]) for r in rs)
     assert png(out / "late_exponent.png")
+
+
+def test_threshold_bisects_each_seed_and_keeps_the_grid_rows(tmp_path):
+    assert quick("finite_size", tmp_path, "--seeds", "1") == 0
+    grid_rows = rows(tmp_path / "data" / "finite_size_Ac.csv")
+    assert {r["method"] for r in grid_rows} == {"grid"}
+    assert quick("threshold", tmp_path, "--seeds", "2") == 0
+    assert png(tmp_path / "threshold.png")
+    table = rows(tmp_path / "data" / "finite_size_Ac.csv")
+    assert [r for r in table if r["method"] == "grid"] == grid_rows           # kept as they were
+    bis = [r for r in table if r["method"] == "bisection"]
+    assert [(int(r["N"]), int(r["taps"]), int(r["seeds"])) for r in bis] == [(20, 24, 2), (24, 24, 2)]
+    for N in (20, 24):
+        path = tmp_path / "data" / "threshold" / f"ac_{N}_24.json"
+        study = json.loads(path.read_text())
+        lo, hi = study["bracket"]
+        for s, (a, b) in enumerate(zip(lo, hi), start=1):
+            ran = {r["A"]: r["formed"] for r in study["runs"] if r["seed"] == s}
+            assert a < b and ran[a] is True and ran[b] is False      # a pattern at the low end, none at the high
+            assert abs((b - a) - (hi[0] - lo[0])) < 0.05            # every bracket halved as often
+        assert study["A_c"] == pytest.approx(np.mean([0.5 * (a + b) for a, b in zip(lo, hi)]))
+        assert study["A_c_err"] >= (hi[0] - lo[0]) / math.sqrt(12) * 0.99
+    runs = {p.name: len(json.loads(p.read_text())["runs"]) for p in (tmp_path / "data" / "threshold").glob("*.json")}
+    assert quick("threshold", tmp_path, "--seeds", "2") == 0                 # every run read back, none run
+    assert {p.name: len(json.loads(p.read_text())["runs"])
+            for p in (tmp_path / "data" / "threshold").glob("*.json")} == runs
+    assert rows(tmp_path / "data" / "finite_size_Ac.csv") == table
+    assert quick("finite_size", tmp_path, "--seeds", "1") == 0                # the grid again keeps the bisection rows
+    assert [r for r in rows(tmp_path / "data" / "finite_size_Ac.csv") if r["method"] == "bisection"] == bis
+
+
+def test_threshold_power_law_fit_recovers_an_exponent():
+    fit = load("threshold").power_law([40, 160, 640, 2560], [2.0 * n ** 0.5 for n in (40, 160, 640, 2560)],
+                                      [0.01] * 4)
+    assert fit[0] == pytest.approx(0.5) and 0 < fit[1] < 1e-3 and fit[2] == pytest.approx(2.0)
