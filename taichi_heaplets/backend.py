@@ -253,9 +253,6 @@ def check_ti_arch() -> None:
         raise ValueError(f"TI_ARCH = {name!r} is not a Taichi arch; use one of {', '.join(TI_ARCH_NAMES)} or cpu")
 
 
-_check_ti_arch = check_ti_arch
-
-
 def current() -> Backend:
     """The Backend in use; starts ``init("auto")`` if none was asked for."""
     if _current is None:
