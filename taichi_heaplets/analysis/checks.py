@@ -8,7 +8,8 @@ from typing import Any
 import numpy as np
 
 
-def _num(name: str, value: Any) -> float:
+def check_real(name: str, value: Any) -> float:
+    """``value`` as a finite float (never a bool)."""
     if isinstance(value, bool):
         raise ValueError(f"{name} must be a real number, got {value!r}")
     try:
@@ -20,7 +21,8 @@ def _num(name: str, value: Any) -> float:
     return x
 
 
-def _int(name: str, value: Any, lo: int) -> int:
+def check_integer(name: str, value: Any, lo: int) -> int:
+    """``value`` as an int of at least ``lo`` (never a bool)."""
     if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
         raise ValueError(f"{name} must be an integer, got {value!r}")
     if value < lo:
@@ -33,7 +35,8 @@ def _index(idx) -> str:
     return str(idx[0]) if len(idx) == 1 else str(idx)
 
 
-def _array(name: str, a: Any) -> np.ndarray:
+def real_array(name: str, a: Any) -> np.ndarray:
+    """``a`` as a float64 array."""
     try:
         arr = np.asarray(a, dtype=np.float64)
     except (TypeError, ValueError):
@@ -41,7 +44,8 @@ def _array(name: str, a: Any) -> np.ndarray:
     return arr
 
 
-def _finite(name: str, arr: np.ndarray) -> None:
+def check_finite(name: str, arr: np.ndarray) -> None:
+    """Refuse a NaN or an infinity, naming its index."""
     bad = ~np.isfinite(arr)
     if bad.any():
         at = np.argwhere(bad)[0]
@@ -56,10 +60,10 @@ def _positive(name: str, arr: np.ndarray) -> None:
                          f"found {arr[tuple(at)]:g} at index {_index(at)}")
 
 
-def _curves(V: Any, k: Any, ndim: int | tuple[int, ...], need: int,
-            why: str = " (early_bins + min_bins + late_bins of the rule)") -> tuple[np.ndarray, np.ndarray]:
+def check_curves(V: Any, k: Any, ndim: int | tuple[int, ...], need: int,
+                 why: str = " (early_bins + min_bins + late_bins of the rule)") -> tuple[np.ndarray, np.ndarray]:
     """Validate V (1-D, or 2-D runs x taps) and k; return float64 arrays (V as 2-D)."""
-    V = _array("V", V)
+    V = real_array("V", V)
     allowed = (ndim,) if isinstance(ndim, int) else ndim
     if V.ndim not in allowed:
         want = " or ".join([{1: "1-D (taps,)", 2: "2-D (runs, taps)"}[d] for d in allowed])
@@ -70,15 +74,15 @@ def _curves(V: Any, k: Any, ndim: int | tuple[int, ...], need: int,
     T = V2.shape[1]
     if T < need:
         raise ValueError(f"V has {T} taps; at least {need} are needed{why}")
-    _finite("V", V)
+    check_finite("V", V)
     _positive("V", V)
     if k is None:
         k = np.arange(1, T + 1, dtype=np.float64)
     else:
-        k = _array("k", k)
+        k = real_array("k", k)
         if k.ndim != 1 or k.shape[0] != T:
             raise ValueError(f"k must be 1-D with one tap number per sample of V ({T}), got shape {k.shape}")
-        _finite("k", k)
+        check_finite("k", k)
         _positive("k", k)
         step = np.diff(k)
         if (step <= 0).any():
@@ -87,7 +91,7 @@ def _curves(V: Any, k: Any, ndim: int | tuple[int, ...], need: int,
     return V2, k
 
 
-def _average(V2: np.ndarray, average: str) -> np.ndarray:
+def log_average(V2: np.ndarray, average: str) -> np.ndarray:
     """ln of the ensemble curve: ln <V> ("mean") or <ln V> ("geometric")."""
     if average == "mean":
         return np.log(V2.mean(axis=0))

@@ -10,7 +10,7 @@ from typing import Any
 
 import numpy as np
 
-from .checks import _average, _curves, _int, _num
+from .checks import check_curves, check_integer, check_real, log_average
 
 _LN10 = math.log(10.0)
 STATUSES = ("ok", "no_takeoff", "window_too_short")
@@ -43,20 +43,20 @@ class WindowRule:
     saturation_slope: float = 0.25
 
     def __post_init__(self):
-        low, high = _num("low", self.low), _num("high", self.high)
+        low, high = check_real("low", self.low), check_real("high", self.high)
         if not 0.0 < low < high < 1.0:
             raise ValueError(f"low and high must satisfy 0 < low < high < 1; got low = {self.low!r}, "
                              f"high = {self.high!r}")
-        if _num("bins_per_decade", self.bins_per_decade) <= 0:
+        if check_real("bins_per_decade", self.bins_per_decade) <= 0:
             raise ValueError(f"bins_per_decade must be positive, got {self.bins_per_decade!r}")
-        _int("min_bins", self.min_bins, 3)
-        _int("early_bins", self.early_bins, 1)
-        _int("late_bins", self.late_bins, 2)
-        if _num("late_span", self.late_span) <= 1:
+        check_integer("min_bins", self.min_bins, 3)
+        check_integer("early_bins", self.early_bins, 1)
+        check_integer("late_bins", self.late_bins, 2)
+        if check_real("late_span", self.late_span) <= 1:
             raise ValueError(f"late_span must be greater than 1, got {self.late_span!r}")
-        if _num("min_growth", self.min_growth) <= 1:
+        if check_real("min_growth", self.min_growth) <= 1:
             raise ValueError(f"min_growth must be greater than 1, got {self.min_growth!r}")
-        if _num("saturation_slope", self.saturation_slope) <= 0:
+        if check_real("saturation_slope", self.saturation_slope) <= 0:
             raise ValueError(f"saturation_slope must be positive, got {self.saturation_slope!r}")
 
     @property
@@ -65,7 +65,8 @@ class WindowRule:
         return self.early_bins + self.min_bins + self.late_bins
 
 
-def _rule(rule: WindowRule | None) -> WindowRule:
+def rule_or_default(rule: WindowRule | None) -> WindowRule:
+    """``rule``, or the default WindowRule for None."""
     if rule is None:
         return WindowRule()
     if not isinstance(rule, WindowRule):
@@ -74,7 +75,8 @@ def _rule(rule: WindowRule | None) -> WindowRule:
 
 
 # ====================================================================== results
-def _g(x: float | None) -> str:
+def format_g(x: float | None) -> str:
+    """A number to 4 significant digits in the results' texts; None as None."""
     return "None" if x is None else f"{x:.4g}"
 
 
@@ -104,12 +106,12 @@ class Crossovers:
 
     def __repr__(self) -> str:
         if not self.took_off:
-            return (f"Crossovers(never takes off: V {_g(self.early_level)} -> {_g(self.late_level)}, "
+            return (f"Crossovers(never takes off: V {format_g(self.early_level)} -> {format_g(self.late_level)}, "
                     f"growth {self.growth:.3g})")
-        on = f"onset k = {_g(self.k_onset)} (index {self.onset})"
-        sat = (f"saturation k = {_g(self.k_saturation)} (index {self.saturation})" if self.saturated
+        on = f"onset k = {format_g(self.k_onset)} (index {self.onset})"
+        sat = (f"saturation k = {format_g(self.k_saturation)} (index {self.saturation})" if self.saturated
                else f"never saturates (late slope {self.late_slope:.3g})")
-        return (f"Crossovers({on}, {sat}, V {_g(self.early_level)} -> {_g(self.late_level)}, "
+        return (f"Crossovers({on}, {sat}, V {format_g(self.early_level)} -> {format_g(self.late_level)}, "
                 f"growth {self.growth:.3g})")
 
 
@@ -228,7 +230,7 @@ def _window(xb, yb, e, D, rule):
     return lo, hi
 
 
-def _analyse(y: np.ndarray, lnk: np.ndarray, rule: WindowRule) -> _Analysis:
+def analyse(y: np.ndarray, lnk: np.ndarray, rule: WindowRule) -> _Analysis:
     """Apply rules 2-8 to the curve y = ln V(k)."""
     T = y.size
     starts = _starts(lnk, rule.bins_per_decade)
@@ -335,8 +337,8 @@ def log_bin(V: Any, k: Any = None, *, bins_per_decade: float = 20.0) -> tuple[np
     """Log-bin a curve (rule 2): returns (k_bin, V_bin, counts), with k_bin and V_bin the
     geometric means of k and V over each occupied bin. A 2-D V (runs, taps) is first
     averaged over runs (arithmetic mean)."""
-    V2, k = _curves(V, k, (1, 2), 1, "")
-    bpd = _num("bins_per_decade", bins_per_decade)
+    V2, k = check_curves(V, k, (1, 2), 1, "")
+    bpd = check_real("bins_per_decade", bins_per_decade)
     if bpd <= 0:
         raise ValueError(f"bins_per_decade must be positive, got {bins_per_decade!r}")
     lnk = np.log(k)
@@ -353,7 +355,7 @@ def local_slope(V: Any, k: Any = None, *, bins_per_decade: float = 20.0, smooth:
     differences (1: none). Returns (k, slope): k at the midpoints (geometric) of the
     differences. A 2-D V (runs, taps) is averaged over runs first.
     """
-    smooth = _int("smooth", smooth, 1)
+    smooth = check_integer("smooth", smooth, 1)
     kb, Vb, _ = log_bin(V, k, bins_per_decade=bins_per_decade)
     if kb.size < smooth + 1:
         raise ValueError(f"the curve has {kb.size} log-bins; local_slope needs at least {smooth + 1}")
@@ -376,10 +378,10 @@ def fit_power_law(V: Any, k: Any = None, *, rule: WindowRule | None = None) -> P
     The error bar is the regression standard error of the slope. z is nan, with
     ``status`` saying why, when the curve never takes off or rises too steeply to fit.
     """
-    rule = _rule(rule)
-    V2, k = _curves(V, k, 1, rule.min_taps)
+    rule = rule_or_default(rule)
+    V2, k = check_curves(V, k, 1, rule.min_taps)
     lnk, y = np.log(k), np.log(V2[0])
-    a = _analyse(y, lnk, rule)
+    a = analyse(y, lnk, rule)
     return _fit(a, y, k, rule, "regression", 1, a.se)
 
 
@@ -401,23 +403,23 @@ def fit_ensemble(V: Any, k: Any = None, *, rule: WindowRule | None = None, error
     ``z_runs`` holds each run's own z over the ensemble's window; ``z_replicates`` the
     jackknife or bootstrap values.
     """
-    rule = _rule(rule)
+    rule = rule_or_default(rule)
     if error not in ("jackknife", "bootstrap"):
         raise ValueError(f"error must be 'jackknife' or 'bootstrap', got {error!r}")
     if average not in ("mean", "geometric"):
         raise ValueError(f"average must be 'mean' or 'geometric', got {average!r}")
-    V2, k = _curves(V, k, 2, rule.min_taps)
+    V2, k = check_curves(V, k, 2, rule.min_taps)
     R = V2.shape[0]
     if R < 2:
         raise ValueError(f"fit_ensemble needs at least 2 runs for an error bar, got {R}; "
                          f"use fit_power_law for one curve")
     if error == "bootstrap":
-        n_boot = _int("n_boot", n_boot, 2)
+        n_boot = check_integer("n_boot", n_boot, 2)
     if not isinstance(refit_window, (bool, np.bool_)):
         raise ValueError(f"refit_window must be True or False, got {refit_window!r}")
     lnk = np.log(k)
-    y = _average(V2, average)
-    a = _analyse(y, lnk, rule)
+    y = log_average(V2, average)
+    a = analyse(y, lnk, rule)
     if a.status != "ok":
         return _fit(a, y, k, rule, error, R, math.nan)
 
@@ -434,7 +436,7 @@ def fit_ensemble(V: Any, k: Any = None, *, rule: WindowRule | None = None, error
     if refit_window:
         reps = []
         for row in Y:
-            b = _analyse(row, lnk, rule)
+            b = analyse(row, lnk, rule)
             reps.append(b.z if b.status == "ok" else math.nan)
         reps = np.asarray(reps)
         failed = int(np.isnan(reps).sum())
@@ -467,7 +469,7 @@ def find_crossovers(V: Any, k: Any = None, *, rule: WindowRule | None = None,
     ``saturation`` are sample indices into k, None when the curve never takes off or
     never saturates within the run (see ``took_off`` and ``saturated``).
     """
-    rule = _rule(rule)
-    V2, k = _curves(V, k, (1, 2), rule.min_taps)
+    rule = rule_or_default(rule)
+    V2, k = check_curves(V, k, (1, 2), rule.min_taps)
     lnk = np.log(k)
-    return _crossovers(_analyse(_average(V2, average), lnk, rule), lnk)
+    return _crossovers(analyse(log_average(V2, average), lnk, rule), lnk)

@@ -8,8 +8,8 @@ from typing import Any
 
 import numpy as np
 
-from .checks import _curves, _num
-from .fits import WindowRule, _analyse, _g, _rule
+from .checks import check_curves, check_real
+from .fits import WindowRule, analyse, format_g, rule_or_default
 
 
 @dataclass(frozen=True, repr=False)
@@ -39,7 +39,7 @@ class PatternTest:
         verdict = "pattern" if self.pattern else "no pattern"
         runs = "" if self.per_run is None else f", {int(self.per_run.sum())}/{self.per_run.size} runs formed one"
         return (f"PatternTest({verdict}: V grew by {self.growth:.3g} "
-                f"({'>=' if self.pattern else '<'} {self.threshold:g}) from {_g(self.reference)}{runs})")
+                f"({'>=' if self.pattern else '<'} {self.threshold:g}) from {format_g(self.reference)}{runs})")
 
 
 def detect_pattern(V: Any, k: Any = None, *, reference: float | None = None,
@@ -53,16 +53,16 @@ def detect_pattern(V: Any, k: Any = None, *, reference: float | None = None,
     V          1-D, or 2-D (runs, taps): the verdict is that of the mean curve, and
                ``per_run``/``fraction`` give each run's own verdict
     """
-    rule = _rule(rule)
-    V2, k = _curves(V, k, (1, 2), rule.min_taps)
+    rule = rule_or_default(rule)
+    V2, k = check_curves(V, k, (1, 2), rule.min_taps)
     if reference is not None:
-        reference = _num("reference", reference)
+        reference = check_real("reference", reference)
         if reference <= 0:
             raise ValueError(f"reference must be positive, got {reference!r}")
     lnk = np.log(k)
 
     def one(y):
-        a = _analyse(y, lnk, rule)
+        a = analyse(y, lnk, rule)
         ref = a.e if reference is None else math.log(reference)
         g = math.exp(a.s - ref)
         return g >= rule.min_growth, g, math.exp(ref), math.exp(a.s)

@@ -6,18 +6,18 @@ from typing import Any
 
 import numpy as np
 
-from .checks import _array, _finite
+from .checks import check_finite, real_array
 
 _FLAT_TOL = 1e-9          # a field whose std is below this times max|n| is flat
 
 
 def _field(n: Any) -> np.ndarray:
-    f = _array("field", n)
+    f = real_array("field", n)
     if f.ndim not in (2, 3):
         raise ValueError(f"field must be a 2-D array (N, M) or a batch (R, N, M), got shape {f.shape}")
     if f.shape[-2] < 2 or f.shape[-1] < 2 or (f.ndim == 3 and f.shape[0] < 1):
         raise ValueError(f"field must have at least 2 sites along each lattice axis, got shape {f.shape}")
-    _finite("field", f)
+    check_finite("field", f)
     return f
 
 

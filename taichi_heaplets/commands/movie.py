@@ -118,10 +118,10 @@ def main(args) -> int:
     snapshots = list_snapshots(run_dir / SNAPSHOTS)
     if snapshots:
         from ..recorders.movie import movie_from_snapshots
-        from ..recorders.snapshots import _DAMAGE, read_checkpoint
+        from ..recorders.snapshots import DAMAGE, read_checkpoint
         try:
             n, path = movie_from_snapshots(run_dir, args.output, style, fps=fps, quality=quality)
-        except _DAMAGE:
+        except DAMAGE:
             for _, snap in snapshots:                   # name the damaged snapshot
                 read_checkpoint(snap)
             raise                                       # none is: the error is another

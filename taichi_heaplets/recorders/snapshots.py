@@ -51,7 +51,8 @@ class CheckpointError(ValueError):
     """A snapshot or checkpoint that cannot be read (truncated, empty, altered); names the file."""
 
 
-_DAMAGE = (zipfile.BadZipFile, zlib.error, EOFError, OSError, ValueError, KeyError, TypeError, AttributeError)
+#: what numpy, zipfile and zlib raise on a damaged or truncated .npz file
+DAMAGE = (zipfile.BadZipFile, zlib.error, EOFError, OSError, ValueError, KeyError, TypeError, AttributeError)
 REQUIRED = ("heights", "seeds", "k", "state_json")
 
 
@@ -82,7 +83,7 @@ def read_checkpoint(path) -> tuple[dict[str, Any], str, dict]:
         state["k"] = int(entries["k"])
         scene = str(entries["scene"]) if "scene" in entries else ""
         extra = json.loads(str(entries["extra_json"])) if "extra_json" in entries else {}
-    except _DAMAGE as e:
+    except DAMAGE as e:
         raise _damaged(path, e) from None
     if not isinstance(meta, dict) or not isinstance(extra, dict) or np.ndim(state["heights"]) != 3:
         raise CheckpointError(f"{path}: not a readable checkpoint (entries of the wrong kind)")
@@ -95,7 +96,7 @@ def checkpoint_tap(path) -> int:
     try:
         with np.load(path, allow_pickle=False) as f:
             return int(f["k"])
-    except _DAMAGE as e:
+    except DAMAGE as e:
         raise _damaged(path, e) from None
 
 

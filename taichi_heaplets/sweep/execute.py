@@ -16,9 +16,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
-from .results import (CURVES, FAILED, MANIFEST, RESULTS, RUNS, SUMMARY, _columns_of, build_table, format_summary,
+from .results import (CURVES, FAILED, MANIFEST, RESULTS, RUNS, SUMMARY, build_table, columns_of, format_summary,
                       mean_curves, read_result, summarize, write_table)
-from .spec import Run, Sweep, SweepError, _fmt, tomllib
+from .spec import Run, Sweep, SweepError, format_value, tomllib
 from .tasks import run_task
 
 log = logging.getLogger("taichi_heaplets")
@@ -38,7 +38,8 @@ class Failure:
     error: str
 
     def __str__(self) -> str:
-        return f"{', '.join(f'{k} = {_fmt(v)}' for k, v in self.params.items())}, seed {self.seed}: {self.error}"
+        params = ", ".join(f"{k} = {format_value(v)}" for k, v in self.params.items())
+        return f"{params}, seed {self.seed}: {self.error}"
 
 
 @dataclass
@@ -164,7 +165,7 @@ def run_sweep(sweep: Sweep, directory, *, serial: bool = False, scheduler: Any =
     curves = mean_curves(sweep, table)
     write_table(directory / CURVES, curves)
     summary = summarize(sweep, table, failures)
-    write_table(directory / SUMMARY, _columns_of(summary))
+    write_table(directory / SUMMARY, columns_of(summary))
     done = sum(1 for r in sweep.runs if r.scene is not None and read_result(directory, r) is not None)
     result = SweepResult(directory, len(sweep.runs), done, computed, skipped, failures,
                          time.monotonic() - t0, table, summary)
@@ -182,7 +183,7 @@ def check_runs(sweep: Sweep) -> None:
     if not bad:
         return
     n_runs = sum(1 for r in sweep.runs if r.scene is None)
-    lines = [f"{', '.join(f'{k} = {_fmt(v)}' for k, v in r.params.items())}: {r.error}"
+    lines = [f"{', '.join(f'{k} = {format_value(v)}' for k, v in r.params.items())}: {r.error}"
              for r in list(bad.values())[:5]]
     more = f"; and {len(bad) - 5} more points" if len(bad) > 5 else ""
     raise SweepError(f"{sweep.source}: {n_runs} of {len(sweep.runs)} runs ({len(bad)} of {len(sweep.points)} "

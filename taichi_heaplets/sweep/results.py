@@ -14,7 +14,7 @@ from typing import TYPE_CHECKING, Any, Iterable
 import numpy as np
 
 from ..schema import MEASURES
-from .spec import Run, Sweep, _fmt
+from .spec import Run, Sweep, format_value
 
 if TYPE_CHECKING:
     from .execute import Failure, SweepResult
@@ -129,7 +129,8 @@ def read_table(path) -> dict[str, np.ndarray]:
     return out
 
 
-def _columns_of(rows: list[dict[str, Any]]) -> dict[str, list[Any]]:
+def columns_of(rows: list[dict[str, Any]]) -> dict[str, list[Any]]:
+    """Rows (dicts) as columns, every key of any row a column (None where a row lacks it)."""
     cols: dict[str, list[Any]] = {}
     for r in rows:
         for c in r:
@@ -172,7 +173,7 @@ def mean_curves(sweep: Sweep, table: dict[str, list[Any]]) -> dict[str, list[Any
                          "l_std": float(ls[t])})
     if not rows:
         return {c: [] for c in ("point", *sweep.columns, "k", "runs", "V_mean", "V_std", "V_sem", "l_mean", "l_std")}
-    return _columns_of(rows)
+    return columns_of(rows)
 
 
 def summarize(sweep: Sweep, table: dict[str, list[Any]], failures: Iterable[Failure] = ()) -> list[dict[str, Any]]:
@@ -223,7 +224,7 @@ def format_summary(sweep: Sweep, result: SweepResult) -> str:
     head = [*cols, "runs", "taps", "V(last) mean ± sd", "z ± err", "fit"]
     lines = []
     for row in result.summary:
-        vals = [_fmt(row[c]) for c in cols]
+        vals = [format_value(row[c]) for c in cols]
         runs = f"{row['runs']}" + (f" (+{row['failed']} failed)" if row["failed"] else "")
         V = "" if row["V_final_mean"] is None else f"{row['V_final_mean']:.4g} ± {row['V_final_std']:.2g}"
         z = "" if row["z"] is None else (f"{row['z']:.3g} ± {row['z_err']:.2g}" if row["z_err"] is not None

@@ -58,7 +58,7 @@ class Run:
 
     @property
     def label(self) -> str:
-        return ", ".join(f"{k} = {_fmt(v)}" for k, v in self.params.items()) + f", seed {self.seed}"
+        return ", ".join(f"{k} = {format_value(v)}" for k, v in self.params.items()) + f", seed {self.seed}"
 
 
 @dataclass(frozen=True)
@@ -88,11 +88,12 @@ def _fail(source: str, where: str, message: str):
     raise SweepError(f"{source}: [{where}] {message}" if where else f"{source}: {message}")
 
 
-def _fmt(v: Any) -> str:
+def format_value(v: Any) -> str:
+    """A parameter's value in labels and texts: floats by %g, lists joined by x."""
     if isinstance(v, float):
         return f"{v:g}"
     if isinstance(v, (list, tuple)):
-        return "x".join(_fmt(x) for x in v)
+        return "x".join(format_value(x) for x in v)
     return str(v)
 
 
@@ -349,7 +350,7 @@ def loads_sweep(text: str, source: str = "<sweep>", *, base: Path | None = None,
     for i, m in enumerate(made):
         key = _canonical(m["params"])
         point = points.setdefault(key, len(points))
-        label = "_".join(f"{c}{_fmt(m['params'][c])}" for c in varied) or "run"
+        label = "_".join(f"{c}{format_value(m['params'][c])}" for c in varied) or "run"
         label = re.sub(r"[^A-Za-z0-9.+-]+", "-", label)[:80]
         runs_out.append(Run(index=i, id=f"{label}_s{m['seed']}_{m['id_hash']}", point=point, params=m["params"],
                             seed=m["seed"], scene=m["scene"], error=m["error"], group=m["group"]))
