@@ -3,7 +3,9 @@ from __future__ import annotations
 
 import argparse
 
-ARCH_CHOICES = ("auto", "cpu", "gpu", "cuda", "vulkan")
+from ..params import ARCHS
+
+ARCH_CHOICES = ARCHS         # backend.init's archs (params.ARCHS)
 
 
 def add_progress_flags(p: argparse.ArgumentParser) -> None:

@@ -11,6 +11,7 @@ from ..accuracy import (CHECK_INTERVAL, COSTS, DEFAULT_MODEL, DEFAULT_SEED, DEFA
                         DEFAULT_TAPS, DT_SAFETY, PRECISIONS, SLOPE_TOLERANCE, default_problem, grid,
                         problem_from_scene, run_accuracy)
 from ..params import SCHEMES, SolverParams
+from . import ARCH_CHOICES
 
 log = logging.getLogger("taichi_heaplets")
 
@@ -89,7 +90,7 @@ def add_parser(sub) -> argparse.ArgumentParser:
     p.add_argument("--cost", choices=COSTS, default="wall",
                    help="what the fronts weigh errors against: wall time (default), the process's CPU time "
                         "(steadier on a shared machine) or relaxation iterations")
-    p.add_argument("--arch", choices=("auto", "cpu", "gpu", "cuda", "vulkan"), default=None,
+    p.add_argument("--arch", choices=ARCH_CHOICES, default=None,
                    help="the backend (default: the scene's, else cpu)")
     p.add_argument("--threads", type=int, metavar="N", help="CPU threads")
     p.add_argument("--no-plot", action="store_true", help="write the CSV only")

@@ -4,6 +4,8 @@ from __future__ import annotations
 import argparse
 
 from .. import bench
+from ..params import PRECISIONS
+from . import ARCH_CHOICES
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
@@ -11,8 +13,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                               description=bench.__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--sizes", type=lambda s: [int(x) for x in s.split(",")], default=list(bench.DEFAULT_SIZES),
                    help="lattice sizes N, comma-separated (default: %(default)s)")
-    p.add_argument("--arch", default="auto", choices=("auto", "cpu", "gpu", "cuda", "vulkan"))
-    p.add_argument("--precision", default="f32", choices=("f32", "f64"))
+    p.add_argument("--arch", default="auto", choices=ARCH_CHOICES)
+    p.add_argument("--precision", default="f32", choices=PRECISIONS)
     p.add_argument("--threads", type=int, default=None, help="CPU threads (default: all cores)")
     p.add_argument("--tap-sizes", type=lambda s: [int(x) for x in s.split(",")], default=None,
                    help="sizes of the whole-tap benchmark (default: --sizes; a tap at 4096 takes about 10 s on 2 CPU cores)")

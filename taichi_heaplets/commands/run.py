@@ -4,6 +4,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from ..params import PRECISIONS
 from . import ARCH_CHOICES, add_progress_flags, progress_choice, report
 
 
@@ -20,7 +21,7 @@ def add_parser(sub) -> argparse.ArgumentParser:
     p.add_argument("--arch", choices=ARCH_CHOICES, help="the backend (overrides [backend] arch)")
     p.add_argument("--taps", type=int, metavar="N", help="number of taps (overrides [run] taps)")
     p.add_argument("--seed", type=int, help="the random seed (overrides [run] seed)")
-    p.add_argument("--precision", choices=("f32", "f64"), help="overrides [backend] precision")
+    p.add_argument("--precision", choices=PRECISIONS, help="overrides [backend] precision")
     p.add_argument("--threads", type=int, metavar="N", help="CPU threads (overrides [backend] threads)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override any scene key, e.g. --set lattice.size=64 --set model.tapping_intensity=6 "

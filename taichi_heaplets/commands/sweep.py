@@ -5,6 +5,7 @@ import argparse
 import sys
 from pathlib import Path
 
+from ..params import PRECISIONS
 from ..sweep import SweepError, load_sweep, read_result, run_sweep
 from . import ARCH_CHOICES, add_progress_flags, progress_choice
 
@@ -33,7 +34,7 @@ def add_parser(sub) -> argparse.ArgumentParser:
                         "(overrides [tasks] batch; each run gives the field it gives alone)")
     p.add_argument("--runs", type=int, metavar="R", help="runs (seeds) per parameter point, for every grid")
     p.add_argument("--arch", choices=ARCH_CHOICES, help="the backend of every run (overrides backend.arch)")
-    p.add_argument("--precision", choices=("f32", "f64"), help="overrides backend.precision")
+    p.add_argument("--precision", choices=PRECISIONS, help="overrides backend.precision")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="set a scene key of the base, e.g. --set run.taps=20 (axes still win; repeat for more)")
     p.add_argument("--retries", type=int, default=2, metavar="N",

@@ -231,9 +231,9 @@ def movie_from_snapshots(run_dir, path, style: render.FrameStyle | None = None, 
                          quality: float = 7) -> tuple[int, Path]:
     """Encode the snapshots of a run folder (``RUN_DIR/snapshots/*.npz``) as a movie.
     Returns (number of frames, path written)."""
-    from .snapshots import list_snapshots
+    from .snapshots import SNAPSHOTS_DIR, list_snapshots
     style = style or render.FrameStyle()
-    snaps = list_snapshots(Path(run_dir) / "snapshots")
+    snaps = list_snapshots(Path(run_dir) / SNAPSHOTS_DIR)
     if not snaps:
         raise ValueError(f"{run_dir}: no snapshots to make a movie from (the scene needs [record.snapshots])")
 
