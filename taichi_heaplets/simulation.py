@@ -21,6 +21,9 @@ from . import reference as _ref
 from .kernels import reductions as _red
 from .kernels import tap as _tap
 from .kernels.launch import LaunchPlan, Relaxation
+from .kernels.launch import (IN_THREAD_ITERATIONS, IN_THREAD_LANES_WORK, IN_THREAD_LAYOUTS,  # noqa: F401  (re-exported)
+                             IN_THREAD_WORK, LANES_BLOCK, LANES_REPLICA_MIN_SITES, LANES_SERIAL_MAX_SITES,
+                             MIN_LANES, REPLICA_MAX_SITES, REPLICA_MIN_SITES, SERIAL_MAX_SITES)
 from .kernels.launch import small as _small
 from .params import ModelParams, SolverParams, check_heights, check_int
 from .peak_rules import PEAK_RULES
