@@ -1,7 +1,8 @@
 """The run loop: tap, relax, measure, and hand each tap's record to the callbacks.
 
-This is the package's only tap loop: ``Simulation.run``, ``runner`` (a run in a
-folder), the sweeps and the demos all drive a Simulation through ``run`` here.
+This is the tap loop of every run: ``Simulation.run``, ``runner`` (a run in a
+folder), the sweeps and the demos all drive a Simulation through ``run`` here (only
+the benchmarks and the accuracy study time ``Simulation.step`` on their own).
 
 Everything the loop drives is a callback with up to five hooks, each optional
 (``Callback`` gives the defaults):

@@ -6,6 +6,7 @@
                        backend, times; a failure's error
       run.log          the log of every segment of the run (a start, each resume)
       metrics.csv      the metrics table (when the scene records metrics)
+      structure_factor.csv  S(q) and L_S at the scheduled taps (when the scene records them)
       snapshots/       k0000012.npz: field, k, scene, random state (they are checkpoints)
       checkpoint.npz   the state at the end of the last segment, and every
                        ``run.checkpoint_every`` seconds (default 60) while it runs (same format)
