@@ -92,7 +92,8 @@ def estimate(scene, backend) -> Estimate:
     lanes = lanes_for(backend, N)
     device = device_bytes(scene.shape, R, scene.precision, scene.models[0], lanes,
                           getattr(scene.solver, "scheme", "explicit"))
-    pictures = bool(scene.recorders_of("movie") or scene.recorders_of("stills"))
+    from .recorders import registry
+    pictures = any(registry.kind(r.kind).pictures for r in scene.recorders)
     per_site = HOST_BYTES_PER_SITE + (PICTURE_BYTES_PER_SITE if pictures else 0)
     return Estimate(device=device, host=HOST_BASE + per_site * R * N * M, on_cpu=not backend.is_gpu,
                     pictures=pictures)
