@@ -508,3 +508,13 @@ def dumps_toml(data: dict[str, Any]) -> str:
 
     section([], data)
     return "\n".join(lines).strip() + "\n"
+
+
+def __getattr__(name: str):
+    """The names of the recorder kinds and initial states, from their registries
+    (``RECORDER_KINDS``, ``INITIAL_KINDS``), read when asked for."""
+    if name == "RECORDER_KINDS":
+        return registry.names()
+    if name == "INITIAL_KINDS":
+        return tuple(initial_states.INITIAL_STATES)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -332,3 +332,11 @@ def test_an_initial_file_need_not_be_there_for_what_does_not_build_the_state(tmp
     path.write_text(path.read_text().replace("size = 16", ""))      # the lattice then comes from the file
     with pytest.raises(sc.SceneError, match="no such file"):
         sc.load_scene(path, read_initial=False)
+
+
+def test_the_kind_names_come_from_the_registries():
+    import taichi_heaplets.scene as scene_module
+    from taichi_heaplets.initial import INITIAL_STATES
+    assert scene_module.RECORDER_KINDS[:4] == ("metrics", "snapshots", "movie", "stills")
+    assert "structure_factor" in scene_module.RECORDER_KINDS
+    assert scene_module.INITIAL_KINDS == tuple(INITIAL_STATES) and scene_module.INITIAL_KINDS[0] == "random"
