@@ -188,6 +188,14 @@ def _at_40(rows: list[dict]) -> dict[int, dict]:
     return dict(sorted(best.items()))
 
 
+def _plain_ticks(axis, values) -> None:
+    """Ticks of a log axis at ``values``, written as plain numbers."""
+    from matplotlib.ticker import FixedLocator, NullLocator, ScalarFormatter
+    axis.set_major_locator(FixedLocator(list(values)))
+    axis.set_major_formatter(ScalarFormatter())
+    axis.set_minor_locator(NullLocator())
+
+
 def draw(ctx, rows: list[dict]):
     plt = common.pyplot()
     best = _at_40(rows)
@@ -206,6 +214,8 @@ def draw(ctx, rows: list[dict]):
     left.plot(NN, c * NN ** a, "k-", lw=1, label=f"fit: N^{a:.3f} ± {da:.3f}")
     left.plot(NN, np.sqrt(0.85 * NN / XI), "k:", lw=1, label="√(0.85 N/ξ)")
     left.set(xscale="log", yscale="log", xlabel="N (lattice side)", ylabel="A_c", title="no-pattern threshold")
+    _plain_ticks(left.xaxis, N)
+    _plain_ticks(left.yaxis, np.unique(np.round(np.geomspace(A.min(), A.max(), 5))))
     left.legend(fontsize=8)
     for n in sorted({int(r["N"]) for r in rows if r["method"] == "bisection"}):
         rs = sorted((int(r["taps"]), float(r["A_c"]), float(r["A_c_err"])) for r in rows
@@ -214,6 +224,7 @@ def draw(ctx, rows: list[dict]):
             T, Ac, e = map(np.array, zip(*rs))
             right.errorbar(T, Ac / predicted(n), yerr=e / predicted(n), fmt="o-", capsize=3, label=f"N = {n}")
     right.set(xscale="log", xlabel="taps of each run", ylabel="A_c / √(0.85 N/ξ)", title="A_c against the run length")
+    _plain_ticks(right.xaxis, sorted({int(r["taps"]) for r in rows if r["method"] == "bisection"}))
     if right.get_legend_handles_labels()[0]:
         right.legend(fontsize=8)
     fig.tight_layout()
