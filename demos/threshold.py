@@ -176,8 +176,11 @@ def main(argv: list[str] | None = None) -> int:
 
 def _at_40(rows: list[dict]) -> dict[int, dict]:
     """Per N the row of 40 taps (the shortest runs where none has 40: --quick), by
-    bisection where there is one, else the grid's."""
+    bisection where there is one, else the grid's; rows without a threshold left out."""
     best: dict[int, dict] = {}
+    rows = [r for r in rows if math.isfinite(float(r["A_c"]))]      # not those that found no threshold
+    if not rows:
+        return best
     taps = 40 if any(int(r["taps"]) == 40 for r in rows) else min(int(r["taps"]) for r in rows)
     for r in rows:
         if int(r["taps"]) != taps:
