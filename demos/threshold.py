@@ -85,6 +85,11 @@ class Study:
                 f"in {seconds:.0f} s")
 
 
+def decimals(width: float) -> int:
+    """Decimals of a bracket's midpoint: two, or enough to resolve a tenth of its width."""
+    return max(2, math.ceil(-math.log10(width / 10)))
+
+
 def bisect(ctx, study: Study, seeds: list[int], lo: float, hi: float, rounds: int, trust: bool) -> dict:
     """Each seed's bracket halved ``rounds`` times; returns the study's summary."""
     lo_, hi_ = np.full(len(seeds), lo), np.full(len(seeds), hi)
@@ -96,7 +101,7 @@ def bisect(ctx, study: Study, seeds: list[int], lo: float, hi: float, rounds: in
                                  f"at {lo}: {study.find(lo, s)['formed']}, at {hi}: {study.find(hi, s)['formed']}); "
                                  "widen --bracket")
     for _ in range(rounds):
-        mids = np.round(0.5 * (lo_ + hi_), 2)
+        mids = np.array([np.round(0.5 * (a + b), decimals(b - a)) for a, b in zip(lo_, hi_)])
         study.run(ctx, [(float(m), s) for m, s in zip(mids, seeds)])
         for i, s in enumerate(seeds):
             if study.find(float(mids[i]), s)["formed"]:
@@ -108,7 +113,7 @@ def bisect(ctx, study: Study, seeds: list[int], lo: float, hi: float, rounds: in
     se = float(per.std(ddof=1) / math.sqrt(per.size)) if per.size > 1 else 0.0
     summary = {"A_c_per_seed": per.tolist(), "bracket": [lo_.tolist(), hi_.tolist()], "A_c": float(per.mean()),
                "A_c_err": math.hypot(se, width / math.sqrt(12)), "bracket_width": width,
-               "bracket_ends_run": not trust}
+               "bracket_ends_run": not trust or bool(np.all((lo_ != lo) & (hi_ != hi)))}
     study.data.update(summary)
     from taichi_heaplets.recorders.files import write_text
     write_text(study.path, json.dumps(study.data))
