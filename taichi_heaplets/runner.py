@@ -51,10 +51,11 @@ import numpy as np
 
 from . import __version__
 from . import memory as _memory
+from .plots import RUN_FIGURE
 from .recorders import Progress, registry
 from .recorders.files import remove_stray_temporaries, write_text
 from .recorders.metrics import METRICS_FILE, Metrics, Table
-from .recorders.movie import METRICS_FIGURE, MetricsFigure
+from .recorders.movie import MetricsFigure
 from .recorders.registry import BuildContext
 from .recorders.snapshots import (SNAPSHOTS_DIR, CheckpointError, TimedCheckpoints, list_snapshots,
                                   read_checkpoint, write_checkpoint)
@@ -111,7 +112,7 @@ def build_recorders(scene: Scene, directory: Path, *, extra: Any = None, resume_
     recs: list[Any] = [kind.build(r, context) for kind, r in kinds if not kind.last]
     if any(kind.pictures for kind, _ in kinds):     # metrics.png, from metrics.csv
         metrics = [rec.path for rec in recs if isinstance(rec, Metrics)]
-        recs.append(MetricsFigure(directory / METRICS_FIGURE, metrics[0] if metrics else context.frames / METRICS,
+        recs.append(MetricsFigure(directory / RUN_FIGURE, metrics[0] if metrics else context.frames / METRICS,
                                   keep_table=not metrics, title=scene.name, start=context.start))
     context = replace(context, before_write=tuple(rec.flush for rec in recs if isinstance(rec, Table)))
     recs += list(extra_recorders)
@@ -180,13 +181,6 @@ def find_checkpoint(directory) -> Checkpoint | None:
         raise RunError(f"{directory}: no readable checkpoint or snapshot to resume from: {'; '.join(damaged)}; "
                        f"the run folder is left as it was (start it again with `heaplets run --force`)")
     return None
-
-
-def latest_checkpoint(directory) -> tuple[int, Path] | None:
-    """(k, path) of the newest readable checkpoint.npz or snapshot in a run folder, or None
-    (see ``find_checkpoint``)."""
-    found = find_checkpoint(directory)
-    return (found.k, found.path) if found else None
 
 
 @contextmanager

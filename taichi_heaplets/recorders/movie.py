@@ -26,7 +26,6 @@ from .registry import (BuildContext, Option, RecorderKind, RecorderSpec, boolean
 from .schedule import Schedule
 
 log = logging.getLogger("taichi_heaplets")
-METRICS_FIGURE = "metrics.png"
 
 _FRAME = re.compile(r"^k(\d+)\.(npy|png)$")
 

@@ -90,16 +90,6 @@ def read_checkpoint(path) -> tuple[dict[str, Any], str, dict]:
     return state, scene, extra
 
 
-def checkpoint_tap(path) -> int:
-    """The tap k of a snapshot or checkpoint (reads only that entry; CheckpointError when
-    it cannot be read)."""
-    try:
-        with np.load(path, allow_pickle=False) as f:
-            return int(f["k"])
-    except DAMAGE as e:
-        raise _damaged(path, e) from None
-
-
 def list_snapshots(directory) -> list[tuple[int, Path]]:
     """(k, path) of the snapshots in ``directory``, by k."""
     directory = Path(directory)
