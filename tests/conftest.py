@@ -27,11 +27,24 @@ sys.path.insert(0, os.path.dirname(__file__))   # tests/helpers.py
 import taichi_heaplets as th  # noqa: E402
 
 
-@pytest.fixture(scope="session", autouse=True)
-def cpu_backend():
-    """Every test runs on the CPU backend in float32 unless it asks otherwise
-    (TI_ARCH=cuda in the environment runs them all on the GPU instead)."""
-    return th.init(arch="cpu", precision="f32")
+def precision_of(item) -> str:
+    """The precision a test runs in: its ``precision`` parameter where it has one, float64
+    where it asks for the ``f64`` fixture, else float32."""
+    callspec = getattr(item, "callspec", None)
+    if callspec is not None and callspec.params.get("precision") in ("f32", "f64"):
+        return callspec.params["precision"]
+    return "f64" if "f64" in getattr(item, "fixturenames", ()) else "f32"
+
+
+@pytest.fixture(autouse=True)
+def cpu_backend(request):
+    """Every test runs on the CPU backend in its precision (``precision_of``; TI_ARCH=cuda
+    in the environment runs them all on the GPU instead). The backend is not put back
+    after a test: the next test's fixture sets its own, which costs nothing when the two
+    agree. A change restarts Taichi, which then compiles every kernel again (seconds), so
+    pytest_collection_modifyitems runs each module's float32 tests before its float64
+    ones: about two restarts per module instead of two per float64 test."""
+    return th.init(arch="cpu", precision=precision_of(request.node))
 
 
 @pytest.fixture
@@ -41,10 +54,9 @@ def rng(request):
 
 
 @pytest.fixture
-def f64():
-    """Run a test in float64, then go back to float32."""
-    yield th.init(arch="cpu", precision="f64")
-    th.init(arch="cpu", precision="f32")
+def f64(cpu_backend):
+    """Run a test in float64 (``cpu_backend`` has started it so)."""
+    return cpu_backend
 
 
 def _ffmpeg() -> str | None:
@@ -64,6 +76,10 @@ def pytest_report_header(config):
 
 
 def pytest_collection_modifyitems(config, items):
+    modules: dict[str, int] = {}
+    for item in items:
+        modules.setdefault(item.nodeid.split("::")[0], len(modules))
+    items.sort(key=lambda item: (modules[item.nodeid.split("::")[0]], precision_of(item) == "f64"))  # stable
     if _ffmpeg() is not None:
         return
     skip = pytest.mark.skip(reason="no ffmpeg: imageio-ffmpeg is not installed, so MP4 movies fall back to GIF")

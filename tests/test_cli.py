@@ -281,11 +281,12 @@ def test_ctrl_c_writes_a_checkpoint_and_resume_gives_the_same_result(scene_file,
     whole = start_run(scene, tmp_path / "whole")
     assert whole.status == "completed" and whole.k == 8
 
+    before = signal.getsignal(signal.SIGINT)        # the default, or SIG_IGN in a background job
     cut = start_run(scene, tmp_path / "cut", extra_recorders=[SignalAt(5)])
     assert (cut.status, cut.k, cut.exit_code) == ("interrupted", 5, 128 + signal.SIGINT)
     assert read_checkpoint(tmp_path / "cut" / CHECKPOINT)[0]["k"] == 5
     assert json.loads((tmp_path / "cut" / "run.json").read_text())["status"] == "interrupted"
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler     # handlers restored
+    assert signal.getsignal(signal.SIGINT) is before                            # handlers restored
     assert (tmp_path / "cut" / "tiny.mp4").is_file()                            # the movie so far
 
     assert heaplets("resume", tmp_path / "cut", "-q") == 0

@@ -227,18 +227,14 @@ def ndarray_bytes(sim) -> int:
     ((32, 48), None, {"scheme": "rkl2"}), ((15, 20), 3, {"scheme": "rkl2"}),
 ])
 def test_the_estimate_counts_the_device_fields_a_simulation_allocates(precision, shape, replicas, model):
-    th.init(arch="cpu", precision=precision)
-    try:
-        scheme = model.pop("scheme", "explicit")
-        m = th.ModelParams(tapping_intensity=12.0, **model)
-        sim = th.Simulation(shape, [m] * replicas if replicas else m, th.SolverParams(scheme=scheme), seed=1)
-        sim.step()
-        R = replicas or 1
-        est = memory.device_bytes(shape, R, precision, m, sim.plan.lanes, scheme)
-        actual = ndarray_bytes(sim)
-        assert actual <= est <= actual + 256 * R
-    finally:
-        th.init(arch="cpu", precision="f32")
+    scheme = model.pop("scheme", "explicit")
+    m = th.ModelParams(tapping_intensity=12.0, **model)
+    sim = th.Simulation(shape, [m] * replicas if replicas else m, th.SolverParams(scheme=scheme), seed=1)
+    sim.step()
+    R = replicas or 1
+    est = memory.device_bytes(shape, R, precision, m, sim.plan.lanes, scheme)
+    actual = ndarray_bytes(sim)
+    assert actual <= est <= actual + 256 * R
 
 
 @pytest.mark.skipif(os.environ.get("TI_ARCH", "cpu") not in ("cpu", "x64", "arm64"),

@@ -104,24 +104,20 @@ def test_a_tap_under_none_matches_its_twin(rng):
 def test_none_is_a_run_without_screening_bit_for_bit(precision):
     """n_T = n removes the screening term (n_T - n) p sin(theta_c) of Eq. dv, as p = 0 does:
     the two runs are the same, whatever p and the peak radius say; both conserve mass."""
-    th.init(arch="cpu", precision=precision)
-    try:
-        base = th.ModelParams(tapping_intensity=12.0)
-        none = th.Simulation((24, 24), [base.replace(peak_rule="none", tapping_intensity=a) for a in (8.0, 12.0)],
-                             seed=5)
-        bare = th.Simulation((24, 24), [base.replace(screening=0.0, tapping_intensity=a) for a in (8.0, 12.0)],
-                             seed=5)
-        h_none, h_bare = none.run(8), bare.run(8)
-        np.testing.assert_array_equal(none.heights(), bare.heights())
-        for key in ("mass", "l", "V", "max_slope", "unstable_fraction", "peaks", "iterations"):
-            np.testing.assert_array_equal(h_none[key], h_bare[key], err_msg=key)
-        drift = np.abs(h_none["mass"] / none.initial_mass - 1)
-        assert drift.max() < (1e-9 if precision == "f64" else 1e-5)
-        screened = th.Simulation((24, 24), [base.replace(tapping_intensity=a) for a in (8.0, 12.0)], seed=5)
-        screened.run(8)
-        assert not np.array_equal(screened.heights(), none.heights())
-    finally:
-        th.init(arch="cpu", precision="f32")
+    base = th.ModelParams(tapping_intensity=12.0)
+    none = th.Simulation((24, 24), [base.replace(peak_rule="none", tapping_intensity=a) for a in (8.0, 12.0)],
+                         seed=5)
+    bare = th.Simulation((24, 24), [base.replace(screening=0.0, tapping_intensity=a) for a in (8.0, 12.0)],
+                         seed=5)
+    h_none, h_bare = none.run(8), bare.run(8)
+    np.testing.assert_array_equal(none.heights(), bare.heights())
+    for key in ("mass", "l", "V", "max_slope", "unstable_fraction", "peaks", "iterations"):
+        np.testing.assert_array_equal(h_none[key], h_bare[key], err_msg=key)
+    drift = np.abs(h_none["mass"] / none.initial_mass - 1)
+    assert drift.max() < (1e-9 if precision == "f64" else 1e-5)
+    screened = th.Simulation((24, 24), [base.replace(tapping_intensity=a) for a in (8.0, 12.0)], seed=5)
+    screened.run(8)
+    assert not np.array_equal(screened.heights(), none.heights())
 
 
 def test_the_twin_of_none_is_the_twin_without_screening(rng):

@@ -57,44 +57,36 @@ def test_stage_table_is_rkl2():
 @pytest.mark.parametrize("precision", ["f32", "f64"])
 @pytest.mark.parametrize("cap", [None, 1, 9, 40])
 def test_matches_the_numpy_twin_bit_for_bit(precision, cap):
-    th.init(arch="cpu", precision=precision)
-    try:
-        n = tapped_state()
-        solver = th.SolverParams(scheme="rkl2", max_iterations=cap or 200_000)
-        sim = th.Simulation(n.shape, th.ModelParams(tapping_intensity=12.0), solver, initial=n)
-        with np.errstate(all="ignore"):
-            import warnings
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore", th.RelaxationWarning)
-                iterations = sim.relax()
-        twin, twin_iterations = ref.relax(n.copy(), sim.model, solver)
-        assert iterations == twin_iterations
-        np.testing.assert_array_equal(sim.heights(), twin)
-        if cap is not None:
-            assert iterations == cap
-    finally:
-        th.init(arch="cpu", precision="f32")
+    n = tapped_state()
+    solver = th.SolverParams(scheme="rkl2", max_iterations=cap or 200_000)
+    sim = th.Simulation(n.shape, th.ModelParams(tapping_intensity=12.0), solver, initial=n)
+    with np.errstate(all="ignore"):
+        import warnings
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", th.RelaxationWarning)
+            iterations = sim.relax()
+    twin, twin_iterations = ref.relax(n.copy(), sim.model, solver)
+    assert iterations == twin_iterations
+    np.testing.assert_array_equal(sim.heights(), twin)
+    if cap is not None:
+        assert iterations == cap
 
 
 @pytest.mark.parametrize("precision, drift", [("f32", 1e-7), ("f64", 1e-13)])
 def test_relaxed_field_invariants(precision, drift):
     """Mass to round-off, n >= 0, no face above s_c + tolerance, the maximum not raised,
     and fewer stencil passes than the explicit scheme from the same tapped field."""
-    th.init(arch="cpu", precision=precision)
-    try:
-        n = tapped_state((40, 40), A=12.0, taps=10)
-        model = th.ModelParams(tapping_intensity=12.0)
-        sim = th.Simulation(n.shape, model, RKL2, initial=n)
-        passes = sim.relax()
-        h = sim.heights()
-        assert ref.max_slope(h) <= model.critical_slope + RKL2.slope_tolerance
-        assert h.min() >= 0 and h.max() <= n.max()
-        m0 = n.astype(np.float64).sum()
-        assert abs(h.astype(np.float64).sum() - m0) / m0 < drift
-        explicit = th.Simulation(n.shape, model, initial=n).relax()
-        assert passes < explicit / 2
-    finally:
-        th.init(arch="cpu", precision="f32")
+    n = tapped_state((40, 40), A=12.0, taps=10)
+    model = th.ModelParams(tapping_intensity=12.0)
+    sim = th.Simulation(n.shape, model, RKL2, initial=n)
+    passes = sim.relax()
+    h = sim.heights()
+    assert ref.max_slope(h) <= model.critical_slope + RKL2.slope_tolerance
+    assert h.min() >= 0 and h.max() <= n.max()
+    m0 = n.astype(np.float64).sum()
+    assert abs(h.astype(np.float64).sum() - m0) / m0 < drift
+    explicit = th.Simulation(n.shape, model, initial=n).relax()
+    assert passes < explicit / 2
 
 
 def test_lone_column_relaxes_round():
@@ -136,27 +128,23 @@ def test_layouts_lanes_and_batches_give_the_same_field(precision):
     for bit; a batch of replicas with different A (so different super steps) gives each
     replica what it gets alone."""
     from taichi_heaplets.kernels import avalanche as av
-    th.init(arch="cpu", precision=precision)
-    try:
-        models = [th.ModelParams(tapping_intensity=a) for a in (6.0, 12.0, 16.8)]
-        seeds = [3, 8, 21]
-        runs = []
-        for relax, lanes in [(av.SERIAL, 0), (av.SERIAL, None), (av.ROWS, 0), (av.ROWS, None), (av.REPLICAS, None),
-                             (av.SITES, None)]:
-            sim = th.Simulation((32, 20), models, RKL2, seed=seeds)
-            sim.set_layout(sim.plan.layout, relax, lanes)
-            h = sim.run(taps=3)
-            runs.append((sim.heights(), h["iterations"], h["mass"]))
-        for other in runs[1:]:
-            for a, b in zip(runs[0], other):
-                np.testing.assert_array_equal(a, b)
-        for r, (m, s) in enumerate(zip(models, seeds)):
-            alone = th.Simulation((32, 20), m, RKL2, seed=s)
-            ha = alone.run(taps=3)
-            np.testing.assert_array_equal(runs[0][0][r], alone.heights())
-            np.testing.assert_array_equal(runs[0][1][:, r], ha["iterations"])
-    finally:
-        th.init(arch="cpu", precision="f32")
+    models = [th.ModelParams(tapping_intensity=a) for a in (6.0, 12.0, 16.8)]
+    seeds = [3, 8, 21]
+    runs = []
+    for relax, lanes in [(av.SERIAL, 0), (av.SERIAL, None), (av.ROWS, 0), (av.ROWS, None), (av.REPLICAS, None),
+                         (av.SITES, None)]:
+        sim = th.Simulation((32, 20), models, RKL2, seed=seeds)
+        sim.set_layout(sim.plan.layout, relax, lanes)
+        h = sim.run(taps=3)
+        runs.append((sim.heights(), h["iterations"], h["mass"]))
+    for other in runs[1:]:
+        for a, b in zip(runs[0], other):
+            np.testing.assert_array_equal(a, b)
+    for r, (m, s) in enumerate(zip(models, seeds)):
+        alone = th.Simulation((32, 20), m, RKL2, seed=s)
+        ha = alone.run(taps=3)
+        np.testing.assert_array_equal(runs[0][0][r], alone.heights())
+        np.testing.assert_array_equal(runs[0][1][:, r], ha["iterations"])
 
 
 def test_fields_do_not_depend_on_the_thread_count():
@@ -217,23 +205,19 @@ def test_stiff_set(case, precision):
     passes and one super step (where the excess slope stays above 0.5, as on the
     checkerboard, every pass is an explicit step of half the explicit scheme's, and the
     last super step runs to its end)."""
-    th.init(arch="cpu", precision=precision)
-    try:
-        n0, model = _stiff_fields()[case]
-        n0 = n0.astype(np.float64 if precision == "f64" else np.float32)
-        sim = th.Simulation(n0.shape, model, RKL2, initial=n0)
-        import warnings
-        with warnings.catch_warnings():
-            warnings.simplefilter("error", th.RelaxationWarning)
-            passes = sim.relax()
-        h = sim.heights()
-        m0 = n0.astype(np.float64).sum()
-        assert np.isfinite(h).all() and h.min() >= 0 and h.max() <= n0.max()
-        assert abs(h.astype(np.float64).sum() - m0) / m0 < (1e-6 if precision == "f32" else 1e-12)
-        assert ref.max_slope(h) <= model.critical_slope + RKL2.slope_tolerance + 1e-6
-        assert passes <= 2 * th.Simulation(n0.shape, model, initial=n0).relax() + rkl.MAX_STAGES
-    finally:
-        th.init(arch="cpu", precision="f32")
+    n0, model = _stiff_fields()[case]
+    n0 = n0.astype(np.float64 if precision == "f64" else np.float32)
+    sim = th.Simulation(n0.shape, model, RKL2, initial=n0)
+    import warnings
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", th.RelaxationWarning)
+        passes = sim.relax()
+    h = sim.heights()
+    m0 = n0.astype(np.float64).sum()
+    assert np.isfinite(h).all() and h.min() >= 0 and h.max() <= n0.max()
+    assert abs(h.astype(np.float64).sum() - m0) / m0 < (1e-6 if precision == "f32" else 1e-12)
+    assert ref.max_slope(h) <= model.critical_slope + RKL2.slope_tolerance + 1e-6
+    assert passes <= 2 * th.Simulation(n0.shape, model, initial=n0).relax() + rkl.MAX_STAGES
 
 
 def test_accuracy_study_has_a_scheme_axis(tmp_path, capsys):
@@ -262,25 +246,21 @@ def test_a_super_step_that_would_leave_a_negative_n_is_refused(precision, monkey
     added, explicit steps follow, and the field stays >= 0, bit for bit the twin's, mass to
     round-off."""
     monkeypatch.setattr(rkl, "EXPLICIT_PASSES", 0)
-    th.init(arch="cpu", precision=precision)
-    try:
-        rng = np.random.default_rng(1)
-        dtype = np.float64 if precision == "f64" else np.float32
-        n = (rng.uniform(0, 1.0, (40, 40)) * (rng.random((40, 40)) < 0.3)).astype(dtype)
-        model = th.ModelParams(tapping_intensity=1.0)
-        stats = {}
-        twin, twin_passes = ref.relax_rkl2(n.copy(), model, RKL2, stats)
-        assert stats.get("refused", 0) >= 1
-        sim = th.Simulation(n.shape, model, RKL2, initial=n)
-        assert sim.relax() == twin_passes
-        h = sim.heights()
-        np.testing.assert_array_equal(h, twin)
-        assert h.min() >= 0
-        assert ref.max_slope(h) <= model.critical_slope + RKL2.slope_tolerance
-        m0 = n.astype(np.float64).sum()
-        assert abs(h.astype(np.float64).sum() - m0) / m0 < (1e-6 if precision == "f32" else 1e-12)
-    finally:
-        th.init(arch="cpu", precision="f32")
+    rng = np.random.default_rng(1)
+    dtype = np.float64 if precision == "f64" else np.float32
+    n = (rng.uniform(0, 1.0, (40, 40)) * (rng.random((40, 40)) < 0.3)).astype(dtype)
+    model = th.ModelParams(tapping_intensity=1.0)
+    stats = {}
+    twin, twin_passes = ref.relax_rkl2(n.copy(), model, RKL2, stats)
+    assert stats.get("refused", 0) >= 1
+    sim = th.Simulation(n.shape, model, RKL2, initial=n)
+    assert sim.relax() == twin_passes
+    h = sim.heights()
+    np.testing.assert_array_equal(h, twin)
+    assert h.min() >= 0
+    assert ref.max_slope(h) <= model.critical_slope + RKL2.slope_tolerance
+    m0 = n.astype(np.float64).sum()
+    assert abs(h.astype(np.float64).sum() - m0) / m0 < (1e-6 if precision == "f32" else 1e-12)
 
 
 def test_heights_of_ten_million_in_float32_converge():
@@ -322,24 +302,20 @@ def test_relaxation_time_matches_the_twin(precision, cap):
     stage j, the dt of the explicit steps) is the twin's, bit for bit, launched in-thread
     and stage by stage, with and without lanes."""
     from taichi_heaplets.kernels import avalanche as av
-    th.init(arch="cpu", precision=precision)
-    try:
-        n = tapped_state()
-        solver = th.SolverParams(scheme="rkl2", max_iterations=cap or 200_000)
-        model = th.ModelParams(tapping_intensity=12.0)
-        stats = {}
-        ref.relax(n.copy(), model, solver, stats)
-        assert stats["time"] > 0
-        for relax, lanes in [(av.SERIAL, None), (av.ROWS, 0), (av.ROWS, None)]:
-            sim = th.Simulation(n.shape, model, solver, initial=n)
-            sim.set_layout(sim.plan.layout, relax, lanes)
-            import warnings
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore", th.RelaxationWarning)
-                sim.relax()
-            assert sim.last_relaxation_time == stats["time"]
-    finally:
-        th.init(arch="cpu", precision="f32")
+    n = tapped_state()
+    solver = th.SolverParams(scheme="rkl2", max_iterations=cap or 200_000)
+    model = th.ModelParams(tapping_intensity=12.0)
+    stats = {}
+    ref.relax(n.copy(), model, solver, stats)
+    assert stats["time"] > 0
+    for relax, lanes in [(av.SERIAL, None), (av.ROWS, 0), (av.ROWS, None)]:
+        sim = th.Simulation(n.shape, model, solver, initial=n)
+        sim.set_layout(sim.plan.layout, relax, lanes)
+        import warnings
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", th.RelaxationWarning)
+            sim.relax()
+        assert sim.last_relaxation_time == stats["time"]
 
 
 def test_stage_share_is_the_stage_time():

@@ -35,19 +35,15 @@ def landed(sim, at):
 
 @pytest.mark.parametrize("precision, rel", [("f32", 1e-6), ("f64", 1e-12)])
 def test_mass_conserved_and_never_negative(precision, rel, rng):
-    th.init(arch="cpu", precision=precision)
-    try:
-        dtype = np.float64 if precision == "f64" else np.float32
-        n = random_field(rng, (24, 20), "smooth", dtype=dtype)
-        sim = th.Simulation(n.shape, th.ModelParams(tapping_intensity=16.8), initial=n, seed=3)
-        m0 = n.astype(np.float64).sum()
-        for _ in range(5):
-            sim.tap()
-            h = sim.heights()
-            assert h.min() >= 0
-            assert abs(h.astype(np.float64).sum() - m0) <= rel * m0
-    finally:
-        th.init(arch="cpu", precision="f32")
+    dtype = np.float64 if precision == "f64" else np.float32
+    n = random_field(rng, (24, 20), "smooth", dtype=dtype)
+    sim = th.Simulation(n.shape, th.ModelParams(tapping_intensity=16.8), initial=n, seed=3)
+    m0 = n.astype(np.float64).sum()
+    for _ in range(5):
+        sim.tap()
+        h = sim.heights()
+        assert h.min() >= 0
+        assert abs(h.astype(np.float64).sum() - m0) <= rel * m0
 
 
 def test_screened_sites_are_stable_and_a_zero_intensity_moves_nothing():

@@ -197,20 +197,16 @@ def test_lanes_give_the_same_field(shape, replicas, precision):
     from taichi_heaplets.kernels import avalanche as av
     if th.backend.current().is_gpu:
         pytest.skip("GPU: no lanes")
-    th.init(arch="cpu", precision=precision)
-    try:
-        runs = []
-        for relax, lanes in [(av.SERIAL, 0), (av.SERIAL, None), (av.ROWS, None), (av.REPLICAS, None)]:
-            sim = th.Simulation(shape, th.ModelParams(tapping_intensity=16.8), seed=2, replicas=replicas)
-            sim.set_layout(sim.plan.layout, relax, lanes)
-            assert (sim.plan.lanes > 0) == (lanes is None)
-            h = sim.run(taps=3)
-            runs.append((sim.heights(), h["iterations"], h["mass"]))
-        for other in runs[1:]:
-            for a, b in zip(runs[0], other):
-                np.testing.assert_array_equal(a, b)
-    finally:
-        th.init(arch="cpu", precision="f32")
+    runs = []
+    for relax, lanes in [(av.SERIAL, 0), (av.SERIAL, None), (av.ROWS, None), (av.REPLICAS, None)]:
+        sim = th.Simulation(shape, th.ModelParams(tapping_intensity=16.8), seed=2, replicas=replicas)
+        sim.set_layout(sim.plan.layout, relax, lanes)
+        assert (sim.plan.lanes > 0) == (lanes is None)
+        h = sim.run(taps=3)
+        runs.append((sim.heights(), h["iterations"], h["mass"]))
+    for other in runs[1:]:
+        for a, b in zip(runs[0], other):
+            np.testing.assert_array_equal(a, b)
 
 
 def test_lanes_follow_the_rows():
