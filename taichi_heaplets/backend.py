@@ -136,6 +136,10 @@ def init(arch: str = "auto", precision: str = "f32", threads: int | None = None,
     arch       "auto" (a GPU when there is one, else the CPU), "cpu", "gpu", "cuda", "vulkan".
     precision  "f32" (default) or "f64": the type of the height field and its arithmetic.
     threads    CPU threads (None: all cores). Sweep workers should set it.
+
+    A call with the settings in use (threads = the core count being the same as None)
+    returns the running backend; other settings restart Taichi, which then compiles
+    every kernel again.
     """
     global _current, _settings, _generation
     _check_arch_name(arch)
@@ -144,7 +148,8 @@ def init(arch: str = "auto", precision: str = "f32", threads: int | None = None,
     if threads is not None and (isinstance(threads, bool) or int(threads) != threads or threads < 1):
         raise ValueError(f"threads = {threads!r} is out of range; allowed: None or an integer >= 1")
     check_ti_arch()
-    settings = (arch, precision, threads, debug, os.environ.get("TI_ARCH"))
+    # threads=None is Taichi's default, every core: the same setting as threads = the core count
+    settings = (arch, precision, threads if threads is not None else os.cpu_count(), debug, os.environ.get("TI_ARCH"))
     if _current is not None and settings == _settings:
         return _current
     requested, named, fallback = _resolve(arch)       # ArchUnavailable before Taichi is touched

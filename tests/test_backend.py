@@ -142,3 +142,15 @@ def test_device_bytes_counts_the_live_arrays():
     del sim
     gc.collect()
     assert th.backend.device_bytes() == before
+
+
+def test_all_cores_asked_by_number_is_the_same_backend():
+    """threads = the core count is Taichi's default (None): no restart, which would compile
+    every kernel again; another count restarts."""
+    import os
+    a = th.init(arch="cpu", precision="f32")
+    assert th.init(arch="cpu", precision="f32", threads=os.cpu_count()) is a
+    if os.cpu_count() > 1:
+        b = th.init(arch="cpu", precision="f32", threads=1)
+        assert b is not a and b.threads == 1
+    th.init(arch="cpu", precision="f32")
