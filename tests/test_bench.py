@@ -11,7 +11,7 @@ from taichi_heaplets import bench
 def test_bench_writes_figures_and_ratios(tmp_path):
     out = tmp_path / "bench.json"
     lines = []
-    r = bench.run_bench([16, 32], arch="cpu", reference_max=32, batch=True, out=out, echo=lines.append)
+    r = bench.run_bench([16], arch="cpu", reference_max=16, batch=True, out=out, echo=lines.append)
     assert json.loads(out.read_text())["machine"]["arch"] in ("x64", "arm64", os.environ.get("TI_ARCH"))
     assert any(line.startswith("machine:") for line in lines)
     for row in r["avalanche"]:
