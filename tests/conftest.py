@@ -40,11 +40,16 @@ def precision_of(item) -> str:
 def cpu_backend(request):
     """Every test runs on the CPU backend in its precision (``precision_of``; TI_ARCH=cuda
     in the environment runs them all on the GPU instead). The backend is not put back
-    after a test: the next test's fixture sets its own, which costs nothing when the two
-    agree. A change restarts Taichi, which then compiles every kernel again (seconds), so
-    pytest_collection_modifyitems runs each module's float32 tests before its float64
-    ones: about two restarts per module instead of two per float64 test."""
-    return th.init(arch="cpu", precision=precision_of(request.node))
+    after a test, and one in the right precision is kept as it is (a module may run on
+    one thread, as its sweeps' runs do). A change restarts Taichi, which then compiles
+    every kernel again (seconds), so pytest_collection_modifyitems runs each module's
+    float32 tests before its float64 ones: about two restarts per module instead of two
+    per float64 test."""
+    want = precision_of(request.node)
+    current = th.backend.current_or_none()
+    if current is not None and current.precision == want:
+        return current          # on the threads a module's own fixture chose (test_sweep: one, as its runs)
+    return th.init(arch="cpu", precision=want)
 
 
 @pytest.fixture
