@@ -90,6 +90,12 @@ def decimals(width: float) -> int:
     return max(2, math.ceil(-math.log10(width / 10)))
 
 
+def midpoint(lo: float, hi: float) -> float:
+    """The bracket's midpoint, rounded to ``decimals`` of its width (so a run asked again
+    has the A it was saved with)."""
+    return float(np.round(0.5 * (lo + hi), decimals(hi - lo)))
+
+
 def bisect(ctx, study: Study, seeds: list[int], lo: float, hi: float, rounds: int, trust: bool) -> dict:
     """Each seed's bracket halved ``rounds`` times; returns the study's summary."""
     lo_, hi_ = np.full(len(seeds), lo), np.full(len(seeds), hi)
@@ -101,7 +107,7 @@ def bisect(ctx, study: Study, seeds: list[int], lo: float, hi: float, rounds: in
                                  f"at {lo}: {study.find(lo, s)['formed']}, at {hi}: {study.find(hi, s)['formed']}); "
                                  "widen --bracket")
     for _ in range(rounds):
-        mids = np.array([np.round(0.5 * (a + b), decimals(b - a)) for a, b in zip(lo_, hi_)])
+        mids = np.array([midpoint(a, b) for a, b in zip(lo_, hi_)])
         study.run(ctx, [(float(m), s) for m, s in zip(mids, seeds)])
         for i, s in enumerate(seeds):
             if study.find(float(mids[i]), s)["formed"]:

@@ -83,8 +83,8 @@ def pytest_report_header(config):
 def pytest_collection_modifyitems(config, items):
     modules: dict[str, int] = {}
     for item in items:
-        modules.setdefault(item.nodeid.split("::")[0], len(modules))
-    items.sort(key=lambda item: (modules[item.nodeid.split("::")[0]], precision_of(item) == "f64"))  # stable
+        modules.setdefault(item.module.__name__, len(modules))
+    items.sort(key=lambda item: (modules[item.module.__name__], precision_of(item) == "f64"))  # stable
     if _ffmpeg() is not None:
         return
     skip = pytest.mark.skip(reason="no ffmpeg: imageio-ffmpeg is not installed, so MP4 movies fall back to GIF")

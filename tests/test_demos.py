@@ -380,9 +380,10 @@ def test_threshold_power_law_fit_recovers_an_exponent():
 
 
 def test_threshold_midpoints_resolve_fine_brackets_and_keep_coarse_ones():
-    decimals = load("threshold").decimals
+    threshold = load("threshold")
+    decimals = threshold.decimals
     assert [decimals(w) for w in (7.45, 1.0, 0.22, 0.11, 0.1)] == [2] * 5     # as the saved runs were named
     assert decimals(0.055) == 3 and decimals(0.0069) == 4
     lo, hi = 18.22, 18.22 + 0.0275                                             # five halvings of 0.88
-    mid = float(np.round(0.5 * (lo + hi), decimals(hi - lo)))
+    mid = threshold.midpoint(lo, hi)
     assert lo < mid < hi and abs(mid - 0.5 * (lo + hi)) <= 0.1 * (hi - lo)
