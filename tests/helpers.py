@@ -1,5 +1,11 @@
-"""Shared test helpers: random lattices, min-image distances, running one avalanche step."""
+"""Shared test helpers: random lattices, min-image distances, running one avalanche step,
+Python code in a fresh interpreter."""
 from __future__ import annotations
+
+import signal
+import subprocess
+import sys
+import warnings
 
 import numpy as np
 
@@ -36,6 +42,25 @@ def one_iteration(sim: th.Simulation) -> bool:
 def min_image(d, size):
     d = np.mod(d, size)
     return np.where(d > size / 2, d - size, d)
+
+
+def python_child(code: str, *, env=None, timeout: float = 300, returncode: int = 0) -> subprocess.CompletedProcess:
+    """Run ``code`` in a fresh interpreter (with faulthandler, so a crash prints where it
+    happened); fails unless it exits with ``returncode``, showing the child's output.
+
+    A child killed by a signal nobody sent it is run once more, with a warning that holds
+    its output: Taichi 1.7.4 has, rarely, died with SIGSEGV in a child that only started
+    the CPU backend and printed one line (seen once in a full test run; 150 runs of the
+    same code did not repeat it). A second death fails the test."""
+    cmd = [sys.executable, "-X", "faulthandler", "-c", code]
+    out = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=timeout)
+    if out.returncode < 0 and returncode >= 0:
+        warnings.warn(f"a Python child died of {signal.Signals(-out.returncode).name}; run once more. "
+                      f"Its stderr: {out.stderr[-3000:]}")
+        out = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=timeout)
+    assert out.returncode == returncode, (f"the child exited with {out.returncode}, not {returncode}\n"
+                                          f"stdout: {out.stdout[-2000:]}\nstderr: {out.stderr[-4000:]}")
+    return out
 
 
 def heaplets(*args) -> int:

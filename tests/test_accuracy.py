@@ -5,8 +5,6 @@ from __future__ import annotations
 import csv
 import importlib.util
 import io
-import subprocess
-import sys
 import textwrap
 from pathlib import Path
 
@@ -16,6 +14,7 @@ import pytest
 import taichi_heaplets as th
 from taichi_heaplets import accuracy as acc
 from taichi_heaplets import cli
+from helpers import python_child
 
 DEMO = Path(__file__).parent.parent / "demos" / "accuracy.py"
 
@@ -196,7 +195,7 @@ def test_importing_the_module_starts_neither_taichi_nor_matplotlib():
     code = ("import argparse, sys, taichi_heaplets.accuracy, taichi_heaplets.commands.accuracy as a; "
             "a.add_parser(argparse.ArgumentParser().add_subparsers()); "
             "print('taichi' in sys.modules, 'matplotlib' in sys.modules)")
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    out = python_child(code).stdout
     assert out.strip().splitlines()[-1] == "False False"
 
 

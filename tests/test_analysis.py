@@ -12,8 +12,6 @@ per-run shift of the whole curve along k (``jitter``) and a slow per-run wiggle 
 import importlib.util
 import math
 import re
-import subprocess
-import sys
 import warnings
 from pathlib import Path
 
@@ -21,6 +19,7 @@ import numpy as np
 import pytest
 
 from taichi_heaplets import analysis as an
+from helpers import python_child
 
 K = np.arange(1, 2001, dtype=float)
 
@@ -372,7 +371,7 @@ def test_module_imports_neither_taichi_nor_matplotlib():
             f"spec.loader.exec_module(mod)\n"
             f"bad = [m for m in ('taichi', 'matplotlib') if m in sys.modules]\n"
             f"assert not bad, bad\n")
-    subprocess.run([sys.executable, "-c", code], check=True, timeout=60)
+    python_child(code, timeout=60)
     assert importlib.util.find_spec("taichi_heaplets.analysis") is not None
 
 

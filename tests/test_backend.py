@@ -1,12 +1,11 @@
 import os
-import subprocess
-import sys
 
 import numpy as np
 import pytest
 
 import taichi_heaplets as th
 from taichi_heaplets import backend
+from helpers import python_child
 
 
 on_host = pytest.mark.skipif(os.environ.get("TI_ARCH", "cpu") not in ("cpu", "x64", "arm64"),
@@ -67,7 +66,7 @@ def test_bad_settings(kwargs, message):
 def test_current_or_none_starts_nothing():
     code = ("from taichi_heaplets import backend as b; none = b.current_or_none(); got = b.init('cpu'); "
             "print(none is None, b.current_or_none() is got is b.current())")
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    out = python_child(code)
     assert out.stdout.split()[-2:] == ["True", "True"]
 
 
@@ -85,7 +84,7 @@ def test_check_available_names_an_arch_that_is_not_there_without_starting_taichi
 
 def test_auto_reports_what_it_got():
     code = "import taichi_heaplets as th; b = th.init('auto'); print(b.arch, b.requested)"
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    out = python_child(code)
     arch, requested = out.stdout.split()[-2:]
     assert requested == "auto"
     assert arch == ("cuda" if backend.auto_arch() == "cuda" else arch) and arch in ("x64", "arm64", "cuda")
@@ -95,7 +94,7 @@ def test_ti_arch_overrides_and_is_logged():
     code = ("import logging, taichi_heaplets as th; logging.basicConfig(level=logging.INFO); "
             "b = th.init('auto'); print('GOT', b.arch)")
     env = dict(os.environ, TI_ARCH="cpu")
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, env=env)
+    out = python_child(code, env=env)
     assert "overrides arch='auto'" in out.stderr
     assert "GOT x64" in out.stdout or "GOT arm64" in out.stdout
 
@@ -103,8 +102,7 @@ def test_ti_arch_overrides_and_is_logged():
 def test_unknown_ti_arch_is_a_clear_error():
     code = "import taichi_heaplets as th; th.init('cpu')"
     env = dict(os.environ, TI_ARCH="tpu")
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env)
-    assert out.returncode == 1
+    out = python_child(code, env=env, returncode=1)
     assert "ValueError: TI_ARCH = 'tpu' is not a Taichi arch" in out.stderr
 
 

@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 
 import taichi_heaplets as th
-from helpers import SignalAt, heaplets, tiny_scene, write_scene
+from helpers import SignalAt, heaplets, python_child, tiny_scene, write_scene
 from taichi_heaplets import backend, memory
 from taichi_heaplets.recorders import read_checkpoint, read_metrics
 from taichi_heaplets.recorders.files import write_npz
@@ -430,9 +430,7 @@ def test_taichi_falling_back_from_a_named_arch_is_an_error_and_auto_says_it_take
         b = th.init("auto")
         print("AUTO", b.arch, b.fallback)
         """)
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
-                         env={k: v for k, v in os.environ.items() if k != "TI_ARCH"})
-    assert out.returncode == 0, out.stderr
+    out = python_child(code, env={k: v for k, v in os.environ.items() if k != "TI_ARCH"}, timeout=120)
     assert "REFUSED arch = 'vulkan' is not available on this machine: Taichi could not start it and would run " \
            "on x64" in out.stdout or "on arm64" in out.stdout
     assert "AUTO x64 no CUDA GPU found" in out.stdout or "AUTO arm64 no CUDA GPU found" in out.stdout

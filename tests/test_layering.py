@@ -4,11 +4,10 @@ and render does not load the recorders that use it."""
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 import textwrap
 
 import pytest
+from helpers import python_child
 
 HEAVY = ("taichi", "matplotlib", "imageio", "imageio_ffmpeg", "PIL")
 LIGHT = ["params", "peak_rules", "analysis", "scene", "initial", "recorders.schedule", "recorders.registry", "render", "recorders.files", "schema"]
@@ -17,8 +16,7 @@ LIGHT = ["params", "peak_rules", "analysis", "scene", "initial", "recorders.sche
 def loaded_after(code: str) -> set[str]:
     """The modules loaded by a fresh interpreter after running ``code``."""
     probe = textwrap.dedent(code) + "\nimport sys, json\nprint(json.dumps(sorted(sys.modules)))\n"
-    r = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=120)
-    assert r.returncode == 0, r.stderr[-2000:]
+    r = python_child(probe, timeout=120)
     return set(json.loads(r.stdout.splitlines()[-1]))
 
 

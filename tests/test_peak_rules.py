@@ -1,8 +1,6 @@
 """The registry of peak rules (peak_rules.PEAK_RULES) and its rule "none" (n_T = n), on
 the CPU backend."""
 import gc
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -13,7 +11,7 @@ from taichi_heaplets import memory
 from taichi_heaplets import reference as ref
 from taichi_heaplets.peak_rules import PEAK_RULES, PeakRule
 
-from helpers import SHAPES, random_field
+from helpers import SHAPES, python_child, random_field
 
 SIZES = {ti.i8: 1, ti.i32: 4, ti.f32: 4, ti.f64: 8}
 
@@ -133,5 +131,5 @@ def test_the_twin_of_none_is_the_twin_without_screening(rng):
 def test_the_rules_and_the_parameters_load_without_taichi():
     code = ("import sys, taichi_heaplets.peak_rules, taichi_heaplets.params, taichi_heaplets.initial; "
             "print('taichi' in sys.modules)")
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    out = python_child(code).stdout
     assert out.strip().splitlines()[-1] == "False"

@@ -19,6 +19,7 @@ from taichi_heaplets.recorders import (Metrics, Movie, Progress, Schedule, Snaps
 from taichi_heaplets.recorders.files import atomic_path, write_text
 from taichi_heaplets.runner import Saturation
 from taichi_heaplets.schema import MEASURES
+from helpers import python_child
 
 MODEL = th.ModelParams(tapping_intensity=12.0)
 
@@ -191,8 +192,7 @@ def test_metrics_only_run_imports_no_plotting_or_video(tmp_path):
                        ('matplotlib', 'imageio', 'imageio_ffmpeg', 'PIL', 'tqdm'))
         print(json.dumps({{"status": result.status, "heavy": heavy}}))
     """)
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
-    assert out.returncode == 0, out.stderr
+    out = python_child(code)
     report = json.loads(out.stdout.strip().splitlines()[-1])
     assert report == {"status": "completed", "heavy": []}
     assert (tmp_path / "run" / "metrics.csv").is_file() and (tmp_path / "run" / "snapshots" / "k0000003.npz").is_file()
@@ -356,8 +356,7 @@ def test_real_ffmpeg_on_a_full_disk_leaves_no_movie(tmp_path):
         except OSError as e:
             print("error:", e)
     """)
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
-    assert out.returncode == 0, out.stderr
+    out = python_child(code)
     said = out.stdout.strip().splitlines()[-1]
     assert said.startswith(f"error: {tmp_path / 'm.mp4'}: ffmpeg failed ("), said
     assert said.endswith("the movie was not written (a full disk? " + f"{tmp_path} needs room for it)")

@@ -10,7 +10,7 @@ import taichi_heaplets as th
 from taichi_heaplets import reference as ref
 from taichi_heaplets.kernels import rkl
 
-from helpers import diagonal_over_axis_radius
+from helpers import diagonal_over_axis_radius, python_child
 
 RKL2 = th.SolverParams(scheme="rkl2")
 
@@ -157,10 +157,7 @@ sys.stdout.write(json.dumps([float(sim.heights().astype("float64").sum()), sim.h
                              h["iterations"].tolist()]))
 """
     import json
-    import subprocess
-    import sys
-    out = [json.loads(subprocess.run([sys.executable, "-c", code.format(threads=t)], capture_output=True, text=True,
-                                     check=True).stdout.strip().splitlines()[-1]) for t in (1, 2)]
+    out = [json.loads(python_child(code.format(threads=t)).stdout.strip().splitlines()[-1]) for t in (1, 2)]
     assert out[0] == out[1]
 
 

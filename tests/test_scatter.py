@@ -1,15 +1,13 @@
 """The hop scatter: mass, positivity, landing statistics, reproducibility."""
 import json
 import math
-import subprocess
-import sys
 
 import numpy as np
 import pytest
 
 import taichi_heaplets as th
 
-from helpers import min_image, random_field
+from helpers import min_image, python_child, random_field
 
 XI = 0.2207
 
@@ -121,7 +119,7 @@ for _ in range({taps}):
     sim.tap()
 sys.stdout.write(json.dumps(sim.heights().tolist()))
 """
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    out = python_child(code)
     return np.array(json.loads(out.stdout.strip().splitlines()[-1]))
 
 

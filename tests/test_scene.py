@@ -3,8 +3,6 @@ overrides, initial states, and every scene of assets/scenes run in a shortened f
 from __future__ import annotations
 
 import math
-import subprocess
-import sys
 import textwrap
 from pathlib import Path
 
@@ -16,6 +14,7 @@ from taichi_heaplets import scene as sc
 from taichi_heaplets.recorders import read_metrics
 from taichi_heaplets.runner import start_run
 from taichi_heaplets.scene import tomllib     # tomllib, or tomli on Python 3.10
+from helpers import python_child
 
 SCENES = sorted((Path(__file__).parent.parent / "assets" / "scenes").glob("*.toml"))
 BASE = """
@@ -248,8 +247,8 @@ def test_no_module_needs_tomllib_of_python_311(tmp_path):
         print("ok")
         """)
     pytest.importorskip("tomli")
-    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
-    assert r.returncode == 0 and r.stdout.strip().endswith("ok"), r.stderr[-2000:]
+    r = python_child(code, timeout=120)
+    assert r.stdout.strip().endswith("ok"), r.stdout[-2000:]
 
 
 def test_recorders_scheduled_after_the_last_tap_are_warned_of(tmp_path, caplog):

@@ -6,7 +6,7 @@ import pytest
 import taichi_heaplets as th
 from taichi_heaplets import reference as ref
 
-from helpers import diagonal_over_axis_radius, random_field
+from helpers import diagonal_over_axis_radius, python_child, random_field
 
 
 def test_quickstart():
@@ -273,8 +273,5 @@ h = sim.run(taps=2)
 sys.stdout.write(json.dumps({{k: v.tolist() for k, v in h.items() if k != "seconds"}}))
 """
     import json
-    import subprocess
-    import sys
-    out = [json.loads(subprocess.run([sys.executable, "-c", code.format(threads=t)], capture_output=True, text=True,
-                                     check=True).stdout.strip().splitlines()[-1]) for t in (1, 2)]
+    out = [json.loads(python_child(code.format(threads=t)).stdout.strip().splitlines()[-1]) for t in (1, 2)]
     assert out[0] == out[1]

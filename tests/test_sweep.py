@@ -4,7 +4,6 @@ import csv
 import functools
 import json
 import os
-import subprocess
 import sys
 import textwrap
 from pathlib import Path
@@ -15,6 +14,7 @@ import pytest
 import taichi_heaplets as th
 from taichi_heaplets import cli, schema
 from taichi_heaplets import sweep as sw
+from helpers import python_child
 
 ROOT = Path(__file__).resolve().parents[1]
 SWEEPS = ROOT / "assets" / "sweeps"
@@ -252,8 +252,7 @@ def test_a_sweep_run_imports_no_movie_or_figure_packages(tmp_path):
         print(sorted(m for m in ("matplotlib", "imageio", "imageio_ffmpeg", "PIL") if m in sys.modules))
         """)
     env = {**os.environ, "TI_ARCH": "x64"}
-    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=300)
-    assert p.returncode == 0, p.stderr
+    p = python_child(code, env=env)
     assert p.stdout.strip().splitlines()[-1] == "[]"
 
 
