@@ -283,7 +283,8 @@ def relax_rkl2(n: np.ndarray, model, solver, stats: dict | None = None) -> tuple
     (field, stencil passes); ``stats``, if given, counts the super steps refused because
     they would have left a negative n (key "refused") and gets the relaxation time in
     units where eta = 1 (key "time": the tau of the super steps added, c_j tau of one cut
-    short at stage j, the eta*dt of the explicit steps; kernels.rkl)."""
+    short at stage j, the eta*dt of the explicit steps; kernels.rkl) and the stages of
+    every step begun, in order (key "stages"; 1: an explicit step)."""
     from .kernels import rkl
     dt = n.dtype.type
     sc = model.critical_slope
@@ -310,6 +311,8 @@ def relax_rkl2(n: np.ndarray, model, solver, stats: dict | None = None) -> tuple
         if s2 <= thr2:
             break
         passes += 1
+        if stats is not None:
+            stats.setdefault("stages", []).append(stages)
         lag2 = s2
         older = last = d1
         reached = 1

@@ -101,25 +101,39 @@ def test_lone_column_relaxes_round():
     assert h.astype(np.float64).sum() == pytest.approx(3000.0, rel=1e-6)
 
 
-@pytest.mark.parametrize("cap", [45])
-def test_capped_relaxation_is_the_same_in_every_layout(cap):
+def cut_stages(n, model) -> dict[str, int]:
+    """max_iterations that stop the twin's relaxation of n in an explicit step, and right
+    after stage 2, stage 3, an even and an odd stage >= 4 of a super step, with stages
+    left (the in-thread launches keep these increments in different buffers)."""
+    stats = {}
+    ref.relax_rkl2(n.copy(), model, th.SolverParams(scheme="rkl2"), stats)
+    caps, done = {"explicit": 45}, 0
+    for s in stats["stages"]:
+        for j in range(2, s):
+            name = {2: "stage 2", 3: "stage 3"}.get(j, "odd stage" if j % 2 else "even stage")
+            caps.setdefault(name, done + j)
+        done += s
+    assert len(caps) == 5, caps
+    return caps
+
+
+def test_capped_relaxation_is_the_same_in_every_layout():
     """max_iterations in the middle of a super step: every layout (in-thread launches of
     many passes, and launches of one stage) stops at the twin's field after exactly cap
     passes."""
     from taichi_heaplets.kernels import avalanche as av
-    import warnings
     n = tapped_state((32, 20))
-    solver = th.SolverParams(scheme="rkl2", max_iterations=cap)
     model = th.ModelParams(tapping_intensity=12.0)
-    twin, twin_passes = ref.relax(n.copy(), model, solver)
-    assert twin_passes == cap
-    for relax, lanes in [(av.SERIAL, None), (av.ROWS, 0), (av.ROWS, None), (av.SITES, None)]:
-        sim = th.Simulation(n.shape, model, solver, initial=n)
-        sim.set_layout(sim.plan.layout, relax, lanes)
-        with pytest.warns(th.RelaxationWarning, match=f"max_iterations = {cap}"):
-            assert sim.relax() == cap
-        np.testing.assert_array_equal(sim.heights(), twin)
-    del warnings
+    for where, cap in cut_stages(n, model).items():
+        solver = th.SolverParams(scheme="rkl2", max_iterations=cap)
+        twin, twin_passes = ref.relax(n.copy(), model, solver)
+        assert twin_passes == cap
+        for relax, lanes in [(av.SERIAL, None), (av.ROWS, 0), (av.ROWS, None), (av.SITES, None)]:
+            sim = th.Simulation(n.shape, model, solver, initial=n)
+            sim.set_layout(sim.plan.layout, relax, lanes)
+            with pytest.warns(th.RelaxationWarning, match=f"max_iterations = {cap}"):
+                assert sim.relax() == cap
+            np.testing.assert_array_equal(sim.heights(), twin, err_msg=f"cut after {where} (pass {cap}), {relax}")
 
 
 @pytest.mark.parametrize("precision", ["f32", "f64"])

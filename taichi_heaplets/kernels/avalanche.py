@@ -126,13 +126,18 @@ def put(dst: ti.template(), lo_src: ti.template(), lo_dst: ti.template(), r, i, 
         compensated: ti.template(), mix: ti.template()):
     """``store``, or a stage of kernels.rkl: ``mix`` = ("increment",) writes dst = d;
     ``mix`` = (base, src, older, first, reals) writes dst = ((w0 src + w1 older) + w2 first) + d
-    (w: the replica's WEIGHTS in ``reals``; the stencil then reads base + src, see ``load``)."""
+    (w: the replica's WEIGHTS in ``reals``; the stencil then reads base + src, see ``load``).
+    older is read at the site only, so dst may be older itself; a sixth entry, an array,
+    also takes a copy of first at the site."""
     if ti.static(len(mix) == 1):
         dst[r, i, j] = d
-    elif ti.static(len(mix) == 5):
+    elif ti.static(len(mix) >= 5):
         w = ti.static(mix[4])
+        first = mix[3][r, i, j]
         dst[r, i, j] = ((w[r, WEIGHTS] * mix[1][r, i, j] + w[r, WEIGHTS + 1] * mix[2][r, i, j])
-                        + w[r, WEIGHTS + 2] * mix[3][r, i, j]) + d
+                        + w[r, WEIGHTS + 2] * first) + d
+        if ti.static(len(mix) == 6):
+            mix[5][r, i, j] = first
     else:
         store(dst, lo_src, lo_dst, r, i, j, h, d, compensated)
 
@@ -141,7 +146,7 @@ def put(dst: ti.template(), lo_src: ti.template(), lo_dst: ti.template(), r, i, 
 def load(src: ti.template(), r, i, j, edge: ti.template(), mix: ti.template()):
     """``column`` of src, or of base + src for a later stage of kernels.rkl (see ``put``)."""
     u, c, d = column(src, r, i, j, edge)
-    if ti.static(len(mix) == 5):
+    if ti.static(len(mix) >= 5):
         bu, bc, bd = column(mix[0], r, i, j, edge)
         u, c, d = bu + u, bc + c, bd + d
     return u, c, d
@@ -164,7 +169,7 @@ def rotate(v, by: ti.template(), W: ti.template()):
 def value(src: ti.template(), r, i, j, mix: ti.template()):
     """src[r, i, j], or base + src for a later stage of kernels.rkl (see ``put``)."""
     v = src[r, i, j]
-    if ti.static(len(mix) == 5):
+    if ti.static(len(mix) >= 5):
         v = mix[0][r, i, j] + v
     return v
 

@@ -325,13 +325,13 @@ class Relaxation:
         if plan.in_thread:
             while total < s.max_iterations:
                 count = plan.iterations_per_launch(s.check_interval, s.max_iterations - total)
-                active = _rkl.relax_in_thread(y0, lo, d1, *rest, *rep, st.bounds, st.table, count, layout,
+                active = _rkl.relax_in_thread(y0, lo, d1, *rest[:2], *rep, st.bounds, st.table, count, layout,
                                               plan.relax_spread, beta, sc2, thr2, *safeties, comp)
                 total += count
                 if active == 0:
                     break
             else:
-                _rkl.commit_partial(y0, lo, d1, *rest, *rep, layout, comp)
+                _rkl.commit_partial(y0, lo, d1, *rest[:2], *rep, layout, comp)
         else:
             while total < s.max_iterations:
                 most = _rkl.first_stage(y0, d1, rep.reals, rep.counts, st.bounds, st.table, layout, plan.relax_spread,

@@ -50,8 +50,8 @@ the next stage (in-thread launches) and the explicit steps left after a refusal.
 
 Launches. Where a replica's passes run on one thread (layouts SERIAL and REPLICAS),
 ``relax_in_thread`` runs many passes per launch, each replica through its own super
-steps, the increments rotating through three buffers. Elsewhere (ROWS, SITES) a
-super step is a launch per stage (``first_stage``, ``next_stage``) and one to add the
+steps, a stage writing its increment over the one two stages older. Elsewhere (ROWS,
+SITES) a super step is a launch per stage (``first_stage``, ``next_stage``) and one to add the
 increment (``commit``), for the most stages any replica takes; a replica with fewer
 copies its increment through the remaining ones, bit for bit. Either way every
 replica of a batch gets what it gets alone, in every layout, bit for bit, and the
@@ -317,7 +317,7 @@ def add_into(y0: ti.template(), lo: ti.template(), d: ti.template(), r, reals: t
 
 
 @ti.kernel
-def relax_in_thread(y0: ARR3, lo: ARR3, d1: ARR3, x: ARR3, y: ARR3, z: ARR3, reals: ARR2, counts: ARR2,
+def relax_in_thread(y0: ARR3, lo: ARR3, d1: ARR3, x: ARR3, y: ARR3, reals: ARR2, counts: ARR2,
                     elapsed: ARR1, bounds: ARR1, table: ARR3, count: ti.i32, layout: ti.template(), spread: ti.i32,
                     beta: float, sc2: float, thr2: float, explicit_safety: float, sts_safety: float,
                     explicit_passes: ti.i32, compensated: ti.template()) -> ti.i32:
@@ -325,8 +325,11 @@ def relax_in_thread(y0: ARR3, lo: ARR3, d1: ARR3, x: ARR3, y: ARR3, z: ARR3, rea
     on one thread (layouts SERIAL and REPLICAS, as ``avalanche.relax_in_thread``), each
     replica through its own super steps (STAGE: the next stage of each, kept across
     launches); the same passes as ``first_stage``, ``next_stage`` and ``commit``, bit for
-    bit. The increments rotate through x, y, z: stage 2 writes x, 3 y, then z, x, y, ...
-    Returns how many replicas are not relaxed yet."""
+    bit. Stage 2 writes D_2 into x and copies D_1 into y; then odd stages write y and even
+    ones x, each over the increment two stages older, which a stage reads at its own site
+    only (``avalanche.put``): four stencil passes in the kernel, where a rotation through
+    three buffers took six and twice the compile time. Returns how many replicas are not
+    relaxed yet."""
     ti.loop_config(parallelize=ti.static(loop_chunks(layout, replicas=True)))
     for t in range(y0.shape[0] * spread):
         r = spread_out(t, spread)
@@ -353,25 +356,17 @@ def relax_in_thread(y0: ARR3, lo: ARR3, d1: ARR3, x: ARR3, y: ARR3, z: ARR3, rea
                 weigh(r, j, reals, counts, table)
                 last = counts[r, STAGES] == j
                 if j == 2:
-                    s2 = replica_pass(d1, x, r, reals, beta, sc2, (y0, d1, d1, d1, reals))
+                    s2 = replica_pass(d1, x, r, reals, beta, sc2, (y0, d1, d1, d1, reals, y))
                     if last:
                         add_into(y0, lo, x, r, reals, counts, elapsed, j, compensated)
-                elif j == 3:
-                    s2 = replica_pass(x, y, r, reals, beta, sc2, (y0, x, d1, d1, reals))
+                elif j % 2 == 1:
+                    s2 = replica_pass(x, y, r, reals, beta, sc2, (y0, x, y, d1, reals))
                     if last:
                         add_into(y0, lo, y, r, reals, counts, elapsed, j, compensated)
-                elif (j - 4) % 3 == 0:
-                    s2 = replica_pass(y, z, r, reals, beta, sc2, (y0, y, x, d1, reals))
-                    if last:
-                        add_into(y0, lo, z, r, reals, counts, elapsed, j, compensated)
-                elif (j - 4) % 3 == 1:
-                    s2 = replica_pass(z, x, r, reals, beta, sc2, (y0, z, y, d1, reals))
-                    if last:
-                        add_into(y0, lo, x, r, reals, counts, elapsed, j, compensated)
                 else:
-                    s2 = replica_pass(x, y, r, reals, beta, sc2, (y0, x, z, d1, reals))
+                    s2 = replica_pass(y, x, r, reals, beta, sc2, (y0, y, x, d1, reals))
                     if last:
-                        add_into(y0, lo, y, r, reals, counts, elapsed, j, compensated)
+                        add_into(y0, lo, x, r, reals, counts, elapsed, j, compensated)
                 counts[r, ITERS] += 1
                 reals[r, STEEPEST] = s2
                 counts[r, STAGE] = 1 if last else j + 1
@@ -379,20 +374,19 @@ def relax_in_thread(y0: ARR3, lo: ARR3, d1: ARR3, x: ARR3, y: ARR3, z: ARR3, rea
 
 
 @ti.kernel
-def commit_partial(y0: ARR3, lo: ARR3, d1: ARR3, x: ARR3, y: ARR3, z: ARR3, reals: ARR2, counts: ARR2,
+def commit_partial(y0: ARR3, lo: ARR3, d1: ARR3, x: ARR3, y: ARR3, reals: ARR2, counts: ARR2,
                    elapsed: ARR1, layout: ti.template(), compensated: ti.template()):
     """After max_iterations in the middle of a super step: y0 += the last increment written
-    (that of stage STAGE - 1), as ``commit`` ends a super step cut short in the block path."""
+    (that of stage STAGE - 1, where ``relax_in_thread`` put it), as ``commit`` ends a super
+    step cut short in the block path."""
     ti.loop_config(serialize=ti.static(layout != SITES))
     for r in range(y0.shape[0]):
         if counts[r, DONE] == 0:
             j = counts[r, STAGE] - 1
             if j == 1:
                 add_into(y0, lo, d1, r, reals, counts, elapsed, j, compensated)
-            elif j == 2 or (j >= 4 and (j - 4) % 3 == 1):
+            elif j % 2 == 0 and j > 0:
                 add_into(y0, lo, x, r, reals, counts, elapsed, j, compensated)
-            elif j == 3 or (j >= 4 and (j - 4) % 3 == 2):
+            elif j >= 3:
                 add_into(y0, lo, y, r, reals, counts, elapsed, j, compensated)
-            elif j >= 4:
-                add_into(y0, lo, z, r, reals, counts, elapsed, j, compensated)
             counts[r, STAGE] = 1
