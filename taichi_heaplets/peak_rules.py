@@ -39,9 +39,9 @@ class PeakRule:
     doc        one line: what n_T is under this rule.
     scratch    the types of its per-site scratch buffers ("i8", "i32" or "real", the
                backend's float), in the order ``compute`` takes them.
-    compute    ``compute(n, top, scratch, model, layout, column_spread)``: n_T of the
-               field ``n`` (R, N, M) into ``top`` (kernels.lattice says what layout and
-               spread are); None where n_T is n itself (no n_T buffer, nothing to launch:
+    compute    ``compute(n, top, scratch, model, plan)``: n_T of the field ``n``
+               (R, N, M) into ``top``, launched by the plan's layout and spreads
+               (kernels.launch.LaunchPlan); None where n_T is n itself (no n_T buffer, nothing to launch:
                the tap then reads n).
     reference  the NumPy twin: ``reference(n, model) -> n_T`` for one lattice (N, M).
     """
@@ -81,27 +81,24 @@ class PeakRule:
         return backend.ndarray(real, shape=shape), tuple(backend.ndarray(types[t], shape=shape) for t in self.scratch)
 
 
-def _nearest(n, top, scratch, model, layout, column_spread) -> None:
+def _nearest(n, top, scratch, model, plan) -> None:
     from .kernels import peaks
-    peak, gap, gtop = scratch
-    peaks.mark_local_maxima(n, peak, layout)
-    peaks.column_gaps(n, peak, gap, gtop, layout, column_spread)
-    peaks.nearest_peak_height(n, gap, gtop, top, layout)
+    peaks.nearest(n, *scratch, top, plan.layout, plan.row_spread, plan.column_spread)
 
 
-def _window(n, top, scratch, model, layout, column_spread) -> None:
+def _window(n, top, scratch, model, plan) -> None:
     from .kernels import peaks
-    peaks.window_max(n, top, model.peak_radius, layout)
+    peaks.window_max(n, top, model.peak_radius, plan.layout, plan.row_spread)
 
 
-def _ascent(n, top, scratch, model, layout, column_spread) -> None:
+def _ascent(n, top, scratch, model, plan) -> None:
     from .kernels import peaks
     p, q = scratch
-    peaks.ascent_pointers(n, p, layout)
+    peaks.ascent_pointers(n, p, plan.layout, plan.row_spread)
     for _ in range(_ref.pointer_rounds(n.shape[1] * n.shape[2])):
-        peaks.jump_pointers(p, q, layout)
+        peaks.jump_pointers(p, q, plan.layout, plan.row_spread)
         p, q = q, p
-    peaks.gather_by_pointer(n, p, top, layout)
+    peaks.gather_by_pointer(n, p, top, plan.layout, plan.row_spread)
 
 
 PEAK_RULES: dict[str, PeakRule] = {rule.name: rule for rule in (

@@ -249,8 +249,7 @@ class Simulation:
 
     def compute_peaks(self) -> None:
         """n_T of the field into the n_T buffer, by the peak rule's kernels."""
-        self._peak_rule.compute(self._n, self._top, self._peak_scratch, self.model, self.plan.layout,
-                                self.plan.column_spread)
+        self._peak_rule.compute(self._n, self._top, self._peak_scratch, self.model, self.plan)
 
     def tap(self) -> None:
         """One tap: every site with dv > 0 sends all its grains on random hops."""

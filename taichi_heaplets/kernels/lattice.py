@@ -109,6 +109,24 @@ def each_row(R, N, layout: ti.template(), spread, row: ti.template(), args: ti.t
 
 
 @ti.func
+def each_site(R, N, M, layout: ti.template(), spread, site: ti.template(), args: ti.template()):
+    """``site(r, i, j, *args)`` for every site: on CPUs a row per loop index (``each_row``'s
+    loop), its M sites in order on one thread; on GPUs (``SITES``) a site per thread. A
+    loop over rows finds (r, i) once per row, where ``ti.ndrange`` over sites divides
+    for every site (1.5-2x the time of the n_T search's loops on a CPU)."""
+    if ti.static(layout != SITES):
+        ti.loop_config(parallelize=ti.static(loop_chunks(layout)))
+        for t in range(R * N * spread):
+            r, i = spread_row(t, spread, N)
+            if r >= 0:
+                for j in range(M):
+                    site(r, i, j, *args)
+    else:
+        for r, i, j in ti.ndrange(R, N, M):
+            site(r, i, j, *args)
+
+
+@ti.func
 def each_row_or_site(R, N, M, layout: ti.template(), spread, row: ti.template(), site: ti.template(),
                      args: ti.template()):
     """The loop of a kernel over R replicas of N x M sites: ``each_row`` on CPUs (every

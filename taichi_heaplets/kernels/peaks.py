@@ -14,128 +14,144 @@ nearest  the height of the nearest local maximum (8-neighbour, plateaus included
 window   the largest n in the square of half-width r around the site.
 ascent   each site points to its highest strictly higher neighbour (ties: the first in
          row-major neighbour order); pointer jumping p <- p[p] gives every site its top.
-One site per loop index in every layout (``column_gaps``: one column); ``layout``
-(kernels.lattice) says whether the loop runs on the thread pool.
+Loops over sites take a row per loop index on CPUs and a site on GPUs
+(``lattice.each_site``), the column scan a column; ``layout`` (kernels.lattice) says
+whether a loop runs on the thread pool.
 """
 import taichi as ti
 
-from .lattice import ARR3, NEIGHBOURS, is_local_max, loop_chunks, spread_out, wrap
+from .lattice import ARR3, NEIGHBOURS, each_site, is_local_max, loop_chunks, spread_out, wrap
 
 NO_PEAK = 2 ** 15       # the gap of a column without a maximum: g^2 + dx^2 stays < 2^31 (N, M <= 2^15)
 
 
-@ti.kernel
-def mark_local_maxima(n: ARR3, peak: ARR3, layout: ti.template()):
-    ti.loop_config(parallelize=ti.static(loop_chunks(layout)))
-    for r, i, j in ti.ndrange(n.shape[0], n.shape[1], n.shape[2]):
-        peak[r, i, j] = ti.i8(1) if is_local_max(n, r, i, j) else ti.i8(0)
+@ti.func
+def mark_site(r, i, j, n: ti.template(), peak: ti.template()):
+    peak[r, i, j] = ti.i8(1) if is_local_max(n, r, i, j) else ti.i8(0)
 
 
-@ti.kernel
-def column_gaps(n: ARR3, peak: ARR3, gap: ARR3, gtop: ARR3, layout: ti.template(), spread: ti.i32):
-    """Each site's gap to the nearest local maximum of its column (rows on a ring), and
-    that maximum's height (the higher of the two at the same gap); NO_PEAK where the
-    column has none. A column per loop index (``spread``: see kernels.lattice), scanned
-    down and then up twice round the ring, so that the gaps wrap."""
-    R, N, M = n.shape[0], n.shape[1], n.shape[2]
-    ti.loop_config(parallelize=ti.static(loop_chunks(layout)))
-    for t in range(R * M * spread):
-        q = spread_out(t, spread)
-        if q < 0:
-            continue
-        r, j = q // M, q % M
-        last = -1                       # the last maximum met, as a step of the scan
-        for s in range(2 * N):          # down: the nearest maximum at or above
-            i = wrap(s, N)
-            if peak[r, i, j] == 1:
-                last = s
-            if s >= N:
-                if last >= 0:
-                    gap[r, i, j] = s - last
-                    gtop[r, i, j] = n[r, wrap(last, N), j]
-                else:
-                    gap[r, i, j] = NO_PEAK
-                    gtop[r, i, j] = 0.0
-        last = -1
-        for u in range(2 * N):          # up: the nearest maximum at or below
-            s = 2 * N - 1 - u
-            i = wrap(s, N)
-            if peak[r, i, j] == 1:
-                last = s
-            if s < N and last >= 0:
-                g = last - s
-                h = n[r, wrap(last, N), j]
-                if g < gap[r, i, j] or (g == gap[r, i, j] and h > gtop[r, i, j]):
-                    gap[r, i, j] = g
-                    gtop[r, i, j] = h
+@ti.func
+def column_gap(r, j, n: ti.template(), peak: ti.template(), gap: ti.template(), gtop: ti.template()):
+    """Each site of column j's gap to the nearest local maximum of its column (rows on a
+    ring), and that maximum's height (the higher of the two at the same gap); NO_PEAK
+    where the column has none. Scanned down and then up twice round the ring, so that
+    the gaps wrap."""
+    N = n.shape[1]
+    last = -1                       # the last maximum met, as a step of the scan
+    for s in range(2 * N):          # down: the nearest maximum at or above
+        i = wrap(s, N)
+        if peak[r, i, j] == 1:
+            last = s
+        if s >= N:
+            if last >= 0:
+                gap[r, i, j] = s - last
+                gtop[r, i, j] = n[r, wrap(last, N), j]
+            else:
+                gap[r, i, j] = NO_PEAK
+                gtop[r, i, j] = 0.0
+    last = -1
+    for u in range(2 * N):          # up: the nearest maximum at or below
+        s = 2 * N - 1 - u
+        i = wrap(s, N)
+        if peak[r, i, j] == 1:
+            last = s
+        if s < N and last >= 0:
+            g = last - s
+            h = n[r, wrap(last, N), j]
+            if g < gap[r, i, j] or (g == gap[r, i, j] and h > gtop[r, i, j]):
+                gap[r, i, j] = g
+                gtop[r, i, j] = h
 
 
-@ti.kernel
-def nearest_peak_height(n: ARR3, gap: ARR3, gtop: ARR3, nT: ARR3, layout: ti.template()):
+@ti.func
+def nearest_site(r, i, j, n: ti.template(), gap: ti.template(), gtop: ti.template(), nT: ti.template()):
     """n_T from the column gaps: the least dx^2 + g^2 along the row (ties: the higher)."""
     M = n.shape[2]
-    ti.loop_config(parallelize=ti.static(loop_chunks(layout)))
-    for r, i, j in ti.ndrange(n.shape[0], n.shape[1], n.shape[2]):
-        best_d2 = 2 ** 31 - 1
-        best_h = n[r, i, j]
-        for k in range(M // 2 + 1):
-            if k * k > best_d2:
-                break
-            for side in ti.static((1, -1)):
-                b = wrap(j + side * k, M)
-                g = gap[r, i, b]
-                if g != NO_PEAK:
-                    d2 = k * k + g * g
-                    h = gtop[r, i, b]
-                    if d2 < best_d2 or (d2 == best_d2 and h > best_h):
-                        best_d2 = d2
-                        best_h = h
-        nT[r, i, j] = ti.max(best_h, n[r, i, j])
+    best_d2 = 2 ** 31 - 1
+    best_h = n[r, i, j]
+    for k in range(M // 2 + 1):
+        if k * k > best_d2:
+            break
+        for side in ti.static((1, -1)):
+            b = wrap(j + side * k, M)
+            g = gap[r, i, b]
+            if g != NO_PEAK:
+                d2 = k * k + g * g
+                h = gtop[r, i, b]
+                if d2 < best_d2 or (d2 == best_d2 and h > best_h):
+                    best_d2 = d2
+                    best_h = h
+    nT[r, i, j] = ti.max(best_h, n[r, i, j])
 
 
 @ti.kernel
-def window_max(n: ARR3, nT: ARR3, radius: ti.i32, layout: ti.template()):
-    N = n.shape[1]
-    M = n.shape[2]
+def nearest(n: ARR3, peak: ARR3, gap: ARR3, gtop: ARR3, nT: ARR3, layout: ti.template(), row_spread: ti.i32,
+            column_spread: ti.i32):
+    """The rule "nearest" in one launch: the local maxima, each column's gaps to them (a
+    column per loop index, ``column_spread``: see kernels.lattice), then n_T along the rows."""
+    R, N, M = n.shape[0], n.shape[1], n.shape[2]
+    each_site(R, N, M, layout, row_spread, mark_site, (n, peak))
     ti.loop_config(parallelize=ti.static(loop_chunks(layout)))
-    for r, i, j in ti.ndrange(n.shape[0], n.shape[1], n.shape[2]):
-        h = n[r, i, j]
-        for di in range(-radius, radius + 1):
-            for dj in range(-radius, radius + 1):
-                h = ti.max(h, n[r, wrap(i + di, N), wrap(j + dj, M)])
-        nT[r, i, j] = h
+    for t in range(R * M * column_spread):
+        q = spread_out(t, column_spread)
+        if q >= 0:
+            column_gap(q // M, q % M, n, peak, gap, gtop)
+    each_site(R, N, M, layout, row_spread, nearest_site, (n, gap, gtop, nT))
+
+
+@ti.func
+def window_site(r, i, j, n: ti.template(), nT: ti.template(), radius):
+    N, M = n.shape[1], n.shape[2]
+    h = n[r, i, j]
+    for di in range(-radius, radius + 1):
+        for dj in range(-radius, radius + 1):
+            h = ti.max(h, n[r, wrap(i + di, N), wrap(j + dj, M)])
+    nT[r, i, j] = h
 
 
 @ti.kernel
-def ascent_pointers(n: ARR3, ptr: ARR3, layout: ti.template()):
-    N = n.shape[1]
-    M = n.shape[2]
-    ti.loop_config(parallelize=ti.static(loop_chunks(layout)))
-    for r, i, j in ti.ndrange(n.shape[0], n.shape[1], n.shape[2]):
-        best = i * M + j
-        h = n[r, i, j]
-        for di, dj in ti.static(NEIGHBOURS):
-            a = wrap(i + di, N)
-            b = wrap(j + dj, M)
-            if n[r, a, b] > h:
-                h = n[r, a, b]
-                best = a * M + b
-        ptr[r, i, j] = best
+def window_max(n: ARR3, nT: ARR3, radius: ti.i32, layout: ti.template(), spread: ti.i32):
+    each_site(n.shape[0], n.shape[1], n.shape[2], layout, spread, window_site, (n, nT, radius))
+
+
+@ti.func
+def ascent_site(r, i, j, n: ti.template(), ptr: ti.template()):
+    N, M = n.shape[1], n.shape[2]
+    best = i * M + j
+    h = n[r, i, j]
+    for di, dj in ti.static(NEIGHBOURS):
+        a = wrap(i + di, N)
+        b = wrap(j + dj, M)
+        if n[r, a, b] > h:
+            h = n[r, a, b]
+            best = a * M + b
+    ptr[r, i, j] = best
 
 
 @ti.kernel
-def jump_pointers(src: ARR3, dst: ARR3, layout: ti.template()):
+def ascent_pointers(n: ARR3, ptr: ARR3, layout: ti.template(), spread: ti.i32):
+    each_site(n.shape[0], n.shape[1], n.shape[2], layout, spread, ascent_site, (n, ptr))
+
+
+@ti.func
+def jump_site(r, i, j, src: ti.template(), dst: ti.template()):
     M = src.shape[2]
-    ti.loop_config(parallelize=ti.static(loop_chunks(layout)))
-    for r, i, j in ti.ndrange(src.shape[0], src.shape[1], src.shape[2]):
-        p = src[r, i, j]
-        dst[r, i, j] = src[r, p // M, p % M]
+    p = src[r, i, j]
+    dst[r, i, j] = src[r, p // M, p % M]
 
 
 @ti.kernel
-def gather_by_pointer(n: ARR3, ptr: ARR3, nT: ARR3, layout: ti.template()):
+def jump_pointers(src: ARR3, dst: ARR3, layout: ti.template(), spread: ti.i32):
+    each_site(src.shape[0], src.shape[1], src.shape[2], layout, spread, jump_site, (src, dst))
+
+
+@ti.func
+def gather_site(r, i, j, n: ti.template(), ptr: ti.template(), nT: ti.template()):
     M = n.shape[2]
-    ti.loop_config(parallelize=ti.static(loop_chunks(layout)))
-    for r, i, j in ti.ndrange(n.shape[0], n.shape[1], n.shape[2]):
-        p = ptr[r, i, j]
-        nT[r, i, j] = n[r, p // M, p % M]
+    p = ptr[r, i, j]
+    nT[r, i, j] = n[r, p // M, p % M]
+
+
+@ti.kernel
+def gather_by_pointer(n: ARR3, ptr: ARR3, nT: ARR3, layout: ti.template(), spread: ti.i32):
+    each_site(n.shape[0], n.shape[1], n.shape[2], layout, spread, gather_site, (n, ptr, nT))
