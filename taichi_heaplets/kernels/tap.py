@@ -18,7 +18,7 @@ import math
 
 import taichi as ti
 
-from .lattice import ARR1, ARR3, SITES, each_row_or_site, loop_chunks
+from .lattice import ARR1, ARR3, SITES, each_row_or_site, each_site
 from .rng import site_key, stream_key, uniform
 
 FIXED_ONE = 2 ** 32
@@ -118,6 +118,17 @@ def scatter_site(r, i, j, unstable: ti.template(), n: ti.template(), nT: ti.temp
                                             screened))
 
 
+@ti.func
+def clear_site(r, i, j, acc: ti.template()):
+    acc[r, i, j] = ti.i64(0)
+
+
+@ti.func
+def land_site(r, i, j, n: ti.template(), out: ti.template(), acc: ti.template()):
+    """The new n: what stayed plus what landed (fixed point)."""
+    n[r, i, j] = ti.cast(ti.cast(out[r, i, j], ti.f64) + ti.cast(acc[r, i, j], ti.f64) * FIXED_UNIT, float)
+
+
 @ti.kernel
 def scatter(n: ARR3, nT: ARR3, out: ARR3, acc: ARR3, a_eff: ARR1, seed: ARR1, unstable: ARR1,
             tap_index: ti.u32, hop_scale: float, p_sin: float, screened: ti.template(), layout: ti.template(),
@@ -125,14 +136,10 @@ def scatter(n: ARR3, nT: ARR3, out: ARR3, acc: ARR3, a_eff: ARR1, seed: ARR1, un
     """The hops of one tap (module docstring): n in place, ``out`` and ``acc`` its scratch,
     ``unstable[r]`` the sites of replica r that sent their grains."""
     R, N, M = n.shape[0], n.shape[1], n.shape[2]
-    ti.loop_config(parallelize=ti.static(loop_chunks(layout)))
-    for r, i, j in ti.ndrange(R, N, M):
-        acc[r, i, j] = ti.i64(0)
+    each_site(R, N, M, layout, spread, clear_site, (acc,))
     ti.loop_config(serialize=ti.static(layout != SITES))
     for r in range(R):
         unstable[r] = 0
     each_row_or_site(R, N, M, layout, spread, scatter_row, scatter_site,
                      (unstable, n, nT, out, acc, a_eff, seed, tap_index, hop_scale, p_sin, screened))
-    ti.loop_config(parallelize=ti.static(loop_chunks(layout)))
-    for r, i, j in ti.ndrange(R, N, M):
-        n[r, i, j] = ti.cast(ti.cast(out[r, i, j], ti.f64) + ti.cast(acc[r, i, j], ti.f64) * FIXED_UNIT, float)
+    each_site(R, N, M, layout, spread, land_site, (n, out, acc))
