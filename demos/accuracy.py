@@ -24,12 +24,15 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import common  # noqa: E402
+
 
 ENSEMBLE_SETTINGS = [        # (label, SolverParams keywords); the last is the tight one
     ("defaults (c=1, tol=1e-3)", {}),
@@ -96,7 +99,7 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__)
     p.add_argument("--quick", action="store_true", help="tiny lattice, small grid, tiny ensemble (seconds)")
-    p.add_argument("--out", type=Path, default=ROOT / "assets", help="folder of the PNGs; data go to OUT/data")
+    p.add_argument("--out", type=Path, default=None, help=common.OUT_HELP)
     p.add_argument("--arch", default="cpu", help="Taichi arch (cpu; cuda where a GPU is present)")
     p.add_argument("--threads", type=int, default=None, help="CPU threads (default: all)")
     p.add_argument("--size", type=int, default=64, help="lattice of the study (64)")
@@ -113,7 +116,7 @@ def main(argv=None) -> int:
     def say(line):
         print(line, flush=True)
 
-    out = Path(args.out)
+    out = common.out_folder(args.out, args.quick)
     (out / "data").mkdir(parents=True, exist_ok=True)
     if args.quick:
         problem = acc.default_problem((12, 12), taps=2, start_tap=2)

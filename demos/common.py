@@ -3,9 +3,10 @@ run in this process, each saved run used again), and the analysis of ensembles (
 its error bar, the no-pattern test, the structure-factor length).
 
 Every demo takes ``--quick`` (tiny lattices, few taps: seconds) and writes its figure
-to ``<out>/figN.png`` and its data to ``<out>/data/`` (``<out>`` is ``assets/`` unless
-``--out`` says otherwise); an ensemble's runs are kept in its sweep folder
-``<out>/data/<name>/``.
+to ``<out>/figN.png`` and its data to ``<out>/data/``; ``<out>`` is ``--out``, else
+``assets/`` (the figures of docs/RESULTS.md), or ``runs/quick/`` with ``--quick``, so
+that a quick look never overwrites them. An ensemble's runs are kept in its sweep
+folder ``<out>/data/<name>/``.
 """
 from __future__ import annotations
 
@@ -26,6 +27,13 @@ from taichi_heaplets.runloop import Callback
 
 ROOT = Path(__file__).resolve().parent.parent
 ASSETS = ROOT / "assets"
+QUICK_OUT = ROOT / "runs" / "quick"
+OUT_HELP = "folder of the PNGs; data go to OUT/data (default: assets; with --quick: runs/quick)"
+
+
+def out_folder(out, quick: bool) -> Path:
+    """--out, else assets/, or runs/quick/ for a --quick run (the committed figures stay)."""
+    return Path(out) if out is not None else (QUICK_OUT if quick else ASSETS)
 
 
 # ---------------------------------------------------------------- command line
@@ -33,7 +41,7 @@ def parser(doc: str) -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=doc.split("\n\n")[0],
                                 formatter_class=argparse.RawDescriptionHelpFormatter, epilog=doc)
     p.add_argument("--quick", action="store_true", help="tiny lattices and few taps (seconds)")
-    p.add_argument("--out", type=Path, default=ASSETS, help="folder of the PNGs; data go to OUT/data (assets)")
+    p.add_argument("--out", type=Path, default=None, help=OUT_HELP)
     p.add_argument("--arch", default="cpu", help="Taichi arch (cpu; cuda where a GPU is present)")
     p.add_argument("--threads", type=int, default=2, help="CPU threads (2)")
     p.add_argument("--log", type=Path, default=None, help="progress log file (default: stderr)")
@@ -48,7 +56,7 @@ class Context:
         import taichi_heaplets as th
         self.args = args
         self.quick = bool(args.quick)
-        self.out = Path(args.out)
+        self.out = out_folder(args.out, self.quick)
         self.data = self.out / "data"
         self.data.mkdir(parents=True, exist_ok=True)
         self.fresh = bool(getattr(args, "fresh", False))

@@ -14,12 +14,15 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import common  # noqa: E402
+
 
 
 def time_per_tap(th, sizes, taps: int, budget: float) -> list[dict]:
@@ -91,7 +94,7 @@ def main(argv=None) -> int:
     p.add_argument("--budget", type=float, default=120.0, help="seconds per size at most (default 120)")
     p.add_argument("--run-taps", type=int, default=200, help="taps of the 128 x 128 run (default 200)")
     p.add_argument("--quick", action="store_true", help="tiny sizes and few taps (seconds)")
-    p.add_argument("--out", default=str(ROOT / "assets"), help="folder of the PNGs (data go to OUT/data)")
+    p.add_argument("--out", type=Path, default=None, help=common.OUT_HELP)
     args = p.parse_args(argv)
     if args.quick:
         args.sizes, args.taps, args.run_taps = [16, 32], 2, 10
@@ -102,7 +105,7 @@ def main(argv=None) -> int:
     label = f"{m['cpu']}, {args.threads or m['cores']} threads, arch {b.arch}"
     per_n = time_per_tap(th, args.sizes, args.taps, args.budget)
     run = cost_over_a_run(th, 128 if not args.quick else 24, args.run_taps)
-    out = Path(args.out)
+    out = common.out_folder(args.out, args.quick)
     (out / "data").mkdir(parents=True, exist_ok=True)
     (out / "data" / "performance.json").write_text(json.dumps({"machine": label, "per_N": per_n, "run": run},
                                                               indent=1))
