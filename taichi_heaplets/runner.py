@@ -94,8 +94,9 @@ class RunResult:
 
     @property
     def exit_code(self) -> int:
-        """0, or 128 + the signal number for an interrupted run (the shell's convention)."""
-        return 128 + self.signum if self.signum else 0
+        """0, or 128 + the signal number for an interrupted run (the shell's convention); a
+        signal during the last tap leaves the run completed, and 0."""
+        return 128 + self.signum if self.signum and self.status == "interrupted" else 0
 
 
 # ---------------------------------------------------------------- the run folder
@@ -394,6 +395,8 @@ class _Segment:
             run_loop(sim, max(0, target - sim.k), [Guard(enabled=scene.guard), *recorders, progress, stops])
             write_checkpoint(self.directory / CHECKPOINT, sim.state(), scene.to_toml(), {"stops": stops.state()})
             reason = stops.reason
+            if reason == "interrupted" and sim.k >= target:
+                reason = None           # the signal came during the last tap: nothing is left to do
             status = "interrupted" if reason == "interrupted" else ("stopped" if reason else "completed")
             seconds = time.monotonic() - self.t0
             outputs = [o for rec in recorders if hasattr(rec, "outputs") for o in rec.outputs()]

@@ -297,6 +297,13 @@ def test_ctrl_c_writes_a_checkpoint_and_resume_gives_the_same_result(scene_file,
 
 
 @pytest.mark.ffmpeg
+def test_a_signal_during_the_last_tap_leaves_a_completed_run_and_exit_status_0(scene_file, tmp_path):
+    done = start_run(load_scene(scene_file), tmp_path / "late", extra_recorders=[SignalAt(8, signal.SIGTERM)])
+    assert (done.status, done.k, done.signum, done.exit_code) == ("completed", 8, signal.SIGTERM, 0)
+    assert json.loads((tmp_path / "late" / "run.json").read_text())["status"] == "completed"
+
+
+@pytest.mark.ffmpeg
 def test_killed_run_resumes_from_its_last_snapshot(scene_file, tmp_path):
     scene = load_scene(scene_file)
     start_run(scene, tmp_path / "whole")
