@@ -459,6 +459,10 @@ def start_run(scene: Scene, directory, *, force: bool = False, progress: bool | 
         return segment.execute(None)
 
 
+#: the tables of a run's scene that a resume cannot change (its checkpoint holds their state)
+KEPT_ON_RESUME = ("model", "lattice", "initial")
+
+
 def resume_run(directory, *, taps: int | None = None, overrides: dict[str, Any] | None = None,
                progress: bool | None = None, extra_recorders: Iterable[Any] = (),
                allow_large: bool = False) -> RunResult | None:
@@ -471,8 +475,14 @@ def resume_run(directory, *, taps: int | None = None, overrides: dict[str, Any] 
     with folder_lock(directory):
         status = read_status(directory)
         changes = dict(overrides or {})
+        fixed = [key for key in changes if key.split(".")[0] in KEPT_ON_RESUME]
+        if fixed:
+            raise RunError(f"--set {fixed[0]}: a resumed run keeps the [model], [lattice] and [initial] tables "
+                           "it started with (the checkpoint holds their state); start a new run (heaplets run) "
+                           "to change them")
         if taps is not None:
             changes["run.taps"] = taps
+        taps = changes.get("run.taps")          # --set run.taps=N is --taps N
         latest = find_checkpoint(directory)
         try:        # from a checkpoint, the initial state's file is no longer needed
             scene = load_scene(directory / SCENE_FILE, changes, read_initial=latest is None)

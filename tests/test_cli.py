@@ -359,6 +359,8 @@ def test_stop_rules_end_a_run_and_resume_goes_on(scene_file, tmp_path, capsys):
     assert heaplets("resume", tmp_path / "run", "--set", "run.wall_time=1000", "-q") == 0
     assert "completed at tap k = 6 (5 taps" in capsys.readouterr().out
     assert load_scene(tmp_path / "run" / "scene.toml").wall_time == 1000
+    assert heaplets("resume", tmp_path / "run", "--set", "run.taps=7", "-q") == 0      # as --taps 7
+    assert "completed at tap k = 7 (1 taps" in capsys.readouterr().out
     flat = load_scene(scene_file, {"run.saturation": {"window": 1, "tolerance": 10.0}, "run.taps": 6})
     result = start_run(flat, tmp_path / "flat")
     assert (result.status, result.reason, result.k) == ("stopped", "saturation", 2)
@@ -366,7 +368,10 @@ def test_stop_rules_end_a_run_and_resume_goes_on(scene_file, tmp_path, capsys):
     assert "nothing to do" in capsys.readouterr().err
     before = (tmp_path / "flat" / "scene.toml").read_text()
     assert heaplets("resume", tmp_path / "flat", "--set", "model.tapping_intensity=3", "--taps", 5) == 1
-    assert "keeps the model it started with" in capsys.readouterr().err
+    assert ("--set model.tapping_intensity: a resumed run keeps the [model], [lattice] and [initial] tables it "
+            "started with" in capsys.readouterr().err)
+    assert heaplets("resume", tmp_path / "flat", "--set", "lattice.size=16") == 1
+    assert "--set lattice.size: a resumed run keeps" in capsys.readouterr().err
     assert (tmp_path / "flat" / "scene.toml").read_text() == before
     assert json.loads((tmp_path / "flat" / "run.json").read_text())["status"] == "stopped"
 
