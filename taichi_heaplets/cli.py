@@ -96,7 +96,7 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def error_code(e: BaseException) -> int | None:
-    """The exit code of an error the user can act on (2: a bad scene or sweep, 1: a run
+    """The exit code of an error the user can act on (2: a bad scene, sweep or option, 1: a run
     that cannot go on, a bad value, a file that cannot be read or written); None for a
     fault of the package (its traceback is shown). The error classes are looked up only
     in modules already imported, so that a command that needs no Taichi imports none
@@ -105,7 +105,8 @@ def error_code(e: BaseException) -> int | None:
         mod = sys.modules.get(f"taichi_heaplets.{module}")
         return tuple(getattr(mod, n) for n in names) if mod is not None else ()
 
-    if isinstance(e, classes("scene", "SceneError") + classes("sweep", "SweepError")):
+    if isinstance(e, classes("scene", "SceneError") + classes("sweep", "SweepError")
+                  + classes("commands", "UsageError")):
         return 2
     if isinstance(e, classes("runner", "RunError") + classes("runloop", "SimulationError")
                   + (ValueError, OSError)):

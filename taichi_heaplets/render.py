@@ -26,7 +26,7 @@ from typing import Iterable, Iterator
 import numpy as np
 
 from .params import check_int, check_range
-from .recorders.files import atomic_path
+from .recorders.files import atomic_path, file_in_the_way
 
 log = logging.getLogger("taichi_heaplets")
 
@@ -430,6 +430,9 @@ def check_suffix(path, kind: str, allowed) -> None:
 
 def check_movie_path(path) -> None:
     check_suffix(path, "movie", MOVIE_FORMATS)
+    blocked = file_in_the_way(Path(path).parent)
+    if blocked is not None:
+        raise ValueError(f"{path}: cannot write the movie there: {blocked} is a file, not a folder")
 
 
 def write_movie(path, frames: Iterable[np.ndarray], lut: np.ndarray, fps: float = 10,

@@ -53,7 +53,7 @@ from . import __version__
 from . import memory as _memory
 from .plots import RUN_FIGURE
 from .recorders import Progress, registry
-from .recorders.files import remove_stray_temporaries, write_text
+from .recorders.files import file_in_the_way, remove_stray_temporaries, write_text
 from .recorders.metrics import METRICS_FILE, Metrics, Table
 from .recorders.movie import MetricsFigure
 from .recorders.registry import BuildContext
@@ -445,6 +445,9 @@ def start_run(scene: Scene, directory, *, force: bool = False, progress: bool | 
     """Run a scene into a new run folder. ``force`` replaces an earlier run there;
     ``allow_large`` runs a scene that needs more memory than is available."""
     directory = Path(directory)
+    blocked = file_in_the_way(directory)
+    if blocked is not None:
+        raise RunError(f"{directory}: cannot make the run folder there: {blocked} is a file, not a folder")
     _occupied(directory, force)
     preflight(scene, allow_large=allow_large)
     directory.mkdir(parents=True, exist_ok=True)

@@ -222,9 +222,42 @@ def test_accuracy_command_refuses_bad_input_before_it_writes(scene_file, tmp_pat
     assert heaplets("accuracy", scene_file, "-o", out, "--set", "model.avalanche_rate=-1") == 2
     assert capsys.readouterr().err == (f"heaplets: error: {scene_file}: [model] avalanche_rate (eta) = -1 is out "
                                        "of range; allowed: (0, inf]\n")
-    assert heaplets("accuracy", "-o", out, "--size", "0") == 1
+    assert heaplets("accuracy", "-o", out, "--size", "0") == 2
     assert capsys.readouterr().err == "heaplets: error: --size = 0 is out of range; allowed: integers >= 1\n"
+    assert heaplets("accuracy", "-o", out, "--dt-safety", "0,5") == 2
+    assert capsys.readouterr().err == ("heaplets: error: --dt-safety: dt_safety = 0.0 is out of range; "
+                                       "allowed: (0, 3]\n")
+    assert heaplets("accuracy", "-o", out, "--repeats", "0") == 2
+    assert "--repeats = 0 is out of range" in capsys.readouterr().err
     assert not out.exists()
+
+
+def test_an_output_path_through_a_file_is_named(scene_file, tmp_path, capsys):
+    (tmp_path / "afile").write_text("")
+    assert heaplets("run", scene_file, "-o", tmp_path / "afile" / "sub") == 1
+    assert capsys.readouterr().err.endswith(f"{tmp_path / 'afile' / 'sub'}: cannot make the run folder there: "
+                                            f"{tmp_path / 'afile'} is a file, not a folder\n")
+    from taichi_heaplets import render
+    with pytest.raises(ValueError, match="x.gif: cannot write the movie there: .*afile is a file, not a folder"):
+        render.check_movie_path(tmp_path / "afile" / "x.gif")
+
+
+def test_a_run_of_no_taps_draws_no_figure_and_warns_of_nothing(tmp_path):
+    scene_file = write_scene(tmp_path, tiny_scene(size=8, taps=6, snapshots_every=1, extra="[record.stills]\nat = [1]\n"))
+    assert heaplets("run", scene_file, "-o", tmp_path / "none", "--taps", "0", "-q") == 0
+    assert not (tmp_path / "none" / "metrics.png").exists()
+    assert " WARNING " not in (tmp_path / "none" / "run.log").read_text()
+    assert heaplets("run", scene_file, "-o", tmp_path / "one", "--taps", "1", "-q") == 0
+    assert (tmp_path / "one" / "metrics.png").is_file()
+
+
+def test_bench_refuses_sizes_that_are_not_positive_integers(capsys):
+    for bad, why in (("abc", "'abc': give comma-separated integers"), ("64,0", "'64,0' is out of range; allowed: "
+                                                                                 "integers >= 1")):
+        with pytest.raises(SystemExit) as e:
+            heaplets("bench", "--sizes", bad)
+        assert e.value.code == 2
+        assert f"argument --sizes: {why}" in capsys.readouterr().err
 
 
 # ---------------------------------------------------------------- the run guard

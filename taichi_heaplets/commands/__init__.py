@@ -8,6 +8,23 @@ from ..params import ARCHS
 ARCH_CHOICES = ARCHS         # backend.init's archs (params.ARCHS)
 
 
+class UsageError(ValueError):
+    """A command line that a command refuses once parsed (an option's value out of its
+    range): exit status 2, as argparse's own refusals."""
+
+
+def positive_ints(text: str) -> list[int]:
+    """An option's comma-separated list of integers >= 1 (argparse names the option)."""
+    try:
+        values = [int(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: give comma-separated integers, e.g. 64,256") from None
+    bad = [v for v in values if v < 1]
+    if not values or bad:
+        raise argparse.ArgumentTypeError(f"{text!r} is out of range; allowed: integers >= 1, comma-separated")
+    return values
+
+
 def add_progress_flags(p: argparse.ArgumentParser) -> None:
     g = p.add_mutually_exclusive_group()
     g.add_argument("-q", "--quiet", action="store_true",

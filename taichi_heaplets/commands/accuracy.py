@@ -11,7 +11,7 @@ from ..accuracy import (CHECK_INTERVAL, COSTS, DEFAULT_MODEL, DEFAULT_SEED, DEFA
                         DEFAULT_TAPS, DT_SAFETY, PRECISIONS, SLOPE_TOLERANCE, default_problem, grid,
                         problem_from_scene, run_accuracy)
 from ..params import SCHEMES, SolverParams
-from . import ARCH_CHOICES
+from . import ARCH_CHOICES, UsageError
 
 log = logging.getLogger("taichi_heaplets")
 
@@ -116,20 +116,28 @@ def main(args) -> int:
         threads = args.threads if args.threads is not None else scene.threads
     else:
         if args.set:
-            raise ValueError("--set needs a SCENE to override")
+            raise UsageError("--set needs a SCENE to override")
         size = args.size if args.size is not None else DEFAULT_SHAPE[0]
         if size < 1:
-            raise ValueError(f"--size = {size} is out of range; allowed: integers >= 1")
+            raise UsageError(f"--size = {size} is out of range; allowed: integers >= 1")
         problem = default_problem((size, size), args.taps,
                                   seed=args.seed if args.seed is not None else DEFAULT_SEED, start_tap=args.from_tap)
         extra = []
         arch = args.arch or "cpu"
         threads = args.threads
+    for option, name, values in (("--dt-safety", "dt_safety", args.dt_safety),
+                                 ("--tolerance", "slope_tolerance", args.tolerance),
+                                 ("--check-interval", "check_interval", args.check_interval)):
+        for value in values:
+            try:
+                SolverParams(**{name: value})
+            except ValueError as e:
+                raise UsageError(f"{option}: {e}") from None
     settings = grid(args.dt_safety, args.tolerance, args.check_interval, args.precision, full=args.full,
                     extra=extra, schemes=args.scheme)
     out = args.output or Path("runs") / f"accuracy-{problem.name}"
     if args.repeats < 1:
-        raise ValueError(f"--repeats = {args.repeats} is out of range; allowed: integers >= 1")
+        raise UsageError(f"--repeats = {args.repeats} is out of range; allowed: integers >= 1")
     report = run_accuracy(problem, settings, repeats=args.repeats, arch=arch, threads=threads,
                           progress=lambda line: log.info("%s", line), time_resolution=args.time_resolution,
                           cost=args.cost)

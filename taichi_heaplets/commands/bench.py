@@ -5,18 +5,18 @@ import argparse
 
 from .. import bench
 from ..params import PRECISIONS
-from . import ARCH_CHOICES
+from . import ARCH_CHOICES, positive_ints
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
     p = subparsers.add_parser("bench", help="benchmark the kernels against NumPy, numba and the copy bandwidth",
                               description=bench.__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--sizes", type=lambda s: [int(x) for x in s.split(",")], default=list(bench.DEFAULT_SIZES),
+    p.add_argument("--sizes", type=positive_ints, default=list(bench.DEFAULT_SIZES),
                    help="lattice sizes N, comma-separated (default: %(default)s)")
-    p.add_argument("--arch", default="auto", choices=ARCH_CHOICES)
-    p.add_argument("--precision", default="f32", choices=PRECISIONS)
+    p.add_argument("--arch", default="auto", choices=ARCH_CHOICES, help="the backend (default auto)")
+    p.add_argument("--precision", default="f32", choices=PRECISIONS, help="the height field's type (default f32)")
     p.add_argument("--threads", type=int, default=None, help="CPU threads (default: all cores)")
-    p.add_argument("--tap-sizes", type=lambda s: [int(x) for x in s.split(",")], default=None,
+    p.add_argument("--tap-sizes", type=positive_ints, default=None,
                    help="sizes of the whole-tap benchmark (default: --sizes; a tap at 4096 takes about 10 s on 2 CPU cores)")
     p.add_argument("--check-interval", type=int, default=16,
                    help="iterations fused per launch where each sweep is a loop of its own "
@@ -27,7 +27,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    default=["explicit", "rkl2"],
                    help="relaxation schemes whose whole taps are timed side by side, the first the baseline "
                         "(default explicit,rkl2; one name leaves the comparison out)")
-    p.add_argument("--scheme-sizes", type=lambda s: [int(x) for x in s.split(",")], default=None,
+    p.add_argument("--scheme-sizes", type=positive_ints, default=None,
                    help="sizes of the scheme comparison (default: the tap sizes up to 1024; each size first "
                         "runs 15 taps to grow heaps, about 8 s at 1024 and 150 s at 4096 on 2 CPU cores)")
     p.add_argument("--no-numba", action="store_true", help="leave out the numba peer")

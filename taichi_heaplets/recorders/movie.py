@@ -211,6 +211,11 @@ class MetricsFigure(Recorder):
             self._metrics.finalize(sim)
         if not self.table.is_file():
             return
+        with open(self.table) as f:
+            rows = sum(1 for _ in f) - 1
+        if rows < 2:                # the initial state alone: no curve to draw
+            log.info("%s is drawn once the run has taps to show", self.path)
+            return
         try:
             from .. import plots
             plots.metrics_figure(self.table, self.path, title=self.title)
