@@ -40,7 +40,7 @@ def check_range(name: str, value: Any, lo: float | None = None, hi: float | None
           (hi is not None and (x > hi or (hi_open and x == hi)))
     if bad:
         left = "(" if lo_open else "["
-        right = ")" if hi_open else "]"
+        right = ")" if hi_open or hi is None else "]"      # inf itself is refused as not finite
         lo_s = "-inf" if lo is None else f"{lo:g}"
         hi_s = "inf" if hi is None else f"{hi:g}"
         raise ValueError(f"{name} = {value!r} is out of range; allowed: {left}{lo_s}, {hi_s}{right}")
@@ -55,7 +55,8 @@ def check_int(name: str, value: Any, lo: int | None = None, hi: int | None = Non
     if (lo is not None and x < lo) or (hi is not None and x > hi):
         lo_s = "-inf" if lo is None else str(lo)
         hi_s = "inf" if hi is None else str(hi)
-        raise ValueError(f"{name} = {value!r} is out of range; allowed: integers in [{lo_s}, {hi_s}]")
+        raise ValueError(f"{name} = {value!r} is out of range; allowed: integers in [{lo_s}, {hi_s}"
+                         f"{')' if hi is None else ']'}")
     return x
 
 

@@ -28,17 +28,17 @@ def scene_file(tmp_path):
 
 # ---------------------------------------------------------------- parameters
 @pytest.mark.parametrize("kwargs, message", [
-    ({"hop_scale": -0.1}, "hop_scale (xi) = -0.1 is out of range; allowed: [0, inf]"),
-    ({"screening": -1}, "screening (p) = -1 is out of range; allowed: [0, inf]"),
-    ({"avalanche_rate": 0}, "avalanche_rate (eta) = 0 is out of range; allowed: (0, inf]"),
-    ({"avalanche_rate": -1e-9}, "avalanche_rate (eta) = -1e-09 is out of range; allowed: (0, inf]"),
+    ({"hop_scale": -0.1}, "hop_scale (xi) = -0.1 is out of range; allowed: [0, inf)"),
+    ({"screening": -1}, "screening (p) = -1 is out of range; allowed: [0, inf)"),
+    ({"avalanche_rate": 0}, "avalanche_rate (eta) = 0 is out of range; allowed: (0, inf)"),
+    ({"avalanche_rate": -1e-9}, "avalanche_rate (eta) = -1e-09 is out of range; allowed: (0, inf)"),
     ({"angle_of_repose": 0.0}, "angle_of_repose (theta_c) = 0.0 is out of range; allowed: (0, 1.5708)"),
     ({"angle_of_repose": math.pi / 2},
      "angle_of_repose (theta_c) = 1.5707963267948966 is out of range; allowed: (0, 1.5708)"),
     ({"angle_of_repose": -0.3}, "angle_of_repose (theta_c) = -0.3 is out of range; allowed: (0, 1.5708)"),
     ({"angle_of_repose": float("nan")}, "angle_of_repose (theta_c) must be finite, got nan"),
     ({"hop_scale": float("inf")}, "hop_scale (xi) must be finite, got inf"),
-    ({"tapping_intensity": -1}, "tapping_intensity (A) = -1 is out of range; allowed: [0, inf]"),
+    ({"tapping_intensity": -1}, "tapping_intensity (A) = -1 is out of range; allowed: [0, inf)"),
 ])
 def test_model_parameters(kwargs, message):
     args = {"tapping_intensity": 1.0, **kwargs}
@@ -48,11 +48,11 @@ def test_model_parameters(kwargs, message):
 
 
 @pytest.mark.parametrize("kwargs, message", [
-    ({"slope_tolerance": 0}, "slope_tolerance = 0 is out of range; allowed: (0, inf]"),
-    ({"slope_tolerance": -1e-3}, "slope_tolerance = -0.001 is out of range; allowed: (0, inf]"),
+    ({"slope_tolerance": 0}, "slope_tolerance = 0 is out of range; allowed: (0, inf)"),
+    ({"slope_tolerance": -1e-3}, "slope_tolerance = -0.001 is out of range; allowed: (0, inf)"),
     ({"dt_safety": 0}, "dt_safety = 0 is out of range; allowed: (0, 3]"),
     ({"check_interval": 0}, "check_interval = 0 is out of range; allowed: integers in [1, 256]"),
-    ({"max_iterations": 0}, "max_iterations = 0 is out of range; allowed: integers in [1, inf]"),
+    ({"max_iterations": 0}, "max_iterations = 0 is out of range; allowed: integers in [1, inf)"),
 ])
 def test_solver_parameters(kwargs, message):
     with pytest.raises(ValueError) as e:
@@ -128,14 +128,14 @@ def test_accuracy_problem_checks_its_initial_state():
 
 # ---------------------------------------------------------------- scenes and the command
 @pytest.mark.parametrize("override, message", [
-    ("model.hop_scale=-1", "[model] hop_scale (xi) = -1 is out of range; allowed: [0, inf]"),
-    ("model.screening=-0.5", "[model] screening (p) = -0.5 is out of range; allowed: [0, inf]"),
-    ("model.avalanche_rate=0", "[model] avalanche_rate (eta) = 0 is out of range; allowed: (0, inf]"),
+    ("model.hop_scale=-1", "[model] hop_scale (xi) = -1 is out of range; allowed: [0, inf)"),
+    ("model.screening=-0.5", "[model] screening (p) = -0.5 is out of range; allowed: [0, inf)"),
+    ("model.avalanche_rate=0", "[model] avalanche_rate (eta) = 0 is out of range; allowed: (0, inf)"),
     ("model.angle_of_repose=0", "[model] angle_of_repose (theta_c) = 0 is out of range; allowed: (0, 1.5708)"),
     ("model.angle_of_repose=1.6", "[model] angle_of_repose (theta_c) = 1.6 is out of range; allowed: (0, 1.5708)"),
     ("model.hop_scale=nan", "[model] hop_scale (xi) must be finite, got nan"),
-    ("solver.slope_tolerance=0", "[solver] slope_tolerance = 0 is out of range; allowed: (0, inf]"),
-    ("solver.slope_tolerance=-1e-3", "[solver] slope_tolerance = -0.001 is out of range; allowed: (0, inf]"),
+    ("solver.slope_tolerance=0", "[solver] slope_tolerance = 0 is out of range; allowed: (0, inf)"),
+    ("solver.slope_tolerance=-1e-3", "[solver] slope_tolerance = -0.001 is out of range; allowed: (0, inf)"),
     ("lattice.size=0", "[lattice] size = 0 is out of range; allowed: integers in [1, 32768]"),
     ("lattice.size=-4", "[lattice] size = -4 is out of range; allowed: integers in [1, 32768]"),
     ("lattice.size=[8,0]", "[lattice] size[1] = 0 is out of range; allowed: integers in [1, 32768]"),
@@ -221,7 +221,7 @@ def test_accuracy_command_refuses_bad_input_before_it_writes(scene_file, tmp_pat
     out = tmp_path / "never"
     assert heaplets("accuracy", scene_file, "-o", out, "--set", "model.avalanche_rate=-1") == 2
     assert capsys.readouterr().err == (f"heaplets: error: {scene_file}: [model] avalanche_rate (eta) = -1 is out "
-                                       "of range; allowed: (0, inf]\n")
+                                       "of range; allowed: (0, inf)\n")
     assert heaplets("accuracy", "-o", out, "--size", "0") == 2
     assert capsys.readouterr().err == "heaplets: error: --size = 0 is out of range; allowed: integers >= 1\n"
     assert heaplets("accuracy", "-o", out, "--dt-safety", "0,5") == 2

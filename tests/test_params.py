@@ -20,10 +20,10 @@ def test_frozen():
 
 @pytest.mark.parametrize("kwargs, message", [
     (dict(tapping_intensity=float("nan")), "tapping_intensity (A) must be finite, got nan"),
-    (dict(tapping_intensity=-1.0), "tapping_intensity (A) = -1.0 is out of range; allowed: [0, inf]"),
-    (dict(tapping_intensity=1, hop_scale=-0.1), "hop_scale (xi) = -0.1 is out of range; allowed: [0, inf]"),
-    (dict(tapping_intensity=1, screening=-5), "screening (p) = -5 is out of range; allowed: [0, inf]"),
-    (dict(tapping_intensity=1, avalanche_rate=0), "avalanche_rate (eta) = 0 is out of range; allowed: (0, inf]"),
+    (dict(tapping_intensity=-1.0), "tapping_intensity (A) = -1.0 is out of range; allowed: [0, inf)"),
+    (dict(tapping_intensity=1, hop_scale=-0.1), "hop_scale (xi) = -0.1 is out of range; allowed: [0, inf)"),
+    (dict(tapping_intensity=1, screening=-5), "screening (p) = -5 is out of range; allowed: [0, inf)"),
+    (dict(tapping_intensity=1, avalanche_rate=0), "avalanche_rate (eta) = 0 is out of range; allowed: (0, inf)"),
     (dict(tapping_intensity=1, angle_of_repose=0.0), "angle_of_repose (theta_c) = 0.0 is out of range; allowed: (0, 1.5708)"),
     (dict(tapping_intensity=1, angle_of_repose=2.0), "angle_of_repose (theta_c) = 2.0 is out of range; allowed: (0, 1.5708)"),
     (dict(tapping_intensity=1, peak_rule="highest"), "peak_rule = 'highest' is not allowed; choose one of 'nearest', 'window', 'ascent', 'none'"),
@@ -40,11 +40,11 @@ def test_model_errors_name_parameter_value_and_range(kwargs, message):
 @pytest.mark.parametrize("kwargs, message", [
     (dict(dt_safety=0), "dt_safety = 0 is out of range; allowed: (0, 3]"),
     (dict(dt_safety=3.5), "dt_safety = 3.5 is out of range; allowed: (0, 3]"),
-    (dict(slope_tolerance=0), "slope_tolerance = 0 is out of range; allowed: (0, inf]"),
-    (dict(slope_tolerance=-1e-3), "slope_tolerance = -0.001 is out of range; allowed: (0, inf]"),
+    (dict(slope_tolerance=0), "slope_tolerance = 0 is out of range; allowed: (0, inf)"),
+    (dict(slope_tolerance=-1e-3), "slope_tolerance = -0.001 is out of range; allowed: (0, inf)"),
     (dict(check_interval=0), "check_interval = 0 is out of range; allowed: integers in [1, 256]"),
     (dict(check_interval=2.5), "check_interval must be an integer, got 2.5"),
-    (dict(max_iterations=0), "max_iterations = 0 is out of range; allowed: integers in [1, inf]"),
+    (dict(max_iterations=0), "max_iterations = 0 is out of range; allowed: integers in [1, inf)"),
 ])
 def test_solver_errors(kwargs, message):
     with pytest.raises(ValueError) as e:

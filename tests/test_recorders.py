@@ -58,7 +58,7 @@ def test_schedule_due_agrees_with_taps(every_, at_, start, factor, first):
     ({"every": 1.5}, "every must be an integer"),
     ({"at": [3, -1]}, "at[1] = -1 is out of range"),
     ({"at": 5}, "give a list of taps"),
-    ({"geometric": {"start": 1, "factor": 1}}, "geometric.factor = 1 is out of range; allowed: (1, inf]"),
+    ({"geometric": {"start": 1, "factor": 1}}, "geometric.factor = 1 is out of range; allowed: (1, inf)"),
     ({"geometric": {"start": 1}}, "geometric needs factor"),
     ({"geometric": {"factor": 2, "base": 3}}, "unknown key 'base'"),
     ({"geometric": 2}, "give a table"),

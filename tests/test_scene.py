@@ -124,7 +124,7 @@ def test_bad_keys_and_values_are_named(extra, expected):
 
 
 @pytest.mark.parametrize("table, key, value, expected", [
-    ("model", "tapping_intensity", "-1.0", "tapping_intensity (A) = -1.0 is out of range; allowed: [0, inf]"),
+    ("model", "tapping_intensity", "-1.0", "tapping_intensity (A) = -1.0 is out of range; allowed: [0, inf)"),
     ("model", "peak_rule", "'highest'", "peak_rule = 'highest' is not allowed"),
     ("solver", "dt_safety", "5", "dt_safety = 5 is out of range; allowed: (0, 3]"),
     ("lattice", "size", "0", "size = 0 is out of range"),

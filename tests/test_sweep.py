@@ -349,7 +349,7 @@ def test_a_bad_value_at_any_point_stops_the_sweep_before_any_run(tmp_path, capsy
         sw.run_sweep(sweep, out, serial=True, progress=False, task_function=lambda t: ran.append(t) or [])
     assert str(e.value) == (f"{path}: 2 of 4 runs (1 of 2 parameter points) cannot run, so nothing was run: "
                             "A = -3, N = 16, M = 16: [model] tapping_intensity (A) = -3 is out of range; "
-                            "allowed: [0, inf]")
+                            "allowed: [0, inf)")
     assert ran == [] and not out.exists()
     assert cli.main(["sweep", str(path), "-o", str(out), "--serial", "-q"]) == 2
     err = capsys.readouterr().err
