@@ -382,7 +382,7 @@ def parse_scene(raw: dict[str, Any], source: str = "<scene>", base: Path | None 
 def load_scene(path, overrides: dict[str, Any] | None = None, *, warn: bool = True,
                read_initial: bool = True) -> Scene:
     """Read and check a scene file. ``overrides`` replaces dotted keys first
-    (``{"run.taps": 5, "lattice.size": 32}``). With ``warn``, a recorder scheduled
+    (``{"run.taps": 5, "lattice.size": 32}``, or ``["run.taps=5", "lattice.size=32"]``). With ``warn``, a recorder scheduled
     after the run's last tap is logged as a warning (``Scene.unreached``);
     ``read_initial`` as for ``parse_scene``."""
     path = Path(path)
@@ -401,11 +401,16 @@ def load_scene(path, overrides: dict[str, Any] | None = None, *, warn: bool = Tr
 
 def loads_scene(text: str, source: str = "<scene>", overrides: dict[str, Any] | None = None,
                 base: Path | None = None, *, read_initial: bool = True) -> Scene:
-    """Check a scene given as TOML text."""
+    """Check a scene given as TOML text. ``overrides``: a dict of dotted keys, or "KEY=VALUE"
+    strings as ``--set`` takes them (``["run.taps=5", "lattice.size=32"]``)."""
     try:
         raw = tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
         raise SceneError(f"{source}: not valid TOML: {e}") from None
+    if overrides is not None and not isinstance(overrides, dict):
+        if isinstance(overrides, str):
+            overrides = [overrides]
+        overrides = dict(parse_override(o) for o in overrides)
     return parse_scene(apply_overrides(raw, overrides or {}, source), source, base, read_initial=read_initial)
 
 

@@ -339,3 +339,14 @@ def test_the_kind_names_come_from_the_registries():
     assert scene_module.RECORDER_KINDS[:4] == ("metrics", "snapshots", "movie", "stills")
     assert "structure_factor" in scene_module.RECORDER_KINDS
     assert scene_module.INITIAL_KINDS == tuple(INITIAL_STATES) and scene_module.INITIAL_KINDS[0] == "random"
+
+
+def test_overrides_may_be_given_as_set_strings(tmp_path):
+    path = tmp_path / "s.toml"
+    path.write_text("[lattice]\nsize = 8\n[model]\ntapping_intensity = 1.0\n[run]\ntaps = 2\n")
+    by_strings = sc.load_scene(path, ["lattice.size=32", "run.taps=5"])
+    assert by_strings == sc.load_scene(path, {"lattice.size": 32, "run.taps": 5})
+    assert (by_strings.shape, by_strings.taps) == ((32, 32), 5)
+    assert sc.load_scene(path, "run.taps=3").taps == 3
+    with pytest.raises(sc.SceneError, match="give KEY=VALUE"):
+        sc.load_scene(path, ["run.taps"])
