@@ -12,6 +12,7 @@ same run as a scene file is ``heaplets run assets/scenes/demo.toml``.
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from pathlib import Path
 
@@ -67,6 +68,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--headless", action="store_true", help="no window: write the movie to --output")
     p.add_argument("-o", "--output", type=Path, default=Path("coarsening.mp4"), help="the movie (.mp4 or .gif)")
     args = p.parse_args(argv)
+    if not args.headless and sys.platform.startswith("linux") and not (os.environ.get("DISPLAY")
+                                                                       or os.environ.get("WAYLAND_DISPLAY")):
+        p.error("no display to open a window on (DISPLAY is not set): add --headless to write the movie "
+                f"to {args.output} instead")
 
     th.init(arch=args.arch)
     demo = CoarseningDemo(args.size, args.intensity, args.seed)

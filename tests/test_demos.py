@@ -52,6 +52,15 @@ def test_the_figure_demos_exist():
     assert set(FIGURE_DEMOS) <= {p.stem for p in DEMOS.glob("*.py")}
 
 
+def test_coarsening_without_a_display_says_to_add_headless(monkeypatch, capsys):
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    monkeypatch.setattr(sys, "platform", "linux")
+    with pytest.raises(SystemExit) as e:
+        load("coarsening").main(["--size", "16", "--taps", "1"])
+    assert e.value.code == 2 and "add --headless" in capsys.readouterr().err
+
+
 def test_coarsening_runs_headless(tmp_path, capsys):
     movie = tmp_path / "demo.gif"
     assert load("coarsening").main(["--arch", "cpu", "--headless", "--size", "16", "--taps", "3",
