@@ -488,7 +488,9 @@ def resume_run(directory, *, taps: int | None = None, overrides: dict[str, Any] 
         taps = changes.get("run.taps")          # --set run.taps=N is --taps N
         latest = find_checkpoint(directory)
         try:        # from a checkpoint, the initial state's file is no longer needed
-            scene = load_scene(directory / SCENE_FILE, changes, read_initial=latest is None)
+            # the start warned of recorders scheduled after the last tap; again only if the taps change
+            scene = load_scene(directory / SCENE_FILE, changes, read_initial=latest is None,
+                               warn="run.taps" in changes)
         except SceneError as e:
             raise RunError(str(e)) from None
         k = latest.k if latest else 0

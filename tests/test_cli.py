@@ -352,6 +352,17 @@ def test_sigterm_to_the_command_then_resume(tmp_path):
     assert_same_run(tmp_path / "whole", cut)
 
 
+def test_a_resume_warns_of_unreached_recorders_only_when_it_changes_the_taps(tmp_path, capsys):
+    scene = write_scene(tmp_path, tiny_scene(8, 3, 1, extra="[record.stills]\nat = [2, 50]\n"))
+    assert heaplets("run", scene, "-o", tmp_path / "run", "--set", "run.wall_time=1e-6", "-q") == 0
+    assert "at = [50] lies beyond the run's last tap (run.taps = 3)" in capsys.readouterr().err
+    assert heaplets("resume", tmp_path / "run", "--set", "run.wall_time=1000", "-q") == 0
+    out = capsys.readouterr()
+    assert "completed at tap k = 3" in out.out and "lies beyond" not in out.err
+    assert heaplets("resume", tmp_path / "run", "--taps", "4", "-q") == 0
+    assert "at = [50] lies beyond the run's last tap (run.taps = 4)" in capsys.readouterr().err
+
+
 def test_stop_rules_end_a_run_and_resume_goes_on(scene_file, tmp_path, capsys):
     scene = load_scene(scene_file, {"run.wall_time": 1e-6, "run.taps": 6})
     result = start_run(scene, tmp_path / "run")
