@@ -94,9 +94,10 @@ class RunResult:
 
     @property
     def exit_code(self) -> int:
-        """0, or 128 + the signal number for an interrupted run (the shell's convention); a
-        signal during the last tap leaves the run completed, and 0."""
-        return 128 + self.signum if self.signum and self.status == "interrupted" else 0
+        """0, or 128 + the signal number where a signal came (the shell's convention, so that
+        a loop of runs in a shell stops), also during the last tap, after which the run is
+        completed all the same."""
+        return 128 + self.signum if self.signum else 0
 
 
 # ---------------------------------------------------------------- the run folder
@@ -462,7 +463,7 @@ def start_run(scene: Scene, directory, *, force: bool = False, progress: bool | 
         return segment.execute(None)
 
 
-#: the tables of a run's scene that a resume cannot change (its checkpoint holds their state)
+#: the tables of a run's scene that a resume from a checkpoint cannot change (it holds their state)
 KEPT_ON_RESUME = ("model", "lattice", "initial")
 
 
@@ -478,11 +479,6 @@ def resume_run(directory, *, taps: int | None = None, overrides: dict[str, Any] 
     with folder_lock(directory):
         status = read_status(directory)
         changes = dict(overrides or {})
-        fixed = [key for key in changes if key.split(".")[0] in KEPT_ON_RESUME]
-        if fixed:
-            raise RunError(f"--set {fixed[0]}: a resumed run keeps the [model], [lattice] and [initial] tables "
-                           "it started with (the checkpoint holds their state); start a new run (heaplets run) "
-                           "to change them")
         if taps is not None:
             changes["run.taps"] = taps
         taps = changes.get("run.taps")          # --set run.taps=N is --taps N
@@ -491,6 +487,13 @@ def resume_run(directory, *, taps: int | None = None, overrides: dict[str, Any] 
             # the start warned of recorders scheduled after the last tap; again only if the taps change
             scene = load_scene(directory / SCENE_FILE, changes, read_initial=latest is None,
                                warn="run.taps" in changes)
+            fixed = [key for key in changes if key.split(".")[0] in KEPT_ON_RESUME]
+            if fixed and latest is not None:
+                kept = load_scene(directory / SCENE_FILE, warn=False, read_initial=False)
+                if (scene.models, scene.shape, scene.initial) != (kept.models, kept.shape, kept.initial):
+                    raise RunError(f"--set {', '.join(fixed)}: a resumed run keeps the [model], [lattice] and "
+                                   "[initial] tables it started with (its checkpoint holds their state); start "
+                                   "a new run (heaplets run) to change them")
         except SceneError as e:
             raise RunError(str(e)) from None
         k = latest.k if latest else 0

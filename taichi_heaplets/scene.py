@@ -41,7 +41,7 @@ import re
 import sys
 from dataclasses import dataclass, fields
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Mapping
 
 import numpy as np
 
@@ -407,7 +407,7 @@ def loads_scene(text: str, source: str = "<scene>", overrides: dict[str, Any] | 
         raw = tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
         raise SceneError(f"{source}: not valid TOML: {e}") from None
-    if overrides is not None and not isinstance(overrides, dict):
+    if overrides is not None and not isinstance(overrides, Mapping):
         if isinstance(overrides, str):
             overrides = [overrides]
         overrides = dict(parse_override(o) for o in overrides)

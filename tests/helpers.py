@@ -55,7 +55,11 @@ def python_child(code: str, *, env=None, timeout: float = 300, returncode: int =
     cmd = [sys.executable, "-X", "faulthandler", "-c", code]
     out = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=timeout)
     if out.returncode < 0 and returncode >= 0:
-        warnings.warn(f"a Python child died of {signal.Signals(-out.returncode).name}; run once more. "
+        try:
+            name = signal.Signals(-out.returncode).name
+        except ValueError:
+            name = f"signal {-out.returncode}"
+        warnings.warn(f"a Python child died of {name}; run once more. "
                       f"Its stderr: {out.stderr[-3000:]}")
         out = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=timeout)
     assert out.returncode == returncode, (f"the child exited with {out.returncode}, not {returncode}\n"

@@ -249,6 +249,12 @@ def test_a_run_of_no_taps_draws_no_figure_and_warns_of_nothing(tmp_path):
     assert " WARNING " not in (tmp_path / "none" / "run.log").read_text()
     assert heaplets("run", scene_file, "-o", tmp_path / "one", "--taps", "1", "-q") == 0
     assert (tmp_path / "one" / "metrics.png").is_file()
+    assert heaplets("run", scene_file, "-o", tmp_path / "batch", "--taps", "0", "--set", "lattice.replicas=2",
+                    "-q") == 0                                              # a row per replica, still no taps
+    assert " WARNING " not in (tmp_path / "batch" / "run.log").read_text()
+    assert heaplets("run", scene_file, "-o", tmp_path / "late", "--set", "record.metrics={at = [3]}",
+                    "--taps", "3", "-q") == 0                               # one row, after taps
+    assert (tmp_path / "late" / "metrics.png").is_file()
 
 
 def test_bench_refuses_sizes_that_are_not_positive_integers(capsys):

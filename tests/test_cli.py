@@ -297,9 +297,10 @@ def test_ctrl_c_writes_a_checkpoint_and_resume_gives_the_same_result(scene_file,
 
 
 @pytest.mark.ffmpeg
-def test_a_signal_during_the_last_tap_leaves_a_completed_run_and_exit_status_0(scene_file, tmp_path):
+def test_a_signal_during_the_last_tap_leaves_a_completed_run_that_still_exits_128_plus_signal(scene_file, tmp_path):
     done = start_run(load_scene(scene_file), tmp_path / "late", extra_recorders=[SignalAt(8, signal.SIGTERM)])
-    assert (done.status, done.k, done.signum, done.exit_code) == ("completed", 8, signal.SIGTERM, 0)
+    assert (done.status, done.k, done.signum, done.exit_code) == ("completed", 8, signal.SIGTERM,
+                                                                  128 + signal.SIGTERM)
     assert json.loads((tmp_path / "late" / "run.json").read_text())["status"] == "completed"
 
 
@@ -381,10 +382,12 @@ def test_stop_rules_end_a_run_and_resume_goes_on(scene_file, tmp_path, capsys):
     assert heaplets("resume", tmp_path / "flat", "--set", "model.tapping_intensity=3", "--taps", 5) == 1
     assert ("--set model.tapping_intensity: a resumed run keeps the [model], [lattice] and [initial] tables it "
             "started with" in capsys.readouterr().err)
-    assert heaplets("resume", tmp_path / "flat", "--set", "lattice.size=16") == 1
+    assert heaplets("resume", tmp_path / "flat", "--set", "lattice.size=24", "--taps", 5) == 1
     assert "--set lattice.size: a resumed run keeps" in capsys.readouterr().err
     assert (tmp_path / "flat" / "scene.toml").read_text() == before
     assert json.loads((tmp_path / "flat" / "run.json").read_text())["status"] == "stopped"
+    size = load_scene(tmp_path / "flat" / "scene.toml").shape[0]          # the same value again is no change
+    assert heaplets("resume", tmp_path / "flat", "--set", f"lattice.size={size}", "--taps", 3, "-q") == 0
 
 
 # ---------------------------------------------------------------- packaging

@@ -179,6 +179,13 @@ class Stills(Recorder):
         return [str(self.directory)]
 
 
+def _has_taps(table: Path) -> bool:
+    """Whether a metrics table has a row after the initial state (k > 0)."""
+    import csv
+    with open(table, newline="") as f:
+        return any(row.get("k") not in (None, "", "0") for row in csv.DictReader(f))
+
+
 class MetricsFigure(Recorder):
     """``metrics.png`` at the end of each run: V(k) and l(k) on log-log axes (with the
     power-law fit of V, ``analysis``) and the relaxation's iterations per tap, drawn from
@@ -211,9 +218,7 @@ class MetricsFigure(Recorder):
             self._metrics.finalize(sim)
         if not self.table.is_file():
             return
-        with open(self.table) as f:
-            rows = sum(1 for _ in f) - 1
-        if rows < 2:                # the initial state alone: no curve to draw
+        if not _has_taps(self.table):      # the initial state alone: nothing on a log k axis
             log.info("%s is drawn once the run has taps to show", self.path)
             return
         try:
