@@ -116,5 +116,5 @@ def test_a_new_state_is_one_entry(monkeypatch):
     sim = th.Simulation((8, 8), MODEL, initial={"kind": "flat", "height": 2.5})
     np.testing.assert_array_equal(sim.heights(), np.full((8, 8), 2.5, np.float32))
     assert scene('[initial]\nkind = "flat"\n').initial == {"kind": "flat", "height": 1.0, "relax": True}
-    with pytest.raises(sc.SceneError, match=r"\[initial\] height = -1 is out of range; allowed: \[0, inf\]"):
+    with pytest.raises(sc.SceneError, match=r"\[initial\] height = -1 is out of range; allowed: \[0, inf\)"):
         scene('[initial]\nkind = "flat"\nheight = -1\n')
