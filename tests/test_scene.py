@@ -348,5 +348,7 @@ def test_overrides_may_be_given_as_set_strings(tmp_path):
     assert by_strings == sc.load_scene(path, {"lattice.size": 32, "run.taps": 5})
     assert (by_strings.shape, by_strings.taps) == ((32, 32), 5)
     assert sc.load_scene(path, "run.taps=3").taps == 3
+    from types import MappingProxyType
+    assert sc.load_scene(path, MappingProxyType({"run.taps": 4})).taps == 4      # any Mapping, as a dict
     with pytest.raises(sc.SceneError, match="give KEY=VALUE"):
         sc.load_scene(path, ["run.taps"])
