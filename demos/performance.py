@@ -24,7 +24,6 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import common  # noqa: E402
 
 
-
 def time_per_tap(th, sizes, taps: int, budget: float) -> list[dict]:
     from taichi_heaplets.runloop import WallTime
     out = []

@@ -41,7 +41,7 @@ import re
 import sys
 from dataclasses import dataclass, fields
 from pathlib import Path
-from typing import Any, Callable, Mapping
+from typing import Any, Callable, Iterable, Mapping
 
 import numpy as np
 
@@ -379,12 +379,15 @@ def parse_scene(raw: dict[str, Any], source: str = "<scene>", base: Path | None 
                  initial=initial, recorders=recorders, source=source, checkpoint_every=checkpoint_every)
 
 
-def load_scene(path, overrides: dict[str, Any] | None = None, *, warn: bool = True,
+Overrides = Mapping[str, Any] | Iterable[str] | str
+
+
+def load_scene(path, overrides: Overrides | None = None, *, warn: bool = True,
                read_initial: bool = True) -> Scene:
     """Read and check a scene file. ``overrides`` replaces dotted keys first
-    (``{"run.taps": 5, "lattice.size": 32}``, or ``["run.taps=5", "lattice.size=32"]``). With ``warn``, a recorder scheduled
-    after the run's last tap is logged as a warning (``Scene.unreached``);
-    ``read_initial`` as for ``parse_scene``."""
+    (``{"run.taps": 5, "lattice.size": 32}``, or ``["run.taps=5", "lattice.size=32"]``:
+    ``parse_overrides``). With ``warn``, a recorder scheduled after the run's last tap is
+    logged as a warning (``Scene.unreached``); ``read_initial`` as for ``parse_scene``."""
     path = Path(path)
     try:
         text = path.read_text(encoding="utf-8")
@@ -399,23 +402,25 @@ def load_scene(path, overrides: dict[str, Any] | None = None, *, warn: bool = Tr
     return scene
 
 
-def loads_scene(text: str, source: str = "<scene>", overrides: dict[str, Any] | None = None,
+def loads_scene(text: str, source: str = "<scene>", overrides: Overrides | None = None,
                 base: Path | None = None, *, read_initial: bool = True) -> Scene:
-    """Check a scene given as TOML text. ``overrides``: a dict of dotted keys, or "KEY=VALUE"
-    strings as ``--set`` takes them (``["run.taps=5", "lattice.size=32"]``)."""
+    """Check a scene given as TOML text; ``overrides`` as for ``load_scene``."""
     try:
         raw = tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
         raise SceneError(f"{source}: not valid TOML: {e}") from None
     if overrides is not None and not isinstance(overrides, Mapping):
-        if isinstance(overrides, str):
-            overrides = [overrides]
-        overrides = dict(parse_override(o) for o in overrides)
+        overrides = parse_overrides([overrides] if isinstance(overrides, str) else overrides)
     return parse_scene(apply_overrides(raw, overrides or {}, source), source, base, read_initial=read_initial)
 
 
 # ---------------------------------------------------------------- overrides
 _BARE_WORD = re.compile(r"[A-Za-z_][A-Za-z0-9_.+/-]*")
+
+
+def parse_overrides(texts: Iterable[str]) -> dict[str, Any]:
+    """``--set`` strings -> a dict of dotted keys (``parse_override``; a later key wins)."""
+    return dict(parse_override(t) for t in texts)
 
 
 def parse_override(text: str) -> tuple[str, Any]:

@@ -31,8 +31,8 @@ def add_parser(sub) -> argparse.ArgumentParser:
 
 def main(args) -> int:
     from ..runner import resume_run
-    from ..scene import parse_override
-    overrides = dict(parse_override(s) for s in args.set)
+    from ..scene import parse_overrides
+    overrides = parse_overrides(args.set)
     if args.arch is not None:
         overrides["backend.arch"] = args.arch
     if args.threads is not None:

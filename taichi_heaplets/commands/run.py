@@ -42,8 +42,8 @@ def add_allow_large_flag(p: argparse.ArgumentParser) -> None:
 
 
 def overrides_of(args) -> dict:
-    from ..scene import parse_override
-    out = dict(parse_override(s) for s in args.set)
+    from ..scene import parse_overrides
+    out = parse_overrides(args.set)
     for key, value in (("backend.arch", getattr(args, "arch", None)), ("run.taps", getattr(args, "taps", None)),
                        ("run.seed", getattr(args, "seed", None)),
                        ("backend.precision", getattr(args, "precision", None)),

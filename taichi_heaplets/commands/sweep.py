@@ -56,8 +56,8 @@ def main(args) -> int:
 
 
 def _main(args) -> int:
-    from ..scene import parse_override
-    overrides = dict(parse_override(s) for s in args.set)
+    from ..scene import parse_overrides
+    overrides = parse_overrides(args.set)
     if args.arch:
         overrides["backend.arch"] = args.arch
     if args.precision:

@@ -115,15 +115,16 @@ def each_site(R, N, M, layout: ti.template(), spread, site: ti.template(), args:
     loop over rows finds (r, i) once per row, where ``ti.ndrange`` over sites divides
     for every site (1.5-2x the time of the n_T search's loops on a CPU)."""
     if ti.static(layout != SITES):
-        ti.loop_config(parallelize=ti.static(loop_chunks(layout)))
-        for t in range(R * N * spread):
-            r, i = spread_row(t, spread, N)
-            if r >= 0:
-                for j in range(M):
-                    site(r, i, j, *args)
+        each_row(R, N, layout, spread, _sites_of_row, (M, site, args))
     else:
         for r, i, j in ti.ndrange(R, N, M):
             site(r, i, j, *args)
+
+
+@ti.func
+def _sites_of_row(r, i, M, site: ti.template(), args: ti.template()):
+    for j in range(M):
+        site(r, i, j, *args)
 
 
 @ti.func
