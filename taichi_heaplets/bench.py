@@ -14,6 +14,9 @@ scatter     grains per second of one tap's hops (peer: the NumPy reference).
 peaks       sites per second of the n_T search (peer: the NumPy reference, small N).
 tap         whole taps (scatter + relaxation) per second (peer: the NumPy reference,
             run for the same number of relaxation iterations).
+schemes     whole taps under each relaxation scheme (``--schemes``), side by side from
+            one coarsening layer (``--scheme-state A,TAPS``; default A = 12 after 15
+            taps), with the stencil passes per tap and each scheme's speed-up on the first.
 launches    at N = 80 (one lattice): an iteration with as many iterations per launch as
             a run uses (``check_interval``, or up to 256 where a replica's iterations run
             on one thread), against two per launch, and the share of time spent in
@@ -40,6 +43,8 @@ from typing import Any, Callable
 import numpy as np
 
 DEFAULT_SIZES = (64, 128, 256, 512, 1024, 2048, 4096)
+#: the layer of the scheme comparison: taps at this intensity from the paper's initial state
+SCHEME_A, SCHEME_AFTER = 12.0, 15
 
 
 # ---------------------------------------------------------------- timing helpers
@@ -247,12 +252,12 @@ def bench_tap(th, N: int, reference: bool, ref_max_sites: int) -> dict[str, Any]
     return out
 
 
-def bench_schemes(th, N: int, schemes=("explicit", "rkl2"), taps: int = 3, rounds: int = 2, A: float = 12.0,
-                  after: int = 15) -> dict[str, Any]:
+def bench_schemes(th, N: int, schemes=("explicit", "rkl2"), taps: int = 3, rounds: int = 2, A: float = SCHEME_A,
+                  after: int = SCHEME_AFTER) -> dict[str, Any]:
     """Whole taps (tap + relaxation) under each relaxation scheme (SolverParams.scheme),
-    side by side, from one coarsening layer (A = 12 after 15 taps: heaps, whose relaxations
-    are the long ones a run spends its time on): the same taps, rounds interleaved, the
-    best round counts; stencil passes per tap beside the wall time."""
+    side by side, from one coarsening layer (by default A = 12 after 15 taps: heaps, whose
+    relaxations are the long ones a run spends its time on): the same taps, rounds
+    interleaved, the best round counts; stencil passes per tap beside the wall time."""
     import taichi as ti
     sim = th.Simulation((N, N), th.ModelParams(tapping_intensity=A), seed=1)
     for _ in range(after):
@@ -352,6 +357,7 @@ def _layout_name(th, replicas: int, N: int = 80) -> str:
 def run_bench(sizes=DEFAULT_SIZES, *, arch: str = "auto", precision: str = "f32", threads: int | None = None,
               check_interval: int = 16, reference_max: int = 512, numba: bool = True, batch: bool = True,
               tap_sizes=None, schemes=("explicit", "rkl2"), scheme_sizes=None,
+              scheme_state: tuple[float, int] = (SCHEME_A, SCHEME_AFTER),
               out: str | Path | None = "bench.json", echo: Callable[[str], None] = print) -> dict[str, Any]:
     """Every benchmark of the module docstring on ``arch``; ``echo`` gets the tables line by
     line. Returns the results, which also go to the JSON file ``out`` as they come in."""
@@ -407,11 +413,12 @@ def run_bench(sizes=DEFAULT_SIZES, *, arch: str = "auto", precision: str = "f32"
              f"{r.get('numpy_tap_seconds', math.nan):>11.2f} {_x(r.get('tap_ratio_vs_numpy'))}")
     if len(schemes) > 1:
         results["schemes"] = []
-        echo("\nwhole taps by relaxation scheme (A = 12, after 15 taps; best of 2 rounds of 3 taps)")
+        A, after = scheme_state
+        echo(f"\nwhole taps by relaxation scheme (A = {A:g}, after {after} taps; best of 2 rounds of 3 taps)")
         echo(f"{'N':>6} " + " ".join(f"{s + ' s/tap':>14} {'passes':>7}" for s in schemes) + " "
              + " ".join(f"{s + '/' + schemes[0]:>16}" for s in schemes[1:]))
         for N in (scheme_sizes or [n for n in (sizes if tap_sizes is None else tap_sizes) if n <= 1024]):
-            r = bench_schemes(th, N, schemes)
+            r = bench_schemes(th, N, schemes, A=A, after=after)
             results["schemes"].append(r)
             save()
             speed = r["speedup_vs_" + schemes[0]]

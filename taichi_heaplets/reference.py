@@ -299,12 +299,12 @@ def relax_rkl2(n: np.ndarray, model, solver, stats: dict | None = None) -> tuple
     passes = fallback = 0
     time = 0.0
     while passes < solver.max_iterations:
-        k = rkl.stage_row(lag2, bounds) if fallback == 0 and passes >= rkl.EXPLICIT_PASSES else -1
+        k = rkl.stage_row(lag2, bounds, passes) if fallback == 0 else -1
         fallback = max(0, fallback - 1)
         if k < 0:
             stages, c = 1, step_factor(lag2, beta, explicit_safety, n.dtype)
         else:
-            stages = rkl.STAGE_TABLE[k][1]
+            stages = rkl.ROW_STAGES[k]
             tau = step_factor(lag2, beta, sts_safety, n.dtype) * table[k, 0, 0]
             c = table[k, 1, 0] * tau
         d1, s2 = _pass(n, beta, sc2, c)

@@ -257,13 +257,22 @@ def test_a_run_of_no_taps_draws_no_figure_and_warns_of_nothing(tmp_path):
     assert (tmp_path / "late" / "metrics.png").is_file()
 
 
-def test_bench_refuses_sizes_that_are_not_positive_integers(capsys):
+def test_bench_refuses_sizes_and_states_out_of_range(capsys):
     for bad, why in (("abc", "'abc': give comma-separated integers"), ("64,0", "'64,0' is out of range; allowed: "
                                                                                  "integers >= 1")):
         with pytest.raises(SystemExit) as e:
             heaplets("bench", "--sizes", bad)
         assert e.value.code == 2
         assert f"argument --sizes: {why}" in capsys.readouterr().err
+    for bad, why in (("12", "'12': give the intensity and the taps, e.g. 14.4,25"),
+                     ("12,15,3", "'12,15,3': give the intensity and the taps"),
+                     ("12,x", "'12,x': give the intensity and the taps"),
+                     ("0,15", "'0,15' is out of range; allowed: A in (0, inf), TAPS an integer >= 0"),
+                     ("inf,15", "'inf,15' is out of range"), ("12,-1", "'12,-1' is out of range")):
+        with pytest.raises(SystemExit) as e:
+            heaplets("bench", "--scheme-state", bad)
+        assert e.value.code == 2
+        assert f"argument --scheme-state: {why}" in capsys.readouterr().err
 
 
 # ---------------------------------------------------------------- the run guard

@@ -5,6 +5,7 @@ import os
 import numpy as np
 import pytest
 
+import taichi_heaplets as th
 from taichi_heaplets import bench
 
 
@@ -25,7 +26,11 @@ def test_bench_writes_figures_and_ratios(tmp_path):
         assert row["schemes"] == ["explicit", "rkl2"]
         assert all(row["tap_seconds"][s] > 0 and row["passes_per_tap"][s] > 0 for s in row["schemes"])
         assert row["speedup_vs_explicit"]["explicit"] == 1.0
-    assert any(line.startswith("whole taps by relaxation scheme") for line in [x.strip() for x in lines])
+    assert any(line.startswith("whole taps by relaxation scheme (A = 12, after 15 taps")
+               for line in [x.strip() for x in lines])
+    row = bench.bench_schemes(th, 12, ("rkl2", "explicit"), taps=1, rounds=1, A=16.8, after=2)
+    assert (row["A"], row["after"], row["schemes"]) == (16.8, 2, ["rkl2", "explicit"])
+    assert row["speedup_vs_rkl2"]["explicit"] == pytest.approx(row["tap_seconds"]["rkl2"] / row["tap_seconds"]["explicit"])
     with pytest.raises(ValueError, match="--schemes = 'implicit' is not allowed"):
         bench.run_bench([16], arch="cpu", schemes=("explicit", "implicit"), out=None, echo=lines.append)
 

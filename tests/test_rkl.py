@@ -35,7 +35,8 @@ def test_stage_table_is_rkl2():
     polynomial is second order: on a linear mode L y = -lam y, one super step of the
     table's recurrence multiplies y by 1 - z + z^2/2 + O(z^3), z = lam tau."""
     t = rkl.stage_table()
-    for k, (_e, s) in enumerate(rkl.STAGE_TABLE):
+    assert t.shape[0] == len(rkl.ROW_STAGES) and rkl.ROW_STAGES[rkl.START_ROW] == rkl.START_STAGES
+    for k, s in enumerate(rkl.ROW_STAGES):
         z = 1e-3
         mt1 = t[k, 1, 0]
         d_prev, d = 0.0, -mt1 * z                 # increments of y0 = 1, tau = 1
@@ -213,9 +214,11 @@ def _stiff_fields():
 def test_stiff_set(case, precision):
     """The stiff relaxations of tests/test_stiff.py under rkl2: finite, n >= 0, the maximum
     not raised, mass to round-off, no face above s_c + tolerance; at most twice explicit's
-    passes and one super step (where the excess slope stays above 0.5, as on the
-    checkerboard, every pass is an explicit step of half the explicit scheme's, and the
-    last super step runs to its end)."""
+    passes, one super step and the start (where the excess slope stays above 0.5 after
+    the start every pass is an explicit step of half the explicit scheme's, and the last
+    super step runs to its end; the start's two-stage steps damp the stiffest mode, the
+    checkerboard, by 0.82 a step only, so that a relaxation made of it runs through the
+    start: 113 passes on the checkerboard, against 13 explicit ones)."""
     n0, model = _stiff_fields()[case]
     n0 = n0.astype(np.float64 if precision == "f64" else np.float32)
     sim = th.Simulation(n0.shape, model, RKL2, initial=n0)
@@ -228,7 +231,7 @@ def test_stiff_set(case, precision):
     assert np.isfinite(h).all() and h.min() >= 0 and h.max() <= n0.max()
     assert abs(h.astype(np.float64).sum() - m0) / m0 < (1e-6 if precision == "f32" else 1e-12)
     assert ref.max_slope(h) <= model.critical_slope + RKL2.slope_tolerance + 1e-6
-    assert passes <= 2 * th.Simulation(n0.shape, model, initial=n0).relax() + rkl.MAX_STAGES
+    assert passes <= 2 * th.Simulation(n0.shape, model, initial=n0).relax() + rkl.MAX_STAGES + rkl.START_PASSES
 
 
 def test_accuracy_study_has_a_scheme_axis(tmp_path, capsys):
@@ -253,10 +256,10 @@ def test_accuracy_study_has_a_scheme_axis(tmp_path, capsys):
 @pytest.mark.parametrize("precision", ["f32", "f64"])
 def test_a_super_step_that_would_leave_a_negative_n_is_refused(precision, monkeypatch):
     """Sparse grains below 1 on empty ground (as a strong tap leaves thin sites), with super
-    steps from the first pass: some super step would drain a site below zero; it is not
+    steps of the excess table from the first pass: some super step would drain a site below zero; it is not
     added, explicit steps follow, and the field stays >= 0, bit for bit the twin's, mass to
     round-off."""
-    monkeypatch.setattr(rkl, "EXPLICIT_PASSES", 0)
+    monkeypatch.setattr(rkl, "START_PASSES", 0)
     rng = np.random.default_rng(1)
     dtype = np.float64 if precision == "f64" else np.float32
     n = (rng.uniform(0, 1.0, (40, 40)) * (rng.random((40, 40)) < 0.3)).astype(dtype)
@@ -332,7 +335,7 @@ def test_relaxation_time_matches_the_twin(precision, cap):
 def test_stage_share_is_the_stage_time():
     """c_j of the table's recurrence with L = 1 (dy/dt = 1, so D_j = c_j tau): stage_share."""
     t = rkl.stage_table()
-    for k, (_e, s) in enumerate(rkl.STAGE_TABLE):
+    for k, s in enumerate(rkl.ROW_STAGES):
         mt1 = t[k, 1, 0]
         c = [0.0, mt1]
         for j in range(2, s + 1):

@@ -2,15 +2,30 @@
 from __future__ import annotations
 
 import argparse
+import math
 
 from .. import bench
 from ..params import PRECISIONS
 from . import ARCH_CHOICES, positive_ints
 
 
+def scheme_state(text: str) -> tuple[float, int]:
+    """--scheme-state A,TAPS: an intensity A > 0 and a number of taps >= 0."""
+    parts = [x.strip() for x in text.split(",")]
+    try:
+        A, taps = float(parts[0]), int(parts[1])
+        if len(parts) != 2:
+            raise ValueError
+    except (ValueError, IndexError):
+        raise argparse.ArgumentTypeError(f"{text!r}: give the intensity and the taps, e.g. 14.4,25") from None
+    if not (A > 0 and math.isfinite(A)) or taps < 0:
+        raise argparse.ArgumentTypeError(f"{text!r} is out of range; allowed: A in (0, inf), TAPS an integer >= 0")
+    return A, taps
+
+
 def add_parser(subparsers) -> argparse.ArgumentParser:
     p = subparsers.add_parser("bench", help="benchmark the kernels against NumPy, numba and the copy bandwidth",
-                              description=bench.__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+                              description=bench.__doc__.replace("``", ""), formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--sizes", type=positive_ints, default=list(bench.DEFAULT_SIZES),
                    help="lattice sizes N, comma-separated (default: %(default)s)")
     p.add_argument("--arch", default="auto", choices=ARCH_CHOICES, help="the backend (default auto)")
@@ -30,6 +45,10 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--scheme-sizes", type=positive_ints, default=None,
                    help="sizes of the scheme comparison (default: the tap sizes up to 1024; each size first "
                         "runs 15 taps to grow heaps, about 8 s at 1024 and 150 s at 4096 on 2 CPU cores)")
+    p.add_argument("--scheme-state", type=scheme_state, default=(bench.SCHEME_A, bench.SCHEME_AFTER),
+                   metavar="A,TAPS",
+                   help="the layer the schemes' taps start from: TAPS taps at intensity A from the paper's "
+                        "initial state (default %(default)s; 14.4,25 is the 96 x 96 accuracy case)")
     p.add_argument("--no-numba", action="store_true", help="leave out the numba peer")
     p.add_argument("--no-batch", action="store_true", help="leave out the batched-replica comparison")
     p.add_argument("-o", "--output", default="bench.json", help="JSON file of the results (default bench.json)")
@@ -41,5 +60,5 @@ def main(args) -> int:
     bench.run_bench(args.sizes, arch=args.arch, precision=args.precision, threads=args.threads,
                     check_interval=args.check_interval, reference_max=args.reference_max, numba=not args.no_numba,
                     batch=not args.no_batch, out=args.output, tap_sizes=args.tap_sizes, schemes=args.schemes,
-                    scheme_sizes=args.scheme_sizes)
+                    scheme_sizes=args.scheme_sizes, scheme_state=args.scheme_state)
     return 0

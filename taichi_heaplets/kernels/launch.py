@@ -300,9 +300,9 @@ class Relaxation:
             R, N, M, W = self.plan.replicas, self.plan.rows, self.plan.columns, self.plan.lanes
             a, b, lo_a, _lo_b = self.buffers()      # lo_a: the remainders where compensated
             shape, dtype = ((R, N // W, M), ti.types.vector(W, self.real)) if W else ((R, N, M), self.real)
-            table = _backend.ndarray(self.real, shape=(len(_rkl.STAGE_TABLE), _rkl.MAX_STAGES + 1, 4))
+            table = _backend.ndarray(self.real, shape=(len(_rkl.ROW_STAGES), _rkl.MAX_STAGES + 1, 4))
             table.from_numpy(_rkl.stage_table().astype(self.np_real))
-            bounds = _backend.ndarray(self.real, shape=len(_rkl.STAGE_TABLE))
+            bounds = _backend.ndarray(self.real, shape=len(_rkl.ROW_STAGES))
             bounds.from_numpy(np.asarray(_rkl.excess_bounds(self.model.critical_slope), dtype=self.np_real))
             self._super = SuperSteps(a, (b, *[_backend.ndarray(dtype, shape=shape) for _ in range(3)]), lo_a, table,
                                      bounds)
@@ -319,7 +319,7 @@ class Relaxation:
         s, plan, rep = self.solver, self.plan, self.replicas
         sc = self.model.critical_slope
         layout, beta, sc2, comp = plan.relax_layout, self.model.beta, sc * sc, self.compensated
-        safeties = (s.dt_safety * _rkl.EXPLICIT_SHARE, s.dt_safety * 2 * _rkl.STS_SAFETY, _rkl.EXPLICIT_PASSES)
+        safeties = (s.dt_safety * _rkl.EXPLICIT_SHARE, s.dt_safety * 2 * _rkl.STS_SAFETY, _rkl.START_PASSES)
         self.start()
         total = 0
         if plan.in_thread:

@@ -11,10 +11,12 @@ as the explicit scheme follows them, only the stiff ones are damped differently.
 
 Schedule. Each super step reads the steepest face g^2 of the last pass (as the
 explicit scheme takes its step from the previous iteration) and takes s stages from
-the excess e = sqrt(g^2) - s_c by ``STAGE_TABLE``. s = 1, an explicit step at half the
-explicit scheme's dt_safety, for the first EXPLICIT_PASSES passes of a relaxation and
-wherever e >= 0.5 (right after a tap, with spikes of landed grains): there the path
-still decides the relaxed state. The super step's length is tau = (s^2 + s - 2) / 4 *
+the excess e = sqrt(g^2) - s_c by ``STAGE_TABLE``. The first START_PASSES passes of a
+relaxation, right after a tap, with spikes of landed grains, where the path still
+decides the relaxed state, are two-stage super steps (START_STAGES): second order, at
+0.9 of the explicit bound per pass (explicit steps where a face is steeper than
+s_c + START_BELOW). After them s = 1, an explicit step at half the
+explicit scheme's dt_safety, wherever e >= 0.5. The super step's length is tau = (s^2 + s - 2) / 4 *
 2 * STS_SAFETY * dt_e with eta*dt_e = c / (4 max(3 beta g^2 - 1, 2)). Every stage uses
 the explicit flux with its weight cap, so no face moves more than a quarter of its
 difference in one stage.
@@ -75,23 +77,38 @@ EXPLICIT_SHARE = 0.5
 #: explicit steps taken after a super step that would have made some n negative (and so
 #: was not added)
 FALLBACK_STEPS = 8
-#: every relaxation's first passes are explicit steps: a short relaxation (the scattered
-#: grains on a flat layer, 150-200 passes) is then as accurate as the explicit scheme's,
-#: and the super steps take over the long near-critical tails they are made for
-EXPLICIT_PASSES = 150
+#: every relaxation's first START_PASSES passes are super steps of START_STAGES stages,
+#: whatever the excess: right after a tap most faces cross s_c, where the flux has a kink,
+#: and longer super steps would lose the path there; two-stage steps are second order at
+#: 0.9 of the explicit bound per pass where explicit steps at half of it are first order
+#: (docs/PERFORMANCE.md: 16 % fewer passes than 150 such explicit steps, and closer to the
+#: dt -> 0 limit); the super steps of STAGE_TABLE then take over the long near-critical
+#: tails they are made for
+START_STAGES = 2
+START_PASSES = 84
+#: ... except where a face is steeper than s_c + START_BELOW (a column of landed grains
+#: far above its neighbour): an explicit step there, as the super steps' stability bound
+#: assumes faces near s_c
+START_BELOW = 10.0
+#: the stages of each row of ``stage_table``: STAGE_TABLE's, then the start's (START_ROW)
+ROW_STAGES = tuple(s for _e, s in STAGE_TABLE) + (START_STAGES,)
+START_ROW = len(STAGE_TABLE)
 
 
 def excess_bounds(critical_slope: float) -> list[float]:
-    """The squared slopes (s_c + e)^2 of STAGE_TABLE's bounds, in float64."""
-    return [(critical_slope + e) ** 2 for e, _s in STAGE_TABLE]
+    """The squared slopes (s_c + e)^2 of STAGE_TABLE's bounds, then of START_BELOW (at
+    START_ROW), in float64."""
+    return [(critical_slope + e) ** 2 for e, _s in STAGE_TABLE] + [(critical_slope + START_BELOW) ** 2]
 
 
-def stage_row(s2, bounds) -> int:
-    """The row of STAGE_TABLE for a super step from steepest face g^2 (``bounds``: excess_bounds
-    in the field's dtype), or -1 for an explicit step."""
+def stage_row(s2, bounds, passes: int) -> int:
+    """The row of the stage table for a super step from steepest face g^2 after ``passes``
+    passes (``bounds``: excess_bounds in the field's dtype), or -1 for an explicit step."""
+    if passes < START_PASSES:
+        return START_ROW if s2 < bounds[START_ROW] else -1
     row = -1
-    for k, b in enumerate(bounds):
-        if s2 < b:
+    for k in range(len(STAGE_TABLE)):
+        if s2 < bounds[k]:
             row = k
     return row
 
@@ -101,12 +118,13 @@ def _b(k: int) -> float:
 
 
 def stage_table() -> np.ndarray:
-    """float64 (len(STAGE_TABLE), MAX_STAGES + 1, 4): [k, 0, 0] = (s^2 + s - 2) / 4 (the super
+    """float64 (len(ROW_STAGES), MAX_STAGES + 1, 4), a row k for each of ROW_STAGES, s stages:
+    [k, 0, 0] = (s^2 + s - 2) / 4 (the super
     step in units of 2 dt_e), [k, 1, 0] = mt1, and [k, j] = (mt_j, mu_j, nu_j, g_j) for
     j = 2 ... s, with g_j = gt_j / mt1 (Meyer, Balsara & Aslam 2014): stage j's increment is
     D_j = ((mu_j D_{j-1} + nu_j D_{j-2}) + g_j D_1) + mt_j tau L(Y0 + D_{j-1}), D_0 = 0."""
-    t = np.zeros((len(STAGE_TABLE), MAX_STAGES + 1, 4))
-    for k, (_e, s) in enumerate(STAGE_TABLE):
+    t = np.zeros((len(ROW_STAGES), MAX_STAGES + 1, 4))
+    for k, s in enumerate(ROW_STAGES):
         w1 = 4.0 / (s * s + s - 2.0)
         mt1 = _b(1) * w1
         t[k, 0, 0] = (s * s + s - 2.0) / 4.0
@@ -142,10 +160,12 @@ def share(j, s):
 
 @ti.func
 def plan(r, reals: ti.template(), counts: ti.template(), bounds: ti.template(), table: ti.template(), beta,
-         explicit_safety, sts_safety, explicit_passes):
+         explicit_safety, sts_safety, start_passes):
     """Replica r's next super step from its last steepest face STEEPEST: its stages, its row
-    of the table (-1: an explicit step, also for the first EXPLICIT_PASSES passes and while
-    FALLBACK counts down), TAU (an explicit step's: its eta*dt) and the first stage's step."""
+    of the table (START_ROW for the first START_PASSES passes; -1: an explicit step, while
+    FALLBACK counts down, in the start where the excess is START_BELOW or more and after it
+    where it is 0.5 or more), TAU (an explicit step's: its
+    eta*dt) and the first stage's step."""
     s2 = reals[r, STEEPEST]
     k = -1
     n_stages = 1
@@ -153,11 +173,14 @@ def plan(r, reals: ti.template(), counts: ti.template(), bounds: ti.template(), 
         counts[r, FALLBACK] = 0
     if counts[r, FALLBACK] > 0:
         counts[r, FALLBACK] -= 1
-    elif counts[r, ITERS] >= explicit_passes:
+    elif counts[r, ITERS] >= start_passes:
         for b in ti.static(range(len(STAGE_TABLE))):
             if s2 < bounds[b]:
                 k = b
                 n_stages = STAGE_TABLE[b][1]
+    elif s2 < bounds[START_ROW]:
+        k = START_ROW
+        n_stages = START_STAGES
     counts[r, ROW] = k
     counts[r, STAGES] = n_stages
     if k < 0:
@@ -181,7 +204,7 @@ def weigh(r, j, reals: ti.template(), counts: ti.template(), table: ti.template(
 @ti.kernel
 def first_stage(y0: ARR3, d1: ARR3, reals: ARR2, counts: ARR2, bounds: ARR1, table: ARR3, layout: ti.template(),
                 spread: ti.i32, beta: float, sc2: float, thr2: float, explicit_safety: float,
-                sts_safety: float, explicit_passes: ti.i32) -> ti.i32:
+                sts_safety: float, start_passes: ti.i32) -> ti.i32:
     """Stage 1 of every running replica's next super step, planned from STEEPEST: d1 = the
     increment of y0. A replica whose y0 has no face above thr2 is relaxed. Returns the
     most stages of the super steps of the replicas still running (0: all relaxed)."""
@@ -189,7 +212,7 @@ def first_stage(y0: ARR3, d1: ARR3, reals: ARR2, counts: ARR2, bounds: ARR1, tab
     ti.loop_config(serialize=ti.static(layout != SITES))
     for r in range(R):
         if counts[r, DONE] == 0:
-            plan(r, reals, counts, bounds, table, beta, explicit_safety, sts_safety, explicit_passes)
+            plan(r, reals, counts, bounds, table, beta, explicit_safety, sts_safety, start_passes)
     sweep(y0, d1, y0, d1, reals, counts, layout, spread, beta, sc2, False, ("increment",))
     most = 0
     ti.loop_config(serialize=ti.static(layout != SITES))
@@ -320,7 +343,7 @@ def add_into(y0: ti.template(), lo: ti.template(), d: ti.template(), r, reals: t
 def relax_in_thread(y0: ARR3, lo: ARR3, d1: ARR3, x: ARR3, y: ARR3, reals: ARR2, counts: ARR2,
                     elapsed: ARR1, bounds: ARR1, table: ARR3, count: ti.i32, layout: ti.template(), spread: ti.i32,
                     beta: float, sc2: float, thr2: float, explicit_safety: float, sts_safety: float,
-                    explicit_passes: ti.i32, compensated: ti.template()) -> ti.i32:
+                    start_passes: ti.i32, compensated: ti.template()) -> ti.i32:
     """Up to ``count`` stencil passes of each replica in one launch, a replica's passes all
     on one thread (layouts SERIAL and REPLICAS, as ``avalanche.relax_in_thread``), each
     replica through its own super steps (STAGE: the next stage of each, kept across
@@ -341,7 +364,7 @@ def relax_in_thread(y0: ARR3, lo: ARR3, d1: ARR3, x: ARR3, y: ARR3, reals: ARR2,
             j = counts[r, STAGE]
             s2 = 0.0
             if j <= 1 or counts[r, ITERS] == 0:           # a super step begins (0: never relaxed yet)
-                plan(r, reals, counts, bounds, table, beta, explicit_safety, sts_safety, explicit_passes)
+                plan(r, reals, counts, bounds, table, beta, explicit_safety, sts_safety, start_passes)
                 s2 = replica_pass(y0, d1, r, reals, beta, sc2, ("increment",))
                 if s2 <= thr2:
                     counts[r, DONE] = 1
