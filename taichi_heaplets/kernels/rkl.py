@@ -86,10 +86,10 @@ FALLBACK_STEPS = 8
 #: tails they are made for
 START_STAGES = 2
 START_PASSES = 84
-#: ... except where a face is steeper than s_c + START_BELOW (a column of landed grains
-#: far above its neighbour): an explicit step there, as the super steps' stability bound
+#: ... except where a face is steeper than s_c + START_BELOW (a column of grains 3 or more
+#: above its neighbour): an explicit step there, as the super steps' stability bound
 #: assumes faces near s_c
-START_BELOW = 10.0
+START_BELOW = 3.0
 #: the stages of each row of ``stage_table``: STAGE_TABLE's, then the start's (START_ROW)
 ROW_STAGES = tuple(s for _e, s in STAGE_TABLE) + (START_STAGES,)
 START_ROW = len(STAGE_TABLE)
