@@ -55,6 +55,35 @@ def test_stage_table_is_rkl2():
         assert max(amp) <= 1.0 + 1e-12
 
 
+def test_the_start_is_two_stage_super_steps_where_no_face_is_far_above_s_c():
+    """The first START_PASSES passes are START_STAGES-stage super steps, explicit steps
+    where a face is steeper than s_c + START_BELOW (a column far above its neighbours);
+    after them the excess table's super steps (of 4 stages or more) and explicit ones."""
+    assert rkl.START_STAGES == 2 and rkl.START_STAGES not in [s for _e, s in rkl.STAGE_TABLE]
+    model = th.ModelParams(tapping_intensity=12.0)
+    stats = {}
+    _n, passes = ref.relax_rkl2(tapped_state().astype(np.float64), model, RKL2, stats)
+    done, start, later = 0, [], []
+    for s in stats["stages"]:
+        (start if done < rkl.START_PASSES else later).append(s)
+        done += s
+    assert passes > rkl.START_PASSES and done == passes
+    explicit = start.index(rkl.START_STAGES)            # the spikes of landed grains first
+    assert set(start[:explicit]) <= {1} and set(start[explicit:]) == {rkl.START_STAGES}
+    assert sum(start) in (rkl.START_PASSES, rkl.START_PASSES + 1)     # the last may end one pass after
+    assert rkl.START_STAGES not in later and max(later) >= 4
+    column = np.ones((16, 16))
+    column[8, 8] = 1.0 + model.critical_slope + rkl.START_BELOW + 1.0     # one face steeper than s_c + 3
+    stats = {}
+    ref.relax_rkl2(column, model, RKL2, stats)
+    first = stats["stages"][:stats["stages"].index(rkl.START_STAGES)]
+    assert first and set(first) == {1}
+    sim = th.Simulation(column.shape, model, RKL2, initial=column.astype(np.float32))
+    twin, twin_passes = ref.relax_rkl2(column.astype(np.float32), model, RKL2)
+    assert sim.relax() == twin_passes
+    np.testing.assert_array_equal(sim.heights(), twin)
+
+
 @pytest.mark.parametrize("precision", ["f32", "f64"])
 @pytest.mark.parametrize("cap", [None, 1, 9, 40])
 def test_matches_the_numpy_twin_bit_for_bit(precision, cap):
