@@ -30,7 +30,8 @@ def test_bench_writes_figures_and_ratios(tmp_path):
                for line in [x.strip() for x in lines])
     row = bench.bench_schemes(th, 12, ("rkl2", "explicit"), taps=1, rounds=1, A=16.8, after=2)
     assert (row["A"], row["after"], row["schemes"]) == (16.8, 2, ["rkl2", "explicit"])
-    assert row["speedup_vs_rkl2"]["explicit"] == pytest.approx(row["tap_seconds"]["rkl2"] / row["tap_seconds"]["explicit"])
+    seconds = row["tap_seconds"]
+    assert row["speedup_vs_rkl2"]["explicit"] == pytest.approx(seconds["rkl2"] / seconds["explicit"])
     with pytest.raises(ValueError, match="--schemes = 'implicit' is not allowed"):
         bench.run_bench([16], arch="cpu", schemes=("explicit", "implicit"), out=None, echo=lines.append)
 

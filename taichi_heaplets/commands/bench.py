@@ -25,7 +25,8 @@ def scheme_state(text: str) -> tuple[float, int]:
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
     p = subparsers.add_parser("bench", help="benchmark the kernels against NumPy, numba and the copy bandwidth",
-                              description=bench.__doc__.replace("``", ""), formatter_class=argparse.RawDescriptionHelpFormatter)
+                              description=bench.__doc__.replace("``", ""),
+                              formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--sizes", type=positive_ints, default=list(bench.DEFAULT_SIZES),
                    help="lattice sizes N, comma-separated (default: %(default)s)")
     p.add_argument("--arch", default="auto", choices=ARCH_CHOICES, help="the backend (default auto)")

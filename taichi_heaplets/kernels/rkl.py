@@ -15,8 +15,8 @@ the excess e = sqrt(g^2) - s_c by ``STAGE_TABLE``. The first START_PASSES passes
 relaxation, right after a tap, with spikes of landed grains, where the path still
 decides the relaxed state, are two-stage super steps (START_STAGES): second order, at
 0.9 of the explicit bound per pass (explicit steps where a face is steeper than
-s_c + START_BELOW). After them s = 1, an explicit step at half the
-explicit scheme's dt_safety, wherever e >= 0.5. The super step's length is tau = (s^2 + s - 2) / 4 *
+s_c + START_BELOW). After them s = 1, an explicit step at half the explicit scheme's
+dt_safety, wherever e >= 0.5. The super step's length is tau = (s^2 + s - 2) / 4 *
 2 * STS_SAFETY * dt_e with eta*dt_e = c / (4 max(3 beta g^2 - 1, 2)). Every stage uses
 the explicit flux with its weight cap, so no face moves more than a quarter of its
 difference in one stage.
@@ -78,12 +78,12 @@ EXPLICIT_SHARE = 0.5
 #: was not added)
 FALLBACK_STEPS = 8
 #: every relaxation's first START_PASSES passes are super steps of START_STAGES stages,
-#: whatever the excess: right after a tap most faces cross s_c, where the flux has a kink,
-#: and longer super steps would lose the path there; two-stage steps are second order at
-#: 0.9 of the explicit bound per pass where explicit steps at half of it are first order
-#: (docs/PERFORMANCE.md: 16 % fewer passes than 150 such explicit steps, and closer to the
-#: dt -> 0 limit); the super steps of STAGE_TABLE then take over the long near-critical
-#: tails they are made for
+#: whatever the excess below START_BELOW: right after a tap most faces cross s_c, where
+#: the flux has a kink, and longer super steps would lose the path there; two-stage steps
+#: are second order at 0.9 of the explicit bound per pass, where the explicit steps at half
+#: of it that started relaxations before were first order (docs/PERFORMANCE.md: 11-17 %
+#: fewer passes than 150 such steps, and closer to the dt -> 0 limit); the super steps of
+#: STAGE_TABLE then take over the long near-critical tails they are made for
 START_STAGES = 2
 START_PASSES = 84
 #: ... except where a face is steeper than s_c + START_BELOW (a column of grains 3 or more
@@ -119,9 +119,9 @@ def _b(k: int) -> float:
 
 def stage_table() -> np.ndarray:
     """float64 (len(ROW_STAGES), MAX_STAGES + 1, 4), a row k for each of ROW_STAGES, s stages:
-    [k, 0, 0] = (s^2 + s - 2) / 4 (the super
-    step in units of 2 dt_e), [k, 1, 0] = mt1, and [k, j] = (mt_j, mu_j, nu_j, g_j) for
-    j = 2 ... s, with g_j = gt_j / mt1 (Meyer, Balsara & Aslam 2014): stage j's increment is
+    [k, 0, 0] = (s^2 + s - 2) / 4 (the super step in units of 2 dt_e), [k, 1, 0] = mt1, and
+    [k, j] = (mt_j, mu_j, nu_j, g_j) for j = 2 ... s, with g_j = gt_j / mt1 (Meyer, Balsara &
+    Aslam 2014): stage j's increment is
     D_j = ((mu_j D_{j-1} + nu_j D_{j-2}) + g_j D_1) + mt_j tau L(Y0 + D_{j-1}), D_0 = 0."""
     t = np.zeros((len(ROW_STAGES), MAX_STAGES + 1, 4))
     for k, s in enumerate(ROW_STAGES):
@@ -164,8 +164,8 @@ def plan(r, reals: ti.template(), counts: ti.template(), bounds: ti.template(), 
     """Replica r's next super step from its last steepest face STEEPEST: its stages, its row
     of the table (START_ROW for the first START_PASSES passes; -1: an explicit step, while
     FALLBACK counts down, in the start where the excess is START_BELOW or more and after it
-    where it is 0.5 or more), TAU (an explicit step's: its
-    eta*dt) and the first stage's step."""
+    where it is 0.5 or more), TAU (an explicit step's: its eta*dt) and the first stage's
+    step."""
     s2 = reals[r, STEEPEST]
     k = -1
     n_stages = 1
