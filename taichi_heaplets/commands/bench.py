@@ -11,12 +11,12 @@ from . import ARCH_CHOICES, positive_ints
 
 def scheme_state(text: str) -> tuple[float, int]:
     """--scheme-state A,TAPS: an intensity A > 0 and a number of taps >= 0."""
-    parts = [x.strip() for x in text.split(",")]
+    parts = text.split(",")
     try:
-        A, taps = float(parts[0]), int(parts[1])
         if len(parts) != 2:
             raise ValueError
-    except (ValueError, IndexError):
+        A, taps = float(parts[0]), int(parts[1])
+    except ValueError:
         raise argparse.ArgumentTypeError(f"{text!r}: give the intensity and the taps, e.g. 14.4,25") from None
     if not (A > 0 and math.isfinite(A)) or taps < 0:
         raise argparse.ArgumentTypeError(f"{text!r} is out of range; allowed: A in (0, inf), TAPS an integer >= 0")
@@ -49,7 +49,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--scheme-state", type=scheme_state, default=(bench.SCHEME_A, bench.SCHEME_AFTER),
                    metavar="A,TAPS",
                    help="the layer the schemes' taps start from: TAPS taps at intensity A from the paper's "
-                        "initial state (default %(default)s; 14.4,25 is the 96 x 96 accuracy case)")
+                        f"initial state (default {bench.SCHEME_A:g},{bench.SCHEME_AFTER}; 14.4,25 is the 96 x 96 "
+                        "accuracy case)")
     p.add_argument("--no-numba", action="store_true", help="leave out the numba peer")
     p.add_argument("--no-batch", action="store_true", help="leave out the batched-replica comparison")
     p.add_argument("-o", "--output", default="bench.json", help="JSON file of the results (default bench.json)")

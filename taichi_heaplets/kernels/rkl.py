@@ -177,10 +177,10 @@ def plan(r, reals: ti.template(), counts: ti.template(), bounds: ti.template(), 
         for b in ti.static(range(len(STAGE_TABLE))):
             if s2 < bounds[b]:
                 k = b
-                n_stages = STAGE_TABLE[b][1]
+                n_stages = ROW_STAGES[b]
     elif s2 < bounds[START_ROW]:
         k = START_ROW
-        n_stages = START_STAGES
+        n_stages = ROW_STAGES[START_ROW]
     counts[r, ROW] = k
     counts[r, STAGES] = n_stages
     if k < 0:
