@@ -18,7 +18,7 @@ schemes     whole taps under each relaxation scheme (``--schemes``), side by sid
             one coarsening layer (``--scheme-state A,TAPS``; default A = 12 after 15
             taps), with the stencil passes per tap and each scheme's speed-up on the first.
 launches    at N = 80 (one lattice): an iteration with as many iterations per launch as
-            a run uses (``check_interval``, or up to 256 where a replica's iterations run
+            a run uses (``check_interval``, or up to 4096 where a replica's iterations run
             on one thread), against two per launch, and the share of time spent in
             launches.
 batch       10 replicas of 80 x 80 in one Simulation against 10 separate ones: time per

@@ -172,7 +172,7 @@ class SolverParams(_Params):
                         It does not apply on CPU SIMD lanes, where launches of two
                         sweeps each check, nor where a replica's iterations run on one
                         CPU thread (in all up to 2^20 sites, 2^15 for odd N; batches of
-                        at least as many replicas as threads): a launch runs up to 256
+                        at least as many replicas as threads): a launch runs up to 4096
                         there and every replica stops at its own convergence. Results
                         do not depend on it.
     max_iterations      cap on iterations of one relaxation; a relaxation that hits it

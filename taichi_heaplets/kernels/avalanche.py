@@ -344,10 +344,12 @@ def steepest_site(r, i, j, n: ti.template(), reals: ti.template(), beta, sc2):
 
 
 @ti.kernel
-def start(n: ARR3, reals: ARR2, counts: ARR2, elapsed: ARR1, layout: ti.template(), spread: ti.i32, beta: float,
-          sc2: float, safety: float):
-    """Before the first iteration: n's own steepest face g^2 into STEEPEST and the step
-    from it; nothing relaxed, counted or elapsed yet."""
+def start(n: ARR3, a: ARR3, lo_a: ARR3, reals: ARR2, counts: ARR2, elapsed: ARR1, layout: ti.template(),
+          spread: ti.i32, beta: float, sc2: float, safety: float, lifted: ti.template(),
+          compensated: ti.template()):
+    """Before the first iteration, in one launch: n's own steepest face g^2 into STEEPEST
+    and the step from it; nothing relaxed, counted or elapsed yet; ``lifted``: n into
+    the lanes of a (``lift``); ``compensated``: the rounding remainders lo_a cleared."""
     R, N, M = n.shape[0], n.shape[1], n.shape[2]
     ti.loop_config(serialize=ti.static(layout != SITES))
     for r in range(R):
@@ -362,6 +364,10 @@ def start(n: ARR3, reals: ARR2, counts: ARR2, elapsed: ARR1, layout: ti.template
         reals[r, STEEPEST] = reals[r, S2NOW]
         reals[r, STEP] = step_factor(reals[r, S2NOW], beta, safety)
         reals[r, S2NOW] = 0.0
+    if ti.static(lifted):
+        lift(n, a, layout)
+    if ti.static(compensated):
+        clear(lo_a, layout)
 
 
 @ti.kernel
@@ -419,24 +425,35 @@ def active_replicas(counts: ti.template(), layout: ti.template()):
 
 
 @ti.kernel
-def finish(a: ARR3, b: ARR3, counts: ARR2, layout: ti.template()):
-    """Copy the replicas whose latest field is in b (WHERE) back into a."""
+def finish(a: ARR3, b: ARR3, counts: ARR2, out: ARR2, layout: ti.template()):
+    """Copy the replicas whose latest field is in b (WHERE) back into a; the counts into
+    ``out`` (a NumPy array), in the same launch."""
     ti.loop_config(parallelize=ti.static(loop_chunks(layout)))
     for r, i, j in ti.ndrange(a.shape[0], a.shape[1], a.shape[2]):
         if counts[r, WHERE] == 1:
             a[r, i, j] = b[r, i, j]
+    copy_counts(counts, out)
 
 
-@ti.kernel
-def clear(a: ARR3, layout: ti.template()):
+@ti.func
+def copy_counts(counts: ti.template(), out: ti.template()):
+    """counts -> out on one thread (``launch.small``'s copy, at the end of a kernel that
+    runs anyway)."""
+    ti.loop_config(serialize=True)
+    for r, c in ti.ndrange(counts.shape[0], counts.shape[1]):
+        out[r, c] = counts[r, c]
+
+
+@ti.func
+def clear(a: ti.template(), layout: ti.template()):
     """a = 0 (the rounding remainders before a relaxation)."""
     ti.loop_config(parallelize=ti.static(loop_chunks(layout)))
     for r, i, j in ti.ndrange(a.shape[0], a.shape[1], a.shape[2]):
         a[r, i, j] = ti.zero(a[r, i, j])
 
 
-@ti.kernel
-def lift(n: ARR3, a: ARR3, layout: ti.template()):
+@ti.func
+def lift(n: ti.template(), a: ti.template(), layout: ti.template()):
     """n (R, N, M) -> a (R, N / W, M) of W lanes: lane k of a[r, h, j] is n[r, k N / W + h, j],
     so that each lane holds a stripe of N / W whole rows."""
     W = ti.static(lanes_of(a))
@@ -447,8 +464,9 @@ def lift(n: ARR3, a: ARR3, layout: ti.template()):
 
 
 @ti.kernel
-def unlift(a: ARR3, b: ARR3, counts: ARR2, n: ARR3, layout: ti.template()):
-    """``lift`` undone, from a or b as WHERE says of each replica (0: a, 1: b)."""
+def unlift(a: ARR3, b: ARR3, counts: ARR2, n: ARR3, out: ARR2, layout: ti.template()):
+    """``lift`` undone, from a or b as WHERE says of each replica (0: a, 1: b); the counts
+    into ``out`` (a NumPy array), in the same launch."""
     W = ti.static(lanes_of(a))
     H = a.shape[1]
     ti.loop_config(parallelize=ti.static(loop_chunks(layout)))
@@ -458,3 +476,4 @@ def unlift(a: ARR3, b: ARR3, counts: ARR2, n: ARR3, layout: ti.template()):
             v = b[r, h, j]
         for k in ti.static(range(W)):
             n[r, k * H + h, j] = v[k]
+    copy_counts(counts, out)

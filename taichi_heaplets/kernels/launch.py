@@ -50,7 +50,7 @@ REPLICA_MAX_SITES = 2 ** 18
 LANES_SERIAL_MAX_SITES = 2 ** 20
 LANES_REPLICA_MIN_SITES = 2 ** 13
 LANES_BLOCK = 2
-IN_THREAD_ITERATIONS = 256
+IN_THREAD_ITERATIONS = 4096
 IN_THREAD_WORK = 2 ** 22
 IN_THREAD_LANES_WORK = 2 ** 25
 IN_THREAD_LAYOUTS = (SERIAL, REPLICAS)
@@ -232,14 +232,9 @@ class Relaxation:
         """Reset the per-replica state; the first step from the field's own steepest face;
         with lanes, the field lifted; the remainders cleared."""
         sc = self.model.critical_slope
-        layout = self.plan.relax_layout
-        _av.start(self.field, *self.replicas, layout, self.plan.start_spread, self.model.beta, sc * sc,
-                  self.solver.dt_safety)
         a, _b, lo_a, _lo_b = self.buffers()
-        if self.plan.lanes:
-            _av.lift(self.field, a, layout)
-        if self.compensated:
-            _av.clear(lo_a, layout)
+        _av.start(self.field, a, lo_a, *self.replicas, self.plan.relax_layout, self.plan.start_spread,
+                  self.model.beta, sc * sc, self.solver.dt_safety, bool(self.plan.lanes), self.compensated)
 
     def launch(self, count: int, thr2: float) -> int:
         """``count`` explicit iterations (even unless the last) in one launch; replicas whose
@@ -258,24 +253,32 @@ class Relaxation:
                 break
         return active
 
-    def finish(self) -> None:
-        """The relaxed field into the field buffer."""
+    def finish(self) -> np.ndarray:
+        """The relaxed field into the field buffer. Returns a NumPy copy of the counts
+        (``Replicas``), copied in the same launch."""
         a, b, _lo_a, _lo_b = self.buffers()
+        return self._finish(a, b)
+
+    def _finish(self, a, b) -> np.ndarray:
+        """The latest field from a or b (WHERE) into the field buffer, and the counts copied
+        out; with a is b and no lanes (rkl2 adds its increments into the field itself)
+        only the counts."""
+        counts = self.replicas.counts
+        out = np.empty(counts.shape, dtype=np.int32)
         if self.plan.lanes:
-            _av.unlift(a, b, self.replicas.counts, self.field, self.plan.relax_layout)
+            _av.unlift(a, b, counts, self.field, out, self.plan.relax_layout)
+        elif a is not b:
+            _av.finish(a, b, counts, out, self.plan.relax_layout)
         else:
-            _av.finish(a, b, self.replicas.counts, self.plan.relax_layout)
+            _lattice.copy_out_2d(counts, out)
+        return out
 
     def relax(self) -> tuple[np.ndarray, bool]:
         """Relax until no face slope exceeds s_c + slope_tolerance or max_iterations.
         Returns (the iterations per replica, whether max_iterations stopped it before
         every replica was relaxed)."""
         thr2 = self._threshold2()
-        if self.solver.scheme == "rkl2":
-            self._relax_rkl2(thr2)
-        else:
-            self._relax_explicit(thr2)
-        counts = small(self.replicas.counts)
+        counts = self._relax_rkl2(thr2) if self.solver.scheme == "rkl2" else self._relax_explicit(thr2)
         return counts[:, _av.ITERS].astype(np.int64), bool(counts[:, _av.DONE].min() == 0)
 
     def elapsed(self) -> np.ndarray:
@@ -283,7 +286,7 @@ class Relaxation:
         steps' eta*dt; rkl2: of its super steps' tau)."""
         return small(self.replicas.elapsed)
 
-    def _relax_explicit(self, thr2: float) -> None:
+    def _relax_explicit(self, thr2: float) -> np.ndarray:
         s = self.solver
         self.start()
         total = 0
@@ -292,7 +295,7 @@ class Relaxation:
             total += count
             if self.launch(count, thr2) == 0:
                 break
-        self.finish()
+        return self.finish()
 
     def _super_steps(self) -> SuperSteps:
         """The rkl2 buffers (``SuperSteps``), allocated on first use."""
@@ -308,7 +311,7 @@ class Relaxation:
                                      bounds)
         return self._super
 
-    def _relax_rkl2(self, thr2: float) -> None:
+    def _relax_rkl2(self, thr2: float) -> np.ndarray:
         """The rkl2 relaxation (kernels.rkl). Where a replica's passes run on one thread
         (IN_THREAD_LAYOUTS), launches of many passes, each replica through its own super
         steps; elsewhere super steps of one launch per stage and one to add the increment,
@@ -349,5 +352,4 @@ class Relaxation:
                     older, last, reached = last, dst, j
                     total += 1
                 _rkl.commit(y0, lo, last, *rep, reached, layout, comp)
-        if plan.lanes:
-            _av.unlift(y0, y0, rep.counts, self.field, layout)
+        return self._finish(y0, y0)
