@@ -229,8 +229,8 @@ class Relaxation:
         return (self.model.critical_slope + self.solver.slope_tolerance) ** 2
 
     def start(self) -> None:
-        """Reset the per-replica state; the first step from the field's own steepest face;
-        with lanes, the field lifted; the remainders cleared."""
+        """In one launch: reset the per-replica state; the first step from the field's own
+        steepest face; with lanes, the field lifted; the remainders cleared."""
         sc = self.model.critical_slope
         a, _b, lo_a, _lo_b = self.buffers()
         _av.start(self.field, a, lo_a, *self.replicas, self.plan.relax_layout, self.plan.start_spread,
