@@ -54,8 +54,8 @@ off). What the lanes and the other choices here gain: docs/PERFORMANCE.md.
 """
 import taichi as ti
 
-from .lattice import (ARR1, ARR2, ARR3, LAYOUT_NAMES, REPLICAS, ROWS, SERIAL, SITES, down,  # noqa: F401
-                      each_row_or_site, loop_chunks, spread_out, up)
+from .lattice import (ARR1, ARR2, ARR3, LAYOUT_NAMES, REPLICAS, ROWS, SERIAL, SITES, copy_2d,  # noqa: F401
+                      down, each_row_or_site, loop_chunks, spread_out, up)
 
 #: columns of the per-replica ``reals`` (module docstring); WEIGHTS takes three
 S2NOW, STEEPEST, STEP, TAU, LOW, WEIGHTS = range(6)
@@ -432,16 +432,7 @@ def finish(a: ARR3, b: ARR3, counts: ARR2, out: ARR2, layout: ti.template()):
     for r, i, j in ti.ndrange(a.shape[0], a.shape[1], a.shape[2]):
         if counts[r, WHERE] == 1:
             a[r, i, j] = b[r, i, j]
-    copy_counts(counts, out)
-
-
-@ti.func
-def copy_counts(counts: ti.template(), out: ti.template()):
-    """counts -> out on one thread (``launch.small``'s copy, at the end of a kernel that
-    runs anyway)."""
-    ti.loop_config(serialize=True)
-    for r, c in ti.ndrange(counts.shape[0], counts.shape[1]):
-        out[r, c] = counts[r, c]
+    copy_2d(counts, out)
 
 
 @ti.func
@@ -476,4 +467,4 @@ def unlift(a: ARR3, b: ARR3, counts: ARR2, n: ARR3, out: ARR2, layout: ti.templa
             v = b[r, h, j]
         for k in ti.static(range(W)):
             n[r, k * H + h, j] = v[k]
-    copy_counts(counts, out)
+    copy_2d(counts, out)

@@ -74,6 +74,13 @@ def copy_out_1d(src: ARR1, dst: ARR1):
 @ti.kernel
 def copy_out_2d(src: ARR2, dst: ARR2):
     """As ``copy_out_1d``, for (replicas, columns) arrays."""
+    copy_2d(src, dst)
+
+
+@ti.func
+def copy_2d(src: ti.template(), dst: ti.template()):
+    """src -> dst, (replicas, columns) arrays, on one thread: ``copy_out_2d``'s loop, also
+    run at the end of a kernel that runs anyway (the relaxation's last launch)."""
     ti.loop_config(serialize=True)
     for i, j in ti.ndrange(src.shape[0], src.shape[1]):
         dst[i, j] = src[i, j]
