@@ -286,8 +286,8 @@ def test_accuracy_study_has_a_scheme_axis(tmp_path, capsys):
 def test_a_super_step_that_would_leave_a_negative_n_is_refused(precision, monkeypatch):
     """Sparse grains below 1 on empty ground (as a strong tap leaves thin sites), with super
     steps of the excess table from the first pass: some super step would drain a site below zero; it is not
-    added, explicit steps follow, and the field stays >= 0, bit for bit the twin's, mass to
-    round-off."""
+    added, explicit steps follow, and the field stays >= 0, bit for bit the twin's in every
+    loop layout, mass to round-off."""
     monkeypatch.setattr(rkl, "START_PASSES", 0)
     rng = np.random.default_rng(1)
     dtype = np.float64 if precision == "f64" else np.float32
@@ -296,10 +296,13 @@ def test_a_super_step_that_would_leave_a_negative_n_is_refused(precision, monkey
     stats = {}
     twin, twin_passes = ref.relax_rkl2(n.copy(), model, RKL2, stats)
     assert stats.get("refused", 0) >= 1
-    sim = th.Simulation(n.shape, model, RKL2, initial=n)
-    assert sim.relax() == twin_passes
+    from taichi_heaplets.kernels import avalanche as av
+    for relax, lanes in [(av.SERIAL, None), (av.ROWS, 0), (av.ROWS, None), (av.SITES, None)]:
+        sim = th.Simulation(n.shape, model, RKL2, initial=n)
+        sim.set_layout(sim.plan.layout, relax, lanes)
+        assert sim.relax() == twin_passes, relax
+        np.testing.assert_array_equal(sim.heights(), twin, err_msg=relax)
     h = sim.heights()
-    np.testing.assert_array_equal(h, twin)
     assert h.min() >= 0
     assert ref.max_slope(h) <= model.critical_slope + RKL2.slope_tolerance
     m0 = n.astype(np.float64).sum()

@@ -122,34 +122,44 @@ def store(dst: ti.template(), lo_src: ti.template(), lo_dst: ti.template(), r, i
 
 
 @ti.func
-def put(dst: ti.template(), lo_src: ti.template(), lo_dst: ti.template(), r, i, j, h, d,
+def put(dst: ti.template(), lo_src: ti.template(), lo_dst: ti.template(), r, i, j, h, b, d,
         compensated: ti.template(), mix: ti.template()):
     """``store``, or a stage of kernels.rkl: ``mix`` = ("increment",) writes dst = d;
     ``mix`` = (base, src, older, first, reals) writes dst = ((w0 src + w1 older) + w2 first) + d
     (w: the replica's WEIGHTS in ``reals``; the stencil then reads base + src, see ``load``).
     older is read at the site only, so dst may be older itself; a sixth entry, an array,
-    also takes a copy of first at the site."""
+    also takes a copy of first at the site. Returns, for a stage, the field that its
+    increment would make, b + dst with b the field at the site (``load``; for the first
+    stage b = h, its src being the field itself), whose least value decides whether the
+    super step may be added (kernels.rkl.refused); for ``store``, h."""
+    v = h
     if ti.static(len(mix) == 1):
         dst[r, i, j] = d
+        v = h + d
     elif ti.static(len(mix) >= 5):
         w = ti.static(mix[4])
         first = mix[3][r, i, j]
-        dst[r, i, j] = ((w[r, WEIGHTS] * mix[1][r, i, j] + w[r, WEIGHTS + 1] * mix[2][r, i, j])
-                        + w[r, WEIGHTS + 2] * first) + d
+        inc = ((w[r, WEIGHTS] * mix[1][r, i, j] + w[r, WEIGHTS + 1] * mix[2][r, i, j]) + w[r, WEIGHTS + 2] * first) + d
+        dst[r, i, j] = inc
+        v = b + inc
         if ti.static(len(mix) == 6):
             mix[5][r, i, j] = first
     else:
         store(dst, lo_src, lo_dst, r, i, j, h, d, compensated)
+    return v
 
 
 @ti.func
 def load(src: ti.template(), r, i, j, edge: ti.template(), mix: ti.template()):
-    """``column`` of src, or of base + src for a later stage of kernels.rkl (see ``put``)."""
+    """``column`` of src, or of base + src for a later stage of kernels.rkl (see ``put``);
+    and the field at (i, j): src's value there, or base's for a later stage."""
     u, c, d = column(src, r, i, j, edge)
+    b = c
     if ti.static(len(mix) >= 5):
         bu, bc, bd = column(mix[0], r, i, j, edge)
+        b = bc
         u, c, d = bu + u, bc + c, bd + d
-    return u, c, d
+    return u, c, d, b
 
 
 def lanes_of(a) -> int:
@@ -194,32 +204,51 @@ def column(src: ti.template(), r, i, j, edge: ti.template()):
 def walk_row(src: ti.template(), dst: ti.template(), lo_src: ti.template(), lo_dst: ti.template(), r, i, c,
              beta, sc2, compensated: ti.template(), edge: ti.template(), mix: ti.template()):
     """Row i of replica r, src -> dst, with a sliding window of three columns; returns
-    the steepest face g^2 of src met on the way. On a lifted array (``lanes_of``) the
-    row is a row of every stripe at once, one lane each."""
+    the steepest face g^2 of src met on the way and, for a stage of kernels.rkl (``mix``),
+    the least value of the field its increment would make, if below 0 (else 0; ``put``).
+    On a lifted array (``lanes_of``) the row is a row of every stripe at once, one lane
+    each."""
     M = src.shape[2]
     # columns j-1 (m), j (0), j+1 (1) of rows i-1 (u), i (c), i+1 (d)
-    um, cm, dm = load(src, r, i, M - 1, edge, mix)
-    u0, c0, d0 = load(src, r, i, 0, edge, mix)
+    um, cm, dm, _bm = load(src, r, i, M - 1, edge, mix)
+    u0, c0, d0, b0 = load(src, r, i, 0, edge, mix)
     fs, _gs = face(c0 - cm, dm - um, d0 - u0, beta, sc2, c)   # the face (j-1, j) for j = 0
     local = ti.zero(c0)
+    low = ti.zero(c0)
     for j in range(M):
-        u1, c1, d1 = load(src, r, i, up(j, M), edge, mix)
+        u1, c1, d1, b1 = load(src, r, i, up(j, M), edge, mix)
         fe, ge = face(d0 - c0, c1 - cm, d1 - dm, beta, sc2, c)
         fw, _gw = face(c0 - u0, u1 - um, c1 - cm, beta, sc2, c)
         fn, gn = face(c1 - c0, d0 - u0, d1 - u1, beta, sc2, c)
-        put(dst, lo_src, lo_dst, r, i, j, c0, (fe - fw) + (fn - fs), compensated, mix)
+        v = put(dst, lo_src, lo_dst, r, i, j, c0, b0, (fe - fw) + (fn - fs), compensated, mix)
         local = larger(local, larger(ge, gn))
+        if ti.static(len(mix) > 0):
+            low = smaller(low, v)
         um, cm, dm = u0, c0, d0
-        u0, c0, d0 = u1, c1, d1
+        u0, c0, d0, b0 = u1, c1, d1, b1
         fs = fn
-    steepest = 0.0
-    if ti.static(lanes_of(src)):
-        steepest = local[0]
-        for k in ti.static(range(1, lanes_of(src))):
-            steepest = larger(steepest, local[k])
+    W = ti.static(lanes_of(src))
+    return across(local, larger, W), across(low, smaller, W)
+
+
+@ti.func
+def smaller(a, b):
+    """min(a, b) as a compare and select (see ``larger``)."""
+    return ti.select(b < a, b, a)
+
+
+@ti.func
+def across(v, pick: ti.template(), lanes: ti.template()):
+    """The lanes of v reduced by ``pick`` (``larger``, ``smaller``); v itself where there
+    are none (lanes = 0)."""
+    out = 0.0
+    if ti.static(lanes):
+        out = v[0]
+        for k in ti.static(range(1, lanes)):
+            out = pick(out, v[k])
     else:
-        steepest = local
-    return steepest
+        out = v
+    return out
 
 
 @ti.func
@@ -228,23 +257,28 @@ def walk(src: ti.template(), dst: ti.template(), lo_src: ti.template(), lo_dst: 
     """``walk_row``; on a lifted array, the stripes' first and last rows (whose neighbours
     lie in other lanes) take the general path, every other row the plain one."""
     steepest = 0.0
+    low = 0.0
     if ti.static(lanes_of(src)):
         if i == 0 or i == src.shape[1] - 1:
-            steepest = walk_row(src, dst, lo_src, lo_dst, r, i, c, beta, sc2, compensated, True, mix)
+            steepest, low = walk_row(src, dst, lo_src, lo_dst, r, i, c, beta, sc2, compensated, True, mix)
         else:
-            steepest = walk_row(src, dst, lo_src, lo_dst, r, i, c, beta, sc2, compensated, False, mix)
+            steepest, low = walk_row(src, dst, lo_src, lo_dst, r, i, c, beta, sc2, compensated, False, mix)
     else:
-        steepest = walk_row(src, dst, lo_src, lo_dst, r, i, c, beta, sc2, compensated, False, mix)
-    return steepest
+        steepest, low = walk_row(src, dst, lo_src, lo_dst, r, i, c, beta, sc2, compensated, False, mix)
+    return steepest, low
 
 
 @ti.func
 def sweep_row(r, i, src: ti.template(), dst: ti.template(), lo_src: ti.template(), lo_dst: ti.template(),
               reals: ti.template(), counts: ti.template(), beta, sc2, compensated: ti.template(), mix: ti.template()):
-    """Row i of replica r, unless the replica is relaxed (``walk``)."""
+    """Row i of replica r, unless the replica is relaxed (``walk``); a stage of
+    kernels.rkl also takes its least value into LOW."""
     if counts[r, DONE] == 0:
-        ti.atomic_max(reals[r, S2NOW], walk(src, dst, lo_src, lo_dst, r, i, reals[r, STEP], beta, sc2, compensated,
-                                            mix))
+        steepest, low = walk(src, dst, lo_src, lo_dst, r, i, reals[r, STEP], beta, sc2, compensated, mix)
+        ti.atomic_max(reals[r, S2NOW], steepest)
+        if ti.static(len(mix) > 0):
+            if low < 0.0:
+                ti.atomic_min(reals[r, LOW], low)
 
 
 @ti.func
@@ -268,8 +302,14 @@ def sweep_site(r, i, j, src: ti.template(), dst: ti.template(), lo_src: ti.templ
         fw, _gw = face(h - w, nw - sw, n - s, beta, sc2, c)
         fn, gn = face(n - h, e - w, ne - nw, beta, sc2, c)
         fs, _gs = face(h - s, se - sw, e - w, beta, sc2, c)
-        put(dst, lo_src, lo_dst, r, i, j, h, (fe - fw) + (fn - fs), compensated, mix)
+        b = h
+        if ti.static(len(mix) >= 5):
+            b = mix[0][r, i, j]
+        v = put(dst, lo_src, lo_dst, r, i, j, h, b, (fe - fw) + (fn - fs), compensated, mix)
         ti.atomic_max(reals[r, S2NOW], larger(ge, gn))
+        if ti.static(len(mix) > 0):
+            if v < 0.0:
+                ti.atomic_min(reals[r, LOW], v)
 
 
 @ti.func
@@ -323,7 +363,8 @@ def relax_replica(src: ti.template(), dst: ti.template(), lo_src: ti.template(),
     if counts[r, DONE] == 0:
         local = 0.0
         for i in range(src.shape[1]):
-            local = larger(local, walk(src, dst, lo_src, lo_dst, r, i, reals[r, STEP], beta, sc2, compensated, ()))
+            steepest, _low = walk(src, dst, lo_src, lo_dst, r, i, reals[r, STEP], beta, sc2, compensated, ())
+            local = larger(local, steepest)
         reals[r, S2NOW] = local
     account(reals, counts, elapsed, parity, r, beta, thr2, safety)
 

@@ -29,7 +29,9 @@ The super step ends with Y0 += D_s (float32: with the explicit scheme's compensa
 so the sums keep their rounding remainders). L is a divergence of face fluxes: mass is
 conserved to round-off, and the increments being small, their combinations lose none.
 A super step whose Y0 + D_s would have a negative n is not added: the replica keeps Y0
-and takes FALLBACK_STEPS explicit steps (convex combinations, never negative).
+and takes FALLBACK_STEPS explicit steps (convex combinations, never negative). Every
+stage's pass takes the least value of Y0 + D_j on the way (LOW), so adding needs no
+pass of its own to look.
 
 Stop. Convergence is checked at the first stage of each super step, on Y0, with the
 explicit scheme's rule (no face above s_c + tolerance), so the relaxed field meets
@@ -63,7 +65,7 @@ import numpy as np
 import taichi as ti
 
 from .avalanche import (DONE, FALLBACK, ITERS, LOW, ROW, S2NOW, STAGE, STAGES, STEEPEST, STEP, TAU, WEIGHTS,
-                        active_replicas, lanes_of, larger, step_factor, sweep, walk)
+                        active_replicas, larger, smaller, step_factor, sweep, walk)
 from .lattice import ARR1, ARR2, ARR3, SITES, loop_chunks, spread_out
 
 #: super steps of s stages where the excess slope e = s - s_c is below each bound;
@@ -213,6 +215,7 @@ def first_stage(y0: ARR3, d1: ARR3, reals: ARR2, counts: ARR2, bounds: ARR1, tab
     for r in range(R):
         if counts[r, DONE] == 0:
             plan(r, reals, counts, bounds, table, beta, explicit_safety, sts_safety, start_passes)
+            reals[r, LOW] = 0.0
     sweep(y0, d1, y0, d1, reals, counts, layout, spread, beta, sc2, False, ("increment",))
     most = 0
     ti.loop_config(serialize=ti.static(layout != SITES))
@@ -239,6 +242,7 @@ def next_stage(y0: ARR3, src: ARR3, dst: ARR3, older: ARR3, d1: ARR3, reals: ARR
     ti.loop_config(serialize=ti.static(layout != SITES))
     for r in range(R):
         if counts[r, DONE] == 0:
+            reals[r, LOW] = 0.0
             if j <= counts[r, STAGES]:
                 weigh(r, j, reals, counts, table)
             else:
@@ -256,20 +260,6 @@ def next_stage(y0: ARR3, src: ARR3, dst: ARR3, older: ARR3, d1: ARR3, reals: ARR
 
 
 @ti.func
-def smallest(a: ti.template(), b: ti.template(), r, i, j):
-    """The smallest lane of a[r, i, j] + b[r, i, j] (arrays of lanes), or that sum."""
-    v = a[r, i, j] + b[r, i, j]
-    m = 0.0
-    if ti.static(lanes_of(a)):
-        m = v[0]
-        for k in ti.static(range(1, lanes_of(a))):
-            m = ti.min(m, v[k])
-    else:
-        m = v
-    return m
-
-
-@ti.func
 def accumulate(y0: ti.template(), lo: ti.template(), d: ti.template(), r, i, j, compensated: ti.template()):
     """y0 += d; compensated (float32): Fast2Sum, carrying in lo what the sum loses to
     rounding, as the explicit scheme does (``avalanche.store``)."""
@@ -283,30 +273,30 @@ def accumulate(y0: ti.template(), lo: ti.template(), d: ti.template(), r, i, j, 
         y0[r, i, j] = y0[r, i, j] + d[r, i, j]
 
 
+@ti.func
+def refused(r, reals: ti.template(), counts: ti.template()):
+    """Whether replica r's super step would leave a negative n: LOW, the least value of the
+    field that its last stage's increment makes (``avalanche.put``), below 0, for a super
+    step of more than one stage (an explicit step, a convex combination of neighbours, is
+    always added)."""
+    return counts[r, STAGES] > 1 and reals[r, LOW] < 0.0
+
+
 @ti.kernel
 def commit(y0: ARR3, lo: ARR3, d: ARR3, reals: ARR2, counts: ARR2, elapsed: ARR1, reached: ti.i32,
            layout: ti.template(), compensated: ti.template()):
     """The end of a super step whose launches reached stage ``reached``: y0 += d for every
-    running replica (``accumulate``), and its time; unless a super step of more than one
-    stage would leave a negative n: that replica keeps y0 and takes FALLBACK_STEPS
-    explicit steps next (an explicit step, a convex combination of neighbours, is always
-    added)."""
+    running replica (``accumulate``), and its time; unless it is ``refused``: that replica
+    keeps y0 and takes FALLBACK_STEPS explicit steps next."""
     R, H, M = y0.shape[0], y0.shape[1], y0.shape[2]
-    ti.loop_config(serialize=ti.static(layout != SITES))
-    for r in range(R):
-        reals[r, LOW] = 0.0
     ti.loop_config(parallelize=ti.static(loop_chunks(layout)))
     for r, i, j in ti.ndrange(R, H, M):
-        if counts[r, DONE] == 0 and counts[r, STAGES] > 1:
-            ti.atomic_min(reals[r, LOW], smallest(y0, d, r, i, j))
-    ti.loop_config(parallelize=ti.static(loop_chunks(layout)))
-    for r, i, j in ti.ndrange(R, H, M):
-        if counts[r, DONE] == 0 and reals[r, LOW] >= 0.0:
+        if counts[r, DONE] == 0 and not refused(r, reals, counts):
             accumulate(y0, lo, d, r, i, j, compensated)
     ti.loop_config(serialize=ti.static(layout != SITES))
     for r in range(R):
         if counts[r, DONE] == 0:
-            if reals[r, LOW] < 0.0:
+            if refused(r, reals, counts):
                 counts[r, FALLBACK] = FALLBACK_STEPS
             else:
                 s = counts[r, STAGES]
@@ -315,10 +305,16 @@ def commit(y0: ARR3, lo: ARR3, d: ARR3, reals: ARR2, counts: ARR2, elapsed: ARR1
 
 @ti.func
 def replica_pass(src: ti.template(), dst: ti.template(), r, reals: ti.template(), beta, sc2, mix: ti.template()):
-    """One stencil pass of replica r on the calling thread; its steepest face of the field read."""
+    """One stencil pass of replica r on the calling thread: the steepest face of the field
+    read; LOW, the least value of the field that the increment written makes, if below 0
+    (else 0)."""
     local = 0.0
+    low = 0.0
     for i in range(src.shape[1]):
-        local = larger(local, walk(src, dst, src, dst, r, i, reals[r, STEP], beta, sc2, False, mix))
+        steepest, row_low = walk(src, dst, src, dst, r, i, reals[r, STEP], beta, sc2, False, mix)
+        local = larger(local, steepest)
+        low = smaller(low, row_low)
+    reals[r, LOW] = low
     return local
 
 
@@ -326,12 +322,8 @@ def replica_pass(src: ti.template(), dst: ti.template(), r, reals: ti.template()
 def add_into(y0: ti.template(), lo: ti.template(), d: ti.template(), r, reals: ti.template(),
              counts: ti.template(), elapsed: ti.template(), j, compensated: ti.template()):
     """``commit`` for replica r, on the calling thread, its super step ending at stage j."""
-    low = 0.0
     s = counts[r, STAGES]
-    if s > 1:
-        for i, jj in ti.ndrange(y0.shape[1], y0.shape[2]):
-            low = ti.min(low, smallest(y0, d, r, i, jj))
-    if low >= 0.0:
+    if not refused(r, reals, counts):
         for i, jj in ti.ndrange(y0.shape[1], y0.shape[2]):
             accumulate(y0, lo, d, r, i, jj, compensated)
         elapsed[r] += ti.cast(reals[r, TAU], ti.f64) * share(j, s)
