@@ -67,6 +67,24 @@ def test_nearest_peak_of_sparse_peaks_matches_reference(tops):
     np.testing.assert_array_equal(sim.peak_heights(), ref.peak_heights(n, "nearest"))
 
 
+@pytest.mark.parametrize("layout", ["SERIAL", "ROWS", "SITES"])
+def test_nearest_peak_column_scan_in_blocks_and_layouts(layout):
+    """The column scan walks blocks of columns row by row (lattice.COLUMN_BLOCK of them on
+    CPUs, one on GPUs): 150 columns make two whole blocks and a part; tips in one column,
+    equidistant above and below a row (the higher wins, whichever side it is on), across
+    the ring's seam, and columns without a maximum, in every loop layout."""
+    from taichi_heaplets.kernels import lattice
+    assert 150 > 2 * lattice.COLUMN_BLOCK
+    tops = [(4, 70, 90.0), (24, 70, 91.0),     # row 14 of column 70: 10 from each, the lower above
+            (30, 140, 93.0), (10, 140, 92.0),  # row 20 of column 140: 10 from each, the higher below
+            (2, 3, 95.0), (45, 3, 96.0)]       # gaps across the seam (rows 47, 0, 1)
+    n = cones((48, 150), tops)                 # tall enough that the tips are the only maxima
+    assert (ref.peak_heights(n, "nearest") == n).sum() == len(tops)
+    sim = make(n.shape, n)
+    sim.set_layout(getattr(lattice, layout))
+    np.testing.assert_array_equal(sim.peak_heights(), ref.peak_heights(n, "nearest"))
+
+
 def test_nearest_peak_of_a_batch_matches_reference(rng):
     fields = np.stack([cones((24, 30), [(5, 5, 20.0), (18, 22, 19.0)]), random_field(rng, (24, 30), "smooth"),
                        cones((24, 30), [(12, 29, 15.0)])])

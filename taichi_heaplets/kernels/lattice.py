@@ -45,6 +45,22 @@ def loop_chunks(layout: int, replicas: bool = False):
     return (1 if replicas and layout == REPLICAS else CHUNKS_PER_THREAD) * _backend.current().cpu_threads
 
 
+#: columns per loop index of the loops that walk down columns (the peak search's column
+#: scan) on CPUs, where a block walks its rows' contiguous stretches; one on GPUs, where
+#: the threads of a warp take neighbouring columns
+COLUMN_BLOCK = 64
+
+
+def column_block(layout: int) -> int:
+    """The columns per loop index of a column loop in this layout (``COLUMN_BLOCK``)."""
+    return 1 if layout == SITES else COLUMN_BLOCK
+
+
+def column_blocks(layout: int, columns: int) -> int:
+    """How many blocks of ``column_block(layout)`` columns a lattice's columns make."""
+    return -(-columns // column_block(layout))
+
+
 def spread(layout: int, units: int, replicas: bool = False) -> int:
     """Loop indices per row or replica so that a CPU loop over ``units`` of them is cut
     into ``loop_chunks(layout, replicas)`` chunks."""
@@ -185,6 +201,14 @@ def is_local_max(n: ti.template(), r, i, j):
         if n[r, rows[di + 1], cols[dj + 1]] > h:
             ok = False
     return ok
+
+
+@ti.func
+def any_higher(c0, um, u0, u1, cm, c1, dm, d0, d1):
+    """Whether any of the 8 neighbours (rows u, c, d; columns m, 0, 1) is higher than c0:
+    ``is_local_max``'s comparisons, for loops that slide a window of three columns along
+    a row (peaks.mark_row, reductions.row_measures)."""
+    return (um > c0) or (u0 > c0) or (u1 > c0) or (cm > c0) or (c1 > c0) or (dm > c0) or (d0 > c0) or (d1 > c0)
 
 
 @ti.func

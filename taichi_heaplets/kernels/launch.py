@@ -107,7 +107,7 @@ class LaunchPlan:
     relax_layout: int
     lanes: int
     row_spread: int         # loops over the R * N rows (tap, measures)
-    column_spread: int      # loops over the R * M columns (peak search)
+    column_spread: int      # loops over the R blocks of columns (peak search; lattice.column_blocks)
     start_spread: int       # the relaxation's first steepest face, over the R * N rows
     relax_spread: int       # the relaxation's sweeps: over its rows (of stripes), or its replicas
 
@@ -126,7 +126,8 @@ class LaunchPlan:
         relax_spread = _lattice.spread(relax, R, replicas=True) if relax == REPLICAS \
             else _lattice.spread(relax, R * (N // lanes if lanes else N))
         return cls(R, N, M, threads, layout, relax, lanes, _lattice.spread(layout, R * N),
-                   _lattice.spread(layout, R * M), _lattice.spread(relax, R * N), relax_spread)
+                   _lattice.spread(layout, R * _lattice.column_blocks(layout, M)), _lattice.spread(relax, R * N),
+                   relax_spread)
 
     def with_layout(self, backend, layout: int, relax: int | None = None, lanes: int | None = None) -> "LaunchPlan":
         """This plan in another ``layout`` (every layout gives the same field bit for bit),

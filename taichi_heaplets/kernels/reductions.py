@@ -4,8 +4,8 @@ smallest and largest height, non-finite heights. One thread per row on every arc
 and rows added in a fixed order, so the figures are the same on any thread count."""
 import taichi as ti
 
-from .avalanche import site_slope2
-from .lattice import ARR1, ARR2, ARR3, SITES, each_row, is_finite, is_local_max
+from .avalanche import face, larger
+from .lattice import ARR1, ARR2, ARR3, SITES, any_higher, down, each_row, is_finite, up
 
 # columns of the ``out`` field
 MASS, SUM_SQ, SLOPE2, PEAKS, MIN, MAX, NONFINITE = range(7)
@@ -13,18 +13,14 @@ NCOLS = 7
 
 
 @ti.func
-def site_measures(n: ti.template(), mean: ti.template(), r, i, j):
-    """(n, n^2 in f64, the site's largest face g^2, 1 if a peak above the mean, 1 if not finite)."""
-    h = n[r, i, j]
-    hd = ti.cast(h, ti.f64)
-    peak = 1 if h > mean[r] and is_local_max(n, r, i, j) else 0
-    bad = 0 if is_finite(h) else 1
-    return hd, hd * hd, site_slope2(n, r, i, j, 1.0, 0.0), peak, bad
-
-
-@ti.func
 def row_measures(r, i, n: ti.template(), mean: ti.template(), rows_out: ti.template()):
-    """The sums, extremes and counts of row i of replica r into rows_out[r, i]."""
+    """The sums, extremes and counts of row i of replica r into rows_out[r, i]: n and n^2
+    in f64, the largest face g^2 (each site's east and north faces, the expressions of
+    avalanche.site_slope2), the peaks above the mean (8-neighbour local maxima,
+    lattice.any_higher) and the non-finite heights, with a sliding window of three
+    columns (three loads a site)."""
+    N, M = n.shape[1], n.shape[2]
+    a, b = down(i, N), up(i, N)
     mass = ti.f64(0.0)
     sq = ti.f64(0.0)
     s2 = 0.0
@@ -32,15 +28,25 @@ def row_measures(r, i, n: ti.template(), mean: ti.template(), rows_out: ti.templ
     bad = 0
     lo = ti.cast(n[r, i, 0], ti.f64)
     hi = lo
-    for j in range(n.shape[2]):
-        a, b, c, d, e = site_measures(n, mean, r, i, j)
-        mass += a
-        sq += b
-        s2 = ti.max(s2, c)
-        peaks += d
-        bad += e
-        lo = ti.min(lo, a)
-        hi = ti.max(hi, a)
+    um, cm, dm = n[r, a, M - 1], n[r, i, M - 1], n[r, b, M - 1]
+    u0, c0, d0 = n[r, a, 0], n[r, i, 0], n[r, b, 0]
+    for j in range(M):
+        k = up(j, M)
+        u1, c1, d1 = n[r, a, k], n[r, i, k], n[r, b, k]
+        hd = ti.cast(c0, ti.f64)
+        mass += hd
+        sq += hd * hd
+        _fe, ge = face(d0 - c0, c1 - cm, d1 - dm, 1.0, 0.0, 0.0)
+        _fn, gn = face(c1 - c0, d0 - u0, d1 - u1, 1.0, 0.0, 0.0)
+        s2 = ti.max(s2, larger(ge, gn))
+        if c0 > mean[r] and not any_higher(c0, um, u0, u1, cm, c1, dm, d0, d1):
+            peaks += 1
+        if not is_finite(c0):
+            bad += 1
+        lo = ti.min(lo, hd)
+        hi = ti.max(hi, hd)
+        um, cm, dm = u0, c0, d0
+        u0, c0, d0 = u1, c1, d1
     rows_out[r, i, MASS] = mass
     rows_out[r, i, SUM_SQ] = sq
     rows_out[r, i, SLOPE2] = ti.cast(s2, ti.f64)
