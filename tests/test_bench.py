@@ -28,7 +28,7 @@ def test_bench_writes_figures_and_ratios(tmp_path):
         assert row["speedup_vs_explicit"]["explicit"] == 1.0
     assert any(line.startswith("whole taps by relaxation scheme (A = 12, after 15 taps")
                for line in [x.strip() for x in lines])
-    row = bench.bench_schemes(th, 12, ("rkl2", "explicit"), taps=1, rounds=1, A=16.8, after=2)
+    row = bench.bench_schemes(th, 16, ("rkl2", "explicit"), taps=1, rounds=1, A=16.8, after=2)
     assert (row["A"], row["after"], row["schemes"]) == (16.8, 2, ["rkl2", "explicit"])
     seconds = row["tap_seconds"]
     assert row["speedup_vs_rkl2"]["explicit"] == pytest.approx(seconds["rkl2"] / seconds["explicit"])
