@@ -371,10 +371,21 @@ def relax_replica(src: ti.template(), dst: ti.template(), lo_src: ti.template(),
 
 @ti.func
 def steepest_row(r, i, n: ti.template(), reals: ti.template(), beta, sc2):
-    """The steepest face g^2 of row i of replica r into S2NOW."""
+    """The steepest face g^2 of row i of replica r into S2NOW: ``site_slope2`` of each
+    site, with a sliding window of three columns (three loads a site)."""
+    N, M = n.shape[1], n.shape[2]
+    a, b = down(i, N), up(i, N)
+    cm, dm = n[r, i, M - 1], n[r, b, M - 1]
+    u0, c0, d0 = n[r, a, 0], n[r, i, 0], n[r, b, 0]
     local = 0.0
-    for j in range(n.shape[2]):
-        local = larger(local, site_slope2(n, r, i, j, beta, sc2))
+    for j in range(M):
+        k = up(j, M)
+        u1, c1, d1 = n[r, a, k], n[r, i, k], n[r, b, k]
+        _fe, ge = face(d0 - c0, c1 - cm, d1 - dm, beta, sc2, 0.0)
+        _fn, gn = face(c1 - c0, d0 - u0, d1 - u1, beta, sc2, 0.0)
+        local = larger(local, larger(ge, gn))
+        cm, dm = c0, d0
+        u0, c0, d0 = u1, c1, d1
     ti.atomic_max(reals[r, S2NOW], local)
 
 
