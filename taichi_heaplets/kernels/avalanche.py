@@ -55,7 +55,7 @@ off). What the lanes and the other choices here gain: docs/PERFORMANCE.md.
 import taichi as ti
 
 from .lattice import (ARR1, ARR2, ARR3, LAYOUT_NAMES, REPLICAS, ROWS, SERIAL, SITES, copy_2d,  # noqa: F401
-                      down, each_row_or_site, loop_chunks, spread_out, up)
+                      down, each_row_or_site, loop_chunks, rows_at, spread_out, up)
 
 #: columns of the per-replica ``reals`` (module docstring); WEIGHTS takes three
 S2NOW, STEEPEST, STEP, TAU, LOW, WEIGHTS = range(6)
@@ -103,8 +103,16 @@ def site_slope2(n: ti.template(), r, i, j, beta, sc2):
     im = down(i, N)
     jp = up(j, M)
     jm = down(j, M)
-    _fx, gx = face(n[r, ip, j] - n[r, i, j], n[r, i, jp] - n[r, i, jm], n[r, ip, jp] - n[r, ip, jm], beta, sc2, 0.0)
-    _fy, gy = face(n[r, i, jp] - n[r, i, j], n[r, ip, j] - n[r, im, j], n[r, ip, jp] - n[r, im, jp], beta, sc2, 0.0)
+    return window_slope2(n[r, im, j], n[r, i, j], n[r, ip, j], n[r, i, jm], n[r, ip, jm], n[r, im, jp], n[r, i, jp],
+                         n[r, ip, jp], beta, sc2)
+
+
+@ti.func
+def window_slope2(u0, c0, d0, cm, dm, u1, c1, d1, beta, sc2):
+    """``site_slope2`` from the site's window: rows u (i-1), c (i), d (i+1) of columns
+    m (j-1), 0 (j), 1 (j+1), as the row loops that slide one along a row hold it."""
+    _fx, gx = face(d0 - c0, c1 - cm, d1 - dm, beta, sc2, 0.0)
+    _fy, gy = face(c1 - c0, d0 - u0, d1 - u1, beta, sc2, 0.0)
     return larger(gx, gy)
 
 
@@ -375,15 +383,12 @@ def steepest_row(r, i, n: ti.template(), reals: ti.template(), beta, sc2):
     site, with a sliding window of three columns (three loads a site)."""
     N, M = n.shape[1], n.shape[2]
     a, b = down(i, N), up(i, N)
-    cm, dm = n[r, i, M - 1], n[r, b, M - 1]
-    u0, c0, d0 = n[r, a, 0], n[r, i, 0], n[r, b, 0]
+    _um, cm, dm = rows_at(n, r, a, i, b, M - 1)
+    u0, c0, d0 = rows_at(n, r, a, i, b, 0)
     local = 0.0
     for j in range(M):
-        k = up(j, M)
-        u1, c1, d1 = n[r, a, k], n[r, i, k], n[r, b, k]
-        _fe, ge = face(d0 - c0, c1 - cm, d1 - dm, beta, sc2, 0.0)
-        _fn, gn = face(c1 - c0, d0 - u0, d1 - u1, beta, sc2, 0.0)
-        local = larger(local, larger(ge, gn))
+        u1, c1, d1 = rows_at(n, r, a, i, b, up(j, M))
+        local = larger(local, window_slope2(u0, c0, d0, cm, dm, u1, c1, d1, beta, sc2))
         cm, dm = c0, d0
         u0, c0, d0 = u1, c1, d1
     ti.atomic_max(reals[r, S2NOW], local)

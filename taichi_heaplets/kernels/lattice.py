@@ -204,6 +204,14 @@ def is_local_max(n: ti.template(), r, i, j):
 
 
 @ti.func
+def rows_at(n: ti.template(), r, a, i, b, j):
+    """n at column j of rows a, i, b of replica r: a column of the window of three rows
+    that the row loops slide along (peaks.mark_row, reductions.row_measures,
+    avalanche.steepest_row)."""
+    return n[r, a, j], n[r, i, j], n[r, b, j]
+
+
+@ti.func
 def any_higher(c0, um, u0, u1, cm, c1, dm, d0, d1):
     """Whether any of the 8 neighbours (rows u, c, d; columns m, 0, 1) is higher than c0:
     ``is_local_max``'s comparisons, for loops that slide a window of three columns along

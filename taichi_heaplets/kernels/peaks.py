@@ -22,7 +22,7 @@ Loops over sites take a row per loop index on CPUs and a site on GPUs
 import taichi as ti
 
 from .lattice import (ARR3, NEIGHBOURS, any_higher, column_block, down, each_row_or_site, each_site, is_local_max,
-                      loop_chunks, spread_out, up, wrap)
+                      loop_chunks, rows_at, spread_out, up, wrap)
 
 NO_PEAK = 2 ** 15       # the gap of a column without a maximum: g^2 + dx^2 stays < 2^31 (N, M <= 2^15)
 
@@ -38,11 +38,10 @@ def mark_row(r, i, n: ti.template(), peak: ti.template()):
     site instead of nine, the same comparisons (``lattice.any_higher``)."""
     N, M = n.shape[1], n.shape[2]
     a, b = down(i, N), up(i, N)
-    um, cm, dm = n[r, a, M - 1], n[r, i, M - 1], n[r, b, M - 1]
-    u0, c0, d0 = n[r, a, 0], n[r, i, 0], n[r, b, 0]
+    um, cm, dm = rows_at(n, r, a, i, b, M - 1)
+    u0, c0, d0 = rows_at(n, r, a, i, b, 0)
     for j in range(M):
-        k = up(j, M)
-        u1, c1, d1 = n[r, a, k], n[r, i, k], n[r, b, k]
+        u1, c1, d1 = rows_at(n, r, a, i, b, up(j, M))
         peak[r, i, j] = ti.i8(0) if any_higher(c0, um, u0, u1, cm, c1, dm, d0, d1) else ti.i8(1)
         um, cm, dm = u0, c0, d0
         u0, c0, d0 = u1, c1, d1

@@ -4,8 +4,8 @@ smallest and largest height, non-finite heights. One thread per row on every arc
 and rows added in a fixed order, so the figures are the same on any thread count."""
 import taichi as ti
 
-from .avalanche import face, larger
-from .lattice import ARR1, ARR2, ARR3, SITES, any_higher, down, each_row, is_finite, up
+from .avalanche import window_slope2
+from .lattice import ARR1, ARR2, ARR3, SITES, any_higher, down, each_row, is_finite, rows_at, up
 
 # columns of the ``out`` field
 MASS, SUM_SQ, SLOPE2, PEAKS, MIN, MAX, NONFINITE = range(7)
@@ -15,8 +15,8 @@ NCOLS = 7
 @ti.func
 def row_measures(r, i, n: ti.template(), mean: ti.template(), rows_out: ti.template()):
     """The sums, extremes and counts of row i of replica r into rows_out[r, i]: n and n^2
-    in f64, the largest face g^2 (each site's east and north faces, the expressions of
-    avalanche.site_slope2), the peaks above the mean (8-neighbour local maxima,
+    in f64, the largest face g^2 (each site's east and north faces,
+    avalanche.window_slope2), the peaks above the mean (8-neighbour local maxima,
     lattice.any_higher) and the non-finite heights, with a sliding window of three
     columns (three loads a site)."""
     N, M = n.shape[1], n.shape[2]
@@ -28,17 +28,14 @@ def row_measures(r, i, n: ti.template(), mean: ti.template(), rows_out: ti.templ
     bad = 0
     lo = ti.cast(n[r, i, 0], ti.f64)
     hi = lo
-    um, cm, dm = n[r, a, M - 1], n[r, i, M - 1], n[r, b, M - 1]
-    u0, c0, d0 = n[r, a, 0], n[r, i, 0], n[r, b, 0]
+    um, cm, dm = rows_at(n, r, a, i, b, M - 1)
+    u0, c0, d0 = rows_at(n, r, a, i, b, 0)
     for j in range(M):
-        k = up(j, M)
-        u1, c1, d1 = n[r, a, k], n[r, i, k], n[r, b, k]
+        u1, c1, d1 = rows_at(n, r, a, i, b, up(j, M))
         hd = ti.cast(c0, ti.f64)
         mass += hd
         sq += hd * hd
-        _fe, ge = face(d0 - c0, c1 - cm, d1 - dm, 1.0, 0.0, 0.0)
-        _fn, gn = face(c1 - c0, d0 - u0, d1 - u1, 1.0, 0.0, 0.0)
-        s2 = ti.max(s2, larger(ge, gn))
+        s2 = ti.max(s2, window_slope2(u0, c0, d0, cm, dm, u1, c1, d1, 1.0, 0.0))
         if c0 > mean[r] and not any_higher(c0, um, u0, u1, cm, c1, dm, d0, d1):
             peaks += 1
         if not is_finite(c0):
