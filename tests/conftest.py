@@ -70,6 +70,37 @@ def _ffmpeg() -> str | None:
     return render.ffmpeg_exe()
 
 
+#: the most worker processes a run starts by itself (pytest-xdist, in the test extra)
+MAX_WORKERS = 4
+
+
+def _cores() -> int:
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:          # not on Linux
+        return os.cpu_count() or 1
+
+
+@pytest.hookimpl(tryfirst=True)
+def pytest_cmdline_main(config):
+    """Where pytest-xdist is installed and no ``-n`` was given, the modules run in
+    min(cores, MAX_WORKERS) worker processes, a module to a worker (``--dist loadfile``: its
+    module fixtures and its float32-then-float64 order stay as in one process). Most of a
+    test's time is Taichi compiling kernels on one core, so two workers on two cores take
+    the suite from about ten minutes to about six. ``-n 0`` runs it in this process, as do
+    a run that names single tests (``path::test``), ``--pdb``, and a worker itself."""
+    option = config.option
+    if getattr(option, "numprocesses", "absent") is not None or os.environ.get("PYTEST_XDIST_WORKER"):
+        return                      # no xdist, or -n given, or this is a worker
+    if option.usepdb or any("::" in str(a) for a in config.args):
+        return
+    workers = min(_cores(), MAX_WORKERS)
+    if workers > 1:
+        option.numprocesses = workers
+        if option.dist == "no":
+            option.dist = "loadfile"
+
+
 def pytest_configure(config):
     config.addinivalue_line("markers", "ffmpeg: writes MP4 movies; skipped when no ffmpeg is found "
                                        "(imageio-ffmpeg not installed)")
