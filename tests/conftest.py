@@ -85,14 +85,16 @@ def _cores() -> int:
 def pytest_cmdline_main(config):
     """Where pytest-xdist is installed and no ``-n`` was given, the modules run in
     min(cores, MAX_WORKERS) worker processes, a module to a worker (``--dist loadfile``: its
-    module fixtures and its float32-then-float64 order stay as in one process). Most of a
-    test's time is Taichi compiling kernels on one core, so two workers on two cores take
-    the suite from about ten minutes to about six. ``-n 0`` runs it in this process, as do
-    a run that names single tests (``path::test``), ``--pdb``, and a worker itself."""
+    module fixtures and its float32-then-float64 order stay as in one process). Much of the
+    suite keeps one core busy at a time (Taichi compiles a kernel on one, and small lattices
+    relax on one thread), so two workers on two cores take it from about ten minutes to
+    about six. ``-n 0`` runs it in this process, as do
+    a run of one module or of single tests (``path::test``), ``--pdb``, and a worker itself."""
     option = config.option
     if getattr(option, "numprocesses", "absent") is not None or os.environ.get("PYTEST_XDIST_WORKER"):
         return                      # no xdist, or -n given, or this is a worker
-    if option.usepdb or any("::" in str(a) for a in config.args):
+    args = [str(a) for a in config.args]
+    if option.usepdb or any("::" in a for a in args) or (len(args) == 1 and args[0].endswith(".py")):
         return
     workers = min(_cores(), MAX_WORKERS)
     if workers > 1:
