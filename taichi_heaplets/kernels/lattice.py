@@ -190,17 +190,15 @@ def wrap(i, n):
 
 @ti.func
 def is_local_max(n: ti.template(), r, i, j):
-    """n[r, i, j] >= each of its 8 neighbours (periodic). Plateaus count as maxima."""
+    """n[r, i, j] >= each of its 8 neighbours (periodic). Plateaus count as maxima.
+    ``any_higher`` of the site's window (the comparisons the row loops make)."""
     N = n.shape[1]
     M = n.shape[2]
-    rows = (down(i, N), i, up(i, N))
-    cols = (down(j, M), j, up(j, M))
-    h = n[r, i, j]
-    ok = True
-    for di, dj in ti.static(NEIGHBOURS):
-        if n[r, rows[di + 1], cols[dj + 1]] > h:
-            ok = False
-    return ok
+    a, b = down(i, N), up(i, N)
+    um, cm, dm = rows_at(n, r, a, i, b, down(j, M))
+    u0, c0, d0 = rows_at(n, r, a, i, b, j)
+    u1, c1, d1 = rows_at(n, r, a, i, b, up(j, M))
+    return not any_higher(c0, um, u0, u1, cm, c1, dm, d0, d1)
 
 
 @ti.func
@@ -214,8 +212,8 @@ def rows_at(n: ti.template(), r, a, i, b, j):
 @ti.func
 def any_higher(c0, um, u0, u1, cm, c1, dm, d0, d1):
     """Whether any of the 8 neighbours (rows u, c, d; columns m, 0, 1) is higher than c0:
-    ``is_local_max``'s comparisons, for loops that slide a window of three columns along
-    a row (peaks.mark_row, reductions.row_measures)."""
+    the comparisons of ``is_local_max`` and of the loops that slide a window of three
+    columns along a row (peaks.mark_row, reductions.row_measures)."""
     return (um > c0) or (u0 > c0) or (u1 > c0) or (cm > c0) or (c1 > c0) or (dm > c0) or (d0 > c0) or (d1 > c0)
 
 
