@@ -30,6 +30,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from .params import SUPER_STEP_SCHEMES
+
 HOST_BYTES_PER_SITE = 24        # NumPy working copies of any run (measured 14 f32, 22 f64)
 PICTURE_BYTES_PER_SITE = 24     # more for movies and stills (measured 26 f32, 11 f64)
 HOST_BASE = 64 * 2 ** 20        # more kernels compiled, buffers of the writers (35 MB measured at 16 x 16)
@@ -72,13 +74,13 @@ def device_bytes(shape: tuple[int, int], replicas: int, precision: str, model, l
         per_site += 2 * real                     # the relaxation's lifted copies
     if precision == "f32":
         per_site += 2 * real                     # the relaxation's rounding remainders
-    if scheme == "rkl2":
+    if scheme in SUPER_STEP_SCHEMES:
         per_site += 3 * real                     # three more increments of the super steps (kernels.rkl)
     from .kernels.avalanche import NCOUNTS, NREALS
     from .kernels.reductions import NCOLS
     per_row = NCOLS * 8                          # row partial sums of the measures
     fixed = replicas * (NREALS * real + NCOUNTS * 4 + 8)     # the relaxation's per-replica state
-    if scheme == "rkl2":                         # the stage table and its bounds
+    if scheme in SUPER_STEP_SCHEMES:             # the stage table and its bounds
         from .kernels import rkl
         fixed += (len(rkl.ROW_STAGES) * (rkl.MAX_STAGES + 1) * 4 + len(rkl.ROW_STAGES)) * real
     return sites * per_site + replicas * N * per_row + replicas * 256 + fixed

@@ -14,7 +14,9 @@ import numpy as np
 
 from .peak_rules import PEAK_RULES
 
-SCHEMES = ("explicit", "rkl2")
+#: the relaxation schemes that take super steps (kernels.rkl)
+SUPER_STEP_SCHEMES = ("rkl2", "rkl1")
+SCHEMES = ("explicit", *SUPER_STEP_SCHEMES)
 ARCHS = ("auto", "cpu", "gpu", "cuda", "vulkan")     # backend.init's arch (here, so scenes check it without Taichi)
 PRECISIONS = ("f32", "f64")
 INTENSITY_READINGS = ("figures", "printed")
@@ -180,7 +182,9 @@ class SolverParams(_Params):
     scheme              "explicit": one explicit step per stencil pass (the reference);
                         "rkl2": super time steps of Runge-Kutta-Legendre stages in the
                         near-critical tail (kernels.rkl), the same stop rule, far fewer
-                        passes; iterations count stencil passes in both.
+                        passes; "rkl1": the same with first-order (RKL1) super steps in
+                        the tail, which damp a fast local excess, so fewer passes still
+                        (most on flat layers); iterations count stencil passes in all.
     """
 
     dt_safety: float = 1.0

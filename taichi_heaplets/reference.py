@@ -245,8 +245,9 @@ def relax(n: np.ndarray, model, solver, stats: dict | None = None) -> tuple[np.n
     """Relax until no face slope exceeds s_c + tolerance. Returns (field, iterations).
     Each step takes eta*dt from the steepest face of the field before (as the kernel);
     ``stats``, if given, gets the relaxation time in units where eta = 1, the sum of the
-    steps' eta*dt (key "time"); ``solver.scheme`` "rkl2": see ``relax_rkl2``."""
-    if getattr(solver, "scheme", "explicit") == "rkl2":
+    steps' eta*dt (key "time"); ``solver.scheme`` "rkl2" or "rkl1": see ``relax_rkl2``."""
+    from .params import SUPER_STEP_SCHEMES
+    if getattr(solver, "scheme", "explicit") in SUPER_STEP_SCHEMES:
         return relax_rkl2(n, model, solver, stats)
     sc = model.critical_slope
     args = (model.beta, sc * sc, (sc + solver.slope_tolerance) ** 2, solver.dt_safety)
@@ -279,7 +280,8 @@ def _pass(n: np.ndarray, beta: float, sc2: float, c):
 
 
 def relax_rkl2(n: np.ndarray, model, solver, stats: dict | None = None) -> tuple[np.ndarray, int]:
-    """The super-time-step relaxation of kernels.rkl, operation for operation: returns
+    """The super-time-step relaxation of kernels.rkl ("rkl2", or "rkl1" by
+    ``solver.scheme``: its stage table), operation for operation: returns
     (field, stencil passes); ``stats``, if given, counts the super steps refused because
     they would have left a negative n (key "refused") and gets the relaxation time in
     units where eta = 1 (key "time": the tau of the super steps added, c_j tau of one cut
@@ -290,7 +292,7 @@ def relax_rkl2(n: np.ndarray, model, solver, stats: dict | None = None) -> tuple
     sc = model.critical_slope
     beta, sc2, thr2 = model.beta, sc * sc, dt((sc + solver.slope_tolerance) ** 2)
     bounds = [dt(b) for b in rkl.excess_bounds(sc)]
-    table = rkl.stage_table().astype(n.dtype)
+    table = rkl.stage_table(getattr(solver, "scheme", "rkl2")).astype(n.dtype)
     explicit_safety = solver.dt_safety * rkl.EXPLICIT_SHARE
     sts_safety = solver.dt_safety * 2 * rkl.STS_SAFETY
     compensated = n.dtype == np.float32          # as the kernels: float32 carries its rounding remainders
@@ -330,7 +332,8 @@ def relax_rkl2(n: np.ndarray, model, solver, stats: dict | None = None) -> tuple
             if stats is not None:
                 stats["refused"] = stats.get("refused", 0) + 1
             continue
-        time += float(c if k < 0 else tau) * rkl.stage_share(reached, stages)
+        first_order = k >= 0 and table[k, 0, rkl.FIRST_ORDER] > 0.5
+        time += float(c if k < 0 else tau) * rkl.stage_share(reached, stages, first_order)
         if compensated:
             y = lo + last
             s = n + y

@@ -1,6 +1,6 @@
-"""The rkl2 relaxation (super time steps, kernels.rkl): its NumPy twin bit for bit, the
-relaxed-field invariants, identity across loop layouts, lanes, thread counts and
-batches, and fewer stencil passes than the explicit scheme."""
+"""The relaxations by super time steps (kernels.rkl: schemes "rkl2" and "rkl1"): their
+NumPy twin bit for bit, the relaxed-field invariants, identity across loop layouts,
+lanes, thread counts and batches, and fewer stencil passes than the explicit scheme."""
 import math
 
 import numpy as np
@@ -13,6 +13,8 @@ from taichi_heaplets.kernels import rkl
 from helpers import diagonal_over_axis_radius, python_child
 
 RKL2 = th.SolverParams(scheme="rkl2")
+#: every scheme of super steps; the tests that take ``scheme`` run each
+SUPER = rkl.SUPER_STEP_SCHEMES
 
 
 def tapped_state(shape=(24, 24), A=12.0, taps=6, seed=4):
@@ -30,29 +32,40 @@ def test_scheme_is_validated():
     assert th.SolverParams().scheme == "explicit"
 
 
-def test_stage_table_is_rkl2():
+@pytest.mark.parametrize("scheme", SUPER)
+def test_stage_table_is_rkl2_or_rkl1(scheme):
     """The weights of each stage add up to one (mass), and the super step's stability
-    polynomial is second order: on a linear mode L y = -lam y, one super step of the
-    table's recurrence multiplies y by 1 - z + z^2/2 + O(z^3), z = lam tau."""
-    t = rkl.stage_table()
+    polynomial is second order for RKL2 rows, first order for RKL1 ones (rkl1's tail): on
+    a linear mode L y = -lam y, one super step of the table's recurrence multiplies y by
+    1 - z + z^2/2 + O(z^3), z = lam tau, or by RKL1's Legendre polynomial P_s(1 - w1 z) =
+    1 - z + (s - 1)(s + 2) / (4 s (s + 1)) z^2 + O(z^3); stable over the super step's range,
+    and over the upper three quarters of the range (modes the flow damps by e^-2 or more) an
+    RKL1 row keeps 0.45 of a mode at most, where an RKL2 row keeps nearly all of some."""
+    t = rkl.stage_table(scheme)
     assert t.shape[0] == len(rkl.ROW_STAGES) and rkl.ROW_STAGES[rkl.START_ROW] == rkl.START_STAGES
-    for k, s in enumerate(rkl.ROW_STAGES):
-        z = 1e-3
+
+    def amplification(k, s, z):
         mt1 = t[k, 1, 0]
         d_prev, d = 0.0, -mt1 * z                 # increments of y0 = 1, tau = 1
         for j in range(2, s + 1):
             mt, mu, nu, g = t[k, j]
             d_prev, d = d, (mu * d + nu * d_prev) + g * (-mt1 * z) + mt * (-z * (1 + d))
-        assert 1 + d == pytest.approx(1 - z + z * z / 2, abs=1e-8)
-        # stable wherever the explicit step (z = lam dt <= 2) is: z up to 2 (s^2 + s - 2) / 4
-        amp = []
-        for z in np.linspace(0, 2 * t[k, 0, 0], 400):
-            d_prev, d = 0.0, -mt1 * z
-            for j in range(2, s + 1):
-                mt, mu, nu, g = t[k, j]
-                d_prev, d = d, (mu * d + nu * d_prev) + g * (-mt1 * z) + mt * (-z * (1 + d))
-            amp.append(abs(1 + d))
+        return 1 + d
+
+    for k, s in enumerate(rkl.ROW_STAGES):
+        first_order = t[k, 0, rkl.FIRST_ORDER] == 1.0
+        assert first_order == (scheme == "rkl1" and k != rkl.START_ROW)
+        z = 1e-3
+        second = (s - 1) * (s + 2) / (4 * s * (s + 1)) if first_order else 0.5
+        assert amplification(k, s, z) == pytest.approx(1 - z + second * z * z, abs=1e-8)
+        # stable wherever the explicit step (z = lam dt <= 2) is: z up to 2 x the length
+        amp = [abs(amplification(k, s, z)) for z in np.linspace(0, 2 * t[k, 0, 0], 400)]
         assert max(amp) <= 1.0 + 1e-12
+        stiff = max(amp[100:])
+        if first_order:
+            assert stiff <= 0.45
+        elif s >= 4:
+            assert stiff >= 0.9
 
 
 def test_the_start_is_two_stage_super_steps_where_no_face_is_far_above_s_c():
@@ -86,9 +99,10 @@ def test_the_start_is_two_stage_super_steps_where_no_face_is_far_above_s_c():
 
 @pytest.mark.parametrize("precision", ["f32", "f64"])
 @pytest.mark.parametrize("cap", [None, 1, 9, 40])
-def test_matches_the_numpy_twin_bit_for_bit(precision, cap):
+@pytest.mark.parametrize("scheme", SUPER)
+def test_matches_the_numpy_twin_bit_for_bit(precision, cap, scheme):
     n = tapped_state()
-    solver = th.SolverParams(scheme="rkl2", max_iterations=cap or 200_000)
+    solver = th.SolverParams(scheme=scheme, max_iterations=cap or 200_000)
     sim = th.Simulation(n.shape, th.ModelParams(tapping_intensity=12.0), solver, initial=n)
     with np.errstate(all="ignore"):
         import warnings
@@ -103,15 +117,17 @@ def test_matches_the_numpy_twin_bit_for_bit(precision, cap):
 
 
 @pytest.mark.parametrize("precision, drift", [("f32", 1e-7), ("f64", 1e-13)])
-def test_relaxed_field_invariants(precision, drift):
+@pytest.mark.parametrize("scheme", SUPER)
+def test_relaxed_field_invariants(precision, drift, scheme):
     """Mass to round-off, n >= 0, no face above s_c + tolerance, the maximum not raised,
     and fewer stencil passes than the explicit scheme from the same tapped field."""
     n = tapped_state((40, 40), A=12.0, taps=10)
     model = th.ModelParams(tapping_intensity=12.0)
-    sim = th.Simulation(n.shape, model, RKL2, initial=n)
+    solver = th.SolverParams(scheme=scheme)
+    sim = th.Simulation(n.shape, model, solver, initial=n)
     passes = sim.relax()
     h = sim.heights()
-    assert ref.max_slope(h) <= model.critical_slope + RKL2.slope_tolerance
+    assert ref.max_slope(h) <= model.critical_slope + solver.slope_tolerance
     assert h.min() >= 0 and h.max() <= n.max()
     m0 = n.astype(np.float64).sum()
     assert abs(h.astype(np.float64).sum() - m0) / m0 < drift
@@ -119,11 +135,12 @@ def test_relaxed_field_invariants(precision, drift):
     assert passes < explicit / 2
 
 
-def test_lone_column_relaxes_round():
+@pytest.mark.parametrize("scheme", SUPER)
+def test_lone_column_relaxes_round(scheme):
     N = 121
     n = np.zeros((N, N), np.float32)
     n[60, 60] = 3000.0
-    sim = th.Simulation(n.shape, th.ModelParams(tapping_intensity=1.0), RKL2, initial=n)
+    sim = th.Simulation(n.shape, th.ModelParams(tapping_intensity=1.0), th.SolverParams(scheme=scheme), initial=n)
     sim.relax()
     h = sim.heights()
     assert diagonal_over_axis_radius(h, 60) == pytest.approx(1.0, abs=0.10)
@@ -131,12 +148,12 @@ def test_lone_column_relaxes_round():
     assert h.astype(np.float64).sum() == pytest.approx(3000.0, rel=1e-6)
 
 
-def cut_stages(n, model) -> dict[str, int]:
+def cut_stages(n, model, scheme="rkl2") -> dict[str, int]:
     """max_iterations that stop the twin's relaxation of n in an explicit step, and right
     after stage 2, stage 3, an even and an odd stage >= 4 of a super step, with stages
     left (the in-thread launches keep these increments in different buffers)."""
     stats = {}
-    ref.relax_rkl2(n.copy(), model, th.SolverParams(scheme="rkl2"), stats)
+    ref.relax_rkl2(n.copy(), model, th.SolverParams(scheme=scheme), stats)
     caps, done = {"explicit": 45}, 0
     for s in stats["stages"]:
         for j in range(2, s):
@@ -147,15 +164,16 @@ def cut_stages(n, model) -> dict[str, int]:
     return caps
 
 
-def test_capped_relaxation_is_the_same_in_every_layout():
+@pytest.mark.parametrize("scheme", SUPER)
+def test_capped_relaxation_is_the_same_in_every_layout(scheme):
     """max_iterations in the middle of a super step: every layout (in-thread launches of
     many passes, and launches of one stage) stops at the twin's field after exactly cap
     passes."""
     from taichi_heaplets.kernels import avalanche as av
     n = tapped_state((32, 20))
     model = th.ModelParams(tapping_intensity=12.0)
-    for where, cap in cut_stages(n, model).items():
-        solver = th.SolverParams(scheme="rkl2", max_iterations=cap)
+    for where, cap in cut_stages(n, model, scheme).items():
+        solver = th.SolverParams(scheme=scheme, max_iterations=cap)
         twin, twin_passes = ref.relax(n.copy(), model, solver)
         assert twin_passes == cap
         for relax, lanes in [(av.SERIAL, None), (av.ROWS, 0), (av.ROWS, None), (av.SITES, None)]:
@@ -167,7 +185,8 @@ def test_capped_relaxation_is_the_same_in_every_layout():
 
 
 @pytest.mark.parametrize("precision", ["f32", "f64"])
-def test_layouts_lanes_and_batches_give_the_same_field(precision):
+@pytest.mark.parametrize("scheme", SUPER)
+def test_layouts_lanes_and_batches_give_the_same_field(precision, scheme):
     """Every loop layout, with and without lanes, gives the same fields and pass counts bit
     for bit; a batch of replicas with different A (so different super steps) gives each
     replica what it gets alone."""
@@ -177,7 +196,7 @@ def test_layouts_lanes_and_batches_give_the_same_field(precision):
     runs = []
     for relax, lanes in [(av.SERIAL, 0), (av.SERIAL, None), (av.ROWS, 0), (av.ROWS, None), (av.REPLICAS, None),
                          (av.SITES, None)]:
-        sim = th.Simulation((32, 20), models, RKL2, seed=seeds)
+        sim = th.Simulation((32, 20), models, th.SolverParams(scheme=scheme), seed=seeds)
         sim.set_layout(sim.plan.layout, relax, lanes)
         h = sim.run(taps=3)
         runs.append((sim.heights(), h["iterations"], h["mass"]))
@@ -185,7 +204,7 @@ def test_layouts_lanes_and_batches_give_the_same_field(precision):
         for a, b in zip(runs[0], other):
             np.testing.assert_array_equal(a, b)
     for r, (m, s) in enumerate(zip(models, seeds)):
-        alone = th.Simulation((32, 20), m, RKL2, seed=s)
+        alone = th.Simulation((32, 20), m, th.SolverParams(scheme=scheme), seed=s)
         ha = alone.run(taps=3)
         np.testing.assert_array_equal(runs[0][0][r], alone.heights())
         np.testing.assert_array_equal(runs[0][1][:, r], ha["iterations"])
@@ -205,19 +224,20 @@ sys.stdout.write(json.dumps([float(sim.heights().astype("float64").sum()), sim.h
     assert out[0] == out[1]
 
 
-def test_stiff_spike_and_flat_layer():
+@pytest.mark.parametrize("scheme", SUPER)
+def test_stiff_spike_and_flat_layer(scheme):
     """A tall spike on an empty lattice (the steepest start, explicit steps first) and a
     layer already relaxed (no pass at all)."""
     n = np.zeros((33, 33), np.float32)
     n[16, 16] = 1e4
-    sim = th.Simulation(n.shape, th.ModelParams(tapping_intensity=1.0), RKL2, initial=n)
+    sim = th.Simulation(n.shape, th.ModelParams(tapping_intensity=1.0), th.SolverParams(scheme=scheme), initial=n)
     sim.relax()
     h = sim.heights()
     assert np.isfinite(h).all() and h.min() >= 0
-    assert ref.max_slope(h) <= sim.model.critical_slope + RKL2.slope_tolerance
+    assert ref.max_slope(h) <= sim.model.critical_slope + th.SolverParams(scheme=scheme).slope_tolerance
     assert h.astype(np.float64).sum() == pytest.approx(1e4, rel=1e-6)
     flat = np.full((16, 16), 2.5, np.float32)
-    sim = th.Simulation(flat.shape, th.ModelParams(tapping_intensity=1.0), RKL2, initial=flat)
+    sim = th.Simulation(flat.shape, th.ModelParams(tapping_intensity=1.0), th.SolverParams(scheme=scheme), initial=flat)
     assert sim.relax() == 0
     np.testing.assert_array_equal(sim.heights(), flat)
 
@@ -240,7 +260,8 @@ def _stiff_fields():
 
 @pytest.mark.parametrize("precision", ["f32", "f64"])
 @pytest.mark.parametrize("case", list(_stiff_fields()))
-def test_stiff_set(case, precision):
+@pytest.mark.parametrize("scheme", SUPER)
+def test_stiff_set(case, precision, scheme):
     """The stiff relaxations of tests/test_stiff.py under rkl2: finite, n >= 0, the maximum
     not raised, mass to round-off, no face above s_c + tolerance; at most twice explicit's
     passes, one super step and the start (where the excess slope stays above 0.5 after
@@ -250,7 +271,8 @@ def test_stiff_set(case, precision):
     start and on: 148 passes on the checkerboard, against 13 explicit ones)."""
     n0, model = _stiff_fields()[case]
     n0 = n0.astype(np.float64 if precision == "f64" else np.float32)
-    sim = th.Simulation(n0.shape, model, RKL2, initial=n0)
+    solver = th.SolverParams(scheme=scheme)
+    sim = th.Simulation(n0.shape, model, solver, initial=n0)
     import warnings
     with warnings.catch_warnings():
         warnings.simplefilter("error", th.RelaxationWarning)
@@ -259,7 +281,7 @@ def test_stiff_set(case, precision):
     m0 = n0.astype(np.float64).sum()
     assert np.isfinite(h).all() and h.min() >= 0 and h.max() <= n0.max()
     assert abs(h.astype(np.float64).sum() - m0) / m0 < (1e-6 if precision == "f32" else 1e-12)
-    assert ref.max_slope(h) <= model.critical_slope + RKL2.slope_tolerance + 1e-6
+    assert ref.max_slope(h) <= model.critical_slope + solver.slope_tolerance + 1e-6
     assert passes <= 2 * th.Simulation(n0.shape, model, initial=n0).relax() + rkl.MAX_STAGES + 2 * rkl.START_PASSES
 
 
@@ -267,14 +289,14 @@ def test_accuracy_study_has_a_scheme_axis(tmp_path, capsys):
     import csv
     from taichi_heaplets import cli
     out = tmp_path / "acc"
-    assert cli.main(["accuracy", "--size", "12", "--precision", "f64", "--scheme", "explicit,rkl2", "-o", str(out),
+    assert cli.main(["accuracy", "--size", "12", "--precision", "f64", "--scheme", "explicit,rkl2,rkl1", "-o", str(out),
                      "--taps", "1", "--from-tap", "2", "--dt-safety", "1", "--tolerance", "1e-3",
                      "--check-interval", "16", "--repeats", "1"]) == 0
     stdout = capsys.readouterr().out
     assert " rkl2 " in stdout
     table = list(csv.DictReader((out / "accuracy.csv").open()))
     schemes = {(r["scheme"], r["role"]) for r in table}
-    assert ("explicit", "default") in schemes and ("rkl2", "") in schemes
+    assert ("explicit", "default") in schemes and ("rkl2", "") in schemes and ("rkl1", "") in schemes
     rkl_tap = [r for r in table if r["scheme"] == "rkl2" and r["case"] == "tap"]
     assert rkl_tap and all(float(r["L1"]) >= 0 and r["converged"] == "True" for r in rkl_tap)
     assert (out / "accuracy.png").stat().st_size > 0
@@ -287,18 +309,21 @@ def test_a_super_step_that_would_leave_a_negative_n_is_refused(precision, monkey
     """Sparse grains below 1 on empty ground (as a strong tap leaves thin sites), with super
     steps of the excess table from the first pass: some super step would drain a site below zero; it is not
     added, explicit steps follow, and the field stays >= 0, bit for bit the twin's in every
-    loop layout, mass to round-off."""
+    loop layout, mass to round-off. (rkl2's super steps: rkl1's RKL1 tail steps, at half
+    their stable length, leave every n of these fields >= 0, and the refusal is the same
+    code for both.)"""
     monkeypatch.setattr(rkl, "START_PASSES", 0)
     rng = np.random.default_rng(1)
     dtype = np.float64 if precision == "f64" else np.float32
     n = (rng.uniform(0, 1.0, (40, 40)) * (rng.random((40, 40)) < 0.3)).astype(dtype)
     model = th.ModelParams(tapping_intensity=1.0)
     stats = {}
-    twin, twin_passes = ref.relax_rkl2(n.copy(), model, RKL2, stats)
+    solver = RKL2
+    twin, twin_passes = ref.relax_rkl2(n.copy(), model, solver, stats)
     assert stats.get("refused", 0) >= 1
     from taichi_heaplets.kernels import avalanche as av
     for relax, lanes in [(av.SERIAL, None), (av.ROWS, 0), (av.ROWS, None), (av.SITES, None)]:
-        sim = th.Simulation(n.shape, model, RKL2, initial=n)
+        sim = th.Simulation(n.shape, model, solver, initial=n)
         sim.set_layout(sim.plan.layout, relax, lanes)
         assert sim.relax() == twin_passes, relax
         np.testing.assert_array_equal(sim.heights(), twin, err_msg=relax)
@@ -309,7 +334,8 @@ def test_a_super_step_that_would_leave_a_negative_n_is_refused(precision, monkey
     assert abs(h.astype(np.float64).sum() - m0) / m0 < (1e-6 if precision == "f32" else 1e-12)
 
 
-def test_heights_of_ten_million_in_float32_converge():
+@pytest.mark.parametrize("scheme", SUPER)
+def test_heights_of_ten_million_in_float32_converge(scheme):
     """float32 resolves about 0.004 grains at the 4e4 grains per site a 10^7 column leaves
     after a tap on 16 x 16: the super steps' sums carry their rounding remainders (as the
     explicit scheme's do), so the 1e-3 slope tolerance is still reached, mass to 1e-6."""
@@ -317,14 +343,29 @@ def test_heights_of_ten_million_in_float32_converge():
     N = 16
     n0 = np.zeros((N, N), np.float32)
     n0[8, 8] = 1e7
-    sim = th.Simulation(n0.shape, th.ModelParams(tapping_intensity=16.8 * N * N * 4), RKL2, initial=n0, seed=5)
+    sim = th.Simulation(n0.shape, th.ModelParams(tapping_intensity=16.8 * N * N * 4), th.SolverParams(scheme=scheme), initial=n0, seed=5)
     with warnings.catch_warnings():
         warnings.simplefilter("error", th.RelaxationWarning)
         history = sim.run(taps=2)
     assert np.abs(history["mass"] / 1e7 - 1).max() < 1e-6
     h = sim.heights()
     assert h.min() >= 0 and np.isfinite(h).all()
-    assert ref.max_slope(h) <= sim.model.critical_slope + RKL2.slope_tolerance + 1e-3
+    assert ref.max_slope(h) <= sim.model.critical_slope + th.SolverParams(scheme=scheme).slope_tolerance + 1e-3
+
+
+def test_a_new_scheme_between_relaxations_takes_its_own_stage_table():
+    """One Simulation relaxing the same field under rkl2, then rkl1, then rkl2 again (the
+    stage table refilled each time) gives each scheme's twin field."""
+    n = tapped_state()
+    model = th.ModelParams(tapping_intensity=12.0)
+    sim = th.Simulation(n.shape, model, RKL2, initial=n)
+    for scheme in ("rkl2", "rkl1", "rkl2"):
+        sim.solver = th.SolverParams(scheme=scheme)
+        sim.set_heights(n)
+        passes = sim.relax()
+        twin, twin_passes = ref.relax(n.copy(), model, sim.solver)
+        assert passes == twin_passes
+        np.testing.assert_array_equal(sim.heights(), twin)
 
 
 def test_state_round_trip_continues_identically():
@@ -343,13 +384,14 @@ def test_state_round_trip_continues_identically():
 
 @pytest.mark.parametrize("precision", ["f32", "f64"])
 @pytest.mark.parametrize("cap", [None, 9, 40])
-def test_relaxation_time_matches_the_twin(precision, cap):
+@pytest.mark.parametrize("scheme", SUPER)
+def test_relaxation_time_matches_the_twin(precision, cap, scheme):
     """The relaxation time (the tau of the super steps added, c_j tau of one cut short at
     stage j, the dt of the explicit steps) is the twin's, bit for bit, launched in-thread
     and stage by stage, with and without lanes."""
     from taichi_heaplets.kernels import avalanche as av
     n = tapped_state()
-    solver = th.SolverParams(scheme="rkl2", max_iterations=cap or 200_000)
+    solver = th.SolverParams(scheme=scheme, max_iterations=cap or 200_000)
     model = th.ModelParams(tapping_intensity=12.0)
     stats = {}
     ref.relax(n.copy(), model, solver, stats)
@@ -364,16 +406,19 @@ def test_relaxation_time_matches_the_twin(precision, cap):
         assert sim.last_relaxation_time == stats["time"]
 
 
-def test_stage_share_is_the_stage_time():
-    """c_j of the table's recurrence with L = 1 (dy/dt = 1, so D_j = c_j tau): stage_share."""
-    t = rkl.stage_table()
+@pytest.mark.parametrize("scheme", SUPER)
+def test_stage_share_is_the_stage_time(scheme):
+    """c_j of the table's recurrence with L = 1 (dy/dt = 1, so D_j = c_j tau): stage_share,
+    RKL1's for the rows the table marks first order."""
+    t = rkl.stage_table(scheme)
     for k, s in enumerate(rkl.ROW_STAGES):
+        first_order = bool(t[k, 0, rkl.FIRST_ORDER])
         mt1 = t[k, 1, 0]
         c = [0.0, mt1]
         for j in range(2, s + 1):
             mt, mu, nu, g = t[k, j]
             c.append((mu * c[j - 1] + nu * c[j - 2]) + g * mt1 + mt)
         for j in range(1, s + 1):
-            assert rkl.stage_share(j, s) == pytest.approx(c[j], rel=1e-12)
-        assert rkl.stage_share(s, s) == 1.0
+            assert rkl.stage_share(j, s, first_order) == pytest.approx(c[j], rel=1e-12)
+        assert rkl.stage_share(s, s, first_order) == 1.0
     assert rkl.stage_share(1, 1) == 1.0

@@ -1,6 +1,6 @@
 """How the kernels of a Simulation are launched: the plan (loop layouts, lanes, spreads,
 iterations per launch) and the relaxation's launches (its buffers, its per-replica
-state, the explicit and rkl2 drivers).
+state, the explicit and the super steps' drivers).
 
 The plan. On GPUs every loop gives a thread one site (``SITES``) and there are no lanes.
 On CPUs (kernels.lattice says what each layout does) a parallel loop is a dispatch to
@@ -23,10 +23,10 @@ the same field bit for bit. The timings behind each threshold: docs/PERFORMANCE.
 ("The launch plan's thresholds").
 
 The relaxation. ``Relaxation`` holds the buffers a relaxation sweeps (the field and its
-scratch buffer, or with lanes two lifted copies; float32's rounding remainders; rkl2's
-increments and tables), the per-replica state (``Replicas``, one bundle for both
-schemes) and launches the kernels of kernels.avalanche and kernels.rkl as the plan says.
-Nothing in the plan depends on the scheme: both schemes share the layouts, lanes,
+scratch buffer, or with lanes two lifted copies; float32's rounding remainders; the super
+steps' increments and tables), the per-replica state (``Replicas``, one bundle for every
+scheme) and launches the kernels of kernels.avalanche and kernels.rkl as the plan says.
+Nothing in the plan depends on the scheme: every scheme shares the layouts, lanes,
 spreads and the iterations-per-launch rule, and ``Relaxation.relax`` picks the driver
 from the solver of the moment.
 """
@@ -177,15 +177,16 @@ class Replicas(NamedTuple):
 
 
 class SuperSteps(NamedTuple):
-    """The rkl2 relaxation's buffers (kernels.rkl): the field it steps (with lanes the
-    lifted copy), four increments, the rounding remainders (float32), the stage table and
-    its excess bounds."""
+    """The super steps' buffers (kernels.rkl): the field they step (with lanes the lifted
+    copy), four increments, the rounding remainders (float32), the stage table of
+    ``scheme`` and its excess bounds."""
 
     field: Any
     increments: tuple
     remainders: Any
     table: Any
     bounds: Any
+    scheme: str
 
 
 class Relaxation:
@@ -279,12 +280,13 @@ class Relaxation:
         Returns (the iterations per replica, whether max_iterations stopped it before
         every replica was relaxed)."""
         thr2 = self._threshold2()
-        counts = self._relax_rkl2(thr2) if self.solver.scheme == "rkl2" else self._relax_explicit(thr2)
+        counts = (self._relax_super_steps(thr2) if self.solver.scheme in _rkl.SUPER_STEP_SCHEMES
+                  else self._relax_explicit(thr2))
         return counts[:, _av.ITERS].astype(np.int64), bool(counts[:, _av.DONE].min() == 0)
 
     def elapsed(self) -> np.ndarray:
         """The last relaxation's time per replica in units where eta = 1 (the sum of its
-        steps' eta*dt; rkl2: of its super steps' tau)."""
+        steps' eta*dt; rkl2, rkl1: of its super steps' tau)."""
         return small(self.replicas.elapsed)
 
     def _relax_explicit(self, thr2: float) -> np.ndarray:
@@ -299,23 +301,28 @@ class Relaxation:
         return self.finish()
 
     def _super_steps(self) -> SuperSteps:
-        """The rkl2 buffers (``SuperSteps``), allocated on first use."""
+        """The super steps' buffers (``SuperSteps``), allocated on first use; the stage
+        table refilled where the solver's scheme changed since."""
+        scheme = self.solver.scheme
         if self._super is None:
             R, N, M, W = self.plan.replicas, self.plan.rows, self.plan.columns, self.plan.lanes
             a, b, lo_a, _lo_b = self.buffers()      # lo_a: the remainders where compensated
             shape, dtype = ((R, N // W, M), ti.types.vector(W, self.real)) if W else ((R, N, M), self.real)
             table = _backend.ndarray(self.real, shape=(len(_rkl.ROW_STAGES), _rkl.MAX_STAGES + 1, 4))
-            table.from_numpy(_rkl.stage_table().astype(self.np_real))
+            table.from_numpy(_rkl.stage_table(scheme).astype(self.np_real))
             bounds = _backend.ndarray(self.real, shape=len(_rkl.ROW_STAGES))
             bounds.from_numpy(np.asarray(_rkl.excess_bounds(self.model.critical_slope), dtype=self.np_real))
             self._super = SuperSteps(a, (b, *[_backend.ndarray(dtype, shape=shape) for _ in range(3)]), lo_a, table,
-                                     bounds)
+                                     bounds, scheme)
+        elif self._super.scheme != scheme:
+            self._super.table.from_numpy(_rkl.stage_table(scheme).astype(self.np_real))
+            self._super = self._super._replace(scheme=scheme)
         return self._super
 
-    def _relax_rkl2(self, thr2: float) -> np.ndarray:
-        """The rkl2 relaxation (kernels.rkl). Where a replica's passes run on one thread
-        (IN_THREAD_LAYOUTS), launches of many passes, each replica through its own super
-        steps; elsewhere super steps of one launch per stage and one to add the increment,
+    def _relax_super_steps(self, thr2: float) -> np.ndarray:
+        """The relaxation by super steps (kernels.rkl: schemes "rkl2" and "rkl1"). Where a
+        replica's passes run on one thread (IN_THREAD_LAYOUTS), launches of many passes,
+        each replica through its own super steps; elsewhere super steps of one launch per stage and one to add the increment,
         the host reading one integer per super step (the most stages any replica takes
         next)."""
         st = self._super_steps()
@@ -335,7 +342,7 @@ class Relaxation:
                 if active == 0:
                     break
             else:
-                _rkl.commit_partial(y0, lo, d1, *rest[:2], *rep, layout, comp)
+                _rkl.commit_partial(y0, lo, d1, *rest[:2], *rep, st.table, layout, comp)
         else:
             while total < s.max_iterations:
                 most = _rkl.first_stage(y0, d1, rep.reals, rep.counts, st.bounds, st.table, layout, plan.relax_spread,
@@ -352,5 +359,5 @@ class Relaxation:
                                     plan.relax_spread, beta, sc2)
                     older, last, reached = last, dst, j
                     total += 1
-                _rkl.commit(y0, lo, last, *rep, reached, layout, comp)
+                _rkl.commit(y0, lo, last, *rep, st.table, reached, layout, comp)
         return self._finish(y0, y0)

@@ -1,5 +1,5 @@
-"""The relaxation by super time steps: Runge-Kutta-Legendre (RKL2) stages of the same
-face-flux stencil (SolverParams(scheme="rkl2")).
+"""The relaxation by super time steps: Runge-Kutta-Legendre stages of the same
+face-flux stencil (SolverParams(scheme="rkl2") and scheme="rkl1").
 
 Why. Near the critical slope the relaxation is a slow diffusion of the excess slope
 along heap flanks, and an explicit step cannot be longer than the stencil's fastest
@@ -21,6 +21,23 @@ dt_safety, wherever e >= 0.5. The super step's length is tau = (s^2 + s - 2) / 4
 the explicit flux with its weight cap, so no face moves more than a quarter of its
 difference in one stage.
 
+The tail's polynomial. Under "rkl2" every super step is RKL2. Its stability polynomial
+is a_s + b_s P_s(1 - w1 z) (z = lambda tau) with a_s and b_s near 1/2: a mode that decays fast (an isolated
+face a little above s_c, a local excess that the flow removes in a few explicit steps)
+keeps about half of its amplitude at every super step, whatever the step's length. So
+the steepest face, which the stop rule reads, lags the flow: on a flat layer (96 x 96,
+A = 16.8) the excess is 0.009 after the time in which the flow brought it to 0.003, and
+the stop rule is met after five times the flow's time. Under "rkl1" the tail's super
+steps (STAGE_TABLE's rows) are RKL1 (Meyer, Balsara & Aslam, MNRAS 422, 2102, 2012):
+first order, with the Legendre polynomial P_s(1 - w1 z) itself, which is small in the
+stiff range. They are taken at (s^2 + s) / 4 times the explicit bound, half their stable
+length and about RKL2's (s^2 + s - 2) / 4, so that the spectrum falls on 1 - w1 z >= 0.1,
+where P_s damps every mode the flow damps fast. The start
+stays RKL2's two-stage steps, where the path decides the relaxed state. Measured on
+eight tapped fields (docs/PERFORMANCE.md): 10 % fewer passes than rkl2, 43 % fewer on a
+flat layer, errors against the dt -> 0 limit between rkl2's and the explicit default's.
+The two share every kernel: the polynomial is the stage table's, which is data.
+
 Stages. Y0 is the field and D_j = Y_j - Y0 the increments: D_1 = mt1 tau L(Y0) (an
 explicit sweep), and for j >= 2 D_j = ((mu_j D_{j-1} + nu_j D_{j-2}) + g_j D_1)
 + mt_j tau L(Y0 + D_{j-1}) (``stage_table``), one stencil pass over Y0 + D_{j-1} that
@@ -40,7 +57,8 @@ a super step part way, which then adds the increment it reached.
 
 Time. A super step added advances the replica's relaxation time (``elapsed``, in units
 where eta = 1) by its tau, an explicit step by its eta*dt; one stopped at stage j by
-c_j tau, the stage's own time (``stage_share``); a super step not added, by nothing.
+c_j tau, the stage's own time (``stage_share``, which the table's FIRST_ORDER entry
+picks for RKL1 rows); a super step not added, by nothing.
 This is the integrator's time: the super steps follow the smooth modes, but damp the
 stiff ones less per unit time than the flow does, so rkl2 counts more time to the stop
 rule than the explicit scheme (6.7x on a tapped 32 x 32 field, where the explicit
@@ -67,6 +85,7 @@ import taichi as ti
 from .avalanche import (DONE, FALLBACK, ITERS, LOW, ROW, S2NOW, STAGE, STAGES, STEEPEST, STEP, TAU, WEIGHTS,
                         active_replicas, larger, smaller, step_factor, sweep, walk)
 from .lattice import ARR1, ARR2, ARR3, SITES, loop_chunks, spread_out
+from ..params import SUPER_STEP_SCHEMES
 
 #: super steps of s stages where the excess slope e = s - s_c is below each bound;
 #: s = 1 (an explicit step) above the first
@@ -119,14 +138,35 @@ def _b(k: int) -> float:
     return 1.0 / 3.0 if k < 2 else (k * k + k - 2.0) / (2.0 * k * (k + 1.0))
 
 
-def stage_table() -> np.ndarray:
+#: [k, 0, FIRST_ORDER] of ``stage_table``: 1 where row k is a first-order (RKL1) super step
+FIRST_ORDER = 1
+
+
+def stage_table(scheme: str = "rkl2") -> np.ndarray:
     """float64 (len(ROW_STAGES), MAX_STAGES + 1, 4), a row k for each of ROW_STAGES, s stages:
-    [k, 0, 0] = (s^2 + s - 2) / 4 (the super step in units of 2 dt_e), [k, 1, 0] = mt1, and
-    [k, j] = (mt_j, mu_j, nu_j, g_j) for j = 2 ... s, with g_j = gt_j / mt1 (Meyer, Balsara &
-    Aslam 2014): stage j's increment is
-    D_j = ((mu_j D_{j-1} + nu_j D_{j-2}) + g_j D_1) + mt_j tau L(Y0 + D_{j-1}), D_0 = 0."""
+    [k, 0, 0] the super step's length in units of 2 dt_e, [k, 0, FIRST_ORDER] 1 for an RKL1
+    row (else 0), [k, 1, 0] = mt1, and [k, j] = (mt_j, mu_j, nu_j, g_j) for j = 2 ... s: stage
+    j's increment is D_j = ((mu_j D_{j-1} + nu_j D_{j-2}) + g_j D_1) + mt_j tau L(Y0 + D_{j-1}),
+    D_0 = 0 (Meyer, Balsara & Aslam 2014).
+    RKL2 (second order): length (s^2 + s - 2) / 4, its stable length, g_j = gt_j / mt1.
+    RKL1 (first order, ``scheme`` "rkl1" in STAGE_TABLE's rows): length (s^2 + s) / 4, half
+    its stable length, mt_j = mu_j w1 with w1 = 2 / (s^2 + s), mu_j = (2j - 1) / j,
+    nu_j = -(j - 1) / j, g_j = 0; its stability polynomial, the Legendre polynomial
+    P_s(1 - w1 z), is small inside the stiff range, where RKL2's, a_s + b_s P_s with a_s and
+    b_s near 1/2, stays near 1/2 (module docstring)."""
+    if scheme not in SUPER_STEP_SCHEMES:
+        raise ValueError(f"scheme = {scheme!r} takes no super steps; choose one of {', '.join(SUPER_STEP_SCHEMES)}")
     t = np.zeros((len(ROW_STAGES), MAX_STAGES + 1, 4))
     for k, s in enumerate(ROW_STAGES):
+        if scheme == "rkl1" and k != START_ROW:
+            w1 = 2.0 / (s * s + s)
+            t[k, 0, 0] = (s * s + s) / 4.0
+            t[k, 0, FIRST_ORDER] = 1.0
+            t[k, 1, 0] = w1
+            for j in range(2, s + 1):
+                mu = (2.0 * j - 1.0) / j
+                t[k, j] = (mu * w1, mu, -(j - 1.0) / j, 0.0)
+            continue
         w1 = 4.0 / (s * s + s - 2.0)
         mt1 = _b(1) * w1
         t[k, 0, 0] = (s * s + s - 2.0) / 4.0
@@ -139,24 +179,32 @@ def stage_table() -> np.ndarray:
     return t
 
 
-def stage_share(j: int, s: int) -> float:
+def stage_share(j: int, s: int, first_order: bool = False) -> float:
     """c_j, the share of its super step's tau that stage j of an s-stage super step has
-    advanced (Y_j follows the flow to time c_j tau): 1 at j = s, (j^2 + j - 2) / (s^2 + s - 2)
-    for 2 <= j < s and mt1 = (4/3) / (s^2 + s - 2) at j = 1; in float64, as ``share`` computes it."""
+    advanced (Y_j follows the flow to time c_j tau): 1 at j = s; for RKL2 (j^2 + j - 2) /
+    (s^2 + s - 2) for 2 <= j < s and mt1 = (4/3) / (s^2 + s - 2) at j = 1; for RKL1
+    (``first_order``) (j^2 + j) / (s^2 + s); in float64, as ``share`` computes it."""
     if j >= s:
         return 1.0
+    if first_order:
+        return float(j * j + j) / float(s * s + s)
     return (float(j * j + j - 2) if j > 1 else 4.0 / 3.0) / float(s * s + s - 2)
 
 
 @ti.func
-def share(j, s):
-    """``stage_share`` inside a kernel (float64)."""
+def share(j, s, r, counts: ti.template(), table: ti.template()):
+    """``stage_share`` inside a kernel (float64), for replica r's super step (its row of
+    the table says whether it is first order)."""
     c = ti.f64(1.0)
     if j < s:
-        top = ti.f64(4.0) / ti.f64(3.0)
-        if j > 1:
-            top = ti.cast(j * j + j - 2, ti.f64)
-        c = top / ti.cast(s * s + s - 2, ti.f64)
+        k = counts[r, ROW]
+        if table[k, 0, FIRST_ORDER] > 0.5:
+            c = ti.cast(j * j + j, ti.f64) / ti.cast(s * s + s, ti.f64)
+        else:
+            top = ti.f64(4.0) / ti.f64(3.0)
+            if j > 1:
+                top = ti.cast(j * j + j - 2, ti.f64)
+            c = top / ti.cast(s * s + s - 2, ti.f64)
     return c
 
 
@@ -283,7 +331,7 @@ def refused(r, reals: ti.template(), counts: ti.template()):
 
 
 @ti.kernel
-def commit(y0: ARR3, lo: ARR3, d: ARR3, reals: ARR2, counts: ARR2, elapsed: ARR1, reached: ti.i32,
+def commit(y0: ARR3, lo: ARR3, d: ARR3, reals: ARR2, counts: ARR2, elapsed: ARR1, table: ARR3, reached: ti.i32,
            layout: ti.template(), compensated: ti.template()):
     """The end of a super step whose launches reached stage ``reached``: y0 += d for every
     running replica (``accumulate``), and its time; unless it is ``refused``: that replica
@@ -300,7 +348,7 @@ def commit(y0: ARR3, lo: ARR3, d: ARR3, reals: ARR2, counts: ARR2, elapsed: ARR1
                 counts[r, FALLBACK] = FALLBACK_STEPS
             else:
                 s = counts[r, STAGES]
-                elapsed[r] += ti.cast(reals[r, TAU], ti.f64) * share(ti.min(reached, s), s)
+                elapsed[r] += ti.cast(reals[r, TAU], ti.f64) * share(ti.min(reached, s), s, r, counts, table)
 
 
 @ti.func
@@ -320,13 +368,13 @@ def replica_pass(src: ti.template(), dst: ti.template(), r, reals: ti.template()
 
 @ti.func
 def add_into(y0: ti.template(), lo: ti.template(), d: ti.template(), r, reals: ti.template(),
-             counts: ti.template(), elapsed: ti.template(), j, compensated: ti.template()):
+             counts: ti.template(), elapsed: ti.template(), table: ti.template(), j, compensated: ti.template()):
     """``commit`` for replica r, on the calling thread, its super step ending at stage j."""
     s = counts[r, STAGES]
     if not refused(r, reals, counts):
         for i, jj in ti.ndrange(y0.shape[1], y0.shape[2]):
             accumulate(y0, lo, d, r, i, jj, compensated)
-        elapsed[r] += ti.cast(reals[r, TAU], ti.f64) * share(j, s)
+        elapsed[r] += ti.cast(reals[r, TAU], ti.f64) * share(j, s, r, counts, table)
     else:
         counts[r, FALLBACK] = FALLBACK_STEPS
 
@@ -364,7 +412,7 @@ def relax_in_thread(y0: ARR3, lo: ARR3, d1: ARR3, x: ARR3, y: ARR3, reals: ARR2,
                     counts[r, ITERS] += 1
                     reals[r, STEEPEST] = s2
                     if counts[r, STAGES] == 1:
-                        add_into(y0, lo, d1, r, reals, counts, elapsed, 1, compensated)
+                        add_into(y0, lo, d1, r, reals, counts, elapsed, table, 1, compensated)
                     else:
                         counts[r, STAGE] = 2
             else:
@@ -373,15 +421,15 @@ def relax_in_thread(y0: ARR3, lo: ARR3, d1: ARR3, x: ARR3, y: ARR3, reals: ARR2,
                 if j == 2:
                     s2 = replica_pass(d1, x, r, reals, beta, sc2, (y0, d1, d1, d1, reals, y))
                     if last:
-                        add_into(y0, lo, x, r, reals, counts, elapsed, j, compensated)
+                        add_into(y0, lo, x, r, reals, counts, elapsed, table, j, compensated)
                 elif j % 2 == 1:
                     s2 = replica_pass(x, y, r, reals, beta, sc2, (y0, x, y, d1, reals))
                     if last:
-                        add_into(y0, lo, y, r, reals, counts, elapsed, j, compensated)
+                        add_into(y0, lo, y, r, reals, counts, elapsed, table, j, compensated)
                 else:
                     s2 = replica_pass(y, x, r, reals, beta, sc2, (y0, y, x, d1, reals))
                     if last:
-                        add_into(y0, lo, x, r, reals, counts, elapsed, j, compensated)
+                        add_into(y0, lo, x, r, reals, counts, elapsed, table, j, compensated)
                 counts[r, ITERS] += 1
                 reals[r, STEEPEST] = s2
                 counts[r, STAGE] = 1 if last else j + 1
@@ -390,7 +438,7 @@ def relax_in_thread(y0: ARR3, lo: ARR3, d1: ARR3, x: ARR3, y: ARR3, reals: ARR2,
 
 @ti.kernel
 def commit_partial(y0: ARR3, lo: ARR3, d1: ARR3, x: ARR3, y: ARR3, reals: ARR2, counts: ARR2,
-                   elapsed: ARR1, layout: ti.template(), compensated: ti.template()):
+                   elapsed: ARR1, table: ARR3, layout: ti.template(), compensated: ti.template()):
     """After max_iterations in the middle of a super step: y0 += the last increment written
     (that of stage STAGE - 1, where ``relax_in_thread`` put it), as ``commit`` ends a super
     step cut short in the block path."""
@@ -399,9 +447,9 @@ def commit_partial(y0: ARR3, lo: ARR3, d1: ARR3, x: ARR3, y: ARR3, reals: ARR2, 
         if counts[r, DONE] == 0:
             j = counts[r, STAGE] - 1
             if j == 1:
-                add_into(y0, lo, d1, r, reals, counts, elapsed, j, compensated)
+                add_into(y0, lo, d1, r, reals, counts, elapsed, table, j, compensated)
             elif j % 2 == 0 and j > 0:
-                add_into(y0, lo, x, r, reals, counts, elapsed, j, compensated)
+                add_into(y0, lo, x, r, reals, counts, elapsed, table, j, compensated)
             elif j >= 3:
-                add_into(y0, lo, y, r, reals, counts, elapsed, j, compensated)
+                add_into(y0, lo, y, r, reals, counts, elapsed, table, j, compensated)
             counts[r, STAGE] = 1
