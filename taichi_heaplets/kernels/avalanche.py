@@ -146,12 +146,17 @@ def put(dst: ti.template(), lo_src: ti.template(), lo_dst: ti.template(), r, i, 
         v = h + d
     elif ti.static(len(mix) >= 5):
         w = ti.static(mix[4])
-        first = mix[3][r, i, j]
-        inc = ((w[r, WEIGHTS] * mix[1][r, i, j] + w[r, WEIGHTS + 1] * mix[2][r, i, j]) + w[r, WEIGHTS + 2] * first) + d
+        inc = w[r, WEIGHTS] * mix[1][r, i, j] + w[r, WEIGHTS + 1] * mix[2][r, i, j]
+        g = w[r, WEIGHTS + 2]
+        if ti.static(len(mix) == 6):
+            first = mix[3][r, i, j]
+            inc = inc + g * first
+            mix[5][r, i, j] = first
+        elif g != 0.0:          # RKL1 stages (g = 0) need not read first at all
+            inc = inc + g * mix[3][r, i, j]
+        inc = inc + d
         dst[r, i, j] = inc
         v = b + inc
-        if ti.static(len(mix) == 6):
-            mix[5][r, i, j] = first
     else:
         store(dst, lo_src, lo_dst, r, i, j, h, d, compensated)
     return v
