@@ -353,6 +353,23 @@ def test_heights_of_ten_million_in_float32_converge(scheme):
     assert ref.max_slope(h) <= sim.model.critical_slope + th.SolverParams(scheme=scheme).slope_tolerance + 1e-3
 
 
+def test_rkl1_stops_when_the_flow_does_on_a_flat_layer():
+    """On a flat layer tapped (A = 16.8 after 3 taps) the flow meets the stop rule early;
+    rkl2's super steps keep half of the fast local excess the stop rule reads and stop
+    after several times the flow's relaxation time, rkl1's RKL1 tail steps within a
+    quarter of it, in fewer passes than either (kernels.rkl, "The tail's polynomial")."""
+    n = tapped_state((40, 40), A=16.8, taps=3, seed=1)
+    model = th.ModelParams(tapping_intensity=16.8)
+    runs = {}
+    for scheme in ("explicit", "rkl2", "rkl1"):
+        sim = th.Simulation(n.shape, model, th.SolverParams(scheme=scheme), initial=n)
+        runs[scheme] = (sim.relax(), sim.last_relaxation_time)
+    flow = runs["explicit"][1]
+    assert runs["rkl2"][1] > 3 * flow
+    assert abs(runs["rkl1"][1] - flow) < 0.25 * flow
+    assert runs["rkl1"][0] < min(runs["explicit"][0], runs["rkl2"][0])
+
+
 def test_a_new_scheme_between_relaxations_takes_its_own_stage_table():
     """One Simulation relaxing the same field under rkl2, then rkl1, then rkl2 again (the
     stage table refilled each time) gives each scheme's twin field."""
