@@ -343,7 +343,8 @@ def test_heights_of_ten_million_in_float32_converge(scheme):
     N = 16
     n0 = np.zeros((N, N), np.float32)
     n0[8, 8] = 1e7
-    sim = th.Simulation(n0.shape, th.ModelParams(tapping_intensity=16.8 * N * N * 4), th.SolverParams(scheme=scheme), initial=n0, seed=5)
+    sim = th.Simulation(n0.shape, th.ModelParams(tapping_intensity=16.8 * N * N * 4), th.SolverParams(scheme=scheme),
+                        initial=n0, seed=5)
     with warnings.catch_warnings():
         warnings.simplefilter("error", th.RelaxationWarning)
         history = sim.run(taps=2)

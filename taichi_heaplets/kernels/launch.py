@@ -322,9 +322,9 @@ class Relaxation:
     def _relax_super_steps(self, thr2: float) -> np.ndarray:
         """The relaxation by super steps (kernels.rkl: schemes "rkl2" and "rkl1"). Where a
         replica's passes run on one thread (IN_THREAD_LAYOUTS), launches of many passes,
-        each replica through its own super steps; elsewhere super steps of one launch per stage and one to add the increment,
-        the host reading one integer per super step (the most stages any replica takes
-        next)."""
+        each replica through its own super steps; elsewhere super steps of one launch per
+        stage and one to add the increment, the host reading one integer per super step
+        (the most stages any replica takes next)."""
         st = self._super_steps()
         y0, (d1, *rest), lo = st.field, st.increments, st.remainders
         s, plan, rep = self.solver, self.plan, self.replicas

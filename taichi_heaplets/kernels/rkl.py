@@ -17,14 +17,16 @@ decides the relaxed state, are two-stage super steps (START_STAGES): second orde
 0.9 of the explicit bound per pass (explicit steps where a face is steeper than
 s_c + START_BELOW). After them s = 1, an explicit step at half the explicit scheme's
 dt_safety, wherever e >= 0.5. The super step's length is tau = (s^2 + s - 2) / 4 *
-2 * STS_SAFETY * dt_e with eta*dt_e = c / (4 max(3 beta g^2 - 1, 2)). Every stage uses
+2 * STS_SAFETY * dt_e ((s^2 + s) / 4 for rkl1's RKL1 rows, below) with eta*dt_e =
+c / (4 max(3 beta g^2 - 1, 2)). Every stage uses
 the explicit flux with its weight cap, so no face moves more than a quarter of its
 difference in one stage.
 
 The tail's polynomial. Under "rkl2" every super step is RKL2. Its stability polynomial
-is a_s + b_s P_s(1 - w1 z) (z = lambda tau) with a_s and b_s near 1/2: a mode that decays fast (an isolated
-face a little above s_c, a local excess that the flow removes in a few explicit steps)
-keeps about half of its amplitude at every super step, whatever the step's length. So
+is a_s + b_s P_s(1 - w1 z) (z = lambda tau) with a_s and b_s near 1/2: a mode that
+decays fast (an isolated face a little above s_c, a local excess that the flow removes
+in a few explicit steps) keeps about half of its amplitude at every super step, whatever
+the step's length. So
 the steepest face, which the stop rule reads, lags the flow: on a flat layer (96 x 96,
 A = 16.8) the excess is 0.009 after the time in which the flow brought it to 0.003, and
 the stop rule is met after five times the flow's time. Under "rkl1" the tail's super
@@ -32,8 +34,8 @@ steps (STAGE_TABLE's rows) are RKL1 (Meyer, Balsara & Aslam, MNRAS 422, 2102, 20
 first order, with the Legendre polynomial P_s(1 - w1 z) itself, which is small in the
 stiff range. They are taken at (s^2 + s) / 4 times the explicit bound, half their stable
 length and about RKL2's (s^2 + s - 2) / 4, so that the spectrum falls on 1 - w1 z >= 0.1,
-where P_s damps every mode the flow damps fast. The start
-stays RKL2's two-stage steps, where the path decides the relaxed state. Measured on
+where P_s damps every mode the flow damps fast. The start stays RKL2's two-stage steps,
+where the path decides the relaxed state. Measured on
 eight tapped fields (docs/PERFORMANCE.md): 10 % fewer passes than rkl2, 43 % fewer on a
 flat layer, errors against the dt -> 0 limit between rkl2's and the explicit default's.
 The two share every kernel: the polynomial is the stage table's, which is data.
