@@ -252,7 +252,7 @@ def bench_tap(th, N: int, reference: bool, ref_max_sites: int) -> dict[str, Any]
     return out
 
 
-def bench_schemes(th, N: int, schemes=("explicit", "rkl2"), taps: int = 3, rounds: int = 2, A: float = SCHEME_A,
+def bench_schemes(th, N: int, schemes=("explicit", "rkl2", "rkl1"), taps: int = 3, rounds: int = 2, A: float = SCHEME_A,
                   after: int = SCHEME_AFTER) -> dict[str, Any]:
     """Whole taps (tap + relaxation) under each relaxation scheme (SolverParams.scheme),
     side by side, from one coarsening layer (by default A = 12 after 15 taps: heaps, whose
@@ -356,7 +356,7 @@ def _layout_name(th, replicas: int, N: int = 80) -> str:
 # ---------------------------------------------------------------- all of them, as the command runs them
 def run_bench(sizes=DEFAULT_SIZES, *, arch: str = "auto", precision: str = "f32", threads: int | None = None,
               check_interval: int = 16, reference_max: int = 512, numba: bool = True, batch: bool = True,
-              tap_sizes=None, schemes=("explicit", "rkl2"), scheme_sizes=None,
+              tap_sizes=None, schemes=("explicit", "rkl2", "rkl1"), scheme_sizes=None,
               scheme_state: tuple[float, int] = (SCHEME_A, SCHEME_AFTER),
               out: str | Path | None = "bench.json", echo: Callable[[str], None] = print) -> dict[str, Any]:
     """Every benchmark of the module docstring on ``arch``; ``echo`` gets the tables line by

@@ -23,7 +23,7 @@ def test_bench_writes_figures_and_ratios(tmp_path):
     assert r["batch"]["identical"] is True
     assert 0 <= r["launches"]["launch_share_fused"] < 1
     for row in r["schemes"]:                # whole taps by scheme, side by side
-        assert row["schemes"] == ["explicit", "rkl2"]
+        assert row["schemes"] == ["explicit", "rkl2", "rkl1"]
         assert all(row["tap_seconds"][s] > 0 and row["passes_per_tap"][s] > 0 for s in row["schemes"])
         assert row["speedup_vs_explicit"]["explicit"] == 1.0
     assert any(line.startswith("whole taps by relaxation scheme (A = 12, after 15 taps")

@@ -40,9 +40,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--reference-max", type=int, default=512,
                    help="largest N at which whole taps of the NumPy reference are timed (default 512)")
     p.add_argument("--schemes", type=lambda s: [x.strip() for x in s.split(",") if x.strip()],
-                   default=["explicit", "rkl2"],
+                   default=["explicit", "rkl2", "rkl1"],
                    help="relaxation schemes whose whole taps are timed side by side, the first the baseline "
-                        "(default explicit,rkl2; one name leaves the comparison out)")
+                        "(default explicit,rkl2,rkl1; one name leaves the comparison out)")
     p.add_argument("--scheme-sizes", type=positive_ints, default=None,
                    help="sizes of the scheme comparison (default: the tap sizes up to 1024; each size first "
                         "runs 15 taps to grow heaps, about 8 s at 1024 and 150 s at 4096 on 2 CPU cores)")
