@@ -224,7 +224,7 @@ def ndarray_bytes(sim) -> int:
 @pytest.mark.parametrize("shape, replicas, model", [
     ((32, 48), None, {}), ((15, 20), 3, {}), ((32, 32), None, {"screening": 0.0}),
     ((16, 24), 2, {"peak_rule": "window"}), ((20, 16), None, {"peak_rule": "ascent"}),
-    ((32, 48), None, {"scheme": "rkl2"}), ((15, 20), 3, {"scheme": "rkl2"}),
+    ((32, 48), None, {"scheme": "rkl2"}), ((15, 20), 3, {"scheme": "rkl2"}), ((32, 48), None, {"scheme": "rkl1"}),
 ])
 def test_the_estimate_counts_the_device_fields_a_simulation_allocates(precision, shape, replicas, model):
     scheme = model.pop("scheme", "explicit")

@@ -167,7 +167,7 @@ def test_stiff_float32_mass_drift_is_round_off():
     assert abs(sim.heights().astype(np.float64).sum() - m0) / m0 < 1e-7
 
 
-@pytest.mark.parametrize("scheme", ["explicit", "rkl2"])
+@pytest.mark.parametrize("scheme", ["explicit", "rkl2", "rkl1"])
 def test_relaxation_time_is_in_units_of_the_avalanche_rate(precision, scheme):
     """eta sets the time unit: eta = 4 relaxes to the same field in the same iterations in a
     quarter of the time of eta = 1, for one lattice and for each replica of a batch; the
