@@ -278,7 +278,7 @@ class Simulation:
 
     @property
     def last_relaxation_time(self) -> float | np.ndarray:
-        """The time the last relaxation took, the sum of its steps' dt (rkl2: of its super
+        """The time the last relaxation took, the sum of its steps' dt (rkl2, rkl1: of their super
         steps' tau) in the time unit that Eq. J's eta (``avalanche_rate``) sets: a float for
         one lattice, one per replica for a batch; 0 before any relaxation."""
         t = self.relaxation.elapsed() / self.model.avalanche_rate

@@ -228,16 +228,17 @@ sys.stdout.write(json.dumps([float(sim.heights().astype("float64").sum()), sim.h
 def test_stiff_spike_and_flat_layer(scheme):
     """A tall spike on an empty lattice (the steepest start, explicit steps first) and a
     layer already relaxed (no pass at all)."""
+    solver = th.SolverParams(scheme=scheme)
     n = np.zeros((33, 33), np.float32)
     n[16, 16] = 1e4
-    sim = th.Simulation(n.shape, th.ModelParams(tapping_intensity=1.0), th.SolverParams(scheme=scheme), initial=n)
+    sim = th.Simulation(n.shape, th.ModelParams(tapping_intensity=1.0), solver, initial=n)
     sim.relax()
     h = sim.heights()
     assert np.isfinite(h).all() and h.min() >= 0
-    assert ref.max_slope(h) <= sim.model.critical_slope + th.SolverParams(scheme=scheme).slope_tolerance
+    assert ref.max_slope(h) <= sim.model.critical_slope + solver.slope_tolerance
     assert h.astype(np.float64).sum() == pytest.approx(1e4, rel=1e-6)
     flat = np.full((16, 16), 2.5, np.float32)
-    sim = th.Simulation(flat.shape, th.ModelParams(tapping_intensity=1.0), th.SolverParams(scheme=scheme), initial=flat)
+    sim = th.Simulation(flat.shape, th.ModelParams(tapping_intensity=1.0), solver, initial=flat)
     assert sim.relax() == 0
     np.testing.assert_array_equal(sim.heights(), flat)
 
@@ -262,7 +263,7 @@ def _stiff_fields():
 @pytest.mark.parametrize("case", list(_stiff_fields()))
 @pytest.mark.parametrize("scheme", SUPER)
 def test_stiff_set(case, precision, scheme):
-    """The stiff relaxations of tests/test_stiff.py under rkl2: finite, n >= 0, the maximum
+    """The stiff relaxations of tests/test_stiff.py under rkl2 and rkl1: finite, n >= 0, the maximum
     not raised, mass to round-off, no face above s_c + tolerance; at most twice explicit's
     passes, one super step and the start (where the excess slope stays above 0.5 after
     the start every pass is an explicit step of half the explicit scheme's, and the last
@@ -318,12 +319,11 @@ def test_a_super_step_that_would_leave_a_negative_n_is_refused(precision, monkey
     n = (rng.uniform(0, 1.0, (40, 40)) * (rng.random((40, 40)) < 0.3)).astype(dtype)
     model = th.ModelParams(tapping_intensity=1.0)
     stats = {}
-    solver = RKL2
-    twin, twin_passes = ref.relax_rkl2(n.copy(), model, solver, stats)
+    twin, twin_passes = ref.relax_rkl2(n.copy(), model, RKL2, stats)
     assert stats.get("refused", 0) >= 1
     from taichi_heaplets.kernels import avalanche as av
     for relax, lanes in [(av.SERIAL, None), (av.ROWS, 0), (av.ROWS, None), (av.SITES, None)]:
-        sim = th.Simulation(n.shape, model, solver, initial=n)
+        sim = th.Simulation(n.shape, model, RKL2, initial=n)
         sim.set_layout(sim.plan.layout, relax, lanes)
         assert sim.relax() == twin_passes, relax
         np.testing.assert_array_equal(sim.heights(), twin, err_msg=relax)
@@ -343,15 +343,15 @@ def test_heights_of_ten_million_in_float32_converge(scheme):
     N = 16
     n0 = np.zeros((N, N), np.float32)
     n0[8, 8] = 1e7
-    sim = th.Simulation(n0.shape, th.ModelParams(tapping_intensity=16.8 * N * N * 4), th.SolverParams(scheme=scheme),
-                        initial=n0, seed=5)
+    solver = th.SolverParams(scheme=scheme)
+    sim = th.Simulation(n0.shape, th.ModelParams(tapping_intensity=16.8 * N * N * 4), solver, initial=n0, seed=5)
     with warnings.catch_warnings():
         warnings.simplefilter("error", th.RelaxationWarning)
         history = sim.run(taps=2)
     assert np.abs(history["mass"] / 1e7 - 1).max() < 1e-6
     h = sim.heights()
     assert h.min() >= 0 and np.isfinite(h).all()
-    assert ref.max_slope(h) <= sim.model.critical_slope + th.SolverParams(scheme=scheme).slope_tolerance + 1e-3
+    assert ref.max_slope(h) <= sim.model.critical_slope + solver.slope_tolerance + 1e-3
 
 
 def test_rkl1_stops_when_the_flow_does_on_a_flat_layer():

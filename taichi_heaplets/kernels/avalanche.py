@@ -27,10 +27,10 @@ else between launches.
 Per-replica state. What a relaxation keeps per replica travels as one bundle of three
 arrays (``launch.Replicas``): ``reals`` (R, NREALS) in the field's dtype, columns
 S2NOW (the steepest face g^2 of the sweep under way), STEEPEST (that of the last field
-swept, at the start of the field itself: rkl2 plans its next super step from it), STEP
-(eta*dt of the next sweep) and rkl2's TAU, LOW and three WEIGHTS; ``counts`` (R, NCOUNTS)
+swept, at the start of the field itself: the super steps plan the next from it), STEP
+(eta*dt of the next sweep) and the super steps' TAU, LOW and three WEIGHTS; ``counts`` (R, NCOUNTS)
 int32, columns DONE, ITERS, WHERE (the buffer holding the latest field, 0: a, 1: b)
-and rkl2's STAGES, ROW, STAGE, FALLBACK; ``elapsed`` (R,) float64.
+and the super steps' STAGES, ROW, STAGE, FALLBACK; ``elapsed`` (R,) float64.
 
 Loops (``layout``, see kernels.lattice). Every row is walked with a sliding window of
 three columns, so each site loads three values and computes three faces, except on
@@ -78,7 +78,7 @@ def current(gn, g2, beta, sc2, c):
     """The current of the paper's Eq. J across one face times the step, c = eta*dt:
     J dt = c (beta g^2 - 1) gn where g^2 > s_c^2, else 0, from the face's normal
     difference gn and squared gradient g^2; the weight c (beta g^2 - 1) capped at 1/4
-    (module docstring). The one place of Eq. J: every stencil (explicit, rkl2, on lanes
+    (module docstring). The one place of Eq. J: every stencil (explicit, super steps, on lanes
     or not) takes its fluxes from here."""
     x = c * (beta * g2 - 1.0)
     # selects, not branches: both sides are cheap and the loop stays branch-free

@@ -263,7 +263,7 @@ class Relaxation:
 
     def _finish(self, a, b) -> np.ndarray:
         """The latest field from a or b (WHERE) into the field buffer, and the counts copied
-        out; with a is b and no lanes (rkl2 adds its increments into the field itself)
+        out; with a is b and no lanes (the super steps add their increments into the field itself)
         only the counts."""
         counts = self.replicas.counts
         out = np.empty(counts.shape, dtype=np.int32)
@@ -286,7 +286,7 @@ class Relaxation:
 
     def elapsed(self) -> np.ndarray:
         """The last relaxation's time per replica in units where eta = 1 (the sum of its
-        steps' eta*dt; rkl2, rkl1: of its super steps' tau)."""
+        steps' eta*dt; under super steps, of their tau)."""
         return small(self.replicas.elapsed)
 
     def _relax_explicit(self, thr2: float) -> np.ndarray:
