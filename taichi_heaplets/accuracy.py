@@ -10,7 +10,8 @@ heap    a lone column on an empty lattice, relaxed into a cone of radius about a
         and V = l**3 grows as the cube of that slope, so this case shows the bias the
         tolerance puts into heaps (which the saturated V of a long run inherits);
 tap     one whole tap (tap + relaxation) from a fixed state with heaps: the state after
-        ``start_tap`` taps (run once, float64, SolverParams()), or, with start_tap = 0,
+        ``start_tap`` taps (run once, float64, the explicit scheme at the default
+        dt_safety and tolerance), or, with start_tap = 0,
         the reference's relaxed initial state. Every setting starts from that field and
         draws the same random numbers, so the tapped field is the same and only its
         relaxation differs. This is the relaxation a run spends its time on;
@@ -56,7 +57,7 @@ from typing import Callable, Iterable, Sequence
 import numpy as np
 
 from .accuracy_report import CASES, COSTS, JOINT_CASES, METRICS, PRECISIONS, Report, Row, pareto_front
-from .params import ModelParams, SolverParams
+from .params import DEFAULT_SCHEME, ModelParams, SolverParams
 
 log = logging.getLogger("taichi_heaplets")
 
@@ -65,8 +66,10 @@ __all__ = ["CASES", "CHECK_INTERVAL", "COSTS", "DEFAULT_MODEL", "DEFAULT_SEED", 
            "Problem", "Report", "Row", "Setting", "default_problem", "grid", "heap_height", "heap_initial",
            "pareto_front", "problem_from_scene", "run_accuracy"]
 
-#: the tight reference: float64, a tenth of the default dt, a tolerance 1000 times smaller
-REFERENCE = SolverParams(dt_safety=0.1, slope_tolerance=1e-6, check_interval=16, max_iterations=2_000_000)
+#: the tight reference: the explicit scheme in float64, a tenth of the default dt, a tolerance
+#: 1000 times smaller
+REFERENCE = SolverParams(dt_safety=0.1, slope_tolerance=1e-6, check_interval=16, max_iterations=2_000_000,
+                         scheme="explicit")
 #: the grid's values (each varied around the defaults; see ``grid``)
 DT_SAFETY = (0.5, 1.0, 2.0, 3.0)
 SLOPE_TOLERANCE = (1e-2, 1e-3, 1e-4)
@@ -104,8 +107,7 @@ class Setting:
     @property
     def label(self) -> str:
         s = self.solver
-        scheme = "" if s.scheme == "explicit" else f" {s.scheme}"
-        return f"{self.precision} c={s.dt_safety:g} tol={s.slope_tolerance:g} K={s.check_interval}{scheme}"
+        return f"{self.precision} c={s.dt_safety:g} tol={s.slope_tolerance:g} K={s.check_interval} {s.scheme}"
 
 
 @dataclass(frozen=True)
@@ -179,12 +181,13 @@ def problem_from_scene(scene, taps: int = DEFAULT_TAPS, start_tap: int = DEFAULT
 def grid(dt_safety: Sequence[float] = DT_SAFETY, slope_tolerance: Sequence[float] = SLOPE_TOLERANCE,
          check_interval: Sequence[int] = CHECK_INTERVAL, precisions: Sequence[str] = PRECISIONS,
          full: bool = False, extra: Iterable[SolverParams] = (),
-         schemes: Sequence[str] = ("explicit",)) -> list[Setting]:
+         schemes: Sequence[str] = (DEFAULT_SCHEME,)) -> list[Setting]:
     """The settings of a study, for each precision and each relaxation scheme
     (SolverParams.scheme): every (dt_safety, slope_tolerance) pair at the default
     check_interval, and every check_interval at the default dt_safety and tolerance
     (``full``: the whole product of the three). The defaults, SolverParams(), are always
-    included (role "default"); ``extra`` adds more solver settings (role "scene")."""
+    included (role "default", whatever ``schemes``); ``extra`` adds more solver settings
+    (role "scene")."""
     d = SolverParams()
     combos: list[tuple[float, float, int]] = []
     if full:
@@ -203,10 +206,10 @@ def grid(dt_safety: Sequence[float] = DT_SAFETY, slope_tolerance: Sequence[float
             if s not in seen:
                 seen.add(s)
                 out.append(Setting(precision, s, "default" if s == d else ""))
-        for s in extra:
+        for s in (d, *extra):
             if s not in seen:
                 seen.add(s)
-                out.append(Setting(precision, s, "scene"))
+                out.append(Setting(precision, s, "default" if s == d else "scene"))
     return out
 
 
@@ -236,8 +239,10 @@ class _Runner:
         return sim
 
     def advance(self, mean: float) -> np.ndarray:
-        """The state after ``start_tap`` taps from the initial state, under SolverParams()."""
-        sim = self._sim(Setting("f64", SolverParams()), self.problem.initial, mean)
+        """The state after ``start_tap`` taps from the initial state, under the reference's
+        scheme at the default settings (so the problem does not move with the default scheme)."""
+        start = SolverParams(scheme=REFERENCE.scheme)
+        sim = self._sim(Setting("f64", start), self.problem.initial, mean)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             sim.relax()
@@ -360,7 +365,7 @@ def run_accuracy(problem: Problem, settings: Sequence[Setting] | None = None, *,
                         L1, Linf, V_rel, V = _errors(h, ref_field[case], ref_V[case])
                         done.append(Row(case, s, secs, compile_s, iters, L1, Linf, V_rel, drift, conv, V, cpu))
                 rows += done
-                say(f"{s.label:<32} " + "  ".join(
+                say(f"{s.label:<38} " + "  ".join(
                     f"{r.case}: {r.seconds:.3f} s, L1 {r.L1:.2e}, V_rel {r.V_rel:.2e}" for r in done))
     finally:
         if previous is not None:

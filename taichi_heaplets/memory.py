@@ -30,7 +30,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from .params import SUPER_STEP_SCHEMES
+from .params import DEFAULT_SCHEME, SUPER_STEP_SCHEMES
 
 HOST_BYTES_PER_SITE = 24        # NumPy working copies of any run (measured 14 f32, 22 f64)
 PICTURE_BYTES_PER_SITE = 24     # more for movies and stills (measured 26 f32, 11 f64)
@@ -59,7 +59,7 @@ def gib(n: float) -> str:
 
 
 def device_bytes(shape: tuple[int, int], replicas: int, precision: str, model, lanes: int,
-                 scheme: str = "explicit") -> int:
+                 scheme: str = DEFAULT_SCHEME) -> int:
     """Bytes of the ndarrays of a ``Simulation`` of ``replicas`` lattices ``shape`` (the
     fields of ``Simulation._allocate`` and the buffers of its relaxation ``scheme``,
     ``kernels.launch.Relaxation``)."""
@@ -93,7 +93,7 @@ def estimate(scene, backend) -> Estimate:
     N, M = scene.shape
     lanes = lanes_for(backend, N)
     device = device_bytes(scene.shape, R, scene.precision, scene.models[0], lanes,
-                          getattr(scene.solver, "scheme", "explicit"))
+                          getattr(scene.solver, "scheme", DEFAULT_SCHEME))
     from .recorders import registry
     pictures = any(registry.kind(r.kind).pictures for r in scene.recorders)
     per_site = HOST_BYTES_PER_SITE + (PICTURE_BYTES_PER_SITE if pictures else 0)

@@ -17,6 +17,8 @@ from .peak_rules import PEAK_RULES
 #: the relaxation schemes that take super steps (kernels.rkl)
 SUPER_STEP_SCHEMES = ("rkl2", "rkl1")
 SCHEMES = ("explicit", *SUPER_STEP_SCHEMES)
+#: SolverParams.scheme when none is named (docs/PERFORMANCE.md, "The default scheme")
+DEFAULT_SCHEME = "rkl1"
 ARCHS = ("auto", "cpu", "gpu", "cuda", "vulkan")     # backend.init's arch (here, so scenes check it without Taichi)
 PRECISIONS = ("f32", "f64")
 INTENSITY_READINGS = ("figures", "printed")
@@ -179,19 +181,24 @@ class SolverParams(_Params):
                         do not depend on it.
     max_iterations      cap on iterations of one relaxation; a relaxation that hits it
                         warns (RelaxationWarning) and leaves the field where it got to.
-    scheme              "explicit": one explicit step per stencil pass (the reference);
-                        "rkl2": super time steps of Runge-Kutta-Legendre stages in the
-                        near-critical tail (kernels.rkl), the same stop rule, far fewer
-                        passes; "rkl1": the same with first-order (RKL1) super steps in
-                        the tail, which damp a fast local excess, so fewer passes still
-                        (most on flat layers); iterations count stencil passes in all.
+    scheme              "rkl1" (the default): super time steps of Runge-Kutta-Legendre
+                        stages (kernels.rkl), first-order (RKL1) ones in the near-critical
+                        tail, which damp a fast local excess; the same stop rule in about a
+                        quarter of the explicit scheme's passes, 2-3x less time a tap, and
+                        a smaller error against the dt -> 0 limit (docs/PERFORMANCE.md);
+                        "rkl2": the same with second-order (RKL2) tail steps, more passes on
+                        flat layers; "explicit": one explicit step per stencil pass, the
+                        reference of the accuracy study and of the super steps' tests, and
+                        the default before version 0.2 (dt_safety's convex updates: the
+                        maximum never rises; a super step keeps n >= 0 by refusing one that
+                        would break it). Iterations count stencil passes in all.
     """
 
     dt_safety: float = 1.0
     slope_tolerance: float = 1e-3
     check_interval: int = 16
     max_iterations: int = 200_000
-    scheme: str = "explicit"
+    scheme: str = DEFAULT_SCHEME
 
     def __post_init__(self):
         set_ = object.__setattr__

@@ -76,7 +76,8 @@ def test_bad_study_arguments():
 @pytest.fixture(scope="module")
 def report():
     problem = acc.default_problem((16, 16), taps=2, start_tap=3)
-    settings = acc.grid((0.5, 1.0, 2.0), (1e-3,), (4, 16), ("f64", "f32"))
+    # the explicit scheme's grid (the properties of its step below), and the default setting
+    settings = acc.grid((0.5, 1.0, 2.0), (1e-3,), (4, 16), ("f64", "f32"), schemes=("explicit",))
     r = acc.run_accuracy(problem, settings, repeats=1, arch="cpu")
     yield r
     th.init(arch="cpu", precision="f32")
@@ -110,41 +111,43 @@ def test_reference_has_no_error_and_its_check_is_small(report):
         assert ref.V == pytest.approx(report.reference_V[case])
     for case in ("relax", "heap", "tap"):
         check = report.reference_error(case)
-        default = rows(report, case, "f64", dt_safety=1.0, check_interval=16)[0]
-        assert check.L1 < 0.5 * default.L1       # the reference resolves the defaults' error
+        explicit = rows(report, case, "f64", dt_safety=1.0, check_interval=16, scheme="explicit")[0]
+        assert check.L1 < 0.5 * explicit.L1      # the reference resolves the explicit step's error
 
 
 def test_error_is_first_order_in_the_step(report):
     """The explicit step's error in the relaxed field scales like dt (dt_safety c)."""
     for case in ("relax", "tap"):
-        e = {c: rows(report, case, "f64", dt_safety=c, check_interval=16)[0].L1 for c in (0.5, 1.0, 2.0)}
+        e = {c: rows(report, case, "f64", dt_safety=c, check_interval=16, scheme="explicit")[0].L1
+             for c in (0.5, 1.0, 2.0)}
         assert 1.4 < e[1.0] / e[0.5] < 3.0 and 1.4 < e[2.0] / e[1.0] < 3.0, e
 
 
 def test_check_interval_changes_the_time_not_the_result(report):
     for case in acc.CASES:
         for prec in ("f64", "f32"):
-            a, b = (rows(report, case, prec, dt_safety=1.0, check_interval=k)[0] for k in (4, 16))
+            a, b = (rows(report, case, prec, dt_safety=1.0, check_interval=k, scheme="explicit")[0]
+                    for k in (4, 16))
             assert (a.L1, a.Linf, a.V_rel, a.iterations) == (b.L1, b.Linf, b.V_rel, b.iterations)
 
 
 def test_float32_errors_are_those_of_float64_and_mass_drift_is_round_off(report):
     """Rounding is far below the step's error: float32 gives the float64 error to 1 %."""
     for case in ("relax", "heap", "tap"):
-        a = rows(report, case, "f32", dt_safety=1.0, check_interval=16)[0]
-        b = rows(report, case, "f64", dt_safety=1.0, check_interval=16)[0]
+        a, b = (rows(report, case, p, dt_safety=1.0, check_interval=16, scheme="explicit")[0] for p in ("f32", "f64"))
         assert a.L1 == pytest.approx(b.L1, rel=1e-2)
     for r in report.rows:
         assert r.mass_drift < (1e-6 if r.setting.precision == "f32" else 1e-12)
 
 
 def test_slope_tolerance_biases_the_heap():
-    """The heap case: tol = 1e-2 leaves the cone steeper, V ~ s^3 several per cent high;
-    tol = 1e-3 ten times less."""
+    """The heap case under the explicit scheme: tol = 1e-2 leaves the cone steeper, V ~ s^3
+    several per cent high; tol = 1e-3 ten times less. (A super step can take the excess from
+    above 1e-2 to below 1e-3 at once: under rkl1 both tolerances give this cone the same V.)"""
     problem = acc.default_problem((24, 24), taps=1, start_tap=0)
-    settings = acc.grid((1.0,), (1e-2, 1e-3), (16,), ("f32",))
+    settings = acc.grid((1.0,), (1e-2, 1e-3), (16,), ("f32",), schemes=("explicit",))
     r = acc.run_accuracy(problem, settings, repeats=1)
-    loose, tight = (rows(r, "heap", "f32", slope_tolerance=t)[0] for t in (1e-2, 1e-3))
+    loose, tight = (rows(r, "heap", "f32", slope_tolerance=t, scheme="explicit")[0] for t in (1e-2, 1e-3))
     assert loose.V > tight.V > r.reference_V["heap"]
     assert loose.V_rel > 5 * tight.V_rel
     assert loose.V_rel < 3 * 1e-2 / th.ModelParams(1.0).critical_slope     # at most V ~ (1 + tol / s_c)^3
@@ -171,7 +174,7 @@ def test_fronts_and_the_defaults_verdicts(report):
     # by iterations (a deterministic cost) the check intervals tie, so K = 4 is on a front if K = 16 is
     report.refront(cost="iterations")
     for case in acc.CASES:
-        a, b = (rows(report, case, "f64", dt_safety=1.0, check_interval=k)[0] for k in (4, 16))
+        a, b = (rows(report, case, "f64", dt_safety=1.0, check_interval=k, scheme="explicit")[0] for k in (4, 16))
         assert a.front == b.front
     report.refront(cost="wall")
 

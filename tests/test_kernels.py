@@ -14,8 +14,10 @@ th.init(arch="cpu")
 
 
 def make(shape, initial, **model):
+    """A Simulation under the explicit scheme, whose kernels these tests hold against their
+    twins (the super steps': tests/test_rkl.py)."""
     model.setdefault("tapping_intensity", 10.0)
-    return th.Simulation(shape, th.ModelParams(**model), initial=initial)
+    return th.Simulation(shape, th.ModelParams(**model), th.SolverParams(scheme="explicit"), initial=initial)
 
 
 @pytest.mark.parametrize("shape", SHAPES)

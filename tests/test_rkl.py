@@ -13,13 +13,15 @@ from taichi_heaplets.kernels import rkl
 from helpers import diagonal_over_axis_radius, python_child
 
 RKL2 = th.SolverParams(scheme="rkl2")
+EXPLICIT = th.SolverParams(scheme="explicit")
 #: every scheme of super steps; the tests that take ``scheme`` run each
 SUPER = rkl.SUPER_STEP_SCHEMES
 
 
 def tapped_state(shape=(24, 24), A=12.0, taps=6, seed=4):
-    """A field right after a tap, with heaps, as every relaxation of a run starts."""
-    sim = th.Simulation(shape, th.ModelParams(tapping_intensity=A), seed=seed)
+    """A field right after a tap, with heaps, as every relaxation of a run starts (taps
+    relaxed by the explicit scheme, so the fields do not move with the default scheme)."""
+    sim = th.Simulation(shape, th.ModelParams(tapping_intensity=A), EXPLICIT, seed=seed)
     for _ in range(taps):
         sim.step()
     sim.tap()
@@ -29,7 +31,7 @@ def tapped_state(shape=(24, 24), A=12.0, taps=6, seed=4):
 def test_scheme_is_validated():
     with pytest.raises(ValueError, match="scheme = 'implicit' is not allowed"):
         th.SolverParams(scheme="implicit")
-    assert th.SolverParams().scheme == "explicit"
+    assert th.SolverParams().scheme == "rkl1"
 
 
 @pytest.mark.parametrize("scheme", SUPER)
@@ -131,7 +133,7 @@ def test_relaxed_field_invariants(precision, drift, scheme):
     assert h.min() >= 0 and h.max() <= n.max()
     m0 = n.astype(np.float64).sum()
     assert abs(h.astype(np.float64).sum() - m0) / m0 < drift
-    explicit = th.Simulation(n.shape, model, initial=n).relax()
+    explicit = th.Simulation(n.shape, model, EXPLICIT, initial=n).relax()
     assert passes < explicit / 2
 
 
@@ -283,7 +285,8 @@ def test_stiff_set(case, precision, scheme):
     assert np.isfinite(h).all() and h.min() >= 0 and h.max() <= n0.max()
     assert abs(h.astype(np.float64).sum() - m0) / m0 < (1e-6 if precision == "f32" else 1e-12)
     assert ref.max_slope(h) <= model.critical_slope + solver.slope_tolerance + 1e-6
-    assert passes <= 2 * th.Simulation(n0.shape, model, initial=n0).relax() + rkl.MAX_STAGES + 2 * rkl.START_PASSES
+    explicit = th.Simulation(n0.shape, model, EXPLICIT, initial=n0).relax()
+    assert passes <= 2 * explicit + rkl.MAX_STAGES + 2 * rkl.START_PASSES
 
 
 def test_accuracy_study_has_a_scheme_axis(tmp_path, capsys):
@@ -297,7 +300,8 @@ def test_accuracy_study_has_a_scheme_axis(tmp_path, capsys):
     assert " rkl2 " in stdout
     table = list(csv.DictReader((out / "accuracy.csv").open()))
     schemes = {(r["scheme"], r["role"]) for r in table}
-    assert ("explicit", "default") in schemes and ("rkl2", "") in schemes and ("rkl1", "") in schemes
+    assert ("explicit", "") in schemes and ("rkl2", "") in schemes and ("rkl1", "default") in schemes
+    assert ("explicit", "reference") in schemes
     rkl_tap = [r for r in table if r["scheme"] == "rkl2" and r["case"] == "tap"]
     assert rkl_tap and all(float(r["L1"]) >= 0 and r["converged"] == "True" for r in rkl_tap)
     assert (out / "accuracy.png").stat().st_size > 0

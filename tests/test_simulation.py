@@ -8,6 +8,10 @@ from taichi_heaplets import reference as ref
 
 from helpers import diagonal_over_axis_radius, python_child, random_field
 
+#: the loop-layout, lane, cap and check-interval tests below hold the explicit scheme's kernels
+#: (the super steps' own: tests/test_rkl.py); the rest run the default scheme
+EXPLICIT = th.SolverParams(scheme="explicit")
+
 
 def test_quickstart():
     sim = th.Simulation((80, 80), th.ModelParams(tapping_intensity=16.8), seed=1)
@@ -83,7 +87,7 @@ def test_iteration_cap_is_exact_in_every_layout(cap):
     for relax, lanes in [(av.SERIAL, 0), (av.SERIAL, None), (av.ROWS, 0), (av.ROWS, None), (av.REPLICAS, None),
                          (av.SITES, None)]:
         sim = th.Simulation((32, 20), th.ModelParams(tapping_intensity=1.0),
-                            th.SolverParams(max_iterations=cap, check_interval=4), replicas=3, initial=n)
+                            EXPLICIT.replace(max_iterations=cap, check_interval=4), replicas=3, initial=n)
         sim.set_layout(sim.plan.layout, relax, lanes)
         with pytest.warns(th.RelaxationWarning, match=f"max_iterations = {cap}"):
             np.testing.assert_array_equal(sim.relax(), [cap] * 3)
@@ -96,7 +100,7 @@ def test_result_does_not_depend_on_the_check_interval(rng):
     n = random_field(rng, (20, 20), "uniform", scale=10)
     out = []
     for k in (1, 4, 16):
-        sim = th.Simulation(n.shape, th.ModelParams(tapping_intensity=5.0), th.SolverParams(check_interval=k),
+        sim = th.Simulation(n.shape, th.ModelParams(tapping_intensity=5.0), EXPLICIT.replace(check_interval=k),
                             initial=n)
         out.append((sim.relax(), sim.heights()))
     for iters, h in out[1:]:
@@ -175,7 +179,7 @@ def test_loop_layouts_give_the_same_field(shape, rule, replicas):
     from taichi_heaplets.kernels import avalanche as av
     fields = []
     for layout in (av.ROWS, av.SERIAL, av.SITES, av.REPLICAS):
-        sim = th.Simulation(shape, th.ModelParams(tapping_intensity=16.8, peak_rule=rule), seed=6,
+        sim = th.Simulation(shape, th.ModelParams(tapping_intensity=16.8, peak_rule=rule), EXPLICIT, seed=6,
                             replicas=replicas)
         sim.set_layout(layout)
         h = sim.run(taps=3)
@@ -199,7 +203,7 @@ def test_lanes_give_the_same_field(shape, replicas, precision):
         pytest.skip("GPU: no lanes")
     runs = []
     for relax, lanes in [(av.SERIAL, 0), (av.SERIAL, None), (av.ROWS, None), (av.REPLICAS, None)]:
-        sim = th.Simulation(shape, th.ModelParams(tapping_intensity=16.8), seed=2, replicas=replicas)
+        sim = th.Simulation(shape, th.ModelParams(tapping_intensity=16.8), EXPLICIT, seed=2, replicas=replicas)
         sim.set_layout(sim.plan.layout, relax, lanes)
         assert (sim.plan.lanes > 0) == (lanes is None)
         h = sim.run(taps=3)

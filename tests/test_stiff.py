@@ -1,7 +1,8 @@
 """Stiff relaxations: steep columns, a checkerboard, a tall step, a small angle of repose and
 a large avalanche rate. Each finishes without NaN or Inf, without a negative n, with the
 mass conserved (relative 1e-6 in float32, 1e-12 in float64), with the maximum never rising
-along the way, and with no face steeper than s_c + tolerance at the end."""
+along the way, and with no face steeper than s_c + tolerance at the end, under the explicit
+scheme, whose convex updates bound the maximum (the super steps' stiff set: tests/test_rkl.py)."""
 import math
 import warnings
 
@@ -33,10 +34,10 @@ def column(N, height, background=1.0, dtype=np.float32):
 
 
 def relax_watched(n0, model, precision, chunk=16, cap=60_000):
-    """Relax ``n0`` through the public API, ``chunk`` iterations at a time, and check after
-    every chunk: all finite, n >= 0, the maximum not above the one before, the mass.
-    Returns (the relaxed field, iterations, the maxima seen)."""
-    solver = th.SolverParams(check_interval=chunk, max_iterations=chunk)
+    """Relax ``n0`` through the public API by the explicit scheme, ``chunk`` iterations at a
+    time, and check after every chunk: all finite, n >= 0, the maximum not above the one
+    before, the mass. Returns (the relaxed field, iterations, the maxima seen)."""
+    solver = th.SolverParams(check_interval=chunk, max_iterations=chunk, scheme="explicit")
     sim = th.Simulation(n0.shape, model, solver, initial=n0)
     m0 = n0.astype(np.float64).sum()
     maxima = [float(n0.max())]

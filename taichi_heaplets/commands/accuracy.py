@@ -10,7 +10,7 @@ from typing import Sequence
 from ..accuracy import (CHECK_INTERVAL, COSTS, DEFAULT_MODEL, DEFAULT_SEED, DEFAULT_SHAPE, DEFAULT_START_TAP,
                         DEFAULT_TAPS, DT_SAFETY, PRECISIONS, SLOPE_TOLERANCE, default_problem, grid,
                         problem_from_scene, run_accuracy)
-from ..params import SCHEMES, SolverParams
+from ..params import DEFAULT_SCHEME, SCHEMES, SolverParams
 from . import ARCH_CHOICES, UsageError
 
 log = logging.getLogger("taichi_heaplets")
@@ -75,9 +75,9 @@ def add_parser(sub) -> argparse.ArgumentParser:
                    help=f"slope tolerances (default {','.join(f'{t:g}' for t in SLOPE_TOLERANCE)})")
     p.add_argument("--check-interval", type=_ints, default=list(CHECK_INTERVAL), metavar="LIST",
                    help=f"check intervals (default {','.join(map(str, CHECK_INTERVAL))})")
-    p.add_argument("--scheme", type=_schemes, default=["explicit"], metavar="LIST",
-                   help=f"relaxation schemes to study, of {','.join(SCHEMES)} (default explicit); each runs the "
-                        "whole grid")
+    p.add_argument("--scheme", type=_schemes, default=[DEFAULT_SCHEME], metavar="LIST",
+                   help=f"relaxation schemes to study, of {','.join(SCHEMES)} (default {DEFAULT_SCHEME}); each runs "
+                        "the whole grid (the reference is always the explicit scheme)")
     p.add_argument("--precision", type=_precisions, default=list(PRECISIONS), metavar="LIST",
                    help="precisions to study: f64,f32 (default), f64 or f32")
     p.add_argument("--full", action="store_true",
