@@ -47,8 +47,11 @@ def test_stage_table_is_rkl2_or_rkl1(scheme):
     assert t.shape[0] == len(rkl.ROW_STAGES) and rkl.ROW_STAGES[rkl.START_ROW] == rkl.START_STAGES
 
     def amplification(k, s, z):
+        """The recurrence as the kernels and the twin run it: stage 2 reads D_1 where D_0 would
+        be (the table's nu_2 = 0 stands for D_0 = 0)."""
         mt1 = t[k, 1, 0]
-        d_prev, d = 0.0, -mt1 * z                 # increments of y0 = 1, tau = 1
+        d = -mt1 * z                              # increments of y0 = 1, tau = 1
+        d_prev = d
         for j in range(2, s + 1):
             mt, mu, nu, g = t[k, j]
             d_prev, d = d, (mu * d + nu * d_prev) + g * (-mt1 * z) + mt * (-z * (1 + d))

@@ -149,11 +149,12 @@ def stage_table(scheme: str = "rkl2") -> np.ndarray:
     [k, 0, 0] the super step's length in units of 2 dt_e, [k, 0, FIRST_ORDER] 1 for an RKL1
     row (else 0), [k, 1, 0] = mt1, and [k, j] = (mt_j, mu_j, nu_j, g_j) for j = 2 ... s: stage
     j's increment is D_j = ((mu_j D_{j-1} + nu_j D_{j-2}) + g_j D_1) + mt_j tau L(Y0 + D_{j-1}),
-    D_0 = 0 (Meyer, Balsara & Aslam 2014).
+    D_0 = 0 (Meyer, Balsara & Aslam 2014). D_0 = 0 is in the table: nu_2 = 0, since the kernels
+    and the twin pass D_1 where D_0 would be read at stage 2.
     RKL2 (second order): length (s^2 + s - 2) / 4, its stable length, g_j = gt_j / mt1.
     RKL1 (first order, ``scheme`` "rkl1" in STAGE_TABLE's rows): length (s^2 + s) / 4, half
     its stable length, mt_j = mu_j w1 with w1 = 2 / (s^2 + s), mu_j = (2j - 1) / j,
-    nu_j = -(j - 1) / j, g_j = 0; its stability polynomial, the Legendre polynomial
+    nu_j = -(j - 1) / j (j > 2), g_j = 0; its stability polynomial, the Legendre polynomial
     P_s(1 - w1 z), is small inside the stiff range, where RKL2's, a_s + b_s P_s with a_s and
     b_s near 1/2, stays near 1/2 (module docstring)."""
     if scheme not in SUPER_STEP_SCHEMES:
@@ -167,7 +168,8 @@ def stage_table(scheme: str = "rkl2") -> np.ndarray:
             t[k, 1, 0] = w1
             for j in range(2, s + 1):
                 mu = (2.0 * j - 1.0) / j
-                t[k, j] = (mu * w1, mu, -(j - 1.0) / j, 0.0)
+                nu = -(j - 1.0) / j if j > 2 else 0.0      # D_0 = 0
+                t[k, j] = (mu * w1, mu, nu, 0.0)
             continue
         w1 = 4.0 / (s * s + s - 2.0)
         mt1 = _b(1) * w1
