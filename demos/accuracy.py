@@ -34,13 +34,18 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import common  # noqa: E402
 
 
-ENSEMBLE_SETTINGS = [        # (label, SolverParams keywords); the last is the tight one
-    ("defaults (c=1, tol=1e-3)", {}),
-    ("c=1, tol=1e-2", {"slope_tolerance": 1e-2}),
-    ("c=0.5, tol=1e-2", {"dt_safety": 0.5, "slope_tolerance": 1e-2}),
-    ("c=0.5, tol=1e-3", {"dt_safety": 0.5}),
-    ("tight (c=0.25, tol=1e-4)", {"dt_safety": 0.25, "slope_tolerance": 1e-4}),
+#: (label, SolverParams keywords); the last is the tight one, the explicit scheme as the
+#: accuracy study's reference is
+ENSEMBLE_SETTINGS = [
+    ("defaults (rkl1, c=1, tol=1e-3)", {}),
+    ("explicit, c=1, tol=1e-3", {"scheme": "explicit"}),
+    ("explicit, c=1, tol=1e-2", {"scheme": "explicit", "slope_tolerance": 1e-2}),
+    ("explicit, c=0.5, tol=1e-2", {"scheme": "explicit", "dt_safety": 0.5, "slope_tolerance": 1e-2}),
+    ("explicit, c=0.5, tol=1e-3", {"scheme": "explicit", "dt_safety": 0.5}),
+    ("tight (explicit, c=0.25, tol=1e-4)", {"scheme": "explicit", "dt_safety": 0.25, "slope_tolerance": 1e-4}),
 ]
+#: the schemes whose grids the study runs: the reference's and the default
+SCHEMES = ("explicit", "rkl1")
 
 
 def ensemble(th, size: int, replicas: int, taps: int, A: float, seed: int, say) -> dict:
@@ -56,7 +61,7 @@ def ensemble(th, size: int, replicas: int, taps: int, A: float, seed: int, say) 
         out["settings"].append({"label": label, "solver": solver.to_dict(), "seconds": seconds,
                                 "iterations_per_tap": float(h["iterations"].mean()),
                                 "V": h["V"].tolist()})
-        say(f"ensemble {label:<26} {seconds:7.1f} s, {h['iterations'].mean():7.1f} iterations per tap, "
+        say(f"ensemble {label:<36} {seconds:7.1f} s, {h['iterations'].mean():7.1f} iterations per tap, "
             f"V at k = {taps}: {h['V'][-1].mean():.4g}")
     tight = np.asarray(out["settings"][-1]["V"])
     for s in out["settings"]:
@@ -120,11 +125,11 @@ def main(argv=None) -> int:
     (out / "data").mkdir(parents=True, exist_ok=True)
     if args.quick:
         problem = acc.default_problem((12, 12), taps=2, start_tap=2)
-        settings = acc.grid((0.5, 1.0), (1e-2, 1e-3), (16,), ("f64", "f32"))
+        settings = acc.grid((0.5, 1.0), (1e-2, 1e-3), (16,), ("f64", "f32"), schemes=SCHEMES)
         repeats = 1
     else:
         problem = acc.default_problem((args.size, args.size))
-        settings = acc.grid()
+        settings = acc.grid(schemes=SCHEMES)
         repeats = args.repeats
     report = acc.run_accuracy(problem, settings, repeats=repeats, arch=args.arch, threads=args.threads,
                               progress=say)
@@ -142,7 +147,7 @@ def main(argv=None) -> int:
             data = ensemble(th, args.ensemble_size, args.replicas, args.ensemble_taps,
                             acc.DEFAULT_MODEL.tapping_intensity, 100, say)
         for s in data["settings"]:
-            say(f"{s['label']:<26} V / V_tight over the last taps: {s['late_ratio']:.4f} "
+            say(f"{s['label']:<36} V / V_tight over the last taps: {s['late_ratio']:.4f} "
                 f"+- {s['late_ratio_stderr']:.4f}")
         (out / "data" / "accuracy_ensemble.json").write_text(json.dumps(data, indent=1))
         plot_ensemble(data, out / "accuracy_ensemble.png")

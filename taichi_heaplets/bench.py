@@ -16,7 +16,8 @@ tap         whole taps (scatter + relaxation) per second (peer: the NumPy refere
             run for the same number of relaxation iterations).
 schemes     whole taps under each relaxation scheme (``--schemes``), side by side from
             one coarsening layer (``--scheme-state A,TAPS``; default A = 12 after 15
-            taps), with the stencil passes per tap and each scheme's speed-up on the first.
+            taps of the explicit scheme), with the stencil passes per tap and each
+            scheme's speed-up on the first.
 launches    at N = 80 (one lattice): an iteration with as many iterations per launch as
             a run uses (``check_interval``, or up to 4096 where a replica's iterations run
             on one thread), against two per launch, and the share of time spent in
@@ -256,10 +257,11 @@ def bench_schemes(th, N: int, schemes=("explicit", "rkl2", "rkl1"), taps: int = 
                   after: int = SCHEME_AFTER) -> dict[str, Any]:
     """Whole taps (tap + relaxation) under each relaxation scheme (SolverParams.scheme),
     side by side, from one coarsening layer (by default A = 12 after 15 taps: heaps, whose
-    relaxations are the long ones a run spends its time on): the same taps, rounds
-    interleaved, the best round counts; stencil passes per tap beside the wall time."""
+    relaxations are the long ones a run spends its time on; made by the explicit scheme, so
+    that it does not move with the default): the same taps, rounds interleaved, the best
+    round counts; stencil passes per tap beside the wall time."""
     import taichi as ti
-    sim = th.Simulation((N, N), th.ModelParams(tapping_intensity=A), seed=1)
+    sim = th.Simulation((N, N), th.ModelParams(tapping_intensity=A), th.SolverParams(scheme="explicit"), seed=1)
     for _ in range(after):
         sim.step()
     state = sim.state()
