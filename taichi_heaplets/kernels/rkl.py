@@ -36,8 +36,8 @@ stiff range. They are taken at (s^2 + s) / 4 times the explicit bound, half thei
 length and about RKL2's (s^2 + s - 2) / 4, so that the spectrum falls on 1 - w1 z >= 0.1,
 where P_s damps every mode the flow damps fast. The start stays RKL2's two-stage steps,
 where the path decides the relaxed state. Measured on
-eight tapped fields (docs/PERFORMANCE.md): 10 % fewer passes than rkl2, 43 % fewer on a
-flat layer, errors against the dt -> 0 limit between rkl2's and the explicit default's.
+eight tapped fields (docs/PERFORMANCE.md): 13 % fewer passes than rkl2, 43 % fewer on a
+flat layer, errors against the dt -> 0 limit below the explicit scheme's. It is the default.
 The two share every kernel: the polynomial is the stage table's, which is data.
 
 Stages. Y0 is the field and D_j = Y_j - Y0 the increments: D_1 = mt1 tau L(Y0) (an
