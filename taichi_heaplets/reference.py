@@ -298,10 +298,11 @@ def relax_rkl2(n: np.ndarray, model, solver, stats: dict | None = None) -> tuple
     compensated = n.dtype == np.float32          # as the kernels: float32 carries its rounding remainders
     lo = np.zeros_like(n)
     lag2 = _steepest(n)
+    start = rkl.start_length(lag2, bounds)
     passes = fallback = 0
     time = 0.0
     while passes < solver.max_iterations:
-        k = rkl.stage_row(lag2, bounds, passes) if fallback == 0 else -1
+        k = rkl.stage_row(lag2, bounds, passes, start) if fallback == 0 else -1
         fallback = max(0, fallback - 1)
         if k < 0:
             stages, c = 1, step_factor(lag2, beta, explicit_safety, n.dtype)

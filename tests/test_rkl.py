@@ -447,3 +447,40 @@ def test_stage_share_is_the_stage_time(scheme):
             assert rkl.stage_share(j, s, first_order) == pytest.approx(c[j], rel=1e-12)
         assert rkl.stage_share(s, s, first_order) == 1.0
     assert rkl.stage_share(1, 1) == 1.0
+
+
+@pytest.mark.parametrize("scheme", SUPER)
+def test_a_relaxation_begun_near_its_relaxed_state_takes_no_start(scheme):
+    """A relaxed mound steepened by 3 % (every face at most s_c + 0.02) begins below
+    s_c + START_FROM, so it takes the tail's super steps from its first pass: relaxed 16
+    passes at a time (each call a new relaxation), its maximum never rises, where the start's
+    two-stage steps at the kink raised it (kernels.rkl, START_FROM); and the kernels give
+    the twin's field bit for bit."""
+    import warnings
+    N = 48
+    n0 = np.full((N, N), 1.0, np.float32)
+    n0[N // 2, N // 2] = 3e4
+    model = th.ModelParams(tapping_intensity=1.0)
+    sim = th.Simulation(n0.shape, model, EXPLICIT, initial=n0)
+    sim.relax()
+    mound = sim.heights() * np.float32(1.03)
+    assert ref.max_slope(mound) < model.critical_slope + rkl.START_FROM
+    solver = th.SolverParams(scheme=scheme, max_iterations=16)
+    sim = th.Simulation(n0.shape, model, solver, initial=mound)
+    tops, total = [float(mound.max())], 0
+    while True:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", th.RelaxationWarning)
+            done = sim.relax()
+        total += done
+        tops.append(float(sim.heights().max()))
+        if done < 16:
+            break
+        assert total < 2000, "did not converge"
+    assert max(np.diff(tops)) <= 0.0
+    assert ref.max_slope(sim.heights()) <= model.critical_slope + solver.slope_tolerance
+    whole = th.Simulation(n0.shape, model, th.SolverParams(scheme=scheme), initial=mound)
+    passes = whole.relax()
+    twin, twin_passes = ref.relax(mound.copy(), model, th.SolverParams(scheme=scheme))
+    assert passes == twin_passes
+    np.testing.assert_array_equal(whole.heights(), twin)

@@ -30,7 +30,7 @@ S2NOW (the steepest face g^2 of the sweep under way), STEEPEST (that of the last
 swept, at the start of the field itself: the super steps plan the next from it), STEP
 (eta*dt of the next sweep) and the super steps' TAU, LOW and three WEIGHTS; ``counts`` (R, NCOUNTS)
 int32, columns DONE, ITERS, WHERE (the buffer holding the latest field, 0: a, 1: b)
-and the super steps' STAGES, ROW, STAGE, FALLBACK; ``elapsed`` (R,) float64.
+and the super steps' STAGES, ROW, STAGE, FALLBACK, START; ``elapsed`` (R,) float64.
 
 Loops (``layout``, see kernels.lattice). Every row is walked with a sliding window of
 three columns, so each site loads three values and computes three faces, except on
@@ -61,8 +61,8 @@ from .lattice import (ARR1, ARR2, ARR3, LAYOUT_NAMES, REPLICAS, ROWS, SERIAL, SI
 S2NOW, STEEPEST, STEP, TAU, LOW, WEIGHTS = range(6)
 NREALS = WEIGHTS + 3
 #: columns of the per-replica ``counts``
-DONE, ITERS, WHERE, STAGES, ROW, STAGE, FALLBACK = range(7)
-NCOUNTS = 7
+DONE, ITERS, WHERE, STAGES, ROW, STAGE, FALLBACK, START = range(8)
+NCOUNTS = 8
 
 
 @ti.func

@@ -15,7 +15,8 @@ the excess e = sqrt(g^2) - s_c by ``STAGE_TABLE``. The first START_PASSES passes
 relaxation, right after a tap, with spikes of landed grains, where the path still
 decides the relaxed state, are two-stage super steps (START_STAGES): second order, at
 0.9 of the explicit bound per pass (explicit steps where a face is steeper than
-s_c + START_BELOW). After them s = 1, an explicit step at half the explicit scheme's
+s_c + START_BELOW); a relaxation that begins with no face above s_c + START_FROM takes
+no start (START_FROM says why). After them s = 1, an explicit step at half the explicit scheme's
 dt_safety, wherever e >= 0.5. The super step's length is tau = (s^2 + s - 2) / 4 *
 2 * STS_SAFETY * dt_e ((s^2 + s) / 4 for rkl1's RKL1 rows, below) with eta*dt_e =
 c / (4 max(3 beta g^2 - 1, 2)). Every stage uses
@@ -84,8 +85,8 @@ NumPy twin is ``reference.relax_rkl2``.
 import numpy as np
 import taichi as ti
 
-from .avalanche import (DONE, FALLBACK, ITERS, LOW, ROW, S2NOW, STAGE, STAGES, STEEPEST, STEP, TAU, WEIGHTS,
-                        active_replicas, larger, smaller, step_factor, sweep, walk)
+from .avalanche import (DONE, FALLBACK, ITERS, LOW, ROW, S2NOW, STAGE, STAGES, START, STEEPEST, STEP, TAU,
+                        WEIGHTS, active_replicas, larger, smaller, step_factor, sweep, walk)
 from .lattice import ARR1, ARR2, ARR3, SITES, loop_chunks, spread_out
 from ..params import SUPER_STEP_SCHEMES
 
@@ -113,21 +114,41 @@ START_PASSES = 84
 #: above its neighbour): an explicit step there, as the super steps' stability bound
 #: assumes faces near s_c
 START_BELOW = 3.0
+#: ... and none at all where the relaxation begins with no face steeper than s_c + START_FROM
+#: (a field already near its relaxed state: one relaxed part way, max_iterations having cut
+#: it, or a near-relaxed initial state): there the start's two-stage RKL2 steps meet the
+#: kink at s_c on every face, where their negative weight on L(Y0) (-1 for s = 2: D_2 =
+#: -tau L(Y0)/2 + 3 tau L(Y1)/2, L(Y1) = 0 once the first stage has flattened a face below
+#: s_c) pushes grains up-slope; on the flat top of a mound (a column of 1e5 on 64 x 64,
+#: relaxed 16 passes at a time) the apex then grew from 38.9 to 56.6 in 48 passes. The
+#: tail's RKL1 steps have no such weight. A tapped field begins far above (e = 7-17 in
+#: the runs measured), so every tap takes the start as before.
+START_FROM = 0.05
 #: the stages of each row of ``stage_table``: STAGE_TABLE's, then the start's (START_ROW)
 ROW_STAGES = tuple(s for _e, s in STAGE_TABLE) + (START_STAGES,)
 START_ROW = len(STAGE_TABLE)
+#: ``excess_bounds``' entry of START_FROM (START_BELOW's is START_ROW)
+START_FROM_BOUND = START_ROW + 1
 
 
 def excess_bounds(critical_slope: float) -> list[float]:
     """The squared slopes (s_c + e)^2 of STAGE_TABLE's bounds, then of START_BELOW (at
-    START_ROW), in float64."""
-    return [(critical_slope + e) ** 2 for e, _s in STAGE_TABLE] + [(critical_slope + START_BELOW) ** 2]
+    START_ROW) and START_FROM (at START_FROM_BOUND), in float64."""
+    return ([(critical_slope + e) ** 2 for e, _s in STAGE_TABLE]
+            + [(critical_slope + START_BELOW) ** 2, (critical_slope + START_FROM) ** 2])
 
 
-def stage_row(s2, bounds, passes: int) -> int:
+def start_length(s2, bounds) -> int:
+    """The passes of the start of a relaxation whose field begins with steepest face g^2:
+    START_PASSES, or none below START_FROM."""
+    return START_PASSES if s2 >= bounds[START_FROM_BOUND] else 0
+
+
+def stage_row(s2, bounds, passes: int, start: int = START_PASSES) -> int:
     """The row of the stage table for a super step from steepest face g^2 after ``passes``
-    passes (``bounds``: excess_bounds in the field's dtype), or -1 for an explicit step."""
-    if passes < START_PASSES:
+    passes of a relaxation whose start is ``start`` passes (``bounds``: excess_bounds in the
+    field's dtype), or -1 for an explicit step."""
+    if passes < start:
         return START_ROW if s2 < bounds[START_ROW] else -1
     row = -1
     for k in range(len(STAGE_TABLE)):
@@ -216,18 +237,19 @@ def share(j, s, r, counts: ti.template(), table: ti.template()):
 def plan(r, reals: ti.template(), counts: ti.template(), bounds: ti.template(), table: ti.template(), beta,
          explicit_safety, sts_safety, start_passes):
     """Replica r's next super step from its last steepest face STEEPEST: its stages, its row
-    of the table (START_ROW for the first START_PASSES passes; -1: an explicit step, while
-    FALLBACK counts down, in the start where the excess is START_BELOW or more and after it
-    where it is 0.5 or more), TAU (an explicit step's: its eta*dt) and the first stage's
-    step."""
+    of the table (START_ROW for the first START passes, START_PASSES or none, ``start_length``;
+    -1: an explicit step, while FALLBACK counts down, in the start where the excess is
+    START_BELOW or more and after it where it is 0.5 or more), TAU (an explicit step's: its
+    eta*dt) and the first stage's step."""
     s2 = reals[r, STEEPEST]
     k = -1
     n_stages = 1
-    if counts[r, ITERS] == 0:                 # a new relaxation (avalanche.start)
+    if counts[r, ITERS] == 0:                 # a new relaxation (avalanche.start): STEEPEST is the field's
         counts[r, FALLBACK] = 0
+        counts[r, START] = start_passes if s2 >= bounds[START_FROM_BOUND] else 0
     if counts[r, FALLBACK] > 0:
         counts[r, FALLBACK] -= 1
-    elif counts[r, ITERS] >= start_passes:
+    elif counts[r, ITERS] >= counts[r, START]:
         for b in ti.static(range(len(STAGE_TABLE))):
             if s2 < bounds[b]:
                 k = b
