@@ -129,30 +129,36 @@ def store(dst: ti.template(), lo_src: ti.template(), lo_dst: ti.template(), r, i
         dst[r, i, j] = h + d
 
 
+def _increment(mix) -> bool:
+    """Whether ``mix`` is a first stage's, ("increment",) or ("increment", copy, counts)
+    (``put``)."""
+    return len(mix) in (1, 3) and isinstance(mix[0], str)
+
+
 @ti.func
 def put(dst: ti.template(), lo_src: ti.template(), lo_dst: ti.template(), r, i, j, h, b, d,
         compensated: ti.template(), mix: ti.template()):
-    """``store``, or a stage of kernels.rkl: ``mix`` = ("increment",) writes dst = d;
+    """``store``, or a stage of kernels.rkl: ``mix`` = ("increment",) writes dst = d, and
+    ("increment", copy, counts) copy = d as well where the replica's super step has more
+    than one stage (counts[r, STAGES]);
     ``mix`` = (base, src, older, first, reals) writes dst = ((w0 src + w1 older) + w2 first) + d
     (w: the replica's WEIGHTS in ``reals``; the stencil then reads base + src, see ``load``).
-    older is read at the site only, so dst may be older itself; a sixth entry, an array,
-    also takes a copy of first at the site. Returns, for a stage, the field that its
-    increment would make, b + dst with b the field at the site (``load``; for the first
+    older is read at the site only, so dst may be older itself. Returns, for a stage, the
+    field that its increment would make, b + dst with b the field at the site (``load``; for the first
     stage b = h, its src being the field itself), whose least value decides whether the
     super step may be added (kernels.rkl.refused); for ``store``, h."""
     v = h
-    if ti.static(len(mix) == 1):
+    if ti.static(_increment(mix)):
         dst[r, i, j] = d
+        if ti.static(len(mix) == 3):
+            if mix[2][r, STAGES] > 1:
+                mix[1][r, i, j] = d
         v = h + d
     elif ti.static(len(mix) >= 5):
         w = ti.static(mix[4])
         inc = w[r, WEIGHTS] * mix[1][r, i, j] + w[r, WEIGHTS + 1] * mix[2][r, i, j]
         g = w[r, WEIGHTS + 2]
-        if ti.static(len(mix) == 6):
-            first = mix[3][r, i, j]
-            inc = inc + g * first
-            mix[5][r, i, j] = first
-        elif g != 0.0:          # RKL1 stages (g = 0) need not read first at all
+        if g != 0.0:            # RKL1 stages (g = 0) need not read first at all
             inc = inc + g * mix[3][r, i, j]
         inc = inc + d
         dst[r, i, j] = inc

@@ -310,8 +310,9 @@ class Relaxation:
             shape, dtype = ((R, N // W, M), ti.types.vector(W, self.real)) if W else ((R, N, M), self.real)
             table = _backend.ndarray(self.real, shape=(len(_rkl.ROW_STAGES), _rkl.MAX_STAGES + 1, 4))
             table.from_numpy(_rkl.stage_table(scheme).astype(self.np_real))
-            bounds = _backend.ndarray(self.real, shape=_rkl.START_FROM_BOUND + 1)
-            bounds.from_numpy(np.asarray(_rkl.excess_bounds(self.model.critical_slope), dtype=self.np_real))
+            limits = np.asarray(_rkl.excess_bounds(self.model.critical_slope), dtype=self.np_real)
+            bounds = _backend.ndarray(self.real, shape=len(limits))
+            bounds.from_numpy(limits)
             self._super = SuperSteps(a, (b, *[_backend.ndarray(dtype, shape=shape) for _ in range(3)]), lo_a, table,
                                      bounds, scheme)
         elif self._super.scheme != scheme:

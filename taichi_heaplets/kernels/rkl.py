@@ -16,8 +16,8 @@ relaxation, right after a tap, with spikes of landed grains, where the path stil
 decides the relaxed state, are two-stage super steps (START_STAGES): second order, at
 0.9 of the explicit bound per pass (explicit steps where a face is steeper than
 s_c + START_BELOW); a relaxation that begins with no face above s_c + START_FROM takes
-no start (START_FROM says why). After them s = 1, an explicit step at half the explicit scheme's
-dt_safety, wherever e >= 0.5. The super step's length is tau = (s^2 + s - 2) / 4 *
+no start (START_FROM says why). After them s = 1, an explicit step at half the explicit
+scheme's dt_safety, wherever e >= 0.5. The super step's length is tau = (s^2 + s - 2) / 4 *
 2 * STS_SAFETY * dt_e ((s^2 + s) / 4 for rkl1's RKL1 rows, below) with eta*dt_e =
 c / (4 max(3 beta g^2 - 1, 2)). Every stage uses
 the explicit flux with its weight cap, so no face moves more than a quarter of its
@@ -414,11 +414,14 @@ def relax_in_thread(y0: ARR3, lo: ARR3, d1: ARR3, x: ARR3, y: ARR3, reals: ARR2,
     on one thread (layouts SERIAL and REPLICAS, as ``avalanche.relax_in_thread``), each
     replica through its own super steps (STAGE: the next stage of each, kept across
     launches); the same passes as ``first_stage``, ``next_stage`` and ``commit``, bit for
-    bit. Stage 2 writes D_2 into x and copies D_1 into y; then odd stages write y and even
-    ones x, each over the increment two stages older, which a stage reads at its own site
-    only (``avalanche.put``): four stencil passes in the kernel, where a rotation through
-    three buffers took six and twice the compile time. Returns how many replicas are not
-    relaxed yet."""
+    bit. Stage 1 writes D_1 into d1, and into y where more stages follow; then odd stages
+    write y and even ones x, each over the increment two stages older, which a stage reads
+    at its own site only (``avalanche.put``); stage 2 reads x as its older increment, D_0,
+    whose weight nu_2 is 0 (``stage_table``; skipping the read by a test on the weight made
+    every stage 4-7 % slower). Three stencil passes in the kernel: a rotation through
+    three buffers took six, and a stage 2 of its own (reading D_1 from d1, copying it into
+    y) four, which took 8.5-10.3 s to compile against 7.5-7.8 s (128², float32). Returns
+    how many replicas are not relaxed yet."""
     ti.loop_config(parallelize=ti.static(loop_chunks(layout, replicas=True)))
     for t in range(y0.shape[0] * spread):
         r = spread_out(t, spread)
@@ -431,7 +434,7 @@ def relax_in_thread(y0: ARR3, lo: ARR3, d1: ARR3, x: ARR3, y: ARR3, reals: ARR2,
             s2 = 0.0
             if j <= 1 or counts[r, ITERS] == 0:           # a super step begins (0: never relaxed yet)
                 plan(r, reals, counts, bounds, table, beta, explicit_safety, sts_safety, start_passes)
-                s2 = replica_pass(y0, d1, r, reals, beta, sc2, ("increment",))
+                s2 = replica_pass(y0, d1, r, reals, beta, sc2, ("increment", y, counts))
                 if s2 <= thr2:
                     counts[r, DONE] = 1
                 else:
@@ -444,11 +447,7 @@ def relax_in_thread(y0: ARR3, lo: ARR3, d1: ARR3, x: ARR3, y: ARR3, reals: ARR2,
             else:
                 weigh(r, j, reals, counts, table)
                 last = counts[r, STAGES] == j
-                if j == 2:
-                    s2 = replica_pass(d1, x, r, reals, beta, sc2, (y0, d1, d1, d1, reals, y))
-                    if last:
-                        add_into(y0, lo, x, r, reals, counts, elapsed, table, j, compensated)
-                elif j % 2 == 1:
+                if j % 2 == 1:
                     s2 = replica_pass(x, y, r, reals, beta, sc2, (y0, x, y, d1, reals))
                     if last:
                         add_into(y0, lo, y, r, reals, counts, elapsed, table, j, compensated)
