@@ -455,8 +455,9 @@ def test_a_relaxation_begun_near_its_relaxed_state_takes_no_start(scheme):
     s_c + START_FROM, so it takes the tail's super steps from its first pass: relaxed 16
     passes at a time (each call a new relaxation), its maximum never rises, where the start's
     two-stage steps at the kink raised it (kernels.rkl, START_FROM); and the kernels give
-    the twin's field bit for bit."""
+    the twin's field bit for bit in the in-thread, row and site layouts."""
     import warnings
+    from taichi_heaplets.kernels import avalanche as av
     N = 48
     n0 = np.full((N, N), 1.0, np.float32)
     n0[N // 2, N // 2] = 3e4
@@ -479,8 +480,9 @@ def test_a_relaxation_begun_near_its_relaxed_state_takes_no_start(scheme):
         assert total < 2000, "did not converge"
     assert max(np.diff(tops)) <= 0.0
     assert ref.max_slope(sim.heights()) <= model.critical_slope + solver.slope_tolerance
-    whole = th.Simulation(n0.shape, model, th.SolverParams(scheme=scheme), initial=mound)
-    passes = whole.relax()
     twin, twin_passes = ref.relax(mound.copy(), model, th.SolverParams(scheme=scheme))
-    assert passes == twin_passes
-    np.testing.assert_array_equal(whole.heights(), twin)
+    for layout in (av.SERIAL, av.ROWS, av.SITES):
+        whole = th.Simulation(n0.shape, model, th.SolverParams(scheme=scheme), initial=mound)
+        whole.set_layout(whole.plan.layout, layout, 0 if layout == av.SITES else None)
+        assert whole.relax() == twin_passes
+        np.testing.assert_array_equal(whole.heights(), twin)
