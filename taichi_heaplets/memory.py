@@ -82,7 +82,7 @@ def device_bytes(shape: tuple[int, int], replicas: int, precision: str, model, l
     fixed = replicas * (NREALS * real + NCOUNTS * 4 + 8)     # the relaxation's per-replica state
     if scheme in SUPER_STEP_SCHEMES:             # the stage table and its bounds
         from .kernels import rkl
-        fixed += (len(rkl.ROW_STAGES) * (rkl.MAX_STAGES + 1) * 4 + len(rkl.ROW_STAGES)) * real
+        fixed += (len(rkl.ROW_STAGES) * (rkl.MAX_STAGES + 1) * 4 + len(rkl.excess_bounds(1.0))) * real
     return sites * per_site + replicas * N * per_row + replicas * 256 + fixed
 
 

@@ -12,6 +12,9 @@ import numpy as np
 import taichi_heaplets as th
 
 SHAPES = [(1, 1), (2, 3), (7, 5), (16, 16), (12, 20)]
+#: the explicit scheme, for the tests of its kernels and the states they relax (the default
+#: is rkl1: SolverParams.scheme)
+EXPLICIT = th.SolverParams(scheme="explicit")
 
 
 def random_field(rng, shape, kind="smooth", dtype=np.float32, scale=5.0):

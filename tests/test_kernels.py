@@ -8,7 +8,7 @@ import taichi_heaplets as th
 from taichi_heaplets import reference as ref
 from taichi_heaplets.kernels import tap as tapk
 
-from helpers import SHAPES, one_iteration, random_field
+from helpers import EXPLICIT, SHAPES, one_iteration, random_field
 
 th.init(arch="cpu")
 
@@ -17,7 +17,7 @@ def make(shape, initial, **model):
     """A Simulation under the explicit scheme, whose kernels these tests hold against their
     twins (the super steps': tests/test_rkl.py)."""
     model.setdefault("tapping_intensity", 10.0)
-    return th.Simulation(shape, th.ModelParams(**model), th.SolverParams(scheme="explicit"), initial=initial)
+    return th.Simulation(shape, th.ModelParams(**model), EXPLICIT, initial=initial)
 
 
 @pytest.mark.parametrize("shape", SHAPES)

@@ -10,10 +10,9 @@ import taichi_heaplets as th
 from taichi_heaplets import reference as ref
 from taichi_heaplets.kernels import rkl
 
-from helpers import diagonal_over_axis_radius, python_child
+from helpers import EXPLICIT, diagonal_over_axis_radius, python_child
 
 RKL2 = th.SolverParams(scheme="rkl2")
-EXPLICIT = th.SolverParams(scheme="explicit")
 #: every scheme of super steps; the tests that take ``scheme`` run each
 SUPER = rkl.SUPER_STEP_SCHEMES
 

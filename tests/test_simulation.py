@@ -6,11 +6,10 @@ import pytest
 import taichi_heaplets as th
 from taichi_heaplets import reference as ref
 
-from helpers import diagonal_over_axis_radius, python_child, random_field
+from helpers import EXPLICIT, diagonal_over_axis_radius, python_child, random_field
 
-#: the loop-layout, lane, cap and check-interval tests below hold the explicit scheme's kernels
-#: (the super steps' own: tests/test_rkl.py); the rest run the default scheme
-EXPLICIT = th.SolverParams(scheme="explicit")
+# the loop-layout, lane, cap and check-interval tests below hold the explicit scheme's kernels
+# (EXPLICIT; the super steps' own: tests/test_rkl.py); the rest run the default scheme
 
 
 def test_quickstart():

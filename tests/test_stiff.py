@@ -12,6 +12,8 @@ import pytest
 import taichi_heaplets as th
 from taichi_heaplets import reference as ref
 
+from helpers import EXPLICIT
+
 MASS_TOL = {"f32": 1e-6, "f64": 1e-12}
 
 
@@ -37,7 +39,7 @@ def relax_watched(n0, model, precision, chunk=16, cap=60_000):
     """Relax ``n0`` through the public API by the explicit scheme, ``chunk`` iterations at a
     time, and check after every chunk: all finite, n >= 0, the maximum not above the one
     before, the mass. Returns (the relaxed field, iterations, the maxima seen)."""
-    solver = th.SolverParams(check_interval=chunk, max_iterations=chunk, scheme="explicit")
+    solver = EXPLICIT.replace(check_interval=chunk, max_iterations=chunk)
     sim = th.Simulation(n0.shape, model, solver, initial=n0)
     m0 = n0.astype(np.float64).sum()
     maxima = [float(n0.max())]
