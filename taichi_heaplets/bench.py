@@ -17,7 +17,9 @@ tap         whole taps (scatter + relaxation) per second (peer: the NumPy refere
 schemes     whole taps under each relaxation scheme (``--schemes``), side by side from
             one coarsening layer (``--scheme-state A,TAPS``; default A = 12 after 15
             taps of the explicit scheme), with the stencil passes per tap and each
-            scheme's speed-up on the first.
+            scheme's speed-up on the first; then where the time goes: the
+            relaxation and the rest of the tap (n_T, the scatter), seconds per pass,
+            and the passes' ratio, the speed-up that fewer passes alone would give.
 launches    at N = 80 (one lattice): an iteration with as many iterations per launch as
             a run uses (``check_interval``, or up to 4096 where a replica's iterations run
             on one thread), against two per launch, and the share of time spent in
@@ -46,6 +48,8 @@ import numpy as np
 DEFAULT_SIZES = (64, 128, 256, 512, 1024, 2048, 4096)
 #: the layer of the scheme comparison: taps at this intensity from the paper's initial state
 SCHEME_A, SCHEME_AFTER = 12.0, 15
+#: interleaved rounds of the scheme comparison (``--scheme-rounds``), the best of which counts
+SCHEME_ROUNDS = 2
 
 
 # ---------------------------------------------------------------- timing helpers
@@ -253,13 +257,24 @@ def bench_tap(th, N: int, reference: bool, ref_max_sites: int) -> dict[str, Any]
     return out
 
 
-def bench_schemes(th, N: int, schemes=("explicit", "rkl2", "rkl1"), taps: int = 3, rounds: int = 2, A: float = SCHEME_A,
-                  after: int = SCHEME_AFTER) -> dict[str, Any]:
+def bench_schemes(th, N: int, schemes=("explicit", "rkl2", "rkl1"), taps: int = 3, rounds: int = SCHEME_ROUNDS,
+                  A: float = SCHEME_A, after: int = SCHEME_AFTER) -> dict[str, Any]:
     """Whole taps (tap + relaxation) under each relaxation scheme (SolverParams.scheme),
     side by side, from one coarsening layer (by default A = 12 after 15 taps: heaps, whose
     relaxations are the long ones a run spends its time on; made by the explicit scheme, so
     that it does not move with the default): the same taps, rounds interleaved, the best
-    round counts; stencil passes per tap beside the wall time."""
+    round counts; stencil passes per tap beside the wall time.
+
+    Each tap is timed in two parts, the tap itself (n_T and the scatter) and the relaxation
+    (from its start to its field back, its launches included), with a sync between them
+    (on a CPU a launch returns when its work is done, so the sync costs nothing there).
+    A Simulation allocates a scheme's buffers at its first relaxation (at 96 x 96 on a CPU,
+    0.8 ms for the explicit scheme's, 2 ms for the super steps'), which a run does once:
+    each round relaxes the layer, already relaxed, before the clock starts.
+    From them: the relaxation's own speed-up, its seconds per pass, and ``pass_ratio``, the
+    baseline's passes over each scheme's, which is the whole tap's speed-up if a pass of
+    each scheme cost the same and the rest of the tap took no time: the most that per-pass
+    work and the rest of the tap can give."""
     import taichi as ti
     sim = th.Simulation((N, N), th.ModelParams(tapping_intensity=A), th.SolverParams(scheme="explicit"), seed=1)
     for _ in range(after):
@@ -269,20 +284,35 @@ def bench_schemes(th, N: int, schemes=("explicit", "rkl2", "rkl1"), taps: int = 
         warm = th.Simulation((8, 8), th.ModelParams(tapping_intensity=16.8), th.SolverParams(scheme=scheme), seed=1)
         warm.step()
     best: dict[str, float] = {}
+    relax: dict[str, float] = {}
     passes: dict[str, float] = {}
     for _ in range(rounds):
         for scheme in schemes:
             sim = th.Simulation.from_state(state)
             sim.solver = sim.solver.replace(scheme=scheme)
+            sim.relax()         # the layer is relaxed: no pass, but the scheme's buffers are allocated, as a run does once
+            its = 0
+            in_relaxation = 0.0
             t0 = time.perf_counter()
-            its = sum(int(np.sum(sim.step())) for _ in range(taps))
-            ti.sync()
-            best[scheme] = min(best.get(scheme, math.inf), (time.perf_counter() - t0) / taps)
+            for _ in range(taps):
+                sim.tap()
+                ti.sync()
+                t1 = time.perf_counter()
+                its += int(np.sum(sim.relax()))
+                ti.sync()
+                in_relaxation += time.perf_counter() - t1
+            seconds = (time.perf_counter() - t0) / taps
+            if seconds < best.get(scheme, math.inf):
+                best[scheme], relax[scheme] = seconds, in_relaxation / taps
             passes[scheme] = its / taps
     base = schemes[0]
     return {"N": N, "taps": taps, "schemes": list(schemes),
             "A": A, "after": after, "tap_seconds": best, "passes_per_tap": passes,
-            "speedup_vs_" + base: {k: best[base] / v for k, v in best.items()}}
+            "relax_seconds": relax, "rest_seconds": {k: best[k] - relax[k] for k in schemes},
+            "seconds_per_pass": {k: relax[k] / passes[k] for k in schemes},
+            "speedup_vs_" + base: {k: best[base] / v for k, v in best.items()},
+            "relax_speedup_vs_" + base: {k: relax[base] / v for k, v in relax.items()},
+            "pass_ratio_vs_" + base: {k: passes[base] / v for k, v in passes.items()}}
 
 
 def bench_launches(th, K: int, numba_iter=None) -> dict[str, Any]:
@@ -359,7 +389,7 @@ def _layout_name(th, replicas: int, N: int = 80) -> str:
 def run_bench(sizes=DEFAULT_SIZES, *, arch: str = "auto", precision: str = "f32", threads: int | None = None,
               check_interval: int = 16, reference_max: int = 512, numba: bool = True, batch: bool = True,
               tap_sizes=None, schemes=("explicit", "rkl2", "rkl1"), scheme_sizes=None,
-              scheme_state: tuple[float, int] = (SCHEME_A, SCHEME_AFTER),
+              scheme_state: tuple[float, int] = (SCHEME_A, SCHEME_AFTER), scheme_rounds: int = SCHEME_ROUNDS,
               out: str | Path | None = "bench.json", echo: Callable[[str], None] = print) -> dict[str, Any]:
     """Every benchmark of the module docstring on ``arch``; ``echo`` gets the tables line by
     line. Returns the results, which also go to the JSON file ``out`` as they come in."""
@@ -416,16 +446,26 @@ def run_bench(sizes=DEFAULT_SIZES, *, arch: str = "auto", precision: str = "f32"
     if len(schemes) > 1:
         results["schemes"] = []
         A, after = scheme_state
-        echo(f"\nwhole taps by relaxation scheme (A = {A:g}, after {after} taps; best of 2 rounds of 3 taps)")
+        rounds = f"{scheme_rounds} round{'s' if scheme_rounds > 1 else ''}"
+        echo(f"\nwhole taps by relaxation scheme (A = {A:g}, after {after} taps; best of {rounds} of 3 taps)")
         echo(f"{'N':>6} " + " ".join(f"{s + ' s/tap':>14} {'passes':>7}" for s in schemes) + " "
              + " ".join(f"{s + '/' + schemes[0]:>16}" for s in schemes[1:]))
         for N in (scheme_sizes or [n for n in (sizes if tap_sizes is None else tap_sizes) if n <= 1024]):
-            r = bench_schemes(th, N, schemes, A=A, after=after)
+            r = bench_schemes(th, N, schemes, rounds=scheme_rounds, A=A, after=after)
             results["schemes"].append(r)
             save()
             speed = r["speedup_vs_" + schemes[0]]
             echo(f"{N:>6} " + " ".join(f"{r['tap_seconds'][s]:>14.4f} {r['passes_per_tap'][s]:>7.0f}" for s in schemes)
                  + " " + " ".join(f"{speed[s]:>15.2f}x" for s in schemes[1:]))
+        echo(f"\nwhere those taps' time goes: the relaxation, the rest (n_T, the scatter), and against "
+             f"{schemes[0]}: the relaxation's speed-up and the passes' ratio (the tap's speed-up if a pass cost "
+             f"the same and the rest took no time)")
+        echo(f"{'N':>6} {'scheme':>9} {'relax s':>9} {'rest s':>8} {'us/pass':>8} {'relax x':>8} {'passes x':>9}")
+        for r in results["schemes"]:
+            for s in schemes:
+                echo(f"{r['N']:>6} {s:>9} {r['relax_seconds'][s]:>9.4f} {r['rest_seconds'][s]:>8.4f} "
+                     f"{1e6 * r['seconds_per_pass'][s]:>8.2f} {r['relax_speedup_vs_' + schemes[0]][s]:>7.2f}x "
+                     f"{r['pass_ratio_vs_' + schemes[0]][s]:>8.2f}x")
     r = results["launches"] = bench_launches(th, check_interval, numba_iter)
     echo(f"\nlaunches at N = 80: {r['seconds_per_iteration_fused'] * 1e6:.1f} us per iteration with "
          f"{r['fused_iterations']} per launch ({r['layout']} layout), "

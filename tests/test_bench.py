@@ -12,7 +12,7 @@ from taichi_heaplets import bench
 def test_bench_writes_figures_and_ratios(tmp_path):
     out = tmp_path / "bench.json"
     lines = []
-    r = bench.run_bench([16], arch="cpu", reference_max=16, batch=True, out=out, echo=lines.append)
+    r = bench.run_bench([16], arch="cpu", reference_max=16, batch=True, scheme_rounds=1, out=out, echo=lines.append)
     assert json.loads(out.read_text())["machine"]["arch"] in ("x64", "arm64", os.environ.get("TI_ARCH"))
     assert any(line.startswith("machine:") for line in lines)
     for row in r["avalanche"]:
@@ -26,8 +26,17 @@ def test_bench_writes_figures_and_ratios(tmp_path):
         assert row["schemes"] == ["explicit", "rkl2", "rkl1"]
         assert all(row["tap_seconds"][s] > 0 and row["passes_per_tap"][s] > 0 for s in row["schemes"])
         assert row["speedup_vs_explicit"]["explicit"] == 1.0
-    assert any(line.startswith("whole taps by relaxation scheme (A = 12, after 15 taps")
+        for s in row["schemes"]:            # the tap in two parts that add up, and the bound of the passes
+            relax, rest = row["relax_seconds"][s], row["rest_seconds"][s]
+            assert relax > 0 and rest > 0
+            assert relax + rest == pytest.approx(row["tap_seconds"][s])
+            assert row["seconds_per_pass"][s] == pytest.approx(relax / row["passes_per_tap"][s])
+            assert row["pass_ratio_vs_explicit"][s] == pytest.approx(row["passes_per_tap"]["explicit"]
+                                                                      / row["passes_per_tap"][s])
+            assert row["relax_speedup_vs_explicit"][s] == pytest.approx(row["relax_seconds"]["explicit"] / relax)
+    assert any(line.startswith("whole taps by relaxation scheme (A = 12, after 15 taps; best of 1 round of 3 taps)")
                for line in [x.strip() for x in lines])
+    assert any(line.startswith("where those taps' time goes") for line in [x.strip() for x in lines])
     row = bench.bench_schemes(th, 16, ("rkl2", "explicit"), taps=1, rounds=1, A=16.8, after=2)
     assert (row["A"], row["after"], row["schemes"]) == (16.8, 2, ["rkl2", "explicit"])
     seconds = row["tap_seconds"]

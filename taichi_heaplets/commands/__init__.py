@@ -25,6 +25,17 @@ def positive_ints(text: str) -> list[int]:
     return values
 
 
+def positive_int(text: str) -> int:
+    """An option's integer >= 1 (argparse names the option)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: give an integer, e.g. 5") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"{text!r} is out of range; allowed: an integer >= 1")
+    return value
+
+
 def add_progress_flags(p: argparse.ArgumentParser) -> None:
     g = p.add_mutually_exclusive_group()
     g.add_argument("-q", "--quiet", action="store_true",

@@ -6,7 +6,7 @@ import math
 
 from .. import bench
 from ..params import PRECISIONS
-from . import ARCH_CHOICES, positive_ints
+from . import ARCH_CHOICES, positive_int, positive_ints
 
 
 def scheme_state(text: str) -> tuple[float, int]:
@@ -51,6 +51,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    help="the layer the schemes' taps start from: TAPS taps at intensity A from the paper's "
                         f"initial state (default {bench.SCHEME_A:g},{bench.SCHEME_AFTER}; 14.4,25 is the 96 x 96 "
                         "accuracy case)")
+    p.add_argument("--scheme-rounds", type=positive_int, default=bench.SCHEME_ROUNDS,
+                   help="interleaved rounds of the scheme comparison, the best of which counts (default "
+                        f"{bench.SCHEME_ROUNDS}; more on a machine whose speed drifts)")
     p.add_argument("--no-numba", action="store_true", help="leave out the numba peer")
     p.add_argument("--no-batch", action="store_true", help="leave out the batched-replica comparison")
     p.add_argument("-o", "--output", default="bench.json", help="JSON file of the results (default bench.json)")
@@ -62,5 +65,6 @@ def main(args) -> int:
     bench.run_bench(args.sizes, arch=args.arch, precision=args.precision, threads=args.threads,
                     check_interval=args.check_interval, reference_max=args.reference_max, numba=not args.no_numba,
                     batch=not args.no_batch, out=args.output, tap_sizes=args.tap_sizes, schemes=args.schemes,
-                    scheme_sizes=args.scheme_sizes, scheme_state=args.scheme_state)
+                    scheme_sizes=args.scheme_sizes, scheme_state=args.scheme_state,
+                    scheme_rounds=args.scheme_rounds)
     return 0
