@@ -267,6 +267,7 @@ class _Runner:
         out: dict[str, tuple] = {}
         for _ in range(max(1, repeats)):
             sim = self._sim(setting, start, mean, self.problem.start_tap if kind == "taps" else 0)
+            sim.relaxation.allocate()       # a run allocates once; the timed relaxation leaves it out
             m0 = float(sim.heights().astype(np.float64).sum())
             marks: list[tuple[str, float, float, int, np.ndarray | None, bool]] = []
             with warnings.catch_warnings(record=True) as caught:

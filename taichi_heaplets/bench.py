@@ -269,8 +269,8 @@ def bench_schemes(th, N: int, schemes=("explicit", "rkl2", "rkl1"), taps: int = 
     (from its start to its field back, its launches included), with a sync between them
     (on a CPU a launch returns when its work is done, so the sync costs nothing there).
     A Simulation allocates a scheme's buffers at its first relaxation (at 96 x 96 on a CPU,
-    0.8 ms for the explicit scheme's, 2 ms for the super steps'), which a run does once:
-    each round relaxes the layer, already relaxed, before the clock starts.
+    0.8 ms for the explicit scheme's, 2 ms more for the super steps'), which a run does
+    once: each round allocates them before the clock starts (``Relaxation.allocate``).
     From them: the relaxation's own speed-up, its seconds per pass, and ``pass_ratio``, the
     baseline's passes over each scheme's, which is the whole tap's speed-up if a pass of
     each scheme cost the same and the rest of the tap took no time: the most that per-pass
@@ -290,7 +290,7 @@ def bench_schemes(th, N: int, schemes=("explicit", "rkl2", "rkl1"), taps: int = 
         for scheme in schemes:
             sim = th.Simulation.from_state(state)
             sim.solver = sim.solver.replace(scheme=scheme)
-            sim.relax()         # the layer is relaxed: no pass, but the scheme's buffers are allocated, as a run does once
+            sim.relaxation.allocate()       # as a run does at its first relaxation, once
             its = 0
             in_relaxation = 0.0
             t0 = time.perf_counter()

@@ -392,6 +392,27 @@ def test_a_new_scheme_between_relaxations_takes_its_own_stage_table():
         np.testing.assert_array_equal(sim.heights(), twin)
 
 
+@pytest.mark.parametrize("scheme", ("explicit",) + SUPER)
+def test_buffers_allocated_ahead_are_the_relaxations_own(scheme):
+    """``Relaxation.allocate`` (which the benchmark and the accuracy study call before their
+    clocks start) takes the buffers the scheme's relaxation would take on first use: the
+    relaxation then allocates nothing, and gives the field and passes it gives without."""
+    n = tapped_state()
+    model = th.ModelParams(tapping_intensity=12.0)
+    solver = th.SolverParams(scheme=scheme)
+    sim = th.Simulation(n.shape, model, solver, initial=n)
+    relaxation = sim.relaxation
+    relaxation.allocate()
+    np.testing.assert_array_equal(sim.heights(), n)
+    buffers, super_steps = relaxation.buffers(), relaxation._super
+    assert (super_steps is not None) == (scheme in SUPER)
+    passes = sim.relax()
+    assert relaxation.buffers() is buffers and relaxation._super is super_steps
+    alone = th.Simulation(n.shape, model, solver, initial=n)
+    assert passes == alone.relax() > 0
+    np.testing.assert_array_equal(sim.heights(), alone.heights())
+
+
 def test_state_round_trip_continues_identically():
     """The state (and so a checkpoint) carries the scheme; a run continued from it gives
     the field and pass counts of the run never interrupted."""

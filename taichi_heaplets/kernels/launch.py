@@ -275,6 +275,15 @@ class Relaxation:
             _lattice.copy_out_2d(counts, out)
         return out
 
+    def allocate(self) -> None:
+        """Allocate now the buffers that a relaxation under the solver's scheme takes on first
+        use, so that timing one (``heaplets bench``, ``heaplets accuracy``) leaves them out, as
+        a run's taps do after its first (at 96 x 96 on a CPU, 0.8 ms for the explicit
+        scheme's, 2 ms more for the super steps')."""
+        self.buffers()
+        if self.solver.scheme in _rkl.SUPER_STEP_SCHEMES:
+            self._super_steps()
+
     def relax(self) -> tuple[np.ndarray, bool]:
         """Relax until no face slope exceeds s_c + slope_tolerance or max_iterations.
         Returns (the iterations per replica, whether max_iterations stopped it before
