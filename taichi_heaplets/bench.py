@@ -268,13 +268,12 @@ def bench_schemes(th, N: int, schemes=("explicit", "rkl2", "rkl1"), taps: int = 
     Each tap is timed in two parts, the tap itself (n_T and the scatter) and the relaxation
     (from its start to its field back, its launches included), with a sync between them
     (on a CPU a launch returns when its work is done, so the sync costs nothing there).
-    A Simulation allocates a scheme's buffers at its first relaxation (at 96 x 96 on a CPU,
-    0.8 ms for the explicit scheme's, 2 ms more for the super steps'), which a run does
-    once: each round allocates them before the clock starts (``Relaxation.allocate``).
     From them: the relaxation's own speed-up, its seconds per pass, and ``pass_ratio``, the
     baseline's passes over each scheme's, which is the whole tap's speed-up if a pass of
     each scheme cost the same and the rest of the tap took no time: the most that per-pass
-    work and the rest of the tap can give."""
+    work and the rest of the tap can give. A Simulation allocates a scheme's buffers at its
+    first relaxation, which a run does once: each round allocates them before the clock
+    starts (``Relaxation.allocate``)."""
     import taichi as ti
     sim = th.Simulation((N, N), th.ModelParams(tapping_intensity=A), th.SolverParams(scheme="explicit"), seed=1)
     for _ in range(after):
