@@ -16,7 +16,8 @@ tap         whole taps (scatter + relaxation) per second (peer: the NumPy refere
             run for the same number of relaxation iterations).
 schemes     whole taps under each relaxation scheme (``--schemes``), side by side from
             one coarsening layer (``--scheme-state A,TAPS``; default A = 12 after 15
-            taps of the explicit scheme), with the stencil passes per tap and each
+            taps of the explicit scheme; the best of ``--scheme-rounds`` interleaved
+            rounds), with the stencil passes per tap and each
             scheme's speed-up on the first; then where the time goes: the
             relaxation and the rest of the tap (n_T, the scatter), seconds per pass,
             and the passes' ratio, the speed-up that fewer passes alone would give.
@@ -445,8 +446,8 @@ def run_bench(sizes=DEFAULT_SIZES, *, arch: str = "auto", precision: str = "f32"
     if len(schemes) > 1:
         results["schemes"] = []
         A, after = scheme_state
-        rounds = f"{scheme_rounds} round{'s' if scheme_rounds > 1 else ''}"
-        echo(f"\nwhole taps by relaxation scheme (A = {A:g}, after {after} taps; best of {rounds} of 3 taps)")
+        echo(f"\nwhole taps by relaxation scheme (A = {A:g}, after {after} taps; best of {scheme_rounds} "
+             f"round{'s' if scheme_rounds > 1 else ''} of 3 taps)")
         echo(f"{'N':>6} " + " ".join(f"{s + ' s/tap':>14} {'passes':>7}" for s in schemes) + " "
              + " ".join(f"{s + '/' + schemes[0]:>16}" for s in schemes[1:]))
         for N in (scheme_sizes or [n for n in (sizes if tap_sizes is None else tap_sizes) if n <= 1024]):
