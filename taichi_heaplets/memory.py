@@ -75,7 +75,7 @@ def device_bytes(shape: tuple[int, int], replicas: int, precision: str, model, l
     if precision == "f32":
         per_site += 2 * real                     # the relaxation's rounding remainders
     if scheme in SUPER_STEP_SCHEMES:
-        per_site += 3 * real                     # three more increments of the super steps (kernels.rkl)
+        per_site += 2 * real                     # two more increments of the super steps (kernels.rkl)
     from .kernels.avalanche import NCOUNTS, NREALS
     from .kernels.reductions import NCOLS
     per_row = NCOLS * 8                          # row partial sums of the measures

@@ -244,8 +244,8 @@ def test_a_scene_larger_than_memory_is_refused_before_any_folder(scene_file, tmp
     out = tmp_path / "big"
     assert heaplets("run", scene_file, "-o", out, "--set", "lattice.size=32768") == 1
     line = one_error_line(capsys.readouterr().err)
-    assert line == (f"heaplets: error: {scene_file}: lattice.size = 32768 x 32768 (f32) needs about 57 GiB of device "
-                    "memory (the fields, on the CPU: host memory) and 24.1 GiB of host working memory, 81.1 GiB in "
+    assert line == (f"heaplets: error: {scene_file}: lattice.size = 32768 x 32768 (f32) needs about 53 GiB of device "
+                    "memory (the fields, on the CPU: host memory) and 24.1 GiB of host working memory, 77.1 GiB in "
                     "all; this machine has 24 GiB available (MemAvailable); use a smaller lattice.size (or fewer "
                     "replicas), or give --allow-large to run anyway")
     assert not out.exists()
@@ -284,7 +284,7 @@ def test_on_a_cuda_gpu_both_figures_are_held_against_their_memories(scene_file, 
     monkeypatch.setattr(memory, "available_device", lambda be: (2 * 2 ** 30, "the CUDA device's total"))
     with pytest.raises(memory.MemoryRefused) as e:
         memory.check(scene, gpu)
-    assert "needs about 3.06 GiB of device memory (cuda: 2 GiB available, the CUDA device's total) and " \
+    assert "needs about 2.81 GiB of device memory (cuda: 2 GiB available, the CUDA device's total) and " \
            "1.56 GiB of host memory (64 GiB available, MemAvailable)" in str(e.value)
     monkeypatch.setattr(memory, "available_device", lambda be: (4 * 2 ** 30, "the CUDA device's total"))
     assert memory.check(scene, gpu).device == memory.device_bytes((8192, 8192), 1, "f32", scene.models[0], 0)

@@ -178,8 +178,9 @@ class Replicas(NamedTuple):
 
 class SuperSteps(NamedTuple):
     """The super steps' buffers (kernels.rkl): the field they step (with lanes the lifted
-    copy), four increments, the rounding remainders (float32), the stage table of
-    ``scheme`` and its excess bounds."""
+    copy), three increments (D_1 in the relaxation's second buffer, then two that the
+    later stages write in turn, each over the one two stages older), the rounding
+    remainders (float32), the stage table of ``scheme`` and its excess bounds."""
 
     field: Any
     increments: tuple
@@ -322,7 +323,7 @@ class Relaxation:
             limits = np.asarray(_rkl.excess_bounds(self.model.critical_slope), dtype=self.np_real)
             bounds = _backend.ndarray(self.real, shape=len(limits))
             bounds.from_numpy(limits)
-            self._super = SuperSteps(a, (b, *[_backend.ndarray(dtype, shape=shape) for _ in range(3)]), lo_a, table,
+            self._super = SuperSteps(a, (b, *[_backend.ndarray(dtype, shape=shape) for _ in range(2)]), lo_a, table,
                                      bounds, scheme)
         elif self._super.scheme != scheme:
             self._super.table.from_numpy(_rkl.stage_table(scheme).astype(self.np_real))
@@ -336,7 +337,7 @@ class Relaxation:
         stage and one to add the increment, the host reading one integer per super step
         (the most stages any replica takes next)."""
         st = self._super_steps()
-        y0, (d1, *rest), lo = st.field, st.increments, st.remainders
+        y0, (d1, x, y), lo = st.field, st.increments, st.remainders
         s, plan, rep = self.solver, self.plan, self.replicas
         sc = self.model.critical_slope
         layout, beta, sc2, comp = plan.relax_layout, self.model.beta, sc * sc, self.compensated
@@ -346,13 +347,13 @@ class Relaxation:
         if plan.in_thread:
             while total < s.max_iterations:
                 count = plan.iterations_per_launch(s.check_interval, s.max_iterations - total)
-                active = _rkl.relax_in_thread(y0, lo, d1, *rest[:2], *rep, st.bounds, st.table, count, layout,
+                active = _rkl.relax_in_thread(y0, lo, d1, x, y, *rep, st.bounds, st.table, count, layout,
                                               plan.relax_spread, beta, sc2, thr2, *safeties, comp)
                 total += count
                 if active == 0:
                     break
             else:
-                _rkl.commit_partial(y0, lo, d1, *rest[:2], *rep, st.table, layout, comp)
+                _rkl.commit_partial(y0, lo, d1, x, y, *rep, st.table, layout, comp)
         else:
             while total < s.max_iterations:
                 most = _rkl.first_stage(y0, d1, rep.reals, rep.counts, st.bounds, st.table, layout, plan.relax_spread,
@@ -360,11 +361,11 @@ class Relaxation:
                 if most == 0:
                     break
                 total += 1
-                older, last, reached = d1, d1, 1
+                older, last, reached = x, d1, 1         # stage 2's D_0, whose weight nu_2 is 0: x
                 for j in range(2, most + 1):
                     if total >= s.max_iterations:
                         break
-                    dst = next(b for b in rest if b is not last and b is not older)
+                    dst = y if older is d1 else older     # over D_{j-2}, but never over D_1
                     _rkl.next_stage(y0, last, dst, older, d1, rep.reals, rep.counts, st.table, j, layout,
                                     plan.relax_spread, beta, sc2)
                     older, last, reached = last, dst, j

@@ -78,9 +78,10 @@ Launches. Where a replica's passes run on one thread (layouts SERIAL and REPLICA
 steps, a stage writing its increment over the one two stages older. Elsewhere (ROWS,
 SITES) a super step is a launch per stage (``first_stage``, ``next_stage``) and one to add the
 increment (``commit``), for the most stages any replica takes; a replica with fewer
-copies its increment through the remaining ones, bit for bit. Either way every
-replica of a batch gets what it gets alone, in every layout, bit for bit, and the
-NumPy twin is ``reference.relax_rkl2``.
+copies its increment through the remaining ones, bit for bit. Both keep three
+increments: D_1, and two that the later stages write in turn, each over the one two
+stages older. Either way every replica of a batch gets what it gets alone, in every
+layout, bit for bit, and the NumPy twin is ``reference.relax_rkl2``.
 """
 import numpy as np
 import taichi as ti
@@ -310,8 +311,9 @@ def first_stage(y0: ARR3, d1: ARR3, reals: ARR2, counts: ARR2, bounds: ARR1, tab
 def next_stage(y0: ARR3, src: ARR3, dst: ARR3, older: ARR3, d1: ARR3, reals: ARR2, counts: ARR2, table: ARR3,
                j: ti.i32, layout: ti.template(), spread: ti.i32, beta: float, sc2: float):
     """Stage j >= 2 of every running replica's super step: dst = D_j from src = D_{j-1},
-    older = D_{j-2} and d1 = D_1, the stencil reading y0 + src (``avalanche.put``); a
-    replica whose super step has fewer stages copies src into dst."""
+    older = D_{j-2} and d1 = D_1, the stencil reading y0 + src (``avalanche.put``; dst may
+    be older itself, which is read at the site only); a replica whose super step has fewer
+    stages copies src into dst."""
     R = src.shape[0]
     ti.loop_config(serialize=ti.static(layout != SITES))
     for r in range(R):
