@@ -361,11 +361,12 @@ class Relaxation:
                 if most == 0:
                     break
                 total += 1
-                older, last, reached = x, d1, 1         # stage 2's D_0, whose weight nu_2 is 0: x
+                older, last, reached = d1, d1, 1        # stage 2's D_0, whose weight nu_2 is 0: D_1
                 for j in range(2, most + 1):
                     if total >= s.max_iterations:
                         break
-                    dst = y if older is d1 else older     # over D_{j-2}, but never over D_1
+                    # over D_{j-2}, but never over D_1: stages 2 and 3 write x and y
+                    dst = older if older is not d1 else (y if last is x else x)
                     _rkl.next_stage(y0, last, dst, older, d1, rep.reals, rep.counts, st.table, j, layout,
                                     plan.relax_spread, beta, sc2)
                     older, last, reached = last, dst, j
