@@ -302,7 +302,7 @@ def first_stage(y0: ARR3, d1: ARR3, reals: ARR2, counts: ARR2, bounds: ARR1, tab
             else:
                 counts[r, ITERS] += 1
                 reals[r, STEEPEST] = s2
-                most = ti.max(most, counts[r, STAGES])
+                ti.atomic_max(most, counts[r, STAGES])     # a reduction: on GPUs this loop runs in parallel
         reals[r, S2NOW] = 0.0
     return most
 
