@@ -307,7 +307,7 @@ def relax_rkl2(n: np.ndarray, model, solver, stats: dict | None = None) -> tuple
         if k < 0:
             stages, c = 1, step_factor(lag2, beta, explicit_safety, n.dtype)
         else:
-            stages = rkl.ROW_STAGES[k]
+            stages = int(table[k, 0, rkl.STAGE_COUNT])
             tau = step_factor(lag2, beta, sts_safety, n.dtype) * table[k, 0, 0]
             c = table[k, 1, 0] * tau
         d1, s2 = _pass(n, beta, sc2, c)

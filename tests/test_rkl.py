@@ -39,11 +39,14 @@ def test_stage_table_is_rkl2_or_rkl1(scheme):
     polynomial is second order for RKL2 rows, first order for RKL1 ones (rkl1's tail): on
     a linear mode L y = -lam y, one super step of the table's recurrence multiplies y by
     1 - z + z^2/2 + O(z^3), z = lam tau, or by RKL1's Legendre polynomial P_s(1 - w1 z) =
-    1 - z + (s - 1)(s + 2) / (4 s (s + 1)) z^2 + O(z^3); stable over the super step's range,
+    1 - z + (s - 1)(s + 2) / (4 s (s + 1)) z^2 + O(z^3), an RKL1 row taking the length of
+    half the stable length of ROW_STAGES' stages in fewer (row_stages); stable over the super step's range,
     and over the upper three quarters of the range (modes the flow damps by e^-2 or more) an
     RKL1 row keeps 0.45 of a mode at most, where an RKL2 row keeps nearly all of some."""
     t = rkl.stage_table(scheme)
-    assert t.shape[0] == len(rkl.ROW_STAGES) and rkl.ROW_STAGES[rkl.START_ROW] == rkl.START_STAGES
+    stages = rkl.row_stages(scheme)
+    assert t.shape[0] == len(stages) and stages[rkl.START_ROW] == rkl.START_STAGES
+    assert [t[k, 0, rkl.STAGE_COUNT] for k in range(len(stages))] == list(stages)
 
     def amplification(k, s, z):
         """The recurrence as the kernels and the twin run it: stage 2 reads D_1 where D_0 would
@@ -56,9 +59,12 @@ def test_stage_table_is_rkl2_or_rkl1(scheme):
             d_prev, d = d, (mu * d + nu * d_prev) + g * (-mt1 * z) + mt * (-z * (1 + d))
         return 1 + d
 
-    for k, s in enumerate(rkl.ROW_STAGES):
+    for k, s in enumerate(stages):
         first_order = t[k, 0, rkl.FIRST_ORDER] == 1.0
         assert first_order == (scheme == "rkl1" and k != rkl.START_ROW)
+        if first_order:     # half the stable length of the row's former stages, in fewer
+            q = rkl.ROW_STAGES[k]
+            assert s < q and t[k, 0, 0] == (q * q + q) / 4 <= (s * s + s) / 2
         z = 1e-3
         second = (s - 1) * (s + 2) / (4 * s * (s + 1)) if first_order else 0.5
         assert amplification(k, s, z) == pytest.approx(1 - z + second * z * z, abs=1e-8)
@@ -456,7 +462,7 @@ def test_stage_share_is_the_stage_time(scheme):
     """c_j of the table's recurrence with L = 1 (dy/dt = 1, so D_j = c_j tau): stage_share,
     RKL1's for the rows the table marks first order."""
     t = rkl.stage_table(scheme)
-    for k, s in enumerate(rkl.ROW_STAGES):
+    for k, s in enumerate(rkl.row_stages(scheme)):
         first_order = bool(t[k, 0, rkl.FIRST_ORDER])
         mt1 = t[k, 1, 0]
         c = [0.0, mt1]

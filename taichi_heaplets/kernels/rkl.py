@@ -18,7 +18,7 @@ decides the relaxed state, are two-stage super steps (START_STAGES): second orde
 s_c + START_BELOW); a relaxation that begins with no face above s_c + START_FROM takes
 no start (START_FROM says why). After them s = 1, an explicit step at half the explicit
 scheme's dt_safety, wherever e >= 0.5. The super step's length is tau = (s^2 + s - 2) / 4 *
-2 * STS_SAFETY * dt_e ((s^2 + s) / 4 for rkl1's RKL1 rows, below) with eta*dt_e =
+2 * STS_SAFETY * dt_e ((s^2 + s) / 4 for rkl1's RKL1 rows, in fewer stages, below) with eta*dt_e =
 c / (4 max(3 beta g^2 - 1, 2)). Every stage uses
 the explicit flux with its weight cap, so no face moves more than a quarter of its
 difference in one stage.
@@ -33,13 +33,16 @@ A = 16.8) the excess is 0.009 after the time in which the flow brought it to 0.0
 the stop rule is met after five times the flow's time. Under "rkl1" the tail's super
 steps (STAGE_TABLE's rows) are RKL1 (Meyer, Balsara & Aslam, MNRAS 422, 2102, 2012):
 first order, with the Legendre polynomial P_s(1 - w1 z) itself, which is small in the
-stiff range. They are taken at (s^2 + s) / 4 times the explicit bound, half their stable
-length and about RKL2's (s^2 + s - 2) / 4, so that the spectrum falls on 1 - w1 z >= 0.1,
-where P_s damps every mode the flow damps fast. The start stays RKL2's two-stage steps,
-where the path decides the relaxed state. Measured on
-eight tapped fields (docs/PERFORMANCE.md): 13 % fewer passes than rkl2, 43 % fewer on a
-flat layer, errors against the dt -> 0 limit below the explicit scheme's. It is the default.
-The two share every kernel: the polynomial is the stage table's, which is data.
+stiff range. A row of STAGE_TABLE's s stages takes (s^2 + s) / 4 times the explicit
+bound, half the stable length of s RKL1 stages and about RKL2's (s^2 + s - 2) / 4, in the
+fewer stages of RKL1_STAGES (3 for 4, ..., 19 for 24), 0.71-0.86 of their own stable
+length, where P_s still damps every mode the flow damps fast: the relaxed layer's errors
+follow the super step's length, not its stages (RKL1 rows of s stages at that length took
+17 % more passes for the same errors). The start stays RKL2's two-stage steps, where the
+path decides the relaxed state. Measured on eight tapped fields (docs/PERFORMANCE.md):
+26 % fewer passes than rkl2, errors against the dt -> 0 limit below the explicit
+scheme's. It is the default. The two share every kernel: the polynomial and the stages
+are the stage table's, which is data.
 
 Stages. Y0 is the field and D_j = Y_j - Y0 the increments: D_1 = mt1 tau L(Y0) (an
 explicit sweep), and for j >= 2 D_j = ((mu_j D_{j-1} + nu_j D_{j-2}) + g_j D_1)
@@ -94,6 +97,13 @@ from ..params import SUPER_STEP_SCHEMES
 #: super steps of s stages where the excess slope e = s - s_c is below each bound;
 #: s = 1 (an explicit step) above the first
 STAGE_TABLE = ((0.5, 4), (0.2, 8), (0.05, 12), (0.01, 16), (0.003, 24))
+#: rkl1's stages for STAGE_TABLE's rows: each row's RKL1 super step keeps the length of
+#: half the stable length of that row's s stages, (s^2 + s) / 4 units of the explicit
+#: bound, but takes it in about 0.8 s stages, 0.71-0.86 of their own stable length
+#: (0.64-0.77 with STS_SAFETY): the errors follow the super step's length, not its stages
+#: (docs/PERFORMANCE.md: 15 % fewer passes over eight tapped fields, the same L1 and V
+#: errors)
+RKL1_STAGES = (3, 6, 10, 13, 19)
 MAX_STAGES = max(s for _e, s in STAGE_TABLE)
 #: the super step's share of the stability bound 2 dt_e of its stages
 STS_SAFETY = 0.9
@@ -164,28 +174,42 @@ def _b(k: int) -> float:
 
 #: [k, 0, FIRST_ORDER] of ``stage_table``: 1 where row k is a first-order (RKL1) super step
 FIRST_ORDER = 1
+#: [k, 0, STAGE_COUNT] of ``stage_table``: row k's stages
+STAGE_COUNT = 2
+
+
+def row_stages(scheme: str) -> tuple:
+    """The stages of each row of ``stage_table(scheme)``: ROW_STAGES, with RKL1_STAGES in
+    STAGE_TABLE's rows under "rkl1"."""
+    if scheme == "rkl1":
+        return tuple(RKL1_STAGES) + ROW_STAGES[len(STAGE_TABLE):]
+    return ROW_STAGES
 
 
 def stage_table(scheme: str = "rkl2") -> np.ndarray:
-    """float64 (len(ROW_STAGES), MAX_STAGES + 1, 4), a row k for each of ROW_STAGES, s stages:
-    [k, 0, 0] the super step's length in units of 2 dt_e, [k, 0, FIRST_ORDER] 1 for an RKL1
-    row (else 0), [k, 1, 0] = mt1, and [k, j] = (mt_j, mu_j, nu_j, g_j) for j = 2 ... s: stage
+    """float64 (len(ROW_STAGES), MAX_STAGES + 1, 4), a row k for each of ROW_STAGES, of s =
+    ``row_stages(scheme)[k]`` stages: [k, 0, 0] the super step's length in units of 2 dt_e,
+    [k, 0, FIRST_ORDER] 1 for an RKL1 row (else 0), [k, 0, STAGE_COUNT] = s, [k, 1, 0] = mt1,
+    and [k, j] = (mt_j, mu_j, nu_j, g_j) for j = 2 ... s: stage
     j's increment is D_j = ((mu_j D_{j-1} + nu_j D_{j-2}) + g_j D_1) + mt_j tau L(Y0 + D_{j-1}),
     D_0 = 0 (Meyer, Balsara & Aslam 2014). D_0 = 0 is in the table: nu_2 = 0, since the kernels
     and the twin pass D_1 where D_0 would be read at stage 2.
     RKL2 (second order): length (s^2 + s - 2) / 4, its stable length, g_j = gt_j / mt1.
-    RKL1 (first order, ``scheme`` "rkl1" in STAGE_TABLE's rows): length (s^2 + s) / 4, half
-    its stable length, mt_j = mu_j w1 with w1 = 2 / (s^2 + s), mu_j = (2j - 1) / j,
+    RKL1 (first order, ``scheme`` "rkl1" in STAGE_TABLE's rows): length (q^2 + q) / 4, half
+    the stable length of STAGE_TABLE's q stages, in s = RKL1_STAGES' fewer, 0.71-0.86 of
+    their stable length; mt_j = mu_j w1 with w1 = 2 / (s^2 + s), mu_j = (2j - 1) / j,
     nu_j = -(j - 1) / j (j > 2), g_j = 0; its stability polynomial, the Legendre polynomial
     P_s(1 - w1 z), is small inside the stiff range, where RKL2's, a_s + b_s P_s with a_s and
     b_s near 1/2, stays near 1/2 (module docstring)."""
     if scheme not in SUPER_STEP_SCHEMES:
         raise ValueError(f"scheme = {scheme!r} takes no super steps; choose one of {', '.join(SUPER_STEP_SCHEMES)}")
     t = np.zeros((len(ROW_STAGES), MAX_STAGES + 1, 4))
-    for k, s in enumerate(ROW_STAGES):
+    for k, s in enumerate(row_stages(scheme)):
+        t[k, 0, STAGE_COUNT] = s
         if scheme == "rkl1" and k != START_ROW:
+            q = ROW_STAGES[k]
             w1 = 2.0 / (s * s + s)
-            t[k, 0, 0] = (s * s + s) / 4.0
+            t[k, 0, 0] = (q * q + q) / 4.0
             t[k, 0, FIRST_ORDER] = 1.0
             t[k, 1, 0] = w1
             for j in range(2, s + 1):
@@ -254,10 +278,10 @@ def plan(r, reals: ti.template(), counts: ti.template(), bounds: ti.template(), 
         for b in ti.static(range(len(STAGE_TABLE))):
             if s2 < bounds[b]:
                 k = b
-                n_stages = ROW_STAGES[b]
     elif s2 < bounds[START_ROW]:
         k = START_ROW
-        n_stages = ROW_STAGES[START_ROW]
+    if k >= 0:
+        n_stages = ti.cast(table[k, 0, STAGE_COUNT], ti.i32)
     counts[r, ROW] = k
     counts[r, STAGES] = n_stages
     if k < 0:
