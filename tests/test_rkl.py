@@ -39,8 +39,8 @@ def test_stage_table_is_rkl2_or_rkl1(scheme):
     polynomial is second order for RKL2 rows, first order for RKL1 ones (rkl1's tail): on
     a linear mode L y = -lam y, one super step of the table's recurrence multiplies y by
     1 - z + z^2/2 + O(z^3), z = lam tau, or by RKL1's Legendre polynomial P_s(1 - w1 z) =
-    1 - z + (s - 1)(s + 2) / (4 s (s + 1)) z^2 + O(z^3), an RKL1 row taking the length of
-    half the stable length of ROW_STAGES' stages in fewer (row_stages); stable over the super step's range,
+    1 - z + (s - 1)(s + 2) / (4 s (s + 1)) z^2 + O(z^3), an RKL1 row taking half the stable
+    length of ROW_STAGES' stages in fewer (row_stages); stable over the super step's range,
     and over the upper three quarters of the range (modes the flow damps by e^-2 or more) an
     RKL1 row keeps 0.45 of a mode at most, where an RKL2 row keeps nearly all of some."""
     t = rkl.stage_table(scheme)

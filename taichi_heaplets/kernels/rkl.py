@@ -135,7 +135,8 @@ START_BELOW = 3.0
 #: tail's RKL1 steps have no such weight. A tapped field begins far above (e = 7-17 in
 #: the runs measured), so every tap takes the start as before.
 START_FROM = 0.05
-#: the stages of each row of ``stage_table``: STAGE_TABLE's, then the start's (START_ROW)
+#: the stages of each row of ``stage_table``: STAGE_TABLE's, then the start's (START_ROW);
+#: rkl2's, and the rows' lengths for both (rkl1's stages: ``row_stages``)
 ROW_STAGES = tuple(s for _e, s in STAGE_TABLE) + (START_STAGES,)
 START_ROW = len(STAGE_TABLE)
 #: ``excess_bounds``' entry of START_FROM (START_BELOW's is START_ROW)
