@@ -365,8 +365,7 @@ class Relaxation:
                 for j in range(2, most + 1):
                     if total >= s.max_iterations:
                         break
-                    # over D_{j-2}, but never over D_1: stages 2 and 3 write x and y
-                    dst = older if older is not d1 else (y if last is x else x)
+                    dst = x if j % 2 == 0 else y        # over D_{j-2} from stage 4 on, as in-thread
                     _rkl.next_stage(y0, last, dst, older, d1, rep.reals, rep.counts, st.table, j, layout,
                                     plan.relax_spread, beta, sc2)
                     older, last, reached = last, dst, j

@@ -183,7 +183,7 @@ def row_stages(scheme: str) -> tuple:
     """The stages of each row of ``stage_table(scheme)``: ROW_STAGES, with RKL1_STAGES in
     STAGE_TABLE's rows under "rkl1"."""
     if scheme == "rkl1":
-        return tuple(RKL1_STAGES) + ROW_STAGES[len(STAGE_TABLE):]
+        return RKL1_STAGES + ROW_STAGES[len(STAGE_TABLE):]
     return ROW_STAGES
 
 
