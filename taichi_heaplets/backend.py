@@ -82,6 +82,12 @@ _settings: tuple | None = None
 _ndarrays: "weakref.WeakSet" = weakref.WeakSet()     # the live ndarrays of the current runtime
 _detached_classes: dict[type, type] = {}
 _generation = 0     # how many times Taichi was started in this process
+_before_reset: list = []    # what to drop before Taichi restarts (kernels.prepared)
+
+
+def before_reset(hook) -> None:
+    """Call ``hook()`` before every restart of Taichi (``init`` with other settings)."""
+    _before_reset.append(hook)
 
 
 def generation() -> int:
@@ -154,6 +160,8 @@ def init(arch: str = "auto", precision: str = "f32", threads: int | None = None,
         return _current
     requested, named, fallback = _resolve(arch)       # ArchUnavailable before Taichi is touched
     if _current is not None:
+        for hook in _before_reset:
+            hook()
         _detach_ndarrays()
         ti.reset()
         _current = _settings = None

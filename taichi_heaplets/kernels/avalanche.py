@@ -56,6 +56,7 @@ import taichi as ti
 
 from .lattice import (ARR1, ARR2, ARR3, LAYOUT_NAMES, REPLICAS, ROWS, SERIAL, SITES, copy_2d,  # noqa: F401
                       down, each_row_or_site, loop_chunks, rows_at, spread_out, up)
+from .prepared import prepared
 
 #: columns of the per-replica ``reals`` (module docstring); WEIGHTS takes three
 S2NOW, STEEPEST, STEP, TAU, LOW, WEIGHTS = range(6)
@@ -411,6 +412,7 @@ def steepest_site(r, i, j, n: ti.template(), reals: ti.template(), beta, sc2):
     ti.atomic_max(reals[r, S2NOW], site_slope2(n, r, i, j, beta, sc2))
 
 
+@prepared
 @ti.kernel
 def start(n: ARR3, a: ARR3, lo_a: ARR3, reals: ARR2, counts: ARR2, elapsed: ARR1, layout: ti.template(),
           spread: ti.i32, beta: float, sc2: float, safety: float, lifted: ti.template(),
@@ -438,6 +440,7 @@ def start(n: ARR3, a: ARR3, lo_a: ARR3, reals: ARR2, counts: ARR2, elapsed: ARR1
         clear(lo_a, layout)
 
 
+@prepared
 @ti.kernel
 def relax_block(a: ARR3, b: ARR3, lo_a: ARR3, lo_b: ARR3, reals: ARR2, counts: ARR2, elapsed: ARR1,
                 K: ti.template(), layout: ti.template(), spread: ti.i32, beta: float, sc2: float, thr2: float,
@@ -458,6 +461,7 @@ def relax_block(a: ARR3, b: ARR3, lo_a: ARR3, lo_b: ARR3, reals: ARR2, counts: A
     return active_replicas(counts, layout)
 
 
+@prepared
 @ti.kernel
 def relax_in_thread(a: ARR3, b: ARR3, lo_a: ARR3, lo_b: ARR3, reals: ARR2, counts: ARR2, elapsed: ARR1,
                     count: ti.i32, layout: ti.template(), spread: ti.i32, beta: float, sc2: float, thr2: float,
@@ -492,6 +496,7 @@ def active_replicas(counts: ti.template(), layout: ti.template()):
     return active
 
 
+@prepared
 @ti.kernel
 def finish(a: ARR3, b: ARR3, counts: ARR2, out: ARR2, layout: ti.template()):
     """Copy the replicas whose latest field is in b (WHERE) back into a; the counts into
@@ -522,6 +527,7 @@ def lift(n: ti.template(), a: ti.template(), layout: ti.template()):
         a[r, h, j] = ti.Vector([n[r, k * H + h, j] for k in ti.static(range(W))])
 
 
+@prepared
 @ti.kernel
 def unlift(a: ARR3, b: ARR3, counts: ARR2, n: ARR3, out: ARR2, layout: ti.template()):
     """``lift`` undone, from a or b as WHERE says of each replica (0: a, 1: b); the counts

@@ -26,6 +26,7 @@ choices: docs/PERFORMANCE.md.
 import taichi as ti
 
 from .. import backend as _backend
+from .prepared import prepared
 
 SITES, ROWS, SERIAL, REPLICAS = 0, 1, 2, 3
 LAYOUT_NAMES = {SITES: "sites", ROWS: "rows", SERIAL: "serial", REPLICAS: "replicas"}
@@ -78,6 +79,7 @@ ARR3 = ti.types.ndarray(ndim=3)
 NEIGHBOURS = ((-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1, 1))
 
 
+@prepared
 @ti.kernel
 def copy_out_1d(src: ARR1, dst: ARR1):
     """src -> dst (a NumPy array of the same shape) on the launching thread: for arrays
@@ -87,6 +89,7 @@ def copy_out_1d(src: ARR1, dst: ARR1):
         dst[i] = src[i]
 
 
+@prepared
 @ti.kernel
 def copy_out_2d(src: ARR2, dst: ARR2):
     """As ``copy_out_1d``, for (replicas, columns) arrays."""

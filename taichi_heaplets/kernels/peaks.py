@@ -23,6 +23,7 @@ import taichi as ti
 
 from .lattice import (ARR3, NEIGHBOURS, any_higher, column_block, down, each_row_or_site, each_site, is_local_max,
                       loop_chunks, rows_at, spread_out, up, wrap)
+from .prepared import prepared
 
 NO_PEAK = 2 ** 15       # the gap of a column without a maximum: g^2 + dx^2 stays < 2^31 (N, M <= 2^15)
 
@@ -119,6 +120,7 @@ def nearest_site(r, i, j, n: ti.template(), gap: ti.template(), gtop: ti.templat
     nT[r, i, j] = ti.max(best_h, n[r, i, j])
 
 
+@prepared
 @ti.kernel
 def nearest(n: ARR3, peak: ARR3, gap: ARR3, gtop: ARR3, nT: ARR3, layout: ti.template(), row_spread: ti.i32,
             column_spread: ti.i32):
@@ -147,6 +149,7 @@ def window_site(r, i, j, n: ti.template(), nT: ti.template(), radius):
     nT[r, i, j] = h
 
 
+@prepared
 @ti.kernel
 def window_max(n: ARR3, nT: ARR3, radius: ti.i32, layout: ti.template(), spread: ti.i32):
     each_site(n.shape[0], n.shape[1], n.shape[2], layout, spread, window_site, (n, nT, radius))
@@ -166,6 +169,7 @@ def ascent_site(r, i, j, n: ti.template(), ptr: ti.template()):
     ptr[r, i, j] = best
 
 
+@prepared
 @ti.kernel
 def ascent_pointers(n: ARR3, ptr: ARR3, layout: ti.template(), spread: ti.i32):
     each_site(n.shape[0], n.shape[1], n.shape[2], layout, spread, ascent_site, (n, ptr))
@@ -178,6 +182,7 @@ def jump_site(r, i, j, src: ti.template(), dst: ti.template()):
     dst[r, i, j] = src[r, p // M, p % M]
 
 
+@prepared
 @ti.kernel
 def jump_pointers(src: ARR3, dst: ARR3, layout: ti.template(), spread: ti.i32):
     each_site(src.shape[0], src.shape[1], src.shape[2], layout, spread, jump_site, (src, dst))
@@ -190,6 +195,7 @@ def gather_site(r, i, j, n: ti.template(), ptr: ti.template(), nT: ti.template()
     nT[r, i, j] = n[r, p // M, p % M]
 
 
+@prepared
 @ti.kernel
 def gather_by_pointer(n: ARR3, ptr: ARR3, nT: ARR3, layout: ti.template(), spread: ti.i32):
     each_site(n.shape[0], n.shape[1], n.shape[2], layout, spread, gather_site, (n, ptr, nT))

@@ -6,6 +6,7 @@ import taichi as ti
 
 from .avalanche import window_slope2
 from .lattice import ARR1, ARR2, ARR3, SITES, any_higher, down, each_row, is_finite, rows_at, up
+from .prepared import prepared
 
 # columns of the ``out`` field
 MASS, SUM_SQ, SLOPE2, PEAKS, MIN, MAX, NONFINITE = range(7)
@@ -53,6 +54,7 @@ def row_measures(r, i, n: ti.template(), mean: ti.template(), rows_out: ti.templ
     rows_out[r, i, MAX] = hi
 
 
+@prepared
 @ti.kernel
 def measures(n: ARR3, mean: ARR1, rows_out: ARR3, out: ARR2, layout: ti.template(), spread: ti.i32):
     """Row by row into ``rows_out`` (R, N, NCOLS), then each replica's rows in order: the

@@ -93,6 +93,7 @@ from .avalanche import (DONE, FALLBACK, ITERS, LOW, ROW, S2NOW, STAGE, STAGES, S
                         WEIGHTS, active_replicas, larger, smaller, step_factor, sweep, walk)
 from .lattice import ARR1, ARR2, ARR3, SITES, loop_chunks, spread_out
 from ..params import SUPER_STEP_SCHEMES
+from .prepared import prepared
 
 #: super steps of s stages where the excess slope e = s - s_c is below each bound;
 #: s = 1 (an explicit step) above the first
@@ -303,6 +304,7 @@ def weigh(r, j, reals: ti.template(), counts: ti.template(), table: ti.template(
         reals[r, WEIGHTS + q] = table[k, j, q + 1]
 
 
+@prepared
 @ti.kernel
 def first_stage(y0: ARR3, d1: ARR3, reals: ARR2, counts: ARR2, bounds: ARR1, table: ARR3, layout: ti.template(),
                 spread: ti.i32, beta: float, sc2: float, thr2: float, explicit_safety: float,
@@ -332,6 +334,7 @@ def first_stage(y0: ARR3, d1: ARR3, reals: ARR2, counts: ARR2, bounds: ARR1, tab
     return most
 
 
+@prepared
 @ti.kernel
 def next_stage(y0: ARR3, src: ARR3, dst: ARR3, older: ARR3, d1: ARR3, reals: ARR2, counts: ARR2, table: ARR3,
                j: ti.i32, layout: ti.template(), spread: ti.i32, beta: float, sc2: float):
@@ -383,6 +386,7 @@ def refused(r, reals: ti.template(), counts: ti.template()):
     return counts[r, STAGES] > 1 and reals[r, LOW] < 0.0
 
 
+@prepared
 @ti.kernel
 def commit(y0: ARR3, lo: ARR3, d: ARR3, reals: ARR2, counts: ARR2, elapsed: ARR1, table: ARR3, reached: ti.i32,
            layout: ti.template(), compensated: ti.template()):
@@ -432,6 +436,7 @@ def add_into(y0: ti.template(), lo: ti.template(), d: ti.template(), r, reals: t
         counts[r, FALLBACK] = FALLBACK_STEPS
 
 
+@prepared
 @ti.kernel
 def relax_in_thread(y0: ARR3, lo: ARR3, d1: ARR3, x: ARR3, y: ARR3, reals: ARR2, counts: ARR2,
                     elapsed: ARR1, bounds: ARR1, table: ARR3, count: ti.i32, layout: ti.template(), spread: ti.i32,
@@ -488,6 +493,7 @@ def relax_in_thread(y0: ARR3, lo: ARR3, d1: ARR3, x: ARR3, y: ARR3, reals: ARR2,
     return active_replicas(counts, layout)
 
 
+@prepared
 @ti.kernel
 def commit_partial(y0: ARR3, lo: ARR3, d1: ARR3, x: ARR3, y: ARR3, reals: ARR2, counts: ARR2,
                    elapsed: ARR1, table: ARR3, layout: ti.template(), compensated: ti.template()):

@@ -20,6 +20,7 @@ import taichi as ti
 
 from .lattice import ARR1, ARR3, SITES, each_row_or_site, each_site
 from .rng import site_key, stream_key, uniform
+from .prepared import prepared
 
 FIXED_ONE = 2 ** 32
 FIXED_UNIT = 2.0 ** -32
@@ -61,6 +62,7 @@ def land(i, dx, N):
     return a
 
 
+@prepared
 @ti.kernel
 def dv_field(n: ARR3, nT: ARR3, a_eff: ARR1, dv: ARR3, p_sin: float):
     for r, i, j in ti.ndrange(n.shape[0], n.shape[1], n.shape[2]):
@@ -129,6 +131,7 @@ def land_site(r, i, j, n: ti.template(), out: ti.template(), acc: ti.template())
     n[r, i, j] = ti.cast(ti.cast(out[r, i, j], ti.f64) + ti.cast(acc[r, i, j], ti.f64) * FIXED_UNIT, float)
 
 
+@prepared
 @ti.kernel
 def scatter(n: ARR3, nT: ARR3, out: ARR3, acc: ARR3, a_eff: ARR1, seed: ARR1, unstable: ARR1,
             tap_index: ti.u32, hop_scale: float, p_sin: float, screened: ti.template(), layout: ti.template(),

@@ -1,0 +1,210 @@
+"""Prepared launches: a kernel launch without Taichi's per-call argument processing.
+
+Taichi 1.7 launches a kernel from Python through a path that checks every argument,
+works out the kernel's template instance from all of them and fills a new launch
+context: 60-170 µs a launch for this package's kernels on a 2-core CPU (about 9 µs an
+ndarray argument, 7 µs a scalar), longer than the whole relaxation of an 8 x 8 lattice.
+A tap makes five such launches and the measures two: at 96 x 96 they were a tenth of an
+rkl1 tap (docs/PERFORMANCE.md, "Prepared launches").
+
+``prepared(kernel)`` wraps a ``@ti.kernel`` with the same signature. The first call with
+a given set of ndarrays and template values compiles (or finds) the kernel's instance as
+Taichi's call does and keeps it with a launch context of its own (an entry). Later calls
+with the same ndarrays and template values fill that context with their arguments
+directly, with no checks and no template lookup, and launch. Every argument is set again
+at every launch, ndarrays included: Taichi's CPU launcher writes an ndarray's address over
+its allocation in the context, which a second launch would misread. The kernel, its
+arguments and its results are the same, so the fields are the same bit for bit
+(``tests/test_prepared.py``). A call with anything else (an argument of another kind,
+ndarrays with gradients, a GPU backend until this path has run on one, ``ENABLED`` off,
+or Taichi internals other than 1.7's) is Taichi's own call.
+
+What is kept goes with the ndarrays: an entry holds weak references to its ndarrays and
+is dropped when one of them is freed, and every entry is dropped before Taichi restarts
+(``backend.init``) and at exit. One launch context per entry: like Taichi's own launches,
+a prepared kernel must not be launched from two Python threads at once.
+"""
+from __future__ import annotations
+
+import atexit
+import functools
+import weakref
+
+import numpy as np
+import taichi as ti
+
+from .. import backend as _backend
+
+#: prepared launches on (False: every call is Taichi's own; the tests compare the two)
+ENABLED = True
+
+try:        # the internals a prepared launch uses (Taichi 1.7)
+    from taichi.lang import impl as _impl
+    from taichi.lang import runtime_ops as _runtime_ops
+    from taichi.lang.util import cook_dtype as _cook_dtype
+    from taichi.types import ndarray_type as _ndarray_type
+    from taichi.types import primitive_types as _primitive
+    from taichi.types.annotations import template as _template
+    from taichi.types.utils import is_signed as _is_signed
+    _AVAILABLE = True
+except ImportError:     # pragma: no cover - another Taichi: Taichi's own calls
+    _AVAILABLE = False
+
+_NDARRAY, _TEMPLATE, _FLOAT, _INT, _UINT = range(5)
+_all: "weakref.WeakSet[Prepared]" = weakref.WeakSet()
+
+
+def _kind(annotation) -> int | None:
+    """How an argument of this annotation is passed; None: not by a prepared launch."""
+    if isinstance(annotation, _template):
+        return _TEMPLATE
+    if isinstance(annotation, _ndarray_type.NdarrayType):
+        return _NDARRAY
+    if id(annotation) in _primitive.real_type_ids:
+        return _FLOAT
+    if id(annotation) in _primitive.integer_type_ids:
+        return _INT if _is_signed(_cook_dtype(annotation)) else _UINT
+    return None
+
+
+class _Entry:
+    """One combination of ndarrays and template values: the kernel's instance for them, its
+    launch context, weak references to the ndarrays."""
+
+    __slots__ = ("kernel", "context", "refs", "__weakref__")
+
+    def __init__(self, kernel, context, refs):
+        self.kernel, self.context, self.refs = kernel, context, refs
+
+
+class Prepared:
+    """A ``@ti.kernel`` launched through the entry of its first call with the same ndarrays
+    and template values (module docstring). Called as the kernel is."""
+
+    def __init__(self, kernel):
+        functools.update_wrapper(self, kernel)
+        self.kernel = kernel
+        self._impl = getattr(kernel, "_primal", None)
+        self._entries: dict[tuple, _Entry] = {}
+        self._generation = None
+        self._plan = None               # per argument: (kind, index in the launch context)
+        _all.add(self)
+
+    def clear(self) -> None:
+        """Drop every entry (before Taichi restarts, at exit)."""
+        self._entries.clear()
+        self._plan = None
+
+    def _arguments(self):
+        """(kind, launch-context index) of each argument, or None where one is of a kind
+        that a prepared launch does not pass."""
+        plan, slot = [], 0
+        for argument in self._impl.arguments:
+            kind = _kind(argument.annotation)
+            if kind is None:
+                return None
+            plan.append((kind, slot))
+            if kind != _TEMPLATE:
+                slot += 1
+        return tuple(plan)
+
+    def __call__(self, *args):
+        if not (ENABLED and _AVAILABLE and self._impl is not None):
+            return self.kernel(*args)
+        backend = _backend.current_or_none()
+        if backend is None or backend.is_gpu:
+            return self.kernel(*args)
+        generation = _backend.generation()
+        if generation != self._generation:
+            self.clear()
+            self._generation = generation
+            self._plan = self._arguments() or ()
+        plan = self._plan
+        if len(plan) != len(args):
+            return self.kernel(*args)
+        key = []
+        for (kind, _slot), value in zip(plan, args):
+            if kind == _NDARRAY:
+                if isinstance(value, np.ndarray):
+                    if value.dtype.hasobject or not value.flags.c_contiguous:
+                        return self.kernel(*args)
+                    key.append((value.dtype.str, value.ndim))     # the kernel's instance depends on them
+                elif isinstance(value, ti.lang._ndarray.Ndarray) and value.grad is None:
+                    key.append(id(value))
+                else:
+                    return self.kernel(*args)
+            elif kind == _TEMPLATE:
+                key.append(value)
+        try:
+            key = tuple(key)
+            entry = self._entries.get(key)
+        except TypeError:       # a template value that is not hashable
+            return self.kernel(*args)
+        if entry is None or any(ref is not None and ref() is not value for ref, value in zip(entry.refs, args)):
+            entry = self._prepare(key, args)
+        context = entry.context
+        for (kind, slot), value in zip(plan, args):
+            if kind == _NDARRAY:
+                # set again at every launch: Taichi's CPU launcher replaces an ndarray's
+                # allocation in the context by its address, which the next launch would misread
+                if isinstance(value, np.ndarray):
+                    context.set_arg_external_array_with_shape((slot,), int(value.ctypes.data), value.nbytes,
+                                                              value.shape, 0)
+                else:
+                    context.set_arg_ndarray((slot,), value.arr)
+            elif kind == _FLOAT:
+                context.set_arg_float((slot,), float(value))
+            elif kind == _INT:
+                context.set_arg_int((slot,), int(value))
+            elif kind == _UINT:
+                context.set_arg_uint((slot,), int(value))
+        program = _impl.get_runtime().prog
+        # the compiled data is looked up at every launch, as Taichi's call does: a reference
+        # to it can dangle once other kernels have compiled since
+        program.launch_kernel(program.compile_kernel(program.config(), program.get_device_caps(), entry.kernel),
+                              context)
+        returns = self._impl.return_type
+        if not returns:
+            return None
+        _runtime_ops.sync()
+        values = [self._impl.construct_kernel_ret(context, kind, (i,)) for i, kind in enumerate(returns)]
+        return values[0] if len(values) == 1 else values
+
+    def _prepare(self, key: tuple, args) -> _Entry:
+        """Compile (or find) the kernel's instance for ``args`` as Taichi's call does, and
+        keep it with a launch context of its own."""
+        instance = self._impl.ensure_compiled(*args)
+        compiled = self._impl.compiled_kernels[instance]
+        context = compiled.make_launch_context()
+        refs = []
+        entries = self._entries
+        made: list[_Entry] = []
+
+        def forget(_ref, key=key, made=made):
+            if made and entries.get(key) is made[0]:
+                del entries[key]
+
+        for (kind, slot), value in zip(self._plan, args):
+            if kind == _NDARRAY and not isinstance(value, np.ndarray):
+                refs.append(weakref.ref(value, forget))
+            else:
+                refs.append(None)
+        entry = _Entry(compiled, context, tuple(refs))
+        made.append(entry)
+        entries[key] = entry
+        return entry
+
+
+def prepared(kernel) -> Prepared:
+    """``kernel`` (a ``@ti.kernel``) launched by prepared launches (module docstring)."""
+    return Prepared(kernel)
+
+
+def clear_all() -> None:
+    """Drop every prepared launch's entries: before Taichi restarts, and at exit."""
+    for launch in list(_all):
+        launch.clear()
+
+
+_backend.before_reset(clear_all)
+atexit.register(clear_all)
