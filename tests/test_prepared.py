@@ -5,6 +5,7 @@ import gc
 
 import numpy as np
 import pytest
+import taichi as ti
 from helpers import python_child
 
 import taichi_heaplets as th
@@ -56,6 +57,8 @@ def test_prepared_launches_in_every_layout_and_batch(monkeypatch, layout, scheme
 def test_an_entry_goes_with_its_ndarrays():
     """A Simulation's taps launch through entries of their own (its ndarrays), which are
     dropped when it is freed."""
+    if tuple(ti.__version__)[:2] != (1, 7):
+        pytest.skip("prepared launches are off under Taichi other than 1.7")
     gc.collect()
     before = len(tap.scatter._entries), len(peaks.nearest._entries)
     sim = th.Simulation((16, 16), th.ModelParams(tapping_intensity=12), seed=1)

@@ -46,7 +46,8 @@ try:        # the internals a prepared launch uses (Taichi 1.7)
     from taichi.types import primitive_types as _primitive
     from taichi.types.annotations import template as _template
     from taichi.types.utils import is_signed as _is_signed
-    _AVAILABLE = True
+    # the launch path read (and measured) is Taichi 1.7's; another minor version may differ
+    _AVAILABLE = tuple(getattr(ti, "__version__", ()))[:2] == (1, 7)
 except ImportError:     # pragma: no cover - another Taichi: Taichi's own calls
     _AVAILABLE = False
 
