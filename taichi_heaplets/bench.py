@@ -24,7 +24,9 @@ schemes     whole taps under each relaxation scheme (``--schemes``), side by sid
 launches    at N = 80 (one lattice): an iteration with as many iterations per launch as
             a run uses (``check_interval``, or up to 4096 where a replica's iterations run
             on one thread), against two per launch, and the share of time spent in
-            launches.
+            launches; then at N = 8, where a tap, a relaxation and the measures are
+            nothing but their launches, each with prepared launches (kernels.prepared)
+            and with Taichi's own calls.
 batch       10 replicas of 80 x 80 in one Simulation against 10 separate ones: time per
             replica, and whether each replica's field is identical to its separate run.
 
@@ -347,6 +349,36 @@ def bench_launches(th, K: int, numba_iter=None) -> dict[str, Any]:
     return out
 
 
+def bench_prepared(th, N: int = 8) -> dict[str, Any]:
+    """A lattice so small that its tap, its relaxation and its measures are nothing but their
+    launches: each timed with prepared launches (kernels.prepared) and with Taichi's own
+    calls, side by side. The relaxation relaxes a relaxed layer (its launches and one pass);
+    the taps are taken one after another without it (n_T and the scatter)."""
+    from .kernels import prepared
+    sim = th.Simulation((N, N), th.ModelParams(tapping_intensity=12.0), seed=1)
+    sim.relax()
+    parts = {"tap": sim.tap, "relaxation": sim.relax, "measures": sim.measure}
+    was = prepared.ENABLED
+
+    def under(enabled: bool, fn: Callable[[], Any]) -> Callable[[], Any]:
+        def call():
+            prepared.ENABLED = enabled
+            fn()
+        return call
+
+    try:
+        fns = {f"{part} {way}": (under(way == "prepared", fn), lambda: None)
+               for part, fn in parts.items() for way in ("prepared", "taichi")}
+        best = side_by_side(fns)
+    finally:
+        prepared.ENABLED = was
+    out: dict[str, Any] = {"N": N, "used": bool(prepared.ENABLED and prepared.available(sim.backend))}
+    for part in parts:
+        out[part] = {"prepared_seconds": best[f"{part} prepared"], "taichi_seconds": best[f"{part} taichi"],
+                     "speedup": best[f"{part} taichi"] / best[f"{part} prepared"]}
+    return out
+
+
 def bench_batch(th, replicas: int = 10, taps: int = 5) -> dict[str, Any]:
     """Replicas of 80 x 80 in one Simulation against as many separate Simulations (each
     built, relaxed from its initial state and run for ``taps``), timed in alternation
@@ -474,6 +506,11 @@ def run_bench(sizes=DEFAULT_SIZES, *, arch: str = "auto", precision: str = "f32"
     if numba_iter is not None:
         echo(f"numba at N = 80: {r['numba_seconds_per_iteration'] * 1e6:.1f} us per iteration; "
              f"ours/numba = {r['ratio_vs_numba']:.2f}")
+    r = results["prepared"] = bench_prepared(th)
+    echo(f"launches at N = {r['N']}, prepared (kernels.prepared{'' if r['used'] else ', not used on this backend'}) "
+         "against Taichi's own calls: "
+         + ", ".join(f"{part} {1e6 * r[part]['prepared_seconds']:.0f} against {1e6 * r[part]['taichi_seconds']:.0f} us "
+                     f"({r[part]['speedup']:.2f}x)" for part in ("tap", "relaxation", "measures")))
     if batch:
         r = results["batch"] = bench_batch(th)
         echo(f"\n10 replicas of 80 x 80, 5 taps: {r['batch_seconds_per_replica']:.3f} s per replica batched, "

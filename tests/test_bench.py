@@ -7,6 +7,7 @@ import pytest
 
 import taichi_heaplets as th
 from taichi_heaplets import bench
+from taichi_heaplets.kernels import prepared as launches
 
 
 def test_bench_writes_figures_and_ratios(tmp_path):
@@ -22,6 +23,14 @@ def test_bench_writes_figures_and_ratios(tmp_path):
         assert row["grains_per_s"] > 0 and row["iterations_per_tap"] > 0 and row["numpy_tap_seconds"] > 0
     assert r["batch"]["identical"] is True
     assert 0 <= r["launches"]["launch_share_fused"] < 1
+    prepared = r["prepared"]                # launches at N = 8, prepared and Taichi's own
+    assert prepared["used"] is launches.available(th.backend.current())
+    for part in ("tap", "relaxation", "measures"):
+        times = prepared[part]
+        assert times["prepared_seconds"] > 0 and times["taichi_seconds"] > 0
+        assert times["speedup"] == pytest.approx(times["taichi_seconds"] / times["prepared_seconds"])
+    assert launches.ENABLED is True         # put back after the comparison
+    assert any(line.startswith("launches at N = 8, prepared") for line in lines)
     for row in r["schemes"]:                # whole taps by scheme, side by side
         assert row["schemes"] == ["explicit", "rkl2", "rkl1"]
         assert all(row["tap_seconds"][s] > 0 and row["passes_per_tap"][s] > 0 for s in row["schemes"])

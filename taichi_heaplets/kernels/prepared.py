@@ -110,10 +110,10 @@ class Prepared:
         return tuple(plan)
 
     def __call__(self, *args):
-        if not (ENABLED and _AVAILABLE and self._impl is not None):
+        if not (ENABLED and self._impl is not None):
             return self.kernel(*args)
         backend = _backend.current_or_none()
-        if backend is None or backend.is_gpu:
+        if backend is None or not available(backend):
             return self.kernel(*args)
         generation = _backend.generation()
         if generation != self._generation:
@@ -194,6 +194,11 @@ class Prepared:
         made.append(entry)
         entries[key] = entry
         return entry
+
+
+def available(backend) -> bool:
+    """Whether kernels launch prepared on ``backend`` (when ``ENABLED``): Taichi 1.7, a CPU."""
+    return _AVAILABLE and not backend.is_gpu
 
 
 def prepared(kernel) -> Prepared:
