@@ -15,9 +15,11 @@ directly, with no checks and no template lookup, and launch. Every argument is s
 at every launch, ndarrays included: Taichi's CPU launcher writes an ndarray's address over
 its allocation in the context, which a second launch would misread. The kernel, its
 arguments and its results are the same, so the fields are the same bit for bit
-(``tests/test_prepared.py``). A call with anything else (an argument of another kind,
-ndarrays with gradients, a GPU backend until this path has run on one, ``ENABLED`` off,
-or Taichi internals other than 1.7's) is Taichi's own call.
+(``tests/test_prepared.py``). A call with anything else (keyword arguments, an argument
+of another kind, ndarrays with gradients, ``ENABLED`` off, a Taichi other than 1.7, or a
+GPU) is Taichi's own call. On GPUs Taichi's CUDA launcher also points the context's
+argument and result buffers at device memory that it frees after the launch, so a kept
+context would need more than its arguments set again: not built without a GPU to test it.
 
 What is kept goes with the ndarrays: an entry holds weak references to its ndarrays and
 is dropped when one of them is freed, and every entry is dropped before Taichi restarts
@@ -109,9 +111,9 @@ class Prepared:
                 slot += 1
         return tuple(plan)
 
-    def __call__(self, *args):
-        if not (ENABLED and self._impl is not None):
-            return self.kernel(*args)
+    def __call__(self, *args, **kwargs):
+        if kwargs or not (ENABLED and self._impl is not None):
+            return self.kernel(*args, **kwargs)
         backend = _backend.current_or_none()
         if backend is None or not available(backend):
             return self.kernel(*args)
