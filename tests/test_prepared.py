@@ -73,7 +73,8 @@ def test_an_entry_goes_with_its_ndarrays():
 def test_a_restart_drops_every_entry():
     """Taichi restarted twice in one process (float32, float64, float32) while Simulations
     of the old runtimes are alive: their entries are dropped at each restart, the process
-    exits cleanly, and the last run repeats the first bit for bit."""
+    exits cleanly, and the last run repeats the first bit for bit; in Taichi's debug mode
+    every launch is Taichi's own call."""
     code = """
 import numpy as np
 import taichi_heaplets as th
@@ -97,6 +98,18 @@ run()
 th.init(arch="cpu", precision="f32")
 assert len(tap.scatter._entries) == 0
 np.testing.assert_array_equal(run(), first)
+th.init(arch="cpu", precision="f32", debug=True)     # Taichi's checks: its own calls
+np.testing.assert_array_equal(run(), first)
+assert len(tap.scatter._entries) == 0
 print("ok")
 """
     assert python_child(code).stdout.strip().endswith("ok")
+
+
+def test_a_wrong_argument_gets_taichis_error():
+    """An argument of the wrong type goes to Taichi's call, which names what is wrong (a
+    prepared launch would have cast it)."""
+    sim = th.Simulation((8, 8), th.ModelParams(tapping_intensity=12), seed=1)
+    peaks.window_max(sim.field, sim._top, 1, lattice.SERIAL, 1)
+    with pytest.raises(ti.TaichiRuntimeTypeError, match=r"Argument \(2,\) .*float.* required type i32"):
+        peaks.window_max(sim.field, sim._top, 1.5, lattice.SERIAL, 1)

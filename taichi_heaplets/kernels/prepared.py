@@ -16,8 +16,8 @@ at every launch, ndarrays included: Taichi's CPU launcher writes an ndarray's ad
 its allocation in the context, which a second launch would misread. The kernel, its
 arguments and its results are the same, so the fields are the same bit for bit
 (``tests/test_prepared.py``). A call with anything else (keyword arguments, an argument
-of another kind, ndarrays with gradients, ``ENABLED`` off, a Taichi other than 1.7, or a
-GPU) is Taichi's own call. On GPUs Taichi's CUDA launcher also points the context's
+of another kind or type, ndarrays with gradients, ``ENABLED`` off, Taichi's debug mode, a
+Taichi other than 1.7, or a GPU) is Taichi's own call, with its checks and its errors. On GPUs Taichi's CUDA launcher also points the context's
 argument and result buffers at device memory that it frees after the launch, so a kept
 context would need more than its arguments set again: not built without a GPU to test it.
 
@@ -114,19 +114,20 @@ class Prepared:
     def __call__(self, *args, **kwargs):
         if kwargs or not (ENABLED and self._impl is not None):
             return self.kernel(*args, **kwargs)
-        backend = _backend.current_or_none()
-        if backend is None or not available(backend):
-            return self.kernel(*args)
         generation = _backend.generation()
-        if generation != self._generation:
+        if generation != self._generation:         # a new runtime: what it allows
             self.clear()
             self._generation = generation
-            self._plan = self._arguments() or ()
+            backend = _backend.current_or_none()
+            usable = backend is not None and available(backend) and not _impl.current_cfg().debug
+            self._plan = (self._arguments() or ()) if usable else None
         plan = self._plan
-        if len(plan) != len(args):
+        if plan is None or len(plan) != len(args):
             return self.kernel(*args)
         key = []
         for (kind, _slot), value in zip(plan, args):
+            if kind in (_INT, _UINT) and not isinstance(value, (int, np.integer)):
+                return self.kernel(*args)           # Taichi's call says what is wrong with it
             if kind == _NDARRAY:
                 if isinstance(value, np.ndarray):
                     if value.dtype.hasobject or not value.flags.c_contiguous:
@@ -167,9 +168,10 @@ class Prepared:
         program.launch_kernel(program.compile_kernel(program.config(), program.get_device_caps(), entry.kernel),
                               context)
         returns = self._impl.return_type
+        if returns or self._impl.has_print:       # as Taichi's call does
+            _runtime_ops.sync()
         if not returns:
             return None
-        _runtime_ops.sync()
         values = [self._impl.construct_kernel_ret(context, kind, (i,)) for i, kind in enumerate(returns)]
         return values[0] if len(values) == 1 else values
 
