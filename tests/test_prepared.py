@@ -2,6 +2,7 @@
 bit in every scheme, peak rule and layout; entries that go with their ndarrays; a
 restart of Taichi that drops them all."""
 import gc
+import warnings
 
 import numpy as np
 import pytest
@@ -26,10 +27,29 @@ def _run(scheme: str, peak_rule: str, layout=None, replicas: int = 1, taps: int 
 
 
 def _both(monkeypatch, *args, **kwargs):
+    """The run with Taichi's calls, then with prepared launches, whose new entries (one per
+    kernel and buffer set: the Simulation is new) show that it used them."""
+    made = []
+    keep = prepared.Prepared._prepare
+
+    def counted(self, key, args):
+        made.append(self.__name__)
+        return keep(self, key, args)
+
+    monkeypatch.setattr(prepared.Prepared, "_prepare", counted)
     monkeypatch.setattr(prepared, "ENABLED", False)
     plain = _run(*args, **kwargs)
+    assert not made
     monkeypatch.setattr(prepared, "ENABLED", True)
-    return plain, _run(*args, **kwargs)
+    fast = _run(*args, **kwargs)
+    if prepared.available(th.backend.current()):
+        assert {"scatter", "start", "measures"} <= set(made), made
+    return plain, fast
+
+
+def _prepared_here():
+    if not prepared.available(th.backend.current()):
+        pytest.skip("prepared launches are off on this backend (a GPU, or Taichi other than 1.7)")
 
 
 def _same(plain, fast):
@@ -57,8 +77,7 @@ def test_prepared_launches_in_every_layout_and_batch(monkeypatch, layout, scheme
 def test_an_entry_goes_with_its_ndarrays():
     """A Simulation's taps launch through entries of their own (its ndarrays), which are
     dropped when it is freed."""
-    if tuple(ti.__version__)[:2] != (1, 7):
-        pytest.skip("prepared launches are off under Taichi other than 1.7")
+    _prepared_here()
     gc.collect()
     before = len(tap.scatter._entries), len(peaks.nearest._entries)
     sim = th.Simulation((16, 16), th.ModelParams(tapping_intensity=12), seed=1)
@@ -74,7 +93,9 @@ def test_a_restart_drops_every_entry():
     """Taichi restarted twice in one process (float32, float64, float32) while Simulations
     of the old runtimes are alive: their entries are dropped at each restart, the process
     exits cleanly, and the last run repeats the first bit for bit; in Taichi's debug mode
-    every launch is Taichi's own call."""
+    every launch is Taichi's own call; a restart by ti.reset itself (not through
+    backend.init) drops the entries too."""
+    _prepared_here()
     code = """
 import numpy as np
 import taichi_heaplets as th
@@ -101,9 +122,29 @@ np.testing.assert_array_equal(run(), first)
 th.init(arch="cpu", precision="f32", debug=True)     # Taichi's checks: its own calls
 np.testing.assert_array_equal(run(), first)
 assert len(tap.scatter._entries) == 0
+
+import taichi as ti
+from taichi_heaplets.kernels import lattice
+
+def copied(values):        # NumPy arrays only: the same entry's key before and after the reset
+    out = np.zeros(4, np.float32)
+    lattice.copy_out_1d(np.asarray(values, np.float32), out)
+    lattice.copy_out_1d(np.asarray(values, np.float32), out)
+    return out
+
+th.init(arch="cpu", precision="f32")
+assert copied([1, 2, 3, 4]).tolist() == [1, 2, 3, 4]
+assert len(lattice.copy_out_1d._entries) == 1
+ti.reset()
+ti.init(arch=ti.cpu)
+assert copied([5, 6, 7, 8]).tolist() == [5, 6, 7, 8]
 print("ok")
 """
-    assert python_child(code).stdout.strip().endswith("ok")
+    with warnings.catch_warnings(record=True) as seen:
+        warnings.simplefilter("always")
+        out = python_child(code)
+    assert not [w for w in seen if "died of" in str(w.message)], "the child died and was run again"
+    assert out.stdout.strip().endswith("ok")
 
 
 def test_a_wrong_argument_gets_taichis_error():
@@ -113,3 +154,31 @@ def test_a_wrong_argument_gets_taichis_error():
     peaks.window_max(sim.field, sim._top, 1, lattice.SERIAL, 1)
     with pytest.raises(ti.TaichiRuntimeTypeError, match=r"Argument \(2,\) .*float.* required type i32"):
         peaks.window_max(sim.field, sim._top, 1.5, lattice.SERIAL, 1)
+
+
+@prepared.prepared
+@ti.kernel
+def _vector_sum(a: ti.types.ndarray(dtype=ti.math.vec3, ndim=1)) -> ti.f32:
+    total = 0.0
+    for i in range(a.shape[0]):
+        total += a[i][0] + a[i][1] + a[i][2]
+    return total
+
+
+@prepared.prepared
+@ti.kernel
+def _scaled_length(a: ti.types.ndarray(ndim=1), x: float) -> ti.f32:
+    return a.shape[0] * x
+
+
+def test_arguments_a_prepared_launch_does_not_pass_take_taichis_call():
+    """A NumPy array for an ndarray of vectors (whose shape Taichi's call trims), twice and
+    with another vector length, and a float argument that is not a number."""
+    x = np.arange(12, dtype=np.float32).reshape(4, 3)
+    assert _vector_sum(x) == _vector_sum(x) == pytest.approx(66.0)
+    with pytest.raises(Exception):
+        _vector_sum(np.zeros((4, 4), np.float32))
+    a = np.zeros(5, np.float32)
+    assert _scaled_length(a, 2.5) == pytest.approx(12.5)
+    with pytest.raises(Exception):
+        _scaled_length(a, "2.5")

@@ -16,14 +16,16 @@ at every launch, ndarrays included: Taichi's CPU launcher writes an ndarray's ad
 its allocation in the context, which a second launch would misread. The kernel, its
 arguments and its results are the same, so the fields are the same bit for bit
 (``tests/test_prepared.py``). A call with anything else (keyword arguments, an argument
-of another kind or type, ndarrays with gradients, ``ENABLED`` off, Taichi's debug mode, a
-Taichi other than 1.7, or a GPU) is Taichi's own call, with its checks and its errors. On GPUs Taichi's CUDA launcher also points the context's
+of another kind or type, a NumPy array for an ndarray of vectors, ndarrays with
+gradients, ``ENABLED`` off, Taichi's debug mode or autodiff, a Taichi other than 1.7, or a
+GPU) is Taichi's own call, with its checks and its errors. On GPUs Taichi's CUDA launcher also points the context's
 argument and result buffers at device memory that it frees after the launch, so a kept
 context would need more than its arguments set again: not built without a GPU to test it.
 
 What is kept goes with the ndarrays: an entry holds weak references to its ndarrays and
 is dropped when one of them is freed, and every entry is dropped before Taichi restarts
-(``backend.init``) and at exit. One launch context per entry: like Taichi's own launches,
+(``backend.init``), when Taichi's runtime is found replaced (a ``ti.reset`` of its own),
+and at exit. One launch context per entry: like Taichi's own launches,
 a prepared kernel must not be launched from two Python threads at once.
 """
 from __future__ import annotations
@@ -53,7 +55,8 @@ try:        # the internals a prepared launch uses (Taichi 1.7)
 except ImportError:     # pragma: no cover - another Taichi: Taichi's own calls
     _AVAILABLE = False
 
-_NDARRAY, _TEMPLATE, _FLOAT, _INT, _UINT = range(5)
+_NDARRAY, _NDARRAY_OF_VECTORS, _TEMPLATE, _FLOAT, _INT, _UINT = range(6)
+_NDARRAYS = (_NDARRAY, _NDARRAY_OF_VECTORS)
 _all: "weakref.WeakSet[Prepared]" = weakref.WeakSet()
 
 
@@ -62,7 +65,10 @@ def _kind(annotation) -> int | None:
     if isinstance(annotation, _template):
         return _TEMPLATE
     if isinstance(annotation, _ndarray_type.NdarrayType):
-        return _NDARRAY
+        # a NumPy array for an ndarray of vectors or matrices would need its element
+        # dimensions taken off its shape, as Taichi's call does: such ones take that call
+        scalar = annotation.dtype is None or id(annotation.dtype) in _primitive.type_ids
+        return _NDARRAY if scalar else _NDARRAY_OF_VECTORS
     if id(annotation) in _primitive.real_type_ids:
         return _FLOAT
     if id(annotation) in _primitive.integer_type_ids:
@@ -90,6 +96,7 @@ class Prepared:
         self._impl = getattr(kernel, "_primal", None)
         self._entries: dict[tuple, _Entry] = {}
         self._generation = None
+        self._runtime = None            # Taichi's runtime object of the entries
         self._plan = None               # per argument: (kind, index in the launch context)
         _all.add(self)
 
@@ -114,23 +121,26 @@ class Prepared:
     def __call__(self, *args, **kwargs):
         if kwargs or not (ENABLED and self._impl is not None):
             return self.kernel(*args, **kwargs)
+        runtime = _impl.get_runtime()
         generation = _backend.generation()
-        if generation != self._generation:         # a new runtime: what it allows
+        if generation != self._generation or runtime is not self._runtime:     # a new runtime
             self.clear()
-            self._generation = generation
+            self._generation, self._runtime = generation, runtime
             backend = _backend.current_or_none()
             usable = backend is not None and available(backend) and not _impl.current_cfg().debug
             self._plan = (self._arguments() or ()) if usable else None
         plan = self._plan
-        if plan is None or len(plan) != len(args):
-            return self.kernel(*args)
+        if plan is None or len(plan) != len(args) or runtime.target_tape or runtime.fwd_mode_manager:
+            return self.kernel(*args)               # (autodiff records Taichi's calls)
         key = []
         for (kind, _slot), value in zip(plan, args):
             if kind in (_INT, _UINT) and not isinstance(value, (int, np.integer)):
                 return self.kernel(*args)           # Taichi's call says what is wrong with it
-            if kind == _NDARRAY:
+            if kind == _FLOAT and not isinstance(value, (float, int, np.floating, np.integer)):
+                return self.kernel(*args)
+            if kind in _NDARRAYS:
                 if isinstance(value, np.ndarray):
-                    if value.dtype.hasobject or not value.flags.c_contiguous:
+                    if kind != _NDARRAY or value.dtype.hasobject or not value.flags.c_contiguous:
                         return self.kernel(*args)
                     key.append((value.dtype.str, value.ndim))     # the kernel's instance depends on them
                 elif isinstance(value, ti.lang._ndarray.Ndarray) and value.grad is None:
@@ -148,7 +158,7 @@ class Prepared:
             entry = self._prepare(key, args)
         context = entry.context
         for (kind, slot), value in zip(plan, args):
-            if kind == _NDARRAY:
+            if kind in _NDARRAYS:
                 # set again at every launch: Taichi's CPU launcher replaces an ndarray's
                 # allocation in the context by its address, which the next launch would misread
                 if isinstance(value, np.ndarray):
@@ -183,19 +193,20 @@ class Prepared:
         context = compiled.make_launch_context()
         refs = []
         entries = self._entries
-        made: list[_Entry] = []
+        made: list = []         # a weak reference to the entry: no cycle through the callback
 
         def forget(_ref, key=key, made=made):
-            if made and entries.get(key) is made[0]:
+            entry = made[0]() if made else None
+            if entry is not None and entries.get(key) is entry:
                 del entries[key]
 
         for (kind, slot), value in zip(self._plan, args):
-            if kind == _NDARRAY and not isinstance(value, np.ndarray):
+            if kind in _NDARRAYS and not isinstance(value, np.ndarray):
                 refs.append(weakref.ref(value, forget))
             else:
                 refs.append(None)
         entry = _Entry(compiled, context, tuple(refs))
-        made.append(entry)
+        made.append(weakref.ref(entry))
         entries[key] = entry
         return entry
 
