@@ -182,3 +182,36 @@ def test_arguments_a_prepared_launch_does_not_pass_take_taichis_call():
     assert _scaled_length(a, 2.5) == pytest.approx(12.5)
     with pytest.raises(Exception):
         _scaled_length(a, "2.5")
+
+
+@prepared.prepared
+@ti.kernel
+def _add_into(v: ti.types.ndarray(dtype=ti.math.vec2, ndim=2), a: ti.types.ndarray(ndim=2), x: float):
+    for i, j in a:
+        a[i, j] += x
+        v[i, j] += ti.math.vec2(x, 2 * x)
+
+
+def test_an_entrys_ndarrays_are_the_arrays_at_every_launch(monkeypatch):
+    """Taichi ndarrays go into an entry's launch context once, by address: later launches
+    read and write those arrays as they are then (new values from the host, other ndarrays
+    made and freed in between), and an ndarray of vectors takes its element size along."""
+    _prepared_here()
+    made = []
+    keep = prepared.Prepared._prepare
+    monkeypatch.setattr(prepared.Prepared, "_prepare", lambda self, key, args: made.append(1) or keep(self, key, args))
+    a = th.backend.ndarray(ti.f32, (3, 5))
+    v = ti.Vector.ndarray(2, ti.f32, (3, 5))
+    a.from_numpy(np.arange(15, dtype=np.float32).reshape(3, 5))
+    _add_into(v, a, 1.0)
+    _add_into(v, a, 0.5)
+    a.from_numpy(np.full((3, 5), 10, np.float32))
+    other = th.backend.ndarray(ti.f32, (3, 5))
+    _add_into(v, other, 7.0)           # another entry
+    del other
+    gc.collect()
+    _add_into(v, a, 0.25)
+    assert len(made) == 2
+    np.testing.assert_array_equal(a.to_numpy(), np.full((3, 5), 10.25, np.float32))
+    expected = np.stack([np.full((3, 5), 8.75, np.float32), np.full((3, 5), 17.5, np.float32)], axis=-1)
+    np.testing.assert_array_equal(v.to_numpy(), expected)

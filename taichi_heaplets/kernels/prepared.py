@@ -9,11 +9,13 @@ rkl1 tap (docs/PERFORMANCE.md, "Prepared launches").
 
 ``prepared(kernel)`` wraps a ``@ti.kernel`` with the same signature. The first call with
 a given set of ndarrays and template values compiles (or finds) the kernel's instance as
-Taichi's call does and keeps it with a launch context of its own (an entry). Later calls
-with the same ndarrays and template values fill that context with their arguments
-directly, with no checks and no template lookup, and launch. Every argument is set again
-at every launch, ndarrays included: Taichi's CPU launcher writes an ndarray's address over
-its allocation in the context, which a second launch would misread. The kernel, its
+Taichi's call does and keeps it with a launch context of its own (an entry), its Taichi
+ndarrays set into it by their addresses on the host, as NumPy arrays are passed. Later
+calls with the same ndarrays and template values set only their scalars and NumPy arrays
+into that context, with no checks and no template lookup, and launch. An ndarray passed as
+Taichi's call passes it (its allocation) would have to be set again at every launch:
+Taichi's CPU launcher writes the array's address over the allocation in the context, which
+a second launch would misread; a host address it leaves as it is. The kernel, its
 arguments and its results are the same, so the fields are the same bit for bit
 (``tests/test_prepared.py``). A call with anything else (keyword arguments, an argument
 of another kind or type, a NumPy array for an ndarray of vectors, ndarrays with
@@ -22,17 +24,18 @@ GPU) is Taichi's own call, with its checks and its errors. On GPUs Taichi's CUDA
 argument and result buffers at device memory that it frees after the launch, so a kept
 context would need more than its arguments set again: not built without a GPU to test it.
 
-What is kept goes with the ndarrays: an entry holds weak references to its ndarrays and
-is dropped when one of them is freed, and every entry is dropped before Taichi restarts
-(``backend.init``), when Taichi's runtime is found replaced (a ``ti.reset`` of its own),
-and at exit. One launch context per entry: like Taichi's own launches,
-a prepared kernel must not be launched from two Python threads at once.
+What is kept goes with the ndarrays: an entry holds weak references to its ndarrays, whose
+addresses its context holds, and is dropped when one of them is freed, and every entry is
+dropped before Taichi restarts (``backend.init``), when Taichi's runtime is found replaced
+(a ``ti.reset`` of its own), and at exit. One launch context per entry: like Taichi's own
+launches, a prepared kernel must not be launched from two Python threads at once.
 """
 from __future__ import annotations
 
 import atexit
 import functools
 import weakref
+from typing import NamedTuple
 
 import numpy as np
 import taichi as ti
@@ -57,6 +60,8 @@ except ImportError:     # pragma: no cover - another Taichi: Taichi's own calls
 
 _NDARRAY, _NDARRAY_OF_VECTORS, _TEMPLATE, _FLOAT, _INT, _UINT = range(6)
 _NDARRAYS = (_NDARRAY, _NDARRAY_OF_VECTORS)
+_INTEGERS = (int, np.integer)
+_NUMBERS = (float, int, np.floating, np.integer)
 _all: "weakref.WeakSet[Prepared]" = weakref.WeakSet()
 
 
@@ -76,9 +81,21 @@ def _kind(annotation) -> int | None:
     return None
 
 
+class _Plan(NamedTuple):
+    """Where a kernel's arguments go: how many there are, and for each kind the argument's
+    index (and its place in the launch context; for ndarrays also its kind)."""
+    count: int
+    ndarrays: tuple
+    templates: tuple
+    ints: tuple
+    uints: tuple
+    floats: tuple
+
+
 class _Entry:
     """One combination of ndarrays and template values: the kernel's instance for them, its
-    launch context, weak references to the ndarrays."""
+    launch context (its Taichi ndarrays set), (argument index, weak reference) of each Taichi
+    ndarray."""
 
     __slots__ = ("kernel", "context", "refs", "__weakref__")
 
@@ -97,7 +114,7 @@ class Prepared:
         self._entries: dict[tuple, _Entry] = {}
         self._generation = None
         self._runtime = None            # Taichi's runtime object of the entries
-        self._plan = None               # per argument: (kind, index in the launch context)
+        self._plan: _Plan | None = None    # where the arguments go (``_arguments``)
         _all.add(self)
 
     def clear(self) -> None:
@@ -105,18 +122,22 @@ class Prepared:
         self._entries.clear()
         self._plan = None
 
-    def _arguments(self):
-        """(kind, launch-context index) of each argument, or None where one is of a kind
-        that a prepared launch does not pass."""
-        plan, slot = [], 0
-        for argument in self._impl.arguments:
+    def _arguments(self) -> _Plan | None:
+        """Where each argument goes (``_Plan``), or None where one is of a kind that a
+        prepared launch does not pass."""
+        parts: dict[int, list] = {kind: [] for kind in range(6)}
+        slot = 0
+        for index, argument in enumerate(self._impl.arguments):
             kind = _kind(argument.annotation)
             if kind is None:
                 return None
-            plan.append((kind, slot))
-            if kind != _TEMPLATE:
+            if kind == _TEMPLATE:
+                parts[kind].append(index)
+            else:
+                parts[kind].append((index, slot, kind) if kind in _NDARRAYS else (index, slot))
                 slot += 1
-        return tuple(plan)
+        return _Plan(len(self._impl.arguments), tuple(parts[_NDARRAY] + parts[_NDARRAY_OF_VECTORS]),
+                     tuple(parts[_TEMPLATE]), tuple(parts[_INT]), tuple(parts[_UINT]), tuple(parts[_FLOAT]))
 
     def __call__(self, *args, **kwargs):
         if kwargs or not (ENABLED and self._impl is not None):
@@ -128,51 +149,48 @@ class Prepared:
             self._generation, self._runtime = generation, runtime
             backend = _backend.current_or_none()
             usable = backend is not None and available(backend) and not _impl.current_cfg().debug
-            self._plan = (self._arguments() or ()) if usable else None
+            self._plan = self._arguments() if usable else None
         plan = self._plan
-        if plan is None or len(plan) != len(args) or runtime.target_tape or runtime.fwd_mode_manager:
+        if plan is None or plan.count != len(args) or runtime.target_tape or runtime.fwd_mode_manager:
             return self.kernel(*args)               # (autodiff records Taichi's calls)
-        key = []
-        for (kind, _slot), value in zip(plan, args):
-            if kind in (_INT, _UINT) and not isinstance(value, (int, np.integer)):
+        for index, _slot in plan.ints + plan.uints:
+            if not isinstance(args[index], _INTEGERS):
                 return self.kernel(*args)           # Taichi's call says what is wrong with it
-            if kind == _FLOAT and not isinstance(value, (float, int, np.floating, np.integer)):
+        for index, _slot in plan.floats:
+            if not isinstance(args[index], _NUMBERS):
                 return self.kernel(*args)
-            if kind in _NDARRAYS:
-                if isinstance(value, np.ndarray):
-                    if kind != _NDARRAY or value.dtype.hasobject or not value.flags.c_contiguous:
-                        return self.kernel(*args)
-                    key.append((value.dtype.str, value.ndim))     # the kernel's instance depends on them
-                elif isinstance(value, ti.lang._ndarray.Ndarray) and value.grad is None:
-                    key.append(id(value))
-                else:
+        key = []
+        host = []               # NumPy arrays: their addresses go into the context at each launch
+        for index, slot, kind in plan.ndarrays:
+            value = args[index]
+            if isinstance(value, np.ndarray):
+                if kind != _NDARRAY or value.dtype.hasobject or not value.flags.c_contiguous:
                     return self.kernel(*args)
-            elif kind == _TEMPLATE:
-                key.append(value)
+                key.append((value.dtype.str, value.ndim))     # the kernel's instance depends on them
+                host.append((slot, value))
+            elif isinstance(value, ti.lang._ndarray.Ndarray) and value.grad is None:
+                key.append(id(value))
+            else:
+                return self.kernel(*args)
+        for index in plan.templates:
+            key.append(args[index])
         try:
             key = tuple(key)
             entry = self._entries.get(key)
         except TypeError:       # a template value that is not hashable
             return self.kernel(*args)
-        if entry is None or any(ref is not None and ref() is not value for ref, value in zip(entry.refs, args)):
+        if entry is None or any(ref() is not args[index] for index, ref in entry.refs):
             entry = self._prepare(key, args)
         context = entry.context
-        for (kind, slot), value in zip(plan, args):
-            if kind in _NDARRAYS:
-                # set again at every launch: Taichi's CPU launcher replaces an ndarray's
-                # allocation in the context by its address, which the next launch would misread
-                if isinstance(value, np.ndarray):
-                    context.set_arg_external_array_with_shape((slot,), int(value.ctypes.data), value.nbytes,
-                                                              value.shape, 0)
-                else:
-                    context.set_arg_ndarray((slot,), value.arr)
-            elif kind == _FLOAT:
-                context.set_arg_float((slot,), float(value))
-            elif kind == _INT:
-                context.set_arg_int((slot,), int(value))
-            elif kind == _UINT:
-                context.set_arg_uint((slot,), int(value))
-        program = _impl.get_runtime().prog
+        for slot, value in host:
+            context.set_arg_external_array_with_shape((slot,), int(value.ctypes.data), value.nbytes, value.shape, 0)
+        for index, slot in plan.floats:
+            context.set_arg_float((slot,), float(args[index]))
+        for index, slot in plan.ints:
+            context.set_arg_int((slot,), int(args[index]))
+        for index, slot in plan.uints:
+            context.set_arg_uint((slot,), int(args[index]))
+        program = runtime.prog
         # the compiled data is looked up at every launch, as Taichi's call does: a reference
         # to it can dangle once other kernels have compiled since
         program.launch_kernel(program.compile_kernel(program.config(), program.get_device_caps(), entry.kernel),
@@ -187,10 +205,11 @@ class Prepared:
 
     def _prepare(self, key: tuple, args) -> _Entry:
         """Compile (or find) the kernel's instance for ``args`` as Taichi's call does, and
-        keep it with a launch context of its own."""
+        keep it with a launch context of its own, its Taichi ndarrays set into it."""
         instance = self._impl.ensure_compiled(*args)
         compiled = self._impl.compiled_kernels[instance]
         context = compiled.make_launch_context()
+        program = _impl.get_runtime().prog
         refs = []
         entries = self._entries
         made: list = []         # a weak reference to the entry: no cycle through the callback
@@ -200,11 +219,16 @@ class Prepared:
             if entry is not None and entries.get(key) is entry:
                 del entries[key]
 
-        for (kind, slot), value in zip(self._plan, args):
-            if kind in _NDARRAYS and not isinstance(value, np.ndarray):
-                refs.append(weakref.ref(value, forget))
-            else:
-                refs.append(None)
+        for index, slot, _kind in self._plan.ndarrays:
+            value = args[index]
+            if not isinstance(value, np.ndarray):
+                # by its address on the host, as a NumPy array is passed: Taichi's CPU launcher
+                # leaves such an argument as it is, where it writes an ndarray's address over
+                # its allocation, so it is set once for every launch of the entry
+                arr = value.arr
+                context.set_arg_external_array_with_shape((slot,), program.get_ndarray_data_ptr_as_int(arr),
+                                                          arr.nelement() * arr.element_size(), tuple(value.shape), 0)
+                refs.append((index, weakref.ref(value, forget)))
         entry = _Entry(compiled, context, tuple(refs))
         made.append(weakref.ref(entry))
         entries[key] = entry
