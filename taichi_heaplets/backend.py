@@ -107,8 +107,9 @@ def check_generation(made: int, what: str = "this Simulation") -> None:
 
 
 def device_bytes() -> int:
-    """The bytes of every live array the package has made on the current runtime."""
-    return sum(a.to_numpy().nbytes for a in list(_ndarrays))
+    """The bytes of every live array the package has made on the current runtime (from
+    their element counts and sizes: nothing is copied)."""
+    return sum(a.arr.nelement() * a.arr.element_size() for a in list(_ndarrays))
 
 
 def ndarray(dtype, shape):
