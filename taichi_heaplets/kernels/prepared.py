@@ -125,19 +125,22 @@ class Prepared:
     def _arguments(self) -> _Plan | None:
         """Where each argument goes (``_Plan``), or None where one is of a kind that a
         prepared launch does not pass."""
-        parts: dict[int, list] = {kind: [] for kind in range(6)}
+        ndarrays, templates, scalars = [], [], {_INT: [], _UINT: [], _FLOAT: []}
         slot = 0
         for index, argument in enumerate(self._impl.arguments):
             kind = _kind(argument.annotation)
             if kind is None:
                 return None
             if kind == _TEMPLATE:
-                parts[kind].append(index)
+                templates.append(index)
+                continue
+            if kind in _NDARRAYS:
+                ndarrays.append((index, slot, kind))
             else:
-                parts[kind].append((index, slot, kind) if kind in _NDARRAYS else (index, slot))
-                slot += 1
-        return _Plan(len(self._impl.arguments), tuple(parts[_NDARRAY] + parts[_NDARRAY_OF_VECTORS]),
-                     tuple(parts[_TEMPLATE]), tuple(parts[_INT]), tuple(parts[_UINT]), tuple(parts[_FLOAT]))
+                scalars[kind].append((index, slot))
+            slot += 1
+        return _Plan(len(self._impl.arguments), tuple(ndarrays), tuple(templates), tuple(scalars[_INT]),
+                     tuple(scalars[_UINT]), tuple(scalars[_FLOAT]))
 
     def __call__(self, *args, **kwargs):
         if kwargs or not (ENABLED and self._impl is not None):
