@@ -4,13 +4,16 @@ This is the tap loop of every run: ``Simulation.run``, ``runner`` (a run in a
 folder), the sweeps and the demos all drive a Simulation through ``run`` here (only
 the benchmarks and the accuracy study time ``Simulation.step`` on their own).
 
-Everything the loop drives is a callback with up to five hooks, each optional
+Everything the loop drives is a callback with up to six hooks, each optional
 (``Callback`` gives the defaults):
 
     initialize(sim)        once, before the first tap of this run
     due(k) -> bool         whether ``handle`` wants tap k (default: every tap)
     handle(sim, record)    the tap's record (schema.py), when due
     stop(sim, record)      a reason (str) to end the run after this tap, or None
+    end(sim)               once when the taps are over (all of them, or a stop's), unless
+                           the run failed: every callback's ``end`` before any ``finalize``,
+                           so that a run's checkpoint is on disk before its movie is encoded
     finalize(sim)          once at the end, also when the run stops early or fails
 
 Recorders (files, frames), the progress bar, the stop rules (wall time, saturation,
@@ -56,6 +59,9 @@ class Callback:
     def stop(self, sim, record: dict[str, np.ndarray]) -> str | None:
         return None
 
+    def end(self, sim) -> None:
+        pass
+
     def finalize(self, sim) -> None:
         pass
 
@@ -99,6 +105,9 @@ def run(sim, taps: int, callbacks: Iterable[Any] = (), *, start: bool = True) ->
                     reason = cb.stop(sim, record)
             if reason:
                 break
+        for cb in callbacks:
+            if _hook(cb, "end"):
+                cb.end(sim)
     finally:
         for cb in callbacks:
             if _hook(cb, "finalize"):
@@ -222,8 +231,8 @@ class Interrupt(StopRule):
             self.restore()
             raise KeyboardInterrupt
         self.signum = signum
-        log.warning("%s received: finishing this tap, then writing a checkpoint (again to abort now)",
-                    signal.Signals(signum).name)
+        log.warning("%s received: finishing this tap and writing a checkpoint, then the run's other outputs "
+                    "(again to abort at once)", signal.Signals(signum).name)
 
     @contextmanager
     def installed(self):

@@ -57,8 +57,7 @@ from .recorders.files import file_in_the_way, remove_stray_temporaries, write_te
 from .recorders.metrics import METRICS_FILE, Metrics, Table
 from .recorders.movie import MetricsFigure
 from .recorders.registry import BuildContext
-from .recorders.snapshots import (SNAPSHOTS_DIR, CheckpointError, TimedCheckpoints, list_snapshots,
-                                  read_checkpoint, write_checkpoint)
+from .recorders.snapshots import SNAPSHOTS_DIR, CheckpointError, TimedCheckpoints, list_snapshots, read_checkpoint
 from .scene import Scene, SceneError, load_scene
 from .runloop import Guard, Interrupt, Saturation, StopRules, WallTime  # noqa: F401  (runner.Saturation etc.)
 from .runloop import run as run_loop
@@ -393,8 +392,8 @@ class _Segment:
                 before_write=[r.flush for r in recorders if isinstance(r, Table)]))
             target = scene.taps if scene.taps is not None else FOREVER
             progress = Progress(scene.taps, initial=sim.k, enabled=self.progress, desc=scene.name)
+            # the checkpoints' end writes the last one, before the other recorders finalize
             run_loop(sim, max(0, target - sim.k), [Guard(enabled=scene.guard), *recorders, progress, stops])
-            write_checkpoint(self.directory / CHECKPOINT, sim.state(), scene.to_toml(), {"stops": stops.state()})
             reason = stops.reason
             if reason == "interrupted" and sim.k >= target:
                 reason = None           # the signal came during the last tap: nothing is left to do
@@ -499,7 +498,12 @@ def resume_run(directory, *, taps: int | None = None, overrides: dict[str, Any] 
         k = latest.k if latest else 0
         done = status.get("status") == "completed" or (status.get("status") == "stopped"
                                                          and status.get("reason") == "saturation")
-        if (scene.taps is not None and k >= scene.taps) or (done and taps is None):
+        # a run whose last checkpoint is at its last tap but that did not end well (a second
+        # signal, a kill or a failure while its movie and figures were written) resumes for
+        # no taps, which writes them
+        tapped = scene.taps is not None and k >= scene.taps
+        unwritten = tapped and status.get("status") in ("interrupted", "running", "failed")
+        if (tapped and not unwritten) or (done and taps is None):
             log.warning("%s: nothing to do: the run is %s at k = %d%s", directory, status.get("status"), k,
                         "" if taps is not None else "; give --taps to continue further")
             return None

@@ -296,6 +296,45 @@ def test_ctrl_c_writes_a_checkpoint_and_resume_gives_the_same_result(scene_file,
     assert "nothing to do" in capsys.readouterr().err
 
 
+def abort_while_encoding(monkeypatch, checkpoint: Path, signals: int) -> list:
+    """Make the movie's encoding send this process ``signals`` SIGINTs (the last one a second
+    Ctrl-C, which aborts), and note the checkpoint's tap at that moment (None: none yet)."""
+    from taichi_heaplets import render
+    found = []
+
+    def encode(*args, **kwargs):
+        monkeypatch.undo()                  # the resumed run encodes for real
+        found.append(read_checkpoint(checkpoint)[0]["k"] if checkpoint.exists() else None)
+        for _ in range(signals):
+            os.kill(os.getpid(), signal.SIGINT)
+        raise AssertionError("the second signal did not abort the run")
+
+    monkeypatch.setattr(render, "write_movie", encode)
+    return found
+
+
+@pytest.mark.ffmpeg
+@pytest.mark.parametrize("first_at, signals", [(5, 1), (None, 2)])
+def test_the_checkpoint_is_written_before_the_movie_so_a_second_ctrl_c_loses_nothing(scene_file, tmp_path, capsys,
+                                                                                 monkeypatch, first_at, signals):
+    """A first Ctrl-C at tap 5 (or none: every tap done), then a second one while the movie
+    is encoded: the checkpoint of the last tap is on disk by then, and the resumed run
+    gives the uninterrupted run's files, its movie included."""
+    scene = load_scene(scene_file)
+    start_run(scene, tmp_path / "whole")
+    found = abort_while_encoding(monkeypatch, tmp_path / "cut" / CHECKPOINT, signals)
+    with pytest.raises(KeyboardInterrupt):
+        start_run(scene, tmp_path / "cut", extra_recorders=[SignalAt(first_at)] if first_at else [])
+    k = first_at or 8
+    assert found == [k]
+    assert json.loads((tmp_path / "cut" / "run.json").read_text())["reason"] == "aborted"
+    assert not (tmp_path / "cut" / "tiny.mp4").exists()
+    capsys.readouterr()
+    assert heaplets("resume", tmp_path / "cut", "-q") == 0
+    assert f"completed at tap k = 8 ({8 - k} taps" in capsys.readouterr().out
+    assert_same_run(tmp_path / "whole", tmp_path / "cut")
+
+
 @pytest.mark.ffmpeg
 def test_a_signal_during_the_last_tap_leaves_a_completed_run_that_still_exits_128_plus_signal(scene_file, tmp_path):
     done = start_run(load_scene(scene_file), tmp_path / "late", extra_recorders=[SignalAt(8, signal.SIGTERM)])

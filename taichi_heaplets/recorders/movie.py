@@ -94,6 +94,7 @@ class Movie(Recorder):
         frames = self.frames()
         if not frames:
             return
+        log.info("encoding %s: %d frames", self.path.name, len(frames))
         composed = (render.compose(levels, k, self.style, self._lattice) for k, levels in frames)
         self.written = render.write_movie(self.path, composed, self.style.lut, self.fps, self.quality)
 

@@ -155,7 +155,9 @@ register(RecorderKind("snapshots", _snapshots, rank=10, last=True, options={"com
 class TimedCheckpoints(Recorder):
     """Write the state to ``path`` (``checkpoint.npz``) at the end of the first tap after
     each ``seconds`` of wall time, so that a run killed without warning (``kill -9``,
-    a power cut) continues from there. Takes ``scene``, ``extra``, ``before_write`` and
+    a power cut) continues from there; and once more when the taps are over (the run
+    loop's ``end``: before any recorder encodes a movie or draws a figure, so a second
+    signal then loses no tap). Takes ``scene``, ``extra``, ``before_write`` and
     ``compress`` as Snapshots does; ``clock`` is the time source (``time.monotonic``).
     """
 
@@ -185,3 +187,6 @@ class TimedCheckpoints(Recorder):
         write_checkpoint(self.path, host_state(sim), self.scene, self.extra() if self.extra else None, self.compress)
         self.count += 1
         self.last = self.clock()
+
+    def end(self, sim) -> None:
+        self.handle(sim, None)
