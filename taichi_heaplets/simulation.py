@@ -317,7 +317,8 @@ class Simulation:
         (taps, R) for a batch.
 
         recorders  objects with ``initialize(sim)``, ``handle(sim, record)`` (called when
-                   ``recorder.due(k)``), ``finalize(sim)``: files, frames (see recorders).
+                   ``recorder.due(k)``), ``finalize(sim)`` and optionally ``end(sim)``
+                   (the run loop's hooks, ``runloop``): files, frames (see recorders).
         progress   an object with ``update(record)`` and ``close()`` (see recorders).
         guard      Guard(): stop with SimulationError on NaN, negative n or mass drift.
         stop       ``stop(sim, record) -> bool``: end the run early (e.g. saturation).
