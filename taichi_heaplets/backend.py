@@ -106,10 +106,14 @@ def check_generation(made: int, what: str = "this Simulation") -> None:
             "continue it with Simulation.from_state)")
 
 
+def nbytes(a) -> int:
+    """The bytes of a Taichi ndarray, from its element count and size (nothing is copied)."""
+    return a.arr.nelement() * a.arr.element_size()
+
+
 def device_bytes() -> int:
-    """The bytes of every live array the package has made on the current runtime (from
-    their element counts and sizes: nothing is copied)."""
-    return sum(a.arr.nelement() * a.arr.element_size() for a in list(_ndarrays))
+    """The bytes of every live array the package has made on the current runtime (``nbytes``)."""
+    return sum(nbytes(a) for a in list(_ndarrays))
 
 
 def ndarray(dtype, shape):

@@ -26,9 +26,8 @@ def _run(scheme: str, peak_rule: str, layout=None, replicas: int = 1, taps: int 
     return sim.heights(), np.concatenate(iterations), measures
 
 
-def _both(monkeypatch, *args, **kwargs):
-    """The run with Taichi's calls, then with prepared launches, whose new entries (one per
-    kernel and buffer set: the Simulation is new) show that it used them."""
+def _entries_made(monkeypatch) -> list:
+    """The names of the kernels whose entries are made from now on (``Prepared._prepare``)."""
     made = []
     keep = prepared.Prepared._prepare
 
@@ -37,6 +36,13 @@ def _both(monkeypatch, *args, **kwargs):
         return keep(self, key, args)
 
     monkeypatch.setattr(prepared.Prepared, "_prepare", counted)
+    return made
+
+
+def _both(monkeypatch, *args, **kwargs):
+    """The run with Taichi's calls, then with prepared launches, whose new entries (one per
+    kernel and buffer set: the Simulation is new) show that it used them."""
+    made = _entries_made(monkeypatch)
     monkeypatch.setattr(prepared, "ENABLED", False)
     plain = _run(*args, **kwargs)
     assert not made
@@ -197,9 +203,7 @@ def test_an_entrys_ndarrays_are_the_arrays_at_every_launch(monkeypatch):
     read and write those arrays as they are then (new values from the host, other ndarrays
     made and freed in between), and an ndarray of vectors takes its element size along."""
     _prepared_here()
-    made = []
-    keep = prepared.Prepared._prepare
-    monkeypatch.setattr(prepared.Prepared, "_prepare", lambda self, key, args: made.append(1) or keep(self, key, args))
+    made = _entries_made(monkeypatch)
     a = th.backend.ndarray(ti.f32, (3, 5))
     v = ti.Vector.ndarray(2, ti.f32, (3, 5))
     a.from_numpy(np.arange(15, dtype=np.float32).reshape(3, 5))

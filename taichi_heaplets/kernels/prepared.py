@@ -228,9 +228,8 @@ class Prepared:
                 # by its address on the host, as a NumPy array is passed: Taichi's CPU launcher
                 # leaves such an argument as it is, where it writes an ndarray's address over
                 # its allocation, so it is set once for every launch of the entry
-                arr = value.arr
-                context.set_arg_external_array_with_shape((slot,), program.get_ndarray_data_ptr_as_int(arr),
-                                                          arr.nelement() * arr.element_size(), tuple(value.shape), 0)
+                context.set_arg_external_array_with_shape((slot,), program.get_ndarray_data_ptr_as_int(value.arr),
+                                                          _backend.nbytes(value), tuple(value.shape), 0)
                 refs.append((index, weakref.ref(value, forget)))
         entry = _Entry(compiled, context, tuple(refs))
         made.append(weakref.ref(entry))
