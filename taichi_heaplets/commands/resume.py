@@ -14,8 +14,9 @@ def add_parser(sub) -> argparse.ArgumentParser:
                                    "written every run.checkpoint_every seconds and at each stop, or a "
                                    "snapshot); a damaged one is named and passed over, and with none "
                                    "readable the folder is left as it was. The result is the same as that "
-                                   "of a run never interrupted. A folder that another process is running "
-                                   "is refused.")
+                                   "of a run never interrupted; a run stopped at its last tap before its movie "
+                                   "and figures were written (a second Ctrl-C, a kill) writes them. A folder "
+                                   "that another process is running is refused.")
     p.add_argument("run_dir", type=Path, metavar="RUN_DIR", help="the run folder")
     p.add_argument("--taps", type=int, metavar="N", help="a new total number of taps (to run further)")
     p.add_argument("--arch", choices=ARCH_CHOICES, help="continue on another backend")
