@@ -195,7 +195,9 @@ def test_every_case_is_a_run_or_one_error_line(place, command, sets, sweep_axes,
                                                movie_name, damage):
     root, done_digest = place
     flat_extra = [x for f in extra for x in f]
-    if not _short(sets) or not _short([(f[0].replace("--taps", "run.taps"), f[1]) for f in extra if len(f) == 2]):
+    flagged = [("run.taps", f[1]) if f[0] == "--taps" else tuple(f[1].split("=", 1)) for f in extra
+               if f[0] in ("--taps", "--set")]         # --set run.taps=N as well: a sweep takes it too
+    if not _short(sets) or not _short(flagged):
         return
     n = next(counter)
     case = root / f"case{n}"
