@@ -120,12 +120,18 @@ class ProgressCallback(Callback):
 
     def __init__(self, progress: Any):
         self.progress = progress
+        self._open = True
 
     def handle(self, sim, record) -> None:
         self.progress.update(record)
 
+    def end(self, sim) -> None:
+        self.finalize(sim)          # the taps are over: a finished bar before the work that follows
+
     def finalize(self, sim) -> None:
-        self.progress.close()
+        if self._open:              # closed once, at the end or (a failed run) at finalize
+            self._open = False
+            self.progress.close()
 
 
 # ---------------------------------------------------------------- the guard

@@ -101,14 +101,14 @@ class RunResult:
 
 # ---------------------------------------------------------------- the run folder
 def build_recorders(scene: Scene, directory: Path, *, extra: Any = None, resume_k: int | None = None,
-                    extra_recorders: Iterable[Any] = ()) -> list[Any]:
+                    extra_recorders: Iterable[Any] = (), progress: bool | None = False) -> list[Any]:
     """The recorders a scene asks for, writing into ``directory``, each built by its kind
     (``recorders.registry``) in the kinds' order: metrics first; then metrics.png when a
     recorder draws the field, and ``extra_recorders``; the ``last`` kinds (snapshots) at
     the end, after every table is flushed, so a snapshot is written after every other
     recorder has its tap."""
     context = BuildContext(directory, directory / FRAMES, scene=scene.to_toml(), title=scene.name,
-                           extra=extra, start=resume_k is None)
+                           extra=extra, start=resume_k is None, progress=progress)
     kinds = [(registry.kind(r.kind), r) for r in scene.recorders]
     recs: list[Any] = [kind.build(r, context) for kind, r in kinds if not kind.last]
     if any(kind.pictures for kind, _ in kinds):     # metrics.png, from metrics.csv
@@ -385,7 +385,8 @@ class _Segment:
                 return RunResult(self.directory, "interrupted", "interrupted", 0, 0,
                                  time.monotonic() - self.t0, [], interrupt.signum)
             recorders = build_recorders(scene, self.directory, extra=lambda: {"stops": stops.state()},
-                                        resume_k=resume_k, extra_recorders=self.extra_recorders)
+                                        resume_k=resume_k, extra_recorders=self.extra_recorders,
+                                        progress=self.progress)
             recorders.append(TimedCheckpoints(     # last: every other recorder has its tap on disk first
                 self.directory / CHECKPOINT, scene.checkpoint_every, scene=scene.to_toml(),
                 extra=lambda: {"stops": stops.state()},

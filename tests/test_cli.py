@@ -529,3 +529,12 @@ def test_the_readme_error_example_is_what_the_command_prints(tmp_path, capsys, m
     assert err.startswith(example.removesuffix("...")) and not (tmp_path / "never").exists()
     assert "`run.guard`" in text and "checkpoint_every" in text
     assert "the same metrics (but for the `seconds` column" in text
+
+
+def test_run_shows_the_movies_encoding_with_its_progress_bar_and_not_with_quiet(tmp_path, scene_file, capfd):
+    assert heaplets("run", scene_file, "-o", tmp_path / "shown", "--progress") == 0
+    err = capfd.readouterr().err
+    assert "encoding tiny.mp4" in err and "9/9" in err and "encoding tiny.gif" in err and "5/5" in err
+    assert heaplets("run", scene_file, "-o", tmp_path / "quiet", "-q") == 0
+    assert "encoding" not in capfd.readouterr().err
+    assert_same_run(tmp_path / "shown", tmp_path / "quiet")

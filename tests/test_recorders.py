@@ -437,6 +437,18 @@ def test_progress_is_quiet_off_a_terminal_and_reports_rate_when_asked(capsys):
     assert "5/5" in err and "tap/s" in err and "V=3" in err
 
 
+def test_a_movie_shows_a_bar_of_its_frames_as_they_are_encoded_only_when_asked(tmp_path, capsys):
+    for progress in (False, True):
+        movie = Movie(tmp_path / f"m{int(progress)}.gif", every(1), progress=progress)
+        small_sim().run(3, [movie])
+        err = capsys.readouterr().err
+        assert movie.written == tmp_path / f"m{int(progress)}.gif" and movie.written.is_file()
+        if progress:
+            assert "encoding m1.gif" in err and "4/4" in err and "frame" in err     # k = 0 and three taps
+        else:
+            assert err == ""
+
+
 def test_saturation_needs_two_flat_windows_past_after():
     class S:
         k = 0

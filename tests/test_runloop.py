@@ -52,6 +52,22 @@ def test_hooks_in_order_and_the_starting_record_built_once(sim):
     assert calls[-3:] == [("a", "initialize", 3), ("a", "handle", 4), ("a", "finalize", 4)]
 
 
+def test_a_progress_object_is_closed_once_when_the_taps_are_over_before_the_recorders_finish(sim):
+    calls = []
+
+    class Bar:
+        def update(self, record):
+            calls.append(("bar", "update", sim.k))
+
+        def close(self):
+            calls.append(("bar", "close", sim.k))
+
+    sim.run(2, [Log("movie", calls)], progress=Bar())
+    assert calls[-4:] == [("movie", "handle", 2), ("bar", "update", 2), ("bar", "close", 2),
+                          ("movie", "finalize", 2)]
+    assert [c for c in calls if c[1] == "close"] == [("bar", "close", 2)]
+
+
 def test_start_false_skips_the_starting_record(sim):
     calls = []
     runloop.run(sim, 1, [Log("a", calls)], start=False)

@@ -21,6 +21,7 @@ from .. import render
 from .base import Recorder, host_field
 from .files import write_npy
 from .metrics import Metrics
+from .progress import counted
 from .registry import (BuildContext, Option, RecorderKind, RecorderSpec, boolean, check_range, filename, number,
                        register)
 from .schedule import Schedule
@@ -56,10 +57,12 @@ class Movie(Recorder):
                 colour bar, flat or relief).
     fps         frames per second; quality: 1..10 (the H.264 quality of imageio-ffmpeg).
     frames_dir  where the frames are kept until the movie is encoded (None: in memory).
+    progress    a bar of the frames encoded at the end of the run: True, False, or None
+                (only when stderr is a terminal).
     """
 
     def __init__(self, path, schedule: Schedule, style: render.FrameStyle | None = None, *, fps: float = 10,
-                 quality: float = 7, frames_dir=None, start: bool = True):
+                 quality: float = 7, frames_dir=None, start: bool = True, progress: bool | None = False):
         super().__init__(schedule, start=start)
         self.path = Path(path)
         render.check_movie_path(self.path)
@@ -67,6 +70,7 @@ class Movie(Recorder):
         self.fps = fps
         self.quality = quality
         self.frames_dir = Path(frames_dir) if frames_dir is not None else None
+        self.progress = progress
         self._memory: list[tuple[int, np.ndarray]] = []
         self._lattice: tuple[int, int] | None = None
         self.written: Path | None = None
@@ -96,6 +100,7 @@ class Movie(Recorder):
             return
         log.info("encoding %s: %d frames", self.path.name, len(frames))
         composed = (render.compose(levels, k, self.style, self._lattice) for k, levels in frames)
+        composed = counted(composed, len(frames), f"encoding {self.path.name}", "frame", self.progress)
         self.written = render.write_movie(self.path, composed, self.style.lut, self.fps, self.quality)
 
     def resume_at(self, k: int) -> None:
@@ -287,7 +292,8 @@ class StyleOption(Option):
 def _movie(spec: RecorderSpec, context: BuildContext) -> Movie:
     o = spec.options
     return Movie(context.directory / o["file"], spec.schedule, o["style"], fps=o["fps"], quality=o["quality"],
-                 frames_dir=context.frames / o["file"].replace(".", "_"), start=context.start)
+                 frames_dir=context.frames / o["file"].replace(".", "_"), start=context.start,
+                 progress=context.progress)
 
 
 def _stills(spec: RecorderSpec, context: BuildContext) -> Stills:

@@ -1,7 +1,31 @@
-"""A progress bar for the run loop: taps done, taps/s and the time left (tqdm)."""
+"""Progress bars (tqdm): the run loop's taps done, taps/s and the time left
+(``Progress``), and the items of long work at the end of a run, such as a movie's frames
+as they are encoded (``counted``)."""
 from __future__ import annotations
 
 import sys
+from typing import Iterable, Iterator, TypeVar
+
+T = TypeVar("T")
+
+
+def _shown(enabled: bool | None) -> bool:
+    """True, False, or None: only when stderr is a terminal."""
+    return sys.stderr.isatty() if enabled is None else bool(enabled)
+
+
+def counted(items: Iterable[T], total: int, desc: str, unit: str, enabled: bool | None = None) -> Iterator[T]:
+    """``items`` as they are taken, with a bar of ``total`` of them (``enabled``: True,
+    False, or None: only when stderr is a terminal), closed when the items end or the
+    work that takes them stops."""
+    if not _shown(enabled):
+        yield from items
+        return
+    from tqdm import tqdm
+    with tqdm(total=total, desc=desc, unit=unit, dynamic_ncols=True, file=sys.stderr) as bar:
+        for item in items:
+            yield item
+            bar.update(1)
 
 
 class Progress:
@@ -14,9 +38,7 @@ class Progress:
     """
 
     def __init__(self, total: int | None, initial: int = 0, enabled: bool | None = None, desc: str = "taps"):
-        if enabled is None:
-            enabled = sys.stderr.isatty()
-        self.enabled = bool(enabled)
+        self.enabled = _shown(enabled)
         self._bar = None
         if self.enabled:
             from tqdm import tqdm
@@ -34,8 +56,13 @@ class Progress:
         """The run loop's hook (runloop.Callback): ``update``."""
         self.update(record)
 
+    def end(self, sim) -> None:
+        """The run loop's hook once the taps are over: ``close``, so that the bars of the
+        work that follows (a movie's frames) come after a finished one."""
+        self.close()
+
     def finalize(self, sim) -> None:
-        """The run loop's hook: ``close``."""
+        """The run loop's hook: ``close`` (a failed run has no ``end``)."""
         self.close()
 
     def close(self) -> None:
