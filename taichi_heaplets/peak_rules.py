@@ -44,6 +44,9 @@ class PeakRule:
                (kernels.launch.LaunchPlan); None where n_T is n itself (no n_T buffer, nothing to launch:
                the tap then reads n).
     reference  the NumPy twin: ``reference(n, model) -> n_T`` for one lattice (N, M).
+    lanes      optionally ``lanes(n, top, lifted, model, plan)``: ``compute`` on two lifted
+               buffers of the relaxation (``lifted``, each (R, N / W, M) of W lanes of
+               reals), used where the plan has them (``LaunchPlan.lifted_tap``); the same n_T.
     """
 
     name: str
@@ -51,6 +54,7 @@ class PeakRule:
     scratch: tuple[str, ...]
     compute: Callable[..., None] | None
     reference: Callable[[np.ndarray, Any], np.ndarray]
+    lanes: Callable[..., None] | None = None
 
     def __post_init__(self):
         bad = [t for t in self.scratch if t not in SCRATCH_TYPES]
@@ -86,6 +90,12 @@ def _nearest(n, top, scratch, model, plan) -> None:
     peaks.nearest(n, *scratch, top, plan.layout, plan.row_spread, plan.column_spread)
 
 
+def _nearest_on_lanes(n, top, lifted, model, plan) -> None:
+    from .kernels import peaks
+    a, b = lifted
+    peaks.nearest_on_lanes(n, a, b, top, plan.layout, plan.lane_spread, plan.column_spread)
+
+
 def _window(n, top, scratch, model, plan) -> None:
     from .kernels import peaks
     peaks.window_max(n, top, model.peak_radius, plan.layout, plan.row_spread)
@@ -103,7 +113,7 @@ def _ascent(n, top, scratch, model, plan) -> None:
 
 PEAK_RULES: dict[str, PeakRule] = {rule.name: rule for rule in (
     PeakRule("nearest", "the height of the nearest local maximum (ties: the higher), at least n",
-             ("i8", "i32", "real"), _nearest, lambda n, model: _ref.peak_nearest(n)),
+             ("i8", "i32", "real"), _nearest, lambda n, model: _ref.peak_nearest(n), _nearest_on_lanes),
     PeakRule("window", "the largest n within peak_radius of the site",
              (), _window, lambda n, model: _ref.peak_window(n, model.peak_radius)),
     PeakRule("ascent", "the top reached by steepest ascent",

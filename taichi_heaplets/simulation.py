@@ -248,8 +248,13 @@ class Simulation:
         return a if self.batched else a[0]
 
     def compute_peaks(self) -> None:
-        """n_T of the field into the n_T buffer, by the peak rule's kernels."""
-        self._peak_rule.compute(self._n, self._top, self._peak_scratch, self.model, self.plan)
+        """n_T of the field into the n_T buffer, by the peak rule's kernels (on the
+        relaxation's lifted buffers where the rule and the plan have lanes)."""
+        rule = self._peak_rule
+        if rule.lanes is not None and self.plan.lifted_tap:
+            rule.lanes(self._n, self._top, self.relaxation.buffers()[:2], self.model, self.plan)
+        else:
+            rule.compute(self._n, self._top, self._peak_scratch, self.model, self.plan)
 
     def tap(self) -> None:
         """One tap: every site with dv > 0 sends all its grains on random hops."""

@@ -87,6 +87,30 @@ def test_nearest_peak_column_scan_in_blocks_and_layouts(layout):
     np.testing.assert_array_equal(sim.peak_heights(), ref.peak_heights(n, "nearest"))
 
 
+@pytest.mark.parametrize("precision", ["f32", "f64"])
+def test_nearest_peak_on_lanes_is_the_plain_kernels_and_the_twins(rng, precision):
+    """n_T by "nearest" on the relaxation's lifted buffers (16, 8, 4 and 2 lanes: stripes of
+    3 to 24 rows), in the serial and the row layout, in a batch: one tip, whose column
+    gaps cross every stripe and the ring's seam, most columns holding no maximum; tips on
+    the edges; plateaus; a smooth field. The same as the plain kernel's and the twin's,
+    bit for bit."""
+    from taichi_heaplets.kernels import lattice
+    if th.backend.current().is_gpu:
+        pytest.skip("GPU: no lanes")
+    shape = (48, 40)
+    fields = np.stack([cones(shape, [(3, 4, 40.0)]), cones(shape, [(0, 0, 30.0), (20, 30, 28.0), (47, 39, 25.0)]),
+                       random_field(rng, shape, "plateaus"), random_field(rng, shape, "smooth")])
+    for layout, lanes in [(lattice.SERIAL, 16), (lattice.SERIAL, 8), (lattice.SERIAL, 4), (lattice.SERIAL, 2),
+                          (lattice.SERIAL, 0), (lattice.ROWS, 16)]:
+        sim = th.Simulation(shape, th.ModelParams(tapping_intensity=10.0), EXPLICIT, replicas=4, initial=fields)
+        sim.set_layout(layout, layout, lanes)
+        assert sim.plan.lifted_tap == (lanes > 0)
+        got = sim.peak_heights()
+        for r in range(4):
+            n = sim.heights()[r]
+            np.testing.assert_array_equal(got[r], ref.peak_heights(n, "nearest"), err_msg=f"{layout} {lanes} {r}")
+
+
 def test_nearest_peak_of_a_batch_matches_reference(rng):
     fields = np.stack([cones((24, 30), [(5, 5, 20.0), (18, 22, 19.0)]), random_field(rng, (24, 30), "smooth"),
                        cones((24, 30), [(12, 29, 15.0)])])

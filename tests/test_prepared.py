@@ -85,14 +85,19 @@ def test_an_entry_goes_with_its_ndarrays():
     dropped when it is freed."""
     _prepared_here()
     gc.collect()
-    before = len(tap.scatter._entries), len(peaks.nearest._entries)
+    kernels = (tap.scatter, peaks.nearest, peaks.nearest_on_lanes)
+
+    def entries():
+        return [len(k._entries) for k in kernels]
+    before = entries()
     sim = th.Simulation((16, 16), th.ModelParams(tapping_intensity=12), seed=1)
     sim.step()
     sim.step()
-    assert (len(tap.scatter._entries), len(peaks.nearest._entries)) == (before[0] + 1, before[1] + 1)
+    lanes = sim.plan.lifted_tap          # n_T on the relaxation's lifted buffers (CPUs)
+    assert entries() == [before[0] + 1, before[1] + (not lanes), before[2] + lanes]
     del sim
     gc.collect()
-    assert (len(tap.scatter._entries), len(peaks.nearest._entries)) == before
+    assert entries() == before
 
 
 def test_a_restart_drops_every_entry():

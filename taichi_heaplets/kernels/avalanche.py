@@ -48,14 +48,14 @@ W stripes of H = N / W rows, element (r, h, j) of the lifted array is a vector w
 lane k holds site (k H + h, j) (``lift``, ``unlift``). Walking row h of the lifted
 array walks row h of every stripe at once with the very same scalar expressions, one
 lane each; only the first and last row of a stripe find a neighbour row in the next
-stripe, which is the lane beside (``rotate``). Each lane computes exactly what the
+stripe, which is the lane beside (``lattice.rotate``). Each lane computes exactly what the
 plain walk computes for its site, so the field is the same bit for bit (fast-math is
 off). What the lanes and the other choices here gain: docs/PERFORMANCE.md.
 """
 import taichi as ti
 
-from .lattice import (ARR1, ARR2, ARR3, LAYOUT_NAMES, REPLICAS, ROWS, SERIAL, SITES, copy_2d,  # noqa: F401
-                      down, each_row_or_site, loop_chunks, rows_at, spread_out, up)
+from .lattice import (ARR1, ARR2, ARR3, LAYOUT_NAMES, REPLICAS, ROWS, SERIAL, SITES, column, copy_2d,  # noqa: F401
+                      down, each_row_or_site, lanes_of, loop_chunks, rows_at, spread_out, up)
 from .prepared import prepared
 
 #: columns of the per-replica ``reals`` (module docstring); WEIGHTS takes three
@@ -182,19 +182,6 @@ def load(src: ti.template(), r, i, j, edge: ti.template(), mix: ti.template()):
     return u, c, d, b
 
 
-def lanes_of(a) -> int:
-    """Inside a kernel (``ti.static``): the lanes of a lifted array's elements, 0 for a
-    plain array of heights."""
-    shape = a.element_shape()
-    return shape[0] if shape else 0
-
-
-@ti.func
-def rotate(v, by: ti.template(), W: ti.template()):
-    """The W lanes of v moved by ``by`` (+1: lane k takes lane k + 1's value), cyclically."""
-    return ti.Vector([v[(k + by) % W] for k in ti.static(range(W))])
-
-
 @ti.func
 def value(src: ti.template(), r, i, j, mix: ti.template()):
     """src[r, i, j], or base + src for a later stage of kernels.rkl (see ``put``)."""
@@ -202,22 +189,6 @@ def value(src: ti.template(), r, i, j, mix: ti.template()):
     if ti.static(len(mix) >= 5):
         v = mix[0][r, i, j] + v
     return v
-
-
-@ti.func
-def column(src: ti.template(), r, i, j, edge: ti.template()):
-    """Sites (i - 1, j), (i, j), (i + 1, j) of replica r: values for a plain array; for a
-    lifted one, row i of the stripes and its neighbours (``edge``: i may be the first or
-    last row of a stripe, whose neighbour row lies in the previous or the next stripe's
-    lane)."""
-    N = src.shape[1]
-    u, c, d = src[r, down(i, N), j], src[r, i, j], src[r, up(i, N), j]
-    if ti.static(edge):
-        if i == 0:
-            u = rotate(u, -1, ti.static(lanes_of(src)))
-        if i == N - 1:
-            d = rotate(d, 1, ti.static(lanes_of(src)))
-    return u, c, d
 
 
 @ti.func

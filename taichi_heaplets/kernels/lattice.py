@@ -178,6 +178,36 @@ def down(i, n):
     return i - 1 if i > 0 else n - 1
 
 
+# ---- lanes: a lifted array (R, N / W, M) of W-vectors, lane k of row h holding row k N / W + h
+def lanes_of(a) -> int:
+    """Inside a kernel (``ti.static``): the lanes of a lifted array's elements, 0 for a
+    plain array of heights."""
+    shape = a.element_shape()
+    return shape[0] if shape else 0
+
+
+@ti.func
+def rotate(v, by: ti.template(), W: ti.template()):
+    """The W lanes of v moved by ``by`` (+1: lane k takes lane k + 1's value), cyclically."""
+    return ti.Vector([v[(k + by) % W] for k in ti.static(range(W))])
+
+
+@ti.func
+def column(src: ti.template(), r, i, j, edge: ti.template()):
+    """Sites (i - 1, j), (i, j), (i + 1, j) of replica r: values for a plain array; for a
+    lifted one, row i of the stripes and its neighbours (``edge``: i may be the first or
+    last row of a stripe, whose neighbour row lies in the previous or the next stripe's
+    lane)."""
+    N = src.shape[1]
+    u, c, d = src[r, down(i, N), j], src[r, i, j], src[r, up(i, N), j]
+    if ti.static(edge):
+        if i == 0:
+            u = rotate(u, -1, ti.static(lanes_of(src)))
+        if i == N - 1:
+            d = rotate(d, 1, ti.static(lanes_of(src)))
+    return u, c, d
+
+
 @ti.func
 def wrap(i, n):
     """Any integer index onto [0, n): one add or subtract for i in [-n, 2n), else a modulo."""

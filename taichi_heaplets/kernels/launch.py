@@ -110,6 +110,7 @@ class LaunchPlan:
     column_spread: int      # loops over the R blocks of columns (peak search; lattice.column_blocks)
     start_spread: int       # the relaxation's first steepest face, over the R * N rows
     relax_spread: int       # the relaxation's sweeps: over its rows (of stripes), or its replicas
+    lane_spread: int        # loops of the tap's layout over the R * N / lanes rows of stripes (peaks.nearest_on_lanes)
 
     @classmethod
     def build(cls, backend, replicas: int, rows: int, columns: int) -> "LaunchPlan":
@@ -127,7 +128,7 @@ class LaunchPlan:
             else _lattice.spread(relax, R * (N // lanes if lanes else N))
         return cls(R, N, M, threads, layout, relax, lanes, _lattice.spread(layout, R * N),
                    _lattice.spread(layout, R * _lattice.column_blocks(layout, M)), _lattice.spread(relax, R * N),
-                   relax_spread)
+                   relax_spread, _lattice.spread(layout, R * (N // lanes if lanes else N)))
 
     def with_layout(self, backend, layout: int, relax: int | None = None, lanes: int | None = None) -> "LaunchPlan":
         """This plan in another ``layout`` (every layout gives the same field bit for bit),
@@ -138,6 +139,12 @@ class LaunchPlan:
         if lanes is None:
             lanes = 0 if relax == SITES else lanes_for(backend, self.rows)
         return self._of(self.threads, self.replicas, self.rows, self.columns, layout, relax, lanes)
+
+    @property
+    def lifted_tap(self) -> bool:
+        """Whether the tap's kernels may work on the relaxation's lifted buffers: lanes, and
+        a CPU layout for the tap as well."""
+        return bool(self.lanes) and self.layout != SITES
 
     @property
     def in_thread(self) -> bool:

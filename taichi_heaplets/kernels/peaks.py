@@ -11,7 +11,10 @@ nearest  the height of the nearest local maximum (8-neighbour, plateaus included
          best found. The nearest maximum in 2-D is the
          vertically nearest of its own column, so nothing nearer is missed, ties
          included. The cost per site grows with its distance d to a peak as d (the
-         search of square rings it replaces grew as d^2).
+         search of square rings it replaces grew as d^2). Where the relaxation runs on
+         lanes (CPUs), the same two passes run on its lifted buffers, a lane a stripe of
+         rows (``nearest_on_lanes``): the same n_T in a third to a half of the time
+         (docs/PERFORMANCE.md, "n_T on lanes").
 window   the largest n in the square of half-width r around the site.
 ascent   each site points to its highest strictly higher neighbour (ties: the first in
          row-major neighbour order); pointer jumping p <- p[p] gives every site its top.
@@ -21,8 +24,8 @@ Loops over sites take a row per loop index on CPUs and a site on GPUs
 """
 import taichi as ti
 
-from .lattice import (ARR3, NEIGHBOURS, any_higher, column_block, down, each_row_or_site, each_site, is_local_max,
-                      loop_chunks, rows_at, spread_out, up, wrap)
+from .lattice import (ARR3, NEIGHBOURS, any_higher, column, column_block, down, each_row, each_row_or_site, each_site,
+                      is_local_max, lanes_of, loop_chunks, rotate, rows_at, spread_out, up, wrap)
 from .prepared import prepared
 
 NO_PEAK = 2 ** 15       # the gap of a column without a maximum: g^2 + dx^2 stays < 2^31 (N, M <= 2^15)
@@ -137,6 +140,167 @@ def nearest(n: ARR3, peak: ARR3, gap: ARR3, gtop: ARR3, nT: ARR3, layout: ti.tem
         if q >= 0:
             column_gaps(q // B, (q % B) * W, n, peak, gap, gtop, W)
     each_site(R, N, M, layout, row_spread, nearest_site, (n, gap, gtop, nT))
+
+
+# ---------------------------------------------------------------- "nearest" on lanes
+# The field lifted as the relaxation lifts it (lattice.lanes_of: lane k of row h of a
+# stripe array holds row k H + h, H = N / W): the marks of the maxima and the row search
+# then work on W rows at once, and each column's gaps run down and up every stripe at
+# once and are settled across the stripes by a scan over the W lanes of each column.
+# The gaps are kept as reals (whole numbers below 2^17, exact in float32), in the
+# relaxation's own lifted buffers, which a tap leaves free.
+
+@ti.func
+def _better(g, t, cg, ct):
+    """Whether a candidate (gap cg, height ct) beats (g, t): nearer, or as near and higher
+    (NO_PEAK: none)."""
+    return (cg != NO_PEAK) & ((cg < g) | ((cg == g) & (ct > t)))
+
+
+@ti.func
+def _keep(gap: ti.template(), top: ti.template(), r, h, j, cg, ct):
+    """The better of (gap, top) at (r, h, j) and the candidate (cg, ct)."""
+    g = gap[r, h, j]
+    t = top[r, h, j]
+    take = _better(g, t, cg, ct)
+    gap[r, h, j] = ti.select(take, cg, g)
+    top[r, h, j] = ti.select(take, ct, t)
+
+
+@ti.func
+def _next(g, by):
+    """A gap one or more rows on (``by``), NO_PEAK staying NO_PEAK."""
+    return ti.select(g != NO_PEAK, g + by, ti.zero(g) + NO_PEAK)
+
+
+@ti.func
+def lift_row(r, h, n: ti.template(), top: ti.template()):
+    W = ti.static(lanes_of(top))
+    H = top.shape[1]
+    for j in range(top.shape[2]):
+        top[r, h, j] = ti.Vector([n[r, k * H + h, j] for k in ti.static(range(W))])
+
+
+@ti.func
+def _mark_lifted(r, h, top: ti.template(), gap: ti.template(), edge: ti.template()):
+    M = top.shape[2]
+    um, cm, dm = column(top, r, h, M - 1, edge)
+    u0, c0, d0 = column(top, r, h, 0, edge)
+    for j in range(M):
+        u1, c1, d1 = column(top, r, h, up(j, M), edge)
+        higher = (um > c0) | (u0 > c0) | (u1 > c0) | (cm > c0) | (c1 > c0) | (dm > c0) | (d0 > c0) | (d1 > c0)
+        gap[r, h, j] = ti.select(higher, ti.zero(c0) + NO_PEAK, ti.zero(c0))
+        um, cm, dm = u0, c0, d0
+        u0, c0, d0 = u1, c1, d1
+
+
+@ti.func
+def mark_lifted_row(r, h, top: ti.template(), gap: ti.template()):
+    """Gap 0 at the local maxima of lifted row h (the comparisons of ``is_local_max``),
+    NO_PEAK elsewhere; a stripe's first and last rows take their neighbour rows from the
+    lane beside."""
+    if h == 0 or h == top.shape[1] - 1:
+        _mark_lifted(r, h, top, gap, True)
+    else:
+        _mark_lifted(r, h, top, gap, False)
+
+
+@ti.func
+def _settle(r, j, edge_row, gap: ti.template(), top: ti.template(), by: ti.template()):
+    """Column j across the stripes: each lane's input from the stripe beside (by = -1: the
+    stripe above, whose last row's best reaches this stripe's row h at h + 1 rows; +1:
+    the stripe below, whose first row's best reaches row h at H - h rows). The best of
+    each stripe's edge row, e_k, becomes out_k = best(e_k, out_{k + by} + H), found by
+    walking the lanes twice round in the order of the chain. Returns (gap, height) of
+    each lane's input, out_{k + by}."""
+    W = ti.static(lanes_of(gap))
+    H = gap.shape[1]
+    e = gap[r, edge_row, j]
+    et = top[r, edge_row, j]
+    og = [e[k] for k in ti.static(range(W))]
+    ot = [et[k] for k in ti.static(range(W))]
+    for _twice in ti.static(range(2)):
+        for q in ti.static(range(W)):
+            k = ti.static(q if by == -1 else W - 1 - q)
+            src = ti.static((k + by) % W)
+            cg = _next(og[src], H)
+            take = _better(og[k], ot[k], cg, ot[src])
+            og[k] = ti.select(take, cg, og[k])
+            ot[k] = ti.select(take, ot[src], ot[k])
+    return rotate(ti.Vector(og), by, W), rotate(ti.Vector(ot), by, W)
+
+
+@ti.func
+def column_gaps_lifted(r, j0, gap: ti.template(), top: ti.template(), width: ti.template()):
+    """``column_gaps`` for columns j0 ... j0 + width - 1 of the lifted gaps: each site's
+    best (gap, height) of the maxima of its column, down every stripe at once from the
+    row above, then across the stripes (``_settle``), then the same upwards."""
+    H = gap.shape[1]
+    j1 = ti.min(j0 + width, gap.shape[2])
+    for h in range(1, H):                           # down, within the stripes
+        for j in range(j0, j1):
+            _keep(gap, top, r, h, j, _next(gap[r, h - 1, j], 1), top[r, h - 1, j])
+    for j in range(j0, j1):                         # down, from the stripe above
+        ig, it = _settle(r, j, H - 1, gap, top, -1)
+        for h in range(H):
+            _keep(gap, top, r, h, j, _next(ig, h + 1), it)
+    for q in range(1, H):                           # up, within the stripes
+        h = H - 1 - q
+        for j in range(j0, j1):
+            _keep(gap, top, r, h, j, _next(gap[r, h + 1, j], 1), top[r, h + 1, j])
+    for j in range(j0, j1):                         # up, from the stripe below
+        ig, it = _settle(r, j, 0, gap, top, 1)
+        for h in range(H):
+            _keep(gap, top, r, h, j, _next(ig, H - h), it)
+
+
+@ti.func
+def search_lifted_row(r, h, n: ti.template(), gap: ti.template(), top: ti.template(), nT: ti.template()):
+    """``nearest_site`` for lifted row h, W rows at once: columns |dx| = 0, 1, ... until
+    dx^2 alone exceeds every lane's best; n_T into the plain nT."""
+    W = ti.static(lanes_of(gap))
+    H, M = gap.shape[1], gap.shape[2]
+    for j in range(M):
+        best_d2 = ti.Vector([2 ** 31 - 1] * W)
+        best_h = top[r, h, j]
+        for k in range(M // 2 + 1):
+            most = best_d2[0]
+            for q in ti.static(range(1, W)):
+                most = ti.max(most, best_d2[q])
+            if k * k > most:
+                break
+            for side in ti.static((1, -1)):
+                b = wrap(j + side * k, M)
+                g = gap[r, h, b]
+                gi = ti.Vector([ti.cast(g[q], ti.i32) for q in ti.static(range(W))])   # (no vector casts)
+                d2 = k * k + gi * gi
+                t = top[r, h, b]
+                take = (g != NO_PEAK) & ((d2 < best_d2) | ((d2 == best_d2) & (t > best_h)))
+                best_d2 = ti.select(take, d2, best_d2)
+                best_h = ti.select(take, t, best_h)
+        for q in ti.static(range(W)):
+            i = q * H + h
+            nT[r, i, j] = ti.max(best_h[q], n[r, i, j])
+
+
+@prepared
+@ti.kernel
+def nearest_on_lanes(n: ARR3, top: ARR3, gap: ARR3, nT: ARR3, layout: ti.template(), row_spread: ti.i32,
+                     column_spread: ti.i32):
+    """The rule "nearest" as ``nearest``, on lifted buffers ``top`` and ``gap`` (R, N / W,
+    M) of W lanes (the relaxation's): n lifted into top, the maxima marked, each column's
+    gaps, then n_T along the rows into nT. ``row_spread`` is for the N / W lifted rows."""
+    R, H, M = top.shape[0], top.shape[1], top.shape[2]
+    each_row(R, H, layout, row_spread, lift_row, (n, top))
+    each_row(R, H, layout, row_spread, mark_lifted_row, (top, gap))
+    W = ti.static(column_block(layout))
+    B = (M + W - 1) // W
+    ti.loop_config(parallelize=ti.static(loop_chunks(layout)))
+    for t in range(R * B * column_spread):
+        q = spread_out(t, column_spread)
+        if q >= 0:
+            column_gaps_lifted(q // B, (q % B) * W, gap, top, W)
+    each_row(R, H, layout, row_spread, search_lifted_row, (n, gap, top, nT))
 
 
 @ti.func
