@@ -262,7 +262,7 @@ def search_lifted_row(r, h, n: ti.template(), gap: ti.template(), top: ti.templa
     H, M = gap.shape[1], gap.shape[2]
     for j in range(M):
         best_d2 = ti.Vector([2 ** 31 - 1] * W)
-        best_h = top[r, h, j]
+        best_h = top[r, h, j]       # replaced by the first candidate: every row meets a maximum
         for k in range(M // 2 + 1):
             most = best_d2[0]
             for q in ti.static(range(1, W)):
