@@ -223,9 +223,14 @@ def test_lanes_follow_the_rows():
     # a CPU that Taichi fell back to from a GPU arch runs without vectors: no lanes
     assert th.backend.Backend(arch="x64", precision="f32", threads=None, requested="gpu").lanes == 0
     sim = th.Simulation((32, 20), th.ModelParams(tapping_intensity=1.0), initial=np.ones((32, 20)))
-    with pytest.raises(ValueError) as e:
-        sim.set_layout(sim.plan.layout, sim.plan.relax_layout, 3)
-    assert str(e.value) == "lanes = 3 must divide N = 32 and needs a CPU layout"
+    for lanes in (3, 64, 1):           # no divisor of the rows; a power of two past them; one lane
+        with pytest.raises(ValueError) as e:
+            sim.set_layout(sim.plan.layout, sim.plan.relax_layout, lanes)
+        assert str(e.value) == (f"lanes = {lanes} must be a power of two from 2 that divides N = 32, "
+                                "and needs a CPU layout")
+    sim = th.Simulation((48, 20), th.ModelParams(tapping_intensity=1.0), initial=np.ones((48, 20)))
+    with pytest.raises(ValueError, match="lanes = 6 must be a power of two from 2 that divides N = 48"):
+        sim.set_layout(sim.plan.layout, sim.plan.relax_layout, 6)
 
 
 def test_cpu_loop_layouts_follow_the_size():

@@ -122,8 +122,10 @@ class LaunchPlan:
 
     @classmethod
     def _of(cls, threads: int, R: int, N: int, M: int, layout: int, relax: int, lanes: int) -> "LaunchPlan":
-        if lanes and (N % lanes or relax == SITES):
-            raise ValueError(f"lanes = {lanes} must divide N = {N} and needs a CPU layout")
+        if lanes and (N % lanes or relax == SITES or lanes & (lanes - 1) or lanes < MIN_LANES):
+            # vectors of other widths crash Taichi 1.7's CPU code generation (6 lanes: a segfault)
+            raise ValueError(f"lanes = {lanes} must be a power of two from {MIN_LANES} that divides N = {N}, "
+                             f"and needs a CPU layout")
         relax_spread = _lattice.spread(relax, R, replicas=True) if relax == REPLICAS \
             else _lattice.spread(relax, R * (N // lanes if lanes else N))
         return cls(R, N, M, threads, layout, relax, lanes, _lattice.spread(layout, R * N),
@@ -134,7 +136,8 @@ class LaunchPlan:
         """This plan in another ``layout`` (every layout gives the same field bit for bit),
         the relaxation in ``relax`` (None: the same) on ``lanes`` lanes (None: by
         ``lanes_for``; none in the ``SITES`` layout). Raises ValueError for lanes that do
-        not divide the rows or a GPU layout with lanes."""
+        not divide the rows, are not a power of two from MIN_LANES, or come with a GPU
+        layout."""
         relax = layout if relax is None else relax
         if lanes is None:
             lanes = 0 if relax == SITES else lanes_for(backend, self.rows)

@@ -198,11 +198,9 @@ def _mark_lifted(r, h, top: ti.template(), gap: ti.template(), edge: ti.template
 def mark_lifted_row(r, h, top: ti.template(), gap: ti.template()):
     """Gap 0 at the local maxima of lifted row h (the comparisons of ``is_local_max``),
     NO_PEAK elsewhere; a stripe's first and last rows take their neighbour rows from the
-    lane beside."""
-    if h == 0 or h == top.shape[1] - 1:
-        _mark_lifted(r, h, top, gap, True)
-    else:
-        _mark_lifted(r, h, top, gap, False)
+    lane beside (one loop for every row: a second one for the inner rows, as the sweeps
+    have, compiled 0.1 s longer for no gain measurable in n_T)."""
+    _mark_lifted(r, h, top, gap, True)
 
 
 @ti.func
@@ -210,24 +208,21 @@ def _settle(r, j, edge_row, gap: ti.template(), top: ti.template(), by: ti.templ
     """Column j across the stripes: each lane's input from the stripe beside (by = -1: the
     stripe above, whose last row's best reaches this stripe's row h at h + 1 rows; +1:
     the stripe below, whose first row's best reaches row h at H - h rows). The best of
-    each stripe's edge row, e_k, becomes out_k = best(e_k, out_{k + by} + H), found by
-    walking the lanes twice round in the order of the chain. Returns (gap, height) of
-    each lane's input, out_{k + by}."""
+    each stripe's edge row, e_k, becomes out_k = best(e_k, out_{k + by} + H), the best
+    of e_{k + m by} + m H over m = 0 ... W - 1: by doubling, each step taking the best of
+    a lane and the lane 2^s further (plus 2^s H), for m < 2^(s + 1) (log2 W steps; m past
+    W - 1 adds N, never better). Returns (gap, height) of each lane's input, out_{k + by}."""
     W = ti.static(lanes_of(gap))
     H = gap.shape[1]
-    e = gap[r, edge_row, j]
-    et = top[r, edge_row, j]
-    og = [e[k] for k in ti.static(range(W))]
-    ot = [et[k] for k in ti.static(range(W))]
-    for _twice in ti.static(range(2)):
-        for q in ti.static(range(W)):
-            k = ti.static(q if by == -1 else W - 1 - q)
-            src = ti.static((k + by) % W)
-            cg = _next(og[src], H)
-            take = _better(og[k], ot[k], cg, ot[src])
-            og[k] = ti.select(take, cg, og[k])
-            ot[k] = ti.select(take, ot[src], ot[k])
-    return rotate(ti.Vector(og), by, W), rotate(ti.Vector(ot), by, W)
+    og = gap[r, edge_row, j]
+    ot = top[r, edge_row, j]
+    for s in ti.static(range(max(1, (W - 1).bit_length()))):
+        cg = _next(rotate(og, by * 2 ** s, W), H * 2 ** s)
+        ct = rotate(ot, by * 2 ** s, W)
+        take = _better(og, ot, cg, ct)
+        og = ti.select(take, cg, og)
+        ot = ti.select(take, ct, ot)
+    return rotate(og, by, W), rotate(ot, by, W)
 
 
 @ti.func
