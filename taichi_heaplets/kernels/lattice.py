@@ -135,6 +135,20 @@ def each_row(R, N, layout: ti.template(), spread, row: ti.template(), args: ti.t
 
 
 @ti.func
+def each_column_block(R, M, layout: ti.template(), spread, block: ti.template(), args: ti.template()):
+    """``block(r, j0, width, *args)`` for every block of ``width`` = ``column_block(layout)``
+    columns j0 ... j0 + width - 1 (the last one may be short) of every replica r: one loop of
+    ``spread`` indices per block, cut into ``loop_chunks(layout)`` chunks."""
+    W = ti.static(column_block(layout))
+    B = (M + W - 1) // W
+    ti.loop_config(parallelize=ti.static(loop_chunks(layout)))
+    for t in range(R * B * spread):
+        q = spread_out(t, spread)
+        if q >= 0:
+            block(q // B, (q % B) * W, W, *args)
+
+
+@ti.func
 def each_site(R, N, M, layout: ti.template(), spread, site: ti.template(), args: ti.template()):
     """``site(r, i, j, *args)`` for every site: on CPUs a row per loop index (``each_row``'s
     loop), its M sites in order on one thread; on GPUs (``SITES``) a site per thread. A

@@ -24,8 +24,8 @@ Loops over sites take a row per loop index on CPUs and a site on GPUs
 """
 import taichi as ti
 
-from .lattice import (ARR3, NEIGHBOURS, any_higher, column, column_block, down, each_row, each_row_or_site, each_site,
-                      is_local_max, lanes_of, loop_chunks, rotate, rows_at, spread_out, up, wrap)
+from .lattice import (ARR3, NEIGHBOURS, any_higher, column, down, each_column_block, each_row, each_row_or_site,
+                      each_site, is_local_max, lanes_of, rotate, rows_at, up, wrap)
 from .prepared import prepared
 
 NO_PEAK = 2 ** 15       # the gap of a column without a maximum: g^2 + dx^2 stays < 2^31 (N, M <= 2^15)
@@ -52,8 +52,8 @@ def mark_row(r, i, n: ti.template(), peak: ti.template()):
 
 
 @ti.func
-def column_gaps(r, j0, n: ti.template(), peak: ti.template(), gap: ti.template(), gtop: ti.template(),
-                width: ti.template()):
+def column_gaps(r, j0, width: ti.template(), n: ti.template(), peak: ti.template(), gap: ti.template(),
+                gtop: ti.template()):
     """Each site of columns j0 ... j0 + width - 1 (a block): its gap to the nearest local
     maximum of its column (rows on a ring), and that maximum's height (the higher of the
     two at the same gap); NO_PEAK where the column has none. Row by row across the block,
@@ -132,13 +132,7 @@ def nearest(n: ARR3, peak: ARR3, gap: ARR3, gtop: ARR3, nT: ARR3, layout: ti.tem
     along the rows."""
     R, N, M = n.shape[0], n.shape[1], n.shape[2]
     each_row_or_site(R, N, M, layout, row_spread, mark_row, mark_site, (n, peak))
-    W = ti.static(column_block(layout))
-    B = (M + W - 1) // W
-    ti.loop_config(parallelize=ti.static(loop_chunks(layout)))
-    for t in range(R * B * column_spread):
-        q = spread_out(t, column_spread)
-        if q >= 0:
-            column_gaps(q // B, (q % B) * W, n, peak, gap, gtop, W)
+    each_column_block(R, M, layout, column_spread, column_gaps, (n, peak, gap, gtop))
     each_site(R, N, M, layout, row_spread, nearest_site, (n, gap, gtop, nT))
 
 
@@ -226,7 +220,7 @@ def _settle(r, j, edge_row, gap: ti.template(), top: ti.template(), by: ti.templ
 
 
 @ti.func
-def column_gaps_lifted(r, j0, gap: ti.template(), top: ti.template(), width: ti.template()):
+def column_gaps_lifted(r, j0, width: ti.template(), gap: ti.template(), top: ti.template()):
     """``column_gaps`` for columns j0 ... j0 + width - 1 of the lifted gaps: each site's
     best (gap, height) of the maxima of its column, down every stripe at once from the
     row above, then across the stripes (``_settle``), then the same upwards."""
@@ -288,13 +282,7 @@ def nearest_on_lanes(n: ARR3, top: ARR3, gap: ARR3, nT: ARR3, layout: ti.templat
     R, H, M = top.shape[0], top.shape[1], top.shape[2]
     each_row(R, H, layout, row_spread, lift_row, (n, top))
     each_row(R, H, layout, row_spread, mark_lifted_row, (top, gap))
-    W = ti.static(column_block(layout))
-    B = (M + W - 1) // W
-    ti.loop_config(parallelize=ti.static(loop_chunks(layout)))
-    for t in range(R * B * column_spread):
-        q = spread_out(t, column_spread)
-        if q >= 0:
-            column_gaps_lifted(q // B, (q % B) * W, gap, top, W)
+    each_column_block(R, M, layout, column_spread, column_gaps_lifted, (gap, top))
     each_row(R, H, layout, row_spread, search_lifted_row, (n, gap, top, nT))
 
 
