@@ -69,7 +69,8 @@ def device_bytes(shape: tuple[int, int], replicas: int, precision: str, model, l
     per_site = 2 * real + 8                      # the field, its second buffer, the scatter's i64 accumulator
     if model.screening > 0:
         from .peak_rules import PEAK_RULES
-        per_site += PEAK_RULES[model.peak_rule].site_bytes(real)     # n_T and the peak rule's scratch
+        # n_T and the peak rule's scratch (none where n_T runs on the relaxation's lifted buffers)
+        per_site += PEAK_RULES[model.peak_rule].site_bytes(real, lifted=bool(lanes))
     if lanes:
         per_site += 2 * real                     # the relaxation's lifted copies
     if precision == "f32":

@@ -67,22 +67,35 @@ class PeakRule:
         """Whether n_T differs from n, so that the tap reads an n_T buffer."""
         return self.compute is not None
 
-    def site_bytes(self, real: int) -> int:
-        """Bytes per site of the n_T buffer and the scratch, reals being ``real`` bytes."""
+    def on_lanes(self, lifted: bool) -> bool:
+        """Whether n_T runs on the relaxation's lifted buffers (``lanes``) where the plan
+        has them (``lifted``: ``LaunchPlan.lifted_tap``), so that no scratch of its own is
+        needed."""
+        return lifted and self.lanes is not None
+
+    def site_bytes(self, real: int, lifted: bool = False) -> int:
+        """Bytes per site of the n_T buffer and the scratch, reals being ``real`` bytes
+        (``lifted``: see ``on_lanes``)."""
         if not self.screens:
             return 0
-        return real + sum(_INT_BYTES.get(t, real) for t in self.scratch)
+        return real + (0 if self.on_lanes(lifted) else sum(_INT_BYTES.get(t, real) for t in self.scratch))
 
-    def allocate(self, shape: tuple[int, int, int], real) -> tuple[Any, tuple]:
+    def allocate(self, shape: tuple[int, int, int], real, lifted: bool = False) -> tuple[Any, tuple]:
         """(n_T, scratch): ndarrays of ``shape`` on the current backend, reals of the
-        Taichi type ``real``; (None, ()) where n_T is n itself."""
+        Taichi type ``real``; (None, ()) where n_T is n itself; no scratch where n_T runs
+        on the relaxation's lifted buffers (``on_lanes``)."""
         if not self.screens:
             return None, ()
-        import taichi as ti
+        from . import backend
+        scratch = () if self.on_lanes(lifted) else self.allocate_scratch(shape, real)
+        return backend.ndarray(real, shape=shape), scratch
 
+    def allocate_scratch(self, shape: tuple[int, int, int], real) -> tuple:
+        """The scratch buffers of ``compute``, ndarrays of ``shape``."""
+        import taichi as ti
         from . import backend
         types = {"i8": ti.i8, "i32": ti.i32, "real": real}
-        return backend.ndarray(real, shape=shape), tuple(backend.ndarray(types[t], shape=shape) for t in self.scratch)
+        return tuple(backend.ndarray(types[t], shape=shape) for t in self.scratch)
 
 
 def _nearest(n, top, scratch, model, plan) -> None:

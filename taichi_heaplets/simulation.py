@@ -175,7 +175,8 @@ class Simulation:
         # buffers; the tap reads n_T where the rule computes one, else n itself
         self._peak_rule = PEAK_RULES[self.model.peak_rule] if self.model.screening > 0 else None
         self._screened = self._peak_rule is not None and self._peak_rule.screens
-        self._top, self._peak_scratch = self._peak_rule.allocate(self.shape, real) if self._screened else (None, ())
+        self._top, self._peak_scratch = (self._peak_rule.allocate(self.shape, real, self.plan.lifted_tap)
+                                         if self._screened else (None, ()))
         self._a_eff = _backend.ndarray(real, shape=R)
         self._mean = _backend.ndarray(real, shape=R)
         self._seed = _backend.ndarray(ti.u32, shape=R)
@@ -251,9 +252,11 @@ class Simulation:
         """n_T of the field into the n_T buffer, by the peak rule's kernels (on the
         relaxation's lifted buffers where the rule and the plan have lanes)."""
         rule = self._peak_rule
-        if rule.lanes is not None and self.plan.lifted_tap:
+        if rule.on_lanes(self.plan.lifted_tap):
             rule.lanes(self._n, self._top, self.relaxation.buffers()[:2], self.model, self.plan)
         else:
+            if len(self._peak_scratch) != len(rule.scratch):     # set_layout took the lanes away
+                self._peak_scratch = rule.allocate_scratch(self.shape, self._real)
             rule.compute(self._n, self._top, self._peak_scratch, self.model, self.plan)
 
     def tap(self) -> None:

@@ -244,8 +244,8 @@ def test_a_scene_larger_than_memory_is_refused_before_any_folder(scene_file, tmp
     out = tmp_path / "big"
     assert heaplets("run", scene_file, "-o", out, "--set", "lattice.size=32768") == 1
     line = one_error_line(capsys.readouterr().err)
-    assert line == (f"heaplets: error: {scene_file}: lattice.size = 32768 x 32768 (f32) needs about 53 GiB of device "
-                    "memory (the fields, on the CPU: host memory) and 24.1 GiB of host working memory, 77.1 GiB in "
+    assert line == (f"heaplets: error: {scene_file}: lattice.size = 32768 x 32768 (f32) needs about 44 GiB of device "
+                    "memory (the fields, on the CPU: host memory) and 24.1 GiB of host working memory, 68.1 GiB in "
                     "all; this machine has 24 GiB available (MemAvailable); use a smaller lattice.size (or fewer "
                     "replicas), or give --allow-large to run anyway")
     assert not out.exists()

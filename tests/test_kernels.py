@@ -105,7 +105,9 @@ def test_nearest_peak_on_lanes_is_the_plain_kernels_and_the_twins(rng, precision
         sim = th.Simulation(shape, th.ModelParams(tapping_intensity=10.0), EXPLICIT, replicas=4, initial=fields)
         sim.set_layout(layout, layout, lanes)
         assert sim.plan.lifted_tap == (lanes > 0)
+        assert len(sim._peak_scratch) == 0        # built on lanes: no scratch of its own until a plain search
         got = sim.peak_heights()
+        assert len(sim._peak_scratch) == (0 if lanes else 3)
         for r in range(4):
             n = sim.heights()[r]
             np.testing.assert_array_equal(got[r], ref.peak_heights(n, "nearest"), err_msg=f"{layout} {lanes} {r}")

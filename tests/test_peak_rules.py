@@ -31,23 +31,34 @@ def test_a_scratch_type_that_does_not_exist_is_refused():
 
 @pytest.mark.parametrize("name", list(PEAK_RULES))
 @pytest.mark.parametrize("real", [ti.f32, ti.f64])
-def test_the_bytes_a_rule_counts_are_the_bytes_it_allocates(name, real):
+@pytest.mark.parametrize("lifted", [False, True])
+def test_the_bytes_a_rule_counts_are_the_bytes_it_allocates(name, real, lifted):
+    """Where n_T runs on the relaxation's lifted buffers (lifted, and a rule with ``lanes``:
+    "nearest"), the rule holds its n_T buffer and no scratch."""
     rule = PEAK_RULES[name]
     shape = (2, 3, 5)
-    top, scratch = rule.allocate(shape, real)
+    top, scratch = rule.allocate(shape, real, lifted)
     buffers = [b for b in (top, *scratch) if b is not None]
-    assert (top is None) == (not rule.screens) and len(scratch) == len(rule.scratch)
-    assert sum(SIZES[b.dtype] for b in buffers) == rule.site_bytes(SIZES[real])
+    assert (top is None) == (not rule.screens)
+    assert len(scratch) == (0 if lifted and name == "nearest" else len(rule.scratch))
+    assert rule.on_lanes(lifted) == (lifted and name == "nearest")
+    assert sum(SIZES[b.dtype] for b in buffers) == rule.site_bytes(SIZES[real], lifted)
     assert all(tuple(b.shape) == shape for b in buffers)
 
 
-def test_the_memory_estimate_counts_no_peak_buffers_for_none():
+@pytest.mark.parametrize("lanes", [16, 0])
+def test_the_memory_estimate_counts_no_peak_buffers_for_none(lanes):
+    """And n_T alone for "nearest" on lanes, which takes the relaxation's lifted buffers."""
     model = th.ModelParams(tapping_intensity=12.0)
-    sizes = {rule: memory.device_bytes((64, 64), 2, "f32", model.replace(peak_rule=rule), 16) for rule in PEAK_RULES}
-    unscreened = memory.device_bytes((64, 64), 2, "f32", model.replace(screening=0.0), 16)
+    sizes = {rule: memory.device_bytes((64, 64), 2, "f32", model.replace(peak_rule=rule), lanes)
+             for rule in PEAK_RULES}
+    unscreened = memory.device_bytes((64, 64), 2, "f32", model.replace(screening=0.0), lanes)
     assert sizes["none"] == unscreened
     assert sizes["window"] == unscreened + 2 * 64 * 64 * 4                  # n_T
-    assert sizes["nearest"] > sizes["ascent"] > sizes["window"]
+    if lanes:
+        assert sizes["ascent"] > sizes["nearest"] == sizes["window"]
+    else:
+        assert sizes["nearest"] > sizes["ascent"] > sizes["window"]
 
 
 @pytest.mark.parametrize("shape", SHAPES)
