@@ -198,49 +198,54 @@ def mark_lifted_row(r, h, top: ti.template(), gap: ti.template()):
 
 
 @ti.func
-def _settle(r, j, edge_row, gap: ti.template(), top: ti.template(), by: ti.template()):
-    """Column j across the stripes: each lane's input from the stripe beside (by = -1: the
-    stripe above, whose last row's best reaches this stripe's row h at h + 1 rows; +1:
+def _rotate_to(v, down, by: ti.template(), W: ti.template()):
+    """v's lanes moved ``by`` lanes back (lane k takes lane k - by) going ``down``, ``by``
+    on going up (``lattice.rotate``), the direction known at run time."""
+    return ti.select(down, rotate(v, -by, W), rotate(v, by, W))
+
+
+@ti.func
+def _settle(r, j, down, gap: ti.template(), top: ti.template()):
+    """Column j across the stripes: each lane's input from the stripe beside (``down``: the
+    stripe above, whose last row's best reaches this stripe's row h at h + 1 rows; else
     the stripe below, whose first row's best reaches row h at H - h rows). The best of
-    each stripe's edge row, e_k, becomes out_k = best(e_k, out_{k + by} + H), the best
-    of e_{k + m by} + m H over m = 0 ... W - 1: by doubling, each step taking the best of
-    a lane and the lane 2^s further (plus 2^s H), for m < 2^(s + 1) (log2 W steps; m past
-    W - 1 adds N, never better). Returns (gap, height) of each lane's input, out_{k + by}."""
+    each stripe's edge row, e_k, becomes out_k = best(e_k, out_{k -+ 1} + H), the best of
+    e_{k -+ m} + m H over m = 0 ... W - 1: by doubling, each step taking the best of a
+    lane and the lane 2^s further (plus 2^s H), for m < 2^(s + 1) (log2 W steps; m past
+    W - 1 adds N, never better). Returns (gap, height) of each lane's input, out_{k -+ 1}."""
     W = ti.static(lanes_of(gap))
     H = gap.shape[1]
-    og = gap[r, edge_row, j]
-    ot = top[r, edge_row, j]
+    edge = H - 1 if down else 0
+    og = gap[r, edge, j]
+    ot = top[r, edge, j]
     for s in ti.static(range(max(1, (W - 1).bit_length()))):
-        cg = _next(rotate(og, by * 2 ** s, W), H * 2 ** s)
-        ct = rotate(ot, by * 2 ** s, W)
+        cg = _next(_rotate_to(og, down, 2 ** s, W), H * 2 ** s)
+        ct = _rotate_to(ot, down, 2 ** s, W)
         take = _better(og, ot, cg, ct)
         og = ti.select(take, cg, og)
         ot = ti.select(take, ct, ot)
-    return rotate(og, by, W), rotate(ot, by, W)
+    return _rotate_to(og, down, 1, W), _rotate_to(ot, down, 1, W)
 
 
 @ti.func
 def column_gaps_lifted(r, j0, width: ti.template(), gap: ti.template(), top: ti.template()):
     """``column_gaps`` for columns j0 ... j0 + width - 1 of the lifted gaps: each site's
     best (gap, height) of the maxima of its column, down every stripe at once from the
-    row above, then across the stripes (``_settle``), then the same upwards."""
+    row above, then across the stripes (``_settle``); then the same upwards (one code
+    path for both directions: two took 0.06 s longer to load in each new process)."""
     H = gap.shape[1]
     j1 = ti.min(j0 + width, gap.shape[2])
-    for h in range(1, H):                           # down, within the stripes
-        for j in range(j0, j1):
-            _keep(gap, top, r, h, j, _next(gap[r, h - 1, j], 1), top[r, h - 1, j])
-    for j in range(j0, j1):                         # down, from the stripe above
-        ig, it = _settle(r, j, H - 1, gap, top, -1)
-        for h in range(H):
-            _keep(gap, top, r, h, j, _next(ig, h + 1), it)
-    for q in range(1, H):                           # up, within the stripes
-        h = H - 1 - q
-        for j in range(j0, j1):
-            _keep(gap, top, r, h, j, _next(gap[r, h + 1, j], 1), top[r, h + 1, j])
-    for j in range(j0, j1):                         # up, from the stripe below
-        ig, it = _settle(r, j, 0, gap, top, 1)
-        for h in range(H):
-            _keep(gap, top, r, h, j, _next(ig, H - h), it)
+    for d in range(2):
+        down = d == 0
+        for q in range(1, H):                       # within the stripes
+            h = q if down else H - 1 - q
+            h_from = h - 1 if down else h + 1
+            for j in range(j0, j1):
+                _keep(gap, top, r, h, j, _next(gap[r, h_from, j], 1), top[r, h_from, j])
+        for j in range(j0, j1):                     # from the stripe beside
+            ig, it = _settle(r, j, down, gap, top)
+            for h in range(H):
+                _keep(gap, top, r, h, j, _next(ig, h + 1 if down else H - h), it)
 
 
 @ti.func
