@@ -55,7 +55,7 @@ off). What the lanes and the other choices here gain: docs/PERFORMANCE.md.
 import taichi as ti
 
 from .lattice import (ARR1, ARR2, ARR3, LAYOUT_NAMES, REPLICAS, ROWS, SERIAL, SITES, column, copy_2d,  # noqa: F401
-                      down, each_row_or_site, lanes_of, loop_chunks, rows_at, spread_out, up)
+                      down, each_row_or_site, lanes_of, lift, loop_chunks, rows_at, spread_out, up)
 from .prepared import prepared
 
 #: columns of the per-replica ``reals`` (module docstring); WEIGHTS takes three
@@ -485,17 +485,6 @@ def clear(a: ti.template(), layout: ti.template()):
     ti.loop_config(parallelize=ti.static(loop_chunks(layout)))
     for r, i, j in ti.ndrange(a.shape[0], a.shape[1], a.shape[2]):
         a[r, i, j] = ti.zero(a[r, i, j])
-
-
-@ti.func
-def lift(n: ti.template(), a: ti.template(), layout: ti.template()):
-    """n (R, N, M) -> a (R, N / W, M) of W lanes: lane k of a[r, h, j] is n[r, k N / W + h, j],
-    so that each lane holds a stripe of N / W whole rows."""
-    W = ti.static(lanes_of(a))
-    H = a.shape[1]
-    ti.loop_config(parallelize=ti.static(loop_chunks(layout)))
-    for r, h, j in ti.ndrange(a.shape[0], H, a.shape[2]):
-        a[r, h, j] = ti.Vector([n[r, k * H + h, j] for k in ti.static(range(W))])
 
 
 @prepared

@@ -223,6 +223,17 @@ def column(src: ti.template(), r, i, j, edge: ti.template()):
 
 
 @ti.func
+def lift(n: ti.template(), a: ti.template(), layout: ti.template()):
+    """n (R, N, M) -> a (R, N / W, M) of W lanes: lane k of a[r, h, j] is n[r, k N / W + h, j],
+    so that each lane holds a stripe of N / W whole rows."""
+    W = ti.static(lanes_of(a))
+    H = a.shape[1]
+    ti.loop_config(parallelize=ti.static(loop_chunks(layout)))
+    for r, h, j in ti.ndrange(a.shape[0], H, a.shape[2]):
+        a[r, h, j] = ti.Vector([n[r, k * H + h, j] for k in ti.static(range(W))])
+
+
+@ti.func
 def wrap(i, n):
     """Any integer index onto [0, n): one add or subtract for i in [-n, 2n), else a modulo."""
     a = i
@@ -260,8 +271,9 @@ def rows_at(n: ti.template(), r, a, i, b, j):
 def any_higher(c0, um, u0, u1, cm, c1, dm, d0, d1):
     """Whether any of the 8 neighbours (rows u, c, d; columns m, 0, 1) is higher than c0:
     the comparisons of ``is_local_max`` and of the loops that slide a window of three
-    columns along a row (peaks.mark_row, reductions.row_measures)."""
-    return (um > c0) or (u0 > c0) or (u1 > c0) or (cm > c0) or (c1 > c0) or (dm > c0) or (d0 > c0) or (d1 > c0)
+    columns along a row (peaks.mark_row, reductions.row_measures); lane by lane for the
+    vectors of a lifted array (peaks.mark_lifted_row)."""
+    return (um > c0) | (u0 > c0) | (u1 > c0) | (cm > c0) | (c1 > c0) | (dm > c0) | (d0 > c0) | (d1 > c0)
 
 
 @ti.func

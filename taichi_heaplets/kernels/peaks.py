@@ -25,7 +25,7 @@ Loops over sites take a row per loop index on CPUs and a site on GPUs
 import taichi as ti
 
 from .lattice import (ARR3, NEIGHBOURS, any_higher, column, down, each_column_block, each_row, each_row_or_site,
-                      each_site, is_local_max, lanes_of, rotate, rows_at, up, wrap)
+                      each_site, is_local_max, lanes_of, lift, rotate, rows_at, up, wrap)
 from .prepared import prepared
 
 NO_PEAK = 2 ** 15       # the gap of a column without a maximum: g^2 + dx^2 stays < 2^31 (N, M <= 2^15)
@@ -168,21 +168,13 @@ def _next(g, by):
 
 
 @ti.func
-def lift_row(r, h, n: ti.template(), top: ti.template()):
-    W = ti.static(lanes_of(top))
-    H = top.shape[1]
-    for j in range(top.shape[2]):
-        top[r, h, j] = ti.Vector([n[r, k * H + h, j] for k in ti.static(range(W))])
-
-
-@ti.func
 def _mark_lifted(r, h, top: ti.template(), gap: ti.template(), edge: ti.template()):
     M = top.shape[2]
     um, cm, dm = column(top, r, h, M - 1, edge)
     u0, c0, d0 = column(top, r, h, 0, edge)
     for j in range(M):
         u1, c1, d1 = column(top, r, h, up(j, M), edge)
-        higher = (um > c0) | (u0 > c0) | (u1 > c0) | (cm > c0) | (c1 > c0) | (dm > c0) | (d0 > c0) | (d1 > c0)
+        higher = any_higher(c0, um, u0, u1, cm, c1, dm, d0, d1)
         gap[r, h, j] = ti.select(higher, ti.zero(c0) + NO_PEAK, ti.zero(c0))
         um, cm, dm = u0, c0, d0
         u0, c0, d0 = u1, c1, d1
@@ -285,7 +277,7 @@ def nearest_on_lanes(n: ARR3, top: ARR3, gap: ARR3, nT: ARR3, layout: ti.templat
     M) of W lanes (the relaxation's): n lifted into top, the maxima marked, each column's
     gaps, then n_T along the rows into nT. ``row_spread`` is for the N / W lifted rows."""
     R, H, M = top.shape[0], top.shape[1], top.shape[2]
-    each_row(R, H, layout, row_spread, lift_row, (n, top))
+    lift(n, top, layout)
     each_row(R, H, layout, row_spread, mark_lifted_row, (top, gap))
     each_column_block(R, M, layout, column_spread, column_gaps_lifted, (gap, top))
     each_row(R, H, layout, row_spread, search_lifted_row, (n, gap, top, nT))

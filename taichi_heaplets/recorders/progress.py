@@ -14,6 +14,12 @@ def _shown(enabled: bool | None) -> bool:
     return sys.stderr.isatty() if enabled is None else bool(enabled)
 
 
+def _bar(**options):
+    """A tqdm bar on stderr, as wide as the terminal."""
+    from tqdm import tqdm
+    return tqdm(dynamic_ncols=True, file=sys.stderr, **options)
+
+
 def counted(items: Iterable[T], total: int, desc: str, unit: str, enabled: bool | None = None) -> Iterator[T]:
     """``items`` as they are taken, with a bar of ``total`` of them (``enabled``: True,
     False, or None: only when stderr is a terminal), closed when the items end or the
@@ -21,8 +27,7 @@ def counted(items: Iterable[T], total: int, desc: str, unit: str, enabled: bool 
     if not _shown(enabled):
         yield from items
         return
-    from tqdm import tqdm
-    with tqdm(total=total, desc=desc, unit=unit, dynamic_ncols=True, file=sys.stderr) as bar:
+    with _bar(total=total, desc=desc, unit=unit) as bar:
         for item in items:
             yield item
             bar.update(1)
@@ -41,9 +46,7 @@ class Progress:
         self.enabled = _shown(enabled)
         self._bar = None
         if self.enabled:
-            from tqdm import tqdm
-            self._bar = tqdm(total=total, initial=initial, desc=desc, unit="tap", dynamic_ncols=True,
-                             file=sys.stderr, smoothing=0.1)
+            self._bar = _bar(total=total, initial=initial, desc=desc, unit="tap", smoothing=0.1)
 
     def update(self, record) -> None:
         if self._bar is None:
