@@ -159,8 +159,9 @@ class Simulation:
     def set_layout(self, layout: int, relax: int | None = None, lanes: int | None = None) -> None:
         """Launch the kernels in another loop layout (kernels.lattice; every layout gives
         the same field bit for bit): ``layout`` for the tap and the measures, ``relax`` for
-        the relaxation (None: the same) on ``lanes`` lanes (None: as many as divide the
-        rows; none in the ``SITES`` layout). For tests and benchmarks."""
+        the relaxation (None: the same) on ``lanes`` lanes (a power of two from 2 that
+        divides the rows, or 0; None: as many as divide the rows; none in the ``SITES``
+        layout), on which n_T of the rule "nearest" runs too. For tests and benchmarks."""
         self.plan = self.plan.with_layout(self.backend, layout, relax, lanes)
         self.relaxation = Relaxation(self.plan, self._n, self._m, self.model, self.solver, self.backend.precision)
 
