@@ -11,7 +11,7 @@ start Taichi.
 """
 from importlib import import_module
 
-__version__ = "0.3.0"
+__version__ = "0.4.0"
 
 _EXPORTS = {
     "init": "backend", "ModelParams": "params", "SolverParams": "params",

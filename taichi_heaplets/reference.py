@@ -38,9 +38,40 @@ def site_key(key, site) -> np.ndarray:
     return hash32(np.uint32(key) ^ hash32(site))
 
 
+def bits24(key, counter) -> np.ndarray:
+    return hash32(np.asarray(key, dtype=np.uint32) ^ hash32(counter)) >> np.uint32(8)
+
+
 def uniform(key, counter, dtype=np.float32) -> np.ndarray:
-    h = hash32(np.asarray(key, dtype=np.uint32) ^ hash32(counter))
-    return (h >> np.uint32(8)).astype(dtype) * dtype(1.0 / 16777216.0)
+    return bits24(key, counter).astype(dtype) * dtype(1.0 / 16777216.0)
+
+
+def _horner(z, coefficients, dtype):
+    p = dtype(coefficients[0])
+    for c in coefficients[1:]:
+        p = p * z + dtype(c)
+    return p
+
+
+def direction(key, counter, dtype=np.float32) -> tuple[np.ndarray, np.ndarray]:
+    """(cos phi, sin phi) of a hop's direction; the twin of ``kernels.rng.direction``, bit
+    for bit (``direction_of`` from the 24 bits)."""
+    return direction_of(bits24(key, counter), dtype)
+
+
+def direction_of(k, dtype=np.float32) -> tuple[np.ndarray, np.ndarray]:
+    """(cos, sin) of 2 pi k / 2**24 for integers 0 <= k < 2**24, as ``kernels.rng.direction``."""
+    from .kernels.rng import DIRECTION_POLYNOMIALS, TURN_UNIT
+    k = np.asarray(k).astype(np.int64)
+    m = (k + (1 << 21)) >> 22
+    x = (k - (m << 22)).astype(dtype) * dtype(TURN_UNIT)
+    z = x * x
+    sines, cosines = DIRECTION_POLYNOMIALS["f64" if dtype == np.float64 else "f32"]
+    sn = x + x * z * _horner(z, sines, dtype)
+    cs = dtype(1.0) - dtype(0.5) * z + z * z * _horner(z, cosines, dtype)
+    q = m & 3
+    return (np.select([q == 0, q == 1, q == 2], [cs, -sn, -cs], sn),
+            np.select([q == 0, q == 1, q == 2], [sn, cs, -sn], -cs))
 
 
 INITIAL_TAP = 0xFFFFFFFF  # the stream of the initial random state
@@ -173,10 +204,10 @@ def scatter(n: np.ndarray, dv: np.ndarray, hop_scale: float, seed: int, tap: int
         keys = site_key(stream_key(seed, tap), (si * M + sj).astype(np.uint32))[site]
         dvs = dv[si, sj][site]
         rmax = hop_range(hop_scale, dvs)
-        phi = dtype(2.0 * math.pi) * uniform(keys, (2 * g).astype(np.uint32), dtype)
+        cos, sin = direction(keys, (2 * g).astype(np.uint32), dtype)
         hop = rmax * uniform(keys, (2 * g + 1).astype(np.uint32), dtype)
-        a = _land(si[site], hop * np.cos(phi), N, dtype)
-        b = _land(sj[site], hop * np.sin(phi), M, dtype)
+        a = _land(si[site], hop * cos, N, dtype)
+        b = _land(sj[site], hop * sin, M, dtype)
         amount = np.where(g < whole[site], np.int64(FIXED_ONE), q[site])
         np.add.at(acc, (a, b), amount)
     new = (out.astype(np.float64) + acc.astype(np.float64) * FIXED_UNIT).astype(dtype)

@@ -185,15 +185,53 @@ def test_measures_match_reference(rng, shape):
     assert got["min"] == n.min() and got["max"] == n.max() and got["nonfinite"] == 0
 
 
-@pytest.mark.parametrize("shape", [(2, 3), (16, 16), (12, 20)])
-def test_scatter_matches_reference(rng, shape):
-    """Grain for grain; a landing may differ only where cos/sin round differently."""
-    n = random_field(rng, shape, "smooth")
-    model = th.ModelParams(tapping_intensity=16.8)
+@pytest.mark.parametrize("precision", ["f32", "f64"])
+@pytest.mark.parametrize("shape", [(2, 3), (16, 16), (12, 20), (64, 48)])
+@pytest.mark.parametrize("A", [4.0, 16.8, 1000.0])
+def test_scatter_matches_reference(rng, shape, A, precision):
+    """Grain for grain, bit for bit: a hop's direction is a polynomial (no library cos/sin),
+    so kernel and twin land every grain on the same site."""
+    dtype = np.float64 if precision == "f64" else np.float32
+    n = random_field(rng, shape, "smooth", dtype=dtype)
+    model = th.ModelParams(tapping_intensity=A)
     sim = th.Simulation(shape, model, initial=n, seed=7)
     sim.tap()
     want, unstable = ref.tap(n, model, seed=7, tap_index=1, mean=float(sim.mean_thickness[0]))
-    got = sim.heights()
-    assert sim.unstable_sites()[0] == unstable
-    moved = np.abs(got.astype(np.float64) - want).sum() / 2
-    assert moved <= 1e-3 * n.sum() + 1e-4
+    assert sim.unstable_sites()[0] == unstable > 0
+    np.testing.assert_array_equal(sim.heights(), want)
+
+
+@pytest.mark.parametrize("precision", ["f32", "f64"])
+def test_a_hops_direction_is_its_twins_and_within_a_unit_of_the_last_place(precision):
+    """``rng.direction`` against ``reference.direction`` bit for bit, over keys and counters
+    that reach every quarter turn and its edges; the twin against the exact cos and sin at
+    all 2**24 directions (float32: 1.1e-7, below the 3.8e-7 of the library's cos of a
+    rounded float32 angle; float64: 7e-16), and cos² + sin² = 1 as closely."""
+    import taichi as ti
+    from taichi_heaplets.kernels import rng as rngk
+    dtype = np.float64 if precision == "f64" else np.float32
+    real = ti.f64 if precision == "f64" else ti.f32
+    keys = np.arange(4096, dtype=np.uint32) * np.uint32(2654435761)
+    counters = np.arange(4096, dtype=np.uint32) % np.uint32(7)
+
+    @ti.kernel
+    def draw(key: ti.types.ndarray(), counter: ti.types.ndarray(), c: ti.types.ndarray(), s: ti.types.ndarray()):
+        for i in key:
+            c[i], s[i] = rngk.direction(key[i], counter[i])
+
+    arrays = [ti.ndarray(ti.u32, 4096), ti.ndarray(ti.u32, 4096), ti.ndarray(real, 4096), ti.ndarray(real, 4096)]
+    arrays[0].from_numpy(keys)
+    arrays[1].from_numpy(counters)
+    draw(*arrays)
+    want_c, want_s = ref.direction(keys, counters, dtype)
+    np.testing.assert_array_equal(arrays[2].to_numpy(), want_c)
+    np.testing.assert_array_equal(arrays[3].to_numpy(), want_s)
+    quarters = (ref.bits24(keys, counters).astype(np.int64) + (1 << 21)) >> 22
+    assert set(quarters.tolist()) == {0, 1, 2, 3, 4}
+
+    k = np.arange(1 << 24)
+    c, s = ref.direction_of(k, dtype)
+    angle = 2 * np.pi * k / 2 ** 24
+    bound = 1.2e-7 if precision == "f32" else 1e-15
+    assert np.abs(c - np.cos(angle)).max() < bound and np.abs(s - np.sin(angle)).max() < bound
+    assert np.abs(c.astype(np.float64) ** 2 + s.astype(np.float64) ** 2 - 1).max() < 2 * bound

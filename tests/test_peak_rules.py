@@ -98,15 +98,14 @@ def test_none_sends_every_loaded_site_away_where_a_screening_rule_holds_some(rng
 
 
 def test_a_tap_under_none_matches_its_twin(rng):
-    """Grain for grain; a landing may differ only where cos/sin round differently."""
+    """Grain for grain, bit for bit."""
     n = random_field(rng, (16, 16), "smooth")
     model = th.ModelParams(tapping_intensity=16.8, peak_rule="none")
     sim = th.Simulation((16, 16), model, initial=n, seed=7)
     sim.tap()
     want, unstable = ref.tap(n, model, seed=7, tap_index=1, mean=float(sim.mean_thickness[0]))
     assert int(sim.unstable_sites()[0]) == unstable
-    moved = np.abs(sim.heights().astype(np.float64) - want).sum() / 2
-    assert moved <= 1e-3 * n.sum() + 1e-4
+    np.testing.assert_array_equal(sim.heights(), want)
 
 
 @pytest.mark.parametrize("precision", ["f32", "f64"])

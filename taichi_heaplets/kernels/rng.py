@@ -4,10 +4,28 @@ No state is carried between threads, so a tap gives the same field on any thread
 count and on any backend whose float arithmetic agrees. ``reference.hash32`` is the
 NumPy twin, bit for bit.
 """
+import math
+
 import taichi as ti
+from taichi.lang import impl as _impl
 
 GOLDEN = 0x9E3779B9
 INV_2_24 = 1.0 / 16777216.0
+TURN_UNIT = 2.0 * math.pi / 16777216.0      # the angle of one step of 24-bit direction
+
+# sin x = x + x z S(z) and cos x = 1 - z/2 + z**2 C(z), z = x**2, for |x| <= pi/4: Cephes'
+# coefficients of sinf/cosf (float32) and sin/cos (float64), highest power first. Largest
+# error over the 2**24 directions against the exact cos and sin: 1.1e-7 in float32 (the
+# library's cos of a float32 angle 2 pi u: 3.8e-7, the angle's own rounding) and 2e-16 in
+# float64 (tests/test_kernels.py).
+DIRECTION_POLYNOMIALS = {
+    "f32": ((-1.9515295891e-4, 8.3321608736e-3, -1.6666654611e-1),
+            (2.443315711809948e-5, -1.388731625493765e-3, 4.166664568298827e-2)),
+    "f64": ((1.58962301576546568060e-10, -2.50507477628578072866e-8, 2.75573136213857245213e-6,
+             -1.98412698295895385996e-4, 8.33333333332211858878e-3, -1.66666666666666307295e-1),
+            (-1.13585365213876817300e-11, 2.08757008419747316778e-9, -2.75573141792967388112e-7,
+             2.48015872888517045348e-5, -1.38888888888730564116e-3, 4.16666666666665929218e-2)),
+}
 
 
 @ti.func
@@ -34,7 +52,40 @@ def site_key(key, site):
 
 
 @ti.func
+def bits24(key, counter):
+    """24 random bits (a u32 below 2**24) from a key and a counter."""
+    return hash32(key ^ hash32(ti.cast(counter, ti.u32))) >> ti.u32(8)
+
+
+@ti.func
 def uniform(key, counter):
     """A uniform number in [0, 1) with 24 random bits, from a key and a counter."""
-    h = hash32(key ^ hash32(ti.cast(counter, ti.u32)))
-    return ti.cast(h >> ti.u32(8), float) * INV_2_24
+    return ti.cast(bits24(key, counter), float) * INV_2_24
+
+
+@ti.func
+def _horner(z, coefficients: ti.template()):
+    p = ti.cast(coefficients[0], float)
+    for k in ti.static(range(1, len(coefficients))):
+        p = p * z + coefficients[k]
+    return p
+
+
+@ti.func
+def direction(key, counter):
+    """(cos phi, sin phi) of a uniform direction phi = 2 pi u, u = k / 2**24 with 24 random
+    bits k: the nearest quarter turn m is taken off exactly in integers, and the rest,
+    |x| <= pi/4, goes through Cephes' polynomials (``DIRECTION_POLYNOMIALS``) of the
+    precision in use. No library call, and the same bits as its NumPy twin
+    ``reference.direction``: +, -, * in one order."""
+    k = ti.cast(bits24(key, counter), ti.i32)
+    m = (k + (1 << 21)) >> 22
+    x = ti.cast(k - (m << 22), float) * TURN_UNIT
+    z = x * x
+    sines, cosines = ti.static(DIRECTION_POLYNOMIALS["f64" if _impl.get_runtime().default_fp == ti.f64 else "f32"])
+    sn = x + x * z * _horner(z, sines)
+    cs = 1.0 - 0.5 * z + z * z * _horner(z, cosines)
+    q = m & 3
+    c = ti.select(q == 0, cs, ti.select(q == 1, -sn, ti.select(q == 2, -cs, sn)))
+    s = ti.select(q == 0, sn, ti.select(q == 1, cs, ti.select(q == 2, -sn, -cs)))
+    return c, s

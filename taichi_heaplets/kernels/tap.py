@@ -3,7 +3,9 @@
 A site with dv > 0 sends all its grains away: floor(n) unit grains and one parcel
 of the fractional rest. Each hops in a uniform direction phi with a range R uniform
 in [0, R_max), R_max = xi*dv**2, and lands on the nearest site, wrapped periodically
-(for any R_max, also one many times the lattice). Landings are added into an int64
+(for any R_max, also one many times the lattice). cos phi and sin phi come from
+polynomials (``rng.direction``), not the library's cos and sin, so the NumPy twin lands
+every grain on the same site and the hop costs a fifth less. Landings are added into an int64
 fixed-point buffer in units of 2**-32 grain: integer adds commute, so a tap is
 bitwise reproducible on any thread count and mass is exact. The parcel is rounded
 down to that unit; the remainder (< 2**-32 grain) stays on its site.
@@ -14,18 +16,15 @@ field back into n, so n stays the one buffer that holds the state.
 Loops follow ``layout`` (``lattice.each_row_or_site``): on CPUs a thread takes a whole
 row and reduces its count of unstable sites before one atomic add; on GPUs one site each.
 """
-import math
-
 import taichi as ti
 
 from .lattice import ARR1, ARR3, SITES, each_row_or_site, each_site
-from .rng import site_key, stream_key, uniform
+from .rng import direction, site_key, stream_key, uniform
 from .prepared import prepared
 
 FIXED_ONE = 2 ** 32
 FIXED_UNIT = 2.0 ** -32
 FIXED_ONE_F = 2.0 ** 32
-TWO_PI = 2.0 * math.pi
 
 
 @ti.func
@@ -90,10 +89,10 @@ def redistribute(r, i, j, n: ti.template(), nT: ti.template(), out: ti.template(
         base = ti.cast(frac - ti.cast(q, ti.f64) * FIXED_UNIT, float)
         grains = whole + (1 if q > 0 else 0)
         for g in range(grains):
-            phi = TWO_PI * uniform(key, 2 * g)
+            c, s = direction(key, 2 * g)
             hop = rmax * uniform(key, 2 * g + 1)
-            a = land(i, hop * ti.cos(phi), N)
-            b = land(j, hop * ti.sin(phi), M)
+            a = land(i, hop * c, N)
+            b = land(j, hop * s, M)
             amount = ti.i64(FIXED_ONE) if g < whole else q
             ti.atomic_add(acc[r, a, b], amount)
     out[r, i, j] = base
