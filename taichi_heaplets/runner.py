@@ -61,6 +61,7 @@ from .recorders.snapshots import SNAPSHOTS_DIR, CheckpointError, TimedCheckpoint
 from .scene import Scene, SceneError, load_scene
 from .runloop import Guard, Interrupt, Saturation, StopRules, WallTime  # noqa: F401  (runner.Saturation etc.)
 from .runloop import run as run_loop
+from .schema import REALISATION
 from .simulation import MAX_MASS, STATE_KEYS, Simulation
 
 log = logging.getLogger("taichi_heaplets")
@@ -459,7 +460,8 @@ def start_run(scene: Scene, directory, *, force: bool = False, progress: bool | 
                 shutil.rmtree(p) if p.is_dir() and not p.is_symlink() else p.unlink()
         write_text(directory / SCENE_FILE, scene.to_toml())
         segment = _Segment(scene, directory, progress, extra_recorders)
-        segment.write_status(version=__version__, scene=scene.name, status="starting", k=0, taps=scene.taps)
+        segment.write_status(version=__version__, realisation=REALISATION, scene=scene.name, status="starting", k=0,
+                             taps=scene.taps)
         return segment.execute(None)
 
 
@@ -516,4 +518,10 @@ def resume_run(directory, *, taps: int | None = None, overrides: dict[str, Any] 
         segment = _Segment(scene, directory, progress, extra_recorders)
         segment.status = status
         segment.rewrite_scene = bool(changes)
+        if status.get("realisation") != REALISATION:
+            made = status.get("realisation") or status.get("version", "?")
+            log.warning("%s was started by taichi_heaplets %s, which draws another realisation: the taps from k = %d "
+                        "on follow this version's draws (realisation %s), not those an uninterrupted run of %s takes",
+                        directory, status.get("version", "?"), k + 1, REALISATION, status.get("version", "?"))
+            segment.status = {**status, "realisation": REALISATION, "realisation_before": f"{made} to k = {k}"}
         return segment.execute(latest)

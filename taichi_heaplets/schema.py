@@ -21,6 +21,12 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
+#: The version whose draws a run's fields follow: a hop's direction, range and landing and the
+#: initial state, from the same seed (since 0.4 the direction comes from polynomials,
+#: docs/MODEL.md). A sweep runs again a stored result of another realisation, and a resume
+#: warns of one, rather than mix two realisations unsaid. It changes only with the draws.
+REALISATION = "0.4"
+
 MEASURES = ("k", "mass", "l", "V", "max_slope", "unstable_fraction", "peaks", "iterations", "seconds")
 INTEGER_MEASURES = ("k", "peaks", "iterations")
 GUARD_MEASURES = ("min", "max", "nonfinite")

@@ -19,7 +19,7 @@ import pytest
 
 import taichi_heaplets as th
 from helpers import SignalAt, heaplets, python_child, tiny_scene, write_scene
-from taichi_heaplets import backend, memory
+from taichi_heaplets import backend, memory, schema
 from taichi_heaplets.recorders import read_checkpoint, read_metrics
 from taichi_heaplets.recorders.files import write_npz
 from taichi_heaplets.recorders.snapshots import CheckpointError, TimedCheckpoints
@@ -105,6 +105,26 @@ def test_resume_passes_over_a_damaged_checkpoint_to_the_newest_snapshot(cut, who
     assert "resuming scene tiny at tap k = 3 from snapshots/k0000003.npz" in (cut / "run.log").read_text()
     assert json.loads((cut / "run.json").read_text())["status"] == "completed"
     same_result(whole, cut)
+
+
+def test_a_resume_of_a_run_started_by_another_realisation_warns_once_and_records_it(cut, capsys):
+    """A run folder of 0.3.0, whose hops took the library's cos and sin: the resume says from
+    which tap on the draws are this version's, and run.json keeps both; a later resume is
+    of this realisation and says nothing of it."""
+    status = json.loads((cut / "run.json").read_text())
+    assert status["realisation"] == schema.REALISATION
+    del status["realisation"]
+    (cut / "run.json").write_text(json.dumps({**status, "version": "0.3.0"}))
+    assert heaplets("resume", cut, "-q") == 0
+    err = capsys.readouterr().err
+    assert (f"{cut} was started by taichi_heaplets 0.3.0, which draws another realisation: the taps from k = 6 on "
+            f"follow this version's draws (realisation {schema.REALISATION}), not those an uninterrupted run of "
+            f"0.3.0 takes") in err
+    status = json.loads((cut / "run.json").read_text())
+    assert (status["realisation"], status["realisation_before"], status["status"]) == (
+        schema.REALISATION, "0.3.0 to k = 5", "completed")
+    assert heaplets("resume", cut, "--taps", "9", "-q") == 0
+    assert "realisation" not in capsys.readouterr().err
 
 
 def test_resume_refuses_when_nothing_is_readable_and_changes_nothing(cut, capsys):

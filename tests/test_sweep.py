@@ -280,6 +280,27 @@ def client():
             yield c
 
 
+def test_a_stored_result_of_another_realisation_is_run_again(tmp_path):
+    """A result written before ``schema.REALISATION`` (no realisation in it, as 0.3.0 wrote
+    them) or under another is computed again; the others are kept."""
+    path, out = write(tmp_path, GRID), tmp_path / "out"
+    s = sw.load_sweep(path)
+    assert sw.run_sweep(s, out, serial=True, progress=False).exit_code == 0
+    old, other = sorted(result_files(out))[:2]
+    for name, realisation in ((old, None), (other, "0.1")):
+        data = json.loads((out / "runs" / name).read_text())
+        assert data["realisation"] == schema.REALISATION
+        data.pop("realisation") if realisation is None else data.update(realisation=realisation)
+        (out / "runs" / name).write_text(json.dumps(data))
+    before = result_files(out)
+    r = sw.run_sweep(s, out, serial=True, progress=False)
+    assert (r.done, len(r.computed), r.skipped) == (4, 2, 2)
+    after = result_files(out)
+    assert {n for n in after if after[n] != before[n]} == {old, other}
+    for name in (old, other):
+        assert json.loads((out / "runs" / name).read_text())["realisation"] == schema.REALISATION
+
+
 def test_dask_gives_exactly_the_serial_table_and_reruns_only_the_missing_run(client, tmp_path):
     path = write(tmp_path, GRID)
     serial = sw.run_sweep(sw.load_sweep(path), tmp_path / "serial", serial=True, progress=False)

@@ -18,6 +18,7 @@ from typing import Any, Callable
 
 from .results import (CURVES, FAILED, MANIFEST, RESULTS, RUNS, SUMMARY, build_table, columns_of, format_summary,
                       mean_curves, read_result, summarize, write_table)
+from ..schema import REALISATION
 from .spec import Run, Sweep, SweepError, format_value, tomllib
 from .tasks import run_task
 
@@ -138,6 +139,7 @@ def run_sweep(sweep: Sweep, directory, *, serial: bool = False, scheduler: Any =
         meta = {"id": run.id, "sweep": sweep.name, "params": run.params, "seed": run.seed}
         if result["status"] == "ok":
             _write_json(results_dir / f"{run.id}.json", {**meta, **result, "scene": run.scene,
+                                                          "realisation": REALISATION,
                                                           "finished": time.strftime("%Y-%m-%dT%H:%M:%S%z")})
             (failed_dir / f"{run.id}.json").unlink(missing_ok=True)
             computed.append(run.id)

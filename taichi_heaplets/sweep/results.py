@@ -13,7 +13,7 @@ from typing import TYPE_CHECKING, Any, Iterable
 
 import numpy as np
 
-from ..schema import MEASURES
+from ..schema import MEASURES, REALISATION
 from .spec import Run, Sweep, format_value
 
 if TYPE_CHECKING:
@@ -28,13 +28,15 @@ RESULTS, CURVES, SUMMARY = "results.csv", "mean_curves.csv", "summary.csv"
 
 
 def read_result(directory, run: Run) -> dict[str, Any] | None:
-    """The stored result of a run, or None (missing, unreadable or of another scene)."""
+    """The stored result of a run, or None (missing, unreadable, of another scene or of
+    another realisation: ``schema.REALISATION``)."""
     path = Path(directory) / RUNS / f"{run.id}.json"
     try:
         data = json.loads(path.read_text(encoding="utf-8"))
     except (OSError, ValueError):
         return None
-    if data.get("status") != "ok" or data.get("scene") != run.scene or "history" not in data:
+    if (data.get("status") != "ok" or data.get("scene") != run.scene or "history" not in data
+            or data.get("realisation") != REALISATION):
         return None
     return data
 
