@@ -15,8 +15,9 @@ same-seed  the same seed on the CPU (one thread) and on ``--arch``: the fields a
            numbers are counter-based (the same for a site, a tap and a seed on any
            device) and the scatter adds its grains in fixed point (integers, exact in
            any order), so the two can differ only through the float arithmetic of the
-           relaxation and the take-off velocity (a compiler that fuses a*b + c into one
-           rounding, another square root). Such a difference is of the order of the
+           relaxation, the take-off velocity and a hop's direction (a compiler that fuses
+           a*b + c into one rounding, another square root; the direction is a polynomial,
+           no library cos or sin). Such a difference is of the order of the
            rounding error: the tolerances are 1e-3 grains in float32 and 1e-9 in float64
            (a field of up to a few tens of grains; the relaxation smooths differences, it
            does not grow them). A site whose grain count sits within that of an integer

@@ -202,7 +202,7 @@ def test_scatter_matches_reference(rng, shape, A, precision):
 
 
 @pytest.mark.parametrize("precision", ["f32", "f64"])
-def test_a_hops_direction_is_its_twins_and_within_a_unit_of_the_last_place(precision):
+def test_a_hops_direction_is_its_twins_bit_for_bit_and_near_the_exact_cos_and_sin(precision):
     """``rng.direction`` against ``reference.direction`` bit for bit, over keys and counters
     that reach every quarter turn and its edges; the twin against the exact cos and sin at
     all 2**24 directions (float32: 1.1e-7, below the 3.8e-7 of the library's cos of a

@@ -2,7 +2,7 @@
 
 No state is carried between threads, so a tap gives the same field on any thread
 count and on any backend whose float arithmetic agrees. ``reference.hash32`` is the
-NumPy twin, bit for bit.
+NumPy twin, bit for bit, and ``reference.direction`` that of a hop's direction.
 """
 import math
 
@@ -16,7 +16,7 @@ TURN_UNIT = 2.0 * math.pi / 16777216.0      # the angle of one step of 24-bit di
 # sin x = x + x z S(z) and cos x = 1 - z/2 + z**2 C(z), z = x**2, for |x| <= pi/4: Cephes'
 # coefficients of sinf/cosf (float32) and sin/cos (float64), highest power first. Largest
 # error over the 2**24 directions against the exact cos and sin: 1.1e-7 in float32 (the
-# library's cos of a float32 angle 2 pi u: 3.8e-7, the angle's own rounding) and 2e-16 in
+# library's cos of a float32 angle 2 pi u: 3.8e-7, the angle's own rounding) and 7.2e-16 in
 # float64 (tests/test_kernels.py).
 DIRECTION_POLYNOMIALS = {
     "f32": ((-1.9515295891e-4, 8.3321608736e-3, -1.6666654611e-1),
