@@ -24,6 +24,7 @@ from typing import Sequence
 import numpy as np
 
 from taichi_heaplets.runloop import Callback
+from taichi_heaplets.schema import REALISATION
 
 ROOT = Path(__file__).resolve().parent.parent
 ASSETS = ROOT / "assets"
@@ -223,7 +224,7 @@ def _task(spec: dict, *, say, label: str) -> list[dict]:
     seconds = time.perf_counter() - t0
     say(f"{label}: done in {seconds:.0f}s")
     return [{"id": run["id"], "status": "ok", "seconds": seconds, "replicas": len(scenes),
-             "nbar": float(sim.mean_thickness[r]),
+             "nbar": float(sim.mean_thickness[r]), "realisation": REALISATION,
              "history": {**{key: v[:, r].tolist() for key, v in history.items()}, "LS": ls.values[:, r].tolist()}}
             for r, run in enumerate(spec["runs"])]
 

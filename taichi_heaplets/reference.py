@@ -60,7 +60,7 @@ def direction(key, counter, dtype=np.float32) -> tuple[np.ndarray, np.ndarray]:
 
 
 def direction_of(k, dtype=np.float32) -> tuple[np.ndarray, np.ndarray]:
-    """(cos, sin) of 2 pi k / 2**24 for integers 0 <= k < 2**24, as ``kernels.rng.direction``."""
+    """(cos, sin) of 2 pi k / 2**24 for integers 0 <= k < 2**24; the twin of ``kernels.rng.turn``."""
     from .kernels.rng import DIRECTION_POLYNOMIALS, TURN_UNIT
     k = np.asarray(k).astype(np.int64)
     m = (k + (1 << 21)) >> 22

@@ -3,7 +3,8 @@
     RUN_DIR/
       scene.toml       the scene as run (every default filled in, overrides applied)
       run.json         status (running, completed, stopped, interrupted, failed), reason, tap k,
-                       backend, times; a failure's error
+                       backend, times, version and realisation (schema.REALISATION; after a
+                       resume across realisations, realisation_before); a failure's error
       run.log          the log of every segment of the run (a start, each resume)
       metrics.csv      the metrics table (when the scene records metrics)
       structure_factor.csv  S(q) and L_S at the scheduled taps (when the scene records them)
@@ -274,6 +275,7 @@ class _Segment:
         self.t0 = time.monotonic()
         self.status: dict[str, Any] = {}
         self.rewrite_scene = False      # a resume with changes writes scene.toml once the checkpoint fits
+        self.drawn_before: str | None = None    # a resume: the realisation that ran the run so far, if not this one
         self.sim: Simulation | None = None
 
     # ------------------------------------------------------------ files
@@ -377,6 +379,8 @@ class _Segment:
                 log.info("resuming scene %s at tap k = %d from %s", scene.name, sim.k,
                          resume_from.path.relative_to(self.directory))
             self.sim = sim
+            if self.drawn_before is not None:
+                self._redrawn(resume_from is not None)
             if self.rewrite_scene:
                 write_text(self.directory / SCENE_FILE, scene.to_toml())
             k_start = sim.k
@@ -408,6 +412,23 @@ class _Segment:
                      f" ({reason})" if reason else "")
             return RunResult(self.directory, status, reason, sim.k, sim.k - k_start, seconds, outputs,
                              interrupt.signum)
+
+    def _redrawn(self, resumed: bool) -> None:
+        """A resume of a run that another realisation ran so far: from a checkpoint it says
+        from which tap on the draws are this version's, and run.json keeps both; from the
+        start, the whole run is this version's."""
+        if not resumed:
+            self.status.pop("realisation_before", None)
+        else:
+            k = self.sim.k
+            log.warning("%s was started by taichi_heaplets %s, which draws another realisation: the taps from k = %d "
+                        "on follow this version's draws (realisation %s), not those an uninterrupted run of %s takes",
+                        self.directory, self.status.get("version", "?"), k + 1, REALISATION,
+                        self.status.get("version", "?"))
+            earlier = self.status.get("realisation_before")
+            mine = f"{self.drawn_before} to k = {k}"
+            self.status["realisation_before"] = f"{earlier}; {mine}" if earlier else mine
+        self.write_status(realisation=REALISATION)
 
     def _restore(self, found: Checkpoint, stops: StopRules):
         path = found.path
@@ -519,9 +540,5 @@ def resume_run(directory, *, taps: int | None = None, overrides: dict[str, Any] 
         segment.status = status
         segment.rewrite_scene = bool(changes)
         if status.get("realisation") != REALISATION:
-            made = status.get("realisation") or status.get("version", "?")
-            log.warning("%s was started by taichi_heaplets %s, which draws another realisation: the taps from k = %d "
-                        "on follow this version's draws (realisation %s), not those an uninterrupted run of %s takes",
-                        directory, status.get("version", "?"), k + 1, REALISATION, status.get("version", "?"))
-            segment.status = {**status, "realisation": REALISATION, "realisation_before": f"{made} to k = {k}"}
+            segment.drawn_before = status.get("realisation") or f"version {status.get('version', '?')}"
         return segment.execute(latest)

@@ -122,9 +122,38 @@ def test_a_resume_of_a_run_started_by_another_realisation_warns_once_and_records
             f"0.3.0 takes") in err
     status = json.loads((cut / "run.json").read_text())
     assert (status["realisation"], status["realisation_before"], status["status"]) == (
-        schema.REALISATION, "0.3.0 to k = 5", "completed")
+        schema.REALISATION, "version 0.3.0 to k = 5", "completed")
     assert heaplets("resume", cut, "--taps", "9", "-q") == 0
     assert "realisation" not in capsys.readouterr().err
+    assert json.loads((cut / "run.json").read_text())["realisation_before"] == "version 0.3.0 to k = 5"
+
+
+def test_a_resume_of_another_realisation_from_the_start_or_refused_records_no_mixture(scene_file, tmp_path, capsys):
+    """Interrupted before its first checkpoint, a run of 0.3.0 resumes from the start: all
+    of it is this version's, so nothing is said of it. A resume refused (a model change
+    from a checkpoint) leaves run.json as it was."""
+    def as_03(folder):
+        status = json.loads((folder / "run.json").read_text())
+        status.pop("realisation")
+        (folder / "run.json").write_text(json.dumps({**status, "version": "0.3.0"}))
+
+    early = tmp_path / "early"
+    assert heaplets("run", scene_file, "-o", early, "--set", "run.taps=0", "-q") == 0
+    for p in [early / CHECKPOINT, *(early / "snapshots").glob("*.npz")]:
+        p.unlink()
+    as_03(early)
+    assert heaplets("resume", early, "--taps", "4", "-q") == 0
+    assert "realisation" not in capsys.readouterr().err
+    status = json.loads((early / "run.json").read_text())
+    assert status["realisation"] == schema.REALISATION and "realisation_before" not in status
+
+    later = tmp_path / "later"
+    assert heaplets("run", scene_file, "-o", later, "--set", "run.taps=2", "-q") == 0
+    as_03(later)
+    before = (later / "run.json").read_bytes()
+    assert heaplets("resume", later, "--taps", "4", "--set", "model.tapping_intensity=3.0", "-q") == 1
+    capsys.readouterr()
+    assert (later / "run.json").read_bytes() == before
 
 
 def test_resume_refuses_when_nothing_is_readable_and_changes_nothing(cut, capsys):

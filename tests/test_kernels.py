@@ -203,10 +203,11 @@ def test_scatter_matches_reference(rng, shape, A, precision):
 
 @pytest.mark.parametrize("precision", ["f32", "f64"])
 def test_a_hops_direction_is_its_twins_bit_for_bit_and_near_the_exact_cos_and_sin(precision):
-    """``rng.direction`` against ``reference.direction`` bit for bit, over keys and counters
-    that reach every quarter turn and its edges; the twin against the exact cos and sin at
-    all 2**24 directions (float32: 1.1e-7, below the 3.8e-7 of the library's cos of a
-    rounded float32 angle; float64: 7e-16), and cos² + sin² = 1 as closely."""
+    """``rng.direction`` against ``reference.direction`` bit for bit over hashed keys and
+    counters, and ``rng.turn`` against ``reference.direction_of`` at all 2**24 directions,
+    the quarter turns' edges included; the twin against the exact cos and sin there
+    (float32: 1.1e-7, below the 3.8e-7 of the library's cos of a rounded float32 angle;
+    float64: 7e-16), and cos² + sin² = 1 as closely."""
     import taichi as ti
     from taichi_heaplets.kernels import rng as rngk
     dtype = np.float64 if precision == "f64" else np.float32
@@ -229,8 +230,17 @@ def test_a_hops_direction_is_its_twins_bit_for_bit_and_near_the_exact_cos_and_si
     quarters = (ref.bits24(keys, counters).astype(np.int64) + (1 << 21)) >> 22
     assert set(quarters.tolist()) == {0, 1, 2, 3, 4}
 
+    @ti.kernel
+    def turns(c: ti.types.ndarray(), s: ti.types.ndarray()):
+        for k in c:
+            c[k], s[k] = rngk.turn(k)
+
     k = np.arange(1 << 24)
     c, s = ref.direction_of(k, dtype)
+    got = ti.ndarray(real, 1 << 24), ti.ndarray(real, 1 << 24)
+    turns(*got)
+    np.testing.assert_array_equal(got[0].to_numpy(), c)
+    np.testing.assert_array_equal(got[1].to_numpy(), s)
     angle = 2 * np.pi * k / 2 ** 24
     bound = 1.2e-7 if precision == "f32" else 1e-15
     assert np.abs(c - np.cos(angle)).max() < bound and np.abs(s - np.sin(angle)).max() < bound

@@ -280,7 +280,7 @@ def client():
             yield c
 
 
-def test_a_stored_result_of_another_realisation_is_run_again(tmp_path):
+def test_a_stored_result_of_another_realisation_is_run_again(tmp_path, capsys):
     """A result written before ``schema.REALISATION`` (no realisation in it, as 0.3.0 wrote
     them) or under another is computed again; the others are kept."""
     path, out = write(tmp_path, GRID), tmp_path / "out"
@@ -293,8 +293,10 @@ def test_a_stored_result_of_another_realisation_is_run_again(tmp_path):
         data.pop("realisation") if realisation is None else data.update(realisation=realisation)
         (out / "runs" / name).write_text(json.dumps(data))
     before = result_files(out)
-    r = sw.run_sweep(s, out, serial=True, progress=False)
+    r = sw.run_sweep(s, out, serial=True, progress=True)
     assert (r.done, len(r.computed), r.skipped) == (4, 2, 2)
+    assert (f"grid: 2 stored results in {out} were drawn by another realisation than this version's "
+            f"({schema.REALISATION}); they run again") in capsys.readouterr().err
     after = result_files(out)
     assert {n for n in after if after[n] != before[n]} == {old, other}
     for name in (old, other):

@@ -73,12 +73,17 @@ def _horner(z, coefficients: ti.template()):
 
 @ti.func
 def direction(key, counter):
-    """(cos phi, sin phi) of a uniform direction phi = 2 pi u, u = k / 2**24 with 24 random
-    bits k: the nearest quarter turn m is taken off exactly in integers, and the rest,
-    |x| <= pi/4, goes through Cephes' polynomials (``DIRECTION_POLYNOMIALS``) of the
-    precision in use. No library call, and the same bits as its NumPy twin
-    ``reference.direction``: +, -, * in one order."""
-    k = ti.cast(bits24(key, counter), ti.i32)
+    """(cos phi, sin phi) of a uniform direction phi = 2 pi k / 2**24 with 24 random bits k
+    (``turn``); the twin: ``reference.direction``."""
+    return turn(ti.cast(bits24(key, counter), ti.i32))
+
+
+@ti.func
+def turn(k):
+    """(cos, sin) of 2 pi k / 2**24 for an integer 0 <= k < 2**24: the nearest quarter turn
+    m is taken off exactly in integers, and the rest, |x| <= pi/4, goes through Cephes'
+    polynomials (``DIRECTION_POLYNOMIALS``) of the precision in use. No library call, and
+    the same bits as its NumPy twin ``reference.direction_of``: +, -, * in one order."""
     m = (k + (1 << 21)) >> 22
     x = ti.cast(k - (m << 22), float) * TURN_UNIT
     z = x * x

@@ -109,7 +109,9 @@ def run_sweep(sweep: Sweep, directory, *, serial: bool = False, scheduler: Any =
                    (the local cluster's allowed-failures) or its task cannot run
     force          run again the runs that have a result
     progress       a bar over runs: True, False, None (only when stderr is a terminal)
-    task_function  what runs one task (default ``run_task``)
+    task_function  what runs one task (default ``run_task``); a result it returns with
+                   status "ok" names the realisation that drew it ("realisation":
+                   ``schema.REALISATION``), or the next sweep runs it again
     """
     t0 = time.monotonic()
     directory = Path(directory)
@@ -121,11 +123,13 @@ def run_sweep(sweep: Sweep, directory, *, serial: bool = False, scheduler: Any =
         import_distributed()
     _prepare_folder(sweep, directory)
     results_dir, failed_dir = directory / RUNS, directory / FAILED
-    todo, skipped, failures = [], 0, []
+    todo, skipped, redrawn, failures = [], 0, 0, []
     for run in sweep.runs:
-        if not force and read_result(directory, run) is not None:
+        stored = None if force else read_result(directory, run, any_realisation=True)
+        if stored is not None and stored.get("realisation") == REALISATION:
             skipped += 1
             continue
+        redrawn += stored is not None
         todo.append(run)
     by_id = {r.id: r for r in sweep.runs}
     computed: list[str] = []
@@ -133,13 +137,15 @@ def run_sweep(sweep: Sweep, directory, *, serial: bool = False, scheduler: Any =
     bar = _bar(len(todo), progress, sweep.name, skipped)
     if skipped:
         bar.say(f"{sweep.name}: {skipped} of {len(sweep.runs)} runs already done in {directory}")
+    if redrawn:
+        bar.say(f"{sweep.name}: {redrawn} stored results in {directory} were drawn by another realisation than "
+                f"this version's ({REALISATION}); they run again")
 
     def handle(result: dict[str, Any]) -> None:
         run = by_id[result["id"]]
         meta = {"id": run.id, "sweep": sweep.name, "params": run.params, "seed": run.seed}
         if result["status"] == "ok":
             _write_json(results_dir / f"{run.id}.json", {**meta, **result, "scene": run.scene,
-                                                          "realisation": REALISATION,
                                                           "finished": time.strftime("%Y-%m-%dT%H:%M:%S%z")})
             (failed_dir / f"{run.id}.json").unlink(missing_ok=True)
             computed.append(run.id)

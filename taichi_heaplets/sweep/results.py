@@ -27,16 +27,16 @@ MANIFEST, RUNS, FAILED = "sweep.json", "runs", "failed"
 RESULTS, CURVES, SUMMARY = "results.csv", "mean_curves.csv", "summary.csv"
 
 
-def read_result(directory, run: Run) -> dict[str, Any] | None:
-    """The stored result of a run, or None (missing, unreadable, of another scene or of
-    another realisation: ``schema.REALISATION``)."""
+def read_result(directory, run: Run, any_realisation: bool = False) -> dict[str, Any] | None:
+    """The stored result of a run, or None (missing, unreadable, of another scene or, unless
+    ``any_realisation``, of another realisation: ``schema.REALISATION``)."""
     path = Path(directory) / RUNS / f"{run.id}.json"
     try:
         data = json.loads(path.read_text(encoding="utf-8"))
     except (OSError, ValueError):
         return None
     if (data.get("status") != "ok" or data.get("scene") != run.scene or "history" not in data
-            or data.get("realisation") != REALISATION):
+            or (data.get("realisation") != REALISATION and not any_realisation)):
         return None
     return data
 

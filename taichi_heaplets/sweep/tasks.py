@@ -16,6 +16,8 @@ from typing import Any
 
 import numpy as np
 
+from ..schema import REALISATION
+
 log = logging.getLogger("taichi_heaplets")
 
 _TASK_LOCK = threading.Lock()       # Taichi is one per process: runs in one process take turns
@@ -66,7 +68,8 @@ def _run_runs(runs: list[dict[str, Any]], threads: int | None) -> list[dict[str,
         out = []
         for r, run in enumerate(runs):
             h = {k: (v[:, r] if sim.batched else v).tolist() for k, v in history.items()}
-            out.append({"id": run["id"], "status": "ok", "history": h, "seconds": seconds, "replicas": len(runs),
+            out.append({"id": run["id"], "status": "ok", "history": h, "realisation": REALISATION,
+                        "seconds": seconds, "replicas": len(runs),
                         "backend": {"arch": be.arch, "precision": be.precision, "threads": be.threads},
                         "warnings": notes, **common})
         return out
