@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from taichi_heaplets import cli
+from taichi_heaplets import cli, schema
 
 from helpers import SignalAt, heaplets, tiny_scene, write_scene
 from taichi_heaplets.recorders import list_snapshots, read_checkpoint, read_metrics
@@ -131,6 +131,7 @@ def test_info_prints_versions_and_archs(capsys):
     out = capsys.readouterr().out
     for word in ("taichi_heaplets", "taichi", "numpy", "archs", "auto picks", "ffmpeg"):
         assert word in out
+    assert f"realisation      {schema.REALISATION}\n" in out        # the draws a run's fields follow
 
 
 def test_bad_scene_fails_before_any_work(scene_file, tmp_path, capsys):

@@ -27,7 +27,8 @@ def collect() -> dict:
 
     from .. import __version__, backend
     from ..render import ffmpeg_exe
-    return {"taichi_heaplets": __version__, "taichi": ".".join(map(str, ti.__version__)),
+    from ..schema import REALISATION
+    return {"taichi_heaplets": __version__, "realisation": REALISATION, "taichi": ".".join(map(str, ti.__version__)),
             "numpy": np.__version__, "python": platform.python_version(),
             "archs": backend.available_archs(), "auto picks": backend.auto_arch(),
             "TI_ARCH": os.environ.get("TI_ARCH"), "ffmpeg": ffmpeg_exe()}
