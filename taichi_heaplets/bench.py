@@ -21,6 +21,11 @@ schemes     whole taps under each relaxation scheme (``--schemes``), side by sid
             scheme's speed-up on the first; then where the time goes: the
             relaxation and the rest of the tap (n_T, the scatter), seconds per pass,
             and the passes' ratio, the speed-up that fewer passes alone would give.
+runs        whole runs under each scheme (``--run-sizes``, ``--run-case A,TAPS``):
+            ``Simulation.run`` of TAPS taps at A from the paper's initial state, seed 1,
+            side by side (the best of ``--scheme-rounds``), with the mean passes per tap
+            over the run: the figure that a run's many states average, where ``schemes``
+            takes one state.
 launches    at N = 80 (one lattice): an iteration with as many iterations per launch as
             a run uses (``check_interval``, or up to 4096 where a replica's iterations run
             on one thread), against two per launch, and the share of time spent in
@@ -53,6 +58,8 @@ DEFAULT_SIZES = (64, 128, 256, 512, 1024, 2048, 4096)
 SCHEME_A, SCHEME_AFTER = 12.0, 15
 #: interleaved rounds of the scheme comparison (``--scheme-rounds``), the best of which counts
 SCHEME_ROUNDS = 2
+#: the whole runs' case (``--run-case``): this intensity for this many taps from the paper's initial state
+RUN_A, RUN_TAPS = 14.4, 100
 
 
 # ---------------------------------------------------------------- timing helpers
@@ -317,6 +324,34 @@ def bench_schemes(th, N: int, schemes=("explicit", "rkl2", "rkl1"), taps: int = 
             "pass_ratio_vs_" + base: {k: passes[base] / v for k, v in passes.items()}}
 
 
+def bench_runs(th, N: int, schemes=("explicit", "rkl1"), taps: int = RUN_TAPS, A: float = RUN_A,
+               rounds: int = SCHEME_ROUNDS) -> dict[str, Any]:
+    """Whole runs under each relaxation scheme, side by side: ``Simulation.run(taps)`` at
+    intensity A from the paper's initial state (seed 1), rounds interleaved, the best round
+    counts. Each round's Simulation has its kernels compiled (a run of 2 taps of the same
+    size under its scheme, once) and its buffers allocated before the clock starts, as a
+    long run has after its first tap. Also the mean passes per tap over the run, and
+    against the first scheme the speed-up and the passes' ratio."""
+    model = th.ModelParams(tapping_intensity=A)
+    for scheme in schemes:
+        th.Simulation((N, N), model, th.SolverParams(scheme=scheme), seed=1).run(2)
+    best: dict[str, float] = {}
+    passes: dict[str, float] = {}
+    for _ in range(rounds):
+        for scheme in schemes:
+            sim = th.Simulation((N, N), model, th.SolverParams(scheme=scheme), seed=1)
+            sim.relaxation.allocate()
+            t0 = time.perf_counter()
+            history = sim.run(taps)
+            seconds = (time.perf_counter() - t0) / taps
+            best[scheme] = min(seconds, best.get(scheme, math.inf))
+            passes[scheme] = float(np.mean(history["iterations"]))
+    base = schemes[0]
+    return {"N": N, "A": A, "taps": taps, "schemes": list(schemes), "seconds_per_tap": best,
+            "passes_per_tap": passes, "speedup_vs_" + base: {k: best[base] / v for k, v in best.items()},
+            "pass_ratio_vs_" + base: {k: passes[base] / v for k, v in passes.items()}}
+
+
 def bench_launches(th, K: int, numba_iter=None) -> dict[str, Any]:
     """N = 80, one lattice: as many iterations per launch as a run uses (``K`` =
     check_interval, or more where the iterations run on one thread) against two."""
@@ -422,6 +457,7 @@ def run_bench(sizes=DEFAULT_SIZES, *, arch: str = "auto", precision: str = "f32"
               check_interval: int = 16, reference_max: int = 512, numba: bool = True, batch: bool = True,
               tap_sizes=None, schemes=("explicit", "rkl2", "rkl1"), scheme_sizes=None,
               scheme_state: tuple[float, int] = (SCHEME_A, SCHEME_AFTER), scheme_rounds: int = SCHEME_ROUNDS,
+              run_sizes=(), run_case: tuple[float, int] = (RUN_A, RUN_TAPS),
               out: str | Path | None = "bench.json", echo: Callable[[str], None] = print) -> dict[str, Any]:
     """Every benchmark of the module docstring on ``arch``; ``echo`` gets the tables line by
     line. Returns the results, which also go to the JSON file ``out`` as they come in."""
@@ -498,6 +534,21 @@ def run_bench(sizes=DEFAULT_SIZES, *, arch: str = "auto", precision: str = "f32"
                 echo(f"{r['N']:>6} {s:>9} {r['relax_seconds'][s]:>9.4f} {r['rest_seconds'][s]:>8.4f} "
                      f"{1e6 * r['seconds_per_pass'][s]:>8.2f} {r['relax_speedup_vs_' + schemes[0]][s]:>7.2f}x "
                      f"{r['pass_ratio_vs_' + schemes[0]][s]:>8.2f}x")
+    if run_sizes and len(schemes) > 1:
+        results["runs"] = []
+        A, taps = run_case
+        echo(f"\nwhole runs by relaxation scheme (A = {A:g}, {taps} taps from the initial state; best of "
+             f"{scheme_rounds} round{'s' if scheme_rounds > 1 else ''})")
+        echo(f"{'N':>6} " + " ".join(f"{s + ' s/tap':>14} {'passes':>7}" for s in schemes) + " "
+             + " ".join(f"{s + '/' + schemes[0]:>16} {'passes x':>9}" for s in schemes[1:]))
+        for N in run_sizes:
+            r = bench_runs(th, N, schemes, taps=taps, A=A, rounds=scheme_rounds)
+            results["runs"].append(r)
+            save()
+            echo(f"{N:>6} " + " ".join(f"{r['seconds_per_tap'][s]:>14.4f} {r['passes_per_tap'][s]:>7.0f}"
+                                       for s in schemes)
+                 + " " + " ".join(f"{r['speedup_vs_' + schemes[0]][s]:>15.2f}x "
+                                  f"{r['pass_ratio_vs_' + schemes[0]][s]:>8.2f}x" for s in schemes[1:]))
     r = results["launches"] = bench_launches(th, check_interval, numba_iter)
     echo(f"\nlaunches at N = 80: {r['seconds_per_iteration_fused'] * 1e6:.1f} us per iteration with "
          f"{r['fused_iterations']} per launch ({r['layout']} layout), "

@@ -273,6 +273,12 @@ def test_bench_refuses_sizes_and_states_out_of_range(capsys):
             heaplets("bench", "--scheme-state", bad)
         assert e.value.code == 2
         assert f"argument --scheme-state: {why}" in capsys.readouterr().err
+    for bad, why in (("14.4,0", "'14.4,0' is out of range; allowed: A in (0, inf), TAPS an integer >= 1"),
+                     ("0,100", "'0,100' is out of range"), ("14.4", "'14.4': give the intensity and the taps")):
+        with pytest.raises(SystemExit) as e:
+            heaplets("bench", "--run-case", bad)
+        assert e.value.code == 2
+        assert f"argument --run-case: {why}" in capsys.readouterr().err
     for bad, why in (("x", "'x': give an integer, e.g. 5"), ("0", "'0' is out of range; allowed: an integer >= 1")):
         with pytest.raises(SystemExit) as e:
             heaplets("bench", "--scheme-rounds", bad)

@@ -54,6 +54,30 @@ def test_bench_writes_figures_and_ratios(tmp_path):
         bench.run_bench([16], arch="cpu", schemes=("explicit", "implicit"), out=None, echo=lines.append)
 
 
+def test_whole_runs_by_scheme_are_the_runs_themselves(tmp_path):
+    """``--run-sizes``: each scheme's mean passes per tap are those of its own run from the
+    paper's initial state (seed 1), and the ratios follow from the figures."""
+    lines = []
+    r = bench.run_bench([16], arch="cpu", tap_sizes=[], schemes=("explicit", "rkl1"), scheme_sizes=[],
+                        run_sizes=[16, 32], run_case=(12.0, 4), scheme_rounds=1, numba=False, batch=False,
+                        out=tmp_path / "bench.json", echo=lines.append)
+    assert [row["N"] for row in r["runs"]] == [16, 32]
+    for row in r["runs"]:
+        assert (row["A"], row["taps"], row["schemes"]) == (12.0, 4, ["explicit", "rkl1"])
+        for s in row["schemes"]:
+            own = th.Simulation((row["N"],) * 2, th.ModelParams(tapping_intensity=12.0), th.SolverParams(scheme=s),
+                                seed=1).run(4)
+            assert row["passes_per_tap"][s] == np.mean(own["iterations"]) > 0
+            assert row["seconds_per_tap"][s] > 0
+        assert row["speedup_vs_explicit"]["rkl1"] == pytest.approx(row["seconds_per_tap"]["explicit"]
+                                                                   / row["seconds_per_tap"]["rkl1"])
+        assert row["pass_ratio_vs_explicit"]["rkl1"] == pytest.approx(row["passes_per_tap"]["explicit"]
+                                                                      / row["passes_per_tap"]["rkl1"])
+    assert "whole runs by relaxation scheme (A = 12, 4 taps from the initial state; best of 1 round)" in \
+        [x.strip() for x in lines]
+    assert json.loads((tmp_path / "bench.json").read_text())["runs"][1]["N"] == 32
+
+
 def test_numba_peer_computes_the_same_iteration(rng):
     """The peer must do the same work: one iteration of the numba loop equals the reference."""
     iterate = bench.numba_iteration()

@@ -9,8 +9,8 @@ from ..params import PRECISIONS
 from . import ARCH_CHOICES, positive_int, positive_ints
 
 
-def scheme_state(text: str) -> tuple[float, int]:
-    """--scheme-state A,TAPS: an intensity A > 0 and a number of taps >= 0."""
+def scheme_state(text: str, least: int = 0) -> tuple[float, int]:
+    """--scheme-state A,TAPS: an intensity A > 0 and a number of taps >= ``least`` (0)."""
     parts = text.split(",")
     try:
         if len(parts) != 2:
@@ -18,9 +18,15 @@ def scheme_state(text: str) -> tuple[float, int]:
         A, taps = float(parts[0]), int(parts[1])
     except ValueError:
         raise argparse.ArgumentTypeError(f"{text!r}: give the intensity and the taps, e.g. 14.4,25") from None
-    if not (A > 0 and math.isfinite(A)) or taps < 0:
-        raise argparse.ArgumentTypeError(f"{text!r} is out of range; allowed: A in (0, inf), TAPS an integer >= 0")
+    if not (A > 0 and math.isfinite(A)) or taps < least:
+        raise argparse.ArgumentTypeError(f"{text!r} is out of range; allowed: A in (0, inf), TAPS an integer "
+                                         f">= {least}")
     return A, taps
+
+
+def run_case(text: str) -> tuple[float, int]:
+    """--run-case A,TAPS: an intensity A > 0 and a run of TAPS >= 1 taps."""
+    return scheme_state(text, least=1)
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
@@ -54,6 +60,12 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--scheme-rounds", type=positive_int, default=bench.SCHEME_ROUNDS,
                    help="interleaved rounds of the scheme comparison, the best of which counts (default "
                         f"{bench.SCHEME_ROUNDS}; more on a machine whose speed drifts)")
+    p.add_argument("--run-sizes", type=positive_ints, default=[],
+                   help="sizes of whole runs under each scheme, side by side, with the mean passes per tap over "
+                        "the run (default: none; 96 at the default case takes about 20 s on 2 CPU cores)")
+    p.add_argument("--run-case", type=run_case, default=(bench.RUN_A, bench.RUN_TAPS), metavar="A,TAPS",
+                   help="the whole runs: TAPS taps at intensity A from the paper's initial state, seed 1 "
+                        f"(default {bench.RUN_A:g},{bench.RUN_TAPS})")
     p.add_argument("--no-numba", action="store_true", help="leave out the numba peer")
     p.add_argument("--no-batch", action="store_true", help="leave out the batched-replica comparison")
     p.add_argument("-o", "--output", default="bench.json", help="JSON file of the results (default bench.json)")
@@ -66,5 +78,5 @@ def main(args) -> int:
                     check_interval=args.check_interval, reference_max=args.reference_max, numba=not args.no_numba,
                     batch=not args.no_batch, out=args.output, tap_sizes=args.tap_sizes, schemes=args.schemes,
                     scheme_sizes=args.scheme_sizes, scheme_state=args.scheme_state,
-                    scheme_rounds=args.scheme_rounds)
+                    scheme_rounds=args.scheme_rounds, run_sizes=args.run_sizes, run_case=args.run_case)
     return 0
