@@ -514,17 +514,15 @@ def run_bench(sizes=DEFAULT_SIZES, *, arch: str = "auto", precision: str = "f32"
     if len(schemes) > 1:
         results["schemes"] = []
         A, after = scheme_state
-        echo(f"\nwhole taps by relaxation scheme (A = {A:g}, after {after} taps; best of {scheme_rounds} "
-             f"round{'s' if scheme_rounds > 1 else ''} of 3 taps)")
-        echo(f"{'N':>6} " + " ".join(f"{s + ' s/tap':>14} {'passes':>7}" for s in schemes) + " "
-             + " ".join(f"{s + '/' + schemes[0]:>16}" for s in schemes[1:]))
+        echo(f"\nwhole taps by relaxation scheme (A = {A:g}, after {after} taps; {_best_of(scheme_rounds)} of 3 taps)")
+        echo(_scheme_header(schemes))
         for N in (scheme_sizes or [n for n in (sizes if tap_sizes is None else tap_sizes) if n <= 1024]):
             r = bench_schemes(th, N, schemes, rounds=scheme_rounds, A=A, after=after)
             results["schemes"].append(r)
             save()
             speed = r["speedup_vs_" + schemes[0]]
-            echo(f"{N:>6} " + " ".join(f"{r['tap_seconds'][s]:>14.4f} {r['passes_per_tap'][s]:>7.0f}" for s in schemes)
-                 + " " + " ".join(f"{speed[s]:>15.2f}x" for s in schemes[1:]))
+            echo(_scheme_row(N, r["tap_seconds"], r["passes_per_tap"], schemes,
+                             [f"{speed[s]:>15.2f}x" for s in schemes[1:]]))
         echo(f"\nwhere those taps' time goes: the relaxation, the rest (n_T, the scatter), and against "
              f"{schemes[0]}: the relaxation's speed-up and the passes' ratio (the tap's speed-up if a pass cost "
              f"the same and the rest took no time)")
@@ -537,18 +535,16 @@ def run_bench(sizes=DEFAULT_SIZES, *, arch: str = "auto", precision: str = "f32"
     if run_sizes and len(schemes) > 1:
         results["runs"] = []
         A, taps = run_case
-        echo(f"\nwhole runs by relaxation scheme (A = {A:g}, {taps} taps from the initial state; best of "
-             f"{scheme_rounds} round{'s' if scheme_rounds > 1 else ''})")
-        echo(f"{'N':>6} " + " ".join(f"{s + ' s/tap':>14} {'passes':>7}" for s in schemes) + " "
-             + " ".join(f"{s + '/' + schemes[0]:>16} {'passes x':>9}" for s in schemes[1:]))
+        echo(f"\nwhole runs by relaxation scheme (A = {A:g}, {taps} taps from the initial state; "
+             f"{_best_of(scheme_rounds)})")
+        echo(_scheme_header(schemes, f" {'passes x':>9}"))
         for N in run_sizes:
             r = bench_runs(th, N, schemes, taps=taps, A=A, rounds=scheme_rounds)
             results["runs"].append(r)
             save()
-            echo(f"{N:>6} " + " ".join(f"{r['seconds_per_tap'][s]:>14.4f} {r['passes_per_tap'][s]:>7.0f}"
-                                       for s in schemes)
-                 + " " + " ".join(f"{r['speedup_vs_' + schemes[0]][s]:>15.2f}x "
-                                  f"{r['pass_ratio_vs_' + schemes[0]][s]:>8.2f}x" for s in schemes[1:]))
+            echo(_scheme_row(N, r["seconds_per_tap"], r["passes_per_tap"], schemes,
+                             [f"{r['speedup_vs_' + schemes[0]][s]:>15.2f}x {r['pass_ratio_vs_' + schemes[0]][s]:>8.2f}x"
+                              for s in schemes[1:]]))
     r = results["launches"] = bench_launches(th, check_interval, numba_iter)
     echo(f"\nlaunches at N = 80: {r['seconds_per_iteration_fused'] * 1e6:.1f} us per iteration with "
          f"{r['fused_iterations']} per launch ({r['layout']} layout), "
@@ -571,6 +567,21 @@ def run_bench(sizes=DEFAULT_SIZES, *, arch: str = "auto", precision: str = "f32"
         save()
         echo(f"\nwrote {out}")
     return results
+
+
+def _best_of(rounds: int) -> str:
+    return f"best of {rounds} round{'s' if rounds > 1 else ''}"
+
+
+def _scheme_header(schemes, ratio_extra: str = "") -> str:
+    """The columns of a table by scheme: each one's seconds a tap and passes, then each
+    one's ratio to the first (and ``ratio_extra`` after each)."""
+    return (f"{'N':>6} " + " ".join(f"{s + ' s/tap':>14} {'passes':>7}" for s in schemes) + " "
+            + " ".join(f"{s + '/' + schemes[0]:>16}{ratio_extra}" for s in schemes[1:]))
+
+
+def _scheme_row(N: int, seconds: dict, passes: dict, schemes, ratios) -> str:
+    return f"{N:>6} " + " ".join(f"{seconds[s]:>14.4f} {passes[s]:>7.0f}" for s in schemes) + " " + " ".join(ratios)
 
 
 def _m(x) -> str:
