@@ -319,9 +319,8 @@ def bench_schemes(th, N: int, schemes=("explicit", "rkl2", "rkl1"), taps: int = 
             "A": A, "after": after, "tap_seconds": best, "passes_per_tap": passes,
             "relax_seconds": relax, "rest_seconds": {k: best[k] - relax[k] for k in schemes},
             "seconds_per_pass": {k: relax[k] / passes[k] for k in schemes},
-            "speedup_vs_" + base: {k: best[base] / v for k, v in best.items()},
-            "relax_speedup_vs_" + base: {k: relax[base] / v for k, v in relax.items()},
-            "pass_ratio_vs_" + base: {k: passes[base] / v for k, v in passes.items()}}
+            "speedup_vs_" + base: _against(base, best), "relax_speedup_vs_" + base: _against(base, relax),
+            "pass_ratio_vs_" + base: _against(base, passes)}
 
 
 def bench_runs(th, N: int, schemes=("explicit", "rkl1"), taps: int = RUN_TAPS, A: float = RUN_A,
@@ -348,8 +347,13 @@ def bench_runs(th, N: int, schemes=("explicit", "rkl1"), taps: int = RUN_TAPS, A
             passes[scheme] = float(np.mean(history["iterations"]))
     base = schemes[0]
     return {"N": N, "A": A, "taps": taps, "schemes": list(schemes), "seconds_per_tap": best,
-            "passes_per_tap": passes, "speedup_vs_" + base: {k: best[base] / v for k, v in best.items()},
-            "pass_ratio_vs_" + base: {k: passes[base] / v for k, v in passes.items()}}
+            "passes_per_tap": passes, "speedup_vs_" + base: _against(base, best),
+            "pass_ratio_vs_" + base: _against(base, passes)}
+
+
+def _against(base: str, figures: dict[str, float]) -> dict[str, float]:
+    """Each scheme's figure over the baseline's, as a speed-up: figures[base] / figures[scheme]."""
+    return {k: figures[base] / v for k, v in figures.items()}
 
 
 def bench_launches(th, K: int, numba_iter=None) -> dict[str, Any]:

@@ -275,7 +275,6 @@ class _Segment:
         self.t0 = time.monotonic()
         self.status: dict[str, Any] = {}
         self.rewrite_scene = False      # a resume with changes writes scene.toml once the checkpoint fits
-        self.drawn_before: str | None = None    # a resume: the realisation that ran the run so far, if not this one
         self.sim: Simulation | None = None
 
     # ------------------------------------------------------------ files
@@ -379,7 +378,7 @@ class _Segment:
                 log.info("resuming scene %s at tap k = %d from %s", scene.name, sim.k,
                          resume_from.path.relative_to(self.directory))
             self.sim = sim
-            if self.drawn_before is not None:
+            if self.status.get("realisation") != REALISATION:     # a resume of a run of other draws
                 self._redrawn(resume_from is not None)
             if self.rewrite_scene:
                 write_text(self.directory / SCENE_FILE, scene.to_toml())
@@ -420,13 +419,12 @@ class _Segment:
         if not resumed:
             self.status.pop("realisation_before", None)
         else:
-            k = self.sim.k
+            k, version = self.sim.k, self.status.get("version", "?")
             log.warning("%s was started by taichi_heaplets %s, which draws another realisation: the taps from k = %d "
                         "on follow this version's draws (realisation %s), not those an uninterrupted run of %s takes",
-                        self.directory, self.status.get("version", "?"), k + 1, REALISATION,
-                        self.status.get("version", "?"))
+                        self.directory, version, k + 1, REALISATION, version)
             earlier = self.status.get("realisation_before")
-            mine = f"{self.drawn_before} to k = {k}"
+            mine = f"{self.status.get('realisation') or 'version ' + version} to k = {k}"
             self.status["realisation_before"] = f"{earlier}; {mine}" if earlier else mine
         self.write_status(realisation=REALISATION)
 
@@ -539,6 +537,4 @@ def resume_run(directory, *, taps: int | None = None, overrides: dict[str, Any] 
         segment = _Segment(scene, directory, progress, extra_recorders)
         segment.status = status
         segment.rewrite_scene = bool(changes)
-        if status.get("realisation") != REALISATION:
-            segment.drawn_before = status.get("realisation") or f"version {status.get('version', '?')}"
         return segment.execute(latest)
