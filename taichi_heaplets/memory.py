@@ -80,11 +80,13 @@ def device_bytes(shape: tuple[int, int], replicas: int, precision: str, model, l
     from .kernels.avalanche import NCOUNTS, NREALS
     from .kernels.reductions import NCOLS
     per_row = NCOLS * 8                          # row partial sums of the measures
+    # the row of faces a replica's passes on one thread carry (Relaxation.carry), counted in every layout
+    carried = replicas * M * max(lanes, 1) * real
     fixed = replicas * (NREALS * real + NCOUNTS * 4 + 8)     # the relaxation's per-replica state
     if scheme in SUPER_STEP_SCHEMES:             # the stage table and its bounds
         from .kernels import rkl
         fixed += (len(rkl.ROW_STAGES) * (rkl.MAX_STAGES + 1) * 4 + len(rkl.excess_bounds(1.0))) * real
-    return sites * per_site + replicas * N * per_row + replicas * 256 + fixed
+    return sites * per_site + replicas * N * per_row + replicas * 256 + fixed + carried
 
 
 def estimate(scene, backend) -> Estimate:

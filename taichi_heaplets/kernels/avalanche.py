@@ -33,8 +33,11 @@ int32, columns DONE, ITERS, WHERE (the buffer holding the latest field, 0: a, 1:
 and the super steps' STAGES, ROW, STAGE, FALLBACK, START; ``elapsed`` (R,) float64.
 
 Loops (``layout``, see kernels.lattice). Every row is walked with a sliding window of
-three columns, so each site loads three values and computes three faces, except on
-GPUs (``SITES``), where a thread takes one site and computes its four faces.
+three columns, so each site loads three values and computes three faces (its face to the
+row before as well), except on GPUs (``SITES``), where a thread takes one site and
+computes its four faces. Where a replica's rows are walked in order on one thread
+(``walk_rows``), a row takes its faces to the row before from the row before, which
+computed them as its own (a row of them carried in ``carry``): two faces a site.
 ``relax_block`` runs K sweeps, each a loop of its own (``ROWS``: a row per thread;
 ``SITES``). ``relax_in_thread`` runs each replica's iterations on one thread, all
 replicas on the launching thread (``SERIAL``) or a replica per thread (``REPLICAS``),
@@ -193,7 +196,8 @@ def value(src: ti.template(), r, i, j, mix: ti.template()):
 
 @ti.func
 def walk_row(src: ti.template(), dst: ti.template(), lo_src: ti.template(), lo_dst: ti.template(), r, i, c,
-             beta, sc2, compensated: ti.template(), edge: ti.template(), mix: ti.template()):
+             beta, sc2, compensated: ti.template(), edge: ti.template(), mix: ti.template(),
+             carry: ti.template()):
     """Row i of replica r, src -> dst, with a sliding window of three columns; returns
     the steepest face g^2 of src met on the way and, for a stage of kernels.rkl (``mix``),
     the least value of the field its increment would make, if below 0 (else 0; ``put``).
@@ -209,7 +213,12 @@ def walk_row(src: ti.template(), dst: ti.template(), lo_src: ti.template(), lo_d
     for j in range(M):
         u1, c1, d1, b1 = load(src, r, i, up(j, M), edge, mix)
         fe, ge = face(d0 - c0, c1 - cm, d1 - dm, beta, sc2, c)
-        fw, _gw = face(c0 - u0, u1 - um, c1 - cm, beta, sc2, c)
+        fw = ti.zero(fe)
+        if ti.static(len(carry)):       # the face (i-1, i): row i-1's (i, i+1) face, carried
+            fw = carry[0][r, j]
+            carry[0][r, j] = fe
+        else:
+            fw, _gw = face(c0 - u0, u1 - um, c1 - cm, beta, sc2, c)
         fn, gn = face(c1 - c0, d0 - u0, d1 - u1, beta, sc2, c)
         v = put(dst, lo_src, lo_dst, r, i, j, c0, b0, (fe - fw) + (fn - fs), compensated, mix)
         local = larger(local, larger(ge, gn))
@@ -251,11 +260,52 @@ def walk(src: ti.template(), dst: ti.template(), lo_src: ti.template(), lo_dst: 
     low = 0.0
     if ti.static(lanes_of(src)):
         if i == 0 or i == src.shape[1] - 1:
-            steepest, low = walk_row(src, dst, lo_src, lo_dst, r, i, c, beta, sc2, compensated, True, mix)
+            steepest, low = walk_row(src, dst, lo_src, lo_dst, r, i, c, beta, sc2, compensated, True, mix, ())
         else:
-            steepest, low = walk_row(src, dst, lo_src, lo_dst, r, i, c, beta, sc2, compensated, False, mix)
+            steepest, low = walk_row(src, dst, lo_src, lo_dst, r, i, c, beta, sc2, compensated, False, mix, ())
     else:
-        steepest, low = walk_row(src, dst, lo_src, lo_dst, r, i, c, beta, sc2, compensated, False, mix)
+        steepest, low = walk_row(src, dst, lo_src, lo_dst, r, i, c, beta, sc2, compensated, False, mix, ())
+    return steepest, low
+
+
+@ti.func
+def first_faces(src: ti.template(), carry: ti.template(), r, c, beta, sc2, mix: ti.template()):
+    """The faces (-1, 0) of row 0 of replica r into ``carry`` (R, M): what ``walk_rows``
+    reads as row 0's faces to the row before, with ``walk_row``'s expression."""
+    M = src.shape[2]
+    edge = ti.static(lanes_of(src) > 0)     # row 0's neighbour row on lanes: the lane beside
+    um, cm, _dm, _bm = load(src, r, 0, M - 1, edge, mix)
+    u0, c0, _d0, _b0 = load(src, r, 0, 0, edge, mix)
+    for j in range(M):
+        u1, c1, _d1, _b1 = load(src, r, 0, up(j, M), edge, mix)
+        fw, _gw = face(c0 - u0, u1 - um, c1 - cm, beta, sc2, c)
+        carry[r, j] = fw
+        um, cm = u0, c0
+        u0, c0 = u1, c1
+
+
+@ti.func
+def walk_rows(src: ti.template(), dst: ti.template(), lo_src: ti.template(), lo_dst: ti.template(),
+              carry: ti.template(), r, c, beta, sc2, compensated: ti.template(), mix: ti.template()):
+    """``walk`` of every row of replica r in order, on the calling thread, each row's faces
+    to the row before carried from that row (``carry``, (R, M)): two faces a site computed
+    instead of three, the same values bit for bit (a face is one expression from either
+    side). Returns the steepest face g^2 and the least value (``walk_row``)."""
+    steepest = 0.0
+    low = 0.0
+    H = src.shape[1]
+    first_faces(src, carry, r, c, beta, sc2, mix)
+    for i in range(H):
+        s, lw = 0.0, 0.0
+        if ti.static(lanes_of(src)):
+            if i == 0 or i == H - 1:
+                s, lw = walk_row(src, dst, lo_src, lo_dst, r, i, c, beta, sc2, compensated, True, mix, (carry,))
+            else:
+                s, lw = walk_row(src, dst, lo_src, lo_dst, r, i, c, beta, sc2, compensated, False, mix, (carry,))
+        else:
+            s, lw = walk_row(src, dst, lo_src, lo_dst, r, i, c, beta, sc2, compensated, False, mix, (carry,))
+        steepest = larger(steepest, s)
+        low = smaller(low, lw)
     return steepest, low
 
 
@@ -348,14 +398,11 @@ def account(reals: ti.template(), counts: ti.template(), elapsed: ti.template(),
 
 @ti.func
 def relax_replica(src: ti.template(), dst: ti.template(), lo_src: ti.template(), lo_dst: ti.template(),
-                  reals: ti.template(), counts: ti.template(), elapsed: ti.template(), parity, r, beta, sc2, thr2,
-                  safety, compensated: ti.template()):
+                  carry: ti.template(), reals: ti.template(), counts: ti.template(), elapsed: ti.template(), parity,
+                  r, beta, sc2, thr2, safety, compensated: ti.template()):
     """One iteration of replica r alone, src -> dst, and its bookkeeping (``REPLICAS``)."""
     if counts[r, DONE] == 0:
-        local = 0.0
-        for i in range(src.shape[1]):
-            steepest, _low = walk(src, dst, lo_src, lo_dst, r, i, reals[r, STEP], beta, sc2, compensated, ())
-            local = larger(local, steepest)
+        local, _low = walk_rows(src, dst, lo_src, lo_dst, carry, r, reals[r, STEP], beta, sc2, compensated, ())
         reals[r, S2NOW] = local
     account(reals, counts, elapsed, parity, r, beta, thr2, safety)
 
@@ -434,9 +481,9 @@ def relax_block(a: ARR3, b: ARR3, lo_a: ARR3, lo_b: ARR3, reals: ARR2, counts: A
 
 @prepared
 @ti.kernel
-def relax_in_thread(a: ARR3, b: ARR3, lo_a: ARR3, lo_b: ARR3, reals: ARR2, counts: ARR2, elapsed: ARR1,
-                    count: ti.i32, layout: ti.template(), spread: ti.i32, beta: float, sc2: float, thr2: float,
-                    safety: float, compensated: ti.template()) -> ti.i32:
+def relax_in_thread(a: ARR3, b: ARR3, lo_a: ARR3, lo_b: ARR3, carry: ARR2, reals: ARR2, counts: ARR2,
+                    elapsed: ARR1, count: ti.i32, layout: ti.template(), spread: ti.i32, beta: float, sc2: float,
+                    thr2: float, safety: float, compensated: ti.template()) -> ti.i32:
     """Up to ``count`` iterations (even, to go on) of each replica in one launch, a replica's
     iterations all on one thread, which stops as soon as its replica is relaxed (layouts
     ``SERIAL``: every replica on the launching thread, and ``REPLICAS``: one loop over
@@ -451,9 +498,11 @@ def relax_in_thread(a: ARR3, b: ARR3, lo_a: ARR3, lo_b: ARR3, reals: ARR2, count
             if counts[r, DONE] != 0:
                 break
             if it % 2 == 0:
-                relax_replica(a, b, lo_a, lo_b, reals, counts, elapsed, 0, r, beta, sc2, thr2, safety, compensated)
+                relax_replica(a, b, lo_a, lo_b, carry, reals, counts, elapsed, 0, r, beta, sc2, thr2, safety,
+                              compensated)
             else:
-                relax_replica(b, a, lo_b, lo_a, reals, counts, elapsed, 1, r, beta, sc2, thr2, safety, compensated)
+                relax_replica(b, a, lo_b, lo_a, carry, reals, counts, elapsed, 1, r, beta, sc2, thr2, safety,
+                              compensated)
     return active_replicas(counts, layout)
 
 

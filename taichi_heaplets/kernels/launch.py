@@ -218,6 +218,7 @@ class Relaxation:
         self.compensated = precision == "f32"       # float32 carries its rounding remainders (kernels.avalanche)
         self.replicas = Replicas.allocate(plan.replicas, self.real)
         self._buffers = None
+        self._carry = None
         self._super = None
 
     def buffers(self) -> tuple:
@@ -236,6 +237,15 @@ class Relaxation:
                 a, b = self.field, self.scratch
             self._buffers = (a, b, alloc(), alloc()) if self.compensated else (a, b, a, b)
         return self._buffers
+
+    def carry(self):
+        """The row of faces that a replica's passes on one thread carry from row to row
+        (kernels.avalanche.walk_rows): (R, M), of the lifted buffers' vectors with lanes.
+        Allocated on first use."""
+        if self._carry is None:
+            R, M, W = self.plan.replicas, self.plan.columns, self.plan.lanes
+            self._carry = _backend.ndarray(ti.types.vector(W, self.real) if W else self.real, shape=(R, M))
+        return self._carry
 
     def _threshold2(self) -> float:
         """g^2 at which a replica counts as relaxed: (s_c + slope_tolerance)^2."""
@@ -257,7 +267,7 @@ class Relaxation:
         rest = (self.plan.relax_layout, self.plan.relax_spread, self.model.beta, sc * sc, thr2, self.solver.dt_safety,
                 self.compensated)
         if self.plan.in_thread:
-            return _av.relax_in_thread(*state, count, *rest)
+            return _av.relax_in_thread(*self.buffers(), self.carry(), *self.replicas, count, *rest)
         if not self.plan.lanes:
             return _av.relax_block(*state, count, *rest)
         for first in range(0, count, LANES_BLOCK):      # on lanes, launches of LANES_BLOCK sweeps
@@ -292,6 +302,8 @@ class Relaxation:
         a run's taps do after its first (at 96 x 96 on a CPU, 0.8 ms for the explicit
         scheme's, 2 ms more for the super steps')."""
         self.buffers()
+        if self.plan.in_thread:
+            self.carry()
         if self.solver.scheme in _rkl.SUPER_STEP_SCHEMES:
             self._super_steps()
 
@@ -357,7 +369,7 @@ class Relaxation:
         if plan.in_thread:
             while total < s.max_iterations:
                 count = plan.iterations_per_launch(s.check_interval, s.max_iterations - total)
-                active = _rkl.relax_in_thread(y0, lo, d1, x, y, *rep, st.bounds, st.table, count, layout,
+                active = _rkl.relax_in_thread(y0, lo, d1, x, y, self.carry(), *rep, st.bounds, st.table, count, layout,
                                               plan.relax_spread, beta, sc2, thr2, *safeties, comp)
                 total += count
                 if active == 0:

@@ -90,7 +90,7 @@ import numpy as np
 import taichi as ti
 
 from .avalanche import (DONE, FALLBACK, ITERS, LOW, ROW, S2NOW, STAGE, STAGES, START, STEEPEST, STEP, TAU,
-                        WEIGHTS, active_replicas, larger, smaller, step_factor, sweep, walk)
+                        WEIGHTS, active_replicas, larger, smaller, step_factor, sweep, walk_rows)
 from .lattice import ARR1, ARR2, ARR3, SITES, loop_chunks, spread_out
 from ..params import SUPER_STEP_SCHEMES
 from .prepared import prepared
@@ -409,16 +409,12 @@ def commit(y0: ARR3, lo: ARR3, d: ARR3, reals: ARR2, counts: ARR2, elapsed: ARR1
 
 
 @ti.func
-def replica_pass(src: ti.template(), dst: ti.template(), r, reals: ti.template(), beta, sc2, mix: ti.template()):
+def replica_pass(src: ti.template(), dst: ti.template(), carry: ti.template(), r, reals: ti.template(), beta, sc2,
+                 mix: ti.template()):
     """One stencil pass of replica r on the calling thread: the steepest face of the field
     read; LOW, the least value of the field that the increment written makes, if below 0
     (else 0)."""
-    local = 0.0
-    low = 0.0
-    for i in range(src.shape[1]):
-        steepest, row_low = walk(src, dst, src, dst, r, i, reals[r, STEP], beta, sc2, False, mix)
-        local = larger(local, steepest)
-        low = smaller(low, row_low)
+    local, low = walk_rows(src, dst, src, dst, carry, r, reals[r, STEP], beta, sc2, False, mix)
     reals[r, LOW] = low
     return local
 
@@ -438,7 +434,7 @@ def add_into(y0: ti.template(), lo: ti.template(), d: ti.template(), r, reals: t
 
 @prepared
 @ti.kernel
-def relax_in_thread(y0: ARR3, lo: ARR3, d1: ARR3, x: ARR3, y: ARR3, reals: ARR2, counts: ARR2,
+def relax_in_thread(y0: ARR3, lo: ARR3, d1: ARR3, x: ARR3, y: ARR3, carry: ARR2, reals: ARR2, counts: ARR2,
                     elapsed: ARR1, bounds: ARR1, table: ARR3, count: ti.i32, layout: ti.template(), spread: ti.i32,
                     beta: float, sc2: float, thr2: float, explicit_safety: float, sts_safety: float,
                     start_passes: ti.i32, compensated: ti.template()) -> ti.i32:
@@ -466,7 +462,7 @@ def relax_in_thread(y0: ARR3, lo: ARR3, d1: ARR3, x: ARR3, y: ARR3, reals: ARR2,
             s2 = 0.0
             if j <= 1 or counts[r, ITERS] == 0:           # a super step begins (0: never relaxed yet)
                 plan(r, reals, counts, bounds, table, beta, explicit_safety, sts_safety, start_passes)
-                s2 = replica_pass(y0, d1, r, reals, beta, sc2, ("increment", y, counts))
+                s2 = replica_pass(y0, d1, carry, r, reals, beta, sc2, ("increment", y, counts))
                 if s2 <= thr2:
                     counts[r, DONE] = 1
                 else:
@@ -480,11 +476,11 @@ def relax_in_thread(y0: ARR3, lo: ARR3, d1: ARR3, x: ARR3, y: ARR3, reals: ARR2,
                 weigh(r, j, reals, counts, table)
                 last = counts[r, STAGES] == j
                 if j % 2 == 1:
-                    s2 = replica_pass(x, y, r, reals, beta, sc2, (y0, x, y, d1, reals))
+                    s2 = replica_pass(x, y, carry, r, reals, beta, sc2, (y0, x, y, d1, reals))
                     if last:
                         add_into(y0, lo, y, r, reals, counts, elapsed, table, j, compensated)
                 else:
-                    s2 = replica_pass(y, x, r, reals, beta, sc2, (y0, y, x, d1, reals))
+                    s2 = replica_pass(y, x, carry, r, reals, beta, sc2, (y0, y, x, d1, reals))
                     if last:
                         add_into(y0, lo, x, r, reals, counts, elapsed, table, j, compensated)
                 counts[r, ITERS] += 1
