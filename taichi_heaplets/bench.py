@@ -289,8 +289,11 @@ def bench_schemes(th, N: int, schemes=("explicit", "rkl2", "rkl1"), taps: int = 
     for _ in range(after):
         sim.step()
     state = sim.state()
-    for scheme in schemes:                      # compile each scheme's kernels before timing
-        warm = th.Simulation((8, 8), th.ModelParams(tapping_intensity=16.8), th.SolverParams(scheme=scheme), seed=1)
+    plan = sim.plan
+    for scheme in schemes:      # compile each scheme's kernels before timing: those of N's plan, on a small lattice
+        warm = th.Simulation((max(16, plan.lanes), 16), th.ModelParams(tapping_intensity=16.8),
+                             th.SolverParams(scheme=scheme), seed=1)
+        warm.set_layout(plan.layout, plan.relax_layout, plan.lanes)
         warm.step()
     best: dict[str, float] = {}
     relax: dict[str, float] = {}

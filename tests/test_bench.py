@@ -92,3 +92,28 @@ def test_numba_peer_computes_the_same_iteration(rng):
     got_s2 = iterate(n, out, beta, sc2, c)
     np.testing.assert_allclose(out, want, rtol=1e-12, atol=1e-12)
     assert got_s2 == pytest.approx(s2)
+
+
+def test_the_scheme_bench_warms_the_kernels_of_the_plan_it_times(monkeypatch):
+    """The kernels a round times are compiled before its clock starts: the warm-up lattice
+    is small but launched in the timed lattice's layouts and lanes (a lattice of its own
+    plan took 8 lanes, so one round at 16 lanes had timed their compilation)."""
+    warmed, timed = [], []
+    set_layout, from_state = th.Simulation.set_layout, th.Simulation.from_state
+
+    def spy(self, layout, relax=None, lanes=None):
+        set_layout(self, layout, relax, lanes)
+        warmed.append((self.shape, self.plan.layout, self.plan.relax_layout, self.plan.lanes))
+
+    def rebuilt(cls, state):
+        sim = from_state(state)
+        timed.append((sim.plan.layout, sim.plan.relax_layout, sim.plan.lanes))
+        return sim
+
+    monkeypatch.setattr(th.Simulation, "set_layout", spy)
+    monkeypatch.setattr(th.Simulation, "from_state", classmethod(rebuilt))
+    bench.bench_schemes(th, 48, ("explicit", "rkl1"), taps=1, rounds=1, after=1)
+    assert len(warmed) == 2 and len(timed) == 2
+    assert timed[0][2] == 16 and all(t == timed[0] for t in timed)
+    for shape, *plan in warmed:
+        assert tuple(plan) == timed[0] and shape[1] * shape[2] < 48 * 48
