@@ -90,7 +90,7 @@ import numpy as np
 import taichi as ti
 
 from .avalanche import (DONE, FALLBACK, ITERS, LOW, ROW, S2NOW, STAGE, STAGES, START, STEEPEST, STEP, TAU,
-                        WEIGHTS, active_replicas, larger, smaller, step_factor, sweep, walk_rows)
+                        WEIGHTS, active_replicas, step_factor, sweep, walk_rows)
 from .lattice import ARR1, ARR2, ARR3, SITES, loop_chunks, spread_out
 from ..params import SUPER_STEP_SCHEMES
 from .prepared import prepared
