@@ -253,18 +253,19 @@ def across(v, pick: ti.template(), lanes: ti.template()):
 
 @ti.func
 def walk(src: ti.template(), dst: ti.template(), lo_src: ti.template(), lo_dst: ti.template(), r, i, c,
-         beta, sc2, compensated: ti.template(), mix: ti.template()):
+         beta, sc2, compensated: ti.template(), mix: ti.template(), carry: ti.template()):
     """``walk_row``; on a lifted array, the stripes' first and last rows (whose neighbours
-    lie in other lanes) take the general path, every other row the plain one."""
+    lie in other lanes) take the general path, every other row the plain one. ``carry``:
+    () or (the carried row of faces,) (``walk_rows``)."""
     steepest = 0.0
     low = 0.0
     if ti.static(lanes_of(src)):
         if i == 0 or i == src.shape[1] - 1:
-            steepest, low = walk_row(src, dst, lo_src, lo_dst, r, i, c, beta, sc2, compensated, True, mix, ())
+            steepest, low = walk_row(src, dst, lo_src, lo_dst, r, i, c, beta, sc2, compensated, True, mix, carry)
         else:
-            steepest, low = walk_row(src, dst, lo_src, lo_dst, r, i, c, beta, sc2, compensated, False, mix, ())
+            steepest, low = walk_row(src, dst, lo_src, lo_dst, r, i, c, beta, sc2, compensated, False, mix, carry)
     else:
-        steepest, low = walk_row(src, dst, lo_src, lo_dst, r, i, c, beta, sc2, compensated, False, mix, ())
+        steepest, low = walk_row(src, dst, lo_src, lo_dst, r, i, c, beta, sc2, compensated, False, mix, carry)
     return steepest, low
 
 
@@ -293,17 +294,9 @@ def walk_rows(src: ti.template(), dst: ti.template(), lo_src: ti.template(), lo_
     side). Returns the steepest face g^2 and the least value (``walk_row``)."""
     steepest = 0.0
     low = 0.0
-    H = src.shape[1]
     first_faces(src, carry, r, c, beta, sc2, mix)
-    for i in range(H):
-        s, lw = 0.0, 0.0
-        if ti.static(lanes_of(src)):
-            if i == 0 or i == H - 1:
-                s, lw = walk_row(src, dst, lo_src, lo_dst, r, i, c, beta, sc2, compensated, True, mix, (carry,))
-            else:
-                s, lw = walk_row(src, dst, lo_src, lo_dst, r, i, c, beta, sc2, compensated, False, mix, (carry,))
-        else:
-            s, lw = walk_row(src, dst, lo_src, lo_dst, r, i, c, beta, sc2, compensated, False, mix, (carry,))
+    for i in range(src.shape[1]):
+        s, lw = walk(src, dst, lo_src, lo_dst, r, i, c, beta, sc2, compensated, mix, (carry,))
         steepest = larger(steepest, s)
         low = smaller(low, lw)
     return steepest, low
@@ -315,7 +308,7 @@ def sweep_row(r, i, src: ti.template(), dst: ti.template(), lo_src: ti.template(
     """Row i of replica r, unless the replica is relaxed (``walk``); a stage of
     kernels.rkl also takes its least value into LOW."""
     if counts[r, DONE] == 0:
-        steepest, low = walk(src, dst, lo_src, lo_dst, r, i, reals[r, STEP], beta, sc2, compensated, mix)
+        steepest, low = walk(src, dst, lo_src, lo_dst, r, i, reals[r, STEP], beta, sc2, compensated, mix, ())
         ti.atomic_max(reals[r, S2NOW], steepest)
         if ti.static(len(mix) > 0):
             if low < 0.0:

@@ -263,11 +263,11 @@ class Relaxation:
         """``count`` explicit iterations (even unless the last) in one launch; replicas whose
         steepest face has g^2 <= thr2 stop. Returns how many replicas are not relaxed yet."""
         sc = self.model.critical_slope
-        state = (*self.buffers(), *self.replicas)
         rest = (self.plan.relax_layout, self.plan.relax_spread, self.model.beta, sc * sc, thr2, self.solver.dt_safety,
                 self.compensated)
         if self.plan.in_thread:
             return _av.relax_in_thread(*self.buffers(), self.carry(), *self.replicas, count, *rest)
+        state = (*self.buffers(), *self.replicas)
         if not self.plan.lanes:
             return _av.relax_block(*state, count, *rest)
         for first in range(0, count, LANES_BLOCK):      # on lanes, launches of LANES_BLOCK sweeps
