@@ -140,8 +140,19 @@ def _increment(mix) -> bool:
 
 
 @ti.func
+def weights(r, mix: ti.template()):
+    """The replica's stage weights (w0, w1, w2) of a later stage of kernels.rkl (``put``),
+    read once per row: inside the row's loop every read of ``reals`` is a load of its own."""
+    w = ti.Vector([0.0, 0.0, 0.0])
+    if ti.static(len(mix) >= 5):
+        for q in ti.static(range(3)):
+            w[q] = mix[4][r, WEIGHTS + q]
+    return w
+
+
+@ti.func
 def put(dst: ti.template(), lo_src: ti.template(), lo_dst: ti.template(), r, i, j, h, b, d,
-        compensated: ti.template(), mix: ti.template()):
+        compensated: ti.template(), mix: ti.template(), w):
     """``store``, or a stage of kernels.rkl: ``mix`` = ("increment",) writes dst = d, and
     ("increment", copy, counts) copy = d as well where the replica's super step has more
     than one stage (counts[r, STAGES]);
@@ -159,9 +170,8 @@ def put(dst: ti.template(), lo_src: ti.template(), lo_dst: ti.template(), r, i, 
                 mix[1][r, i, j] = d
         v = h + d
     elif ti.static(len(mix) >= 5):
-        w = ti.static(mix[4])
-        inc = w[r, WEIGHTS] * mix[1][r, i, j] + w[r, WEIGHTS + 1] * mix[2][r, i, j]
-        g = w[r, WEIGHTS + 2]
+        inc = w[0] * mix[1][r, i, j] + w[1] * mix[2][r, i, j]
+        g = w[2]
         if g != 0.0:            # RKL1 stages (g = 0) need not read first at all
             inc = inc + g * mix[3][r, i, j]
         inc = inc + d
@@ -210,6 +220,7 @@ def walk_row(src: ti.template(), dst: ti.template(), lo_src: ti.template(), lo_d
     fs, _gs = face(c0 - cm, dm - um, d0 - u0, beta, sc2, c)   # the face (j-1, j) for j = 0
     local = ti.zero(c0)
     low = ti.zero(c0)
+    w = weights(r, mix)
     for j in range(M):
         u1, c1, d1, b1 = load(src, r, i, up(j, M), edge, mix)
         fe, ge = face(d0 - c0, c1 - cm, d1 - dm, beta, sc2, c)
@@ -220,7 +231,7 @@ def walk_row(src: ti.template(), dst: ti.template(), lo_src: ti.template(), lo_d
         else:
             fw, _gw = face(c0 - u0, u1 - um, c1 - cm, beta, sc2, c)
         fn, gn = face(c1 - c0, d0 - u0, d1 - u1, beta, sc2, c)
-        v = put(dst, lo_src, lo_dst, r, i, j, c0, b0, (fe - fw) + (fn - fs), compensated, mix)
+        v = put(dst, lo_src, lo_dst, r, i, j, c0, b0, (fe - fw) + (fn - fs), compensated, mix, w)
         local = larger(local, larger(ge, gn))
         if ti.static(len(mix) > 0):
             low = smaller(low, v)
@@ -339,7 +350,7 @@ def sweep_site(r, i, j, src: ti.template(), dst: ti.template(), lo_src: ti.templ
         b = h
         if ti.static(len(mix) >= 5):
             b = mix[0][r, i, j]
-        v = put(dst, lo_src, lo_dst, r, i, j, h, b, (fe - fw) + (fn - fs), compensated, mix)
+        v = put(dst, lo_src, lo_dst, r, i, j, h, b, (fe - fw) + (fn - fs), compensated, mix, weights(r, mix))
         ti.atomic_max(reals[r, S2NOW], larger(ge, gn))
         if ti.static(len(mix) > 0):
             if v < 0.0:
