@@ -272,7 +272,7 @@ class Simulation:
         top = self._top if self._screened else self._n
         _tap.scatter(self._n, top, self._m, self._acc, self._a_eff, self._seed, self._unstable,
                      self.k & 0xFFFFFFFF, self.model.hop_scale, self.model.screening_weight, self._screened,
-                     self.plan.layout, self.plan.row_spread)
+                     self.plan.layout, self.plan.row_spread, _tap.block_width(self.backend))
 
     def relax(self) -> int | np.ndarray:
         """Relax until no face slope exceeds s_c + slope_tolerance. Returns the iterations

@@ -202,6 +202,31 @@ def test_scatter_matches_reference(rng, shape, A, precision):
 
 
 @pytest.mark.parametrize("precision", ["f32", "f64"])
+@pytest.mark.parametrize("shape, A", [((16, 16), 12.0), ((12, 37), 16.8), ((24, 64), 1e7), ((3, 5), 12.0)])
+def test_the_scatter_in_blocks_of_lanes_is_the_scatter_site_by_site(monkeypatch, rng, shape, A, precision):
+    """A row's sites in blocks of ``tap.block_width`` lanes (the random numbers, directions
+    and landings of a block's grains as vectors) land every grain where the site-by-site
+    scatter does: the same field and count bit for bit, with blocks and a rest of columns
+    (37 = 2 x 16 + 5 in float32), none (3 x 5), and hops of some 10^13 sites (A = 1e7),
+    whose landings pass 2**24 and take the landing's rounding paths."""
+    from taichi_heaplets.kernels import tap as tapk
+    dtype = np.float64 if precision == "f64" else np.float32
+    n = random_field(rng, shape, "smooth", dtype=dtype)
+    model = th.ModelParams(tapping_intensity=A)
+    fields = []
+    for width in (None, 0):
+        if width is not None:
+            monkeypatch.setattr(tapk, "block_width", lambda backend: width)
+        sim = th.Simulation(shape, model, initial=n, seed=11)
+        assert (tapk.block_width(sim.backend) > 0) == (width is None)
+        for _ in range(3):
+            sim.tap()
+        fields.append((sim.heights(), sim.unstable_sites()[0]))
+    np.testing.assert_array_equal(fields[0][0], fields[1][0])
+    assert fields[0][1] == fields[1][1] > 0
+
+
+@pytest.mark.parametrize("precision", ["f32", "f64"])
 def test_a_hops_direction_is_its_twins_bit_for_bit_and_near_the_exact_cos_and_sin(precision):
     """``rng.direction`` against ``reference.direction`` bit for bit over hashed keys and
     counters, and ``rng.turn`` against ``reference.direction_of`` at all 2**24 directions,

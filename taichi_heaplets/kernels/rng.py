@@ -3,6 +3,8 @@
 No state is carried between threads, so a tap gives the same field on any thread
 count and on any backend whose float arithmetic agrees. ``reference.hash32`` is the
 NumPy twin, bit for bit, and ``reference.direction`` that of a hop's direction.
+``uniform_lanes`` and ``direction_lanes`` draw the same numbers for a vector of keys, one
+lane each (the scatter's blocks, kernels.tap).
 """
 import math
 
@@ -64,8 +66,28 @@ def uniform(key, counter):
 
 
 @ti.func
+def uniform_lanes(keys, counter):
+    """``uniform`` for a vector of keys, one lane each: the same numbers. (Taichi 1.7.4 cannot
+    cast a vector of integers from arithmetic into floats, so each lane converts its own.)"""
+    bits = bits24(keys, counter)
+    return ti.Vector([ti.cast(bits[k], float) for k in ti.static(range(keys.n))]) * INV_2_24
+
+
+@ti.func
+def direction_lanes(keys, counter):
+    """``direction`` for a vector of keys, one lane each: the same (cos, sin), lane by lane
+    (the integer part per lane, as ``uniform_lanes``; the polynomials on the vector)."""
+    bits = bits24(keys, counter)
+    x = ti.Vector([0.0 for _k in ti.static(range(keys.n))])
+    q = ti.Vector([0.0 for _k in ti.static(range(keys.n))])
+    for k in ti.static(range(keys.n)):
+        x[k], q[k] = quarter_turns(ti.cast(bits[k], ti.i32))
+    return turn_rest(x, q)
+
+
+@ti.func
 def _horner(z, coefficients: ti.template()):
-    p = ti.cast(coefficients[0], float)
+    p = ti.zero(z) + ti.cast(coefficients[0], float)     # z's shape: a scalar, or a vector of lanes
     for k in ti.static(range(1, len(coefficients))):
         p = p * z + coefficients[k]
     return p
@@ -84,13 +106,28 @@ def turn(k):
     m is taken off exactly in integers, and the rest, |x| <= pi/4, goes through Cephes'
     polynomials (``DIRECTION_POLYNOMIALS``) of the precision in use. No library call, and
     the same bits as its NumPy twin ``reference.direction_of``: +, -, * in one order."""
+    x, q = quarter_turns(k)
+    return turn_rest(x, q)
+
+
+@ti.func
+def quarter_turns(k):
+    """``turn``'s first step, in integers: the rest x = 2 pi (k - 2**22 m) / 2**24, |x| <= pi/4,
+    and the quarter turn m mod 4 (as a float), for one integer k."""
     m = (k + (1 << 21)) >> 22
-    x = ti.cast(k - (m << 22), float) * TURN_UNIT
+    return ti.cast(k - (m << 22), float) * TURN_UNIT, ti.cast(m & 3, float)
+
+
+@ti.func
+def turn_rest(x, q):
+    """``turn`` from ``quarter_turns``: the polynomials and the quarter turn, for one value or
+    for a vector of them (the scatter's lanes) alike."""
     z = x * x
     sines, cosines = ti.static(DIRECTION_POLYNOMIALS["f64" if _impl.get_runtime().default_fp == ti.f64 else "f32"])
     sn = x + x * z * _horner(z, sines)
     cs = 1.0 - 0.5 * z + z * z * _horner(z, cosines)
-    q = m & 3
-    c = ti.select(q == 0, cs, ti.select(q == 1, -sn, ti.select(q == 2, -cs, sn)))
-    s = ti.select(q == 0, sn, ti.select(q == 1, cs, ti.select(q == 2, -sn, -cs)))
+    nsn = sn * -1.0                # -x exactly: Taichi 1.7.4 cannot negate a vector
+    ncs = cs * -1.0
+    c = ti.select(q == 0.0, cs, ti.select(q == 1.0, nsn, ti.select(q == 2.0, ncs, sn)))
+    s = ti.select(q == 0.0, sn, ti.select(q == 1.0, cs, ti.select(q == 2.0, nsn, ncs)))
     return c, s
