@@ -252,7 +252,7 @@ def test_cpu_loop_layouts_follow_the_size():
         return th.Simulation(shape, flat, replicas=replicas, initial=n).plan
 
     assert layout((16, 16)).layout == av.SERIAL
-    n = int(SERIAL_MAX_SITES ** 0.5) + 1
+    n = 2 * (int(SERIAL_MAX_SITES ** 0.5) // 2 + 1)     # just above, and even: lanes for the relaxation
     large = layout((n, n))
     assert large.layout == av.ROWS
     assert n * large.row_spread >= TAICHI_MIN_CHUNK * loop_chunks(av.ROWS)

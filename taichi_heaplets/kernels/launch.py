@@ -44,7 +44,7 @@ from . import lattice as _lattice
 from . import rkl as _rkl
 from .lattice import REPLICAS, ROWS, SERIAL, SITES
 
-SERIAL_MAX_SITES = 2 ** 15
+SERIAL_MAX_SITES = 2 ** 16
 REPLICA_MIN_SITES = 2 ** 15
 REPLICA_MAX_SITES = 2 ** 18
 LANES_SERIAL_MAX_SITES = 2 ** 20
