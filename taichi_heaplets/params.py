@@ -175,7 +175,7 @@ class SolverParams(_Params):
                         (GPUs; CPU lattices with odd N that relax a row per thread).
                         It does not apply on CPU SIMD lanes, where launches of two
                         sweeps each check, nor where a replica's iterations run on one
-                        CPU thread (in all up to 2^20 sites, 2^15 for odd N; batches of
+                        CPU thread (in all up to 2^20 sites, 2^16 for odd N; batches of
                         at least as many replicas as threads): a launch runs up to 4096
                         there and every replica stops at its own convergence. Results
                         do not depend on it.

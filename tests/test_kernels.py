@@ -210,6 +210,8 @@ def test_the_scatter_in_blocks_of_lanes_is_the_scatter_site_by_site(monkeypatch,
     (37 = 2 x 16 + 5 in float32), none (3 x 5), and hops of some 10^13 sites (A = 1e7),
     whose landings pass 2**24 and take the landing's rounding paths."""
     from taichi_heaplets.kernels import tap as tapk
+    if th.backend.current().is_gpu:
+        pytest.skip("GPU: a site per thread, no blocks")
     dtype = np.float64 if precision == "f64" else np.float32
     n = random_field(rng, shape, "smooth", dtype=dtype)
     model = th.ModelParams(tapping_intensity=A)

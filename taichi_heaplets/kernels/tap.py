@@ -120,8 +120,7 @@ def redistribute(r, i, j, n: ti.template(), nT: ti.template(), out: ti.template(
         moved = 1
         rmax = hop_range(hop_scale, dv)
         key = site_key(stream_key(seed[r], tap_index), i * M + j)
-        whole, q, stays, grains = parcels(h)
-        base = stays
+        whole, q, base, grains = parcels(h)
         for g in range(grains):
             c, s = direction(key, 2 * g)
             hop = rmax * uniform(key, 2 * g + 1)
@@ -226,13 +225,13 @@ def scatter(n: ARR3, nT: ARR3, out: ARR3, acc: ARR3, a_eff: ARR1, seed: ARR1, un
             spread: ti.i32, width: ti.template()):
     """The hops of one tap (module docstring): n in place, ``out`` and ``acc`` its scratch,
     ``unstable[r]`` the sites of replica r that sent their grains; ``width``: the sites of a
-    row's blocks on CPUs (``block_width``; 0: site by site)."""
+    row's blocks on CPUs (``block_width``; 0: site by site; the SITES layout, a site per thread,
+has none)."""
     R, N, M = n.shape[0], n.shape[1], n.shape[2]
     each_site(R, N, M, layout, spread, clear_site, (acc,))
     ti.loop_config(serialize=ti.static(layout != SITES))
     for r in range(R):
         unstable[r] = 0
     each_row_or_site(R, N, M, layout, spread, scatter_row, scatter_site,
-                     (unstable, n, nT, out, acc, a_eff, seed, tap_index, hop_scale, p_sin, screened,
-                      ti.static(width if layout != SITES else 0)))
+                     (unstable, n, nT, out, acc, a_eff, seed, tap_index, hop_scale, p_sin, screened, width))
     each_site(R, N, M, layout, spread, land_site, (n, out, acc))
