@@ -349,7 +349,7 @@ def bench_runs(th, N: int, schemes=("explicit", "rkl1"), taps: int = RUN_TAPS, A
             best[scheme] = min(seconds, best.get(scheme, math.inf))
             passes[scheme] = float(np.mean(history["iterations"]))
     base = schemes[0]
-    return {"N": N, "A": A, "taps": taps, "schemes": list(schemes), "seconds_per_tap": best,
+    return {"N": N, "A": A, "taps": taps, "rounds": rounds, "schemes": list(schemes), "seconds_per_tap": best,
             "passes_per_tap": passes, "speedup_vs_" + base: _against(base, best),
             "pass_ratio_vs_" + base: _against(base, passes)}
 
@@ -464,10 +464,12 @@ def run_bench(sizes=DEFAULT_SIZES, *, arch: str = "auto", precision: str = "f32"
               check_interval: int = 16, reference_max: int = 512, numba: bool = True, batch: bool = True,
               tap_sizes=None, schemes=("explicit", "rkl2", "rkl1"), scheme_sizes=None,
               scheme_state: tuple[float, int] = (SCHEME_A, SCHEME_AFTER), scheme_rounds: int = SCHEME_ROUNDS,
-              run_sizes=(), run_case: tuple[float, int] = (RUN_A, RUN_TAPS),
+              run_sizes=(), run_case: tuple[float, int] = (RUN_A, RUN_TAPS), run_rounds: int | None = None,
               out: str | Path | None = "bench.json", echo: Callable[[str], None] = print) -> dict[str, Any]:
     """Every benchmark of the module docstring on ``arch``; ``echo`` gets the tables line by
-    line. Returns the results, which also go to the JSON file ``out`` as they come in."""
+    line. Returns the results, which also go to the JSON file ``out`` as they come in.
+    ``run_rounds``: the rounds of the whole runs (default: ``scheme_rounds``), which take
+    minutes each where a tap of the scheme comparison takes a second."""
     import taichi_heaplets as th
     from .params import SCHEMES, check_choice
     for scheme in schemes:
@@ -542,11 +544,12 @@ def run_bench(sizes=DEFAULT_SIZES, *, arch: str = "auto", precision: str = "f32"
     if run_sizes and len(schemes) > 1:
         results["runs"] = []
         A, taps = run_case
+        rounds = scheme_rounds if run_rounds is None else run_rounds
         echo(f"\nwhole runs by relaxation scheme (A = {A:g}, {taps} taps from the initial state; "
-             f"{_best_of(scheme_rounds)})")
+             f"{_best_of(rounds)})")
         echo(_scheme_header(schemes, f" {'passes x':>9}"))
         for N in run_sizes:
-            r = bench_runs(th, N, schemes, taps=taps, A=A, rounds=scheme_rounds)
+            r = bench_runs(th, N, schemes, taps=taps, A=A, rounds=rounds)
             results["runs"].append(r)
             save()
             echo(_scheme_row(N, r["seconds_per_tap"], r["passes_per_tap"], schemes,

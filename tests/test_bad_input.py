@@ -280,10 +280,11 @@ def test_bench_refuses_sizes_and_states_out_of_range(capsys):
         assert e.value.code == 2
         assert f"argument --run-case: {why}" in capsys.readouterr().err
     for bad, why in (("x", "'x': give an integer, e.g. 5"), ("0", "'0' is out of range; allowed: an integer >= 1")):
-        with pytest.raises(SystemExit) as e:
-            heaplets("bench", "--scheme-rounds", bad)
-        assert e.value.code == 2
-        assert f"argument --scheme-rounds: {why}" in capsys.readouterr().err
+        for option in ("--scheme-rounds", "--run-rounds"):
+            with pytest.raises(SystemExit) as e:
+                heaplets("bench", option, bad)
+            assert e.value.code == 2
+            assert f"argument {option}: {why}" in capsys.readouterr().err
 
 
 # ---------------------------------------------------------------- the run guard

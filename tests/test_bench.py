@@ -76,6 +76,18 @@ def test_whole_runs_by_scheme_are_the_runs_themselves(tmp_path):
     assert "whole runs by relaxation scheme (A = 12, 4 taps from the initial state; best of 1 round)" in \
         [x.strip() for x in lines]
     assert json.loads((tmp_path / "bench.json").read_text())["runs"][1]["N"] == 32
+    assert [row["rounds"] for row in r["runs"]] == [1, 1]
+
+
+def test_whole_runs_take_their_own_rounds(tmp_path):
+    """``--run-rounds`` sets the whole runs' rounds apart from the scheme comparison's."""
+    lines = []
+    r = bench.run_bench([16], arch="cpu", tap_sizes=[], schemes=("explicit", "rkl1"), scheme_sizes=[],
+                        run_sizes=[16], run_case=(12.0, 2), scheme_rounds=3, run_rounds=2, numba=False,
+                        batch=False, out=tmp_path / "bench.json", echo=lines.append)
+    assert r["runs"][0]["rounds"] == 2
+    assert "whole runs by relaxation scheme (A = 12, 2 taps from the initial state; best of 2 rounds)" in \
+        [x.strip() for x in lines]
 
 
 def test_numba_peer_computes_the_same_iteration(rng):

@@ -66,6 +66,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--run-case", type=run_case, default=(bench.RUN_A, bench.RUN_TAPS), metavar="A,TAPS",
                    help="the whole runs: TAPS taps at intensity A from the paper's initial state, seed 1 "
                         f"(default {bench.RUN_A:g},{bench.RUN_TAPS})")
+    p.add_argument("--run-rounds", type=positive_int, default=None,
+                   help="interleaved rounds of the whole runs, the best of which counts (default: "
+                        "--scheme-rounds; a round at 1024 takes about 15 minutes on 2 CPU cores)")
     p.add_argument("--no-numba", action="store_true", help="leave out the numba peer")
     p.add_argument("--no-batch", action="store_true", help="leave out the batched-replica comparison")
     p.add_argument("-o", "--output", default="bench.json", help="JSON file of the results (default bench.json)")
@@ -78,5 +81,6 @@ def main(args) -> int:
                     check_interval=args.check_interval, reference_max=args.reference_max, numba=not args.no_numba,
                     batch=not args.no_batch, out=args.output, tap_sizes=args.tap_sizes, schemes=args.schemes,
                     scheme_sizes=args.scheme_sizes, scheme_state=args.scheme_state,
-                    scheme_rounds=args.scheme_rounds, run_sizes=args.run_sizes, run_case=args.run_case)
+                    scheme_rounds=args.scheme_rounds, run_sizes=args.run_sizes, run_case=args.run_case,
+                    run_rounds=args.run_rounds)
     return 0
