@@ -68,7 +68,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                         f"(default {bench.RUN_A:g},{bench.RUN_TAPS})")
     p.add_argument("--run-rounds", type=positive_int, default=None,
                    help="interleaved rounds of the whole runs, the best of which counts (default: "
-                        "--scheme-rounds; a round at 1024 takes about 15 minutes on 2 CPU cores)")
+                        "--scheme-rounds; a round of 300 taps at 1024 takes about 15 minutes on 2 CPU cores)")
     p.add_argument("--no-numba", action="store_true", help="leave out the numba peer")
     p.add_argument("--no-batch", action="store_true", help="leave out the batched-replica comparison")
     p.add_argument("-o", "--output", default="bench.json", help="JSON file of the results (default bench.json)")
