@@ -418,6 +418,11 @@ def loads_scene(text: str, source: str = "<scene>", overrides: Overrides | None 
 _BARE_WORD = re.compile(r"[A-Za-z_][A-Za-z0-9_.+/-]*")
 
 
+#: the keys whose relative paths a ``--set`` string takes from the current folder (a scene
+#: file's own paths, and those of a sweep's tables, are taken from the file's folder)
+CWD_PATHS = ("initial.path",)
+
+
 def parse_overrides(texts: Iterable[str]) -> dict[str, Any]:
     """``--set`` strings -> a dict of dotted keys (``parse_override``; a later key wins)."""
     return dict(parse_override(t) for t in texts)
@@ -427,7 +432,17 @@ def parse_override(text: str) -> tuple[str, Any]:
     """``"run.taps=5"`` -> ("run.taps", 5). The value is read as TOML (``5``, ``1e-3``,
     ``true``, ``"a string"``, ``[32, 48]``, ``{start = 1, factor = 2}``); a bare word that
     TOML does not read (``cpu``, ``per_frame``, ``viridis``) is that string. Anything else
-    that is not valid TOML (``[1, 2``, ``12,5``, ``'x``) is a SceneError naming it."""
+    that is not valid TOML (``[1, 2``, ``12,5``, ``'x``) is a SceneError naming it. A
+    relative path given to a key of CWD_PATHS is made absolute from the current folder, as
+    a path typed on a command line is read."""
+    key, value = _parse_override(text)
+    if key in CWD_PATHS and isinstance(value, str) and value and not Path(value).is_absolute():
+        value = str(Path.cwd() / value)
+    return key, value
+
+
+def _parse_override(text: str) -> tuple[str, Any]:
+    """``parse_override`` before CWD_PATHS."""
     key, sep, value = text.partition("=")
     key, value = key.strip(), value.strip()
     if not sep or not key:

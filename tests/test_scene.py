@@ -184,7 +184,7 @@ def test_overrides_reach_every_entry_of_an_array_of_tables():
 
 @pytest.mark.parametrize("text, value", [
     ("backend.arch=cpu", "cpu"), ("record.movie.range=per_frame", "per_frame"),
-    ("initial.path=heights.npy", "heights.npy"), ("record.movie.colormap=\"magma\"", "magma"),
+    ("record.movie.file=a.mp4", "a.mp4"), ("record.movie.colormap=\"magma\"", "magma"),
     ("run.wall_time=1e3", 1000.0), ("run.guard=false", False), ("model.hop_scale=nan", None),
     ("record.stills.geometric={start = 1, factor = 2}", {"start": 1, "factor": 2}),
 ])
@@ -315,6 +315,26 @@ def test_random_initial_state_is_the_simulations_own():
     a = s.build_simulation()
     b = th.Simulation((16, 16), th.ModelParams(tapping_intensity=12.0), seed=5)
     np.testing.assert_array_equal(a.heights(), b.heights())
+
+
+def test_a_path_typed_with_set_is_taken_from_the_current_folder(tmp_path, monkeypatch):
+    """A scene file's relative initial.path is taken from the scene's folder; the same path
+    given as a --set string, from the current folder, as a command line reads it; an
+    absolute one, and a key set through a dict (as a sweep's tables do), as they are."""
+    scenes = tmp_path / "scenes"
+    scenes.mkdir()
+    np.save(scenes / "start.npy", np.full((16, 16), 2.0))
+    np.save(tmp_path / "start.npy", np.full((16, 16), 3.0))
+    path = scenes / "s.toml"
+    path.write_text(BASE + '[initial]\nkind = "file"\npath = "start.npy"\nrelax = false\n')
+    monkeypatch.chdir(tmp_path)
+    assert sc.load_scene(path).initial["path"] == str(scenes / "start.npy")
+    typed = sc.load_scene(path, ['initial.path="start.npy"'])
+    assert typed.initial["path"] == str(tmp_path / "start.npy")
+    assert typed.build_simulation().heights().max() == 3.0
+    assert sc.load_scene(path, [f'initial.path="{scenes / "start.npy"}"']).initial["path"] == str(scenes / "start.npy")
+    assert sc.load_scene(path, {"initial.path": "start.npy"}).initial["path"] == str(scenes / "start.npy")
+    assert sc.parse_override("initial.path=h.npy") == ("initial.path", str(tmp_path / "h.npy"))
 
 
 def test_an_initial_file_need_not_be_there_for_what_does_not_build_the_state(tmp_path):
