@@ -161,8 +161,13 @@ def default_problem(shape: tuple[int, int] = DEFAULT_SHAPE, taps: int = DEFAULT_
     """The paper's initial state (uniform in [0, 5], from the seed) under ``model``."""
     from .reference import initial_heights
     shape = (int(shape[0]), int(shape[1]))
-    return Problem(f"{shape[0]}x{shape[1]}_A{model.tapping_intensity:g}_seed{seed}", shape, model, seed,
-                   initial_heights(shape, seed, np.float64), taps, start_tap)
+    return Problem(default_name(shape, model, seed), shape, model, seed, initial_heights(shape, seed, np.float64),
+                   taps, start_tap)
+
+
+def default_name(shape: tuple[int, int], model: ModelParams, seed: int) -> str:
+    """The name of ``default_problem``'s problem (which names its output folder)."""
+    return f"{shape[0]}x{shape[1]}_A{model.tapping_intensity:g}_seed{seed}"
 
 
 def problem_from_scene(scene, taps: int = DEFAULT_TAPS, start_tap: int = DEFAULT_START_TAP) -> Problem:

@@ -218,6 +218,23 @@ def test_accuracy_command(tmp_path, capsys):
     assert th.backend.current().precision == "f32"
 
 
+def test_set_without_a_scene_overrides_the_default_problem(tmp_path, capsys):
+    """--set with no SCENE changes the default problem: setting its own A gives the default
+    study's errors to the last digit, another A names itself."""
+    def study(out, *extra):
+        assert cli.main(["accuracy", "--size", "8", "--precision", "f32", "--no-plot", "-o", str(out), *QUICK,
+                         *extra]) == 0
+        rows = list(csv.DictReader((out / "accuracy.csv").open()))
+        return [{k: v for k, v in r.items() if k in ("case", "scheme", "role", "dt_safety", "iterations", "L1", "Linf", "V_rel", "V")}
+                for r in rows], capsys.readouterr().out
+    plain, _ = study(tmp_path / "a")
+    same, _ = study(tmp_path / "b", "--set", "model.tapping_intensity=12")
+    assert same == plain and any(r["L1"] not in ("", "0", "0.0") for r in plain)
+    _, stdout = study(tmp_path / "c", "--set", "model.tapping_intensity=6", "--seed", "3")
+    assert "8x8_A6_seed3, 8 x 8, A = 6, seed 3" in stdout
+    th.init(arch="cpu", precision="f32")
+
+
 def test_accuracy_command_on_a_scene(tmp_path, capsys):
     scene = tmp_path / "s.toml"
     scene.write_text(textwrap.dedent("""

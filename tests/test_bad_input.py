@@ -222,6 +222,9 @@ def test_accuracy_command_refuses_bad_input_before_it_writes(scene_file, tmp_pat
     assert heaplets("accuracy", scene_file, "-o", out, "--set", "model.avalanche_rate=-1") == 2
     assert capsys.readouterr().err == (f"heaplets: error: {scene_file}: [model] avalanche_rate (eta) = -1 is out "
                                        "of range; allowed: (0, inf)\n")
+    assert heaplets("accuracy", "-o", out, "--set", "model.avalanche_rate=-1") == 2
+    assert capsys.readouterr().err == ("heaplets: error: default scene: [model] avalanche_rate (eta) = -1 is out "
+                                       "of range; allowed: (0, inf)\n")
     assert heaplets("accuracy", "-o", out, "--size", "0") == 2
     assert capsys.readouterr().err == "heaplets: error: --size = 0 is out of range; allowed: integers >= 1\n"
     assert heaplets("accuracy", "-o", out, "--dt-safety", "0,5") == 2

@@ -3,12 +3,13 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import logging
 from pathlib import Path
 from typing import Sequence
 
 from ..accuracy import (CHECK_INTERVAL, COSTS, DEFAULT_MODEL, DEFAULT_SEED, DEFAULT_SHAPE, DEFAULT_START_TAP,
-                        DEFAULT_TAPS, DT_SAFETY, PRECISIONS, SLOPE_TOLERANCE, default_problem, grid,
+                        DEFAULT_TAPS, DT_SAFETY, PRECISIONS, SLOPE_TOLERANCE, default_name, default_problem, grid,
                         problem_from_scene, run_accuracy)
 from ..params import DEFAULT_SCHEME, SCHEMES, SolverParams
 from . import ARCH_CHOICES, UsageError
@@ -68,7 +69,8 @@ def add_parser(sub) -> argparse.ArgumentParser:
     p.add_argument("--size", type=int, metavar="N", help="an N x N lattice instead of the scene's")
     p.add_argument("--seed", type=int, help="the seed (overrides the scene's)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                   help="override a scene key, as in `heaplets run` (e.g. --set model.tapping_intensity=6)")
+                   help="override a key of the scene, or of the default problem where no SCENE is given, as in "
+                        "`heaplets run` (e.g. --set model.tapping_intensity=6)")
     p.add_argument("--dt-safety", type=_floats, default=list(DT_SAFETY), metavar="LIST",
                    help=f"dt safety factors c (default {','.join(map(str, DT_SAFETY))})")
     p.add_argument("--tolerance", type=_floats, default=list(SLOPE_TOLERANCE), metavar="LIST",
@@ -99,24 +101,38 @@ def add_parser(sub) -> argparse.ArgumentParser:
     return p
 
 
+#: what ``--set`` overrides where no SCENE is given: the default problem as a scene
+DEFAULT_SCENE = "default scene"
+
+
+def _default_scene_text() -> str:
+    """The default problem (``accuracy.default_problem``) as scene TOML, on the CPU."""
+    return (f"[lattice]\nsize = [{DEFAULT_SHAPE[0]}, {DEFAULT_SHAPE[1]}]\n"
+            f"[model]\ntapping_intensity = {DEFAULT_MODEL.tapping_intensity!r}\n"
+            f"[backend]\narch = \"cpu\"\n[run]\nseed = {DEFAULT_SEED}\ntaps = 1\n")
+
+
 def main(args) -> int:
     scene = None
-    if args.scene is not None:
-        from ..scene import load_scene
+    if args.scene is not None or args.set:
+        from ..scene import load_scene, loads_scene
         from .run import overrides_of
         overrides = overrides_of(argparse.Namespace(set=args.set))
         if args.size is not None:
             overrides["lattice.size"] = args.size
         if args.seed is not None:
             overrides["run.seed"] = args.seed
-        scene = load_scene(args.scene, overrides)
-        problem = problem_from_scene(scene, args.taps, args.from_tap)
+        if args.scene is not None:
+            scene = load_scene(args.scene, overrides)
+            problem = problem_from_scene(scene, args.taps, args.from_tap)
+        else:                   # --set on the default problem
+            scene = loads_scene(_default_scene_text(), DEFAULT_SCENE, overrides)
+            problem = problem_from_scene(scene, args.taps, args.from_tap)
+            problem = dataclasses.replace(problem, name=default_name(scene.shape, scene.models[0], scene.seed))
         extra = [scene.solver] if scene.solver != SolverParams() else []
         arch = args.arch or scene.arch
         threads = args.threads if args.threads is not None else scene.threads
     else:
-        if args.set:
-            raise UsageError("--set needs a SCENE to override")
         size = args.size if args.size is not None else DEFAULT_SHAPE[0]
         if size < 1:
             raise UsageError(f"--size = {size} is out of range; allowed: integers >= 1")
