@@ -261,6 +261,12 @@ def test_a_run_of_no_taps_draws_no_figure_and_warns_of_nothing(tmp_path):
 
 
 def test_bench_refuses_sizes_and_states_out_of_range(capsys):
+    for bad, why in (("rk4", "'rk4': 'rk4' is not a scheme; choose from explicit, rkl2, rkl1, comma-separated"),
+                     (",", "',': choose from explicit, rkl2, rkl1, comma-separated")):
+        with pytest.raises(SystemExit) as e:
+            heaplets("bench", "--schemes", bad)
+        assert e.value.code == 2
+        assert f"argument --schemes: {why}" in capsys.readouterr().err
     for bad, why in (("abc", "'abc': give comma-separated integers"), ("64,0", "'64,0' is out of range; allowed: "
                                                                                  "integers >= 1")):
         with pytest.raises(SystemExit) as e:

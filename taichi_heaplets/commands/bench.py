@@ -5,8 +5,18 @@ import argparse
 import math
 
 from .. import bench
-from ..params import PRECISIONS
+from ..params import PRECISIONS, SCHEMES
 from . import ARCH_CHOICES, positive_int, positive_ints
+
+
+def scheme_list(text: str) -> list[str]:
+    """--schemes LIST: relaxation schemes, comma-separated, each one of params.SCHEMES."""
+    out = [x.strip() for x in text.split(",") if x.strip()]
+    bad = [x for x in out if x not in SCHEMES]
+    if not out or bad:
+        raise argparse.ArgumentTypeError(f"{text!r}: " + (f"{bad[0]!r} is not a scheme; " if bad else "")
+                                         + f"choose from {', '.join(SCHEMES)}, comma-separated")
+    return out
 
 
 def scheme_state(text: str, least: int = 0) -> tuple[float, int]:
@@ -45,7 +55,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                         "(GPUs; CPU lattices without SIMD lanes; default 16)")
     p.add_argument("--reference-max", type=int, default=512,
                    help="largest N at which whole taps of the NumPy reference are timed (default 512)")
-    p.add_argument("--schemes", type=lambda s: [x.strip() for x in s.split(",") if x.strip()],
+    p.add_argument("--schemes", type=scheme_list,
                    default=["explicit", "rkl2", "rkl1"],
                    help="relaxation schemes whose whole taps are timed side by side, the first the baseline "
                         "(default explicit,rkl2,rkl1; one name leaves the comparison out)")
