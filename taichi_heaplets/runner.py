@@ -364,8 +364,9 @@ class _Segment:
             log.info("backend: arch=%s (asked %s), precision=%s, threads=%s%s", be.arch, scene.arch, be.precision,
                      be.threads or "all", f"; arch 'auto' runs on the CPU: {be.fallback}" if be.fallback else "")
             if resume_from is None:
-                log.info("scene %s: %d x %d, %s replicas, A = %s, seed %d; building the initial state (%s)",
-                         scene.name, *scene.shape, scene.replicas or 1,
+                R = scene.replicas or 1
+                log.info("scene %s: %d x %d, %d replica%s, A = %s, seed %d; building the initial state (%s)",
+                         scene.name, *scene.shape, R, "" if R == 1 else "s",
                          ", ".join(f"{m.tapping_intensity:g}" for m in scene.models), scene.seed,
                          scene.initial["kind"])
                 sim = scene.build_simulation()
