@@ -77,6 +77,13 @@ FRAMES = "frames"
 FOREVER = 10 ** 15          # the tap budget of a run that only a stop rule ends
 
 
+
+def _written(path: str) -> bool:
+    """Whether a recorder's output is there to list: a file, or a folder holding anything
+    (a stills folder of a run whose stills all lay past its last tap is empty)."""
+    p = Path(path)
+    return p.is_file() or (p.is_dir() and any(p.iterdir()))
+
 class RunError(RuntimeError):
     """A run folder that cannot be started or resumed as asked."""
 
@@ -405,7 +412,7 @@ class _Segment:
                 reason = None           # the signal came during the last tap: nothing is left to do
             status = "interrupted" if reason == "interrupted" else ("stopped" if reason else "completed")
             seconds = time.monotonic() - self.t0
-            outputs = [o for rec in recorders if hasattr(rec, "outputs") for o in rec.outputs()]
+            outputs = [o for rec in recorders if hasattr(rec, "outputs") for o in rec.outputs() if _written(o)]
             self.write_status(status=status, reason=reason, k=sim.k, taps=scene.taps,
                               elapsed_s=round(self.status.get("elapsed_s", 0.0) + seconds, 3), outputs=outputs)
             log.info("%s at tap k = %d after %d taps in %.1f s%s", status, sim.k, sim.k - k_start, seconds,

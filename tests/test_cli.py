@@ -539,3 +539,16 @@ def test_run_shows_the_movies_encoding_with_its_progress_bar_and_not_with_quiet(
     assert heaplets("run", scene_file, "-o", tmp_path / "quiet", "-q") == 0
     assert "encoding" not in capfd.readouterr().err
     assert_same_run(tmp_path / "shown", tmp_path / "quiet")
+
+
+def test_a_run_lists_only_the_outputs_it_wrote(tmp_path):
+    """Stills due only past the run's last tap leave their folder empty: the run's status
+    does not list it; what was written, it lists."""
+    scene = load_scene(write_scene(tmp_path, tiny_scene(size=16, taps=3, snapshots_every=1,
+                                                        extra="[record.stills]\nat = [10, 20]\n")), warn=False)
+    result = start_run(scene, tmp_path / "run")
+    status = json.loads((tmp_path / "run" / "run.json").read_text())
+    assert status["outputs"] == result.outputs
+    assert str(tmp_path / "run" / "stills") not in result.outputs
+    assert str(tmp_path / "run" / "metrics.csv") in result.outputs and str(tmp_path / "run" / "snapshots") in result.outputs
+    assert all(Path(o).exists() for o in result.outputs)
