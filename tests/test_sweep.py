@@ -388,6 +388,13 @@ def test_a_bad_value_at_any_point_stops_the_sweep_before_any_run(tmp_path, capsy
                                             r"replica; allowed: at most"):
         sw.run_sweep(sw.load_sweep(heavy), out, serial=True, progress=False)
     assert not out.exists()
+    capsys.readouterr()
+    # one fault at every point (a misspelt --set) is said once
+    assert cli.main(["sweep", str(write(tmp_path, GRID)), "-o", str(out), "--serial", "-q",
+                     "--set", "model.tapping_intensty=3"]) == 2
+    err = capsys.readouterr().err
+    assert "4 of 4 runs (2 of 2 parameter points) cannot run, so nothing was run: at every point: [model] " \
+           "unknown key 'tapping_intensty'" in err and err.count("unknown key") == 1
 
 
 def _die_once(task, marker):

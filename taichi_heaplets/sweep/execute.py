@@ -191,9 +191,13 @@ def check_runs(sweep: Sweep) -> None:
     if not bad:
         return
     n_runs = sum(1 for r in sweep.runs if r.scene is None)
-    lines = [f"{', '.join(f'{k} = {format_value(v)}' for k, v in r.params.items())}: {r.error}"
-             for r in list(bad.values())[:5]]
-    more = f"; and {len(bad) - 5} more points" if len(bad) > 5 else ""
+    errors = {r.error for r in bad.values()}
+    if len(bad) > 1 and len(errors) == 1:      # one fault at every bad point (a misspelt --set): said once
+        lines, more = [("at every point" if len(bad) == len(sweep.points) else "at each") + f": {errors.pop()}"], ""
+    else:
+        lines = [f"{', '.join(f'{k} = {format_value(v)}' for k, v in r.params.items())}: {r.error}"
+                 for r in list(bad.values())[:5]]
+        more = f"; and {len(bad) - 5} more points" if len(bad) > 5 else ""
     raise SweepError(f"{sweep.source}: {n_runs} of {len(sweep.runs)} runs ({len(bad)} of {len(sweep.points)} "
                      f"parameter points) cannot run, so nothing was run: " + "; ".join(lines) + more)
 
