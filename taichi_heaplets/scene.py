@@ -356,7 +356,8 @@ def parse_scene(raw: dict[str, Any], source: str = "<scene>", base: Path | None 
     be.done()
 
     run = top.table("run")
-    seed = run.get("seed", 0, lambda n, v: check_int(n, v, lo=0, hi=2 ** 32 - 1 - (replicas or 1)))
+    # replica r runs seed + r (Simulation), each in [0, 2**32)
+    seed = run.get("seed", 0, lambda n, v: check_int(n, v, lo=0, hi=2 ** 32 - (replicas or 1)))
     taps = run.get("taps", None, lambda n, v: check_int(n, v, lo=0))
     wall_time = run.get("wall_time", None, _positive)
     checkpoint_every = run.get("checkpoint_every", 60.0, _positive)

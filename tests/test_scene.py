@@ -374,3 +374,19 @@ def test_overrides_may_be_given_as_set_strings(tmp_path):
     assert sc.load_scene(path, MappingProxyType({"run.taps": 4})).taps == 4      # any Mapping, as a dict
     with pytest.raises(sc.SceneError, match="give KEY=VALUE"):
         sc.load_scene(path, ["run.taps"])
+
+
+@pytest.mark.parametrize("replicas", [None, 3])
+def test_a_scene_takes_every_seed_a_simulation_takes(replicas):
+    """The largest seed: replica r runs seed + r, each below 2**32, in a scene as in Python."""
+    R = replicas or 1
+    lattice = f"replicas = {replicas}\n" if replicas else ""
+    text = BASE.replace("size = 16", "size = 16\n" + lattice)
+    top = 2 ** 32 - R
+    s = scene_of(text, overrides={"run.seed": top})
+    assert s.seed == top
+    th.Simulation((4, 4), th.ModelParams(tapping_intensity=12.0), seed=top, replicas=replicas)
+    with pytest.raises(sc.SceneError, match=rf"seed = {top + 1} is out of range; allowed: .*{top}"):
+        scene_of(text, overrides={"run.seed": top + 1})
+    with pytest.raises(ValueError, match="seed"):
+        th.Simulation((4, 4), th.ModelParams(tapping_intensity=12.0), seed=top + 1, replicas=replicas)
