@@ -513,9 +513,7 @@ def resume_run(directory, *, taps: int | None = None, overrides: dict[str, Any] 
         taps = changes.get("run.taps")          # --set run.taps=N is --taps N
         latest = find_checkpoint(directory)
         try:        # from a checkpoint, the initial state's file is no longer needed
-            # the start warned of recorders scheduled after the last tap; again only if the taps change
-            scene = load_scene(directory / SCENE_FILE, changes, read_initial=latest is None,
-                               warn="run.taps" in changes)
+            scene = load_scene(directory / SCENE_FILE, changes, read_initial=latest is None, warn=False)
             fixed = [key for key in changes if key.split(".")[0] in KEPT_ON_RESUME]
             if fixed and latest is not None:
                 kept = load_scene(directory / SCENE_FILE, warn=False, read_initial=False)
@@ -525,6 +523,9 @@ def resume_run(directory, *, taps: int | None = None, overrides: dict[str, Any] 
                                    "a new run (heaplets run) to change them")
         except SceneError as e:
             raise RunError(str(e)) from None
+        if "run.taps" in changes:   # the start warned of recorders scheduled after the last tap; again if it moved
+            for message in scene.unreached():
+                log.warning("%s", message)
         k = latest.k if latest else 0
         done = status.get("status") == "completed" or (status.get("status") == "stopped"
                                                          and status.get("reason") == "saturation")

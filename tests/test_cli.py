@@ -402,6 +402,10 @@ def test_a_resume_warns_of_unreached_recorders_only_when_it_changes_the_taps(tmp
     assert "completed at tap k = 3" in out.out and "lies beyond" not in out.err
     assert heaplets("resume", tmp_path / "run", "--taps", "4", "-q") == 0
     assert "at = [50] lies beyond the run's last tap (run.taps = 4)" in capsys.readouterr().err
+    # a resume it refuses says why, and only that
+    assert heaplets("resume", tmp_path / "run", "--taps", "5", "--set", "lattice.size=16", "-q") == 1
+    err = capsys.readouterr().err
+    assert "a resumed run keeps the [model], [lattice] and [initial] tables" in err and "lies beyond" not in err
 
 
 def test_stop_rules_end_a_run_and_resume_goes_on(scene_file, tmp_path, capsys):
