@@ -137,7 +137,12 @@ def _fit_label(fit) -> str:
 
 
 def _draw_fit(ax, fit) -> None:
-    if fit is None or not fit.ok:
+    """The fit's line, or where there is none, why (the fit's note: no pattern's rise)."""
+    if fit is None:
+        return
+    if not fit.ok:
+        ax.text(0.03, 0.97, f"no fit of z: {fit.note}", transform=ax.transAxes, va="top", fontsize=8, wrap=True,
+                bbox={"facecolor": "white", "alpha": 0.85, "edgecolor": "0.7"})
         return
     kk = np.geomspace(fit.k_range[0], fit.k_range[1], 50)
     ax.plot(kk, fit.amplitude * kk ** fit.z, "k--", lw=1.5, label=_fit_label(fit))

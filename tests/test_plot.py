@@ -67,6 +67,23 @@ def test_metrics_figure_has_log_axes_and_the_fit(tmp_path):
     assert any(lab.startswith(f"fit: z = {fit.z:.3f} ± {fit.z_err:.2g}") for lab in labels), labels
 
 
+def test_metrics_figure_says_why_it_has_no_fit(tmp_path):
+    """A layer whose V does not rise (no pattern) gets no fit line, and the panel says why,
+    in the fit's own words."""
+    from taichi_heaplets import analysis
+    k = np.arange(0, 101)
+    V = 50.0 + 0.01 * np.sin(k)
+    rows = ["k,mass,l,V,max_slope,unstable_fraction,peaks,iterations,seconds"]
+    rows += [f"{kk},100.0,{float(v) ** (1 / 3)!r},{float(v)!r},0.5,0.0,3,{100 + kk},0.01" for kk, v in zip(k, V)]
+    table = tmp_path / "metrics.csv"
+    table.write_text("\n".join(rows) + "\n")
+    ax_v = plots.draw_metrics(table).axes[0]
+    fit = analysis.fit_power_law(V[1:], k[1:])
+    assert not fit.ok and fit.status == "no_takeoff"
+    assert not any(line.get_label().startswith("fit:") for line in ax_v.lines)
+    assert [t.get_text() for t in ax_v.texts] == [f"no fit of z: {fit.note}"]
+
+
 def test_a_metrics_only_run_writes_no_figure(tmp_path):
     scene = write_scene(tmp_path, tiny_scene(size=12, taps=2, snapshots_every=2))
     start_run(load_scene(scene), tmp_path / "run", progress=False)
