@@ -137,6 +137,8 @@ def build_recorders(scene: Scene, directory: Path, *, extra: Any = None, resume_
 def read_status(directory) -> dict[str, Any]:
     """The run.json of a run folder; RunError naming the file when it is missing or damaged."""
     path = Path(directory) / STATUS_FILE
+    if not Path(directory).exists():
+        raise RunError(f"{directory}: no such folder; give a run folder (heaplets run)")
     if not path.is_file():
         raise RunError(f"{directory} is not a run folder (no {STATUS_FILE})")
     try:
