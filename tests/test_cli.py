@@ -179,7 +179,8 @@ def test_run_refuses_an_occupied_folder_unless_forced(scene_file, tmp_path, caps
     assert heaplets("run", scene_file, "-o", other, "--force") == 1
     assert "is not a run folder" in capsys.readouterr().err and (other / "keep.txt").exists()
     assert heaplets("resume", tmp_path / "nowhere") == 1
-    assert capsys.readouterr().err == f"heaplets: error: {tmp_path / 'nowhere'}: no such folder; give a run folder (heaplets run)\n"
+    assert capsys.readouterr().err == (f"heaplets: error: {tmp_path / 'nowhere'}: no such folder; give a run "
+                                       "folder (heaplets run)\n")
 
 
 @pytest.mark.ffmpeg
