@@ -225,8 +225,8 @@ def test_set_without_a_scene_overrides_the_default_problem(tmp_path, capsys):
         assert cli.main(["accuracy", "--size", "8", "--precision", "f32", "--no-plot", "-o", str(out), *QUICK,
                          *extra]) == 0
         rows = list(csv.DictReader((out / "accuracy.csv").open()))
-        return [{k: v for k, v in r.items() if k in ("case", "scheme", "role", "dt_safety", "iterations", "L1", "Linf", "V_rel", "V")}
-                for r in rows], capsys.readouterr().out
+        keep = ("case", "scheme", "role", "dt_safety", "iterations", "L1", "Linf", "V_rel", "V")
+        return [{k: v for k, v in r.items() if k in keep} for r in rows], capsys.readouterr().out
     plain, _ = study(tmp_path / "a")
     same, _ = study(tmp_path / "b", "--set", "model.tapping_intensity=12")
     assert same == plain and any(r["L1"] not in ("", "0", "0.0") for r in plain)

@@ -557,5 +557,5 @@ def test_a_run_lists_only_the_outputs_it_wrote(tmp_path):
     status = json.loads((tmp_path / "run" / "run.json").read_text())
     assert status["outputs"] == result.outputs
     assert str(tmp_path / "run" / "stills") not in result.outputs
-    assert str(tmp_path / "run" / "metrics.csv") in result.outputs and str(tmp_path / "run" / "snapshots") in result.outputs
+    assert {str(tmp_path / "run" / "metrics.csv"), str(tmp_path / "run" / "snapshots")} <= set(result.outputs)
     assert all(Path(o).exists() for o in result.outputs)
