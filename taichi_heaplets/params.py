@@ -25,12 +25,12 @@ INTENSITY_READINGS = ("figures", "printed")
 
 
 def _real(name: str, value: Any) -> float:
+    if isinstance(value, (bool, str, bytes)):       # "12" is refused here as in a scene file
+        raise ValueError(f"{name} must be a real number, got {value!r}")
     try:
         x = float(value)
     except (TypeError, ValueError):
         raise ValueError(f"{name} must be a real number, got {value!r}") from None
-    if isinstance(value, bool):
-        raise ValueError(f"{name} must be a real number, got {value!r}")
     if not math.isfinite(x):
         raise ValueError(f"{name} must be finite, got {value!r}")
     return x

@@ -124,7 +124,7 @@ class Simulation:
         self.model = self.models[0]
         solver = solver if solver is not None else SolverParams()
         if not isinstance(solver, SolverParams):
-            raise ValueError("solver must be a SolverParams")
+            raise ValueError(f"solver must be a SolverParams, got {type(solver).__name__} {solver!r}")
         self.seeds = _seeds(seed, R)
         spec = _initial.simulation_spec(initial, (N, M), replicas)
         self.shape = (R, N, M)
@@ -153,7 +153,7 @@ class Simulation:
     @solver.setter
     def solver(self, solver: SolverParams) -> None:
         if not isinstance(solver, SolverParams):
-            raise ValueError("solver must be a SolverParams")
+            raise ValueError(f"solver must be a SolverParams, got {type(solver).__name__} {solver!r}")
         self.relaxation.solver = solver
 
     def set_layout(self, layout: int, relax: int | None = None, lanes: int | None = None) -> None:
@@ -209,6 +209,8 @@ class Simulation:
 
     def heights(self, replica: int | None = None) -> np.ndarray:
         """A numpy copy of n(x, k): (N, M) for one lattice, (R, N, M) for a batch."""
+        if replica is not None:
+            replica = check_int("replica", replica, lo=0, hi=self.replicas - 1)
         a = self._n.to_numpy()
         if replica is not None:
             return a[replica]

@@ -30,6 +30,7 @@ def test_frozen():
     (dict(tapping_intensity=1, intensity_reading="paper"), "intensity_reading = 'paper' is not allowed; choose one of 'figures', 'printed'"),
     (dict(tapping_intensity=1, peak_radius=0), "peak_radius = 0 is out of range; allowed: integers in [1, 1024]"),
     (dict(tapping_intensity="strong"), "tapping_intensity (A) must be a real number, got 'strong'"),
+    (dict(tapping_intensity="12"), "tapping_intensity (A) must be a real number, got '12'"),  # as a scene refuses it
 ])
 def test_model_errors_name_parameter_value_and_range(kwargs, message):
     with pytest.raises(ValueError) as e:
@@ -45,6 +46,7 @@ def test_model_errors_name_parameter_value_and_range(kwargs, message):
     (dict(check_interval=0), "check_interval = 0 is out of range; allowed: integers in [1, 256]"),
     (dict(check_interval=2.5), "check_interval must be an integer, got 2.5"),
     (dict(max_iterations=0), "max_iterations = 0 is out of range; allowed: integers in [1, inf)"),
+    (dict(dt_safety="1"), "dt_safety must be a real number, got '1'"),
 ])
 def test_solver_errors(kwargs, message):
     with pytest.raises(ValueError) as e:

@@ -161,6 +161,20 @@ def test_bad_heights(field, message):
     assert str(e.value) == message
 
 
+def test_a_wrong_solver_or_replica_is_named():
+    with pytest.raises(ValueError) as e:
+        th.Simulation((4, 4), th.ModelParams(tapping_intensity=1.0), {"dt_safety": 1})
+    assert str(e.value) == "solver must be a SolverParams, got dict {'dt_safety': 1}"
+    sim = th.Simulation((4, 4), [th.ModelParams(tapping_intensity=a) for a in (1.0, 2.0)])
+    np.testing.assert_array_equal(sim.heights(1), sim.heights()[1])
+    for bad, message in ((2, "replica = 2 is out of range; allowed: integers in [0, 1]"),
+                         (-1, "replica = -1 is out of range; allowed: integers in [0, 1]"),
+                         (0.5, "replica must be an integer, got 0.5")):
+        with pytest.raises(ValueError) as e:
+            sim.heights(bad)
+        assert str(e.value) == message
+
+
 def test_float64_relaxation_conserves_mass_to_round_off(f64, rng):
     n = random_field(rng, (30, 30), "uniform", dtype=np.float64, scale=20)
     sim = th.Simulation(n.shape, th.ModelParams(tapping_intensity=10.0), initial=n)
