@@ -441,3 +441,19 @@ def test_an_arch_that_is_not_there_stops_a_local_sweep_before_any_run(tmp_path, 
     assert str(e.value) == (f"{path}: arch = 'vulkan' is not available on this machine: no Vulkan loader "
                             "(libvulkan.so.1) found; archs present: cpu; use arch = 'auto' to run on what there is")
     assert not (tmp_path / "out").exists()
+
+
+def test_a_folder_that_held_another_sweep_is_named(tmp_path, caplog):
+    """Rerunning a folder with another sweep (here another base) warns that the former's
+    runs leave the results table; rerunning the same sweep does not."""
+    out = tmp_path / "out"
+    path = write(tmp_path, GRID.replace("A = [12.0, 16.0]", "A = [12.0]").replace("runs = 2", "runs = 1"))
+    sw.run_sweep(sw.load_sweep(path), out, serial=True, progress=False)
+    with caplog.at_level("WARNING", logger="taichi_heaplets"):
+        sw.run_sweep(sw.load_sweep(path), out, serial=True, progress=False)
+    assert "held another sweep" not in caplog.text
+    with caplog.at_level("WARNING", logger="taichi_heaplets"):
+        r = sw.run_sweep(sw.load_sweep(path, overrides={"run.taps": 6}), out, serial=True, progress=False)
+    assert f"{out} held another sweep: 1 of its 1 runs are not in this one" in caplog.text
+    assert "1 runs are new" in caplog.text and len(r.computed) == 1
+    assert set(sw.read_table(out / "results.csv")["k"]) == set(range(1, 7))     # the new run alone

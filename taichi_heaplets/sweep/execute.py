@@ -220,6 +220,7 @@ def _prepare_folder(sweep: Sweep, directory: Path) -> None:
         raise SweepError(f"{directory} is not a folder")
     if directory.is_dir() and any(directory.iterdir()) and not (directory / MANIFEST).is_file():
         raise SweepError(f"{directory} exists and is not a sweep folder (no {MANIFEST}); choose another output folder")
+    _warn_if_changed(sweep, directory)
     (directory / RUNS).mkdir(parents=True, exist_ok=True)
     (directory / FAILED).mkdir(exist_ok=True)
     from .. import __version__
@@ -228,6 +229,21 @@ def _prepare_folder(sweep: Sweep, directory: Path) -> None:
         "threads": sweep.threads, "batch": sweep.batch, "columns": list(sweep.columns),
         "runs": [{"id": r.id, "point": r.point, "params": r.params, "seed": r.seed} for r in sweep.runs],
         "sweep_file": sweep.text, "updated": time.strftime("%Y-%m-%dT%H:%M:%S%z")})
+
+
+def _warn_if_changed(sweep: Sweep, directory: Path) -> None:
+    """A warning where the folder holds a sweep whose runs differ from ``sweep``'s (another
+    base, other axes): the former's runs stay in runs/ but leave the results table."""
+    try:
+        former = {r["id"] for r in json.loads((directory / MANIFEST).read_text(encoding="utf-8"))["runs"]}
+    except (OSError, ValueError, KeyError, TypeError):
+        return
+    now = {r.id for r in sweep.runs}
+    gone = former - now
+    if gone:
+        log.warning("%s held another sweep: %d of its %d runs are not in this one (their results stay in %s/ "
+                    "but leave %s); %d runs are new", directory, len(gone), len(former), RUNS, RESULTS,
+                    len(now - former))
 
 
 def _run_serial(tasks, fn, handle) -> None:
