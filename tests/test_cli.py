@@ -229,6 +229,16 @@ def test_movie_replica_out_of_the_runs_range(tmp_path, capsys):
                                        "(the run's replicas)\n")
 
 
+def test_movie_of_a_sweep_folder_says_what_it_is(tmp_path, capsys):
+    folder = tmp_path / "sweep"
+    folder.mkdir()
+    (folder / "sweep.json").write_text("{}")
+    assert heaplets("movie", folder, "-o", tmp_path / "m.gif") == 1
+    err = capsys.readouterr().err
+    assert err.startswith(f"heaplets: error: {folder} is a sweep folder, whose runs record their metrics only")
+    assert not (tmp_path / "m.gif").exists()
+
+
 def test_movie_range_and_per_frame_exclude_each_other_in_one_line(tmp_path, capsys):
     with pytest.raises(SystemExit) as e:
         heaplets("movie", tmp_path, "-o", tmp_path / "m.gif", "--range", 0, 5, "--per-frame")

@@ -82,6 +82,11 @@ def main(args) -> int:
     run_dir = args.run_dir
     if not run_dir.is_dir():
         raise ValueError(f"{run_dir}: no such run folder")
+    from ..sweep.results import MANIFEST
+    if (run_dir / MANIFEST).is_file():
+        raise ValueError(f"{run_dir} is a sweep folder, whose runs record their metrics only; for a movie of "
+                         "one of them, run its scene (the \"scene\" of runs/ID.json) with `heaplets run` and "
+                         "a [record.movie]")
     from ..render import check_movie_path
     check_movie_path(args.output)
 
