@@ -236,7 +236,9 @@ class Scene:
             run["wall_time"] = self.wall_time
         if self.saturation is not None:
             run["saturation"] = dict(self.saturation)
-        run.update(guard=self.guard, progress=self.progress, checkpoint_every=self.checkpoint_every)
+        run.update(guard=self.guard, progress=self.progress)
+        if self.checkpoint_every != 60.0:      # only where given: a sweep run's id hashes this dict
+            run["checkpoint_every"] = self.checkpoint_every
         record: dict[str, Any] = {}
         for r in self.recorders:
             spec = r.to_spec()

@@ -51,8 +51,6 @@ def test_scene_reads_and_writes_back(path):
     assert s.name == path.stem and s.description
     again = sc.loads_scene(s.to_toml(), str(path), base=path.parent)
     assert again.to_dict() == s.to_dict() and again == s
-    run = s.to_dict()["run"]      # every default written out
-    assert {"seed", "guard", "progress", "checkpoint_every"} <= set(run) and run["checkpoint_every"] > 0
 
 
 def test_scenes_say_what_the_paper_says():

@@ -457,3 +457,14 @@ def test_a_folder_that_held_another_sweep_is_named(tmp_path, caplog):
     assert f"{out} held another sweep: 1 of its 1 runs are not in this one" in caplog.text
     assert "1 runs are new" in caplog.text and len(r.computed) == 1
     assert set(sw.read_table(out / "results.csv")["k"]) == set(range(1, 7))     # the new run alone
+
+
+def test_the_runs_ids_stay_those_of_the_folders_made_before():
+    """A run's id keys its stored result: a change to what a scene writes (Scene.to_dict,
+    which the id hashes) would make every sweep folder made before run everything again.
+    These are the ids of version 0.4's sweeps, which change only where the scenes do (a
+    new realisation of the draws reruns a run through its stored result, not its id)."""
+    assets = Path(__file__).resolve().parent.parent / "assets" / "sweeps"
+    small, fig4 = sw.load_sweep(assets / "small.toml"), sw.load_sweep(assets / "fig4.toml")
+    assert small.runs[0].id == "A8-N32-M32_s1_3143b30d96"
+    assert (fig4.runs[0].id, fig4.runs[-1].id) == ("A2_s1_b97afc67a0", "A20_s10_7d378f495e")
