@@ -569,3 +569,14 @@ def test_a_run_lists_only_the_outputs_it_wrote(tmp_path):
     assert str(tmp_path / "run" / "stills") not in result.outputs
     assert {str(tmp_path / "run" / "metrics.csv"), str(tmp_path / "run" / "snapshots")} <= set(result.outputs)
     assert all(Path(o).exists() for o in result.outputs)
+
+
+def test_a_run_without_ffmpeg_lists_the_gif_it_wrote(tmp_path, monkeypatch):
+    """An MP4 falls back to a GIF where no ffmpeg is found: the run lists the GIF."""
+    from taichi_heaplets import render
+    monkeypatch.setattr(render, "ffmpeg_exe", lambda: None)
+    scene = load_scene(write_scene(tmp_path, tiny_scene(size=16, taps=2, snapshots_every=1,
+                                                        extra="[record.movie]\nfile = \"m.mp4\"\nevery = 1\n")))
+    result = start_run(scene, tmp_path / "run")
+    assert (tmp_path / "run" / "m.gif").is_file() and not (tmp_path / "run" / "m.mp4").exists()
+    assert str(tmp_path / "run" / "m.gif") in result.outputs

@@ -111,7 +111,7 @@ class Movie(Recorder):
                     p.unlink()
 
     def outputs(self) -> list[str]:
-        return [str(self.path)]
+        return [str(self.written or self.path)]         # a .gif where no ffmpeg wrote the .mp4
 
 
 class Stills(Recorder):
