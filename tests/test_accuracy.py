@@ -232,6 +232,12 @@ def test_set_without_a_scene_overrides_the_default_problem(tmp_path, capsys):
     assert same == plain and any(r["L1"] not in ("", "0", "0.0") for r in plain)
     _, stdout = study(tmp_path / "c", "--set", "model.tapping_intensity=6", "--seed", "3")
     assert "8x8_A6_seed3, 8 x 8, A = 6, seed 3" in stdout
+    from taichi_heaplets.commands.accuracy import _default_scene_name      # another rule: another name
+    from taichi_heaplets.scene import loads_scene
+    scene = loads_scene("[lattice]\nsize = 8\n[model]\ntapping_intensity = 12.0\n[run]\nseed = 1\ntaps = 1\n")
+    window = _default_scene_name(scene, {"model.peak_rule": "window", "lattice.size": 8})
+    assert window.startswith("8x8_A12_seed1_") and window != _default_scene_name(scene, {"model.peak_rule": "ascent"})
+    assert _default_scene_name(scene, {"lattice.size": 8, "run.seed": 1}) == "8x8_A12_seed1"
     th.init(arch="cpu", precision="f32")
 
 

@@ -105,11 +105,27 @@ def add_parser(sub) -> argparse.ArgumentParser:
 DEFAULT_SCENE = "default scene"
 
 
+#: the overrides that the default problem's name (``accuracy.default_name``) states itself
+NAMED = ("lattice.size", "run.seed", "model.tapping_intensity")
+
+
 def _default_scene_text() -> str:
     """The default problem (``accuracy.default_problem``) as scene TOML, on the CPU."""
-    return (f"[lattice]\nsize = [{DEFAULT_SHAPE[0]}, {DEFAULT_SHAPE[1]}]\n"
-            f"[model]\ntapping_intensity = {DEFAULT_MODEL.tapping_intensity!r}\n"
-            f"[backend]\narch = \"cpu\"\n[run]\nseed = {DEFAULT_SEED}\ntaps = 1\n")
+    from ..scene import dumps_toml
+    return dumps_toml({"lattice": {"size": list(DEFAULT_SHAPE)}, "model": DEFAULT_MODEL.to_dict(),
+                       "backend": {"arch": "cpu"}, "run": {"seed": DEFAULT_SEED, "taps": 1}})
+
+
+def _default_scene_name(scene, overrides: dict) -> str:
+    """``default_name`` of the overridden default problem, and a digest of the overrides
+    that the name does not state (so that two studies of it do not share a folder)."""
+    import hashlib
+    import json
+    name = default_name(scene.shape, scene.models[0], scene.seed)
+    rest = {k: v for k, v in sorted(overrides.items()) if k not in NAMED}
+    if rest:
+        name += "_" + hashlib.sha1(json.dumps(rest, sort_keys=True, default=str).encode()).hexdigest()[:8]
+    return name
 
 
 def main(args) -> int:
@@ -128,7 +144,7 @@ def main(args) -> int:
         else:                   # --set on the default problem
             scene = loads_scene(_default_scene_text(), DEFAULT_SCENE, overrides)
             problem = problem_from_scene(scene, args.taps, args.from_tap)
-            problem = dataclasses.replace(problem, name=default_name(scene.shape, scene.models[0], scene.seed))
+            problem = dataclasses.replace(problem, name=_default_scene_name(scene, overrides))
         extra = [scene.solver] if scene.solver != SolverParams() else []
         arch = args.arch or scene.arch
         threads = args.threads if args.threads is not None else scene.threads
