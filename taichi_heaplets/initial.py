@@ -153,7 +153,10 @@ def _read_file(options, base, shape, replicas, read_file):
     """path (.npy or .npz, relative to ``base``), key, relax; unless ``read_file`` is
     False and the lattice is given, the file is read and must hold heights (N, M), or
     (R, N, M) for R replicas (or 1): its lattice is the run's where none is given."""
-    path = Path(options.get("path", check=string, required=True))
+    raw = options.get("path", check=string, required=True)
+    if not raw.strip():
+        options.fail(f"path = {raw!r} is not allowed; give a .npy or .npz file")
+    path = Path(raw).expanduser()
     path = path if path.is_absolute() else (base / path)
     if path.suffix not in (".npy", ".npz"):
         options.fail(f"path = {str(path)!r} is not allowed; give a .npy or .npz file")

@@ -437,9 +437,22 @@ def parse_override(text: str) -> tuple[str, Any]:
     relative path given to a key of CWD_PATHS is made absolute from the current folder, as
     a path typed on a command line is read."""
     key, value = _parse_override(text)
-    if key in CWD_PATHS and isinstance(value, str) and value and not Path(value).is_absolute():
-        value = str(Path.cwd() / value)
+    if key in CWD_PATHS:
+        value = _from_cwd(value)
+    for path_key in CWD_PATHS:          # the same key inside an inline table: --set 'initial={kind = ..., path = ...}'
+        table, _, name = path_key.rpartition(".")
+        if key == table and isinstance(value, dict) and name in value:
+            value = {**value, name: _from_cwd(value[name])}
     return key, value
+
+
+def _from_cwd(value: Any) -> Any:
+    """A relative path (str) made absolute from the current folder, ``~`` expanded;
+    anything else (an empty string, not a string) as it is, for the scene to judge."""
+    if isinstance(value, str) and value.strip():
+        p = Path(value).expanduser()
+        return str(p if p.is_absolute() else Path.cwd() / p)
+    return value
 
 
 def _parse_override(text: str) -> tuple[str, Any]:

@@ -335,6 +335,12 @@ def test_a_path_typed_with_set_is_taken_from_the_current_folder(tmp_path, monkey
     assert sc.load_scene(path, [f'initial.path="{scenes / "start.npy"}"']).initial["path"] == str(scenes / "start.npy")
     assert sc.load_scene(path, {"initial.path": "start.npy"}).initial["path"] == str(scenes / "start.npy")
     assert sc.parse_override("initial.path=h.npy") == ("initial.path", str(tmp_path / "h.npy"))
+    inline = sc.load_scene(path, ['initial={kind = "file", path = "start.npy", relax = false}'])
+    assert inline.initial["path"] == str(tmp_path / "start.npy")
+    monkeypatch.setenv("HOME", str(tmp_path))
+    assert sc.load_scene(path, ['initial.path="~/start.npy"']).initial["path"] == str(tmp_path / "start.npy")
+    with pytest.raises(sc.SceneError, match=r"\[initial\] path = '' is not allowed; give a .npy or .npz file"):
+        sc.load_scene(path, ['initial.path=""'])
 
 
 def test_an_initial_file_need_not_be_there_for_what_does_not_build_the_state(tmp_path):
