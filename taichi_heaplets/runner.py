@@ -525,9 +525,6 @@ def resume_run(directory, *, taps: int | None = None, overrides: dict[str, Any] 
                                    "a new run (heaplets run) to change them")
         except SceneError as e:
             raise RunError(str(e)) from None
-        if "run.taps" in changes:   # the start warned of recorders scheduled after the last tap; again if it moved
-            for message in scene.unreached():
-                log.warning("%s", message)
         k = latest.k if latest else 0
         done = status.get("status") == "completed" or (status.get("status") == "stopped"
                                                          and status.get("reason") == "saturation")
@@ -541,6 +538,9 @@ def resume_run(directory, *, taps: int | None = None, overrides: dict[str, Any] 
                         "" if taps is not None else "; give --taps to continue further")
             return None
         preflight(scene, allow_large=allow_large, initial=latest is None)
+        if "run.taps" in changes:   # the start warned of recorders scheduled after the last tap; again if it moved
+            for message in scene.unreached():
+                log.warning("%s", message)
         for why in (latest.damaged if latest else []):
             log.warning("%s; resuming from %s instead", why, latest.path.relative_to(directory))
         for p in remove_stray_temporaries(directory):

@@ -415,6 +415,9 @@ def test_a_resume_warns_of_unreached_recorders_only_when_it_changes_the_taps(tmp
     assert "completed at tap k = 3" in out.out and "lies beyond" not in out.err
     assert heaplets("resume", tmp_path / "run", "--taps", "4", "-q") == 0
     assert "at = [50] lies beyond the run's last tap (run.taps = 4)" in capsys.readouterr().err
+    assert heaplets("resume", tmp_path / "run", "--taps", "4") == 0     # nothing left to do: says only that
+    err = capsys.readouterr().err
+    assert "nothing to do" in err and "lies beyond" not in err
     # a resume it refuses says why, and only that
     assert heaplets("resume", tmp_path / "run", "--taps", "5", "--set", "lattice.size=16", "-q") == 1
     err = capsys.readouterr().err
