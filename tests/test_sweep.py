@@ -395,6 +395,12 @@ def test_a_bad_value_at_any_point_stops_the_sweep_before_any_run(tmp_path, capsy
     err = capsys.readouterr().err
     assert "4 of 4 runs (2 of 2 parameter points) cannot run, so nothing was run: at every point: [model] " \
            "unknown key 'tapping_intensty'" in err and err.count("unknown key") == 1
+    # ... and one fault at some points, with those points named
+    some = write(tmp_path, GRID.replace("runs = 2", '"initial.kind" = ["random", "file"]\nruns = 1'), "some.toml")
+    assert cli.main(["sweep", str(some), "-o", str(out), "--serial", "-q"]) == 2
+    assert capsys.readouterr().err.endswith(
+        "2 of 4 runs (2 of 4 parameter points) cannot run, so nothing was run: at A = 12, N = 16, M = 16, "
+        "initial.kind = file; A = 16, N = 16, M = 16, initial.kind = file: [initial] path is required\n")
 
 
 def _die_once(task, marker):
@@ -443,7 +449,7 @@ def test_an_arch_that_is_not_there_stops_a_local_sweep_before_any_run(tmp_path, 
     assert not (tmp_path / "out").exists()
 
 
-def test_a_folder_that_held_another_sweep_is_named(tmp_path, caplog):
+def test_a_folder_that_held_other_runs_is_named(tmp_path, caplog):
     """Rerunning a folder with another sweep (here another base) warns that the former's
     runs leave the results table; rerunning the same sweep does not."""
     out = tmp_path / "out"
@@ -451,10 +457,10 @@ def test_a_folder_that_held_another_sweep_is_named(tmp_path, caplog):
     sw.run_sweep(sw.load_sweep(path), out, serial=True, progress=False)
     with caplog.at_level("WARNING", logger="taichi_heaplets"):
         sw.run_sweep(sw.load_sweep(path), out, serial=True, progress=False)
-    assert "held another sweep" not in caplog.text
+    assert "runs it held are not in this sweep" not in caplog.text
     with caplog.at_level("WARNING", logger="taichi_heaplets"):
         r = sw.run_sweep(sw.load_sweep(path, overrides={"run.taps": 6}), out, serial=True, progress=False)
-    assert f"{out} held another sweep: 1 of its 1 runs are not in this one" in caplog.text
+    assert f"{out}: 1 of the 1 runs it held are not in this sweep" in caplog.text
     assert "1 runs are new" in caplog.text and len(r.computed) == 1
     assert set(sw.read_table(out / "results.csv")["k"]) == set(range(1, 7))     # the new run alone
 

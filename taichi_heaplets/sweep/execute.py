@@ -192,12 +192,16 @@ def check_runs(sweep: Sweep) -> None:
         return
     n_runs = sum(1 for r in sweep.runs if r.scene is None)
     errors = {r.error for r in bad.values()}
-    if len(bad) > 1 and len(errors) == 1:      # one fault at every bad point (a misspelt --set): said once
-        lines, more = [("at every point" if len(bad) == len(sweep.points) else "at each") + f": {errors.pop()}"], ""
+
+    def point(r: Run) -> str:
+        return ", ".join(f"{k} = {format_value(v)}" for k, v in r.params.items())
+    more = f"; and {len(bad) - 5} more points" if len(bad) > 5 else ""
+    if len(bad) > 1 and len(errors) == 1:      # one fault at several points (a misspelt --set): said once
+        where = "every point" if len(bad) == len(sweep.points) else \
+            "; ".join(point(r) for r in list(bad.values())[:5]) + more
+        lines, more = [f"at {where}: {errors.pop()}"], ""
     else:
-        lines = [f"{', '.join(f'{k} = {format_value(v)}' for k, v in r.params.items())}: {r.error}"
-                 for r in list(bad.values())[:5]]
-        more = f"; and {len(bad) - 5} more points" if len(bad) > 5 else ""
+        lines = [f"{point(r)}: {r.error}" for r in list(bad.values())[:5]]
     raise SweepError(f"{sweep.source}: {n_runs} of {len(sweep.runs)} runs ({len(bad)} of {len(sweep.points)} "
                      f"parameter points) cannot run, so nothing was run: " + "; ".join(lines) + more)
 
@@ -241,9 +245,9 @@ def _warn_if_changed(sweep: Sweep, directory: Path) -> None:
     now = {r.id for r in sweep.runs}
     gone = former - now
     if gone:
-        log.warning("%s held another sweep: %d of its %d runs are not in this one (their results stay in %s/ "
-                    "but leave %s); %d runs are new", directory, len(gone), len(former), RUNS, RESULTS,
-                    len(now - former))
+        log.warning("%s: %d of the %d runs it held are not in this sweep (another base, axes or seeds): their "
+                    "results stay in %s/ but leave %s; %d runs are new", directory, len(gone), len(former), RUNS,
+                    RESULTS, len(now - former))
 
 
 def _run_serial(tasks, fn, handle) -> None:
