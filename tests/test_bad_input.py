@@ -261,8 +261,9 @@ def test_a_run_of_no_taps_draws_no_figure_and_warns_of_nothing(tmp_path):
 
 
 def test_bench_refuses_sizes_and_states_out_of_range(capsys):
-    for bad, why in (("rk4", "'rk4': 'rk4' is not a scheme; choose from explicit, rkl2, rkl1, comma-separated"),
-                     (",", "',': choose from explicit, rkl2, rkl1, comma-separated")):
+    for bad, why in (("rk4", "scheme = 'rk4' is not allowed; choose one of 'explicit', 'rkl2', 'rkl1'"),
+                     ("rkl1,rkl1", "scheme = 'rkl1' is given twice; give each scheme once"),
+                     (",", "',': give schemes, comma-separated, of explicit, rkl2, rkl1")):
         with pytest.raises(SystemExit) as e:
             heaplets("bench", "--schemes", bad)
         assert e.value.code == 2

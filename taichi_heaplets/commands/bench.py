@@ -5,17 +5,22 @@ import argparse
 import math
 
 from .. import bench
-from ..params import PRECISIONS, SCHEMES
+from ..params import PRECISIONS, SCHEMES, check_choice
 from . import ARCH_CHOICES, positive_int, positive_ints
 
 
 def scheme_list(text: str) -> list[str]:
-    """--schemes LIST: relaxation schemes, comma-separated, each one of params.SCHEMES."""
+    """--schemes LIST: relaxation schemes, comma-separated, each one of params.SCHEMES, once."""
     out = [x.strip() for x in text.split(",") if x.strip()]
-    bad = [x for x in out if x not in SCHEMES]
-    if not out or bad:
-        raise argparse.ArgumentTypeError(f"{text!r}: " + (f"{bad[0]!r} is not a scheme; " if bad else "")
-                                         + f"choose from {', '.join(SCHEMES)}, comma-separated")
+    if not out:
+        raise argparse.ArgumentTypeError(f"{text!r}: give schemes, comma-separated, of {', '.join(SCHEMES)}")
+    for x in out:
+        try:
+            check_choice("scheme", x, SCHEMES)
+        except ValueError as e:
+            raise argparse.ArgumentTypeError(str(e)) from None
+        if out.count(x) > 1:
+            raise argparse.ArgumentTypeError(f"scheme = {x!r} is given twice; give each scheme once")
     return out
 
 
