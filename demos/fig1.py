@@ -3,7 +3,7 @@
 state; a coarsening movie of each; and the same panels under the printed reading of
 A (dv = A/n) beside the default (dv = A nbar/n).
 
-    python demos/fig1.py            # 80 x 80, 30 taps, four runs (about 2 min on 2 cores)
+    python demos/fig1.py            # 80 x 80, 30 taps, four runs (13 s to a minute on 2 cores)
     python demos/fig1.py --quick    # 16 x 16, 4 taps (seconds)
 
 The runs are the scenes assets/scenes/fig1_ridges_A6.toml and
