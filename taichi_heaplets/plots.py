@@ -320,8 +320,10 @@ def draw_sweep(directory):
     unfitted = int((~np.isfinite(z)).sum())
     ax_z.set_xlabel(x_name or "point")
     ax_z.set_ylabel("z  (V ~ k^z)")
-    ax_z.set_title("exponent z ± error over runs" + (f" ({unfitted} point{'s' if unfitted != 1 else ''} not fitted)"
-                                                     if unfitted else ""))
+    methods = {str(m) for m in summary.get("fit_method", [])} - {"None", "", "nan"}
+    over = "error over runs" if methods - {"regression"} or not methods else "its fit's error (one run a point)"
+    ax_z.set_title(f"exponent z ± {over}" + (f" ({unfitted} point{'s' if unfitted != 1 else ''} not fitted)"
+                                             if unfitted else ""))
     ax_z.grid(True, alpha=0.25)
     if len(groups) > 1 and ax_z.get_legend_handles_labels()[0]:
         ax_z.legend(fontsize=8)

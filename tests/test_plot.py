@@ -174,6 +174,14 @@ def test_plot_command_on_a_sweep_folder(tmp_path, capsys):
     pts = ax_z.lines[0]
     np.testing.assert_allclose(pts.get_xdata(), np.asarray(summary["A"], dtype=float)[fitted])
     np.testing.assert_allclose(pts.get_ydata(), z[fitted])
+    assert ax_z.get_title().startswith("exponent z ± error over runs")       # two runs a point
+    one = tmp_path / "one"                                                   # one run a point: the fit's own error
+    th.init(arch="cpu", precision="f32", threads=1)
+    try:
+        assert heaplets("sweep", path, "-o", one, "--serial", "-q", "--runs", "1") == 0
+    finally:
+        th.init(arch="cpu", precision="f32")
+    assert plots.draw_sweep(one).axes[1].get_title().startswith("exponent z ± its fit's error (one run a point)")
 
 
 def test_plot_command_on_an_unfinished_sweep_folder(tmp_path, capsys):
