@@ -77,12 +77,12 @@ FRAMES = "frames"
 FOREVER = 10 ** 15          # the tap budget of a run that only a stop rule ends
 
 
-
 def _written(path: str) -> bool:
     """Whether a recorder's output is there to list: a file, or a folder holding anything
     (a stills folder of a run whose stills all lay past its last tap is empty)."""
     p = Path(path)
     return p.is_file() or (p.is_dir() and any(p.iterdir()))
+
 
 class RunError(RuntimeError):
     """A run folder that cannot be started or resumed as asked."""

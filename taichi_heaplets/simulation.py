@@ -92,6 +92,13 @@ def _seeds(seed, R: int) -> list[int]:
     return seeds
 
 
+def _solver(solver) -> SolverParams:
+    """``solver`` itself, or a ValueError naming what was given instead of a SolverParams."""
+    if not isinstance(solver, SolverParams):
+        raise ValueError(f"solver must be a SolverParams, got {type(solver).__name__} {solver!r}")
+    return solver
+
+
 class Simulation:
     """A tapped granular layer on an N x M periodic lattice (the paper's model).
 
@@ -122,9 +129,7 @@ class Simulation:
         R = replicas or 1
         self.models = _models(model, R)
         self.model = self.models[0]
-        solver = solver if solver is not None else SolverParams()
-        if not isinstance(solver, SolverParams):
-            raise ValueError(f"solver must be a SolverParams, got {type(solver).__name__} {solver!r}")
+        solver = _solver(solver if solver is not None else SolverParams())
         self.seeds = _seeds(seed, R)
         spec = _initial.simulation_spec(initial, (N, M), replicas)
         self.shape = (R, N, M)
@@ -152,9 +157,7 @@ class Simulation:
 
     @solver.setter
     def solver(self, solver: SolverParams) -> None:
-        if not isinstance(solver, SolverParams):
-            raise ValueError(f"solver must be a SolverParams, got {type(solver).__name__} {solver!r}")
-        self.relaxation.solver = solver
+        self.relaxation.solver = _solver(solver)
 
     def set_layout(self, layout: int, relax: int | None = None, lanes: int | None = None) -> None:
         """Launch the kernels in another loop layout (kernels.lattice; every layout gives
@@ -210,10 +213,8 @@ class Simulation:
     def heights(self, replica: int | None = None) -> np.ndarray:
         """A numpy copy of n(x, k): (N, M) for one lattice, (R, N, M) for a batch."""
         if replica is not None:
-            replica = check_int("replica", replica, lo=0, hi=self.replicas - 1)
+            return self._n.to_numpy()[check_int("replica", replica, lo=0, hi=self.replicas - 1)]
         a = self._n.to_numpy()
-        if replica is not None:
-            return a[replica]
         return a if self.batched else a[0]
 
     def set_heights(self, heights, mean_thickness=None) -> None:

@@ -138,12 +138,10 @@ def main(args) -> int:
             overrides["lattice.size"] = args.size
         if args.seed is not None:
             overrides["run.seed"] = args.seed
-        if args.scene is not None:
-            scene = load_scene(args.scene, overrides)
-            problem = problem_from_scene(scene, args.taps, args.from_tap)
-        else:                   # --set on the default problem
-            scene = loads_scene(_default_scene_text(), DEFAULT_SCENE, overrides)
-            problem = problem_from_scene(scene, args.taps, args.from_tap)
+        scene = (load_scene(args.scene, overrides) if args.scene is not None
+                 else loads_scene(_default_scene_text(), DEFAULT_SCENE, overrides))   # --set on the default
+        problem = problem_from_scene(scene, args.taps, args.from_tap)
+        if args.scene is None:
             problem = dataclasses.replace(problem, name=_default_scene_name(scene, overrides))
         extra = [scene.solver] if scene.solver != SolverParams() else []
         arch = args.arch or scene.arch

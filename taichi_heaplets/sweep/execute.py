@@ -191,19 +191,17 @@ def check_runs(sweep: Sweep) -> None:
     if not bad:
         return
     n_runs = sum(1 for r in sweep.runs if r.scene is None)
-    errors = {r.error for r in bad.values()}
-
-    def point(r: Run) -> str:
-        return ", ".join(f"{k} = {format_value(v)}" for k, v in r.params.items())
+    shown = list(bad.values())[:5]
+    points = [", ".join(f"{k} = {format_value(v)}" for k, v in r.params.items()) for r in shown]
     more = f"; and {len(bad) - 5} more points" if len(bad) > 5 else ""
+    errors = {r.error for r in bad.values()}
     if len(bad) > 1 and len(errors) == 1:      # one fault at several points (a misspelt --set): said once
-        where = "every point" if len(bad) == len(sweep.points) else \
-            "; ".join(point(r) for r in list(bad.values())[:5]) + more
-        lines, more = [f"at {where}: {errors.pop()}"], ""
+        where = "every point" if len(bad) == len(sweep.points) else "; ".join(points) + more
+        text = f"at {where}: {errors.pop()}"
     else:
-        lines = [f"{point(r)}: {r.error}" for r in list(bad.values())[:5]]
+        text = "; ".join(f"{p}: {r.error}" for p, r in zip(points, shown)) + more
     raise SweepError(f"{sweep.source}: {n_runs} of {len(sweep.runs)} runs ({len(bad)} of {len(sweep.points)} "
-                     f"parameter points) cannot run, so nothing was run: " + "; ".join(lines) + more)
+                     f"parameter points) cannot run, so nothing was run: {text}")
 
 
 def check_archs(sweep: Sweep) -> None:
