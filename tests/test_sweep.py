@@ -71,6 +71,24 @@ def test_axes_give_every_combination_with_its_seeds(tmp_path):
     assert not {r.id for r in other.runs} & {r.id for r in s.runs}
 
 
+def test_a_command_line_key_that_an_axis_sets_is_said_to_be_unused(tmp_path, caplog):
+    path = write(tmp_path, GRID)
+    with caplog.at_level("WARNING", logger="taichi_heaplets"):
+        s = sw.load_sweep(path, overrides={"run.taps": 6})
+    assert "is not used" not in caplog.text
+    with caplog.at_level("WARNING", logger="taichi_heaplets"):
+        s = sw.load_sweep(path, overrides={"model.tapping_intensity": 9.0, "run.taps": 6})
+    assert [r.params["A"] for r in s.runs] == [12.0, 12.0, 16.0, 16.0]
+    assert (f"{path}: model.tapping_intensity = 9.0 from the command line is not used: the sweep's axes "
+            "set it, and the axes win") in caplog.text
+    assert "run.taps" not in caplog.text
+    caplog.clear()
+    with caplog.at_level("WARNING", logger="taichi_heaplets"):
+        sw.load_sweep(path, overrides={"model": {"tapping_intensity": 9.0, "hop_scale": 0.2}})
+    assert "model.tapping_intensity = 9.0 from the command line is not used" in caplog.text
+    assert "hop_scale" not in caplog.text
+
+
 def test_grids_take_the_axes_as_defaults(tmp_path):
     s = sw.load_sweep(write(tmp_path, f"""
         scene = "{ROOT / 'assets' / 'scenes' / 'fig1_heaplets_A16.8.toml'}"

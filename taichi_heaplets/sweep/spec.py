@@ -322,6 +322,10 @@ def loads_sweep(text: str, source: str = "<sweep>", *, base: Path | None = None,
         for k in keyed:
             if k not in varied_keys:
                 varied_keys.append(k)
+    for key, value in _flatten(overrides or {}).items():
+        if key in varied_keys:
+            log.warning("%s: %s = %r from the command line is not used: the sweep's axes set it, and the "
+                        "axes win", source, key, value)
     columns: list[str] = ["A", "N", "M"]
     for k in varied_keys:
         for c in (("N", "M") if k == "lattice.size" else (_column(k),)):
