@@ -1,6 +1,6 @@
 """Figures of runs and sweeps (matplotlib, imported only when a figure is drawn).
 
-    panel_figure(path, fields, style, lattice)    panel.png: stills side by side, one colour range
+    panel_figure(path, fields, style, lattice, title)    panel.png: stills side by side, one colour range
     metrics_figure(table, path)                   metrics.png: V(k), l(k) (log-log), iterations per tap
     sweep_figure(sweep_dir, path)                 sweep.png: mean V(k) with bands per point, z vs a parameter
     plot_folder(directory, output)                the figure of a run folder or a sweep folder
@@ -53,9 +53,9 @@ def shared_range(fields: list[np.ndarray], style: render.FrameStyle) -> tuple[fl
 
 
 def panel_figure(path, fields: list[tuple[int, np.ndarray]], style: render.FrameStyle,
-                 lattice: tuple[int, int]) -> Path:
+                 lattice: tuple[int, int], title: str | None = None) -> Path:
     """Write ``draw_panel`` to ``path``."""
-    return _save(draw_panel(fields, style, lattice), path)
+    return _save(draw_panel(fields, style, lattice, title), path)
 
 
 def panel_images(fields: list[tuple[int, np.ndarray]], style: render.FrameStyle, lattice: tuple[int, int]
@@ -68,17 +68,19 @@ def panel_images(fields: list[tuple[int, np.ndarray]], style: render.FrameStyle,
                           style.lut) for _, f in fields], (lo, hi)
 
 
-def draw_panel(fields: list[tuple[int, np.ndarray]], style: render.FrameStyle, lattice: tuple[int, int]):
+def draw_panel(fields: list[tuple[int, np.ndarray]], style: render.FrameStyle, lattice: tuple[int, int],
+               title: str | None = None):
     """Stills (k, field at the stills' resolution) side by side, each titled k = ..., in
     the style's colormap and shading on one shared colour range, with one colour bar
-    labelled n (grains per site). Returns the Figure."""
+    labelled n (grains per site) and ``title`` above them. Returns the Figure."""
     from matplotlib.cm import ScalarMappable
     from matplotlib.colors import Normalize
     images, (lo, hi) = panel_images(fields, style, lattice)
     n = len(images)
     h, w = images[0].shape[:2]
     side = min(3.2, max(1.6, max(h, w) / DPI))
-    fig = _figure(side * n * w / max(h, w) + 1.2, side * h / max(h, w) + 0.5, layout="constrained")
+    fig = _figure(side * n * w / max(h, w) + 1.2, side * h / max(h, w) + (0.8 if title else 0.5),
+                  layout="constrained")
     axes = fig.subplots(1, n, squeeze=False)[0]
     for ax, (k, _), img in zip(axes, fields, images):
         ax.imshow(img, interpolation="nearest")
@@ -88,6 +90,8 @@ def draw_panel(fields: list[tuple[int, np.ndarray]], style: render.FrameStyle, l
     bar = fig.colorbar(ScalarMappable(Normalize(lo, hi), style.colormap), ax=list(axes), shrink=0.9, aspect=15,
                        pad=0.01)
     bar.set_label(render.COLORBAR_LABEL)
+    if title:
+        fig.suptitle(title, fontsize=10)
     return fig
 
 

@@ -298,6 +298,13 @@ def test_stills_and_panel(tmp_path):
     np.testing.assert_allclose(np.load(tmp_path / "fields" / "k0000001.npy"), one_field, rtol=1e-6)
     panel = render.read_png(tmp_path / "stills" / "panel.png")
     assert panel.shape[1] > 2 * 64 and panel.shape[0] > 64          # a figure: titles and a colour bar
+    # titled with the run's folder, the A of the replica shown and the lattice
+    title = f"{tmp_path.name}: A = {sim.model.tapping_intensity:g}, 16 x 16"
+    assert stills.panel_title(sim) == title
+    from taichi_heaplets import plots
+    fig = plots.draw_panel(stills.fields(), style, sim.lattice, title)
+    assert fig._suptitle.get_text() == title
+    assert plots.draw_panel(stills.fields(), style, sim.lattice)._suptitle is None
     again = Stills(tmp_path / "stills", at(1, 3), style, panel=True, fields_dir=tmp_path / "fields")
     again.resume_at(1)          # a resume from k = 1 drops the still and the field of k = 3
     assert [k for k, _ in again.stills()] == [1] and [k for k, _ in again.fields()] == [1]

@@ -173,7 +173,16 @@ class Stills(Recorder):
                         self.directory, ", ".join(map(str, missing)))
         if fields:
             from .. import plots
-            plots.panel_figure(self.directory / "panel.png", fields, self.style, self._lattice or sim.lattice)
+            plots.panel_figure(self.directory / "panel.png", fields, self.style, self._lattice or sim.lattice,
+                               self.panel_title(sim))
+
+    def panel_title(self, sim) -> str:
+        """The run (its folder's name), the shown replica's A and the lattice."""
+        r = self.style.replica
+        N, M = self._lattice or sim.lattice
+        who = f"replica {r}, " if sim.replicas > 1 else ""
+        return (f"{self.directory.parent.name}: {who}A = {sim.models[r].tapping_intensity:g}, "
+                f"{N} x {M}")
 
     def resume_at(self, k: int) -> None:
         super().resume_at(k)
