@@ -1,9 +1,9 @@
 """Figures of runs and sweeps (matplotlib, imported only when a figure is drawn).
 
-    panel_figure(path, fields, style, lattice, title) panel.png: stills side by side, one colour range
-    metrics_figure(table, path)                       metrics.png: V(k), l(k) (log-log), iterations per tap
-    sweep_figure(sweep_dir, path)                     sweep.png: mean V(k) with bands per point, z vs a parameter
-    plot_folder(directory, output)                    the figure of a run folder or a sweep folder
+    panel_figure(path, fields, style, lattice, title)    panel.png: stills side by side, one colour range
+    metrics_figure(table, path)                          metrics.png: V(k), l(k) (log-log), iterations per tap
+    sweep_figure(sweep_dir, path)                        sweep.png: mean V(k) with bands per point, z vs a parameter
+    plot_folder(directory, output)                       the figure of a run folder or a sweep folder
 
 Every figure is drawn on its own ``matplotlib.figure.Figure`` (no pyplot, so no display
 and no global state) and written atomically. The fits are those of ``analysis``
