@@ -99,6 +99,40 @@ def _solver(solver) -> SolverParams:
     return solver
 
 
+#: float32 resolves a landing site while the hop's displacement stays below 2**24 sites
+#: (kernels.tap.land): beyond it the landing sites are only as random as the float's last bits
+FLOAT32_HOP_LIMIT = 2.0 ** 24
+
+
+def _mean_thickness(value, replicas: int) -> np.ndarray:
+    """``set_heights``' mean_thickness as one finite value >= 0 per replica, else ValueError."""
+    try:
+        nb = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ValueError(f"mean_thickness must be a real number or one per replica, got {value!r}") from None
+    if nb.ndim > 1 or (nb.ndim == 1 and nb.shape[0] != replicas):
+        raise ValueError(f"mean_thickness: give one value or {replicas} (one per replica), got shape {nb.shape}")
+    bad = ~np.isfinite(nb) | (nb < 0)
+    if bad.any():
+        raise ValueError(f"mean_thickness = {float(nb[bad].ravel()[0])!r} is out of range; allowed: [0, inf)")
+    return np.broadcast_to(nb, (replicas,)).copy()
+
+
+def _warn_hop_resolution(models, dv: np.ndarray, dtype) -> None:
+    """Warn where float32 cannot resolve the landing site of a hop of the next tap: its
+    take-off velocity is at most ``dv`` (Eq. dv: A_eff / max(n, 1) at the layer's thinnest
+    site), so a hop is at most xi dv^2 sites (Eq. R_max)."""
+    if np.dtype(dtype) != np.float32:
+        return
+    longest = np.array([m.hop_scale for m in models]) * dv * dv
+    if (longest >= FLOAT32_HOP_LIMIT).any():
+        r = int(np.argmax(longest))
+        warnings.warn(f"hops reach up to {longest[r]:.3g} sites (A = {models[r].tapping_intensity:g}, "
+                      f"hop_scale = {models[r].hop_scale:g}): past {FLOAT32_HOP_LIMIT:.3g} sites float32 cannot "
+                      "resolve a landing site, so the landings lose their randomness; use precision f64",
+                      stacklevel=3)
+
+
 class Simulation:
     """A tapped granular layer on an N x M periodic lattice (the paper's model).
 
@@ -232,12 +266,13 @@ class Simulation:
         if (mass > MAX_MASS).any():
             raise ValueError(f"heights: total mass {mass.max():.4g} grains exceeds the allowed {MAX_MASS:.4g} "
                              "per replica (the range of the exact fixed-point scatter)")
+        nbar = mass / (N * M) if mean_thickness is None else _mean_thickness(mean_thickness, R)
+        a_eff = np.array([m.effective_intensity(nb) for m, nb in zip(self.models, nbar)])
+        _warn_hop_resolution(self.models, a_eff / np.maximum(1.0, a.reshape(R, -1).min(axis=1)), self._np_real)
         self._n.from_numpy(a)
-        self.mean_thickness = mass / (N * M) if mean_thickness is None else \
-            np.broadcast_to(np.asarray(mean_thickness, dtype=np.float64), (R,)).copy()
+        self.mean_thickness = nbar
         self._mean.from_numpy(self.mean_thickness.astype(self._np_real))
-        self._a_eff.from_numpy(np.array([m.effective_intensity(nb) for m, nb in zip(self.models, self.mean_thickness)],
-                                        dtype=self._np_real))
+        self._a_eff.from_numpy(a_eff.astype(self._np_real))
         self.initial_mass = mass
 
     # ------------------------------------------------------------ the model

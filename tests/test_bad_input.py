@@ -110,6 +110,25 @@ def test_replaced_heights_are_checked_before_the_field_changes():
     assert sim.k == 0
 
 
+@pytest.mark.parametrize("value, message", [
+    (np.nan, "mean_thickness = nan is out of range; allowed: [0, inf)"),
+    (-3, "mean_thickness = -3.0 is out of range; allowed: [0, inf)"),
+    ([1.0, float("inf")], "mean_thickness = inf is out of range; allowed: [0, inf)"),
+    ([1.0, 2.0, 3.0], "mean_thickness: give one value or 2 (one per replica), got shape (3,)"),
+    ("thick", "mean_thickness must be a real number or one per replica, got 'thick'"),
+])
+def test_a_mean_thickness_is_checked_before_the_field_changes(value, message):
+    sim = th.Simulation((8, 8), th.ModelParams(tapping_intensity=1.0), replicas=2, seed=3)
+    before, nbar = sim.heights(), sim.mean_thickness.copy()
+    with pytest.raises(ValueError) as e:
+        sim.set_heights(before + 1, mean_thickness=value)
+    assert str(e.value) == message
+    np.testing.assert_array_equal(sim.heights(), before)
+    np.testing.assert_array_equal(sim.mean_thickness, nbar)
+    sim.set_heights(before, mean_thickness=[0.0, 2.5])         # an empty layer's 0 is allowed
+    assert sim.mean_thickness.tolist() == [0.0, 2.5]
+
+
 def test_a_batch_needs_one_field_or_one_per_replica():
     with pytest.raises(ValueError) as e:
         th.Simulation((8, 8), th.ModelParams(tapping_intensity=1.0), replicas=2, initial=np.ones((3, 8, 8)))

@@ -3,6 +3,8 @@ empty lattice, 1 x 1 and 2 x 3 lattices, heights up to 10^7 in float32. Each run
 conserves mass and does what the rule says."""
 import math
 
+import warnings
+
 import numpy as np
 import pytest
 
@@ -73,7 +75,14 @@ def test_hops_past_float32_resolution_stay_on_the_lattice(N):
     bits allow, so the spread is not uniform; float64 keeps it uniform, see below.)"""
     n0 = np.full((N, N), 0.8, np.float32)
     n0[3, 3] = 40.0
-    sim = th.Simulation(n0.shape, th.ModelParams(1e5, screening=0.0), initial=n0, seed=3)
+    with warnings.catch_warnings(record=True) as said:
+        warnings.simplefilter("always")
+        sim = th.Simulation(n0.shape, th.ModelParams(1e5, screening=0.0), initial=n0, seed=3)
+    # the layer's thinnest sites hop up to xi (A nbar)^2: said to be past float32's resolution
+    assert [str(w.message) for w in said] == ([] if th.backend.current().precision == "f64" else
+        [f"hops reach up to {XI * (1e5 * mass(n0) / N ** 2) ** 2:.3g} sites (A = 100000, hop_scale = 0.2207): past "
+         "1.68e+07 sites float32 cannot resolve a landing site, so the landings lose their randomness; use "
+         "precision f64"])
     sim.tap()
     h = sim.heights()
     assert unstable(sim) == N * N
