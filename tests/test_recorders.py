@@ -272,6 +272,25 @@ def test_mp4_is_h264_yuv420p_with_every_frame(tmp_path):
     assert not list(tmp_path.glob(".*"))      # no temporary file left
 
 
+@pytest.mark.parametrize("kwargs, message", [
+    ({"fps": 0}, "fps = 0 is out of range; allowed: (0, 120]"),
+    ({"fps": -5}, "fps = -5 is out of range; allowed: (0, 120]"),
+    ({"fps": "10"}, "fps = '10' is not allowed: it is a string; give a number (without quotes)"),
+    ({"quality": 50}, "quality = 50 is out of range; allowed: [1, 10]"),
+    ({"quality": "high"}, "quality = 'high' is not allowed: it is a string; give a number (without quotes)"),
+])
+def test_a_movie_checks_its_fps_and_quality_before_any_tap(tmp_path, kwargs, message):
+    """As a scene's [record.movie] does: a bad fps or quality is refused when the recorder is
+    made, not by the encoder after the run."""
+    from taichi_heaplets.recorders.movie import movie_from_snapshots
+    with pytest.raises(ValueError) as e:
+        Movie(tmp_path / "m.gif", every(1), **kwargs)
+    assert str(e.value) == message
+    with pytest.raises(ValueError) as e:
+        movie_from_snapshots(tmp_path, tmp_path / "m.gif", **kwargs)
+    assert str(e.value) == message
+
+
 def test_movie_recorder_keeps_frames_and_resumes(tmp_path):
     sim = small_sim()
     movie = Movie(tmp_path / "m.gif", every(1), frames_dir=tmp_path / "frames")
@@ -298,9 +317,10 @@ def test_stills_and_panel(tmp_path):
     np.testing.assert_allclose(np.load(tmp_path / "fields" / "k0000001.npy"), one_field, rtol=1e-6)
     panel = render.read_png(tmp_path / "stills" / "panel.png")
     assert panel.shape[1] > 2 * 64 and panel.shape[0] > 64          # a figure: titles and a colour bar
-    # titled with the run's folder, the A of the replica shown and the lattice
-    title = f"{tmp_path.name}: A = {sim.model.tapping_intensity:g}, 16 x 16"
+    # titled with the A of the replica shown and the lattice (after a scene's name, if given)
+    title = f"A = {sim.model.tapping_intensity:g}, 16 x 16"
     assert stills.panel_title(sim) == title
+    assert Stills(tmp_path / "s2", at(1), style, panel=True, title="demo").panel_title(sim) == "demo: " + title
     from taichi_heaplets import plots
     fig = plots.draw_panel(stills.fields(), style, sim.lattice, title)
     assert fig._suptitle.get_text() == title

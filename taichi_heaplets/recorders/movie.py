@@ -49,6 +49,16 @@ def _load_frame(path: Path) -> np.ndarray:
         raise ValueError(f"{path}: a damaged movie frame ({e})") from None
 
 
+def check_fps(value, name: str = "fps") -> float:
+    """A movie's frames per second, in (0, 120]."""
+    return check_range(name, value, lo=0, hi=120, lo_open=True)
+
+
+def check_quality(value, name: str = "quality") -> float:
+    """A movie's H.264 quality, in [1, 10]."""
+    return check_range(name, value, lo=1, hi=10)
+
+
 class Movie(Recorder):
     """A movie of the field at scheduled taps.
 
@@ -67,8 +77,7 @@ class Movie(Recorder):
         self.path = Path(path)
         render.check_movie_path(self.path)
         self.style = style or render.FrameStyle()
-        self.fps = fps
-        self.quality = quality
+        self.fps, self.quality = check_fps(fps), check_quality(quality)
         self.frames_dir = Path(frames_dir) if frames_dir is not None else None
         self.progress = progress
         self._memory: list[tuple[int, np.ndarray]] = []
@@ -123,14 +132,17 @@ class Stills(Recorder):
                 n (grains per site), rewritten at the end of each run.
     fields_dir  where the panel's fields are kept (float32, at the stills' resolution)
                 until it is drawn (None: in memory, for this recorder's runs only).
+    title       the panel's title before the shown replica's A and the lattice (a scene's
+                name; None: those alone).
     """
 
     def __init__(self, directory, schedule: Schedule, style: render.FrameStyle | None = None, *,
-                 panel: bool = False, fields_dir=None, start: bool = True):
+                 panel: bool = False, fields_dir=None, title: str | None = None, start: bool = True):
         super().__init__(schedule, start=start)
         self.directory = Path(directory)
         self.style = style or render.FrameStyle()
         self.panel = panel
+        self.title = title
         self.fields_dir = Path(fields_dir) if fields_dir is not None else None
         self._memory: dict[int, np.ndarray] = {}
         self._lattice: tuple[int, int] | None = None
@@ -177,12 +189,12 @@ class Stills(Recorder):
                                self.panel_title(sim))
 
     def panel_title(self, sim) -> str:
-        """The run (its folder's name), the shown replica's A and the lattice."""
+        """The panel's title: ``title`` (a scene's name), the shown replica's A, the lattice."""
         r = self.style.replica
         N, M = self._lattice or sim.lattice
         who = f"replica {r}, " if sim.replicas > 1 else ""
-        return (f"{self.directory.parent.name}: {who}A = {sim.models[r].tapping_intensity:g}, "
-                f"{N} x {M}")
+        return (f"{self.title}: " if self.title else "") + \
+            f"{who}A = {sim.models[r].tapping_intensity:g}, {N} x {M}"
 
     def resume_at(self, k: int) -> None:
         super().resume_at(k)
@@ -257,6 +269,7 @@ def movie_from_snapshots(run_dir, path, style: render.FrameStyle | None = None, 
     Returns (number of frames, path written)."""
     from .snapshots import SNAPSHOTS_DIR, list_snapshots
     style = style or render.FrameStyle()
+    fps, quality = check_fps(fps), check_quality(quality)
     snaps = list_snapshots(Path(run_dir) / SNAPSHOTS_DIR)
     if not snaps:
         raise ValueError(f"{run_dir}: no snapshots to make a movie from (the scene needs [record.snapshots])")
@@ -308,14 +321,14 @@ def _movie(spec: RecorderSpec, context: BuildContext) -> Movie:
 def _stills(spec: RecorderSpec, context: BuildContext) -> Stills:
     o = spec.options
     return Stills(context.directory / o["folder"], spec.schedule, o["style"], panel=o["panel"],
-                  fields_dir=context.frames / "stills" / o["folder"], start=context.start)
+                  fields_dir=context.frames / "stills" / o["folder"], title=context.title, start=context.start)
 
 
 register(RecorderKind(
     "movie", _movie, rank=20, many=True, writes="file", pictures=True,
     options={"file": Option("movie.mp4", lambda n, v: filename(n, v, render.MOVIE_FORMATS)),
-             "fps": Option(10.0, lambda n, v: check_range(n, v, lo=0, hi=120, lo_open=True)),
-             "quality": Option(7.0, lambda n, v: check_range(n, v, lo=1, hi=10)),
+             "fps": Option(10.0, lambda n, v: check_fps(v, n)),
+             "quality": Option(7.0, lambda n, v: check_quality(v, n)),
              "style": StyleOption()}))
 register(RecorderKind(
     "stills", _stills, rank=30, many=True, writes="folder", pictures=True,
