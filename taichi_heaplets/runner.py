@@ -46,7 +46,7 @@ import time
 from contextlib import contextmanager
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any, Iterable
+from typing import Any, Callable, Iterable
 
 import numpy as np
 
@@ -110,14 +110,16 @@ class RunResult:
 
 # ---------------------------------------------------------------- the run folder
 def build_recorders(scene: Scene, directory: Path, *, extra: Any = None, resume_k: int | None = None,
-                    extra_recorders: Iterable[Any] = (), progress: bool | None = False) -> list[Any]:
+                    extra_recorders: Iterable[Any] = (), progress: bool | None = False,
+                    saved: Callable[[int], None] | None = None) -> list[Any]:
     """The recorders a scene asks for, writing into ``directory``, each built by its kind
     (``recorders.registry``) in the kinds' order: metrics first; then metrics.png when a
     recorder draws the field, and ``extra_recorders``; the ``last`` kinds (snapshots) at
     the end, after every table is flushed, so a snapshot is written after every other
-    recorder has its tap."""
+    recorder has its tap. ``saved`` is given the tap k of each snapshot once it is on disk."""
     context = BuildContext(directory, directory / FRAMES, scene=scene.to_toml(), title=scene.name,
-                           extra=extra, start=resume_k is None, progress=progress)
+                           extra=extra, start=resume_k is None, progress=progress,
+                           after_write=(saved,) if saved is not None else ())
     kinds = [(registry.kind(r.kind), r) for r in scene.recorders]
     recs: list[Any] = [kind.build(r, context) for kind, r in kinds if not kind.last]
     if any(kind.pictures for kind, _ in kinds):     # metrics.png, from metrics.csv
@@ -398,13 +400,15 @@ class _Segment:
                 self.write_status(status="interrupted", reason="interrupted", k=0)
                 return RunResult(self.directory, "interrupted", "interrupted", 0, 0,
                                  time.monotonic() - self.t0, [], interrupt.signum)
+            def saved(k: int) -> None:          # run.json's k: the last tap whose state is on disk
+                self.write_status(k=k)
             recorders = build_recorders(scene, self.directory, extra=lambda: {"stops": stops.state()},
                                         resume_k=resume_k, extra_recorders=self.extra_recorders,
-                                        progress=self.progress)
+                                        progress=self.progress, saved=saved)
             recorders.append(TimedCheckpoints(     # last: every other recorder has its tap on disk first
                 self.directory / CHECKPOINT, scene.checkpoint_every, scene=scene.to_toml(),
                 extra=lambda: {"stops": stops.state()},
-                before_write=[r.flush for r in recorders if isinstance(r, Table)]))
+                before_write=[r.flush for r in recorders if isinstance(r, Table)], after_write=[saved]))
             target = scene.taps if scene.taps is not None else FOREVER
             progress = Progress(scene.taps, initial=sim.k, enabled=self.progress, desc=scene.name)
             # the checkpoints' end writes the last one, before the other recorders finalize

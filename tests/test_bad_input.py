@@ -417,6 +417,7 @@ def test_guard_stops_a_run_folder_and_the_last_good_snapshot_stays(scene_file, t
     assert str(e.value) == "tap k = 4: 1 non-finite height(s) in replica 0"
     status = json.loads((out / STATUS_FILE).read_text())
     assert status["status"] == "failed" and "tap k = 4" in status["error"]
+    assert status["k"] == 3 and status["failed_at_k"] == 4     # the last tap on disk, and where it failed
     snaps = list_snapshots(out / SNAPSHOTS)
     assert [k for k, _ in snaps] == [0, 1, 2, 3]          # nothing written for the bad tap
     state, _, _ = read_checkpoint(snaps[-1][1])
@@ -426,6 +427,35 @@ def test_guard_stops_a_run_folder_and_the_last_good_snapshot_stays(scene_file, t
     result = resume_run(out)
     assert result.status == "completed" and result.k == 6
     assert np.isfinite(read_checkpoint(out / CHECKPOINT)[0]["heights"]).all()
+
+
+class StatusReader:
+    """Reads run.json's k at every tap, as a run killed there would leave it."""
+
+    def __init__(self, directory):
+        self.directory, self.seen = directory, []
+
+    def initialize(self, sim):
+        pass
+
+    def due(self, k):
+        return True
+
+    def handle(self, sim, record):
+        self.seen.append((sim.k, json.loads((self.directory / STATUS_FILE).read_text())["k"]))
+
+    def finalize(self, sim):
+        pass
+
+
+def test_run_json_gives_the_last_tap_on_disk_while_the_run_goes(scene_file, tmp_path):
+    """So a run killed without warning (kill -9) leaves a run.json that says how far its
+    saved state goes (snapshots every tap here, each written after the other recorders)."""
+    out = tmp_path / "run"
+    reader = StatusReader(out)
+    start_run(load_scene(scene_file), out, extra_recorders=[reader])
+    assert reader.seen == [(k, k - 1) for k in range(1, 7)]
+    assert json.loads((out / STATUS_FILE).read_text())["k"] == 6
 
 
 def test_guard_leaves_the_checkpoint_of_an_earlier_segment(scene_file, tmp_path):

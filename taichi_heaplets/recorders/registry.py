@@ -106,6 +106,7 @@ class BuildContext:
     start         record the starting state (False for a resumed run).
     extra         a callable returning more run state to store in snapshots (stop rules).
     before_write  callables run before each snapshot (the tables' ``flush``).
+    after_write   callables given the tap k of each snapshot once it is on disk.
     progress      progress bars for long work at the end of the run (a movie's encoding):
                   True, False, or None (only when stderr is a terminal), as the run's own.
     """
@@ -117,6 +118,7 @@ class BuildContext:
     start: bool = True
     extra: Callable[[], dict] | None = None
     before_write: tuple[Callable[[], None], ...] = ()
+    after_write: tuple[Callable[[int], None], ...] = ()
     progress: bool | None = False
 
 

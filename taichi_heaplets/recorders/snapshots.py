@@ -110,17 +110,19 @@ class Snapshots(Recorder):
     extra         a callable returning more run state to store (e.g. stop rules).
     before_write  callables run before each snapshot (e.g. flushing the metrics), so the
                   other files on disk cover at least the snapshot's tap.
+    after_write   callables given the tap k of each snapshot once it is on disk.
     """
 
     def __init__(self, directory, schedule: Schedule, *, scene: str = "", compress: bool = True,
                  extra: Callable[[], dict] | None = None, before_write: Iterable[Callable[[], None]] = (),
-                 start: bool = True):
+                 after_write: Iterable[Callable[[int], None]] = (), start: bool = True):
         super().__init__(schedule, start=start)
         self.directory = Path(directory)
         self.scene = scene
         self.compress = compress
         self.extra = extra
         self.before_write = list(before_write)
+        self.after_write = list(after_write)
         self.written: list[Path] = []
 
     def open(self, sim) -> None:
@@ -132,6 +134,8 @@ class Snapshots(Recorder):
         path = self.directory / snapshot_name(sim.k)
         write_checkpoint(path, host_state(sim), self.scene, self.extra() if self.extra else None, self.compress)
         self.written.append(path)
+        for hook in self.after_write:
+            hook(sim.k)
 
     def resume_at(self, k: int) -> None:
         super().resume_at(k)
@@ -146,7 +150,7 @@ class Snapshots(Recorder):
 def _snapshots(spec: RecorderSpec, context: BuildContext) -> Snapshots:
     return Snapshots(context.directory / SNAPSHOTS_DIR, spec.schedule, scene=context.scene,
                      compress=spec.options["compress"], extra=context.extra, before_write=context.before_write,
-                     start=context.start)
+                     after_write=context.after_write, start=context.start)
 
 
 register(RecorderKind("snapshots", _snapshots, rank=10, last=True, options={"compress": Option(True, boolean)}))
@@ -158,12 +162,13 @@ class TimedCheckpoints(Recorder):
     a power cut) continues from there; and once more when the taps are over (the run
     loop's ``end``: before any recorder encodes a movie or draws a figure, so a second
     signal then loses no tap). Takes ``scene``, ``extra``, ``before_write`` and
-    ``compress`` as Snapshots does; ``clock`` is the time source (``time.monotonic``).
+    ``compress`` as Snapshots does; ``after_write``: callables given the tap k of each
+    checkpoint once it is on disk; ``clock`` is the time source (``time.monotonic``).
     """
 
     def __init__(self, path, seconds: float, *, scene: str = "", compress: bool = True,
                  extra: Callable[[], dict] | None = None, before_write: Iterable[Callable[[], None]] = (),
-                 clock: Callable[[], float] = time.monotonic):
+                 after_write: Iterable[Callable[[int], None]] = (), clock: Callable[[], float] = time.monotonic):
         super().__init__(every(1), start=False)
         if not seconds > 0:
             raise ValueError(f"checkpoint_every = {seconds!r} is out of range; allowed: seconds > 0")
@@ -171,6 +176,7 @@ class TimedCheckpoints(Recorder):
         self.seconds = float(seconds)
         self.scene, self.compress, self.extra = scene, compress, extra
         self.before_write = list(before_write)
+        self.after_write = list(after_write)
         self.clock = clock
         self.last = clock()
         self.count = 0
@@ -186,6 +192,8 @@ class TimedCheckpoints(Recorder):
             hook()
         write_checkpoint(self.path, host_state(sim), self.scene, self.extra() if self.extra else None, self.compress)
         self.count += 1
+        for hook in self.after_write:
+            hook(sim.k)
         self.last = self.clock()
 
     def end(self, sim) -> None:
