@@ -530,6 +530,9 @@ def resume_run(directory, *, taps: int | None = None, overrides: dict[str, Any] 
         except SceneError as e:
             raise RunError(str(e)) from None
         k = latest.k if latest else 0
+        if taps is not None and taps < k:
+            raise RunError(f"--taps {taps}: the run has reached k = {k}, and --taps is the new total (not the "
+                           f"taps to add); give more than {k}")
         done = status.get("status") == "completed" or (status.get("status") == "stopped"
                                                          and status.get("reason") == "saturation")
         # a run whose last checkpoint is at its last tap but that did not end well (a second

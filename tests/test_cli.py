@@ -303,6 +303,11 @@ def test_ctrl_c_writes_a_checkpoint_and_resume_gives_the_same_result(scene_file,
     assert signal.getsignal(signal.SIGINT) is before                            # handlers restored
     assert (tmp_path / "cut" / "tiny.mp4").is_file()                            # the movie so far
 
+    status = (tmp_path / "cut" / "run.json").read_text()
+    assert heaplets("resume", tmp_path / "cut", "--taps", 3) == 1           # a total below the tap reached
+    assert ("--taps 3: the run has reached k = 5, and --taps is the new total (not the taps to add); give "
+            "more than 5") in capsys.readouterr().err
+    assert (tmp_path / "cut" / "run.json").read_text() == status
     assert heaplets("resume", tmp_path / "cut", "-q") == 0
     assert "completed at tap k = 8 (3 taps" in capsys.readouterr().out
     assert_same_run(tmp_path / "whole", tmp_path / "cut")
