@@ -70,13 +70,31 @@ def _hook(cb: Any, name: str):
     return getattr(cb, name, None)
 
 
+#: the hooks a callback may have (each optional, but one at least)
+HOOKS = ("initialize", "due", "handle", "stop", "end", "finalize")
+
+
+def check_callbacks(callbacks: Iterable[Any], name: str = "callbacks") -> list[Any]:
+    """``callbacks`` as a list, each with one of the run loop's hooks at least, else ValueError."""
+    if any(callable(getattr(callbacks, h, None)) for h in HOOKS) or not hasattr(callbacks, "__iter__"):
+        raise ValueError(f"{name} must be a list of recorders, got {callbacks!r}; give [{type(callbacks).__name__}(...)]"
+                         if any(callable(getattr(callbacks, h, None)) for h in HOOKS) else
+                         f"{name} must be a list of recorders, got {callbacks!r}")
+    out = list(callbacks)
+    for i, cb in enumerate(out):
+        if not any(callable(getattr(cb, h, None)) for h in HOOKS):
+            raise ValueError(f"{name}[{i}] = {cb!r} is not a recorder: it has none of the run loop's hooks "
+                             f"({', '.join(HOOKS)})")
+    return out
+
+
 def run(sim, taps: int, callbacks: Iterable[Any] = (), *, start: bool = True) -> dict[str, np.ndarray]:
     """Tap and relax ``sim`` ``taps`` times, driving ``callbacks`` (see the module's
     docstring). ``start``: hand the starting state's record to the callbacks that ask
     for it. Returns the history: per measure (``schema.MEASURES``), (taps, R) arrays
     for a batch, (taps,) for one lattice. A callback's ``stop`` ends the run early."""
     taps = check_int("taps", taps, lo=0)
-    callbacks = list(callbacks)
+    callbacks = check_callbacks(callbacks)
     for cb in callbacks:
         if _hook(cb, "initialize"):
             cb.initialize(sim)

@@ -371,10 +371,14 @@ class Simulation:
         stop       ``stop(sim, record) -> bool``: end the run early (e.g. saturation).
         """
         from . import runloop
-        callbacks = [guard or Guard(), *recorders]
+        callbacks = [guard or Guard(), *runloop.check_callbacks(recorders, "recorders")]
         if progress is not None:
+            if not (hasattr(progress, "handle") or callable(getattr(progress, "update", None))):
+                raise ValueError(f"progress must have update(record) and close(), or be a recorder; got {progress!r}")
             callbacks.append(progress if hasattr(progress, "handle") else runloop.ProgressCallback(progress))
         if stop is not None:
+            if not callable(stop):
+                raise ValueError(f"stop must be a function stop(sim, record) -> bool, got {stop!r}")
             callbacks.append(stop_rule(stop))
         return runloop.run(self, taps, callbacks)
 
@@ -417,7 +421,7 @@ class Simulation:
                   initial=heights if batched else heights[0])
         if "mean_thickness" in state:
             sim.set_heights(heights if batched else heights[0], mean_thickness=state["mean_thickness"])
-        sim.k = int(state["k"])
+        sim.k = check_int("state['k']", state["k"], lo=0)
         return sim
 
 

@@ -543,11 +543,32 @@ def test_from_state_names_what_is_missing_or_wrong():
     for change, message in [({"heights": np.zeros((8, 8))}, "state['heights'] has shape (8, 8); it must be (R, N, M)"),
                             ({"models": [{"tapping_intensity": 1.0, "colour": 2}]}, "state['models'] or state['solver']: "),
                             ({"seeds": np.array([1, 2])}, "state['seeds'] = array([1, 2]) must hold one integer per replica"),
-                            ({"models": []}, "state['models'] has 0 entries for 1 replicas")]:
+                            ({"models": []}, "state['models'] has 0 entries for 1 replicas"),
+                            ({"k": -5}, "state['k'] = -5 is out of range; allowed: integers in [0, inf)"),
+                            ({"k": "abc"}, "state['k'] must be an integer, got 'abc'")]:
         with pytest.raises(ValueError) as e:
             th.Simulation.from_state({**good, **change})
         assert str(e.value).startswith(message)
     np.testing.assert_array_equal(th.Simulation.from_state(good).heights(), good["heights"][0])
+
+
+def test_run_checks_its_recorders_progress_and_stop_before_any_tap(tmp_path):
+    from taichi_heaplets.recorders import Metrics
+    sim = th.Simulation((8, 8), th.ModelParams(tapping_intensity=12.0), seed=3)
+    before = sim.heights()
+    metrics = Metrics(tmp_path / "m.csv")
+    for kwargs, message in [
+            ({"recorders": [metrics, 42]}, "recorders[1] = 42 is not a recorder: it has none of the run loop's hooks "
+                                           "(initialize, due, handle, stop, end, finalize)"),
+            ({"recorders": metrics}, f"recorders must be a list of recorders, got {metrics!r}; give [Metrics(...)]"),
+            ({"recorders": 5}, "recorders must be a list of recorders, got 5"),
+            ({"stop": 3}, "stop must be a function stop(sim, record) -> bool, got 3"),
+            ({"progress": 3}, "progress must have update(record) and close(), or be a recorder; got 3")]:
+        with pytest.raises(ValueError) as e:
+            sim.run(2, **kwargs)
+        assert str(e.value) == message
+    assert sim.k == 0 and not (tmp_path / "m.csv").exists()
+    np.testing.assert_array_equal(sim.heights(), before)
 
 
 def test_resume_from_a_checkpoint_needs_no_initial_file(tmp_path):
