@@ -309,11 +309,30 @@ def test_bench_refuses_sizes_and_states_out_of_range(capsys):
         assert e.value.code == 2
         assert f"argument --run-case: {why}" in capsys.readouterr().err
     for bad, why in (("x", "'x': give an integer, e.g. 5"), ("0", "'0' is out of range; allowed: an integer >= 1")):
-        for option in ("--scheme-rounds", "--run-rounds"):
+        for option in ("--scheme-rounds", "--run-rounds", "--threads", "--check-interval"):
             with pytest.raises(SystemExit) as e:
                 heaplets("bench", option, bad)
             assert e.value.code == 2
             assert f"argument {option}: {why}" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as e:
+        heaplets("bench", "--reference-max", "-1")
+    assert e.value.code == 2
+    assert "argument --reference-max: '-1' is out of range; allowed: an integer >= 0" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("option, value, why", [
+    ("--taps", "0", "'0' is out of range; allowed: an integer >= 1"),
+    ("--from-tap", "-1", "'-1' is out of range; allowed: an integer >= 0"),
+    ("--time-resolution", "-1", "'-1' is out of range; allowed: a finite number >= 0"),
+    ("--time-resolution", "nan", "'nan' is out of range; allowed: a finite number >= 0"),
+    ("--threads", "0", "'0' is out of range; allowed: an integer >= 1"),
+])
+def test_accuracy_options_out_of_range_are_refused_by_name(tmp_path, capsys, option, value, why):
+    with pytest.raises(SystemExit) as e:
+        heaplets("accuracy", "-o", tmp_path / "never", option, value)
+    assert e.value.code == 2
+    assert f"argument {option}: {why}" in capsys.readouterr().err
+    assert not (tmp_path / "never").exists()
 
 
 # ---------------------------------------------------------------- the run guard

@@ -216,7 +216,7 @@ def test_movie_from_snapshots(scene_file, tmp_path, capsys):
 ])
 def test_movie_options_are_checked_before_any_work(tmp_path, capsys, options, message):
     (tmp_path / "run").mkdir()
-    assert heaplets("movie", tmp_path / "run", "-o", tmp_path / "m.gif", *options) == 1
+    assert heaplets("movie", tmp_path / "run", "-o", tmp_path / "m.gif", *options) == 2     # a bad command line
     assert capsys.readouterr().err == f"heaplets: error: {message}\n"
     assert not (tmp_path / "m.gif").exists()
 
@@ -224,7 +224,7 @@ def test_movie_options_are_checked_before_any_work(tmp_path, capsys, options, me
 def test_movie_replica_out_of_the_runs_range(tmp_path, capsys):
     scene = write_scene(tmp_path, tiny_scene(size=8, taps=1, snapshots_every=1))
     assert heaplets("run", scene, "-o", tmp_path / "run", "-q") == 0
-    assert heaplets("movie", tmp_path / "run", "-o", tmp_path / "m.gif", "--replica", 1) == 1
+    assert heaplets("movie", tmp_path / "run", "-o", tmp_path / "m.gif", "--replica", 1) == 2
     assert capsys.readouterr().err == ("heaplets: error: --replica 1 is out of range; allowed: integers in [0, 0] "
                                        "(the run's replicas)\n")
 

@@ -36,6 +36,28 @@ def positive_int(text: str) -> int:
     return value
 
 
+def nonnegative_int(text: str) -> int:
+    """An option's integer >= 0 (argparse names the option)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: give an integer, e.g. 5") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"{text!r} is out of range; allowed: an integer >= 0")
+    return value
+
+
+def nonnegative_float(text: str) -> float:
+    """An option's finite number >= 0 (argparse names the option)."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: give a number, e.g. 0.1") from None
+    if not 0 <= value < float("inf"):
+        raise argparse.ArgumentTypeError(f"{text!r} is out of range; allowed: a finite number >= 0")
+    return value
+
+
 def add_progress_flags(p: argparse.ArgumentParser) -> None:
     g = p.add_mutually_exclusive_group()
     g.add_argument("-q", "--quiet", action="store_true",

@@ -12,7 +12,7 @@ from ..accuracy import (CHECK_INTERVAL, COSTS, DEFAULT_MODEL, DEFAULT_SEED, DEFA
                         DEFAULT_TAPS, DT_SAFETY, PRECISIONS, SLOPE_TOLERANCE, default_name, default_problem, grid,
                         problem_from_scene, run_accuracy)
 from ..params import DEFAULT_SCHEME, SCHEMES, SolverParams
-from . import ARCH_CHOICES, UsageError
+from . import ARCH_CHOICES, UsageError, nonnegative_float, nonnegative_int, positive_int
 
 log = logging.getLogger("taichi_heaplets")
 
@@ -61,9 +61,9 @@ def add_parser(sub) -> argparse.ArgumentParser:
                         f"A = {DEFAULT_MODEL.tapping_intensity:g}, seed {DEFAULT_SEED})")
     p.add_argument("-o", "--output", type=Path, metavar="DIR",
                    help="where accuracy.csv and accuracy.png go (default: runs/accuracy-<scene name>)")
-    p.add_argument("--taps", type=int, default=DEFAULT_TAPS, metavar="K",
+    p.add_argument("--taps", type=positive_int, default=DEFAULT_TAPS, metavar="K",
                    help=f"whole taps of the taps case (default {DEFAULT_TAPS})")
-    p.add_argument("--from-tap", type=int, default=DEFAULT_START_TAP, metavar="K0",
+    p.add_argument("--from-tap", type=nonnegative_int, default=DEFAULT_START_TAP, metavar="K0",
                    help="the tap cases start from the state after K0 taps (float64, default solver; "
                         f"default {DEFAULT_START_TAP}, when heaps have formed); 0: the relaxed initial state")
     p.add_argument("--size", type=int, metavar="N", help="an N x N lattice instead of the scene's")
@@ -86,7 +86,7 @@ def add_parser(sub) -> argparse.ArgumentParser:
                    help="the whole product of the three lists (default: dt x tolerance, then the check "
                         "intervals at the default dt and tolerance)")
     p.add_argument("--repeats", type=int, default=3, metavar="R", help="timed runs per setting; the best counts")
-    p.add_argument("--time-resolution", type=float, default=0.1, metavar="F",
+    p.add_argument("--time-resolution", type=nonnegative_float, default=0.1, metavar="F",
                    help="relative time differences below F do not count on the Pareto front (default 0.1: "
                         "timing noise); errors within 1 %% count as equal")
     p.add_argument("--cost", choices=COSTS, default="wall",
@@ -94,7 +94,7 @@ def add_parser(sub) -> argparse.ArgumentParser:
                         "(steadier on a shared machine) or relaxation iterations")
     p.add_argument("--arch", choices=ARCH_CHOICES, default=None,
                    help="the backend (default: the scene's, else cpu)")
-    p.add_argument("--threads", type=int, metavar="N", help="CPU threads")
+    p.add_argument("--threads", type=positive_int, metavar="N", help="CPU threads")
     p.add_argument("--no-plot", action="store_true", help="write the CSV only")
     p.add_argument("-v", "--verbose", action="store_true", help="log each setting's result as it finishes")
     p.set_defaults(func=main)

@@ -6,7 +6,7 @@ import math
 
 from .. import bench
 from ..params import PRECISIONS, SCHEMES, check_choice
-from . import ARCH_CHOICES, positive_int, positive_ints
+from . import ARCH_CHOICES, nonnegative_int, positive_int, positive_ints
 
 
 def scheme_list(text: str) -> list[str]:
@@ -52,13 +52,13 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    help="lattice sizes N, comma-separated (default: %(default)s)")
     p.add_argument("--arch", default="auto", choices=ARCH_CHOICES, help="the backend (default auto)")
     p.add_argument("--precision", default="f32", choices=PRECISIONS, help="the height field's type (default f32)")
-    p.add_argument("--threads", type=int, default=None, help="CPU threads (default: all cores)")
+    p.add_argument("--threads", type=positive_int, default=None, help="CPU threads (default: all cores)")
     p.add_argument("--tap-sizes", type=positive_ints, default=None,
                    help="sizes of the whole-tap benchmark (default: --sizes; a tap at 4096 takes about 10 s on 2 CPU cores)")
-    p.add_argument("--check-interval", type=int, default=16,
+    p.add_argument("--check-interval", type=positive_int, default=16,
                    help="iterations fused per launch where each sweep is a loop of its own "
                         "(GPUs; CPU lattices without SIMD lanes; default 16)")
-    p.add_argument("--reference-max", type=int, default=512,
+    p.add_argument("--reference-max", type=nonnegative_int, default=512,
                    help="largest N at which whole taps of the NumPy reference are timed (default 512)")
     p.add_argument("--schemes", type=scheme_list,
                    default=["explicit", "rkl2", "rkl1"],

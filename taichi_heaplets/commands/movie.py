@@ -5,6 +5,8 @@ import argparse
 import math
 from pathlib import Path
 
+from . import UsageError
+
 FPS_RANGE = (0.0, 120.0)            # (lo, hi]: as a scene's record.movie fps
 QUALITY_RANGE = (1.0, 10.0)         # [lo, hi]: imageio-ffmpeg's H.264 quality
 SCALE_RANGE = (1, 64)
@@ -58,11 +60,11 @@ def add_parser(sub) -> argparse.ArgumentParser:
 def _check(name: str, value: float, lo: float, hi: float, lo_open: bool = False, integer: bool = False) -> None:
     if not math.isfinite(value) or value < lo or value > hi or (lo_open and value == lo):
         allowed = f"integers in [{lo}, {hi}]" if integer else f"{'(' if lo_open else '['}{lo:g}, {hi:g}]"
-        raise ValueError(f"{name} {value:g} is out of range; allowed: {allowed}")
+        raise UsageError(f"{name} {value:g} is out of range; allowed: {allowed}")
 
 
 def check_options(args) -> None:
-    """Each option in its range, with the range in the message (ValueError)."""
+    """Each option in its range, with the range in the message (UsageError: exit status 2)."""
     if args.fps is not None:
         _check("--fps", args.fps, *FPS_RANGE, lo_open=True)
     if args.quality is not None:
@@ -74,7 +76,7 @@ def check_options(args) -> None:
     if args.range is not None:
         lo, hi = args.range
         if not (math.isfinite(lo) and math.isfinite(hi) and hi > lo):
-            raise ValueError(f"--range {lo:g} {hi:g} is not allowed; give LO HI, finite, with LO < HI")
+            raise UsageError(f"--range {lo:g} {hi:g} is not allowed; give LO HI, finite, with LO < HI")
 
 
 def main(args) -> int:
@@ -103,7 +105,7 @@ def main(args) -> int:
         scene = load_scene(scene_file, warn=False, read_initial=False)     # the initial file may be gone
         shape = scene.shape
         if args.replica is not None and args.replica >= (scene.replicas or 1):
-            raise ValueError(f"--replica {args.replica} is out of range; allowed: integers in "
+            raise UsageError(f"--replica {args.replica} is out of range; allowed: integers in "
                              f"[0, {(scene.replicas or 1) - 1}] (the run's replicas)")
         movies = scene.recorders_of("movie")
         if movies:
