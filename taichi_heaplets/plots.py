@@ -252,10 +252,14 @@ def draw_sweep(directory):
     ± one standard deviation over its runs (log-log, from ``mean_curves.csv``), and the
     exponent z ± its error bar against the varied parameter (from ``summary.csv``; one
     series per value of a second varied parameter). Returns the Figure."""
-    from .sweep import CURVES, MANIFEST, SUMMARY, read_table
+    from .sweep import CURVES, MANIFEST, RUNS, SUMMARY, read_table
     directory = Path(directory)
     for name in (CURVES, SUMMARY):
         if not (directory / name).is_file():
+            done = len(list((directory / RUNS).glob("*.json")))
+            if done:
+                raise ValueError(f"{directory}: no {name}: the sweep was not finished ({done} run results so far); "
+                                 f"run it again to finish it and write its tables (heaplets sweep SWEEP -o {directory})")
             raise ValueError(f"{directory}: no {name}; run the sweep first (heaplets sweep SWEEP -o {directory})")
     try:
         manifest = json.loads((directory / MANIFEST).read_text(encoding="utf-8"))

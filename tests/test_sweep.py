@@ -89,6 +89,28 @@ def test_a_command_line_key_that_an_axis_sets_is_said_to_be_unused(tmp_path, cap
     assert "hop_scale" not in caplog.text
 
 
+def test_an_interrupted_sweep_says_what_it_kept_and_goes_on_when_run_again(tmp_path, monkeypatch, capsys):
+    from taichi_heaplets.sweep import execute
+    path, out = write(tmp_path, GRID), tmp_path / "out"
+    real, calls = execute.run_task, []
+
+    def interrupted_after_two(task):
+        calls.append(task)
+        if len(calls) > 2:
+            raise KeyboardInterrupt
+        return real(task)
+    monkeypatch.setattr(execute, "run_task", interrupted_after_two)
+    assert cli.main(["sweep", str(path), "-o", str(out), "--serial", "-q"]) == 130
+    assert (f"heaplets: sweep interrupted: 2 of 4 runs have their result in {out} (kept); the same command goes "
+            "on, skipping them, and writes the tables at the end") in capsys.readouterr().err
+    assert cli.main(["plot", str(out)]) == 1
+    assert (f"{out}: no mean_curves.csv: the sweep was not finished (2 run results so far); run it again to "
+            "finish it") in capsys.readouterr().err
+    monkeypatch.setattr(execute, "run_task", real)
+    assert cli.main(["sweep", str(path), "-o", str(out), "--serial", "-q"]) == 0
+    assert "4 of 4 runs done (2 computed now, 2 already done, 0 failed)" in capsys.readouterr().out
+
+
 def test_grids_take_the_axes_as_defaults(tmp_path):
     s = sw.load_sweep(write(tmp_path, f"""
         scene = "{ROOT / 'assets' / 'scenes' / 'fig1_heaplets_A16.8.toml'}"

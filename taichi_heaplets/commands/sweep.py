@@ -75,7 +75,13 @@ def _main(args) -> int:
             print(f"{r.id}  {r.label}  {state}")
         print(f"{len(sweep.runs)} runs at {len(sweep.points)} parameter points")
         return 0
-    result = run_sweep(sweep, out, serial=args.serial, scheduler=args.scheduler, workers=args.workers,
-                       retries=args.retries, force=args.force, progress=progress_choice(args))
+    try:
+        result = run_sweep(sweep, out, serial=args.serial, scheduler=args.scheduler, workers=args.workers,
+                           retries=args.retries, force=args.force, progress=progress_choice(args))
+    except KeyboardInterrupt:
+        done = sum(read_result(out, r) is not None for r in sweep.runs)
+        print(f"heaplets: sweep interrupted: {done} of {len(sweep.runs)} runs have their result in {out} (kept); "
+              "the same command goes on, skipping them, and writes the tables at the end", file=sys.stderr)
+        return 130
     print(result.text)
     return result.exit_code
