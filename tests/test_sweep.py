@@ -111,6 +111,23 @@ def test_an_interrupted_sweep_says_what_it_kept_and_goes_on_when_run_again(tmp_p
     assert "4 of 4 runs done (2 computed now, 2 already done, 0 failed)" in capsys.readouterr().out
 
 
+def test_a_grid_overrides_an_axis_given_by_another_name(tmp_path):
+    s = sw.load_sweep(write(tmp_path, """
+        [base]
+        run.taps = 3
+        [axes]
+        A = 12.0
+        N = [16, 24]
+        [[grid]]
+        size = 20
+        [[grid]]
+        A = 8.0
+        """))
+    assert sorted({(r.params["A"], r.params["N"]) for r in s.runs}) == [(8.0, 16), (8.0, 24), (12.0, 20)]
+    with pytest.raises(sw.SweepError, match="axis 'size' gives lattice.size a second time"):
+        sw.load_sweep(write(tmp_path, "[axes]\nA = 12.0\n[[grid]]\nN = 16\nsize = 20\n"))
+
+
 def test_grids_take_the_axes_as_defaults(tmp_path):
     s = sw.load_sweep(write(tmp_path, f"""
         scene = "{ROOT / 'assets' / 'scenes' / 'fig1_heaplets_A16.8.toml'}"

@@ -287,7 +287,10 @@ def loads_sweep(text: str, source: str = "<sweep>", *, base: Path | None = None,
     for gi, g in enumerate(grids_raw):
         where = "axes" if "grid" not in raw else f"grid[{gi}]"
         g = _dotted(g)
-        merged = {**axes, **g}
+        # a grid's key overrides the axes' key of the same scene key, however spelt (N, size)
+        given = {_axis_key(k, source, where) for k in g if k not in SEED_KEYS}
+        merged = {**{k: v for k, v in axes.items()
+                     if k in SEED_KEYS or k in g or _axis_key(k, source, "axes") not in given}, **g}
         if "runs" in g and "seeds" in axes and "seeds" not in g:
             merged.pop("seeds")
         if "seeds" in g and "runs" in axes and "runs" not in g:
