@@ -301,6 +301,14 @@ def test_radial_structure_factor_peaks_at_the_mode():
 
 
 # ============================================================ results and validation
+def test_a_batched_historys_k_is_taken_as_it_is():
+    """history["k"] of a batch is (taps, runs), one column a run: the same fit as the 1-D k."""
+    V = synthetic(np.random.default_rng(26), 3, K[:100], 1.0, 10, 50)
+    k2 = np.repeat(K[:100, None], 3, axis=1)
+    assert an.fit_ensemble(V, k2).z == an.fit_ensemble(V, K[:100]).z == an.fit_ensemble(V, k2.T).z
+    assert an.fit_power_law(V[0], k2[:, :1]).z == an.fit_power_law(V[0], K[:100]).z
+
+
 def test_reprs_are_readable():
     fit = an.fit_ensemble(synthetic(np.random.default_rng(24), 10, K, 1.0, 20, 400))
     text = repr(fit)
@@ -328,6 +336,8 @@ V_OK = synthetic(np.random.default_rng(25), 3, K[:100], 1.0, 10, 50)
     (lambda: an.detect_pattern(-V_OK), "V must be positive (its logarithm is taken); found -"),
     (lambda: an.fit_power_law(["a"] * 20), "V must be an array of real numbers"),
     (lambda: an.fit_power_law(V_OK[0], K[:99]), "k must be 1-D with one tap number per sample of V (100), got shape (99,)"),
+    (lambda: an.fit_ensemble(V_OK, np.stack([K[:100], K[:100], K[1:101]], axis=1)),
+     "k of shape (100, 3) gives the runs different taps; give one 1-D k of 100 taps"),
     (lambda: an.fit_power_law(V_OK[0], np.r_[0.0, K[1:100]]),
      "k must be positive (its logarithm is taken); found 0 at index 0"),
     (lambda: an.fit_power_law(V_OK[0], np.r_[K[:4], 4.0, K[5:100]]), "k must be strictly increasing; k[4] = 4 follows k[3] = 4"),

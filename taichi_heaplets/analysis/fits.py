@@ -392,7 +392,7 @@ def fit_ensemble(V: Any, k: Any = None, *, rule: WindowRule | None = None, error
 
     V             2-D (runs, taps), at least 2 runs; for a batched Simulation history
                   pass ``history["V"].T``
-    k             the taps [1, 2, ..., taps]
+    k             the taps [1, 2, ..., taps], or the history's ``history["k"]`` (taps, runs)
     error         "jackknife" (leave one run out) or "bootstrap" (resample runs)
     average       "mean": fit ln <V> (the paper's average); "geometric": fit <ln V>
     n_boot, seed  bootstrap resamples and the seed of their generator
