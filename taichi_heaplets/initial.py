@@ -64,13 +64,13 @@ class Options:
         except ValueError as e:
             self.fail(str(e))
 
-    def done(self, allowed: tuple[str, ...]) -> None:
-        """Refuse any option not in ``allowed``."""
+    def done(self, allowed: tuple[str, ...], why: str = "") -> None:
+        """Refuse any option not in ``allowed`` (``why``: said after the allowed ones)."""
         unknown = [k for k in self.data if k not in allowed]
         if unknown:
             close = difflib.get_close_matches(unknown[0], allowed, n=1)
             hint = f" (did you mean {close[0]!r}?)" if close else ""
-            self.fail(f"unknown key {unknown[0]!r}{hint}; allowed: {', '.join(allowed)}")
+            self.fail(f"unknown key {unknown[0]!r}{hint}; allowed: {', '.join(allowed)}{why}")
 
 
 # ---------------------------------------------------------------- the registry
@@ -111,7 +111,9 @@ def _random(shape, model, seeds, dtype) -> np.ndarray:
 
 
 def _read_random(options, base, shape, replicas, read_file):
-    return {}, shape
+    # relax = false only where given: the default spec stays {"kind": "random"} (a sweep's run
+    # ids hash the scene)
+    return ({} if options.get("relax", True, boolean) else {"relax": False}), shape
 
 
 def load_heights(path: Path, key: str = "heights") -> np.ndarray:
@@ -238,7 +240,9 @@ def read(options, base: Path | None = None, shape: tuple[int, int] | None = None
     kind = options.get("kind", "random", lambda n, v: check_choice(n, v, tuple(INITIAL_STATES)))
     values, shape = INITIAL_STATES[kind].read(options, base or Path.cwd(), shape, replicas, read_file)
     spec = {"kind": kind, **values}
-    options.done(tuple(spec))
+    allowed = tuple(spec) + (("relax",) if kind == "random" else ())
+    options.done(allowed, "" if "kind" in options.data else
+                 f" (no kind is given, so it is 'random'; give kind, one of {', '.join(INITIAL_STATES)})")
     return spec, shape
 
 

@@ -214,7 +214,7 @@ def check_heights(a, shape: tuple[int, ...], name: str = "heights") -> np.ndarra
     """Validate a height array: real dtype, the given shape, finite, >= 0."""
     a = np.asarray(a)
     if a.dtype.kind not in "fiu" or a.dtype == np.float16:
-        raise ValueError(f"{name}: dtype {a.dtype} is not allowed; give a real or integer array")
+        raise ValueError(f"{name}: dtype {a.dtype} is not allowed; give float32, float64 or an integer array")
     if a.shape != shape:
         raise ValueError(f"{name}: shape {a.shape} does not match the lattice; expected {shape}")
     if a.dtype.kind == "f":

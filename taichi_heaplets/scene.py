@@ -105,14 +105,14 @@ class _Table:
     def table(self, key: str) -> "_Table":
         return _Table(self.get(key, {}), f"{self.where}.{key}" if self.where else key, self.source)
 
-    def done(self, allowed: tuple[str, ...] | None = None) -> None:
+    def done(self, allowed: tuple[str, ...] | None = None, why: str = "") -> None:
         allowed = tuple(allowed) if allowed is not None else tuple(sorted(self.used))
         unknown = [k for k in self.data if k not in allowed]
         if unknown:
             key = unknown[0]
             close = difflib.get_close_matches(key, allowed, n=1)
             hint = f" (did you mean {close[0]!r}?)" if close else ""
-            self.fail(f"unknown key {key!r}{hint}; allowed: {', '.join(allowed)}")
+            self.fail(f"unknown key {key!r}{hint}; allowed: {', '.join(allowed)}{why}")
 
 
 def _numbers_of(cls, values: dict[str, Any]) -> None:

@@ -88,10 +88,10 @@ def bad(value, at=(2, 3), shape=(8, 8), dtype=np.float64):
     (bad(-3, dtype=np.int32), "heights: 1 negative value(s), first -3 at (2, 3); heights must be >= 0"),
     (np.ones((8, 6)), "heights: shape (8, 6) does not match the lattice; expected (8, 8)"),
     (np.ones(64), "heights: shape (64,) does not match the lattice; expected (8, 8)"),
-    (np.ones((8, 8), bool), "heights: dtype bool is not allowed; give a real or integer array"),
-    (np.ones((8, 8), np.float16), "heights: dtype float16 is not allowed; give a real or integer array"),
-    (np.ones((8, 8), complex), "heights: dtype complex128 is not allowed; give a real or integer array"),
-    (np.full((8, 8), "1"), "heights: dtype <U1 is not allowed; give a real or integer array"),
+    (np.ones((8, 8), bool), "heights: dtype bool is not allowed; give float32, float64 or an integer array"),
+    (np.ones((8, 8), np.float16), "heights: dtype float16 is not allowed; give float32, float64 or an integer array"),
+    (np.ones((8, 8), complex), "heights: dtype complex128 is not allowed; give float32, float64 or an integer array"),
+    (np.full((8, 8), "1"), "heights: dtype <U1 is not allowed; give float32, float64 or an integer array"),
     (np.full((8, 8), 2.0 ** 25), f"heights: total mass 2.147e+09 grains exceeds the allowed {MAX_MASS:.4g} "
                                  "per replica (the range of the exact fixed-point scatter)"),
 ])
@@ -176,7 +176,7 @@ def test_bad_scene_values_stop_the_command_before_it_writes(scene_file, tmp_path
     ("inf.npy", bad(np.inf), "heights: 1 non-finite value(s), first inf at (2, 3); heights must be finite and >= 0"),
     ("negative.npy", bad(-1.0), "heights: 1 negative value(s), first -1.0 at (2, 3); heights must be >= 0"),
     ("complex.npy", np.ones((8, 8), complex),
-     "heights: dtype complex128 is not allowed; give a real or integer array"),
+     "heights: dtype complex128 is not allowed; give float32, float64 or an integer array"),
     ("wide.npy", np.ones((8, 6)), "holds an array of shape (8, 6); the lattice needs (8 x 8)"),
 ])
 def test_bad_initial_file_stops_the_command_before_it_writes(scene_file, tmp_path, capsys, name, array, message):

@@ -85,16 +85,30 @@ def test_a_file_relaxed_or_kept(tmp_path, rng):
     ({"kind": "two_heaps", "overlap": "0.5"}, "initial: overlap = '0.5' is not allowed: it is a string"),
     ({"kind": "two_heaps", "slop": 1.0}, "initial: unknown key 'slop' (did you mean 'slope'?); allowed: kind, "
                                          "radii, overlap, slope, background, relax"),
-    ({"kind": "random", "path": "x.npy"}, "initial: unknown key 'path'; allowed: kind"),
+    ({"kind": "random", "path": "x.npy"}, "initial: unknown key 'path'; allowed: kind, relax"),
     ({"kind": "file"}, "initial: path is required"),
     ({"kind": "file", "path": "h.txt"}, "is not allowed; give a .npy or .npz file"),
     ({"kind": "file", "path": "missing.npy"}, "missing.npy': no such file"),
     ({"kind": "two_heaps", "relax": 1}, "initial: relax = 1 is not allowed; give true or false"),
+    ({"overlap": 0.5}, "initial: unknown key 'overlap'; allowed: kind, relax (no kind is given, so it is "
+                       "'random'; give kind, one of random, file, two_heaps)"),
 ])
 def test_bad_specs_name_the_key_the_value_and_what_is_allowed(spec, message):
     with pytest.raises(ValueError) as e:
         th.Simulation((24, 24), MODEL, initial=spec)
     assert str(e.value).startswith("initial: ") and message.removeprefix("initial: ") in str(e.value)
+
+
+def test_the_random_state_unrelaxed_on_request():
+    """relax = false gives the seed's uniform field as drawn; the default spec stays as it
+    was (a sweep's run ids hash it)."""
+    from taichi_heaplets import initial, reference
+    drawn = th.Simulation((16, 16), MODEL, seed=4, initial={"kind": "random", "relax": False}).heights()
+    np.testing.assert_array_equal(drawn, reference.initial_heights((16, 16), 4))
+    relaxed = th.Simulation((16, 16), MODEL, seed=4).heights()
+    assert not np.array_equal(relaxed, drawn)
+    np.testing.assert_array_equal(th.Simulation((16, 16), MODEL, seed=4, initial={"relax": True}).heights(), relaxed)
+    assert initial.simulation_spec({"kind": "random", "relax": True}, (16, 16), None) == {"kind": "random"}
 
 
 def test_a_file_must_hold_the_lattice(tmp_path):

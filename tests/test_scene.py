@@ -113,7 +113,7 @@ def test_each_scene_runs_in_a_shortened_form(path, tmp_path):
     ("[initial]\nkind = 'three_heaps'", ["[initial]", "kind = 'three_heaps'", "'random', 'file', 'two_heaps'"]),
     ("[initial]\nkind = 'two_heaps'\nradii = [0.7, 0.1]", ["radii[0] = 0.7 is out of range", "(0, 0.5]"]),
     ("[initial]\nkind = 'file'\npath = 'missing.npy'", ["[initial]", "missing.npy", "no such file"]),
-    ("[initial]\nkind = 'random'\npath = 'x.npy'", ["[initial]", "unknown key 'path'", "allowed: kind"]),
+    ("[initial]\nkind = 'random'\npath = 'x.npy'", ["[initial]", "unknown key 'path'", "allowed: kind, relax"]),
 ])
 def test_bad_keys_and_values_are_named(extra, expected):
     with pytest.raises(sc.SceneError) as e:

@@ -153,7 +153,7 @@ def test_bad_shapes(shape, message):
     (np.full((4, 4), np.nan), "heights: 16 non-finite value(s), first nan at (0, 0); heights must be finite and >= 0"),
     (np.full((4, 4), -1.0), "heights: 16 negative value(s), first -1.0 at (0, 0); heights must be >= 0"),
     (np.ones((4, 5)), "heights: shape (4, 5) does not match the lattice; expected (4, 4)"),
-    (np.ones((4, 4), dtype=complex), "heights: dtype complex128 is not allowed; give a real or integer array"),
+    (np.ones((4, 4), dtype=complex), "heights: dtype complex128 is not allowed; give float32, float64 or an integer array"),
 ])
 def test_bad_heights(field, message):
     with pytest.raises(ValueError) as e:
