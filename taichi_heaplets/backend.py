@@ -78,6 +78,8 @@ class Backend:
 
 
 _current: Backend | None = None
+#: the warnings of ``init`` said so far in this process
+_SAID: set[str] = set()
 _settings: tuple | None = None
 _ndarrays: "weakref.WeakSet" = weakref.WeakSet()     # the live ndarrays of the current runtime
 _detached_classes: dict[type, type] = {}
@@ -195,8 +197,10 @@ def init(arch: str = "auto", precision: str = "f32", threads: int | None = None,
     _settings = settings
     if "TI_ARCH" in os.environ:
         log.warning("TI_ARCH=%s overrides arch=%r", os.environ["TI_ARCH"], arch)
-    if _current.fallback:
-        log.warning("arch = 'auto' runs on the CPU (%s): %s", got, _current.fallback)
+    if _current.fallback:       # a warning once a process (a serial sweep starts Taichi for every run)
+        said = f"arch = 'auto' runs on the CPU ({got}): {_current.fallback}"
+        (log.info if said in _SAID else log.warning)("%s", said)
+        _SAID.add(said)
     log.info("taichi_heaplets running on arch=%s (asked %s), precision=%s, threads=%s",
              got, arch, precision, threads or "all")
     return _current

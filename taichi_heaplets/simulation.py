@@ -422,6 +422,11 @@ class Simulation:
         if "mean_thickness" in state:
             sim.set_heights(heights if batched else heights[0], mean_thickness=state["mean_thickness"])
         sim.k = check_int("state['k']", state["k"], lo=0)
+        was = state.get("precision")
+        if was is not None and str(was) != sim.backend.precision:
+            warnings.warn(f"the state is in {was} and the backend in {sim.backend.precision}: its heights are "
+                          f"converted, and the taps from k = {sim.k} on are not those of a run in {was} "
+                          f"(th.init(precision={str(was)!r}) continues it as it was)", stacklevel=2)
         return sim
 
 

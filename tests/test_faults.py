@@ -478,12 +478,14 @@ def test_taichi_falling_back_from_a_named_arch_is_an_error_and_auto_says_it_take
             print("REFUSED", e)
         b = th.init("auto")
         print("AUTO", b.arch, b.fallback)
+        th.init("auto", precision="f64")         # started again (a serial sweep's next run): said once
         """)
     out = python_child(code, env={k: v for k, v in os.environ.items() if k != "TI_ARCH"}, timeout=120)
     assert "REFUSED arch = 'vulkan' is not available on this machine: Taichi could not start it and would run " \
            "on x64" in out.stdout or "on arm64" in out.stdout
     assert "AUTO x64 no CUDA GPU found" in out.stdout or "AUTO arm64 no CUDA GPU found" in out.stdout
     assert "arch = 'auto' runs on the CPU (" in out.stderr and "): no CUDA GPU found" in out.stderr
+    assert out.stderr.count("arch = 'auto' runs on the CPU (") == 1
 
 
 def test_an_initial_file_with_too_many_grains_leaves_no_folder(scene_file, tmp_path, capsys):
@@ -550,6 +552,12 @@ def test_from_state_names_what_is_missing_or_wrong():
             th.Simulation.from_state({**good, **change})
         assert str(e.value).startswith(message)
     np.testing.assert_array_equal(th.Simulation.from_state(good).heights(), good["heights"][0])
+    other = "f64" if good["precision"] == "f32" else "f32"
+    with pytest.warns(UserWarning) as said:
+        th.Simulation.from_state({**good, "precision": other})
+    assert [str(w.message) for w in said] == [
+        f"the state is in {other} and the backend in {good['precision']}: its heights are converted, and the taps "
+        f"from k = 0 on are not those of a run in {other} (th.init(precision={other!r}) continues it as it was)"]
 
 
 def test_run_checks_its_recorders_progress_and_stop_before_any_tap(tmp_path):
