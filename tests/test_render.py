@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from taichi_heaplets import render
+from taichi_heaplets.params import ModelParams
 from taichi_heaplets.recorders import Movie, Stills, at, every
 from taichi_heaplets.scene import SceneError, parse_scene
 
@@ -18,11 +19,13 @@ def cone(shape=(32, 32), centre=(16, 16), height=8.0, slope=0.5):
 
 
 class FakeSim:
-    """Enough of a Simulation for the still and movie recorders: k, lattice, state()."""
+    """Enough of a Simulation for the still and movie recorders: k, lattice, replicas,
+    models (the panel's title), state()."""
 
     def __init__(self, field):
         self.k, self.field = 0, np.asarray(field, dtype=np.float32)
         self.lattice = self.field.shape
+        self.replicas, self.models = 1, [ModelParams(tapping_intensity=12.0)]
 
     def state(self):
         return {"heights": self.field[None], "k": self.k}
