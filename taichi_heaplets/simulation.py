@@ -118,19 +118,35 @@ def _mean_thickness(value, replicas: int) -> np.ndarray:
     return np.broadcast_to(nb, (replicas,)).copy()
 
 
-def _warn_hop_resolution(models, dv: np.ndarray, dtype) -> None:
-    """Warn where float32 cannot resolve the landing site of a hop of the next tap: its
-    take-off velocity is at most ``dv`` (Eq. dv: A_eff / max(n, 1) at the layer's thinnest
-    site), so a hop is at most xi dv^2 sites (Eq. R_max)."""
+def _hop_warning(models, a_eff: np.ndarray, thinnest: np.ndarray, dtype) -> str | None:
+    """The warning where float32 cannot resolve the landing site of a hop of the next tap:
+    a site of n grains takes off at dv <= A_eff / max(n, 1) (Eq. dv) and hops up to
+    xi dv^2 sites (Eq. R_max), the longest from the thinnest occupied site (``thinnest``,
+    per replica); a site of one grain or fewer, which any tap may leave, up to xi A_eff^2.
+    None where the next tap's hops stay resolved (or in float64)."""
     if np.dtype(dtype) != np.float32:
-        return
-    longest = np.array([m.hop_scale for m in models]) * dv * dv
-    if (longest >= FLOAT32_HOP_LIMIT).any():
-        r = int(np.argmax(longest))
-        warnings.warn(f"hops reach up to {longest[r]:.3g} sites (A = {models[r].tapping_intensity:g}, "
-                      f"hop_scale = {models[r].hop_scale:g}): past {FLOAT32_HOP_LIMIT:.3g} sites float32 cannot "
-                      "resolve a landing site, so the landings lose their randomness; use precision f64",
-                      stacklevel=3)
+        return None
+    xi = np.array([m.hop_scale for m in models])
+    following = xi * (a_eff / np.maximum(1.0, thinnest)) ** 2
+    if not (following >= FLOAT32_HOP_LIMIT).any():
+        return None
+    r = int(np.argmax(following))
+    return (f"the next tap's hops reach up to {following[r]:.3g} sites, and a later tap's up to xi A_eff^2 = "
+            f"{xi[r] * a_eff[r] ** 2:.3g} (A = {models[r].tapping_intensity:g}, hop_scale = {xi[r]:g}, A_eff = "
+            f"{a_eff[r]:.4g}): past {FLOAT32_HOP_LIMIT:.3g} sites float32 cannot resolve a landing site, so the "
+            "landings lose their randomness; use precision f64")
+
+
+def _outside_the_package() -> int:
+    """The ``stacklevel`` of ``warnings.warn`` that names the first caller outside this
+    package (for a warning raised by the function that calls this one)."""
+    import os
+    import sys
+    here = os.path.dirname(os.path.abspath(__file__))
+    frame, level = sys._getframe(1), 1
+    while frame is not None and os.path.abspath(frame.f_code.co_filename).startswith(here):
+        frame, level = frame.f_back, level + 1
+    return level
 
 
 class Simulation:
@@ -170,6 +186,7 @@ class Simulation:
         self.k = 0
         self.backend = _backend.current()
         self._generation = _backend.generation()
+        self._hop_warned = False
         self.plan = LaunchPlan.build(self.backend, R, N, M)
         self._real = self.backend.real
         self._np_real = np.float64 if self.backend.precision == "f64" else np.float32
@@ -268,7 +285,11 @@ class Simulation:
                              "per replica (the range of the exact fixed-point scatter)")
         nbar = mass / (N * M) if mean_thickness is None else _mean_thickness(mean_thickness, R)
         a_eff = np.array([m.effective_intensity(nb) for m, nb in zip(self.models, nbar)])
-        _warn_hop_resolution(self.models, a_eff / np.maximum(1.0, a.reshape(R, -1).min(axis=1)), self._np_real)
+        occupied = np.where(a > 0, a, np.inf).reshape(R, -1).min(axis=1).astype(np.float64)
+        said = _hop_warning(self.models, a_eff, occupied, self._np_real)
+        if said is not None and not self._hop_warned:       # once a Simulation (from_state sets heights twice)
+            warnings.warn(said, stacklevel=_outside_the_package())
+            self._hop_warned = True
         self._n.from_numpy(a)
         self.mean_thickness = nbar
         self._mean.from_numpy(self.mean_thickness.astype(self._np_real))

@@ -78,11 +78,14 @@ def test_hops_past_float32_resolution_stay_on_the_lattice(N):
     with warnings.catch_warnings(record=True) as said:
         warnings.simplefilter("always")
         sim = th.Simulation(n0.shape, th.ModelParams(1e5, screening=0.0), initial=n0, seed=3)
-    # the layer's thinnest sites hop up to xi (A nbar)^2: said to be past float32's resolution
+    # the sites of 0.8 grains hop up to xi (A nbar)^2: said, with the caller's line, to be past
+    # float32's resolution
+    a_eff = 1e5 * mass(n0) / N ** 2
     assert [str(w.message) for w in said] == ([] if th.backend.current().precision == "f64" else
-        [f"hops reach up to {XI * (1e5 * mass(n0) / N ** 2) ** 2:.3g} sites (A = 100000, hop_scale = 0.2207): past "
-         "1.68e+07 sites float32 cannot resolve a landing site, so the landings lose their randomness; use "
-         "precision f64"])
+        [f"the next tap's hops reach up to {XI * a_eff ** 2:.3g} sites, and a later tap's up to xi A_eff^2 = "
+         f"{XI * a_eff ** 2:.3g} (A = 100000, hop_scale = 0.2207, A_eff = {a_eff:.4g}): past 1.68e+07 sites "
+         "float32 cannot resolve a landing site, so the landings lose their randomness; use precision f64"])
+    assert all(w.filename == __file__ for w in said)
     sim.tap()
     h = sim.heights()
     assert unstable(sim) == N * N
@@ -210,6 +213,7 @@ def test_heights_of_ten_million_in_float32():
     assert sim.heights().min() >= 0 and np.isfinite(sim.heights()).all()
 
 
+@pytest.mark.filterwarnings("ignore:the next tap's hops")      # it relaxes, and never taps
 def test_ten_million_column_relaxes_in_float32():
     N = 16
     n0 = np.ones((N, N), np.float32)

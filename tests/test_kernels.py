@@ -201,6 +201,7 @@ def test_scatter_matches_reference(rng, shape, A, precision):
     np.testing.assert_array_equal(sim.heights(), want)
 
 
+@pytest.mark.filterwarnings("ignore:the next tap's hops")      # A = 1e7: hops past float32's resolution, on purpose
 @pytest.mark.parametrize("precision", ["f32", "f64"])
 @pytest.mark.parametrize("shape, A", [((16, 16), 12.0), ((12, 37), 16.8), ((24, 64), 1e7), ((3, 5), 12.0)])
 def test_the_scatter_in_blocks_of_lanes_is_the_scatter_site_by_site(monkeypatch, rng, shape, A, precision):
