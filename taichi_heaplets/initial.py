@@ -240,7 +240,7 @@ def read(options, base: Path | None = None, shape: tuple[int, int] | None = None
     kind = options.get("kind", "random", lambda n, v: check_choice(n, v, tuple(INITIAL_STATES)))
     values, shape = INITIAL_STATES[kind].read(options, base or Path.cwd(), shape, replicas, read_file)
     spec = {"kind": kind, **values}
-    allowed = tuple(spec) + (("relax",) if kind == "random" else ())
+    allowed = tuple(dict.fromkeys((*spec, "relax")))       # every kind takes relax
     options.done(allowed, "" if "kind" in options.data else
                  f" (no kind is given, so it is 'random'; give kind, one of {', '.join(INITIAL_STATES)})")
     return spec, shape

@@ -76,10 +76,10 @@ HOOKS = ("initialize", "due", "handle", "stop", "end", "finalize")
 
 def check_callbacks(callbacks: Iterable[Any], name: str = "callbacks") -> list[Any]:
     """``callbacks`` as a list, each with one of the run loop's hooks at least, else ValueError."""
-    if any(callable(getattr(callbacks, h, None)) for h in HOOKS) or not hasattr(callbacks, "__iter__"):
-        raise ValueError(f"{name} must be a list of recorders, got {callbacks!r}; give [{type(callbacks).__name__}(...)]"
-                         if any(callable(getattr(callbacks, h, None)) for h in HOOKS) else
-                         f"{name} must be a list of recorders, got {callbacks!r}")
+    one = any(callable(getattr(callbacks, h, None)) for h in HOOKS)      # a recorder, not a list of them
+    if one or not hasattr(callbacks, "__iter__"):
+        raise ValueError(f"{name} must be a list of recorders, got {callbacks!r}"
+                         + (f"; give [{type(callbacks).__name__}(...)]" if one else ""))
     out = list(callbacks)
     for i, cb in enumerate(out):
         if not any(callable(getattr(cb, h, None)) for h in HOOKS):

@@ -69,6 +69,10 @@ log = logging.getLogger("taichi_heaplets")
 
 SCENE_FILE = "scene.toml"
 STATUS_FILE = "run.json"
+#: the shortest time between two writes of run.json's k as snapshots and checkpoints are saved
+#: (each write is made durable with fsync: at every tap of a small lattice it would cost more
+#: than the tap); a failure or an abort writes the last one
+STATUS_EVERY = 1.0
 LOG_FILE = "run.log"
 CHECKPOINT = "checkpoint.npz"
 METRICS = METRICS_FILE
@@ -287,6 +291,8 @@ class _Segment:
         self.status: dict[str, Any] = {}
         self.rewrite_scene = False      # a resume with changes writes scene.toml once the checkpoint fits
         self.sim: Simulation | None = None
+        self.saved_k: int | None = None     # the last tap saved (a snapshot or checkpoint) in this segment
+        self.saved_at = -float("inf")       # when run.json last took it
 
     # ------------------------------------------------------------ files
     def write_status(self, **changes) -> None:
@@ -324,11 +330,15 @@ class _Segment:
             self.write_status()
             raise
         except KeyboardInterrupt:
-            self.write_status(status="interrupted", reason="aborted")
+            self.write_status(status="interrupted", reason="aborted", **self._saved())
             raise
         except Exception as e:
             self._failed(e)
             raise
+
+    def _saved(self) -> dict[str, int]:
+        """run.json's k where this segment saved a tap since run.json last took one."""
+        return {} if self.saved_k is None else {"k": self.saved_k}
 
     def _failed(self, e: Exception) -> None:
         """Record a failure in run.json (best effort: the disk may be full); an OSError
@@ -339,7 +349,8 @@ class _Segment:
         k = self.sim.k if self.sim is not None else self.status.get("k", 0)
         unwritten = ""
         try:
-            self.write_status(status="failed", reason=reason, error=f"{type(e).__name__}: {e}", failed_at_k=k)
+            self.write_status(status="failed", reason=reason, error=f"{type(e).__name__}: {e}", failed_at_k=k,
+                              **self._saved())
         except OSError as e2:
             unwritten = f" ({STATUS_FILE} could not be updated: {e2.strerror or e2})"
         log.info("failed at tap k = %d: %s: %s%s", k, type(e).__name__, e, unwritten)     # run.log; stderr gets the error
@@ -386,6 +397,7 @@ class _Segment:
                 for why in resume_from.damaged:
                     log.info("passed over: %s", why)
                 sim = self._restore(resume_from, stops)
+                self.write_status(k=sim.k)      # an older checkpoint than run.json said, where one was damaged
                 resume_k = sim.k
                 log.info("resuming scene %s at tap k = %d from %s", scene.name, sim.k,
                          resume_from.path.relative_to(self.directory))
@@ -401,7 +413,10 @@ class _Segment:
                 return RunResult(self.directory, "interrupted", "interrupted", 0, 0,
                                  time.monotonic() - self.t0, [], interrupt.signum)
             def saved(k: int) -> None:          # run.json's k: the last tap whose state is on disk
-                self.write_status(k=k)
+                self.saved_k = k
+                if time.monotonic() - self.saved_at >= STATUS_EVERY:       # each write is fsync'ed
+                    self.write_status(k=k)
+                    self.saved_at = time.monotonic()
             recorders = build_recorders(scene, self.directory, extra=lambda: {"stops": stops.state()},
                                         resume_k=resume_k, extra_recorders=self.extra_recorders,
                                         progress=self.progress, saved=saved)
@@ -531,8 +546,8 @@ def resume_run(directory, *, taps: int | None = None, overrides: dict[str, Any] 
             raise RunError(str(e)) from None
         k = latest.k if latest else 0
         if taps is not None and taps < k:
-            raise RunError(f"--taps {taps}: the run has reached k = {k}, and --taps is the new total (not the "
-                           f"taps to add); give more than {k}")
+            raise RunError(f"--taps {taps}: the run has reached k = {k}, and the taps are a new total (not the "
+                           f"taps to add); give {k} or more")
         done = status.get("status") == "completed" or (status.get("status") == "stopped"
                                                          and status.get("reason") == "saturation")
         # a run whose last checkpoint is at its last tap but that did not end well (a second

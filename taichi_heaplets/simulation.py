@@ -394,7 +394,7 @@ class Simulation:
         from . import runloop
         callbacks = [guard or Guard(), *runloop.check_callbacks(recorders, "recorders")]
         if progress is not None:
-            if not (hasattr(progress, "handle") or callable(getattr(progress, "update", None))):
+            if not (hasattr(progress, "handle") or all(callable(getattr(progress, m, None)) for m in ("update", "close"))):
                 raise ValueError(f"progress must have update(record) and close(), or be a recorder; got {progress!r}")
             callbacks.append(progress if hasattr(progress, "handle") else runloop.ProgressCallback(progress))
         if stop is not None:
@@ -446,7 +446,7 @@ class Simulation:
         was = state.get("precision")
         if was is not None and str(was) != sim.backend.precision:
             warnings.warn(f"the state is in {was} and the backend in {sim.backend.precision}: its heights are "
-                          f"converted, and the taps from k = {sim.k} on are not those of a run in {was} "
+                          f"converted, and the taps from k = {sim.k + 1} on are not those of a run in {was} "
                           f"(th.init(precision={str(was)!r}) continues it as it was)", stacklevel=2)
         return sim
 

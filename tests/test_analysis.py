@@ -307,6 +307,12 @@ def test_a_batched_historys_k_is_taken_as_it_is():
     k2 = np.repeat(K[:100, None], 3, axis=1)
     assert an.fit_ensemble(V, k2).z == an.fit_ensemble(V, K[:100]).z == an.fit_ensemble(V, k2.T).z
     assert an.fit_power_law(V[0], k2[:, :1]).z == an.fit_power_law(V[0], K[:100]).z
+    # as many runs as taps: either layout is read by the one whose runs agree
+    Vs = synthetic(np.random.default_rng(27), 12, K[:12], 1.0, 2, 10)
+    ks = np.repeat(K[:12, None], 12, axis=1)
+    assert an.fit_ensemble(Vs, ks).z == an.fit_ensemble(Vs, ks.T).z == an.fit_ensemble(Vs, K[:12]).z
+    with pytest.raises(ValueError, match="k must be finite"):
+        an.fit_ensemble(V, np.where(k2 == 5, np.nan, k2))
 
 
 def test_reprs_are_readable():

@@ -309,11 +309,15 @@ def test_bench_refuses_sizes_and_states_out_of_range(capsys):
         assert e.value.code == 2
         assert f"argument --run-case: {why}" in capsys.readouterr().err
     for bad, why in (("x", "'x': give an integer, e.g. 5"), ("0", "'0' is out of range; allowed: an integer >= 1")):
-        for option in ("--scheme-rounds", "--run-rounds", "--threads", "--check-interval"):
+        for option in ("--scheme-rounds", "--run-rounds", "--threads"):
             with pytest.raises(SystemExit) as e:
                 heaplets("bench", option, bad)
             assert e.value.code == 2
             assert f"argument {option}: {why}" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as e:
+        heaplets("bench", "--check-interval", "257")
+    assert e.value.code == 2
+    assert "argument --check-interval: '257' is out of range; allowed: an integer in [1, 256]" in capsys.readouterr().err
     with pytest.raises(SystemExit) as e:
         heaplets("bench", "--reference-max", "-1")
     assert e.value.code == 2
@@ -467,9 +471,12 @@ class StatusReader:
         pass
 
 
-def test_run_json_gives_the_last_tap_on_disk_while_the_run_goes(scene_file, tmp_path):
+def test_run_json_gives_the_last_tap_on_disk_while_the_run_goes(scene_file, tmp_path, monkeypatch):
     """So a run killed without warning (kill -9) leaves a run.json that says how far its
-    saved state goes (snapshots every tap here, each written after the other recorders)."""
+    saved state goes (snapshots every tap here, each written after the other recorders;
+    run.json takes each, its writes not spaced out as they are by default)."""
+    from taichi_heaplets import runner
+    monkeypatch.setattr(runner, "STATUS_EVERY", 0.0)
     out = tmp_path / "run"
     reader = StatusReader(out)
     start_run(load_scene(scene_file), out, extra_recorders=[reader])

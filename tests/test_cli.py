@@ -305,8 +305,8 @@ def test_ctrl_c_writes_a_checkpoint_and_resume_gives_the_same_result(scene_file,
 
     status = (tmp_path / "cut" / "run.json").read_text()
     assert heaplets("resume", tmp_path / "cut", "--taps", 3) == 1           # a total below the tap reached
-    assert ("--taps 3: the run has reached k = 5, and --taps is the new total (not the taps to add); give "
-            "more than 5") in capsys.readouterr().err
+    assert ("--taps 3: the run has reached k = 5, and the taps are a new total (not the taps to add); give "
+            "5 or more") in capsys.readouterr().err
     assert (tmp_path / "cut" / "run.json").read_text() == status
     assert heaplets("resume", tmp_path / "cut", "-q") == 0
     assert "completed at tap k = 8 (3 taps" in capsys.readouterr().out

@@ -557,7 +557,7 @@ def test_from_state_names_what_is_missing_or_wrong():
         th.Simulation.from_state({**good, "precision": other})
     assert [str(w.message) for w in said] == [
         f"the state is in {other} and the backend in {good['precision']}: its heights are converted, and the taps "
-        f"from k = 0 on are not those of a run in {other} (th.init(precision={other!r}) continues it as it was)"]
+        f"from k = 1 on are not those of a run in {other} (th.init(precision={other!r}) continues it as it was)"]
 
 
 def test_run_checks_its_recorders_progress_and_stop_before_any_tap(tmp_path):

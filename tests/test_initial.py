@@ -90,6 +90,7 @@ def test_a_file_relaxed_or_kept(tmp_path, rng):
     ({"kind": "file", "path": "h.txt"}, "is not allowed; give a .npy or .npz file"),
     ({"kind": "file", "path": "missing.npy"}, "missing.npy': no such file"),
     ({"kind": "two_heaps", "relax": 1}, "initial: relax = 1 is not allowed; give true or false"),
+    ({"kind": "random", "relax": False, "path": "x"}, "initial: unknown key 'path'; allowed: kind, relax"),
     ({"overlap": 0.5}, "initial: unknown key 'overlap'; allowed: kind, relax (no kind is given, so it is "
                        "'random'; give kind, one of random, file, two_heaps)"),
 ])

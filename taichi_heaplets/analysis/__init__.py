@@ -9,8 +9,9 @@ taichi_heaplets), so it can analyse saved histories anywhere. Its modules: ``fit
 Notation (Goh & Jacobs): after k taps the layer has thickness n(x, k); its length
 l = sum n^2 / sum n and the heaplet volume V = l^3. For a batched ``Simulation`` the
 history is laid out (taps, replicas); the functions here take runs first, so pass
-``history["V"].T`` (with ``history["k"]`` as it is, or one 1-D k). Any positive coarsening measure may be passed in place of V
-(l, or L_S^3 from ``structure_factor_length``); the exponent is then that measure's.
+``history["V"].T`` (with ``history["k"]`` as it is, or one 1-D k). Any positive
+coarsening measure may be passed in place of V (l, or L_S^3 from
+``structure_factor_length``); the exponent is then that measure's.
 
 The rule for the fit window
 ---------------------------

@@ -82,10 +82,12 @@ def check_curves(V: Any, k: Any, ndim: int | tuple[int, ...], need: int,
         k = real_array("k", k)
         runs = V2.shape[0]
         if k.ndim == 2 and k.shape in ((T, runs), (runs, T)):    # a batched history's k, one column a run
-            by_run = k.T if k.shape == (T, runs) else k
-            if not (by_run == by_run[:1]).all():
+            check_finite("k", k)
+            layouts = [by_run for by_run, shape in ((k.T, (T, runs)), (k, (runs, T))) if k.shape == shape]
+            same = [by_run for by_run in layouts if (by_run == by_run[:1]).all()]
+            if not same:
                 raise ValueError(f"k of shape {k.shape} gives the runs different taps; give one 1-D k of {T} taps")
-            k = by_run[0]
+            k = same[0][0]
         if k.ndim != 1 or k.shape[0] != T:
             raise ValueError(f"k must be 1-D with one tap number per sample of V ({T}), got shape {k.shape}")
         check_finite("k", k)

@@ -25,26 +25,23 @@ def positive_ints(text: str) -> list[int]:
     return values
 
 
-def positive_int(text: str) -> int:
-    """An option's integer >= 1 (argparse names the option)."""
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r}: give an integer, e.g. 5") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"{text!r} is out of range; allowed: an integer >= 1")
-    return value
+def int_in(lo: int, hi: int | None = None):
+    """An argparse type: an option's integer in [lo, hi] (argparse names the option)."""
+    allowed = f"an integer >= {lo}" if hi is None else f"an integer in [{lo}, {hi}]"
+
+    def check(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r}: give an integer, e.g. {max(lo, 5)}") from None
+        if value < lo or (hi is not None and value > hi):
+            raise argparse.ArgumentTypeError(f"{text!r} is out of range; allowed: {allowed}")
+        return value
+    return check
 
 
-def nonnegative_int(text: str) -> int:
-    """An option's integer >= 0 (argparse names the option)."""
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r}: give an integer, e.g. 5") from None
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"{text!r} is out of range; allowed: an integer >= 0")
-    return value
+#: an option's integer >= 1, or >= 0
+positive_int, nonnegative_int = int_in(1), int_in(0)
 
 
 def nonnegative_float(text: str) -> float:

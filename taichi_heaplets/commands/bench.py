@@ -6,7 +6,7 @@ import math
 
 from .. import bench
 from ..params import PRECISIONS, SCHEMES, check_choice
-from . import ARCH_CHOICES, nonnegative_int, positive_int, positive_ints
+from . import ARCH_CHOICES, int_in, nonnegative_int, positive_int, positive_ints
 
 
 def scheme_list(text: str) -> list[str]:
@@ -55,7 +55,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--threads", type=positive_int, default=None, help="CPU threads (default: all cores)")
     p.add_argument("--tap-sizes", type=positive_ints, default=None,
                    help="sizes of the whole-tap benchmark (default: --sizes; a tap at 4096 takes about 10 s on 2 CPU cores)")
-    p.add_argument("--check-interval", type=positive_int, default=16,
+    p.add_argument("--check-interval", type=int_in(1, 256), default=16,
                    help="iterations fused per launch where each sweep is a loop of its own "
                         "(GPUs; CPU lattices without SIMD lanes; default 16)")
     p.add_argument("--reference-max", type=nonnegative_int, default=512,

@@ -81,7 +81,8 @@ def _main(args) -> int:
     except KeyboardInterrupt:
         done = sum(read_result(out, r) is not None for r in sweep.runs)
         print(f"heaplets: sweep interrupted: {done} of {len(sweep.runs)} runs have their result in {out} (kept); "
-              "the same command goes on, skipping them, and writes the tables at the end", file=sys.stderr)
+              + ("the same command without --force" if args.force else "the same command")
+              + " goes on, skipping them, and writes the tables at the end", file=sys.stderr)
         return 130
     print(result.text)
     return result.exit_code
