@@ -57,7 +57,7 @@ from typing import Callable, Iterable, Sequence
 import numpy as np
 
 from .accuracy_report import CASES, COSTS, JOINT_CASES, METRICS, PRECISIONS, Report, Row, pareto_front
-from .params import DEFAULT_SCHEME, ModelParams, SolverParams
+from .params import DEFAULT_SCHEME, RKL2_MAX_DT_SAFETY, ModelParams, SolverParams
 
 log = logging.getLogger("taichi_heaplets")
 
@@ -192,7 +192,7 @@ def grid(dt_safety: Sequence[float] = DT_SAFETY, slope_tolerance: Sequence[float
     check_interval, and every check_interval at the default dt_safety and tolerance
     (``full``: the whole product of the three). The defaults, SolverParams(), are always
     included (role "default", whatever ``schemes``); ``extra`` adds more solver settings
-    (role "scene")."""
+    (role "scene"). rkl2 leaves out the dt_safety above RKL2_MAX_DT_SAFETY (refused)."""
     d = SolverParams()
     combos: list[tuple[float, float, int]] = []
     if full:
@@ -206,6 +206,8 @@ def grid(dt_safety: Sequence[float] = DT_SAFETY, slope_tolerance: Sequence[float
     for precision in precisions:
         seen: set[SolverParams] = set()
         for scheme, (c, t, k) in product(schemes, combos):
+            if scheme == "rkl2" and c > RKL2_MAX_DT_SAFETY:     # refused: it can cycle there
+                continue
             s = SolverParams(dt_safety=c, slope_tolerance=t, check_interval=k, max_iterations=d.max_iterations,
                              scheme=scheme)
             if s not in seen:

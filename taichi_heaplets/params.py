@@ -89,6 +89,14 @@ class _Params:
         return cls(**d)
 
 
+#: the smallest angle of repose: beta = 1/tan^2 theta_c = 1e24 there, and the kernels' beta g^2
+#: must stay within float32's range (at 1e-18 it overflows and no relaxation ends)
+MIN_ANGLE_OF_REPOSE = 1e-12
+#: rkl2's largest dt_safety: at 2.5 and 3, 13-21 % and 49-52 % of 180 relaxations of tapped
+#: 32 x 32 layers (A = 6, 12, 16.8; float32 and float64; the NumPy twin alike) cycled to
+#: max_iterations, their steepest face wandering at 1.2-2x s_c; none did at 2.25 or below
+RKL2_MAX_DT_SAFETY = 2.0
+
 @dataclass(frozen=True)
 class ModelParams(_Params):
     """Parameters of the Goh & Jacobs model.
@@ -96,7 +104,8 @@ class ModelParams(_Params):
     tapping_intensity   A, the dimensionless tap strength (Eq. dv); >= 0.
     hop_scale           xi, with R_max = xi * dv**2 (Eq. R_max); >= 0.
     screening           p, the avalanche screening factor of Eq. mass; >= 0.
-    angle_of_repose     theta_c in (0, pi/2); critical slope s_c = tan(theta_c),
+    angle_of_repose     theta_c in [1e-12, pi/2) (below it beta = 1/tan^2 theta_c passes what
+                        float32 holds); critical slope s_c = tan(theta_c),
                         beta = 1 / tan(theta_c)**2.
     avalanche_rate      eta > 0, the rate of the current J (Eq. J); it sets only the
                         relaxation time unit.
@@ -125,7 +134,7 @@ class ModelParams(_Params):
         set_(self, "hop_scale", check_range("hop_scale (xi)", self.hop_scale, lo=0))
         set_(self, "screening", check_range("screening (p)", self.screening, lo=0))
         set_(self, "angle_of_repose", check_range("angle_of_repose (theta_c)", self.angle_of_repose,
-                                                  lo=0, hi=math.pi / 2, lo_open=True, hi_open=True))
+                                                  lo=MIN_ANGLE_OF_REPOSE, hi=math.pi / 2, hi_open=True))
         set_(self, "avalanche_rate", check_range("avalanche_rate (eta)", self.avalanche_rate,
                                                  lo=0, lo_open=True))
         check_choice("peak_rule", self.peak_rule, tuple(PEAK_RULES))
@@ -161,7 +170,8 @@ class SolverParams(_Params):
     """Numerical settings of the relaxation (the avalanche current J).
 
     dt_safety           c in eta*dt = c / (4*max(3*beta*s**2 - 1, 2)), s the steepest face
-                        of the previous iteration's field; in (0, 3]. Each face also caps
+                        of the previous iteration's field; in (0, 3] ((0, 2] for rkl2,
+                        RKL2_MAX_DT_SAFETY). Each face also caps
                         its weight eta*(beta*g**2 - 1)*dt at 1/4, so every update is a
                         convex combination of neighbours: n never goes negative and the
                         maximum never rises; with c <= 3 the cap binds only where slopes
@@ -208,6 +218,10 @@ class SolverParams(_Params):
         set_(self, "check_interval", check_int("check_interval", self.check_interval, lo=1, hi=256))
         set_(self, "max_iterations", check_int("max_iterations", self.max_iterations, lo=1))
         check_choice("scheme", self.scheme, SCHEMES)
+        if self.scheme == "rkl2" and self.dt_safety > RKL2_MAX_DT_SAFETY:
+            raise ValueError(f"dt_safety = {self.dt_safety!r} is out of range for scheme = 'rkl2'; allowed: "
+                             f"(0, {RKL2_MAX_DT_SAFETY:g}] (above it its super steps can cycle without meeting the "
+                             "stop rule; explicit and rkl1 take up to 3)")
 
 
 def check_heights(a, shape: tuple[int, ...], name: str = "heights") -> np.ndarray:

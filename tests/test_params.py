@@ -24,8 +24,8 @@ def test_frozen():
     (dict(tapping_intensity=1, hop_scale=-0.1), "hop_scale (xi) = -0.1 is out of range; allowed: [0, inf)"),
     (dict(tapping_intensity=1, screening=-5), "screening (p) = -5 is out of range; allowed: [0, inf)"),
     (dict(tapping_intensity=1, avalanche_rate=0), "avalanche_rate (eta) = 0 is out of range; allowed: (0, inf)"),
-    (dict(tapping_intensity=1, angle_of_repose=0.0), "angle_of_repose (theta_c) = 0.0 is out of range; allowed: (0, 1.5708)"),
-    (dict(tapping_intensity=1, angle_of_repose=2.0), "angle_of_repose (theta_c) = 2.0 is out of range; allowed: (0, 1.5708)"),
+    (dict(tapping_intensity=1, angle_of_repose=0.0), "angle_of_repose (theta_c) = 0.0 is out of range; allowed: [1e-12, 1.5708)"),
+    (dict(tapping_intensity=1, angle_of_repose=2.0), "angle_of_repose (theta_c) = 2.0 is out of range; allowed: [1e-12, 1.5708)"),
     (dict(tapping_intensity=1, peak_rule="highest"), "peak_rule = 'highest' is not allowed; choose one of 'nearest', 'window', 'ascent', 'none'"),
     (dict(tapping_intensity=1, intensity_reading="paper"), "intensity_reading = 'paper' is not allowed; choose one of 'figures', 'printed'"),
     (dict(tapping_intensity=1, peak_radius=0), "peak_radius = 0 is out of range; allowed: integers in [1, 1024]"),
@@ -47,11 +47,24 @@ def test_model_errors_name_parameter_value_and_range(kwargs, message):
     (dict(check_interval=2.5), "check_interval must be an integer, got 2.5"),
     (dict(max_iterations=0), "max_iterations = 0 is out of range; allowed: integers in [1, inf)"),
     (dict(dt_safety="1"), "dt_safety must be a real number, got '1'"),
+    (dict(scheme="rkl2", dt_safety=2.5), "dt_safety = 2.5 is out of range for scheme = 'rkl2'; allowed: (0, 2] "
+                                          "(above it its super steps can cycle without meeting the stop rule; "
+                                          "explicit and rkl1 take up to 3)"),
 ])
 def test_solver_errors(kwargs, message):
     with pytest.raises(ValueError) as e:
         th.SolverParams(**kwargs)
     assert str(e.value) == message
+
+
+def test_rkl2_takes_dt_safety_up_to_2_and_the_accuracy_grid_leaves_out_the_rest():
+    from taichi_heaplets.accuracy import DT_SAFETY, grid
+    assert th.SolverParams(scheme="rkl2", dt_safety=2.0).dt_safety == 2.0
+    assert th.SolverParams(scheme="rkl1", dt_safety=3.0).dt_safety == th.SolverParams(dt_safety=3.0).dt_safety == 3.0
+    settings = grid(schemes=("explicit", "rkl2", "rkl1"), precisions=("f32",))
+    taken = {(s.solver.scheme, s.solver.dt_safety) for s in settings}
+    assert max(DT_SAFETY) == 3.0 and ("explicit", 3.0) in taken and ("rkl1", 3.0) in taken
+    assert {c for scheme, c in taken if scheme == "rkl2"} == {c for c in DT_SAFETY if c <= 2.0}
 
 
 def test_from_dict_rejects_unknown_keys():
