@@ -137,6 +137,21 @@ def _hop_warning(models, a_eff: np.ndarray, thinnest: np.ndarray, dtype) -> str 
             "landings lose their randomness; use precision f64")
 
 
+def _resolution_warning(solver: SolverParams, highest: float, dtype) -> str | None:
+    """The warning where rkl2 in float32 may not meet the stop rule: heights up to
+    ``highest`` are resolved to float32's spacing there, and a slope_tolerance below twice
+    it left rkl2's super steps stalling at max_iterations (a layer of 1e4 grains a site at
+    the default 1e-3; 3e-7 on the paper's layer), where rkl1 and explicit met it."""
+    if np.dtype(dtype) != np.float32 or solver.scheme != "rkl2" or highest <= 0:
+        return None
+    spacing = float(np.spacing(np.float32(highest)))
+    if solver.slope_tolerance >= 2 * spacing:
+        return None
+    return (f"scheme 'rkl2' in float32: heights up to {highest:.4g} are resolved to {spacing:.2g}, and its super "
+            f"steps may not meet slope_tolerance = {solver.slope_tolerance:g}, below twice that (they can stall at "
+            "max_iterations); rkl1 and explicit meet it, or use precision f64 or a larger tolerance")
+
+
 def _outside_the_package() -> int:
     """The ``stacklevel`` of ``warnings.warn`` that names the first caller outside this
     package (for a warning raised by the function that calls this one)."""
@@ -186,7 +201,7 @@ class Simulation:
         self.k = 0
         self.backend = _backend.current()
         self._generation = _backend.generation()
-        self._hop_warned = False
+        self._warned: set[str] = set()
         self.plan = LaunchPlan.build(self.backend, R, N, M)
         self._real = self.backend.real
         self._np_real = np.float64 if self.backend.precision == "f64" else np.float32
@@ -286,10 +301,11 @@ class Simulation:
         nbar = mass / (N * M) if mean_thickness is None else _mean_thickness(mean_thickness, R)
         a_eff = np.array([m.effective_intensity(nb) for m, nb in zip(self.models, nbar)])
         occupied = np.where(a > 0, a, np.inf).reshape(R, -1).min(axis=1).astype(np.float64)
-        said = _hop_warning(self.models, a_eff, occupied, self._np_real)
-        if said is not None and not self._hop_warned:       # once a Simulation (from_state sets heights twice)
-            warnings.warn(said, stacklevel=_outside_the_package())
-            self._hop_warned = True
+        for said in (_hop_warning(self.models, a_eff, occupied, self._np_real),
+                     _resolution_warning(self.solver, float(a.max(initial=0.0)), self._np_real)):
+            if said is not None and said not in self._warned:      # once a Simulation (from_state sets
+                warnings.warn(said, stacklevel=_outside_the_package())     # heights twice)
+                self._warned.add(said)
         self._n.from_numpy(a)
         self.mean_thickness = nbar
         self._mean.from_numpy(self.mean_thickness.astype(self._np_real))
@@ -341,7 +357,7 @@ class Simulation:
             s = self.solver
             warnings.warn(f"relaxation stopped at max_iterations = {s.max_iterations} before every face "
                           f"slope fell below s_c + {s.slope_tolerance:g} (tap k = {self.k})",
-                          RelaxationWarning, stacklevel=2)
+                          RelaxationWarning, stacklevel=_outside_the_package())
         return self.last_iterations.copy() if self.batched else int(self.last_iterations[0])
 
     @property

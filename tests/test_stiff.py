@@ -199,3 +199,24 @@ def test_relaxation_time_is_in_units_of_the_avalanche_rate(precision, scheme):
     alone.relax()
     assert batch.last_relaxation_time.shape == (2,)
     assert batch.last_relaxation_time[0] == t4 and batch.last_relaxation_time[1] == alone.last_relaxation_time
+
+
+def test_rkl2_in_float32_warns_where_its_tolerance_is_below_the_heights_resolution():
+    """A layer of 1e4 grains a site is resolved to 2**-10 in float32: rkl2's super steps
+    stalled at max_iterations there under the default tolerance, where rkl1 met it."""
+    if th.backend.current().precision != "f32":
+        pytest.skip("a float32 case")
+    thick = 1e4 + np.random.default_rng(1).uniform(0, 5, (16, 16))
+    message = ("scheme 'rkl2' in float32: heights up to 1e+04 are resolved to 0.00098, and its super steps may not "
+               "meet slope_tolerance = 0.001, below twice that (they can stall at max_iterations); rkl1 and "
+               "explicit meet it, or use precision f64 or a larger tolerance")
+    with pytest.warns(UserWarning) as said:
+        th.Simulation((16, 16), th.ModelParams(1000.0), th.SolverParams(scheme="rkl2", max_iterations=2000),
+                      seed=1, initial=thick)
+    assert [str(w.message) for w in said] == [message] and said[0].filename == __file__
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        for solver in (th.SolverParams(scheme="rkl1"), th.SolverParams(scheme="rkl2", slope_tolerance=2e-3),
+                       th.SolverParams(scheme="rkl2")):
+            th.Simulation((16, 16), th.ModelParams(1000.0), solver, seed=1,
+                          initial=thick if solver.scheme == "rkl1" or solver.slope_tolerance > 1e-3 else None)
