@@ -211,11 +211,12 @@ def draw_metrics(table, *, title: str | None = None, one_model: bool | None = No
                     kk = np.geomspace(*fit.k_range, 50)
                     ax_v.plot(kk, fit.amplitude * kk ** fit.z, "--", color=f"C{r}", lw=1.2,
                               label=f"{names[replicas[r]]}: z = {fit.z:.3f} ± {fit.z_err:.2g}")
-    for ax, name in ((ax_v, "V = l³"), (ax_l, "l = Σn² / Σn")):
+    for ax, name, key in ((ax_v, "V = l³", "V"), (ax_l, "l = Σn² / Σn", "l")):
         ax.set_xscale("log")
-        ax.set_yscale("log")
+        positive = any((c[key][c["k"] > 0] > 0).any() for c in curves)
+        ax.set_yscale("log" if positive else "linear")      # an empty layer's V = l = 0
         ax.set_xlabel("taps k")
-        ax.set_ylabel(name)
+        ax.set_ylabel(name if positive else f"{name} (no positive value: linear)")
         ax.grid(True, which="both", alpha=0.25)
     ax_v.set_title("heaplet volume V(k)")
     ax_l.set_title("length l(k)")

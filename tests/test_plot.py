@@ -84,6 +84,23 @@ def test_metrics_figure_says_why_it_has_no_fit(tmp_path):
     assert [t.get_text() for t in ax_v.texts] == [f"no fit of z: {fit.note}"]
 
 
+def test_an_empty_layers_metrics_draw_on_linear_axes_without_a_warning(tmp_path):
+    """V = l = 0 at every tap (an empty layer): no log axis, so matplotlib has nothing to
+    warn of, and the axis says why it is linear."""
+    import warnings
+    rows = ["k,mass,l,V,max_slope,unstable_fraction,peaks,iterations,seconds"]
+    rows += [f"{kk},0.0,0.0,0.0,0.0,0.0,0,0,0.01" for kk in range(21)]
+    table = tmp_path / "metrics.csv"
+    table.write_text("\n".join(rows) + "\n")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        fig = plots.draw_metrics(table)
+        plots._save(fig, tmp_path / "metrics.png")
+    ax_v, ax_l = fig.axes[:2]
+    assert (ax_v.get_yscale(), ax_l.get_yscale()) == ("linear", "linear")
+    assert ax_v.get_ylabel() == "V = l³ (no positive value: linear)"
+
+
 def test_a_metrics_only_run_writes_no_figure(tmp_path):
     scene = write_scene(tmp_path, tiny_scene(size=12, taps=2, snapshots_every=2))
     start_run(load_scene(scene), tmp_path / "run", progress=False)
