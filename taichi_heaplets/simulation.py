@@ -137,19 +137,20 @@ def _hop_warning(models, a_eff: np.ndarray, thinnest: np.ndarray, dtype) -> str 
             "landings lose their randomness; use precision f64")
 
 
-def _resolution_warning(solver: SolverParams, highest: float, dtype) -> str | None:
-    """The warning where rkl2 in float32 may not meet the stop rule: heights up to
-    ``highest`` are resolved to float32's spacing there, and a slope_tolerance below twice
-    it left rkl2's super steps stalling at max_iterations (a layer of 1e4 grains a site at
-    the default 1e-3; 3e-7 on the paper's layer), where rkl1 and explicit met it."""
-    if np.dtype(dtype) != np.float32 or solver.scheme != "rkl2" or highest <= 0:
+def _resolution_warning(solver: SolverParams, thickness: float, dtype) -> str | None:
+    """The warning where rkl2 in float32 may not meet the stop rule: a layer of mean
+    ``thickness`` is resolved to float32's spacing there, and a slope_tolerance below twice
+    it left rkl2's super steps stalling at max_iterations in some relaxations (a layer of
+    1e4 grains a site at the default 1e-3; 3e-7 on the paper's layer), where rkl1 and
+    explicit met it."""
+    if np.dtype(dtype) != np.float32 or solver.scheme != "rkl2" or thickness <= 0:
         return None
-    spacing = float(np.spacing(np.float32(highest)))
+    spacing = float(np.spacing(np.float32(thickness)))
     if solver.slope_tolerance >= 2 * spacing:
         return None
-    return (f"scheme 'rkl2' in float32: heights up to {highest:.4g} are resolved to {spacing:.2g}, and its super "
-            f"steps may not meet slope_tolerance = {solver.slope_tolerance:g}, below twice that (they can stall at "
-            "max_iterations); rkl1 and explicit meet it, or use precision f64 or a larger tolerance")
+    return (f"scheme 'rkl2' in float32: a layer {thickness:.4g} grains thick is resolved to {spacing:.2g}, and its "
+            f"super steps may not meet slope_tolerance = {solver.slope_tolerance:g}, below twice that (they can "
+            "stall at max_iterations); rkl1 and explicit meet it, or use precision f64 or a larger tolerance")
 
 
 def _outside_the_package() -> int:
@@ -302,7 +303,7 @@ class Simulation:
         a_eff = np.array([m.effective_intensity(nb) for m, nb in zip(self.models, nbar)])
         occupied = np.where(a > 0, a, np.inf).reshape(R, -1).min(axis=1).astype(np.float64)
         for said in (_hop_warning(self.models, a_eff, occupied, self._np_real),
-                     _resolution_warning(self.solver, float(a.max(initial=0.0)), self._np_real)):
+                     _resolution_warning(self.solver, float(nbar.max(initial=0.0)), self._np_real)):
             if said is not None and said not in self._warned:      # once a Simulation (from_state sets
                 warnings.warn(said, stacklevel=_outside_the_package())     # heights twice)
                 self._warned.add(said)

@@ -347,6 +347,7 @@ def test_a_super_step_that_would_leave_a_negative_n_is_refused(precision, monkey
 
 
 @pytest.mark.parametrize("scheme", SUPER)
+@pytest.mark.filterwarnings("ignore:scheme 'rkl2' in float32")     # said where it may stall; here it converges
 def test_heights_of_ten_million_in_float32_converge(scheme):
     """float32 resolves about 0.004 grains at the 4e4 grains per site a 10^7 column leaves
     after a tap on 16 x 16: the super steps' sums carry their rounding remainders (as the

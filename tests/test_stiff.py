@@ -203,13 +203,14 @@ def test_relaxation_time_is_in_units_of_the_avalanche_rate(precision, scheme):
 
 def test_rkl2_in_float32_warns_where_its_tolerance_is_below_the_heights_resolution():
     """A layer of 1e4 grains a site is resolved to 2**-10 in float32: rkl2's super steps
-    stalled at max_iterations there under the default tolerance, where rkl1 met it."""
+    stalled at max_iterations in some of its relaxations under the default tolerance, where
+    rkl1 met it. A tall spike on a thin layer, which relaxes into one, does not warn."""
     if th.backend.current().precision != "f32":
         pytest.skip("a float32 case")
     thick = 1e4 + np.random.default_rng(1).uniform(0, 5, (16, 16))
-    message = ("scheme 'rkl2' in float32: heights up to 1e+04 are resolved to 0.00098, and its super steps may not "
-               "meet slope_tolerance = 0.001, below twice that (they can stall at max_iterations); rkl1 and "
-               "explicit meet it, or use precision f64 or a larger tolerance")
+    message = (f"scheme 'rkl2' in float32: a layer {thick.mean():.4g} grains thick is resolved to 0.00098, and its "
+               "super steps may not meet slope_tolerance = 0.001, below twice that (they can stall at "
+               "max_iterations); rkl1 and explicit meet it, or use precision f64 or a larger tolerance")
     with pytest.warns(UserWarning) as said:
         th.Simulation((16, 16), th.ModelParams(1000.0), th.SolverParams(scheme="rkl2", max_iterations=2000),
                       seed=1, initial=thick)
@@ -220,3 +221,6 @@ def test_rkl2_in_float32_warns_where_its_tolerance_is_below_the_heights_resoluti
                        th.SolverParams(scheme="rkl2")):
             th.Simulation((16, 16), th.ModelParams(1000.0), solver, seed=1,
                           initial=thick if solver.scheme == "rkl1" or solver.slope_tolerance > 1e-3 else None)
+        spike = np.zeros((33, 33), np.float32)
+        spike[16, 16] = 1e4
+        th.Simulation(spike.shape, th.ModelParams(1.0), th.SolverParams(scheme="rkl2"), initial=spike)
