@@ -264,7 +264,9 @@ def _run_dask(tasks, fn, handle, scheduler, workers: int, retries: int) -> None:
     distributed = import_distributed()
     import dask
     from contextlib import ExitStack
+    quieted: dict[str, int] = {}        # distributed's loggers, silenced while a Ctrl-C shuts the cluster
     with ExitStack() as stack:
+        stack.callback(lambda: [logging.getLogger(n).setLevel(level) for n, level in quieted.items()])
         if scheduler is None:
             stack.enter_context(dask.config.set({"distributed.worker.multiprocessing-method": "spawn",
                                                  "distributed.scheduler.allowed-failures": retries}))
@@ -291,8 +293,12 @@ def _run_dask(tasks, fn, handle, scheduler, workers: int, retries: int) -> None:
                 for r in results:
                     handle(r)
                 fut.release()
-        except BaseException:
+        except BaseException as e:
             client.cancel(list(futures))
+            if isinstance(e, KeyboardInterrupt):    # the shutdown would log its cancelled work as errors
+                for name in ["distributed", *(n for n in logging.root.manager.loggerDict if n.startswith("distributed."))]:
+                    quieted[name] = logging.getLogger(name).level
+                    logging.getLogger(name).setLevel(logging.CRITICAL)
             raise
 
 
