@@ -260,7 +260,8 @@ def draw_sweep(directory):
             done = len(list((directory / RUNS).glob("*.json")))
             if done:
                 raise ValueError(f"{directory}: no {name}: the sweep was not finished ({done} run results so far); "
-                                 f"run it again to finish it and write its tables (heaplets sweep SWEEP -o {directory})")
+                                 "run it again to finish it and write its tables "
+                                 f"(heaplets sweep SWEEP -o {directory})")
             raise ValueError(f"{directory}: no {name}; run the sweep first (heaplets sweep SWEEP -o {directory})")
     try:
         manifest = json.loads((directory / MANIFEST).read_text(encoding="utf-8"))

@@ -411,7 +411,8 @@ class Simulation:
         from . import runloop
         callbacks = [guard or Guard(), *runloop.check_callbacks(recorders, "recorders")]
         if progress is not None:
-            if not (hasattr(progress, "handle") or all(callable(getattr(progress, m, None)) for m in ("update", "close"))):
+            bar = all(callable(getattr(progress, m, None)) for m in ("update", "close"))
+            if not (hasattr(progress, "handle") or bar):
                 raise ValueError(f"progress must have update(record) and close(), or be a recorder; got {progress!r}")
             callbacks.append(progress if hasattr(progress, "handle") else runloop.ProgressCallback(progress))
         if stop is not None:

@@ -296,7 +296,8 @@ def _run_dask(tasks, fn, handle, scheduler, workers: int, retries: int) -> None:
         except BaseException as e:
             client.cancel(list(futures))
             if isinstance(e, KeyboardInterrupt):    # the shutdown would log its cancelled work as errors
-                for name in ["distributed", *(n for n in logging.root.manager.loggerDict if n.startswith("distributed."))]:
+                names = [n for n in logging.root.manager.loggerDict if n.startswith("distributed.")]
+                for name in ["distributed", *names]:
                     quieted[name] = logging.getLogger(name).level
                     logging.getLogger(name).setLevel(logging.CRITICAL)
             raise
