@@ -89,6 +89,10 @@ class _Params:
         return cls(**d)
 
 
+#: a movie's frames per second, (lo, hi], and H.264 quality, [lo, hi] (imageio-ffmpeg's): the
+#: ranges of a scene's [record.movie], a Movie recorder and `heaplets movie` alike
+MOVIE_FPS_RANGE = (0.0, 120.0)
+MOVIE_QUALITY_RANGE = (1.0, 10.0)
 #: the smallest angle of repose: beta = 1/tan^2 theta_c = 1e24 there, and the kernels' beta g^2
 #: must stay within float32's range (at 1e-18 it overflows and no relaxation ends)
 MIN_ANGLE_OF_REPOSE = 1e-12

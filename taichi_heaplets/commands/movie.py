@@ -5,10 +5,9 @@ import argparse
 import math
 from pathlib import Path
 
+from ..params import MOVIE_FPS_RANGE as FPS_RANGE, MOVIE_QUALITY_RANGE as QUALITY_RANGE
 from . import UsageError
 
-FPS_RANGE = (0.0, 120.0)            # (lo, hi]: as a scene's record.movie fps
-QUALITY_RANGE = (1.0, 10.0)         # [lo, hi]: imageio-ffmpeg's H.264 quality
 SCALE_RANGE = (1, 64)
 DEFAULT_FPS, DEFAULT_QUALITY = 10.0, 7.0
 SHADINGS = ("flat", "relief")       # render.SHADINGS (render is imported when the command runs)

@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from .. import render
+from ..params import MOVIE_FPS_RANGE, MOVIE_QUALITY_RANGE
 from .base import Recorder, host_field
 from .files import write_npy
 from .metrics import Metrics
@@ -50,13 +51,13 @@ def _load_frame(path: Path) -> np.ndarray:
 
 
 def check_fps(value, name: str = "fps") -> float:
-    """A movie's frames per second, in (0, 120]."""
-    return check_range(name, value, lo=0, hi=120, lo_open=True)
+    """A movie's frames per second, in (0, 120] (params.MOVIE_FPS_RANGE)."""
+    return check_range(name, value, lo=MOVIE_FPS_RANGE[0], hi=MOVIE_FPS_RANGE[1], lo_open=True)
 
 
 def check_quality(value, name: str = "quality") -> float:
-    """A movie's H.264 quality, in [1, 10]."""
-    return check_range(name, value, lo=1, hi=10)
+    """A movie's H.264 quality, in [1, 10] (params.MOVIE_QUALITY_RANGE)."""
+    return check_range(name, value, lo=MOVIE_QUALITY_RANGE[0], hi=MOVIE_QUALITY_RANGE[1])
 
 
 class Movie(Recorder):
