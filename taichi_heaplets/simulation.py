@@ -118,15 +118,18 @@ def _mean_thickness(value, replicas: int) -> np.ndarray:
     return np.broadcast_to(nb, (replicas,)).copy()
 
 
-def _hop_warning(models, a_eff: np.ndarray, thinnest: np.ndarray, dtype) -> str | None:
+def _hop_warning(models, a_eff: np.ndarray, heights: np.ndarray, dtype) -> str | None:
     """The warning where float32 cannot resolve the landing site of a hop of the next tap:
     a site of n grains takes off at dv <= A_eff / max(n, 1) (Eq. dv) and hops up to
-    xi dv^2 sites (Eq. R_max), the longest from the thinnest occupied site (``thinnest``,
-    per replica); a site of one grain or fewer, which any tap may leave, up to xi A_eff^2.
+    xi dv^2 sites (Eq. R_max), the longest from the thinnest occupied site of ``heights``
+    (R, sites); a site of one grain or fewer, which any tap may leave, up to xi A_eff^2.
     None where the next tap's hops stay resolved (or in float64)."""
     if np.dtype(dtype) != np.float32:
         return None
     xi = np.array([m.hop_scale for m in models])
+    if not (xi * a_eff * a_eff >= FLOAT32_HOP_LIMIT).any():     # the bound of any tap: no field to read
+        return None
+    thinnest = np.array([np.min(h, where=h > 0, initial=np.inf) for h in heights], dtype=np.float64)
     following = xi * (a_eff / np.maximum(1.0, thinnest)) ** 2
     if not (following >= FLOAT32_HOP_LIMIT).any():
         return None
@@ -158,7 +161,7 @@ def _outside_the_package() -> int:
     package (for a warning raised by the function that calls this one)."""
     import os
     import sys
-    here = os.path.dirname(os.path.abspath(__file__))
+    here = os.path.dirname(os.path.abspath(__file__)) + os.sep
     frame, level = sys._getframe(1), 1
     while frame is not None and os.path.abspath(frame.f_code.co_filename).startswith(here):
         frame, level = frame.f_back, level + 1
@@ -301,8 +304,7 @@ class Simulation:
                              "per replica (the range of the exact fixed-point scatter)")
         nbar = mass / (N * M) if mean_thickness is None else _mean_thickness(mean_thickness, R)
         a_eff = np.array([m.effective_intensity(nb) for m, nb in zip(self.models, nbar)])
-        occupied = np.where(a > 0, a, np.inf).reshape(R, -1).min(axis=1).astype(np.float64)
-        for said in (_hop_warning(self.models, a_eff, occupied, self._np_real),
+        for said in (_hop_warning(self.models, a_eff, a.reshape(R, -1), self._np_real),
                      _resolution_warning(self.solver, float(nbar.max(initial=0.0)), self._np_real)):
             if said is not None and said not in self._warned:      # once a Simulation (from_state sets
                 warnings.warn(said, stacklevel=_outside_the_package())     # heights twice)
