@@ -101,6 +101,7 @@ MIN_ANGLE_OF_REPOSE = 1e-12
 #: max_iterations, their steepest face wandering at 1.2-2x s_c; none did at 2.25 or below
 RKL2_MAX_DT_SAFETY = 2.0
 
+
 @dataclass(frozen=True)
 class ModelParams(_Params):
     """Parameters of the Goh & Jacobs model.

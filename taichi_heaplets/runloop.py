@@ -74,15 +74,19 @@ def _hook(cb: Any, name: str):
 HOOKS = ("initialize", "due", "handle", "stop", "end", "finalize")
 
 
+def _is_callback(obj: Any) -> bool:
+    return any(callable(_hook(obj, h)) for h in HOOKS)
+
+
 def check_callbacks(callbacks: Iterable[Any], name: str = "callbacks") -> list[Any]:
     """``callbacks`` as a list, each with one of the run loop's hooks at least, else ValueError."""
-    one = any(callable(getattr(callbacks, h, None)) for h in HOOKS)      # a recorder, not a list of them
+    one = _is_callback(callbacks)       # a recorder, not a list of them
     if one or not hasattr(callbacks, "__iter__"):
         raise ValueError(f"{name} must be a list of recorders, got {callbacks!r}"
                          + (f"; give [{type(callbacks).__name__}(...)]" if one else ""))
     out = list(callbacks)
     for i, cb in enumerate(out):
-        if not any(callable(getattr(cb, h, None)) for h in HOOKS):
+        if not _is_callback(cb):
             raise ValueError(f"{name}[{i}] = {cb!r} is not a recorder: it has none of the run loop's hooks "
                              f"({', '.join(HOOKS)})")
     return out

@@ -336,6 +336,14 @@ class _Segment:
             self._failed(e)
             raise
 
+    def _took(self, k: int) -> None:
+        """A snapshot or checkpoint of tap k is on disk: run.json's k, at most every
+        STATUS_EVERY seconds (each write is fsync'ed)."""
+        self.saved_k = k
+        if time.monotonic() - self.saved_at >= STATUS_EVERY:
+            self.write_status(k=k)
+            self.saved_at = time.monotonic()
+
     def _saved(self) -> dict[str, int]:
         """run.json's k where this segment saved a tap since run.json last took one."""
         return {} if self.saved_k is None else {"k": self.saved_k}
@@ -412,18 +420,13 @@ class _Segment:
                 self.write_status(status="interrupted", reason="interrupted", k=0)
                 return RunResult(self.directory, "interrupted", "interrupted", 0, 0,
                                  time.monotonic() - self.t0, [], interrupt.signum)
-            def saved(k: int) -> None:          # run.json's k: the last tap whose state is on disk
-                self.saved_k = k
-                if time.monotonic() - self.saved_at >= STATUS_EVERY:       # each write is fsync'ed
-                    self.write_status(k=k)
-                    self.saved_at = time.monotonic()
             recorders = build_recorders(scene, self.directory, extra=lambda: {"stops": stops.state()},
                                         resume_k=resume_k, extra_recorders=self.extra_recorders,
-                                        progress=self.progress, saved=saved)
+                                        progress=self.progress, saved=self._took)
             recorders.append(TimedCheckpoints(     # last: every other recorder has its tap on disk first
                 self.directory / CHECKPOINT, scene.checkpoint_every, scene=scene.to_toml(),
                 extra=lambda: {"stops": stops.state()},
-                before_write=[r.flush for r in recorders if isinstance(r, Table)], after_write=[saved]))
+                before_write=[r.flush for r in recorders if isinstance(r, Table)], after_write=[self._took]))
             target = scene.taps if scene.taps is not None else FOREVER
             progress = Progress(scene.taps, initial=sim.k, enabled=self.progress, desc=scene.name)
             # the checkpoints' end writes the last one, before the other recorders finalize

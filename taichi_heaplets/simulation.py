@@ -9,6 +9,8 @@ tapping intensity and evolves exactly as it would alone.
 """
 from __future__ import annotations
 
+import os
+import sys
 import warnings
 from typing import Any, Callable, Iterable, Sequence
 
@@ -159,8 +161,6 @@ def _resolution_warning(solver: SolverParams, thickness: float, dtype) -> str | 
 def _outside_the_package() -> int:
     """The ``stacklevel`` of ``warnings.warn`` that names the first caller outside this
     package (for a warning raised by the function that calls this one)."""
-    import os
-    import sys
     here = os.path.dirname(os.path.abspath(__file__)) + os.sep
     frame, level = sys._getframe(1), 1
     while frame is not None and os.path.abspath(frame.f_code.co_filename).startswith(here):
@@ -467,7 +467,8 @@ class Simulation:
         if was is not None and str(was) != sim.backend.precision:
             warnings.warn(f"the state is in {was} and the backend in {sim.backend.precision}: its heights are "
                           f"converted, and the taps from k = {sim.k + 1} on are not those of a run in {was} "
-                          f"(th.init(precision={str(was)!r}) continues it as it was)", stacklevel=2)
+                          f"(th.init(precision={str(was)!r}) continues it as it was)",
+                          stacklevel=_outside_the_package())
         return sim
 
 

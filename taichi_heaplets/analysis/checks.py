@@ -83,8 +83,8 @@ def check_curves(V: Any, k: Any, ndim: int | tuple[int, ...], need: int,
         runs = V2.shape[0]
         if k.ndim == 2 and k.shape in ((T, runs), (runs, T)):    # a batched history's k, one column a run
             check_finite("k", k)
-            layouts = [by_run for by_run, shape in ((k.T, (T, runs)), (k, (runs, T))) if k.shape == shape]
-            same = [by_run for by_run in layouts if (by_run == by_run[:1]).all()]
+            same = [by_run for by_run, shape in ((k.T, (T, runs)), (k, (runs, T)))
+                    if k.shape == shape and (by_run == by_run[:1]).all()]
             if not same:
                 raise ValueError(f"k of shape {k.shape} gives the runs different taps; give one 1-D k of {T} taps")
             k = same[0][0]

@@ -225,8 +225,8 @@ def scatter(n: ARR3, nT: ARR3, out: ARR3, acc: ARR3, a_eff: ARR1, seed: ARR1, un
             spread: ti.i32, width: ti.template()):
     """The hops of one tap (module docstring): n in place, ``out`` and ``acc`` its scratch,
     ``unstable[r]`` the sites of replica r that sent their grains; ``width``: the sites of a
-    row's blocks on CPUs (``block_width``; 0: site by site; the SITES layout, a site per thread,
-has none)."""
+    row's blocks on CPUs (``block_width``; 0: site by site; the SITES layout, a site per
+    thread, has none)."""
     R, N, M = n.shape[0], n.shape[1], n.shape[2]
     each_site(R, N, M, layout, spread, clear_site, (acc,))
     ti.loop_config(serialize=ti.static(layout != SITES))

@@ -103,6 +103,16 @@ def list_snapshots(directory) -> list[tuple[int, Path]]:
     return sorted(out)
 
 
+def _save(rec, path: Path, sim) -> None:
+    """The state of ``sim`` to ``path`` as a Snapshots or TimedCheckpoints recorder ``rec``
+    writes it: its ``before_write`` hooks first, its ``after_write`` ones given k after."""
+    for hook in rec.before_write:
+        hook()
+    write_checkpoint(path, host_state(sim), rec.scene, rec.extra() if rec.extra else None, rec.compress)
+    for hook in rec.after_write:
+        hook(sim.k)
+
+
 class Snapshots(Recorder):
     """Save the state at scheduled taps into ``directory`` as ``k0000012.npz``.
 
@@ -129,13 +139,9 @@ class Snapshots(Recorder):
         self.directory.mkdir(parents=True, exist_ok=True)
 
     def handle(self, sim, record) -> None:
-        for hook in self.before_write:
-            hook()
         path = self.directory / snapshot_name(sim.k)
-        write_checkpoint(path, host_state(sim), self.scene, self.extra() if self.extra else None, self.compress)
+        _save(self, path, sim)
         self.written.append(path)
-        for hook in self.after_write:
-            hook(sim.k)
 
     def resume_at(self, k: int) -> None:
         super().resume_at(k)
@@ -188,12 +194,8 @@ class TimedCheckpoints(Recorder):
         return self.clock() - self.last >= self.seconds
 
     def handle(self, sim, record) -> None:
-        for hook in self.before_write:
-            hook()
-        write_checkpoint(self.path, host_state(sim), self.scene, self.extra() if self.extra else None, self.compress)
+        _save(self, self.path, sim)
         self.count += 1
-        for hook in self.after_write:
-            hook(sim.k)
         self.last = self.clock()
 
     def end(self, sim) -> None:
