@@ -120,17 +120,24 @@ def _mean_thickness(value, replicas: int) -> np.ndarray:
     return np.broadcast_to(nb, (replicas,)).copy()
 
 
+def _hops_may_pass(models, a_eff: np.ndarray, dtype) -> bool:
+    """Whether a tap's hops can pass float32's resolution at all: float32, and xi A_eff^2
+    (the hop of a site of one grain or fewer) at or past FLOAT32_HOP_LIMIT for a replica.
+    Only then does a Simulation read its field for ``_hop_warning`` (at set_heights and,
+    until it has warned, before every tap, as sites thin)."""
+    xi = np.array([m.hop_scale for m in models])
+    return np.dtype(dtype) == np.float32 and bool((xi * a_eff * a_eff >= FLOAT32_HOP_LIMIT).any())
+
+
 def _hop_warning(models, a_eff: np.ndarray, heights: np.ndarray, dtype) -> str | None:
     """The warning where float32 cannot resolve the landing site of a hop of the next tap:
     a site of n grains takes off at dv <= A_eff / max(n, 1) (Eq. dv) and hops up to
     xi dv^2 sites (Eq. R_max), the longest from the thinnest occupied site of ``heights``
     (R, sites); a site of one grain or fewer, which any tap may leave, up to xi A_eff^2.
     None where the next tap's hops stay resolved (or in float64)."""
-    if np.dtype(dtype) != np.float32:
+    if not _hops_may_pass(models, a_eff, dtype):        # the bound of any tap: no field to read
         return None
     xi = np.array([m.hop_scale for m in models])
-    if not (xi * a_eff * a_eff >= FLOAT32_HOP_LIMIT).any():     # the bound of any tap: no field to read
-        return None
     thinnest = np.array([np.min(h, where=h > 0, initial=np.inf) for h in heights], dtype=np.float64)
     following = xi * (a_eff / np.maximum(1.0, thinnest)) ** 2
     if not (following >= FLOAT32_HOP_LIMIT).any():
@@ -304,16 +311,31 @@ class Simulation:
                              "per replica (the range of the exact fixed-point scatter)")
         nbar = mass / (N * M) if mean_thickness is None else _mean_thickness(mean_thickness, R)
         a_eff = np.array([m.effective_intensity(nb) for m, nb in zip(self.models, nbar)])
-        for said in (_hop_warning(self.models, a_eff, a.reshape(R, -1), self._np_real),
-                     _resolution_warning(self.solver, float(nbar.max(initial=0.0)), self._np_real)):
-            if said is not None and said not in self._warned:      # once a Simulation (from_state sets
-                warnings.warn(said, stacklevel=_outside_the_package())     # heights twice)
-                self._warned.add(said)
+        self._a_eff_values = a_eff                 # float64, for the hops' check at a tap
+        self._hops_watched = _hops_may_pass(self.models, a_eff, self._np_real)
+        self._check_hops(a)
+        self._say(_resolution_warning(self.solver, float(nbar.max(initial=0.0)), self._np_real))
         self._n.from_numpy(a)
         self.mean_thickness = nbar
         self._mean.from_numpy(self.mean_thickness.astype(self._np_real))
         self._a_eff.from_numpy(a_eff.astype(self._np_real))
         self.initial_mass = mass
+
+    def _say(self, said: str | None) -> None:
+        """Warn ``said`` (None: nothing), once a Simulation (from_state sets heights twice),
+        naming the caller's line outside the package."""
+        if said is not None and said not in self._warned:
+            warnings.warn(said, stacklevel=_outside_the_package())
+            self._warned.add(said)
+
+    def _check_hops(self, heights: np.ndarray) -> None:
+        """Say where the next tap's hops from ``heights`` pass float32's resolution
+        (``_hop_warning``), then stop checking; nothing where they cannot (_hops_watched)."""
+        if self._hops_watched:
+            said = _hop_warning(self.models, self._a_eff_values, heights.reshape(self.replicas, -1), self._np_real)
+            if said is not None:
+                self._hops_watched = False
+                self._say(said)
 
     # ------------------------------------------------------------ the model
     def peak_heights(self) -> np.ndarray | None:
@@ -340,6 +362,8 @@ class Simulation:
 
     def tap(self) -> None:
         """One tap: every site with dv > 0 sends all its grains on random hops."""
+        if self._hops_watched:                  # the field read only where the hops may pass
+            self._check_hops(self._n.to_numpy())   # float32's resolution (_hops_may_pass)
         if self._screened:
             self.compute_peaks()
         self.k += 1

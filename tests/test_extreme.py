@@ -2,6 +2,7 @@
 empty lattice, 1 x 1 and 2 x 3 lattices, heights up to 10^7 in float32. Each runs,
 conserves mass and does what the rule says."""
 import math
+import sys
 
 import warnings
 
@@ -91,6 +92,30 @@ def test_hops_past_float32_resolution_stay_on_the_lattice(N):
     assert unstable(sim) == N * N
     assert h.min() >= 0 and np.isfinite(h).all()
     assert mass(h) == pytest.approx(mass(n0), rel=1e-6)
+
+
+def test_hops_that_pass_float32_resolution_as_sites_thin_are_said_at_that_tap():
+    """A flat layer of 10 grains at xi A^2 = 0.8 * 2^24: its first tap's hops stay below
+    float32's resolution, and once the taps leave a site thinner than 10 / sqrt(0.8) grains
+    the next tap's reach past it. The warning comes before that tap, once, naming the
+    caller's line; a layer of the paper's intensities never reads its field for it."""
+    A = math.sqrt(0.8 * 2.0 ** 24 / XI)
+    with warnings.catch_warnings(record=True) as said:
+        warnings.simplefilter("always")
+        sim = th.Simulation((32, 32), th.ModelParams(A), initial=np.full((32, 32), 10.0), seed=1)
+        assert said == []
+        thinnest = []
+        for _ in range(4):
+            h = sim.heights()
+            thinnest.append(float(h[h > 0].min()))
+            line = sys._getframe().f_lineno + 1
+            sim.step()
+    first = next(k for k, t in enumerate(thinnest) if XI * (A * 10.0 / t) ** 2 >= 2.0 ** 24)
+    assert first >= 1                                    # the first tap's hops were resolved
+    assert len(said) == 1 and said[0].filename == __file__ and said[0].lineno == line
+    assert str(said[0].message).startswith(
+        f"the next tap's hops reach up to {XI * (A * 10.0 / thinnest[first]) ** 2:.3g} sites")
+    assert not th.Simulation((16, 16), th.ModelParams(17.6), seed=1)._hops_watched
 
 
 def test_hops_of_1e14_sites_in_float64_land_uniformly(f64):
