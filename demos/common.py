@@ -29,6 +29,9 @@ from taichi_heaplets.schema import REALISATION
 ROOT = Path(__file__).resolve().parent.parent
 ASSETS = ROOT / "assets"
 QUICK_OUT = ROOT / "runs" / "quick"
+#: the lattice and the taps of --quick's ensembles (the shared one, peak_rules, finite_size): the
+#: smallest at which a quick run's V(k) takes off and fits a z at each of its intensities
+QUICK_N, QUICK_TAPS = 48, 40
 OUT_HELP = "folder of the PNGs; data go to OUT/data (default: assets; with --quick: runs/quick)"
 
 
@@ -345,9 +348,9 @@ def shared_ensemble(quick: bool, parts: Sequence[str] = ("base",)) -> Ensemble:
     rest), "extra" (seeds 4-10 of the A with 3 in "base") and "fill" (FIG4_FILL_A, 10
     seeds); all of SHARED_PARTS is the paper's ensemble (10 seeds for every A, steps in A
     of at most 1). Every part runs in the one sweep folder, so a larger ensemble runs
-    only the runs it adds. ``quick``: 16 x 16, 12 taps, a small "base" and no other part."""
+    only the runs it adds. ``quick``: QUICK_N x QUICK_N, QUICK_TAPS taps, a small "base" and no other part."""
     if quick:
-        N, taps = 16, 12
+        N, taps = QUICK_N, QUICK_TAPS
         runs = {"base": [(a, s) for a in (5.0, 8.0, 12.0) for s in (1, 2)], "extra": [], "fill": []}
     else:
         N, taps = 80, 60

@@ -5,7 +5,7 @@ paper: 0.360 measured, 2 log10(120/80) = 0.352 expected).
 
     python demos/fig3.py              # 80 x 80 from the shared ensemble, 120 x 120 for 100 taps
     python demos/fig3.py --taps2 200  # a longer 120 x 120 run
-    python demos/fig3.py --quick      # 16 and 24 sites a side, 12 taps (seconds)
+    python demos/fig3.py --quick      # 48 and 72 sites a side, 40 taps (seconds)
     python demos/fig3.py --from-sweep sweeps/fig3    # the curves of a finished
                                       # `heaplets sweep assets/sweeps/fig3.toml -o sweeps/fig3`
 
@@ -35,8 +35,8 @@ STYLE = {14.4: dict(ls=":", color="C0"), 16.0: dict(ls="-.", color="C1"), 17.6: 
 
 
 def curves(ctx, args) -> tuple[list[dict], dict]:
-    N2 = 24 if ctx.quick else 120
-    taps2 = 12 if ctx.quick else args.taps2
+    N2 = 3 * common.QUICK_N // 2 if ctx.quick else 120
+    taps2 = common.QUICK_TAPS if ctx.quick else args.taps2
     A2 = 12.0 if ctx.quick else 17.6
     big = common.ensemble(ctx, common.Ensemble(f"fig3_{N2}", N2, taps2, tuple((A2, 101 + i) for i in range(5))))
     data = common.ensemble(ctx, common.shared_ensemble(ctx.quick), saved_only=args.saved_only)

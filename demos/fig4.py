@@ -3,7 +3,7 @@ intensity A, with error bars from the spread over runs, and where no pattern for
 
     python demos/fig4.py            # 80 x 80, 22 values of A in [2, 20], 60 taps
     python demos/fig4.py --full     # the paper's ensemble: 10 runs for every A
-    python demos/fig4.py --quick    # 16 x 16, three A, 12 taps (seconds)
+    python demos/fig4.py --quick    # 48 x 48, three A, 40 taps (seconds)
     python demos/fig4.py --from-sweep sweeps/fig4    # the figure and table of a finished
                                     # `heaplets sweep assets/sweeps/fig4.toml -o sweeps/fig4`
 

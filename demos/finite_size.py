@@ -4,7 +4,7 @@ the structure-factor length depend on the lattice.
     python demos/finite_size.py                       # N = 40, 80, 160; A_c and V(k) at A = 14.4
     python demos/finite_size.py --sizes 40 80 160 320 640 --seeds 4 10 4 4 2 \
         --curve-sizes 160 320 640                     # the runs in docs/RESULTS.md
-    python demos/finite_size.py --quick               # N = 12, 16, 12 taps (seconds)
+    python demos/finite_size.py --quick               # N = 20, 32, 40 taps (seconds)
 
 A_c: for each N, a grid of A with several seeds (the sweep OUT/data/finite_size_N/, in
 one batched Simulation; asking for more seeds than it holds runs only the added ones); a
@@ -112,8 +112,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--skip-thresholds", action="store_true")
     args = p.parse_args(argv)
     ctx = common.Context(args)
-    sizes = [12, 16] if ctx.quick else args.sizes
-    taps = 12 if ctx.quick else args.taps
+    sizes = [20, 32] if ctx.quick else args.sizes
+    taps = common.QUICK_TAPS if ctx.quick else args.taps
     nseeds = args.seeds or [2]
     if len(nseeds) not in (1, len(sizes)):
         raise SystemExit(f"--seeds: give one number or one per size ({len(sizes)})")
@@ -141,8 +141,9 @@ def main(argv: list[str] | None = None) -> int:
     idx = np.flatnonzero(np.asarray(ens["A"]) == sameA)
     if idx.size:
         curves.append((shared.N, ens["k"], ens["V"][:, idx], ens["l"][:, idx], ens["LS"][:, idx]))
-    for N in ([20] if ctx.quick else args.curve_sizes):
-        d = common.ensemble(ctx, common.Ensemble(f"same_A_{sameA:g}_{N}", N, 12 if ctx.quick else args.curve_taps,
+    for N in ([3 * common.QUICK_N // 2] if ctx.quick else args.curve_sizes):
+        d = common.ensemble(ctx, common.Ensemble(f"same_A_{sameA:g}_{N}", N,
+                                                 common.QUICK_TAPS if ctx.quick else args.curve_taps,
                                                  tuple((sameA, 201 + i) for i in range(args.curve_seeds))))
         curves.append((N, d["k"], d["V"], d["l"], d["LS"]))
     crow = []

@@ -4,7 +4,7 @@
 
     python demos/peak_rules.py                  # 80 x 80, A = 6.0 and 16.8, 3 seeds, 40 taps
     python demos/peak_rules.py --taps 60 --seeds 10
-    python demos/peak_rules.py --quick          # 16 x 16, 12 taps (seconds)
+    python demos/peak_rules.py --quick          # 48 x 48, 40 taps (seconds)
 
 The "nearest" runs are the first taps of the shared 80 x 80 ensemble (same A, same
 seeds: ``common.shared_ensemble``, the full one when it is saved) when it holds them,
@@ -33,8 +33,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("-A", "--intensities", type=float, nargs="+", default=[6.0, 16.8])
     args = p.parse_args(argv)
     ctx = common.Context(args)
-    N = 16 if ctx.quick else 80
-    taps = 12 if ctx.quick else args.taps
+    N = common.QUICK_N if ctx.quick else 80
+    taps = common.QUICK_TAPS if ctx.quick else args.taps
     As = [5.0, 8.0] if ctx.quick else args.intensities
     seeds = list(range(1, 1 + (2 if ctx.quick else args.seeds)))
     # the full ensemble (10 seeds of every A) when all its runs are saved, else the base one

@@ -74,13 +74,15 @@ def test_fig4_quick(out):
     rs = rows(out / "data" / "fig4_z.csv")
     assert [float(r["A"]) for r in rs] == [5.0, 8.0, 12.0]
     assert all(0.0 <= float(r["pattern_fraction"]) <= 1.0 for r in rs)
-    assert all(r["status"] in ("ok", "no_takeoff", "window_too_short") for r in rs)
+    # the quick ensemble is large and long enough for every intensity's V(k) to take off and fit
+    assert [r["status"] for r in rs] == ["ok"] * 3 and finite(rs, "z", "z_err")
     assert finite(rs, "V_end") and all(int(r["runs"]) == 2 for r in rs)
     # the ensemble's sweep folder holds one curve per replica and tap, all finite and positive
     runs, _, _ = load("common").read_sweep(out / "data" / "ensemble_80")
     V = np.stack([r["V"] for r in runs.values()], axis=1)
     nbar = np.array([r["nbar"] for r in runs.values()])
-    assert V.shape == (12, 6) and np.isfinite(V).all() and (V > 0).all()
+    common = load("common")
+    assert V.shape == (common.QUICK_TAPS, 6) and np.isfinite(V).all() and (V > 0).all()
     assert np.allclose(nbar, nbar[0], rtol=0.2)
 
 
@@ -96,7 +98,7 @@ def test_fig3_quick(out):
     assert set(rs[0]) == {"A", "N", "k", "V_mean", "V_p16", "V_p84"}
     assert finite(rs, "V_mean", "V_p16", "V_p84")
     assert all(float(r["V_p16"]) <= float(r["V_p84"]) for r in rs)
-    assert {int(r["N"]) for r in rs} == {16, 24}
+    assert {int(r["N"]) for r in rs} == {48, 72}
     shift = rows(out / "data" / "fig3_shift.csv")
     assert math.isfinite(float(shift[-1]["shift_vs_small"]))
 
@@ -143,14 +145,15 @@ def test_peak_rules_quick(out):
     assert {(r["peak_rule"], float(r["A"])) for r in rs} == {
         (p, a) for p in ("nearest", "window", "ascent") for a in (5.0, 8.0)}
     assert finite(rs, "V_end")
+    assert all(r["status"] == "ok" for r in rs if r["peak_rule"] == "nearest")
 
 
 def test_finite_size_quick(out):
     assert quick("finite_size", out) == 0
     assert png(out / "finite_size.png")
     rs = rows(out / "data" / "finite_size_Ac.csv")
-    assert [int(r["N"]) for r in rs] == [12, 16]
-    assert finite(rs, "predicted")
+    assert [int(r["N"]) for r in rs] == [20, 32]
+    assert finite(rs, "predicted", "A_c") and all(int(r["seeds"]) == 2 for r in rs)
     runs = rows(out / "data" / "finite_size_runs.csv")
     assert {r["pattern"] for r in runs} <= {"0", "1"}
     curves = rows(out / "data" / "finite_size_curves.csv")
@@ -160,16 +163,16 @@ def test_finite_size_quick(out):
 def test_finite_size_adds_seeds_to_a_saved_run(tmp_path):
     assert quick("finite_size", tmp_path, "--seeds", "1") == 0
     # a fresh folder holds no shared ensemble: finite_size runs it, and its V(k) curve is drawn
-    assert saved_taps(tmp_path / "data" / "ensemble_80") == 12
-    assert {int(r["N"]) for r in rows(tmp_path / "data" / "finite_size_curves.csv")} == {16, 20}
-    saved = tmp_path / "data" / "finite_size_12" / "runs"
+    assert saved_taps(tmp_path / "data" / "ensemble_80") == load("common").QUICK_TAPS
+    assert {int(r["N"]) for r in rows(tmp_path / "data" / "finite_size_curves.csv")} == {48, 72}
+    saved = tmp_path / "data" / "finite_size_20" / "runs"
     before = {p.name: p.stat().st_mtime_ns for p in saved.glob("*.json")}
     assert quick("finite_size", tmp_path, "--seeds", "2") == 0
     after = {p.name: p.stat().st_mtime_ns for p in saved.glob("*.json")}
     assert {name: after[name] for name in before} == before      # kept, not rerun
     assert {json.loads((saved / name).read_text())["seed"] for name in set(after) - set(before)} == {2}
     runs = rows(tmp_path / "data" / "finite_size_runs.csv")
-    assert {(r["N"], r["seed"]) for r in runs} == {(n, s) for n in ("12", "16") for s in ("1", "2")}
+    assert {(r["N"], r["seed"]) for r in runs} == {(n, s) for n in ("20", "32") for s in ("1", "2")}
     ac = rows(tmp_path / "data" / "finite_size_Ac.csv")
     # the merged runs give what one batch of both seeds gives
     one = tmp_path / "one"
