@@ -183,6 +183,7 @@ def test_sudden_rise_refines_the_bins():
     assert fit.status == "window_too_short" and math.isnan(fit.z)
     c = fit.crossovers
     assert c.took_off and c.saturated and K[c.onset] == pytest.approx(100, abs=1)
+    assert c.saturation == c.onset                  # at once, never before it
 
 
 def test_rule_thresholds_are_honoured():
@@ -341,6 +342,17 @@ V_OK = synthetic(np.random.default_rng(25), 3, K[:100], 1.0, 10, 50)
      "V must be positive (its logarithm is taken); found 0 at index 3"),
     (lambda: an.detect_pattern(-V_OK), "V must be positive (its logarithm is taken); found -"),
     (lambda: an.fit_power_law(["a"] * 20), "V must be an array of real numbers"),
+    (lambda: an.fit_power_law(V_OK[0] + 1j), "V must be an array of real numbers, got a complex array"),
+    (lambda: an.find_crossovers(V_OK > 0), "V must be an array of real numbers, got a boolean array"),
+    (lambda: an.fit_power_law(np.ma.masked_array(V_OK[0], mask=K[:100] > 50)),
+     "V is a masked array with 50 masked values; pass only the values to use"),
+    # a curve over too short a range of k: its early and late levels would overlap, and V, which
+    # grows 8 times, was said to grow 1.95 times and not to take off
+    (lambda: an.fit_power_law((K[9:20] / 10) ** 3, K[9:20]),
+     "k from 10 to 20 spans too little for the rule: its early level (the first early_bins = 3 log-bins) and "
+     "its late level (the last factor late_span = 2 in k, at least late_bins = 3 bins) overlap in its 7 bins at "
+     "bins_per_decade = 20; fit a curve over a wider range of k"),
+    (lambda: an.detect_pattern(V_OK[0], rule=an.WindowRule(late_bins=30)), "k from 1 to 100 spans too little"),
     (lambda: an.fit_power_law(V_OK[0], K[:99]), "k must be 1-D with one tap number per sample of V (100), got shape (99,)"),
     (lambda: an.fit_ensemble(V_OK, np.stack([K[:100], K[:100], K[1:101]], axis=1)),
      "k of shape (100, 3) gives the runs different taps; give one 1-D k of 100 taps"),

@@ -57,6 +57,24 @@ follows; every threshold is a field of ``WindowRule`` and the defaults are given
    ensemble (``refit_window=True`` re-finds it in every resample, so the error bar also
    holds the uncertainty of the window). ``z_sys`` is the largest change of z when one
    end of the window is moved by one bin either way: a systematic error from the rule.
+
+   What the error bars hold, measured on synthetic curves V = 3 g(k)^z with lognormal
+   noise (300 curves or ensembles a case, k = 1 ... 200 or 1000):
+
+   - an ensemble of 10 runs of a pure power law (10 % noise, independent from tap to
+     tap): z within ±z_err in 68 % of ensembles, and the spread of z over ensembles 0.95
+     times the rms z_err;
+   - one curve, the same noise: 57 %, 1.03 times; but one curve whose ln V wanders as a
+     random walk along the run (as a run's own history does) 16 %, 5.3 times: the
+     regression error understates the scatter about five-fold there. Fit an ensemble;
+   - the window is found on the noisy curve itself, which pulls z low where the noise is
+     large: z = 0.5 fitted as 0.470 ± 0.079 (mean ± spread) on one curve of 30 % noise,
+     0.483 on ensembles of 3 runs, 0.499 on 10 runs of 10 % noise;
+   - z is the mean local slope over the window, not an asymptotic exponent. Where the
+     crossovers are smooth, g = (5^4 + k^4)^(1/4) capped at 200 the same way, the fits of
+     10 runs give z = 0.993 for a true 1 (z_err 0.007 at 10 % noise, 0.001 at 1 %), so
+     ±z_err covers 1 in 46 % and 0 % of ensembles; z_sys (one bin) does not measure that
+     bias. ``local_slope`` shows whether the window has a plateau.
 8. **Saturation.** The curve has saturated if the least-squares slope of ln V over the
    late bins (the last factor ``late_span`` in k) is below ``saturation_slope`` = 0.25
    times z (or, without a fit, times the mean slope of the rise): the late plateau then

@@ -36,7 +36,15 @@ def _index(idx) -> str:
 
 
 def real_array(name: str, a: Any) -> np.ndarray:
-    """``a`` as a float64 array."""
+    """``a`` as a float64 array: refused where it is complex or boolean, or a masked array
+    with values masked (whose masked values np.asarray would read as data)."""
+    if isinstance(a, np.ma.MaskedArray) and np.ma.getmaskarray(a).any():
+        raise ValueError(f"{name} is a masked array with {int(np.ma.getmaskarray(a).sum())} masked values; "
+                         "pass only the values to use (with their k), e.g. the taps before the first masked one")
+    kind = np.asarray(a).dtype.kind if not isinstance(a, np.ndarray) else a.dtype.kind
+    if kind in "cb":
+        raise ValueError(f"{name} must be an array of real numbers, got a {'complex' if kind == 'c' else 'boolean'} "
+                         "array")
     try:
         arr = np.asarray(a, dtype=np.float64)
     except (TypeError, ValueError):

@@ -240,6 +240,13 @@ def analyse(y: np.ndarray, lnk: np.ndarray, rule: WindowRule) -> _Analysis:
     late = np.flatnonzero(xb >= lnk[-1] - math.log(rule.late_span))
     if late.size < rule.late_bins:
         late = np.arange(max(nb - rule.late_bins, 0), nb)
+    if late[0] < rule.early_bins:
+        raise ValueError(
+            f"k from {math.exp(lnk[0]):g} to {math.exp(lnk[-1]):g} spans too little for the rule: its early level "
+            f"(the first early_bins = {rule.early_bins} log-bins) and its late level (the last factor late_span = "
+            f"{rule.late_span:g} in k, at least late_bins = {rule.late_bins} bins) overlap in its {nb} bin{'s' if nb != 1 else ''} at "
+            f"bins_per_decade = {rule.bins_per_decade:g}; fit a curve over a wider range of k, or use a WindowRule "
+            "with more bins_per_decade, a smaller late_span or fewer early_bins or late_bins")
     s = float(np.median(yb[late]))
     late_slope = float(_ols(xb[late], yb[late])[0]) if late.size >= 2 else math.nan
     D = s - e
@@ -293,6 +300,7 @@ def _crossovers(a: _Analysis, lnk: np.ndarray) -> Crossovers:
         sat_i, k_sat = at((a.s - a.icpt) / a.z) if a.saturated else (None, None)
     else:
         i0, i1 = _sample_range(a, lnk.size)
+        i1 = max(i0, i1)                        # an empty window (a step): onset and saturation at once
         on_i, k_on = i0, math.exp(lnk[i0])
         sat_i, k_sat = (i1, math.exp(lnk[i1])) if a.saturated else (None, None)
     return Crossovers(took_off=True, saturated=a.saturated, onset=on_i, saturation=sat_i,
