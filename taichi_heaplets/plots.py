@@ -136,8 +136,9 @@ def _fit_label(fit) -> str:
     """The fit's z and its window: the 20-80 % rise of ln V (taichi_heaplets.analysis)."""
     window = f"k = {fit.k_range[0]:g}..{fit.k_range[1]:g}, the 20-80 % rise of ln V"
     if fit.z_err is not None and math.isfinite(fit.z_err):
-        return f"fit: z = {fit.z:.3f} ± {fit.z_err:.2g} ({window})"
-    return f"fit: z = {fit.z:.3f} ({window})"
+        what = "\n(± one run's regression error: a lower bound)" if fit.method == "regression" else ""
+        return f"fit: z = {fit.z:.3f} ± {fit.z_err:.2g}{what}\n({window})"
+    return f"fit: z = {fit.z:.3f}\n({window})"
 
 
 def _draw_fit(ax, fit) -> None:

@@ -65,6 +65,7 @@ def test_metrics_figure_has_log_axes_and_the_fit(tmp_path):
     assert fit.ok
     labels = [line.get_label() for line in ax_v.lines]
     assert any(lab.startswith(f"fit: z = {fit.z:.3f} ± {fit.z_err:.2g}") for lab in labels), labels
+    assert any("(± one run's regression error: a lower bound)" in lab for lab in labels), labels
 
 
 def test_metrics_figure_says_why_it_has_no_fit(tmp_path):
