@@ -531,3 +531,63 @@ def test_the_runs_ids_stay_those_of_the_folders_made_before():
     small, fig4 = sw.load_sweep(assets / "small.toml"), sw.load_sweep(assets / "fig4.toml")
     assert small.runs[0].id == "A8-N32-M32_s1_3143b30d96"
     assert (fig4.runs[0].id, fig4.runs[-1].id) == ("A2_s1_b97afc67a0", "A20_s10_7d378f495e")
+
+
+# ---------------------------------------------------------------- signals from outside
+LONG = """
+name = "long"
+[base]
+lattice.size = 16
+run.taps = 1000000
+backend.arch = "cpu"
+backend.threads = 1
+[axes]
+A = [12.0]
+runs = 2
+"""
+
+
+def signalled_sweep(tmp_path, signum, *extra) -> tuple[int, str]:
+    """A sweep of two long runs, in a session of its own with SIGINT at its default (as a
+    terminal's foreground job), sent ``signum`` (to the whole process group, as a Ctrl-C
+    at the terminal is) once its runs are under way; its exit status and its output."""
+    import os
+    import signal
+    import subprocess
+    import time
+    path, out = write(tmp_path, LONG), tmp_path / "out"
+    child = subprocess.Popen([sys.executable, "-m", "taichi_heaplets", "sweep", str(path), "-o", str(out), "-q",
+                              *extra], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                             start_new_session=True, preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    try:
+        deadline = time.monotonic() + 120
+        while not (out / "sweep.json").is_file() and time.monotonic() < deadline and child.poll() is None:
+            time.sleep(0.1)
+        time.sleep(4.0)                 # the workers started and running (their Taichi started)
+        os.killpg(child.pid, signum)
+        text, _ = child.communicate(timeout=120)
+    finally:
+        if child.poll() is None:
+            os.killpg(child.pid, signal.SIGKILL)
+    return child.returncode, text
+
+
+def test_a_ctrl_c_at_the_terminal_stops_a_dask_sweep_without_a_traceback(tmp_path):
+    """The local cluster's worker processes ignore SIGINT (they are started with it
+    ignored), so a Ctrl-C, which reaches every process of the group, stops the sweep
+    through its own process alone: the one line that says what it kept, no worker's
+    traceback."""
+    pytest.importorskip("distributed")
+    import signal
+    rc, text = signalled_sweep(tmp_path, signal.SIGINT, "--workers", "2")
+    assert rc == 130, text
+    assert f"heaplets: sweep interrupted: 0 of 2 runs have their result in {tmp_path / 'out'} (kept)" in text
+    assert "Traceback" not in text and "KeyboardInterrupt" not in text, text
+
+
+def test_sigterm_stops_a_sweep_as_ctrl_c_does(tmp_path):
+    import signal
+    rc, text = signalled_sweep(tmp_path, signal.SIGTERM, "--serial")
+    assert rc == 128 + signal.SIGTERM, text
+    assert f"heaplets: sweep terminated: 0 of 2 runs have their result in {tmp_path / 'out'} (kept)" in text
+    assert "Traceback" not in text, text

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
 from pathlib import Path
 
@@ -75,14 +76,25 @@ def _main(args) -> int:
             print(f"{r.id}  {r.label}  {state}")
         print(f"{len(sweep.runs)} runs at {len(sweep.points)} parameter points")
         return 0
+    stopped_by: list[int] = []
+
+    def terminated(signum, frame):      # SIGTERM (a batch system's stop, kill) ends the sweep as Ctrl-C does
+        stopped_by.append(signum)
+        raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGTERM, terminated)
     try:
         result = run_sweep(sweep, out, serial=args.serial, scheduler=args.scheduler, workers=args.workers,
                            retries=args.retries, force=args.force, progress=progress_choice(args))
     except KeyboardInterrupt:
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)
         done = sum(read_result(out, r) is not None for r in sweep.runs)
-        print(f"heaplets: sweep interrupted: {done} of {len(sweep.runs)} runs have their result in {out} (kept); "
+        print(f"heaplets: sweep {'terminated' if stopped_by else 'interrupted'}: {done} of {len(sweep.runs)} runs "
+              f"have their result in {out} (kept); "
               + ("the same command without --force" if args.force else "the same command")
               + " goes on, skipping them, and writes the tables at the end", file=sys.stderr)
-        return 130
+        return 128 + (stopped_by[0] if stopped_by else signal.SIGINT)
+    finally:
+        signal.signal(signal.SIGTERM, previous)
     print(result.text)
     return result.exit_code

@@ -10,8 +10,11 @@ from __future__ import annotations
 import json
 import logging
 import os
+import signal
 import sys
+import threading
 import time
+from contextlib import ExitStack, contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
@@ -263,16 +266,20 @@ def _run_serial(tasks, fn, handle) -> None:
 def _run_dask(tasks, fn, handle, scheduler, workers: int, retries: int) -> None:
     distributed = import_distributed()
     import dask
-    from contextlib import ExitStack
     quieted: dict[str, int] = {}        # distributed's loggers, silenced while a Ctrl-C shuts the cluster
-    with ExitStack() as stack:
+    shutdown = _SigintAfter()           # left after the cluster and the client are closed
+    with shutdown, ExitStack() as stack:
         stack.callback(lambda: [logging.getLogger(n).setLevel(level) for n, level in quieted.items()])
         if scheduler is None:
             stack.enter_context(dask.config.set({"distributed.worker.multiprocessing-method": "spawn",
                                                  "distributed.scheduler.allowed-failures": retries}))
-            cluster = stack.enter_context(distributed.LocalCluster(
-                n_workers=min(workers, len(tasks)), threads_per_worker=1, processes=True,
-                dashboard_address=None, silence_logs=logging.ERROR))
+            # the workers inherit the ignored SIGINT: a Ctrl-C at the terminal stops this process alone; and
+            # their logs are silenced (a run's failure is in its result; a worker whose scheduler has gone
+            # logs its heartbeat's traceback)
+            with _sigint_ignored():
+                cluster = stack.enter_context(distributed.LocalCluster(
+                    n_workers=min(workers, len(tasks)), threads_per_worker=1, processes=True,
+                    dashboard_address=None, silence_logs=logging.CRITICAL))
             client = stack.enter_context(distributed.Client(cluster))
         elif isinstance(scheduler, distributed.Client):
             client = scheduler
@@ -300,7 +307,44 @@ def _run_dask(tasks, fn, handle, scheduler, workers: int, retries: int) -> None:
                 for name in ["distributed", *names]:
                     quieted[name] = logging.getLogger(name).level
                     logging.getLogger(name).setLevel(logging.CRITICAL)
+                shutdown.ignore()       # a second Ctrl-C would break the shutdown, which tells of it
             raise
+
+
+class _SigintAfter:
+    """A block after whose ``ignore()`` SIGINT is ignored until the block ends (in the
+    main thread; elsewhere nothing)."""
+
+    def __init__(self):
+        self._previous = None
+
+    def __enter__(self):
+        return self
+
+    def ignore(self) -> None:
+        if self._previous is None and threading.current_thread() is threading.main_thread():
+            self._previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+    def __exit__(self, *exc):
+        if self._previous is not None:
+            signal.signal(signal.SIGINT, self._previous)
+        return False
+
+
+@contextmanager
+def _sigint_ignored():
+    """SIGINT ignored while the block runs (in the main thread only; elsewhere nothing).
+    Processes started within it inherit the ignored signal, and Python leaves a SIGINT
+    ignored by its parent ignored, so a Ctrl-C at the terminal, which signals the whole
+    process group, does not interrupt a Dask worker in the middle of its work."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
 
 
 class _bar:
