@@ -41,6 +41,7 @@ import errno
 import json
 import logging
 import os
+import shlex
 import socket
 import time
 from contextlib import contextmanager
@@ -68,6 +69,8 @@ from .simulation import MAX_MASS, STATE_KEYS, Simulation
 log = logging.getLogger("taichi_heaplets")
 
 SCENE_FILE = "scene.toml"
+#: run.json's status while ``heaplets run --force`` empties the folder
+REPLACING = "replacing"
 STATUS_FILE = "run.json"
 #: the shortest time between two writes of run.json's k as snapshots and checkpoints are saved
 #: (each write is made durable with fsync: at every tap of a small lattice it would cost more
@@ -146,7 +149,9 @@ def read_status(directory) -> dict[str, Any]:
     if not Path(directory).exists():
         raise RunError(f"{directory}: no such folder; give a run folder (heaplets run)")
     if not path.is_file():
-        raise RunError(f"{directory} is not a run folder (no {STATUS_FILE})")
+        began = " (it holds only the scene of a run stopped as it began: start it again with `heaplets run`)" \
+            if _only_a_start(Path(directory)) else ""
+        raise RunError(f"{directory} is not a run folder (no {STATUS_FILE}){began}")
     try:
         status = json.loads(path.read_text(encoding="utf-8"))
     except (OSError, UnicodeDecodeError, ValueError) as e:
@@ -220,7 +225,7 @@ def folder_lock(directory: Path):
             except RunError:
                 pass
             raise RunError(f"{directory} is in use by another heaplets process{who}; wait for it to end, "
-                           f"or stop it (Ctrl-C or kill) and then `heaplets resume {directory}`") from None
+                           f"or stop it (Ctrl-C or kill) and then `heaplets resume {shlex.quote(str(directory))}`") from None
         except OSError as e:     # a file system without locks: go on unguarded
             log.warning("%s: cannot lock the run folder (%s); make sure no other process runs it",
                         directory, e.strerror)
@@ -336,13 +341,17 @@ class _Segment:
             self._failed(e)
             raise
 
-    def _took(self, k: int) -> None:
-        """A snapshot or checkpoint of tap k is on disk: run.json's k, at most every
-        STATUS_EVERY seconds (each write is fsync'ed)."""
+    def _took(self, k: int, *, always: bool = False) -> None:
+        """A snapshot (or, ``always``, a checkpoint) of tap k is on disk: run.json's k, at
+        every checkpoint (they come every checkpoint_every seconds) and at most every
+        STATUS_EVERY seconds for snapshots (each write is fsync'ed)."""
         self.saved_k = k
-        if time.monotonic() - self.saved_at >= STATUS_EVERY:
+        if always or time.monotonic() - self.saved_at >= STATUS_EVERY:
             self.write_status(k=k)
             self.saved_at = time.monotonic()
+
+    def _checkpointed(self, k: int) -> None:
+        self._took(k, always=True)
 
     def _saved(self) -> dict[str, int]:
         """run.json's k where this segment saved a tap since run.json last took one."""
@@ -365,7 +374,7 @@ class _Segment:
         if oom:
             raise RunError(f"{self.directory}: out of memory ({type(e).__name__}: {str(e).strip()}); the run stopped "
                            f"at tap k = {k}{unwritten}; the scene needs more memory than this machine gave (see the "
-                           f"estimate without --allow-large); continue it with `heaplets resume {self.directory}` "
+                           f"estimate without --allow-large); continue it with `heaplets resume {shlex.quote(str(self.directory))}` "
                            "where there is more") from e
         if full or isinstance(e, OSError):
             named = getattr(e, "filename", None)
@@ -374,7 +383,7 @@ class _Segment:
             where = f" while writing {named}" if named else ""
             fix = "free some space" if full else "fix that"
             raise RunError(f"{self.directory}: {what}{where}; the run stopped at tap k = {k}{unwritten}; {fix}, "
-                           f"then continue it with `heaplets resume {self.directory}`") from e
+                           f"then continue it with `heaplets resume {shlex.quote(str(self.directory))}`") from e
 
     def _execute(self, resume_from: Checkpoint | None) -> RunResult:
         scene = self.scene
@@ -426,7 +435,7 @@ class _Segment:
             recorders.append(TimedCheckpoints(     # last: every other recorder has its tap on disk first
                 self.directory / CHECKPOINT, scene.checkpoint_every, scene=scene.to_toml(),
                 extra=lambda: {"stops": stops.state()},
-                before_write=[r.flush for r in recorders if isinstance(r, Table)], after_write=[self._took]))
+                before_write=[r.flush for r in recorders if isinstance(r, Table)], after_write=[self._checkpointed]))
             target = scene.taps if scene.taps is not None else FOREVER
             progress = Progress(scene.taps, initial=sim.k, enabled=self.progress, desc=scene.name)
             # the checkpoints' end writes the last one, before the other recorders finalize
@@ -477,20 +486,71 @@ class _Segment:
         return sim
 
 
+def _only_a_start(directory: Path) -> bool:
+    """Whether ``directory`` holds nothing but what a run writes before its run.json (its
+    scene.toml, the temporary files of an atomic write): a run killed as it began."""
+    entries = list(directory.iterdir()) if directory.is_dir() else []
+    return bool(entries) and not (directory / STATUS_FILE).exists() and all(
+        p.is_file() and (p.name == SCENE_FILE or (p.name.startswith(".") and ".tmp" in p.name)) for p in entries)
+
+
+def _unattended(directory: Path) -> bool:
+    """Whether no process holds the run folder's lock (a run.json that says running is then
+    that of a run killed without ending)."""
+    import fcntl
+    try:
+        fd = os.open(directory, os.O_RDONLY | getattr(os, "O_DIRECTORY", 0))
+    except OSError:
+        return False
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        fcntl.flock(fd, fcntl.LOCK_UN)
+        return True
+    except OSError:
+        return False
+    finally:
+        os.close(fd)
+
+
 def _occupied(directory: Path, force: bool) -> bool:
-    """Whether ``directory`` holds an earlier run to replace (RunError unless ``force``)."""
+    """Whether ``directory`` holds an earlier run to replace (RunError unless ``force``);
+    a folder left by a run killed as it began (``_only_a_start``) is replaced as well."""
     if directory.exists() and not directory.is_dir():
         raise RunError(f"{directory} exists and is not a folder; choose another output folder")
     if not directory.exists() or not any(directory.iterdir()):
         return False
+    if _only_a_start(directory):
+        return True
     if not (directory / STATUS_FILE).is_file():
         raise RunError(f"{directory} exists and is not a run folder; choose another output folder")
     if not force:
         status = read_status(directory)
-        raise RunError(f"{directory} already holds a run ({status.get('status')} at k = {status.get('k', 0)}); "
-                       f"choose another output folder, replace it with --force, or continue it with "
-                       f"`heaplets resume {directory}`")
+        said = f"{status.get('status')} at k = {status.get('k', 0)}"
+        if status.get("status") in ("running", "starting") and _unattended(directory):
+            said = f"its run.json says {said}, but no process runs it: it was stopped without ending"
+        raise RunError(f"{directory} already holds a run ({said}); choose another output folder, replace it with "
+                       f"--force, or continue it with `heaplets resume {shlex.quote(str(directory))}`")
     return True
+
+
+def _unwritable(directory: Path, e: OSError) -> RunError:
+    """The error of a run folder that cannot be made or written, naming the file."""
+    named = f" ({e.filename})" if getattr(e, "filename", None) else ""
+    return RunError(f"{directory}: cannot make the run folder there: {e.strerror or e}{named}; choose another "
+                    "output folder")
+
+
+def _clear(directory: Path) -> None:
+    """Empty a run folder to replace its run: run.json first says "replacing", so that a
+    folder left half cleared by a kill never claims to hold the run it held (a resume
+    refuses it; ``heaplets run --force`` clears it again)."""
+    import shutil
+    if (directory / STATUS_FILE).is_file():
+        write_text(directory / STATUS_FILE, json.dumps({"status": REPLACING}) + "\n")
+    for p in list(directory.iterdir()):
+        if p.name != STATUS_FILE:
+            shutil.rmtree(p) if p.is_dir() and not p.is_symlink() else p.unlink()
+    (directory / STATUS_FILE).unlink(missing_ok=True)
 
 
 def start_run(scene: Scene, directory, *, force: bool = False, progress: bool | None = None,
@@ -503,13 +563,17 @@ def start_run(scene: Scene, directory, *, force: bool = False, progress: bool | 
         raise RunError(f"{directory}: cannot make the run folder there: {blocked} is a file, not a folder")
     _occupied(directory, force)
     preflight(scene, allow_large=allow_large)
-    directory.mkdir(parents=True, exist_ok=True)
+    try:
+        directory.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise _unwritable(directory, e) from None
     with folder_lock(directory):
-        if _occupied(directory, force):         # again, now that no other process can start here
-            import shutil
-            for p in list(directory.iterdir()):
-                shutil.rmtree(p) if p.is_dir() and not p.is_symlink() else p.unlink()
-        write_text(directory / SCENE_FILE, scene.to_toml())
+        try:
+            if _occupied(directory, force):         # again, now that no other process can start here
+                _clear(directory)
+            write_text(directory / SCENE_FILE, scene.to_toml())
+        except OSError as e:
+            raise _unwritable(directory, e) from None
         segment = _Segment(scene, directory, progress, extra_recorders)
         segment.write_status(version=__version__, realisation=REALISATION, scene=scene.name, status="starting", k=0,
                              taps=scene.taps)
@@ -531,6 +595,9 @@ def resume_run(directory, *, taps: int | None = None, overrides: dict[str, Any] 
     read_status(directory)
     with folder_lock(directory):
         status = read_status(directory)
+        if status.get("status") == REPLACING:
+            raise RunError(f"{directory}: its run was being replaced (heaplets run --force) when that stopped, and "
+                           "its files are gone in part; start the new run again with `heaplets run --force`")
         changes = dict(overrides or {})
         if taps is not None:
             changes["run.taps"] = taps

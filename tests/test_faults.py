@@ -596,3 +596,91 @@ def test_resume_from_a_checkpoint_needs_no_initial_file(tmp_path):
     a, b = read_metrics(tmp_path / "whole" / "metrics.csv"), read_metrics(tmp_path / "cut" / "metrics.csv")
     np.testing.assert_array_equal(a["V"], b["V"])
     np.testing.assert_array_equal(a["iterations"], b["iterations"])
+
+
+# ---------------------------------------------------------------- folders a kill left behind
+def test_a_folder_left_by_a_run_killed_as_it_began_is_taken_by_the_next_run(scene_file, whole, tmp_path, capsys):
+    """A kill between making the folder and writing run.json leaves scene.toml (or its
+    temporary file) alone: resume says to run it again, and run takes the folder."""
+    early = tmp_path / "early"
+    early.mkdir()
+    (early / "scene.toml").write_text(scene_file.read_text())
+    (early / ".scene.tmp4242.toml").write_text("half")
+    assert heaplets("resume", early) == 1
+    assert one_error_line(capsys.readouterr().err) == (
+        f"heaplets: error: {early} is not a run folder (no run.json) (it holds only the scene of a run stopped as "
+        "it began: start it again with `heaplets run`)")
+    assert heaplets("run", scene_file, "-o", early, "-q") == 0
+    same_result(whole, early)
+    assert not (early / ".scene.tmp4242.toml").exists()
+
+
+def test_a_replacement_stopped_part_way_never_claims_the_run_it_replaced(cut, scene_file, whole, monkeypatch, capsys):
+    """run --force marks run.json "replacing" before it deletes anything: a kill in the middle
+    leaves a folder that resume refuses, and that run --force takes again."""
+    import shutil as _shutil
+    from taichi_heaplets import runner
+
+    def killed(path, *args, **kwargs):
+        raise KeyboardInterrupt             # stands for the kill, after run.json was marked
+    monkeypatch.setattr(_shutil, "rmtree", killed)
+    with pytest.raises(KeyboardInterrupt):
+        start_run(load_scene(scene_file), cut, force=True)
+    assert json.loads((cut / "run.json").read_text()) == {"status": runner.REPLACING}
+    assert (cut / "snapshots").is_dir()                       # half cleared
+    monkeypatch.undo()
+    assert heaplets("resume", cut) == 1
+    assert one_error_line(capsys.readouterr().err) == (
+        f"heaplets: error: {cut}: its run was being replaced (heaplets run --force) when that stopped, and its "
+        "files are gone in part; start the new run again with `heaplets run --force`")
+    assert heaplets("run", scene_file, "-o", cut, "-q", "--force") == 0
+    same_result(whole, cut)
+
+
+def test_a_killed_run_is_told_from_a_running_one(cut, scene_file, capsys):
+    """A run.json that says running, with no process holding the folder: the refusal says
+    that the run was stopped without ending."""
+    status = json.loads((cut / "run.json").read_text())
+    (cut / "run.json").write_text(json.dumps({**status, "status": "running"}))
+    assert heaplets("run", scene_file, "-o", cut) == 1
+    assert one_error_line(capsys.readouterr().err) == (
+        f"heaplets: error: {cut} already holds a run (its run.json says running at k = 5, but no process runs it: it "
+        f"was stopped without ending); choose another output folder, replace it with --force, or continue it with "
+        f"`heaplets resume {cut}`")
+
+
+def test_the_commands_it_suggests_are_quoted_for_the_shell(scene_file, tmp_path, capsys):
+    out = tmp_path / "dir with spaces" / "run ö 1"
+    assert heaplets("run", scene_file, "-o", out, "-q", "--taps", 1) == 0
+    capsys.readouterr()
+    assert heaplets("run", scene_file, "-o", out, "-q") == 1
+    assert one_error_line(capsys.readouterr().err).endswith(f"continue it with `heaplets resume '{out}'`")
+
+
+def test_a_folder_that_cannot_be_made_is_one_error_line(scene_file, tmp_path, monkeypatch, capsys):
+    def refused(self, *args, **kwargs):
+        raise PermissionError(errno.EPERM, "Operation not permitted", str(self))
+    monkeypatch.setattr(Path, "mkdir", refused)
+    out = tmp_path / "ro" / "run"
+    assert heaplets("run", scene_file, "-o", out) == 1
+    assert one_error_line(capsys.readouterr().err) == (
+        f"heaplets: error: {out}: cannot make the run folder there: Operation not permitted ({out}); choose another "
+        "output folder")
+
+
+def test_run_json_takes_every_checkpoints_tap(scene_file, tmp_path):
+    """Checkpoints come every checkpoint_every seconds, and run.json's k takes each (snapshots'
+    taps at most every STATUS_EVERY seconds): here a checkpoint at every tap, so when tap k's
+    recorders run, run.json says k - 1."""
+    scene_file.write_text(scene_file.read_text().replace("every = 3", "every = 100")
+                          .replace("progress = false", "progress = false\ncheckpoint_every = 1e-9"))
+    out, seen = tmp_path / "run", []
+
+    class ReadStatus:
+        def due(self, k):
+            return True
+
+        def handle(self, sim, record):
+            seen.append((sim.k, json.loads((out / "run.json").read_text())["k"]))
+    start_run(load_scene(scene_file), out, extra_recorders=[ReadStatus()])
+    assert seen[1:] == [(k, k - 1) for k in range(2, 9)]

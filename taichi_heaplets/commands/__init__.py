@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import argparse
+import shlex
 
 from ..params import ARCHS
 
@@ -78,7 +79,7 @@ def report(result) -> int:
     lines = [f"{result.status} at tap k = {result.k} ({result.taps} taps in {result.seconds:.1f} s)"
              + (f", stopped by {result.reason}" if result.reason and result.status != "interrupted" else "")]
     if result.status == "interrupted":
-        lines.append(f"checkpoint written; continue with: heaplets resume {result.directory}")
+        lines.append(f"checkpoint written; continue with: heaplets resume {shlex.quote(str(result.directory))}")
     lines.append(f"run folder: {result.directory}")
     print("\n".join(lines))
     return result.exit_code
