@@ -371,11 +371,14 @@ class _Segment:
         except OSError as e2:
             unwritten = f" ({STATUS_FILE} could not be updated: {e2.strerror or e2})"
         log.info("failed at tap k = %d: %s: %s%s", k, type(e).__name__, e, unwritten)     # run.log; stderr gets the error
+        on_disk = self.saved_k if self.saved_k is not None else self.status.get("k", 0)
+        lost = "" if on_disk >= k else (f", which goes on from tap {on_disk}, the last state on disk" if on_disk
+                                        else ", which starts it afresh (no state on disk yet)")
         if oom:
             raise RunError(f"{self.directory}: out of memory ({type(e).__name__}: {str(e).strip()}); the run stopped "
                            f"at tap k = {k}{unwritten}; the scene needs more memory than this machine gave (see the "
                            f"estimate without --allow-large); continue it with `heaplets resume {shlex.quote(str(self.directory))}` "
-                           "where there is more") from e
+                           f"where there is more{lost}") from e
         if full or isinstance(e, OSError):
             named = getattr(e, "filename", None)
             what = ("no space left on device" + ("" if named else f" ({e})")) if full else \
@@ -383,7 +386,7 @@ class _Segment:
             where = f" while writing {named}" if named else ""
             fix = "free some space" if full else "fix that"
             raise RunError(f"{self.directory}: {what}{where}; the run stopped at tap k = {k}{unwritten}; {fix}, "
-                           f"then continue it with `heaplets resume {shlex.quote(str(self.directory))}`") from e
+                           f"then continue it with `heaplets resume {shlex.quote(str(self.directory))}`{lost}") from e
 
     def _execute(self, resume_from: Checkpoint | None) -> RunResult:
         scene = self.scene

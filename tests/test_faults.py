@@ -199,7 +199,8 @@ def test_a_full_disk_records_the_failure_and_says_how_to_resume(scene_file, whol
     assert heaplets("run", scene_file, "-o", out) == 1
     line = one_error_line(capsys.readouterr().err)
     assert line == (f"heaplets: error: {out}: no space left on device while writing {out / 'snapshots' / 'k0000006.npz'}; "
-                    f"the run stopped at tap k = 6; free some space, then continue it with `heaplets resume {out}`")
+                    f"the run stopped at tap k = 6; free some space, then continue it with `heaplets resume {out}`, "
+                    "which goes on from tap 3, the last state on disk")
     status = json.loads((out / "run.json").read_text())
     assert (status["status"], status["reason"], status["failed_at_k"]) == ("failed", "disk_full", 6)
     assert "No space left on device" in status["error"]
@@ -218,7 +219,8 @@ def test_a_disk_too_full_for_run_json_says_so(scene_file, tmp_path, monkeypatch,
     assert heaplets("run", scene_file, "-o", out) == 1
     line = one_error_line(capsys.readouterr().err)
     assert "the run stopped at tap k = 6 (run.json could not be updated: No space left on device)" in line
-    assert line.endswith(f"free some space, then continue it with `heaplets resume {out}`")
+    assert line.endswith(f"free some space, then continue it with `heaplets resume {out}`, which goes on from "
+                         "tap 3, the last state on disk")
     assert json.loads((out / "run.json").read_text())["status"] == "running"      # the old file, whole
     monkeypatch.undo()
     assert heaplets("resume", out) == 0         # no live process holds the folder: it goes on
