@@ -41,6 +41,7 @@ import errno
 import json
 import logging
 import os
+import re
 import shlex
 import socket
 import time
@@ -149,8 +150,8 @@ def read_status(directory) -> dict[str, Any]:
     if not Path(directory).exists():
         raise RunError(f"{directory}: no such folder; give a run folder (heaplets run)")
     if not path.is_file():
-        began = " (it holds only the scene of a run stopped as it began: start it again with `heaplets run`)" \
-            if _only_a_start(Path(directory)) else ""
+        began = " (it holds only a scene.toml, as a run stopped as it began leaves it: the same `heaplets run` " \
+            "starts that run again)" if _only_a_start(Path(directory)) else ""
         raise RunError(f"{directory} is not a run folder (no {STATUS_FILE}){began}")
     try:
         status = json.loads(path.read_text(encoding="utf-8"))
@@ -489,48 +490,59 @@ class _Segment:
         return sim
 
 
-def _only_a_start(directory: Path) -> bool:
-    """Whether ``directory`` holds nothing but what a run writes before its run.json (its
-    scene.toml, the temporary files of an atomic write): a run killed as it began."""
+#: the temporary files of scene.toml's and run.json's atomic writes (recorders.files.atomic_path)
+_STARTED = re.compile(r"^\.(scene\.tmp\d+\.toml|run\.tmp\d+\.json)$")
+
+
+def _only_a_start(directory: Path, scene_text: str | None = None) -> bool:
+    """Whether ``directory`` holds nothing but what a run writes before its run.json: the
+    temporary files of an atomic write and a scene.toml, which must be ``scene_text``
+    byte for byte where that is given (the same run again; a user's own scene.toml in a
+    folder is never taken): a run killed as it began."""
     entries = list(directory.iterdir()) if directory.is_dir() else []
-    return bool(entries) and not (directory / STATUS_FILE).exists() and all(
-        p.is_file() and (p.name == SCENE_FILE or (p.name.startswith(".") and ".tmp" in p.name)) for p in entries)
+
+    def written(p: Path) -> bool:
+        if p.name == SCENE_FILE:
+            return scene_text is None or p.read_bytes() == scene_text.encode("utf-8")
+        return bool(_STARTED.match(p.name))
+    return bool(entries) and not (directory / STATUS_FILE).exists() and all(p.is_file() and written(p)
+                                                                             for p in entries)
 
 
-def _unattended(directory: Path) -> bool:
-    """Whether no process holds the run folder's lock (a run.json that says running is then
-    that of a run killed without ending)."""
-    import fcntl
-    try:
-        fd = os.open(directory, os.O_RDONLY | getattr(os, "O_DIRECTORY", 0))
-    except OSError:
+def _killed(status: dict[str, Any]) -> bool:
+    """Whether the run of a run.json that says it runs on this host is gone: its process
+    no longer exists (a run on another host, or without a pid, is never said to be)."""
+    pid = status.get("pid")
+    if not isinstance(pid, int) or pid <= 0 or status.get("host") != socket.gethostname():
         return False
     try:
-        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        fcntl.flock(fd, fcntl.LOCK_UN)
+        os.kill(pid, 0)
+    except ProcessLookupError:
         return True
     except OSError:
         return False
-    finally:
-        os.close(fd)
+    return False
 
 
-def _occupied(directory: Path, force: bool) -> bool:
+def _occupied(directory: Path, force: bool, scene_text: str | None = None) -> bool:
     """Whether ``directory`` holds an earlier run to replace (RunError unless ``force``);
-    a folder left by a run killed as it began (``_only_a_start``) is replaced as well."""
+    a folder left by this run killed as it began (``_only_a_start``) is replaced as well."""
     if directory.exists() and not directory.is_dir():
         raise RunError(f"{directory} exists and is not a folder; choose another output folder")
     if not directory.exists() or not any(directory.iterdir()):
         return False
-    if _only_a_start(directory):
+    if scene_text is not None and _only_a_start(directory, scene_text):
         return True
     if not (directory / STATUS_FILE).is_file():
         raise RunError(f"{directory} exists and is not a run folder; choose another output folder")
     if not force:
         status = read_status(directory)
+        if status.get("status") == REPLACING:
+            raise RunError(f"{directory}: a replacement of its run (heaplets run --force) stopped part way, and its "
+                           "files are gone in part; give --force again to replace it")
         said = f"{status.get('status')} at k = {status.get('k', 0)}"
-        if status.get("status") in ("running", "starting") and _unattended(directory):
-            said = f"its run.json says {said}, but no process runs it: it was stopped without ending"
+        if status.get("status") == "running" and _killed(status):
+            said = f"its run.json says {said}, but its process {status['pid']} has gone: it was stopped without ending"
         raise RunError(f"{directory} already holds a run ({said}); choose another output folder, replace it with "
                        f"--force, or continue it with `heaplets resume {shlex.quote(str(directory))}`")
     return True
@@ -564,7 +576,8 @@ def start_run(scene: Scene, directory, *, force: bool = False, progress: bool | 
     blocked = file_in_the_way(directory)
     if blocked is not None:
         raise RunError(f"{directory}: cannot make the run folder there: {blocked} is a file, not a folder")
-    _occupied(directory, force)
+    scene_text = scene.to_toml()
+    _occupied(directory, force, scene_text)
     preflight(scene, allow_large=allow_large)
     try:
         directory.mkdir(parents=True, exist_ok=True)
@@ -572,9 +585,9 @@ def start_run(scene: Scene, directory, *, force: bool = False, progress: bool | 
         raise _unwritable(directory, e) from None
     with folder_lock(directory):
         try:
-            if _occupied(directory, force):         # again, now that no other process can start here
+            if _occupied(directory, force, scene_text):     # again, now that no other process can start here
                 _clear(directory)
-            write_text(directory / SCENE_FILE, scene.to_toml())
+            write_text(directory / SCENE_FILE, scene_text)
         except OSError as e:
             raise _unwritable(directory, e) from None
         segment = _Segment(scene, directory, progress, extra_recorders)

@@ -601,20 +601,33 @@ def test_resume_from_a_checkpoint_needs_no_initial_file(tmp_path):
 
 
 # ---------------------------------------------------------------- folders a kill left behind
-def test_a_folder_left_by_a_run_killed_as_it_began_is_taken_by_the_next_run(scene_file, whole, tmp_path, capsys):
-    """A kill between making the folder and writing run.json leaves scene.toml (or its
-    temporary file) alone: resume says to run it again, and run takes the folder."""
+def test_a_folder_left_by_a_run_killed_as_it_began_is_taken_by_the_same_run(scene_file, whole, tmp_path, capsys):
+    """A kill between making the folder and writing run.json leaves the run's scene.toml (or
+    its temporary file) alone: resume says to start that run again, and the same run takes
+    the folder. A folder holding a scene.toml of the user's is never taken."""
+    from taichi_heaplets.scene import load_scene as load
     early = tmp_path / "early"
     early.mkdir()
-    (early / "scene.toml").write_text(scene_file.read_text())
+    (early / "scene.toml").write_text(load(scene_file).to_toml())
     (early / ".scene.tmp4242.toml").write_text("half")
     assert heaplets("resume", early) == 1
     assert one_error_line(capsys.readouterr().err) == (
-        f"heaplets: error: {early} is not a run folder (no run.json) (it holds only the scene of a run stopped as "
-        "it began: start it again with `heaplets run`)")
+        f"heaplets: error: {early} is not a run folder (no run.json) (it holds only a scene.toml, as a run stopped "
+        "as it began leaves it: the same `heaplets run` starts that run again)")
     assert heaplets("run", scene_file, "-o", early, "-q") == 0
     same_result(whole, early)
     assert not (early / ".scene.tmp4242.toml").exists()
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "scene.toml").write_text("# my notes\n" + scene_file.read_text())
+    for extra in ((), ("--force",)):
+        assert heaplets("run", mine / "scene.toml", "-o", mine, "-q", *extra) == 1
+        assert one_error_line(capsys.readouterr().err) == (f"heaplets: error: {mine} exists and is not a run "
+                                                           "folder; choose another output folder")
+    assert (mine / "scene.toml").read_text().startswith("# my notes")
+    (mine / "scene.toml").unlink()
+    (mine / ".notes.tmp2.bak").write_text("mine")           # a temporary file of the user's, not of a start
+    assert heaplets("run", scene_file, "-o", mine, "-q") == 1 and (mine / ".notes.tmp2.bak").exists()
 
 
 def test_a_replacement_stopped_part_way_never_claims_the_run_it_replaced(cut, scene_file, whole, monkeypatch, capsys):
@@ -635,20 +648,30 @@ def test_a_replacement_stopped_part_way_never_claims_the_run_it_replaced(cut, sc
     assert one_error_line(capsys.readouterr().err) == (
         f"heaplets: error: {cut}: its run was being replaced (heaplets run --force) when that stopped, and its "
         "files are gone in part; start the new run again with `heaplets run --force`")
+    assert heaplets("run", scene_file, "-o", cut, "-q") == 1
+    assert one_error_line(capsys.readouterr().err) == (
+        f"heaplets: error: {cut}: a replacement of its run (heaplets run --force) stopped part way, and its files "
+        "are gone in part; give --force again to replace it")
     assert heaplets("run", scene_file, "-o", cut, "-q", "--force") == 0
     same_result(whole, cut)
 
 
 def test_a_killed_run_is_told_from_a_running_one(cut, scene_file, capsys):
-    """A run.json that says running, with no process holding the folder: the refusal says
-    that the run was stopped without ending."""
+    """A run.json that says running on this host, whose process has gone: the refusal says
+    that the run was stopped without ending; while its process lives, or where it ran on
+    another host, it says only what run.json says."""
+    import socket
+    gone = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
     status = json.loads((cut / "run.json").read_text())
-    (cut / "run.json").write_text(json.dumps({**status, "status": "running"}))
-    assert heaplets("run", scene_file, "-o", cut) == 1
-    assert one_error_line(capsys.readouterr().err) == (
-        f"heaplets: error: {cut} already holds a run (its run.json says running at k = 5, but no process runs it: it "
-        f"was stopped without ending); choose another output folder, replace it with --force, or continue it with "
-        f"`heaplets resume {cut}`")
+    for pid, host, said in ((int(gone.stdout), socket.gethostname(), f"its run.json says running at k = 5, but its "
+                             f"process {int(gone.stdout)} has gone: it was stopped without ending"),
+                            (os.getpid(), socket.gethostname(), "running at k = 5"),
+                            (int(gone.stdout), "elsewhere", "running at k = 5")):
+        (cut / "run.json").write_text(json.dumps({**status, "status": "running", "pid": pid, "host": host}))
+        assert heaplets("run", scene_file, "-o", cut) == 1
+        assert one_error_line(capsys.readouterr().err) == (
+            f"heaplets: error: {cut} already holds a run ({said}); choose another output folder, replace it with "
+            f"--force, or continue it with `heaplets resume {cut}`")
 
 
 def test_the_commands_it_suggests_are_quoted_for_the_shell(scene_file, tmp_path, capsys):

@@ -547,10 +547,11 @@ runs = 2
 """
 
 
-def signalled_sweep(tmp_path, signum, *extra) -> tuple[int, str]:
+def signalled_sweep(tmp_path, signum, *extra, after: float = 4.0) -> tuple[int, str]:
     """A sweep of two long runs, in a session of its own with SIGINT at its default (as a
     terminal's foreground job), sent ``signum`` (to the whole process group, as a Ctrl-C
-    at the terminal is) once its runs are under way; its exit status and its output."""
+    at the terminal is) ``after`` seconds from its sweep.json (4 s: its runs are under
+    way); its exit status and its output."""
     import os
     import signal
     import subprocess
@@ -563,7 +564,7 @@ def signalled_sweep(tmp_path, signum, *extra) -> tuple[int, str]:
         deadline = time.monotonic() + 120
         while not (out / "sweep.json").is_file() and time.monotonic() < deadline and child.poll() is None:
             time.sleep(0.1)
-        time.sleep(4.0)                 # the workers started and running (their Taichi started)
+        time.sleep(after)
         os.killpg(child.pid, signum)
         text, _ = child.communicate(timeout=120)
     finally:
@@ -572,17 +573,19 @@ def signalled_sweep(tmp_path, signum, *extra) -> tuple[int, str]:
     return child.returncode, text
 
 
-def test_a_ctrl_c_at_the_terminal_stops_a_dask_sweep_without_a_traceback(tmp_path):
-    """The local cluster's worker processes ignore SIGINT (they are started with it
-    ignored), so a Ctrl-C, which reaches every process of the group, stops the sweep
-    through its own process alone: the one line that says what it kept, no worker's
-    traceback."""
+@pytest.mark.parametrize("after", [0.0, 4.0])
+def test_a_ctrl_c_at_the_terminal_stops_a_dask_sweep_without_a_traceback(tmp_path, after):
+    """The local cluster's worker processes ignore SIGINT once started (sweep.worker), so a
+    Ctrl-C, which reaches every process of the group, stops the sweep through its own
+    process alone: the one line that says what it kept, no worker's traceback. A Ctrl-C
+    while the cluster starts stops it too (workers still starting may print theirs)."""
     pytest.importorskip("distributed")
     import signal
-    rc, text = signalled_sweep(tmp_path, signal.SIGINT, "--workers", "2")
+    rc, text = signalled_sweep(tmp_path, signal.SIGINT, "--workers", "2", after=after)
     assert rc == 130, text
     assert f"heaplets: sweep interrupted: 0 of 2 runs have their result in {tmp_path / 'out'} (kept)" in text
-    assert "Traceback" not in text and "KeyboardInterrupt" not in text, text
+    if after:
+        assert "Traceback" not in text and "KeyboardInterrupt" not in text, text
 
 
 def test_sigterm_stops_a_sweep_as_ctrl_c_does(tmp_path):

@@ -14,7 +14,7 @@ import signal
 import sys
 import threading
 import time
-from contextlib import ExitStack, contextmanager
+from contextlib import ExitStack
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
@@ -24,6 +24,9 @@ from .results import (CURVES, FAILED, MANIFEST, RESULTS, RUNS, SUMMARY, build_ta
 from ..schema import REALISATION
 from .spec import Run, Sweep, SweepError, format_value, tomllib
 from .tasks import run_task
+
+#: the module each local worker runs as it starts (SIGINT ignored)
+WORKER_SETUP = "taichi_heaplets.sweep.worker"
 
 log = logging.getLogger("taichi_heaplets")
 
@@ -271,15 +274,15 @@ def _run_dask(tasks, fn, handle, scheduler, workers: int, retries: int) -> None:
     with shutdown, ExitStack() as stack:
         stack.callback(lambda: [logging.getLogger(n).setLevel(level) for n, level in quieted.items()])
         if scheduler is None:
+            # the workers ignore SIGINT (sweep.worker), so that a Ctrl-C at the terminal stops this process
+            # alone, and their logs are silenced (a run's failure is in its result; a worker whose scheduler
+            # has gone logs its heartbeat's traceback)
             stack.enter_context(dask.config.set({"distributed.worker.multiprocessing-method": "spawn",
-                                                 "distributed.scheduler.allowed-failures": retries}))
-            # the workers inherit the ignored SIGINT: a Ctrl-C at the terminal stops this process alone; and
-            # their logs are silenced (a run's failure is in its result; a worker whose scheduler has gone
-            # logs its heartbeat's traceback)
-            with _sigint_ignored():
-                cluster = stack.enter_context(distributed.LocalCluster(
-                    n_workers=min(workers, len(tasks)), threads_per_worker=1, processes=True,
-                    dashboard_address=None, silence_logs=logging.CRITICAL))
+                                                 "distributed.scheduler.allowed-failures": retries,
+                                                 "distributed.worker.preload": [WORKER_SETUP]}))
+            cluster = stack.enter_context(distributed.LocalCluster(
+                n_workers=min(workers, len(tasks)), threads_per_worker=1, processes=True,
+                dashboard_address=None, silence_logs=logging.CRITICAL))
             client = stack.enter_context(distributed.Client(cluster))
         elif isinstance(scheduler, distributed.Client):
             client = scheduler
@@ -301,50 +304,36 @@ def _run_dask(tasks, fn, handle, scheduler, workers: int, retries: int) -> None:
                     handle(r)
                 fut.release()
         except BaseException as e:
-            client.cancel(list(futures))
-            if isinstance(e, KeyboardInterrupt):    # the shutdown would log its cancelled work as errors
+            if isinstance(e, KeyboardInterrupt):    # a second Ctrl-C or a SIGTERM would break the shutdown,
+                shutdown.ignore()                   # and the shutdown would log its cancelled work as errors
                 names = [n for n in logging.root.manager.loggerDict if n.startswith("distributed.")]
                 for name in ["distributed", *names]:
                     quieted[name] = logging.getLogger(name).level
                     logging.getLogger(name).setLevel(logging.CRITICAL)
-                shutdown.ignore()       # a second Ctrl-C would break the shutdown, which tells of it
+            client.cancel(list(futures))
             raise
 
 
 class _SigintAfter:
-    """A block after whose ``ignore()`` SIGINT is ignored until the block ends (in the
-    main thread; elsewhere nothing)."""
+    """A block after whose ``ignore()`` SIGINT and SIGTERM are ignored until the block
+    ends (in the main thread, where handlers are set; elsewhere nothing)."""
+
+    SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
     def __init__(self):
-        self._previous = None
+        self._previous: dict[int, Any] | None = None
 
     def __enter__(self):
         return self
 
     def ignore(self) -> None:
         if self._previous is None and threading.current_thread() is threading.main_thread():
-            self._previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+            self._previous = {s: signal.signal(s, signal.SIG_IGN) for s in self.SIGNALS}
 
     def __exit__(self, *exc):
-        if self._previous is not None:
-            signal.signal(signal.SIGINT, self._previous)
+        for s, handler in (self._previous or {}).items():
+            signal.signal(s, signal.SIG_DFL if handler is None else handler)   # None: not set from Python
         return False
-
-
-@contextmanager
-def _sigint_ignored():
-    """SIGINT ignored while the block runs (in the main thread only; elsewhere nothing).
-    Processes started within it inherit the ignored signal, and Python leaves a SIGINT
-    ignored by its parent ignored, so a Ctrl-C at the terminal, which signals the whole
-    process group, does not interrupt a Dask worker in the middle of its work."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGINT, previous)
 
 
 class _bar:
