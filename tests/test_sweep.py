@@ -534,17 +534,8 @@ def test_the_runs_ids_stay_those_of_the_folders_made_before():
 
 
 # ---------------------------------------------------------------- signals from outside
-LONG = """
-name = "long"
-[base]
-lattice.size = 16
-run.taps = 1000000
-backend.arch = "cpu"
-backend.threads = 1
-[axes]
-A = [12.0]
-runs = 2
-"""
+LONG = (GRID.replace('name = "grid"', 'name = "long"').replace("run.taps = 5", "run.taps = 1000000\nbackend.threads = 1")
+        .replace("A = [12.0, 16.0]", "A = [12.0]"))         # two runs of a million taps
 
 
 def signalled_sweep(tmp_path, signum, *extra, after: float = 4.0) -> tuple[int, str]:
