@@ -300,12 +300,15 @@ class _Runner:
         return [(case, out[case][0], *best[case], *out[case][1:]) for case in out]
 
     def warm_up(self, setting: Setting) -> float:
-        """Compile the kernels this setting uses (a tiny lattice, same template arguments)."""
+        """Compile the kernels this setting uses: one relaxation and one tap on the
+        problem's own lattice, whose size decides the launch plan (its lanes, its layout),
+        so that no timed run compiles (an 8 x 8 lattice took 8 lanes where 16 x 16 takes
+        16, and the 64 x 64 study then timed rkl1's compilation, 1.5 s, as its relaxation)."""
         from .simulation import Simulation
         p = self.problem
         t0 = time.perf_counter()
-        small = np.asarray(self.problem.initial[:8, :8], dtype=self.dtype)
-        sim = Simulation(small.shape, p.model, setting.solver, seed=p.seed, initial=small)
+        sim = Simulation(p.shape, p.model, setting.solver, seed=p.seed,
+                         initial=np.asarray(p.initial, dtype=self.dtype))
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             sim.relax()

@@ -36,7 +36,7 @@ class Row:
     case: str
     setting: Setting
     seconds: float            # wall time of the case (best of the repeats)
-    compile_seconds: float    # the first, untimed run on a small lattice (kernel compilation)
+    compile_seconds: float    # the first, untimed run (a relaxation and a tap on the lattice): compilation
     iterations: int           # relaxation iterations (summed over the taps)
     L1: float                 # mean |n - n_ref| per site (grains)
     Linf: float               # max |n - n_ref| (grains)

@@ -72,6 +72,26 @@ def test_bad_study_arguments():
     assert str(e.value) == "start_tap = -1 is out of range; allowed: integers >= 0"
 
 
+def test_the_warm_up_compiles_the_launch_plan_that_is_timed(monkeypatch):
+    """The warm-up runs on the problem's own lattice, so that it compiles the kernels of the
+    timed runs' launch plan (the plan follows the lattice: an 8 x 8 warm-up took 8 lanes
+    where a 16 x 16 study takes 16, and the study timed rkl1's compilation, 1.5 s, as the
+    defaults' relaxation at 64 x 64)."""
+    from taichi_heaplets import simulation
+    plans = []
+    real = simulation.Simulation.__init__
+
+    def recorded(self, *args, **kwargs):
+        real(self, *args, **kwargs)
+        plans.append((self.backend.precision, self.plan))
+    monkeypatch.setattr(simulation.Simulation, "__init__", recorded)
+    p = acc.default_problem((16, 16), taps=1, start_tap=0)
+    acc.run_accuracy(p, [acc.Setting("f32", th.SolverParams())], repeats=1, arch="cpu")
+    th.init(arch="cpu", precision="f32")
+    assert sorted({precision for precision, _ in plans}) == ["f32", "f64"]      # the setting, the reference
+    assert len(set(plans)) == 2, plans              # one plan a precision: warm-up and timed runs alike
+
+
 # ---------------------------------------------------------------- a study
 @pytest.fixture(scope="module")
 def report():
