@@ -332,8 +332,10 @@ def nice_ticks(lo: float, hi: float, most: int = 6) -> tuple[list[float], int]:
     """Round values within [lo, hi] for a colour bar: the multiples of a step of 1, 2, 2.5
     or 5 times a power of ten, at most ``most`` of them; and the decimals their labels need."""
     span = hi - lo
-    if not span > 0 or not math.isfinite(span):
-        return [lo], 0
+    if not span > 0 or not math.isfinite(span):     # a flat field: its one value, with the decimals it needs
+        digits = next((d for d in range(7) if math.isfinite(lo) and abs(round(lo, d) - lo) <= 1e-6 * max(1.0, abs(lo))),
+                      0)
+        return [lo], digits
     for e in range(math.floor(math.log10(span)) - 2, math.floor(math.log10(span)) + 2):
         for m in (1, 2, 2.5, 5):
             step = m * 10.0 ** e

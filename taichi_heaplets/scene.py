@@ -52,6 +52,7 @@ from .recorders import registry
 from .recorders.registry import RecorderSpec, check_range  # noqa: F401  (scene.RecorderSpec, scene.check_range)
 from .recorders.registry import boolean as _bool
 from .recorders.registry import filename as _filename
+from .recorders.registry import frames_name
 from .recorders.registry import number as _number
 from .recorders.registry import string as _str
 
@@ -326,6 +327,12 @@ def _record(t: _Table, replicas: int | None) -> tuple[RecorderSpec, ...]:
     clash = sorted({n for n in names if names.count(n) > 1})
     if clash:
         t.fail(f"two recorders write {clash[0]!r}; give each movie its own file and each stills its own folder")
+    movies = [r.options["file"] for r in out if r.kind == "movie"]
+    shared = sorted({(a, b) for a in movies for b in movies if a < b and frames_name(a) == frames_name(b)})
+    if shared:
+        a, b = shared[0]
+        t.fail(f"movies {a!r} and {b!r} would keep their frames in one folder, frames/{frames_name(a)}; "
+               "give them names that differ in more than '.' and '_'")
     return tuple(out)
 
 

@@ -82,6 +82,14 @@ def test_nice_ticks_are_round_and_inside_the_range(lo, hi, ticks, digits):
     assert all(len(t) <= render.LABEL_CHARS for t in labels)
 
 
+@pytest.mark.parametrize("value, label", [(2.5, "2.5"), (2.0, "2"), (0.125, "0.125"), (3.14159265, "3.1416")])
+def test_a_flat_fields_one_tick_is_its_value(value, label):
+    """A flat layer's colour bar has one tick, its value, with the decimals it needs (2.5
+    was labelled "2")."""
+    got, d = render.nice_ticks(value, value)
+    assert got == [value] and render.tick_text(got, d) == [label]
+
+
 # ---------------------------------------------------------------- relief
 def test_relief_is_lit_from_the_upper_left():
     field = cone()

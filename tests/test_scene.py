@@ -3,6 +3,7 @@ overrides, initial states, and every scene of assets/scenes run in a shortened f
 from __future__ import annotations
 
 import math
+import re
 import textwrap
 from pathlib import Path
 
@@ -153,6 +154,11 @@ def test_missing_pieces():
         scene_of("[lattice\n")
     with pytest.raises(sc.SceneError, match="two recorders write 'm.gif'"):
         scene_of(BASE + "[[record.movie]]\nevery = 1\nfile = 'm.gif'\n[[record.movie]]\nat = [1]\nfile = 'm.gif'\n")
+    # two movies whose frames would share one folder (each showed the other's frames)
+    with pytest.raises(sc.SceneError, match=re.escape("[record] movies 'a.b.gif' and 'a_b.gif' would keep their "
+                                                      "frames in one folder, frames/a_b_gif")):
+        scene_of(BASE + "[[record.movie]]\nevery = 1\nfile = 'a.b.gif'\n[[record.movie]]\nat = [1]\n"
+                 "file = 'a_b.gif'\n")
 
 
 # ---------------------------------------------------------------- meaning

@@ -93,6 +93,7 @@ def main(args) -> int:
 
     from dataclasses import replace
 
+    from ..recorders.registry import frames_name
     from ..recorders.snapshots import list_snapshots
     from ..render import FrameStyle
     from ..runner import FRAMES, SCENE_FILE, SNAPSHOTS
@@ -110,7 +111,7 @@ def main(args) -> int:
         if movies:
             o = movies[0].options
             style, fps, quality = o["style"], o["fps"], o["quality"]
-            frames_dir = run_dir / FRAMES / o["file"].replace(".", "_")
+            frames_dir = run_dir / FRAMES / frames_name(o["file"])
     changes = {"colormap": args.colormap, "tap_counter": args.tap_counter, "scale": args.scale,
                "replica": args.replica, "range": tuple(args.range) if args.range else None,
                "colorbar": args.colorbar, "style": args.style}

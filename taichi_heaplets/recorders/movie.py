@@ -23,8 +23,8 @@ from .base import Recorder, host_field
 from .files import write_npy
 from .metrics import Metrics
 from .progress import counted
-from .registry import (BuildContext, Option, RecorderKind, RecorderSpec, boolean, check_range, filename, number,
-                       register)
+from .registry import (BuildContext, Option, RecorderKind, RecorderSpec, boolean, check_range, filename, frames_name,
+                       number, register)
 from .schedule import Schedule
 
 log = logging.getLogger("taichi_heaplets")
@@ -315,7 +315,7 @@ class StyleOption(Option):
 def _movie(spec: RecorderSpec, context: BuildContext) -> Movie:
     o = spec.options
     return Movie(context.directory / o["file"], spec.schedule, o["style"], fps=o["fps"], quality=o["quality"],
-                 frames_dir=context.frames / o["file"].replace(".", "_"), start=context.start,
+                 frames_dir=context.frames / frames_name(o["file"]), start=context.start,
                  progress=context.progress)
 
 

@@ -50,6 +50,12 @@ def string(name: str, value: Any) -> str:
     return value
 
 
+def frames_name(file: str) -> str:
+    """The folder (under the run folder's frames/) that keeps the frames of the movie
+    ``file``: its name with each "." made "_" (coarsening.mp4: frames/coarsening_mp4)."""
+    return file.replace(".", "_")
+
+
 def filename(name: str, value: Any, suffixes: tuple[str, ...] = ()) -> str:
     """A plain file name (no folder, written inside the run folder), ending in one of
     ``suffixes`` when they are given."""
