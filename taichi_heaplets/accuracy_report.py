@@ -256,11 +256,12 @@ class Report:
         return "\n".join(lines)
 
     def plot(self, path, dpi: int = 110) -> Path:
-        """Log-log error against wall time, one panel per case and error measure; the
+        """Log-log error against the cost (wall time, CPU time or iterations), one panel per
+        case and error measure; the
         front is the line, the defaults are stars, the reference check a cross."""
         from matplotlib.backends.backend_agg import FigureCanvasAgg
         from matplotlib.figure import Figure
-        from matplotlib.ticker import NullFormatter
+        from matplotlib.ticker import FuncFormatter, MaxNLocator, NullFormatter
         fig = Figure(figsize=(4.2 * len(METRICS), 3.6 * len(CASES)), layout="constrained")
         FigureCanvasAgg(fig)
         axes = fig.subplots(len(CASES), len(METRICS), squeeze=False)
@@ -294,7 +295,11 @@ class Report:
                                    zorder=3, label="reference check")
                 ax.set_xscale("log")
                 ax.set_yscale("log")
-                ax.xaxis.set_minor_formatter(NullFormatter())     # no crowded minor labels on short axes
+                ax.xaxis.set_minor_formatter(NullFormatter())     # no crowded minor labels
+                lo, hi = ax.get_xlim()
+                if not hi > 10 * lo > 0:    # less than a decade: three plain labels, where a decade's would be none
+                    ax.xaxis.set_major_locator(MaxNLocator(3))
+                    ax.xaxis.set_major_formatter(FuncFormatter(lambda v, _: f"{v:.2g}"))
                 ax.set_xlabel(self._cost_name)
                 ax.set_ylabel({"L1": "L1 (grains per site)", "Linf": "Linf (grains)",
                                "V_rel": "|V - V_ref| / V_ref"}[m])
@@ -303,7 +308,7 @@ class Report:
                 if i == 0 and j == 0:
                     ax.legend(fontsize=7, loc="best")
         p = self.problem
-        fig.suptitle(f"error against wall time ({p.name}, {p.shape[0]}x{p.shape[1]}, taps "
+        fig.suptitle(f"error against {self._cost_name} ({p.name}, {p.shape[0]}x{p.shape[1]}, taps "
                      f"{p.start_tap + 1}..{p.start_tap + p.taps}, "
                      f"reference {self.reference.label})", fontsize=10)
         path = Path(path)

@@ -53,6 +53,8 @@ from typing import Any, Callable
 
 import numpy as np
 
+from .recorders.files import write_text
+
 DEFAULT_SIZES = (64, 128, 256, 512, 1024, 2048, 4096)
 #: the layer of the scheme comparison: taps at this intensity from the paper's initial state
 SCHEME_A, SCHEME_AFTER = 12.0, 15
@@ -479,17 +481,13 @@ def run_bench(sizes=DEFAULT_SIZES, *, arch: str = "auto", precision: str = "f32"
     info.update({"arch": b.arch, "precision": precision, "threads": threads or info["cores"]})
     echo(f"machine: {info['cpu']}, {info['cores']} cores, taichi arch={b.arch}, threads={info['threads']}, "
          f"{precision}")
-    results: dict[str, Any] = {"machine": info, "avalanche": [], "tap": []}
+    results: dict[str, Any] = {"complete": False, "machine": info, "avalanche": [], "tap": []}
 
     def save() -> None:
-        """Write what is measured so far (atomically), so an interrupted run keeps it."""
-        if out is None:
-            return
-        path = Path(out)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(path.name + ".tmp")
-        tmp.write_text(json.dumps(results, indent=2, default=float))
-        os.replace(tmp, path)
+        """Write what is measured so far (atomically), so an interrupted run keeps it; its
+        "complete" says whether every part is in."""
+        if out is not None:
+            write_text(out, json.dumps(results, indent=2, default=float))
 
     results["copy_GB_per_s"] = bw = copy_bandwidth()
     echo(f"numpy copy bandwidth: {bw:.1f} GB/s")
@@ -573,6 +571,7 @@ def run_bench(sizes=DEFAULT_SIZES, *, arch: str = "auto", precision: str = "f32"
         echo(f"\n10 replicas of 80 x 80, 5 taps: {r['batch_seconds_per_replica']:.3f} s per replica batched, "
              f"{r['separate_seconds_per_replica']:.3f} s separate: {r['speedup']:.1f}x; "
              f"fields identical: {r['identical']}")
+    results["complete"] = True
     if out is not None:
         save()
         echo(f"\nwrote {out}")

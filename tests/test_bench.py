@@ -15,6 +15,7 @@ def test_bench_writes_figures_and_ratios(tmp_path):
     lines = []
     r = bench.run_bench([16], arch="cpu", reference_max=16, batch=True, scheme_rounds=1, out=out, echo=lines.append)
     assert json.loads(out.read_text())["machine"]["arch"] in ("x64", "arm64", os.environ.get("TI_ARCH"))
+    assert json.loads(out.read_text())["complete"] is True
     assert any(line.startswith("machine:") for line in lines)
     for row in r["avalanche"]:
         assert row["site_updates_per_s"] > 0 and row["effective_GB_per_s"] > 0
@@ -129,3 +130,35 @@ def test_the_scheme_bench_warms_the_kernels_of_the_plan_it_times(monkeypatch):
     assert timed[0][2] == 16 and all(t == timed[0] for t in timed)
     for shape, *plan in warmed:
         assert tuple(plan) == timed[0] and shape[1] * shape[2] < 48 * 48
+
+
+def test_an_interrupted_bench_marks_its_file_incomplete_and_says_so(tmp_path, monkeypatch, capsys):
+    """What is measured goes to the file as it comes in; an interrupted bench leaves it
+    marked "complete": false (an earlier, complete file is not left looking whole) and
+    says what it kept."""
+    from taichi_heaplets import cli
+    out = tmp_path / "bench.json"
+    out.write_text(json.dumps({"complete": True, "tap": ["earlier"]}))
+
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+    monkeypatch.setattr(bench, "bench_tap", interrupted)
+    assert cli.main(["bench", "--sizes", "16", "--arch", "cpu", "--no-numba", "-o", str(out)]) == 130
+    assert capsys.readouterr().err.endswith(f"heaplets: bench interrupted: what it measured so far is in {out} "
+                                            '(with "complete": false)\n')
+    data = json.loads(out.read_text())
+    assert data["complete"] is False and data["tap"] == [] and len(data["avalanche"]) == 1
+
+
+@pytest.mark.parametrize("command", ["bench", "accuracy"])
+def test_an_output_that_cannot_be_written_is_refused_before_any_work(tmp_path, capsys, command):
+    from taichi_heaplets import cli
+    (tmp_path / "afile").write_text("")
+    (tmp_path / "adir").mkdir()
+    cases = [(tmp_path / "afile" / "x", f"{tmp_path / 'afile'} is a file, not a folder")]
+    cases += ([(tmp_path / "adir", "that is a folder; give the name of a file"), ("", "give a file name")]
+              if command == "bench" else [(tmp_path / "afile", f"{tmp_path / 'afile'} is a file, not a folder")])
+    for path, said in cases:
+        assert cli.main([command, "--size" + ("s" if command == "bench" else ""), "16", "-o", str(path)]) == 2
+        err = capsys.readouterr().err
+        assert err.startswith(f"heaplets: error: --output {path if str(path) else repr('')}") and said in err, err

@@ -45,6 +45,24 @@ def int_in(lo: int, hi: int | None = None):
 positive_int, nonnegative_int = int_in(1), int_in(0)
 
 
+def check_output(option: str, path, *, folder: bool):
+    """``path`` as the output an option names (a folder where ``folder``, else a file),
+    checked before any work: UsageError where it is empty, where a file stands where the
+    folder or one above it must be, or where a folder stands where the file must be."""
+    from pathlib import Path
+
+    from ..recorders.files import file_in_the_way
+    if not folder and (str(path) == "" or Path(path).name == ""):
+        raise UsageError(f"{option} {str(path)!r}: give a file name")
+    path = Path(path)
+    blocked = file_in_the_way(path if folder else path.parent)
+    if blocked is not None:
+        raise UsageError(f"{option} {path}: {blocked} is a file, not a folder")
+    if not folder and path.is_dir():
+        raise UsageError(f"{option} {path}: that is a folder; give the name of a file")
+    return path
+
+
 def nonnegative_float(text: str) -> float:
     """An option's finite number >= 0 (argparse names the option)."""
     try:

@@ -12,7 +12,7 @@ from ..accuracy import (CHECK_INTERVAL, COSTS, DEFAULT_MODEL, DEFAULT_SEED, DEFA
                         DEFAULT_TAPS, DT_SAFETY, PRECISIONS, SLOPE_TOLERANCE, default_name, default_problem, grid,
                         problem_from_scene, run_accuracy)
 from ..params import DEFAULT_SCHEME, SCHEMES, SolverParams
-from . import ARCH_CHOICES, UsageError, nonnegative_float, nonnegative_int, positive_int
+from . import ARCH_CHOICES, UsageError, check_output, int_in, nonnegative_float, nonnegative_int, positive_int
 
 log = logging.getLogger("taichi_heaplets")
 
@@ -67,7 +67,7 @@ def add_parser(sub) -> argparse.ArgumentParser:
                    help="the tap cases start from the state after K0 taps (float64, default solver; "
                         f"default {DEFAULT_START_TAP}, when heaps have formed); 0: the relaxed initial state")
     p.add_argument("--size", type=int, metavar="N", help="an N x N lattice instead of the scene's")
-    p.add_argument("--seed", type=int, help="the seed (overrides the scene's)")
+    p.add_argument("--seed", type=int_in(0, 2 ** 32 - 1), help="the seed (overrides the scene's)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override a key of the scene, or of the default problem where no SCENE is given, as in "
                         "`heaplets run` (e.g. --set model.tapping_intensity=6)")
@@ -129,6 +129,16 @@ def _default_scene_name(scene, overrides: dict) -> str:
 
 
 def main(args) -> int:
+    if args.output is not None:
+        check_output("--output", args.output, folder=True)
+    try:
+        return _main(args)
+    except MemoryError as e:
+        raise UsageError(f"the study's lattice needs more memory than this machine gives ({e}); give a smaller "
+                         "--size") from None
+
+
+def _main(args) -> int:
     scene = None
     if args.scene is not None or args.set:
         from ..scene import load_scene, loads_scene

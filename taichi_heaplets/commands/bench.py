@@ -3,10 +3,11 @@ from __future__ import annotations
 
 import argparse
 import math
+import sys
 
 from .. import bench
 from ..params import PRECISIONS, SCHEMES, check_choice
-from . import ARCH_CHOICES, int_in, nonnegative_int, positive_int, positive_ints
+from . import ARCH_CHOICES, UsageError, check_output, int_in, nonnegative_int, positive_int, positive_ints
 
 
 def scheme_list(text: str) -> list[str]:
@@ -92,10 +93,19 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 
 
 def main(args) -> int:
-    bench.run_bench(args.sizes, arch=args.arch, precision=args.precision, threads=args.threads,
+    out = check_output("--output", args.output, folder=False)
+    try:
+        bench.run_bench(args.sizes, arch=args.arch, precision=args.precision, threads=args.threads,
                     check_interval=args.check_interval, reference_max=args.reference_max, numba=not args.no_numba,
-                    batch=not args.no_batch, out=args.output, tap_sizes=args.tap_sizes, schemes=args.schemes,
+                    batch=not args.no_batch, out=out, tap_sizes=args.tap_sizes, schemes=args.schemes,
                     scheme_sizes=args.scheme_sizes, scheme_state=args.scheme_state,
                     scheme_rounds=args.scheme_rounds, run_sizes=args.run_sizes, run_case=args.run_case,
                     run_rounds=args.run_rounds)
+    except KeyboardInterrupt:
+        print(f"heaplets: bench interrupted: what it measured so far is in {out} (with \"complete\": false)",
+              file=sys.stderr)
+        return 130
+    except MemoryError as e:
+        raise UsageError(f"a lattice of --sizes needs more memory than this machine gives ({e}); give smaller "
+                         "sizes") from None
     return 0
