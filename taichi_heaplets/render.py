@@ -314,13 +314,18 @@ def draw_text(img: np.ndarray, text: str, y0: int, x0: int, s: int, fg) -> None:
 
 def draw_label(img: np.ndarray, text: str, fg=WHITE, bg=BLACK) -> None:
     """Draw ``text`` (digits, "k", "=", " ") in the top-left corner, on a dark box, in place.
-    The glyphs are 5x7 pixel cells enlarged to about 1/24 of the frame height. ``fg`` and
-    ``bg`` are colour indices, or RGB colours for an RGB frame."""
+    The glyphs are 5x7 pixel cells enlarged to about 1/24 of the frame height, or less
+    where the frame is too narrow for that (a strip); nothing where not even 1 fits.
+    ``fg`` and ``bg`` are colour indices, or RGB colours for an RGB frame."""
+    def fits(s: int) -> bool:
+        return s + (7 + 2) * s <= img.shape[0] and s + text_width(text, s) + 2 * s <= img.shape[1]
     s = text_scale(img.shape[0])
+    while s > 1 and not fits(s):
+        s -= 1
+    if not fits(s):
+        return          # the frame is too small to hold it
     box_h, box_w = (7 + 2) * s, text_width(text, s) + 2 * s
     y0 = x0 = s
-    if y0 + box_h > img.shape[0] or x0 + box_w > img.shape[1]:
-        return          # the frame is too small to hold it
     img[y0:y0 + box_h, x0:x0 + box_w] = bg
     draw_text(img, text, y0 + s, x0 + s, s, fg)
 

@@ -82,6 +82,20 @@ def test_nice_ticks_are_round_and_inside_the_range(lo, hi, ticks, digits):
     assert all(len(t) <= render.LABEL_CHARS for t in labels)
 
 
+def test_the_tap_counter_shrinks_to_fit_a_narrow_frame():
+    """A tall strip (a 128 x 16 lattice at scale 4: 512 x 64 pixels) had no tap counter: its
+    glyphs, sized by the height, were wider than the frame. They shrink until it fits."""
+    strip = np.zeros((512, 64), np.uint8)
+    render.draw_label(strip, "k = 48", fg=1, bg=2)
+    assert (strip == 1).any() and (strip[:, 40:] == 0).all()     # drawn, at glyph size 1, in the corner
+    wide = np.zeros((512, 512), np.uint8)
+    render.draw_label(wide, "k = 48", fg=1, bg=2)
+    assert (wide != 0).sum() > 4 * (strip != 0).sum()            # a frame wide enough keeps the large glyphs
+    tiny = np.zeros((8, 8), np.uint8)
+    render.draw_label(tiny, "k = 48", fg=1, bg=2)
+    assert not tiny.any()
+
+
 @pytest.mark.parametrize("value, label", [(2.5, "2.5"), (2.0, "2"), (0.125, "0.125"), (3.14159265, "3.1416")])
 def test_a_flat_fields_one_tick_is_its_value(value, label):
     """A flat layer's colour bar has one tick, its value, with the decimals it needs (2.5
