@@ -32,6 +32,8 @@ def small_sim(shape=(16, 16), seed=3, **kw):
 def test_schedule_kinds():
     assert every(3).taps(10) == [0, 3, 6, 9]
     assert at(30, 5, 10, 20, 5).taps(100) == [5, 10, 20, 30]
+    assert at([30, 5, 10]).taps(100) == [5, 10, 30]          # one list, as a scene's at = [...]
+    assert at(range(10, 31, 10)).taps(100) == [10, 20, 30]
     assert geometric(1, 2).taps(40) == [1, 2, 4, 8, 16, 32]
     assert geometric(1, 1.5).taps(10) == [1, 2, 3, 5, 8]        # round(1.5**i), repeats dropped
     union = Schedule(every=10, at=(3,), geometric=(1, 4))

@@ -114,8 +114,11 @@ def every(K: int) -> Schedule:
     return Schedule(every=K)
 
 
-def at(*taps: int) -> Schedule:
-    """Exactly the given taps: ``at(5, 10, 20, 30)``."""
+def at(*taps) -> Schedule:
+    """Exactly the given taps: ``at(5, 10, 20, 30)``, or one list of them, ``at([5, 10, 20])``
+    (as a scene's ``at = [...]``)."""
+    if len(taps) == 1 and isinstance(taps[0], (list, tuple, range)):
+        taps = tuple(taps[0])
     return Schedule(at=taps)
 
 
