@@ -364,6 +364,9 @@ def plot_folder(directory, output=None) -> Path:
     if output is not None:
         check_figure_path(output)
     if not directory.is_dir():
+        if directory.is_file():
+            raise ValueError(f"{directory}: a file, not a folder; give the run or sweep folder it is in "
+                             f"({directory.parent})")
         raise ValueError(f"{directory}: no such folder; give a run folder (heaplets run) or a sweep folder "
                          "(heaplets sweep)")
     if (directory / "sweep.json").is_file():

@@ -200,7 +200,7 @@ def test_movie_from_snapshots(scene_file, tmp_path, capsys):
     from taichi_heaplets import render
     from taichi_heaplets.commands import movie
     assert movie.SHADINGS == render.SHADINGS
-    assert heaplets("movie", out, "-o", tmp_path / "bad.avi") == 1
+    assert heaplets("movie", out, "-o", tmp_path / "bad.avi") == 2
     assert "'.avi' is not allowed" in capsys.readouterr().err
 
 
@@ -276,7 +276,10 @@ def test_movie_from_the_kept_frames_of_a_run_without_snapshots(tmp_path, capsys)
     from PIL import Image
     with Image.open(tmp_path / "gray.gif") as im:
         assert im.n_frames == 5 and im.info["duration"] == 50
-    for option in (["--range", 0, 9], ["--per-frame"], ["--replica", 0], ["--colorbar"], ["--style", "relief"]):
+    # replica 0 of a run of one lattice is what its frames hold
+    assert heaplets("movie", out, "-o", tmp_path / "zero.gif", "--replica", 0) == 0
+    assert (tmp_path / "zero.gif").read_bytes() == (out / "run.gif").read_bytes()
+    for option in (["--range", 0, 9], ["--per-frame"], ["--colorbar"], ["--style", "relief"]):
         assert heaplets("movie", out, "-o", tmp_path / "no.gif", *option) == 1
         err = capsys.readouterr().err
         assert err.startswith(f"heaplets: error: {out} has no snapshots, and its movie frames") and \

@@ -145,9 +145,13 @@ def test_plot_command_on_a_run_folder(run_dir, tmp_path, capsys):
     (["{tmp}"], "{tmp} is neither a run folder (run.json, metrics.csv) nor a sweep folder (sweep.json)"),
     (["{tmp}", "-o", "{tmp}/fig.txt"], "figure file '{tmp}/fig.txt': the suffix '.txt' is not allowed; "
                                        "choose one of .png, .pdf, .svg"),
+    (["{tmp}", "-o", "{tmp}"], "-o {tmp}: that is a folder; give the name of a file"),
+    (["{tmp}/run.txt"], "{tmp}/run.txt: a file, not a folder; give the run or sweep folder it is in ({tmp})"),
 ])
 def test_plot_command_errors_are_one_line(tmp_path, capsys, args, message):
-    assert heaplets("plot", *[a.format(tmp=tmp_path) for a in args]) == 1
+    (tmp_path / "run.txt").write_text("")
+    code = 2 if "-o" in args else 1             # a bad option: exit 2, as argparse's own
+    assert heaplets("plot", *[a.format(tmp=tmp_path) for a in args]) == code
     err = capsys.readouterr().err.strip().splitlines()
     assert err == [f"heaplets: error: {message.format(tmp=tmp_path)}"]
 

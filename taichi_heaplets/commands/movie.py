@@ -89,7 +89,12 @@ def main(args) -> int:
                          "one of them, run its scene (the \"scene\" of runs/ID.json) with `heaplets run` and "
                          "a [record.movie]")
     from ..render import check_movie_path
-    check_movie_path(args.output)
+    from . import check_output
+    check_output("-o", args.output, folder=False)
+    try:
+        check_movie_path(args.output)
+    except ValueError as e:
+        raise UsageError(str(e)) from None
 
     from dataclasses import replace
 
@@ -99,7 +104,7 @@ def main(args) -> int:
     from ..runner import FRAMES, SCENE_FILE, SNAPSHOTS
     from ..scene import load_scene
 
-    style, fps, quality, frames_dir, shape = FrameStyle(), DEFAULT_FPS, DEFAULT_QUALITY, None, None
+    style, fps, quality, frames_dir, shape, scene = FrameStyle(), DEFAULT_FPS, DEFAULT_QUALITY, None, None, None
     scene_file = run_dir / SCENE_FILE
     if scene_file.is_file():
         scene = load_scene(scene_file, warn=False, read_initial=False)     # the initial file may be gone
@@ -118,7 +123,10 @@ def main(args) -> int:
     if args.per_frame:
         changes["range"] = "per_frame"
     style = replace(style, **{k: v for k, v in changes.items() if v is not None})
-    style.check()
+    try:
+        style.check()
+    except ValueError as e:
+        raise UsageError(str(e)) from None
     fps = args.fps if args.fps is not None else fps
     quality = args.quality if args.quality is not None else quality
 
@@ -140,7 +148,8 @@ def main(args) -> int:
                          "needs [record.snapshots] or a [[record.movie]])")
     from .. import render
     fixed = frames[0][1].dtype == "uint8"        # colour indices: the colour range is in the frames
-    given = {"--range": args.range is not None, "--per-frame": args.per_frame, "--replica": args.replica is not None,
+    given = {"--range": args.range is not None, "--per-frame": args.per_frame,
+             "--replica": args.replica is not None and not (args.replica == 0 and not (scene and scene.replicas)),
              "--colorbar": bool(args.colorbar), "--style relief": args.style == "relief"}
     refused = [name for name, on in given.items() if on and (fixed or name == "--replica")]
     if refused:

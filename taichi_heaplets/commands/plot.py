@@ -4,6 +4,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from . import UsageError, check_output
+
 
 def add_parser(sub) -> argparse.ArgumentParser:
     p = sub.add_parser("plot", help="draw the figure of a run folder or a sweep folder",
@@ -22,7 +24,13 @@ def add_parser(sub) -> argparse.ArgumentParser:
 
 
 def main(args) -> int:
-    from ..plots import plot_folder
+    from ..plots import check_figure_path, plot_folder
+    if args.output is not None:
+        check_output("-o", args.output, folder=False)
+        try:
+            check_figure_path(args.output)
+        except ValueError as e:
+            raise UsageError(str(e)) from None
     path = plot_folder(args.directory, args.output)
     print(f"wrote {path}")
     return 0
