@@ -11,7 +11,7 @@ avalanche   iterations of the relaxation: site updates per second, and an effect
             (kernels.lattice, kernels.avalanche). A float32 relaxation moves 16 bytes per
             site, its rounding remainders included: twice the effective figure.
 scatter     grains per second of one tap's hops (peer: the NumPy reference).
-peaks       sites per second of the n_T search (peer: the NumPy reference, small N).
+peaks       sites per second of the n_T search (no peer: the NumPy reference's is in its tap).
 tap         whole taps (scatter + relaxation) per second (peer: the NumPy reference,
             run for the same number of relaxation iterations).
 schemes     whole taps under each relaxation scheme (``--schemes``), side by side from
@@ -510,14 +510,14 @@ def run_bench(sizes=DEFAULT_SIZES, *, arch: str = "auto", precision: str = "f32"
              f"{_m(r.get('numpy_site_updates_per_s'))} {_x(r.get('ratio_vs_numpy'))}")
     echo("\ntaps on a developed layer (A = 16.8, after 3 taps)")
     echo(f"{'N':>6} {'grains/s':>10} {'peaks/s':>10} {'taps/s':>8} {'iter/tap':>8} {'numpy tap s':>11} "
-         f"{'ours/numpy':>10}")
+         f"{'speed-up':>10}")
     for N in (sizes if tap_sizes is None else tap_sizes):
         r = bench_tap(th, N, reference=True, ref_max_sites=reference_max ** 2)
         results["tap"].append(r)
         save()
         echo(f"{N:>6} {r['grains_per_s'] / 1e6:>9.1f}M {r['peak_sites_per_s'] / 1e6:>9.1f}M "
              f"{r['taps_per_s']:>8.2f} {r['iterations_per_tap']:>8.0f} "
-             f"{r.get('numpy_tap_seconds', math.nan):>11.2f} {_x(r.get('tap_ratio_vs_numpy'))}")
+             f"{_s(r.get('numpy_tap_seconds'))} {_x(r.get('tap_ratio_vs_numpy'))}")
     if len(schemes) > 1:
         results["schemes"] = []
         A, after = scheme_state
@@ -536,7 +536,7 @@ def run_bench(sizes=DEFAULT_SIZES, *, arch: str = "auto", precision: str = "f32"
         echo(f"{'N':>6} {'scheme':>9} {'relax s':>9} {'rest s':>8} {'us/pass':>8} {'relax x':>8} {'passes x':>9}")
         for r in results["schemes"]:
             for s in schemes:
-                echo(f"{r['N']:>6} {s:>9} {r['relax_seconds'][s]:>9.4f} {r['rest_seconds'][s]:>8.4f} "
+                echo(f"{r['N']:>6} {s:>9} {r['relax_seconds'][s]:>9.4g} {r['rest_seconds'][s]:>8.4g} "
                      f"{1e6 * r['seconds_per_pass'][s]:>8.2f} {r['relax_speedup_vs_' + schemes[0]][s]:>7.2f}x "
                      f"{r['pass_ratio_vs_' + schemes[0]][s]:>8.2f}x")
     if run_sizes and len(schemes) > 1:
@@ -586,15 +586,19 @@ def _scheme_header(schemes, ratio_extra: str = "") -> str:
     """The columns of a table by scheme: each one's seconds a tap and passes, then each
     one's ratio to the first (and ``ratio_extra`` after each)."""
     return (f"{'N':>6} " + " ".join(f"{s + ' s/tap':>14} {'passes':>7}" for s in schemes) + " "
-            + " ".join(f"{s + '/' + schemes[0]:>16}{ratio_extra}" for s in schemes[1:]))
+            + " ".join(f"{'speed-up ' + s:>16}{ratio_extra}" for s in schemes[1:]))
 
 
 def _scheme_row(N: int, seconds: dict, passes: dict, schemes, ratios) -> str:
-    return f"{N:>6} " + " ".join(f"{seconds[s]:>14.4f} {passes[s]:>7.0f}" for s in schemes) + " " + " ".join(ratios)
+    return f"{N:>6} " + " ".join(f"{seconds[s]:>14.4g} {passes[s]:>7.0f}" for s in schemes) + " " + " ".join(ratios)
 
 
 def _m(x) -> str:
     return f"{x / 1e6:>9.1f}M" if x is not None else f"{'-':>10}"
+
+
+def _s(x) -> str:
+    return f"{x:>11.4g}" if x is not None else f"{'-':>11}"
 
 
 def _x(x) -> str:
