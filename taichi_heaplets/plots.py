@@ -328,7 +328,19 @@ def draw_sweep(directory):
         err = np.where(np.isfinite(ze[order]), ze[order], 0.0)
         ax_z.errorbar(xs[order], z[order], yerr=err, fmt="o-", color=f"C{g % 10}", capsize=3, ms=4,
                       label=key or None)
-    unfitted = int((~np.isfinite(z)).sum())
+    unfit = np.flatnonzero(~np.isfinite(z))
+    unfitted = int(unfit.size)
+    if unfitted:        # on the axis too, so that it spans every point, each with why it has no z
+        statuses = [str(v) for v in summary.get("fit_status", [""] * len(points))]
+        ax_z.scatter(xs[unfit], np.full(unfitted, 0.04), transform=ax_z.get_xaxis_transform(), marker="x",
+                     color="0.45", s=30, label="not fitted", clip_on=False)
+        lo, hi = float(np.nanmin(xs)), float(np.nanmax(xs))
+        pad = 0.06 * (hi - lo) if hi > lo else 0.5
+        ax_z.set_xlim(lo - pad, hi + pad)       # the blended transform leaves the limits to the fitted points
+        for i in unfit:
+            ax_z.annotate(statuses[i].replace("_", " "), (xs[i], 0.04), xycoords=ax_z.get_xaxis_transform(),
+                          xytext=(0, 6), textcoords="offset points", rotation=90, fontsize=7, color="0.35",
+                          ha="center", va="bottom")
     ax_z.set_xlabel(x_name or "point")
     ax_z.set_ylabel("z  (V ~ k^z)")
     methods = {str(m) for m in summary.get("fit_method", [])} - {"None", "", "nan"}
@@ -336,7 +348,7 @@ def draw_sweep(directory):
     ax_z.set_title(f"exponent z ± {over}" + (f" ({unfitted} point{'s' if unfitted != 1 else ''} not fitted)"
                                              if unfitted else ""))
     ax_z.grid(True, alpha=0.25)
-    if len(groups) > 1 and ax_z.get_legend_handles_labels()[0]:
+    if (len(groups) > 1 or unfitted) and ax_z.get_legend_handles_labels()[0]:
         ax_z.legend(fontsize=8)
     fig.suptitle(f"sweep {manifest.get('name', directory.name)}", fontsize=11)
     fig.tight_layout()

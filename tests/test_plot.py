@@ -164,7 +164,7 @@ run.taps = 40
 backend.arch = "cpu"
 model.hop_scale = 0.2207
 [axes]
-A = [6.0, 8.0]
+A = [6.0, 8.0, 16.8]
 runs = 2
 """
 
@@ -185,8 +185,8 @@ def test_plot_command_on_a_sweep_folder(tmp_path, capsys):
     fig = plots.draw_sweep(out)
     ax_v, ax_z = fig.axes[:2]
     assert (ax_v.get_xscale(), ax_v.get_yscale()) == ("log", "log")
-    assert len(ax_v.lines) == 2 and len(ax_v.collections) == 2                 # a mean and a band per point
-    for line, p in zip(ax_v.lines, (0, 1)):
+    assert len(ax_v.lines) == 3 and len(ax_v.collections) == 3                 # a mean and a band per point
+    for line, p in zip(ax_v.lines, (0, 1, 2)):
         sel = (curves["point"] == p) & (curves["k"] > 0)
         np.testing.assert_allclose(line.get_ydata(), curves["V_mean"][sel])
     assert ax_z.get_xlabel() == "A"
@@ -196,6 +196,13 @@ def test_plot_command_on_a_sweep_folder(tmp_path, capsys):
     pts = ax_z.lines[0]
     np.testing.assert_allclose(pts.get_xdata(), np.asarray(summary["A"], dtype=float)[fitted])
     np.testing.assert_allclose(pts.get_ydata(), z[fitted])
+    # a point without a fit (A = 16.8 forms no pattern on 24 x 24) is on the axis too, marked, with its status
+    A = np.asarray(summary["A"], dtype=float)
+    assert not fitted.all() and ax_z.get_xlim()[0] < A.min() and A.max() < ax_z.get_xlim()[1]
+    marks = [c for c in ax_z.collections if c.get_label() == "not fitted"]
+    assert len(marks) == 1 and len(marks[0].get_offsets()) == int((~fitted).sum())
+    assert {t.get_text() for t in ax_z.texts} == {str(v).replace("_", " ") for v in
+                                                  np.asarray(summary["fit_status"])[~fitted]}
     assert ax_z.get_title().startswith("exponent z ± error over runs")       # two runs a point
     one = tmp_path / "one"                                                   # one run a point: the fit's own error
     th.init(arch="cpu", precision="f32", threads=1)
