@@ -36,7 +36,7 @@ class Row:
     case: str
     setting: Setting
     seconds: float            # wall time of the case (best of the repeats)
-    compile_seconds: float    # the first, untimed run (a relaxation and a tap on the lattice): compilation
+    compile_seconds: float    # the first, untimed run: a relaxation and a tap on the lattice, compiling its kernels
     iterations: int           # relaxation iterations (summed over the taps)
     L1: float                 # mean |n - n_ref| per site (grains)
     Linf: float               # max |n - n_ref| (grains)
@@ -298,8 +298,8 @@ class Report:
                 ax.xaxis.set_minor_formatter(NullFormatter())     # no crowded minor labels
                 lo, hi = ax.get_xlim()
                 if not hi > 10 * lo > 0:    # less than a decade: three plain labels, where a decade's would be none
-                    ax.xaxis.set_major_locator(MaxNLocator(3))
-                    ax.xaxis.set_major_formatter(FuncFormatter(lambda v, _: f"{v:.2g}"))
+                    ax.xaxis.set_major_locator(MaxNLocator(3, steps=[1, 2, 5, 10]))
+                    ax.xaxis.set_major_formatter(FuncFormatter(lambda v, _: f"{v:.3g}"))
                 ax.set_xlabel(self._cost_name)
                 ax.set_ylabel({"L1": "L1 (grains per site)", "Linf": "Linf (grains)",
                                "V_rel": "|V - V_ref| / V_ref"}[m])
@@ -308,9 +308,9 @@ class Report:
                 if i == 0 and j == 0:
                     ax.legend(fontsize=7, loc="best")
         p = self.problem
-        fig.suptitle(f"error against {self._cost_name} ({p.name}, {p.shape[0]}x{p.shape[1]}, taps "
+        fig.suptitle(f"error against {self._cost_name.removesuffix(' (s)')}: {p.name}, {p.shape[0]}x{p.shape[1]}, taps "
                      f"{p.start_tap + 1}..{p.start_tap + p.taps}, "
-                     f"reference {self.reference.label})", fontsize=10)
+                     f"reference {self.reference.label}", fontsize=10)
         path = Path(path)
         from .recorders.files import atomic_path
         with atomic_path(path) as tmp:

@@ -489,6 +489,8 @@ def run_bench(sizes=DEFAULT_SIZES, *, arch: str = "auto", precision: str = "f32"
         if out is not None:
             write_text(out, json.dumps(results, indent=2, default=float))
 
+    save()              # at once: an earlier file is never left looking whole while this one runs
+
     results["copy_GB_per_s"] = bw = copy_bandwidth()
     echo(f"numpy copy bandwidth: {bw:.1f} GB/s")
     numba_iter = numba_iteration() if numba else None
@@ -533,10 +535,10 @@ def run_bench(sizes=DEFAULT_SIZES, *, arch: str = "auto", precision: str = "f32"
         echo(f"\nwhere those taps' time goes: the relaxation, the rest (n_T, the scatter), and against "
              f"{schemes[0]}: the relaxation's speed-up and the passes' ratio (the tap's speed-up if a pass cost "
              f"the same and the rest took no time)")
-        echo(f"{'N':>6} {'scheme':>9} {'relax s':>9} {'rest s':>8} {'us/pass':>8} {'relax x':>8} {'passes x':>9}")
+        echo(f"{'N':>6} {'scheme':>9} {'relax s':>9} {'rest s':>9} {'us/pass':>8} {'relax x':>8} {'passes x':>9}")
         for r in results["schemes"]:
             for s in schemes:
-                echo(f"{r['N']:>6} {s:>9} {r['relax_seconds'][s]:>9.4g} {r['rest_seconds'][s]:>8.4g} "
+                echo(f"{r['N']:>6} {s:>9} {r['relax_seconds'][s]:>9.4g} {r['rest_seconds'][s]:>9.4g} "
                      f"{1e6 * r['seconds_per_pass'][s]:>8.2f} {r['relax_speedup_vs_' + schemes[0]][s]:>7.2f}x "
                      f"{r['pass_ratio_vs_' + schemes[0]][s]:>8.2f}x")
     if run_sizes and len(schemes) > 1:

@@ -338,6 +338,8 @@ def draw_sweep(directory):
         pad = 0.06 * (hi - lo) if hi > lo else 0.5
         ax_z.set_xlim(lo - pad, hi + pad)       # the blended transform leaves the limits to the fitted points
         for i in unfit:
+            if statuses[i] in ("", "None", "nan"):
+                continue
             ax_z.annotate(statuses[i].replace("_", " "), (xs[i], 0.04), xycoords=ax_z.get_xaxis_transform(),
                           xytext=(0, 6), textcoords="offset points", rotation=90, fontsize=7, color="0.35",
                           ha="center", va="bottom")

@@ -148,6 +148,10 @@ def test_an_interrupted_bench_marks_its_file_incomplete_and_says_so(tmp_path, mo
                                             '(with "complete": false)\n')
     data = json.loads(out.read_text())
     assert data["complete"] is False and data["tap"] == [] and len(data["avalanche"]) == 1
+    monkeypatch.setattr(bench, "copy_bandwidth", interrupted)      # before any part is measured
+    out.write_text(json.dumps({"complete": True, "tap": ["earlier"]}))
+    assert cli.main(["bench", "--sizes", "16", "--arch", "cpu", "--no-numba", "-o", str(out)]) == 130
+    assert json.loads(out.read_text())["complete"] is False
 
 
 @pytest.mark.parametrize("command", ["bench", "accuracy"])
@@ -156,9 +160,13 @@ def test_an_output_that_cannot_be_written_is_refused_before_any_work(tmp_path, c
     (tmp_path / "afile").write_text("")
     (tmp_path / "adir").mkdir()
     cases = [(tmp_path / "afile" / "x", f"{tmp_path / 'afile'} is a file, not a folder")]
-    cases += ([(tmp_path / "adir", "that is a folder; give the name of a file"), ("", "give a file name")]
+    (tmp_path / "dangling").symlink_to(tmp_path / "nowhere")
+    cases.append((tmp_path / "dangling", f"a link to {tmp_path / 'nowhere'}, which does not exist"))
+    cases += ([(tmp_path / "adir", "that is a folder; give the name of a file"), ("", "give a file name"),
+               (f"{tmp_path}/new/", "give a file name")]
               if command == "bench" else [(tmp_path / "afile", f"{tmp_path / 'afile'} is a file, not a folder")])
     for path, said in cases:
         assert cli.main([command, "--size" + ("s" if command == "bench" else ""), "16", "-o", str(path)]) == 2
         err = capsys.readouterr().err
-        assert err.startswith(f"heaplets: error: --output {path if str(path) else repr('')}") and said in err, err
+        shown = repr(path) if isinstance(path, str) else path       # a file name refused as such is quoted
+        assert err.startswith(f"heaplets: error: --output {shown}") and said in err, err

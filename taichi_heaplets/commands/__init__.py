@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 import shlex
 
 from ..params import ARCHS
@@ -52,9 +53,11 @@ def check_output(option: str, path, *, folder: bool):
     from pathlib import Path
 
     from ..recorders.files import file_in_the_way
-    if not folder and (str(path) == "" or Path(path).name == ""):
+    if not folder and (str(path) == "" or Path(path).name == "" or str(path).endswith(("/", os.sep))):
         raise UsageError(f"{option} {str(path)!r}: give a file name")
     path = Path(path)
+    if path.is_symlink() and not path.exists():
+        raise UsageError(f"{option} {path}: a link to {os.readlink(path)}, which does not exist")
     blocked = file_in_the_way(path if folder else path.parent)
     if blocked is not None:
         raise UsageError(f"{option} {path}: {blocked} is a file, not a folder")

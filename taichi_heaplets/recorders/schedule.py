@@ -117,7 +117,7 @@ def every(K: int) -> Schedule:
 def at(*taps) -> Schedule:
     """Exactly the given taps: ``at(5, 10, 20, 30)``, or one list of them, ``at([5, 10, 20])``
     (as a scene's ``at = [...]``)."""
-    if len(taps) == 1 and isinstance(taps[0], (list, tuple, range)):
+    if len(taps) == 1 and hasattr(taps[0], "__iter__") and not isinstance(taps[0], str):
         taps = tuple(taps[0])
     return Schedule(at=taps)
 
