@@ -41,14 +41,15 @@ def real_array(name: str, a: Any) -> np.ndarray:
     if isinstance(a, np.ma.MaskedArray) and np.ma.getmaskarray(a).any():
         raise ValueError(f"{name} is a masked array with {int(np.ma.getmaskarray(a).sum())} masked values; "
                          "pass only the values to use (with their k), e.g. the taps before the first masked one")
-    kind = np.asarray(a).dtype.kind if not isinstance(a, np.ndarray) else a.dtype.kind
-    if kind in "cb":
-        raise ValueError(f"{name} must be an array of real numbers, got a {'complex' if kind == 'c' else 'boolean'} "
-                         "array")
     try:
-        arr = np.asarray(a, dtype=np.float64)
+        given = np.asarray(a)
+        kind = given.dtype.kind
+        arr = given.astype(np.float64, copy=False) if kind not in "cb" else None
     except (TypeError, ValueError):
         raise ValueError(f"{name} must be an array of real numbers") from None
+    if arr is None:
+        raise ValueError(f"{name} must be an array of real numbers, got a {'complex' if kind == 'c' else 'boolean'} "
+                         "array")
     return arr
 
 

@@ -46,6 +46,15 @@ def int_in(lo: int, hi: int | None = None):
 positive_int, nonnegative_int = int_in(1), int_in(0)
 
 
+def as_usage(check, *args):
+    """``check(*args)``, whose ValueError (an option's value refused once parsed) becomes a
+    UsageError: exit status 2, as argparse's own refusals."""
+    try:
+        return check(*args)
+    except ValueError as e:
+        raise UsageError(str(e)) from None
+
+
 def check_output(option: str, path, *, folder: bool):
     """``path`` as the output an option names (a folder where ``folder``, else a file),
     checked before any work: UsageError where it is empty, where a file stands where the

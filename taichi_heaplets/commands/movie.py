@@ -89,12 +89,9 @@ def main(args) -> int:
                          "one of them, run its scene (the \"scene\" of runs/ID.json) with `heaplets run` and "
                          "a [record.movie]")
     from ..render import check_movie_path
-    from . import check_output
+    from . import as_usage, check_output
     check_output("-o", args.output, folder=False)
-    try:
-        check_movie_path(args.output)
-    except ValueError as e:
-        raise UsageError(str(e)) from None
+    as_usage(check_movie_path, args.output)
 
     from dataclasses import replace
 
@@ -123,10 +120,7 @@ def main(args) -> int:
     if args.per_frame:
         changes["range"] = "per_frame"
     style = replace(style, **{k: v for k, v in changes.items() if v is not None})
-    try:
-        style.check()
-    except ValueError as e:
-        raise UsageError(str(e)) from None
+    as_usage(style.check)
     fps = args.fps if args.fps is not None else fps
     quality = args.quality if args.quality is not None else quality
 
@@ -148,8 +142,9 @@ def main(args) -> int:
                          "needs [record.snapshots] or a [[record.movie]])")
     from .. import render
     fixed = frames[0][1].dtype == "uint8"        # colour indices: the colour range is in the frames
+    one_lattice = scene is None or not scene.replicas       # whose frames hold replica 0, as --replica 0 asks
     given = {"--range": args.range is not None, "--per-frame": args.per_frame,
-             "--replica": args.replica is not None and not (args.replica == 0 and not (scene and scene.replicas)),
+             "--replica": args.replica is not None and not (args.replica == 0 and one_lattice),
              "--colorbar": bool(args.colorbar), "--style relief": args.style == "relief"}
     refused = [name for name, on in given.items() if on and (fixed or name == "--replica")]
     if refused:

@@ -4,7 +4,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from . import UsageError, check_output
+from . import as_usage, check_output
 
 
 def add_parser(sub) -> argparse.ArgumentParser:
@@ -27,10 +27,7 @@ def main(args) -> int:
     from ..plots import check_figure_path, plot_folder
     if args.output is not None:
         check_output("-o", args.output, folder=False)
-        try:
-            check_figure_path(args.output)
-        except ValueError as e:
-            raise UsageError(str(e)) from None
+        as_usage(check_figure_path, args.output)
     path = plot_folder(args.directory, args.output)
     print(f"wrote {path}")
     return 0
