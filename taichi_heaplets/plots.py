@@ -42,6 +42,9 @@ def _save(fig, path) -> Path:
 
 
 # ---------------------------------------------------------------- panel.png
+PANEL_COLUMNS = 6       # the most stills in one row of panel.png
+
+
 def shared_range(fields: list[np.ndarray], style: render.FrameStyle) -> tuple[float, float]:
     """The colour range of a panel: the style's fixed range, else the lowest to the highest
     n over all its fields (widened by half a grain either way when they are all flat)."""
@@ -70,18 +73,24 @@ def panel_images(fields: list[tuple[int, np.ndarray]], style: render.FrameStyle,
 
 def draw_panel(fields: list[tuple[int, np.ndarray]], style: render.FrameStyle, lattice: tuple[int, int],
                title: str | None = None):
-    """Stills (k, field at the stills' resolution) side by side, each titled k = ..., in
+    """Stills (k, field at the stills' resolution) side by side, in rows of at most
+    ``PANEL_COLUMNS`` (as even as they go: 7 stills are rows of 4 and 3), each titled k = ..., in
     the style's colormap and shading on one shared colour range, with one colour bar
     labelled n (grains per site) and ``title`` above them. Returns the Figure."""
     from matplotlib.cm import ScalarMappable
     from matplotlib.colors import Normalize
     images, (lo, hi) = panel_images(fields, style, lattice)
     n = len(images)
+    rows = -(-n // PANEL_COLUMNS)
+    cols = -(-n // rows)
     h, w = images[0].shape[:2]
     side = min(3.2, max(1.6, max(h, w) / DPI))
-    fig = _figure(side * n * w / max(h, w) + 1.2, side * h / max(h, w) + (0.8 if title else 0.5),
-                  layout="constrained")
-    axes = fig.subplots(1, n, squeeze=False)[0]
+    fig = _figure(side * cols * w / max(h, w) + 1.2,
+                  (side * h / max(h, w) + 0.3) * rows + (0.5 if title else 0.2), layout="constrained")
+    axes = list(fig.subplots(rows, cols, squeeze=False).ravel())
+    for ax in axes[n:]:
+        ax.set_axis_off()
+    axes = axes[:n]
     for ax, (k, _), img in zip(axes, fields, images):
         ax.imshow(img, interpolation="nearest")
         ax.set_title(f"k = {k}", fontsize=10)

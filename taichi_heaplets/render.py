@@ -260,17 +260,6 @@ def to_rgb(image: np.ndarray, lut: np.ndarray) -> np.ndarray:
     return image if image.ndim == 3 else lut[image]
 
 
-def panel(images: list[np.ndarray], gap: int = 8) -> np.ndarray:
-    """RGB images (H, W, 3) side by side on white, separated by ``gap`` pixels."""
-    h = max(im.shape[0] for im in images)
-    parts = []
-    for i, im in enumerate(images):
-        if i:
-            parts.append(np.full((h, gap, 3), 255, dtype=np.uint8))
-        parts.append(np.pad(im, ((0, h - im.shape[0]), (0, 0), (0, 0)), constant_values=255))
-    return np.concatenate(parts, axis=1)
-
-
 # ---------------------------------------------------------------- the tap counter and the colour bar
 _GLYPHS = {
     "0": ("01110", "10001", "10011", "10101", "11001", "10001", "01110"),

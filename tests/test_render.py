@@ -227,3 +227,19 @@ def test_scene_style_keys_are_checked_and_written_back():
         parse_scene(tomllib.loads(_scene('style = "bumpy"\n')), "s.toml")
     with pytest.raises(SceneError, match=r"colorbar = 'yes' is not allowed; give true or false"):
         parse_scene(tomllib.loads(_scene('colorbar = "yes"\n')), "s.toml")
+
+
+def test_a_long_panel_wraps_into_even_rows():
+    from taichi_heaplets import plots
+    style = render.FrameStyle(scale=1)
+    widths = {}
+    for n, shape in [(4, (1, 4)), (6, (1, 6)), (7, (2, 4)), (21, (4, 6))]:
+        fields = [(k, np.full((8, 8), float(k))) for k in range(1, n + 1)]
+        fig = plots.draw_panel(fields, style, (8, 8))
+        stills = [ax for ax in fig.axes if ax.images]
+        assert [ax.get_title() for ax in stills] == [f"k = {k}" for k in range(1, n + 1)]
+        rows = {round(ax.get_position().y0, 3) for ax in stills}
+        cols = {round(ax.get_position().x0, 3) for ax in stills}
+        assert (len(rows), len(cols)) == shape
+        widths[n] = fig.get_size_inches()[0]
+    assert widths[21] == widths[6] and widths[7] == widths[4]
