@@ -40,8 +40,9 @@ caller had is restored at the end.
 
     heaplets accuracy [SCENE] [-o DIR] [--taps K] [--repeats R] ...
 
-writes ``accuracy.csv`` and ``accuracy.png`` (log-log error against time, front marked)
-into DIR and prints the table. matplotlib is imported only for the plot; Taichi only
+writes ``accuracy.csv``, ``accuracy.png`` (log-log error against time, front marked) and
+``accuracy.json`` (what the study was) into DIR and prints the table; a Ctrl-C keeps the
+settings finished (``AccuracyInterrupted``). matplotlib is imported only for the plot; Taichi only
 when the study runs.
 """
 from __future__ import annotations
@@ -317,6 +318,15 @@ class _Runner:
         return time.perf_counter() - t0
 
 
+class AccuracyInterrupted(KeyboardInterrupt):
+    """A Ctrl-C during ``run_accuracy``: ``report`` holds the settings finished before it
+    (their fronts marked among themselves), or is None when the reference was not."""
+
+    def __init__(self, report: "Report | None"):
+        super().__init__()
+        self.report = report
+
+
 def run_accuracy(problem: Problem, settings: Sequence[Setting] | None = None, *,
                  reference: SolverParams = REFERENCE, repeats: int = 3, arch: str = "cpu",
                  threads: int | None = None, progress: Callable[[str], None] | None = None,
@@ -350,6 +360,13 @@ def run_accuracy(problem: Problem, settings: Sequence[Setting] | None = None, *,
     start: dict[str, np.ndarray] = {"relax": problem.initial, "heap": heap_initial(problem.shape, problem.model)}
     mean = float(problem.initial.mean())
     got_arch = arch
+
+    def report_of(rows: list[Row]) -> Report:
+        report = Report(problem, rows, ref_setting, ref_V, got_arch, repeats, time_resolution, error_resolution,
+                        cost)
+        report.mark_fronts()
+        return report
+
     try:
         for precision in ("f64", "f32"):
             todo = [s for s in settings if s.precision == precision]
@@ -378,10 +395,10 @@ def run_accuracy(problem: Problem, settings: Sequence[Setting] | None = None, *,
                 rows += done
                 say(f"{s.label:<38} " + "  ".join(
                     f"{r.case}: {r.seconds:.3f} s, L1 {r.L1:.2e}, V_rel {r.V_rel:.2e}" for r in done))
+    except KeyboardInterrupt:
+        raise AccuracyInterrupted(report_of(rows) if rows else None) from None
     finally:
         if previous is not None:
             _backend.init(arch=previous.requested, precision=previous.precision, threads=previous.threads)
-    report = Report(problem, rows, ref_setting, ref_V, got_arch, repeats, time_resolution, error_resolution, cost)
-    report.mark_fronts()
-    return report
+    return report_of(rows)
 

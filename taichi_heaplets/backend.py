@@ -35,6 +35,19 @@ log = logging.getLogger("taichi_heaplets")
 CPU_ARCHS = ("x64", "arm64")
 
 
+def versions() -> dict[str, str]:
+    """The versions a result depends on: the package's, its realisation of the draws
+    (``schema.REALISATION``), Taichi's, NumPy's and Python's."""
+    import platform
+
+    import numpy as np
+
+    from . import __version__
+    from .schema import REALISATION
+    return {"taichi_heaplets": __version__, "realisation": REALISATION, "taichi": ".".join(map(str, ti.__version__)),
+            "numpy": np.__version__, "python": platform.python_version()}
+
+
 class ArchUnavailable(ValueError):
     """An arch named explicitly is not present on this machine."""
 

@@ -53,7 +53,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from .recorders.files import write_text
+from .recorders.files import timestamp, write_text
 
 DEFAULT_SIZES = (64, 128, 256, 512, 1024, 2048, 4096)
 #: the layer of the scheme comparison: taps at this intensity from the paper's initial state
@@ -472,6 +472,12 @@ def run_bench(sizes=DEFAULT_SIZES, *, arch: str = "auto", precision: str = "f32"
     line. Returns the results, which also go to the JSON file ``out`` as they come in.
     ``run_rounds``: the rounds of the whole runs (default: ``scheme_rounds``), which take
     minutes each where a tap of the scheme comparison takes a second."""
+    options = {"sizes": list(sizes), "arch": arch, "precision": precision, "threads": threads,
+               "check_interval": check_interval, "reference_max": reference_max, "numba": numba, "batch": batch,
+               "tap_sizes": None if tap_sizes is None else list(tap_sizes), "schemes": list(schemes),
+               "scheme_sizes": None if scheme_sizes is None else list(scheme_sizes),
+               "scheme_state": list(scheme_state), "scheme_rounds": scheme_rounds, "run_sizes": list(run_sizes),
+               "run_case": list(run_case), "run_rounds": run_rounds}
     import taichi_heaplets as th
     from .params import SCHEMES, check_choice
     for scheme in schemes:
@@ -481,7 +487,8 @@ def run_bench(sizes=DEFAULT_SIZES, *, arch: str = "auto", precision: str = "f32"
     info.update({"arch": b.arch, "precision": precision, "threads": threads or info["cores"]})
     echo(f"machine: {info['cpu']}, {info['cores']} cores, taichi arch={b.arch}, threads={info['threads']}, "
          f"{precision}")
-    results: dict[str, Any] = {"complete": False, "machine": info, "avalanche": [], "tap": []}
+    results: dict[str, Any] = {"complete": False, "date": timestamp(), "versions": th.backend.versions(),
+                               "options": options, "machine": info, "avalanche": [], "tap": []}
 
     def save() -> None:
         """Write what is measured so far (atomically), so an interrupted run keeps it; its

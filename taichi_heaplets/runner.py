@@ -56,7 +56,7 @@ from . import __version__
 from . import memory as _memory
 from .plots import RUN_FIGURE
 from .recorders import Progress, registry
-from .recorders.files import file_in_the_way, remove_stray_temporaries, write_text
+from .recorders.files import file_in_the_way, remove_stray_temporaries, timestamp, write_text
 from .recorders.metrics import METRICS_FILE, Metrics, Table
 from .recorders.movie import MetricsFigure
 from .recorders.registry import BuildContext
@@ -302,7 +302,7 @@ class _Segment:
 
     # ------------------------------------------------------------ files
     def write_status(self, **changes) -> None:
-        self.status.update(changes, updated=time.strftime("%Y-%m-%dT%H:%M:%S%z"))
+        self.status.update(changes, updated=timestamp())
         write_text(self.directory / STATUS_FILE, json.dumps(self.status, indent=2) + "\n")
 
     @contextmanager

@@ -3,6 +3,7 @@ the demo (short forms)."""
 from __future__ import annotations
 
 import csv
+import json
 import importlib.util
 import io
 import textwrap
@@ -235,7 +236,42 @@ def test_accuracy_command(tmp_path, capsys):
     table = list(csv.DictReader((out / "accuracy.csv").open()))
     assert {r["precision"] for r in table} == {"f64", "f32"}          # the reference is f64
     assert (out / "accuracy.png").stat().st_size > 0
+    about = json.loads((out / "accuracy.json").read_text())
+    assert about["complete"] is True and about["versions"] == th.backend.versions()
+    assert about["problem"]["shape"] == [8, 8] and about["options"]["precision"] == ["f32"]
+    assert len(about["settings"]) == len({(r["precision"], r["role"], r["scheme"], r["dt_safety"], r["slope_tolerance"],
+                                           r["check_interval"]) for r in table})
     assert th.backend.current().precision == "f32"
+
+
+def test_an_interrupted_study_keeps_the_settings_it_finished(tmp_path, capsys, monkeypatch):
+    """A Ctrl-C after the reference and two more settings: accuracy.csv holds those three,
+    accuracy.json says it is not complete, the exit status is 130. Before the reference
+    is done there is nothing to keep."""
+    from taichi_heaplets import accuracy
+    real = accuracy._Runner.warm_up
+    for allowed, kept in ((3, 3), (0, None)):
+        calls = []
+
+        def warm_up(self, setting, calls=calls, allowed=allowed):
+            if len(calls) == allowed:
+                raise KeyboardInterrupt
+            calls.append(setting)
+            return real(self, setting)
+        monkeypatch.setattr(accuracy._Runner, "warm_up", warm_up)
+        out = tmp_path / f"acc{allowed}"
+        assert cli.main(["accuracy", "--size", "8", "--precision", "f32", "--no-plot", "-o", str(out), *QUICK,
+                         "--check-interval", "4,16"]) == 130
+        err = capsys.readouterr().err
+        if kept is None:
+            assert "before the reference was done: nothing to keep" in err and not out.exists()
+            continue
+        assert f"the {kept} settings done" in err and "accuracy.json" in err
+        table = list(csv.DictReader((out / "accuracy.csv").open()))
+        assert [r["role"] for r in table if r["case"] == "relax"][:2] == ["reference", "reference check"]
+        assert len({r["role"] + r["check_interval"] + r["precision"] for r in table}) == kept
+        assert json.loads((out / "accuracy.json").read_text())["complete"] is False
+    th.init(arch="cpu", precision="f32")
 
 
 def test_set_without_a_scene_overrides_the_default_problem(tmp_path, capsys):

@@ -264,6 +264,18 @@ def test_an_output_path_through_a_file_is_named(scene_file, tmp_path, capsys):
         render.check_movie_path(tmp_path / "afile" / "x.gif")
 
 
+@pytest.mark.parametrize("command", ["run SCENE", "sweep SWEEP", "accuracy", "movie RUN", "plot RUN"])
+def test_an_empty_output_name_is_refused_not_read_as_the_current_folder(scene_file, tmp_path, capsys, command):
+    words = command.replace("SCENE", str(scene_file)).replace("SWEEP", str(tmp_path / "s.toml")).replace(
+        "RUN", str(tmp_path)).split()
+    with pytest.raises(SystemExit) as e:
+        heaplets(*words, "-o", "")
+    assert e.value.code == 2
+    name = words[0]
+    assert capsys.readouterr().err == (f"heaplets: error: {name}: argument -o/--output: '': give a name "
+                                       f"(see `heaplets {name} --help`)\n")
+
+
 def test_a_run_of_no_taps_draws_no_figure_and_warns_of_nothing(tmp_path):
     scene_file = write_scene(tmp_path, tiny_scene(size=8, taps=6, snapshots_every=1, extra="[record.stills]\nat = [1]\n"))
     assert heaplets("run", scene_file, "-o", tmp_path / "none", "--taps", "0", "-q") == 0

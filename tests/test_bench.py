@@ -15,7 +15,9 @@ def test_bench_writes_figures_and_ratios(tmp_path):
     lines = []
     r = bench.run_bench([16], arch="cpu", reference_max=16, batch=True, scheme_rounds=1, out=out, echo=lines.append)
     assert json.loads(out.read_text())["machine"]["arch"] in ("x64", "arm64", os.environ.get("TI_ARCH"))
-    assert json.loads(out.read_text())["complete"] is True
+    saved = json.loads(out.read_text())
+    assert saved["complete"] is True and saved["versions"] == th.backend.versions()
+    assert saved["options"]["sizes"] == [16] and saved["options"]["reference_max"] == 16 and saved["date"][:2] == "20"
     assert any(line.startswith("machine:") for line in lines)
     for row in r["avalanche"]:
         assert row["site_updates_per_s"] > 0 and row["effective_GB_per_s"] > 0

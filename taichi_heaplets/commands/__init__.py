@@ -75,6 +75,15 @@ def check_output(option: str, path, *, folder: bool):
     return path
 
 
+def path_arg(text: str):
+    """An option's path, refused where it is empty (argparse names the option): ``Path("")``
+    would be the current folder."""
+    from pathlib import Path
+    if not text.strip():
+        raise argparse.ArgumentTypeError(f"{text!r}: give a name")
+    return Path(text)
+
+
 def nonnegative_float(text: str) -> float:
     """An option's finite number >= 0 (argparse names the option)."""
     try:

@@ -5,14 +5,15 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import logging
+import sys
 from pathlib import Path
 from typing import Sequence
 
 from ..accuracy import (CHECK_INTERVAL, COSTS, DEFAULT_MODEL, DEFAULT_SEED, DEFAULT_SHAPE, DEFAULT_START_TAP,
                         DEFAULT_TAPS, DT_SAFETY, PRECISIONS, SLOPE_TOLERANCE, default_name, default_problem, grid,
-                        problem_from_scene, run_accuracy)
+                        AccuracyInterrupted, problem_from_scene, run_accuracy)
 from ..params import DEFAULT_SCHEME, SCHEMES, SolverParams
-from . import ARCH_CHOICES, UsageError, check_output, int_in, nonnegative_float, nonnegative_int, positive_int
+from . import ARCH_CHOICES, UsageError, check_output, int_in, nonnegative_float, nonnegative_int, path_arg, positive_int
 
 log = logging.getLogger("taichi_heaplets")
 
@@ -53,14 +54,15 @@ def add_parser(sub) -> argparse.ArgumentParser:
         description="For one initial state and seed, relax it and run a few whole taps under a grid of "
                     "solver settings (dt_safety, slope_tolerance, check_interval, f32 and f64); compare each "
                     "with a tight float64 reference (L1, Linf, relative error of V, mass drift) beside its "
-                    "wall time. Prints the table and writes accuracy.csv and accuracy.png (log-log, Pareto "
-                    "front marked) into the output folder.")
+                    "wall time. Prints the table and writes accuracy.csv, accuracy.png (log-log, Pareto "
+                    "front marked) and accuracy.json (versions, date, machine, options) into the output folder; "
+                    "a Ctrl-C keeps the settings finished.")
     p.add_argument("scene", type=Path, nargs="?", metavar="SCENE",
                    help="a scene file: its lattice, first model, seed and initial state are used (default: "
                         f"the paper's random state, {DEFAULT_SHAPE[0]} x {DEFAULT_SHAPE[1]}, "
                         f"A = {DEFAULT_MODEL.tapping_intensity:g}, seed {DEFAULT_SEED})")
-    p.add_argument("-o", "--output", type=Path, metavar="DIR",
-                   help="where accuracy.csv and accuracy.png go (default: runs/accuracy-<scene name>)")
+    p.add_argument("-o", "--output", type=path_arg, metavar="DIR",
+                   help="where accuracy.csv, .json and .png go (default: runs/accuracy-<scene name>)")
     p.add_argument("--taps", type=positive_int, default=DEFAULT_TAPS, metavar="K",
                    help=f"whole taps of the taps case (default {DEFAULT_TAPS})")
     p.add_argument("--from-tap", type=nonnegative_int, default=DEFAULT_START_TAP, metavar="K0",
@@ -178,13 +180,46 @@ def _main(args) -> int:
     out = args.output or Path("runs") / f"accuracy-{problem.name}"
     if args.repeats < 1:
         raise UsageError(f"--repeats = {args.repeats} is out of range; allowed: integers >= 1")
-    report = run_accuracy(problem, settings, repeats=args.repeats, arch=arch, threads=threads,
-                          progress=lambda line: log.info("%s", line), time_resolution=args.time_resolution,
-                          cost=args.cost)
-    out.mkdir(parents=True, exist_ok=True)
+    try:
+        report = run_accuracy(problem, settings, repeats=args.repeats, arch=arch, threads=threads,
+                              progress=lambda line: log.info("%s", line), time_resolution=args.time_resolution,
+                              cost=args.cost)
+    except AccuracyInterrupted as e:
+        if e.report is None:
+            print("heaplets: accuracy interrupted before the reference was done: nothing to keep", file=sys.stderr)
+            return 130
+        paths = _write(out, e.report, args, complete=False)
+        print(f"heaplets: accuracy interrupted: the {len(e.report.settings())} settings done (the reference's "
+              f"among them) are in {', '.join(map(str, paths))} (accuracy.json: \"complete\": false)",
+              file=sys.stderr)
+        return 130
     print(report.table())
+    print("wrote " + ", ".join(map(str, _write(out, report, args, complete=True))))
+    return 0
+
+
+def _write(out: Path, report, args, *, complete: bool) -> list[Path]:
+    """accuracy.csv, accuracy.json (what the study was: versions, date, machine, problem,
+    options, settings; "complete" false for an interrupted study) and, unless --no-plot,
+    accuracy.png."""
+    import json
+
+    from ..backend import versions
+    from ..bench import machine
+    from ..recorders.files import timestamp, write_text
+    out.mkdir(parents=True, exist_ok=True)
+    p = report.problem
+    about = {"complete": complete, "date": timestamp(), "versions": versions(),
+             "machine": {**machine(), "arch": report.arch},
+             "problem": {"name": p.name, "shape": list(p.shape), "model": dataclasses.asdict(p.model),
+                         "seed": p.seed, "taps": p.taps, "start_tap": p.start_tap},
+             "options": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()
+                         if k not in ("func", "command")},
+             "settings": [{"precision": s.precision, "role": s.role, **dataclasses.asdict(s.solver)}
+                          for s in report.settings()]}
     paths = [report.write_csv(out / "accuracy.csv")]
+    write_text(out / "accuracy.json", json.dumps(about, indent=2, default=str) + "\n")
+    paths.append(out / "accuracy.json")
     if not args.no_plot:
         paths.append(report.plot(out / "accuracy.png"))
-    print("wrote " + ", ".join(map(str, paths)))
-    return 0
+    return paths

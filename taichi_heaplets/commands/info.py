@@ -20,17 +20,10 @@ def add_parser(sub) -> argparse.ArgumentParser:
 
 def collect() -> dict:
     import os
-    import platform
 
-    import numpy as np
-    import taichi as ti
-
-    from .. import __version__, backend
+    from .. import backend
     from ..render import ffmpeg_exe
-    from ..schema import REALISATION
-    return {"taichi_heaplets": __version__, "realisation": REALISATION, "taichi": ".".join(map(str, ti.__version__)),
-            "numpy": np.__version__, "python": platform.python_version(),
-            "archs": backend.available_archs(), "auto picks": backend.auto_arch(),
+    return {**backend.versions(), "archs": backend.available_archs(), "auto picks": backend.auto_arch(),
             "TI_ARCH": os.environ.get("TI_ARCH"), "ffmpeg": ffmpeg_exe()}
 
 

@@ -6,7 +6,7 @@ import math
 from pathlib import Path
 
 from ..params import MOVIE_FPS_RANGE as FPS_RANGE, MOVIE_QUALITY_RANGE as QUALITY_RANGE
-from . import UsageError
+from . import UsageError, path_arg
 
 SCALE_RANGE = (1, 64)
 DEFAULT_FPS, DEFAULT_QUALITY = 10.0, 7.0
@@ -24,7 +24,7 @@ def add_parser(sub) -> argparse.ArgumentParser:
                                    "style, fps and quality default to those of the scene's first movie; the "
                                    "options below override them.")
     p.add_argument("run_dir", type=Path, metavar="RUN_DIR", help="the run folder")
-    p.add_argument("-o", "--output", type=Path, required=True, metavar="FILE", help="the movie (.mp4 or .gif)")
+    p.add_argument("-o", "--output", type=path_arg, required=True, metavar="FILE", help="the movie (.mp4 or .gif)")
     p.add_argument("--colormap", help="a matplotlib colormap name (e.g. viridis, magma, gray)")
     rng = p.add_mutually_exclusive_group()
     rng.add_argument("--range", nargs=2, type=float, metavar=("LO", "HI"),

@@ -4,7 +4,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from . import as_usage, check_output
+from . import as_usage, check_output, path_arg
 
 
 def add_parser(sub) -> argparse.ArgumentParser:
@@ -16,7 +16,7 @@ def add_parser(sub) -> argparse.ArgumentParser:
                                    "band of ± one standard deviation over its runs, and z ± its error bar against "
                                    "the varied parameter (from summary.csv).")
     p.add_argument("directory", type=Path, metavar="DIR", help="a run folder or a sweep folder")
-    p.add_argument("-o", "--output", type=Path, metavar="FILE",
+    p.add_argument("-o", "--output", type=path_arg, metavar="FILE",
                    help="where to write the figure (.png, .pdf or .svg; default DIR/metrics.png for a run, "
                         "DIR/sweep.png for a sweep)")
     p.set_defaults(func=main)

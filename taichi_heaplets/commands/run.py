@@ -5,7 +5,7 @@ import argparse
 from pathlib import Path
 
 from ..params import PRECISIONS
-from . import ARCH_CHOICES, add_progress_flags, progress_choice, report
+from . import ARCH_CHOICES, add_progress_flags, path_arg, progress_choice, report
 
 
 def add_parser(sub) -> argparse.ArgumentParser:
@@ -16,7 +16,7 @@ def add_parser(sub) -> argparse.ArgumentParser:
                                    "`heaplets resume` continues it. The arch, the memory the scene needs and "
                                    "its initial state are checked before the folder is made.")
     p.add_argument("scene", type=Path, help="the scene file (e.g. assets/scenes/demo.toml)")
-    p.add_argument("-o", "--output", type=Path, metavar="DIR",
+    p.add_argument("-o", "--output", type=path_arg, metavar="DIR",
                    help="the run folder (default: runs/<scene name>)")
     p.add_argument("--arch", choices=ARCH_CHOICES, help="the backend (overrides [backend] arch)")
     p.add_argument("--taps", type=int, metavar="N", help="number of taps (overrides [run] taps)")

@@ -8,7 +8,7 @@ from pathlib import Path
 
 from ..params import PRECISIONS
 from ..sweep import SweepError, load_sweep, read_result, run_sweep
-from . import ARCH_CHOICES, add_progress_flags, progress_choice
+from . import ARCH_CHOICES, add_progress_flags, path_arg, progress_choice
 
 
 def add_parser(sub) -> argparse.ArgumentParser:
@@ -20,7 +20,7 @@ def add_parser(sub) -> argparse.ArgumentParser:
                                    "results.csv (V(k) of every run), mean_curves.csv and summary.csv (z ± error "
                                    "per parameter point) and prints the summary.")
     p.add_argument("sweep", type=Path, help="the sweep file (e.g. assets/sweeps/small.toml)")
-    p.add_argument("-o", "--output", type=Path, metavar="DIR", help="the sweep folder (default: sweeps/<name>)")
+    p.add_argument("-o", "--output", type=path_arg, metavar="DIR", help="the sweep folder (default: sweeps/<name>)")
     where = p.add_mutually_exclusive_group()
     where.add_argument("--serial", action="store_true", help="run in this process, one run after another, "
                                                              "without Dask")

@@ -58,6 +58,13 @@ def remove_stray_temporaries(directory: str | os.PathLike) -> list[Path]:
     return removed
 
 
+def timestamp() -> str:
+    """The local date and time with its offset from UTC, as the files written record it
+    (2026-12-25T10:04:00+0000)."""
+    import time
+    return time.strftime("%Y-%m-%dT%H:%M:%S%z")
+
+
 def write_text(path: str | os.PathLike, text: str) -> None:
     """Write ``text`` to ``path`` atomically."""
     with atomic_path(path) as tmp:

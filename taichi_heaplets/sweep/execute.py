@@ -21,6 +21,7 @@ from typing import Any, Callable
 
 from .results import (CURVES, FAILED, MANIFEST, RESULTS, RUNS, SUMMARY, build_table, columns_of, format_summary,
                       mean_curves, read_result, summarize, write_table)
+from ..recorders.files import timestamp
 from ..schema import REALISATION
 from .spec import Run, Sweep, SweepError, format_value, tomllib
 from .tasks import run_task
@@ -152,7 +153,7 @@ def run_sweep(sweep: Sweep, directory, *, serial: bool = False, scheduler: Any =
         meta = {"id": run.id, "sweep": sweep.name, "params": run.params, "seed": run.seed}
         if result["status"] == "ok":
             _write_json(results_dir / f"{run.id}.json", {**meta, **result, "scene": run.scene,
-                                                          "finished": time.strftime("%Y-%m-%dT%H:%M:%S%z")})
+                                                          "finished": timestamp()})
             (failed_dir / f"{run.id}.json").unlink(missing_ok=True)
             computed.append(run.id)
         else:
@@ -236,7 +237,7 @@ def _prepare_folder(sweep: Sweep, directory: Path) -> None:
         "name": sweep.name, "description": sweep.description, "source": sweep.source, "version": __version__,
         "threads": sweep.threads, "batch": sweep.batch, "columns": list(sweep.columns),
         "runs": [{"id": r.id, "point": r.point, "params": r.params, "seed": r.seed} for r in sweep.runs],
-        "sweep_file": sweep.text, "updated": time.strftime("%Y-%m-%dT%H:%M:%S%z")})
+        "sweep_file": sweep.text, "updated": timestamp()})
 
 
 def _warn_if_changed(sweep: Sweep, directory: Path) -> None:
