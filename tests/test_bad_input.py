@@ -291,16 +291,35 @@ def test_a_run_of_no_taps_draws_no_figure_and_warns_of_nothing(tmp_path):
     assert (tmp_path / "late" / "metrics.png").is_file()
 
 
+def test_accuracy_list_options_are_refused_empty_unreadable_or_repeated(capsys):
+    """Every list option of accuracy and bench reads its items one way: none empty, each
+    of its kind, none twice (they ran twice, were refused or were dropped before)."""
+    for option, bad, why in (("--dt-safety", "", "'': give a comma-separated list, e.g. 0.5,1,2"),
+                             ("--tolerance", " , ", "' , ': give a comma-separated list, e.g. 1e-4,1e-3"),
+                             ("--dt-safety", "1,x", "'1,x': 'x': not a number"),
+                             ("--dt-safety", "0.5,1,0.5", "'0.5,1,0.5': '0.5' is given twice; give each value once"),
+                             ("--check-interval", "4,4.5", "'4,4.5': '4.5': not an integer"),
+                             ("--scheme", "rkl1,rk4", "'rkl1,rk4': 'rk4': choose from explicit, rkl2, rkl1"),
+                             ("--scheme", "rkl1,rkl1", "'rkl1,rkl1': 'rkl1' is given twice"),
+                             ("--precision", "f32,f32", "'f32,f32': 'f32' is given twice")):
+        with pytest.raises(SystemExit) as e:
+            heaplets("accuracy", option, bad)
+        assert e.value.code == 2
+        assert f"argument {option}: {why}" in capsys.readouterr().err
+
+
 def test_bench_refuses_sizes_and_states_out_of_range(capsys):
-    for bad, why in (("rk4", "scheme = 'rk4' is not allowed; choose one of 'explicit', 'rkl2', 'rkl1'"),
-                     ("rkl1,rkl1", "scheme = 'rkl1' is given twice; give each scheme once"),
-                     (",", "',': give schemes, comma-separated, of explicit, rkl2, rkl1")):
+    for bad, why in (("rk4", "'rk4': scheme = 'rk4' is not allowed; choose one of 'explicit', 'rkl2', 'rkl1'; "
+                              "give a comma-separated list, e.g. explicit,rkl2,rkl1"),
+                     ("rkl1,rkl1", "'rkl1,rkl1': 'rkl1' is given twice; give each value once"),
+                     (",", "',': give a comma-separated list, e.g. explicit,rkl2,rkl1")):
         with pytest.raises(SystemExit) as e:
             heaplets("bench", "--schemes", bad)
         assert e.value.code == 2
         assert f"argument --schemes: {why}" in capsys.readouterr().err
-    for bad, why in (("abc", "'abc': give comma-separated integers"), ("64,0", "'64,0' is out of range; allowed: "
-                                                                                 "integers >= 1")):
+    for bad, why in (("abc", "'abc': not an integer; give a comma-separated list, e.g. 64,256"),
+                     ("64,0", "'64,0': '0': out of range; allowed: integers >= 1"),
+                     ("16,32,16", "'16,32,16': '16' is given twice; give each value once")):
         with pytest.raises(SystemExit) as e:
             heaplets("bench", "--sizes", bad)
         assert e.value.code == 2

@@ -15,16 +15,55 @@ class UsageError(ValueError):
     range): exit status 2, as argparse's own refusals."""
 
 
+def comma_list(text: str, parse, example: str) -> list:
+    """An option's comma-separated list: each item through ``parse`` (which raises
+    ValueError with its reason), none empty or given twice. ArgumentTypeError, which
+    argparse reports with the option's name, otherwise; ``example`` shows a good value."""
+    items = [x.strip() for x in text.split(",")]
+    if not any(items):
+        raise argparse.ArgumentTypeError(f"{text!r}: give a comma-separated list, e.g. {example}")
+    out = []
+    for x in items:
+        if not x:
+            continue
+        try:
+            value = parse(x)
+        except ValueError as e:
+            item = f"{x!r}: " if x != text.strip() else ""
+            raise argparse.ArgumentTypeError(f"{text!r}: {item}{e}; give a comma-separated list, e.g. {example}"
+                                             ) from None
+        if value in out:
+            raise argparse.ArgumentTypeError(f"{text!r}: {x!r} is given twice; give each value once")
+        out.append(value)
+    return out
+
+
+def integer(x: str) -> int:
+    """An integer item of a list option (ValueError naming what it is not)."""
+    try:
+        return int(x)
+    except ValueError:
+        raise ValueError("not an integer") from None
+
+
+def number(x: str) -> float:
+    """A number item of a list option (ValueError naming what it is not)."""
+    try:
+        return float(x)
+    except ValueError:
+        raise ValueError("not a number") from None
+
+
+def _at_least_one(x: str) -> int:
+    value = integer(x)
+    if value < 1:
+        raise ValueError("out of range; allowed: integers >= 1")
+    return value
+
+
 def positive_ints(text: str) -> list[int]:
     """An option's comma-separated list of integers >= 1 (argparse names the option)."""
-    try:
-        values = [int(x) for x in text.split(",") if x.strip()]
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r}: give comma-separated integers, e.g. 64,256") from None
-    bad = [v for v in values if v < 1]
-    if not values or bad:
-        raise argparse.ArgumentTypeError(f"{text!r} is out of range; allowed: integers >= 1, comma-separated")
-    return values
+    return comma_list(text, _at_least_one, "64,256")
 
 
 def int_in(lo: int, hi: int | None = None):

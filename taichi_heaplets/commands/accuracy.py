@@ -13,39 +13,38 @@ from ..accuracy import (CHECK_INTERVAL, COSTS, DEFAULT_MODEL, DEFAULT_SEED, DEFA
                         DEFAULT_TAPS, DT_SAFETY, PRECISIONS, SLOPE_TOLERANCE, default_name, default_problem, grid,
                         AccuracyInterrupted, problem_from_scene, run_accuracy)
 from ..params import DEFAULT_SCHEME, SCHEMES, SolverParams
-from . import ARCH_CHOICES, UsageError, check_output, int_in, nonnegative_float, nonnegative_int, path_arg, positive_int
+from . import (ARCH_CHOICES, UsageError, check_output, comma_list, int_in, integer, nonnegative_float, nonnegative_int,
+               number, path_arg, positive_int)
 
 log = logging.getLogger("taichi_heaplets")
 
 
-def _floats(text: str) -> list[float]:
-    try:
-        return [float(x) for x in text.split(",") if x.strip()]
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r}: give comma-separated numbers, e.g. 0.5,1,2") from None
+def _dt_safeties(text: str) -> list[float]:
+    return comma_list(text, number, "0.5,1,2")
+
+
+def _tolerances(text: str) -> list[float]:
+    return comma_list(text, number, "1e-4,1e-3")
 
 
 def _ints(text: str) -> list[int]:
-    try:
-        return [int(x) for x in text.split(",") if x.strip()]
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r}: give comma-separated integers, e.g. 4,16,64") from None
+    return comma_list(text, integer, "4,16,64")
 
 
-def _names(text: str, allowed: Sequence[str], hint: str) -> list[str]:
-    """A comma-separated list of names, each one of ``allowed``."""
-    out = [x.strip() for x in text.split(",") if x.strip()]
-    if not out or any(x not in allowed for x in out):
-        raise argparse.ArgumentTypeError(f"{text!r}: {hint}")
-    return out
+def _one_of(allowed: Sequence[str]):
+    def parse(x: str) -> str:
+        if x not in allowed:
+            raise ValueError(f"choose from {', '.join(allowed)}")
+        return x
+    return parse
 
 
 def _schemes(text: str) -> list[str]:
-    return _names(text, SCHEMES, f"choose from {', '.join(SCHEMES)}, comma-separated")
+    return comma_list(text, _one_of(SCHEMES), ",".join(SCHEMES))
 
 
 def _precisions(text: str) -> list[str]:
-    return _names(text, PRECISIONS, "give f32, f64 or f64,f32")
+    return comma_list(text, _one_of(PRECISIONS), "f64,f32")
 
 
 def add_parser(sub) -> argparse.ArgumentParser:
@@ -73,9 +72,9 @@ def add_parser(sub) -> argparse.ArgumentParser:
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override a key of the scene, or of the default problem where no SCENE is given, as in "
                         "`heaplets run` (e.g. --set model.tapping_intensity=6)")
-    p.add_argument("--dt-safety", type=_floats, default=list(DT_SAFETY), metavar="LIST",
+    p.add_argument("--dt-safety", type=_dt_safeties, default=list(DT_SAFETY), metavar="LIST",
                    help=f"dt safety factors c (default {','.join(map(str, DT_SAFETY))})")
-    p.add_argument("--tolerance", type=_floats, default=list(SLOPE_TOLERANCE), metavar="LIST",
+    p.add_argument("--tolerance", type=_tolerances, default=list(SLOPE_TOLERANCE), metavar="LIST",
                    help=f"slope tolerances (default {','.join(f'{t:g}' for t in SLOPE_TOLERANCE)})")
     p.add_argument("--check-interval", type=_ints, default=list(CHECK_INTERVAL), metavar="LIST",
                    help=f"check intervals (default {','.join(map(str, CHECK_INTERVAL))})")

@@ -7,22 +7,12 @@ import sys
 
 from .. import bench
 from ..params import PRECISIONS, SCHEMES, check_choice
-from . import ARCH_CHOICES, UsageError, check_output, int_in, nonnegative_int, positive_int, positive_ints
+from . import ARCH_CHOICES, UsageError, check_output, comma_list, int_in, nonnegative_int, positive_int, positive_ints
 
 
 def scheme_list(text: str) -> list[str]:
     """--schemes LIST: relaxation schemes, comma-separated, each one of params.SCHEMES, once."""
-    out = [x.strip() for x in text.split(",") if x.strip()]
-    if not out:
-        raise argparse.ArgumentTypeError(f"{text!r}: give schemes, comma-separated, of {', '.join(SCHEMES)}")
-    for x in out:
-        try:
-            check_choice("scheme", x, SCHEMES)
-        except ValueError as e:
-            raise argparse.ArgumentTypeError(str(e)) from None
-        if out.count(x) > 1:
-            raise argparse.ArgumentTypeError(f"scheme = {x!r} is given twice; give each scheme once")
-    return out
+    return comma_list(text, lambda x: check_choice("scheme", x, SCHEMES), ",".join(SCHEMES))
 
 
 def scheme_state(text: str, least: int = 0) -> tuple[float, int]:
