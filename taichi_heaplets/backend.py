@@ -214,6 +214,12 @@ def init(arch: str = "auto", precision: str = "f32", threads: int | None = None,
         said = f"arch = 'auto' runs on the CPU ({got}): {_current.fallback}"
         (log.info if said in _SAID else log.warning)("%s", said)
         _SAID.add(said)
+    cores = os.cpu_count() or 1
+    if got in CPU_ARCHS and threads is not None and threads > cores:
+        said = (f"threads = {threads} is more than this machine's {cores} cores: the CPU loops then share cores "
+                "and run no faster, often slower")
+        (log.info if said in _SAID else log.warning)("%s", said)
+        _SAID.add(said)
     log.info("taichi_heaplets running on arch=%s (asked %s), precision=%s, threads=%s",
              got, arch, precision, threads or "all")
     return _current

@@ -152,3 +152,13 @@ def test_all_cores_asked_by_number_is_the_same_backend():
         b = th.init(arch="cpu", precision="f32", threads=1)
         assert b is not a and b.threads == 1
     th.init(arch="cpu", precision="f32")
+
+
+def test_more_threads_than_cores_is_warned_of_once():
+    cores = os.cpu_count()
+    code = ("import logging, taichi_heaplets as th; logging.basicConfig(level=logging.WARNING); "
+            f"th.init('cpu', threads={cores + 2}); th.init('cpu', threads=1); th.init('cpu', threads={cores + 2}); "
+            f"th.init('cpu', threads={cores})")
+    err = python_child(code).stderr
+    said = f"threads = {cores + 2} is more than this machine's {cores} cores"
+    assert err.count(said) == 1 and "threads = 1 is" not in err and f"threads = {cores} is" not in err
