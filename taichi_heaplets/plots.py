@@ -141,9 +141,13 @@ def _fit(V: np.ndarray, k: np.ndarray, ensemble: bool):
         return None
 
 
+FEW_BINS = 6        # a fit window of fewer log-bins is labelled rough (the rule's least is min_bins = 4)
+
+
 def _fit_label(fit) -> str:
     """The fit's z and its window: the 20-80 % rise of ln V (taichi_heaplets.analysis)."""
-    window = f"k = {fit.k_range[0]:g}..{fit.k_range[1]:g}, the 20-80 % rise of ln V"
+    bins = f"{fit.n_bins} bins" + (": few, z is rough" if fit.n_bins < FEW_BINS else "")
+    window = f"k = {fit.k_range[0]:g}..{fit.k_range[1]:g}, {bins}, the 20-80 % rise of ln V"
     if fit.z_err is not None and math.isfinite(fit.z_err):
         what = "\n(± one run's regression error: a lower bound)" if fit.method == "regression" else ""
         return f"fit: z = {fit.z:.3f} ± {fit.z_err:.2g}{what}\n({window})"

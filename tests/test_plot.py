@@ -66,6 +66,10 @@ def test_metrics_figure_has_log_axes_and_the_fit(tmp_path):
     labels = [line.get_label() for line in ax_v.lines]
     assert any(lab.startswith(f"fit: z = {fit.z:.3f} ± {fit.z_err:.2g}") for lab in labels), labels
     assert any("(± one run's regression error: a lower bound)" in lab for lab in labels), labels
+    assert any(f", {fit.n_bins} bins, the 20-80 % rise" in lab for lab in labels) and fit.n_bins >= plots.FEW_BINS
+    import dataclasses
+    rough = plots._fit_label(dataclasses.replace(fit, n_bins=plots.FEW_BINS - 1))
+    assert f", {plots.FEW_BINS - 1} bins: few, z is rough, the 20-80 % rise" in rough
 
 
 def test_metrics_figure_says_why_it_has_no_fit(tmp_path):
