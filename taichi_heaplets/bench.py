@@ -86,6 +86,21 @@ def timeit(fn: Callable[[], Any], *, min_time: float = 0.3, repeats: int = 3, sy
     return statistics.median(_per_call(fn, sync, min_time / repeats) for _ in range(repeats))
 
 
+def quickest(fn: Callable[[], Any], *, rounds: int = 3, budget: float = 2.0) -> float:
+    """The least seconds of up to ``rounds`` calls of ``fn``, stopping once they have taken
+    ``budget`` seconds in all (a slow peer, such as a NumPy tap of a large lattice, is
+    timed once)."""
+    best, spent = math.inf, 0.0
+    for _ in range(rounds):
+        t0 = time.perf_counter()
+        fn()
+        dt = time.perf_counter() - t0
+        best, spent = min(best, dt), spent + dt
+        if spent >= budget:
+            break
+    return best
+
+
 def side_by_side(fns: dict[str, tuple[Callable[[], Any], Callable[[], None]]], *, rounds: int = 5,
                  min_time: float = 0.1) -> dict[str, float]:
     """Seconds per call of each (fn, sync), timed in alternation for ``rounds`` rounds
@@ -249,18 +264,21 @@ def bench_tap(th, N: int, reference: bool, ref_max_sites: int) -> dict[str, Any]
     if reference and N * N <= ref_max_sites:
         model = sim.model
         mean = float(state["mean_thickness"][0])
-        t0 = time.perf_counter()
-        n1, _ = ref.tap(n0, model, seed=1, tap_index=state["k"] + 1, mean=mean)
-        t_ref_tap_scatter = time.perf_counter() - t0
+        got = {}
+
+        def ref_tap():
+            got["n1"], _ = ref.tap(n0, model, seed=1, tap_index=state["k"] + 1, mean=mean)
+        t_ref_tap_scatter = quickest(ref_tap)
+        n1 = got["n1"]
         out["numpy_grains_per_s"] = grains / t_ref_tap_scatter
         out["scatter_ratio_vs_numpy"] = t_ref_tap_scatter / (t_scatter + t_peaks)
         # the reference relaxation timed per iteration (it may converge sooner than the
         # cap of as many iterations as ours took per tap) and counted for as many as ours
         its = max(1, int(round(iters / taps)))
         solver = sim.solver.replace(max_iterations=its)
-        t0 = time.perf_counter()
-        _n, ref_its = ref.relax(n1, model, solver)
-        per_iteration_ref = (time.perf_counter() - t0) / max(ref_its, 1)
+        def ref_relax():
+            got["its"] = ref.relax(n1, model, solver)[1]
+        per_iteration_ref = quickest(ref_relax) / max(got["its"], 1)
         per_iteration_ours = max(t_tap - t_scatter - t_peaks, 1e-12) / max(iters / taps, 1)
         out["numpy_relax_seconds"] = per_iteration_ref * its
         out["numpy_tap_seconds"] = t_ref_tap_scatter + out["numpy_relax_seconds"]

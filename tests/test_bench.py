@@ -172,3 +172,14 @@ def test_an_output_that_cannot_be_written_is_refused_before_any_work(tmp_path, c
         err = capsys.readouterr().err
         shown = repr(path) if isinstance(path, str) else path       # a file name refused as such is quoted
         assert err.startswith(f"heaplets: error: --output {shown}") and said in err, err
+
+
+def test_quickest_keeps_the_least_time_within_its_budget(monkeypatch):
+    clock = iter([0.0, 3.0, 10.0, 11.0, 20.0, 20.5])
+    monkeypatch.setattr(bench.time, "perf_counter", lambda: next(clock))
+    calls = []
+    assert bench.quickest(lambda: calls.append(1), rounds=3, budget=10.0) == 0.5
+    assert len(calls) == 3
+    clock = iter([0.0, 12.0])                   # one call past the budget: timed once
+    calls.clear()
+    assert bench.quickest(lambda: calls.append(1), rounds=3, budget=10.0) == 12.0 and len(calls) == 1
