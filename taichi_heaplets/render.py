@@ -34,6 +34,8 @@ NCOLORS = 254             # colour levels of the field
 BLACK, WHITE = 254, 255   # palette entries of the tap counter
 AUTO_FRAME = 512          # "auto" scale: small lattices are enlarged to about this many pixels
 MAX_FRAME = 2048          # larger lattices are averaged down to at most this many pixels
+PLAYABLE_FRAME = 4096     # frames wider or taller are written with a warning
+FRAME_LIMIT = 8192        # and frames wider or taller than this are refused
 MOVIE_FORMATS = (".mp4", ".gif")
 SHADINGS = ("flat", "relief")
 COLORBAR_LABEL = "n (grains per site)"
@@ -156,6 +158,24 @@ def pixel_scale(shape: tuple[int, int], scale: str | int) -> tuple[int, int]:
     return int(scale), shrink
 
 
+def frame_size(shape: tuple[int, int], style: "FrameStyle", warn: bool = True) -> tuple[int, int]:
+    """(height, width) in pixels of the frames of a lattice ``shape`` in ``style`` (before
+    the colour bar). ValueError, naming the scale, where a side would pass FRAME_LIMIT
+    pixels (a frame of 2048 sites a side at scale 64 would be 16 GiB); where ``warn``, a
+    warning in the log where it passes PLAYABLE_FRAME (what most H.264 players show)."""
+    enlarge, shrink = pixel_scale(shape, style.scale)
+    h, w = (-(-n // shrink) * enlarge for n in shape)
+    h, w = h + h % 2, w + w % 2
+    if max(h, w) > FRAME_LIMIT:
+        raise ValueError(f"scale = {style.scale!r}: the frames of a {shape[0]} x {shape[1]} lattice would be {w} x {h} "
+                         f"pixels, more than {FRAME_LIMIT} a side; give a smaller scale (at most "
+                         f"{max(1, FRAME_LIMIT * shrink // max(shape))}), or \"auto\"")
+    if warn and max(h, w) > PLAYABLE_FRAME:
+        log.warning("frames of %d x %d pixels (scale = %r): most players show H.264 movies up to %d pixels a side",
+                    w, h, style.scale, PLAYABLE_FRAME)
+    return h, w
+
+
 def shrink_field(field: np.ndarray, factor: int) -> np.ndarray:
     """Average factor x factor blocks (the lattice is periodic: it is wrapped to a multiple)."""
     if factor == 1:
@@ -218,6 +238,8 @@ def compose(data: np.ndarray, k: int | None, style: FrameStyle, shape: tuple[int
     shared range). Returns colour indices (H, W), or RGB (H, W, 3) for relief."""
     shape = shape or data.shape
     enlarge, shrink = pixel_scale(shape, style.scale)
+    if max(data.shape) * enlarge > FRAME_LIMIT:
+        frame_size(shape, style)                    # raises, naming the scale
     if data.dtype == np.uint8:
         levels, lohi, lit = data, None, None          # colour indices: no field to label or shade
     else:

@@ -308,8 +308,10 @@ def _initial(t: _Table, base: Path, shape: tuple[int, int] | None, replicas: int
     return initial_states.read(t, base, shape, replicas, read_file)
 
 
-def _record(t: _Table, replicas: int | None) -> tuple[RecorderSpec, ...]:
-    """The [record] table: each kind's table (or list of tables), through the registry."""
+def _record(t: _Table, replicas: int | None, shape: tuple[int, int]) -> tuple[RecorderSpec, ...]:
+    """The [record] table: each kind's table (or list of tables), through the registry;
+    a frame style's frames must fit the lattice ``shape`` (``render.frame_size``)."""
+    from .render import FrameStyle, frame_size
     out = []
     kinds = registry.kinds()
     for kind in kinds:
@@ -320,7 +322,14 @@ def _record(t: _Table, replicas: int | None) -> tuple[RecorderSpec, ...]:
             t.fail(f"{kind.name}: give one [record.{kind.name}] table, not a list")
         for i, item in enumerate(value if isinstance(value, list) else [value]):
             where = f"{kind.name}[{i}]" if isinstance(value, list) else kind.name
-            out.append(registry.parse(kind, _Table(item, f"record.{where}", t.source), replicas))
+            table = _Table(item, f"record.{where}", t.source)
+            out.append(registry.parse(kind, table, replicas))
+            style = out[-1].options.get("style")
+            if isinstance(style, FrameStyle):
+                try:
+                    frame_size(shape, style, warn=False)
+                except ValueError as e:
+                    table.fail(str(e))
     t.done(tuple(kind.name for kind in kinds))
     writes = {kind.name: kind.writes for kind in kinds if kind.writes}
     names = [r.options[writes[r.kind]] for r in out if r.kind in writes]
@@ -380,7 +389,7 @@ def parse_scene(raw: dict[str, Any], source: str = "<scene>", base: Path | None 
     initial, shape = _initial(top.table("initial"), base, shape, replicas, read_initial)
     if shape is None:
         lattice.fail("size is required (N or [N, M])")
-    recorders = _record(top.table("record"), replicas)
+    recorders = _record(top.table("record"), replicas, shape)
     return Scene(name=name, description=description, shape=shape, replicas=replicas, models=models,
                  solver=solver, arch=arch, precision=precision, threads=threads, seed=seed, taps=taps,
                  wall_time=wall_time, saturation=saturation, guard=guard, progress=progress,

@@ -243,3 +243,34 @@ def test_a_long_panel_wraps_into_even_rows():
         assert (len(rows), len(cols)) == shape
         widths[n] = fig.get_size_inches()[0]
     assert widths[21] == widths[6] and widths[7] == widths[4]
+
+
+def test_frames_past_the_limit_are_refused_by_scale_and_large_ones_warned_of(caplog):
+    assert render.frame_size((100, 60), render.FrameStyle(scale=3)) == (300, 180)
+    assert render.frame_size((101, 7), render.FrameStyle(scale=1)) == (102, 8)         # even, for H.264
+    assert render.frame_size((4096, 4096), render.FrameStyle()) == (2048, 2048)         # averaged down
+    with pytest.raises(ValueError, match=r"scale = 40: the frames of a 250 x 250 lattice would be 10000 x 10000 "
+                                         r"pixels, more than 8192 a side; give a smaller scale \(at most 32\)"):
+        render.frame_size((250, 250), render.FrameStyle(scale=40))
+    with pytest.raises(ValueError, match="scale = 40: the frames"):
+        render.frame(np.zeros((250, 250)), 1, render.FrameStyle(scale=40))
+    with caplog.at_level("WARNING", logger="taichi_heaplets"):
+        assert render.frame_size((160, 160), render.FrameStyle(scale=30)) == (4800, 4800)
+    assert "frames of 4800 x 4800 pixels (scale = 30): most players show H.264 movies up to 4096" in caplog.text
+
+
+def test_a_movie_whose_frames_would_pass_the_limit_is_refused_with_its_table(tmp_path, capsys):
+    from helpers import heaplets, tiny_scene, write_scene
+    from taichi_heaplets import Simulation
+    scene = write_scene(tmp_path, tiny_scene(size=300, taps=2, snapshots_every=1,
+                                             extra='[[record.movie]]\nfile = "a.gif"\nevery = 1\nscale = 30\n'))
+    assert heaplets("run", scene, "-o", tmp_path / "run", "-q") == 2
+    assert capsys.readouterr().err == (f"heaplets: error: {scene}: [record.movie[0]] scale = 30: the frames of a 300 x "
+                                       "300 lattice would be 9000 x 9000 pixels, more than 8192 a side; give a "
+                                       "smaller scale (at most 27), or \"auto\"\n")
+    assert not (tmp_path / "run").exists()
+    sim = Simulation(300, ModelParams(tapping_intensity=12.0), seed=1)            # the recorders alone
+    for recorder, name in ((Movie(tmp_path / "b.gif", every(1), render.FrameStyle(scale=30)), "b.gif"),
+                           (Stills(tmp_path / "st", every(1), render.FrameStyle(scale=30)), "st")):
+        with pytest.raises(ValueError, match=f"^{name}: scale = 30: the frames"):
+            recorder.open(sim)

@@ -87,6 +87,10 @@ class Movie(Recorder):
 
     def open(self, sim) -> None:
         self.style.check()
+        try:
+            render.frame_size(sim.lattice, self.style)
+        except ValueError as e:
+            raise ValueError(f"{self.path.name}: {e}") from None
         self._lattice = sim.lattice
         if self.frames_dir is not None:
             self.frames_dir.mkdir(parents=True, exist_ok=True)
@@ -150,6 +154,10 @@ class Stills(Recorder):
 
     def open(self, sim) -> None:
         self.style.check()
+        try:
+            render.frame_size(sim.lattice, self.style)
+        except ValueError as e:
+            raise ValueError(f"{self.directory.name}: {e}") from None
         self._lattice = sim.lattice
         self.directory.mkdir(parents=True, exist_ok=True)
         if self.panel and self.fields_dir is not None:
