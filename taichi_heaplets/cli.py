@@ -96,8 +96,9 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def error_code(e: BaseException) -> int | None:
-    """The exit code of an error the user can act on (2: a bad scene, sweep or option, 1: a run
-    that cannot go on, a bad value, a file that cannot be read or written); None for a
+    """The exit code of an error the user can act on (2: a bad scene, sweep or option, a
+    resume's --taps or --set included; 1: a run that cannot go on, a bad value, a file that
+    cannot be read or written); None for a
     fault of the package (its traceback is shown). The error classes are looked up only
     in modules already imported, so that a command that needs no Taichi imports none
     (``heaplets info --json`` prints nothing but its JSON to stdout)."""
@@ -106,7 +107,7 @@ def error_code(e: BaseException) -> int | None:
         return tuple(getattr(mod, n) for n in names) if mod is not None else ()
 
     if isinstance(e, classes("scene", "SceneError") + classes("sweep", "SweepError")
-                  + classes("commands", "UsageError")):
+                  + classes("commands", "UsageError") + classes("runner", "ResumeRefused")):
         return 2
     if isinstance(e, classes("runner", "RunError") + classes("runloop", "SimulationError")
                   + (ValueError, OSError)):

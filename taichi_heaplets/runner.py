@@ -96,6 +96,12 @@ class RunError(RuntimeError):
     """A run folder that cannot be started or resumed as asked."""
 
 
+class ResumeRefused(RunError):
+    """A resume's ``--taps`` or ``--set`` that it cannot take (a total below the tap
+    reached, a key the checkpoint fixes, a value the scene refuses): the command line's
+    fault, exit status 2."""
+
+
 # ---------------------------------------------------------------- results
 @dataclass
 class RunResult:
@@ -486,6 +492,9 @@ class _Segment:
         if tuple(sim.models) != tuple(self.scene.models) or sim.lattice != self.scene.shape:
             raise RunError(f"{path}: the checkpoint's lattice or model differs from {SCENE_FILE}; "
                            "a resumed run keeps the model it started with")
+        if sim.solver != self.scene.solver:     # --set solver.KEY: the relaxation goes on as asked
+            log.info("the relaxation goes on with %s (the checkpoint's: %s)", self.scene.solver, sim.solver)
+            sim.solver = self.scene.solver
         stops.load(extra.get("stops", {}))
         return sim
 
@@ -596,8 +605,10 @@ def start_run(scene: Scene, directory, *, force: bool = False, progress: bool | 
         return segment.execute(None)
 
 
-#: the tables of a run's scene that a resume from a checkpoint cannot change (it holds their state)
+#: the tables of a run's scene that a resume from a checkpoint cannot change (it holds their
+#: state), and the keys: the seed (the checkpoint holds the draws' counters and seeds)
 KEPT_ON_RESUME = ("model", "lattice", "initial")
+KEYS_KEPT_ON_RESUME = ("run.seed",)
 
 
 def resume_run(directory, *, taps: int | None = None, overrides: dict[str, Any] | None = None,
@@ -620,20 +631,23 @@ def resume_run(directory, *, taps: int | None = None, overrides: dict[str, Any] 
         taps = changes.get("run.taps")          # --set run.taps=N is --taps N
         latest = find_checkpoint(directory)
         try:        # from a checkpoint, the initial state's file is no longer needed
-            scene = load_scene(directory / SCENE_FILE, changes, read_initial=latest is None, warn=False)
-            fixed = [key for key in changes if key.split(".")[0] in KEPT_ON_RESUME]
-            if fixed and latest is not None:
-                kept = load_scene(directory / SCENE_FILE, warn=False, read_initial=False)
-                if (scene.models, scene.shape, scene.initial) != (kept.models, kept.shape, kept.initial):
-                    raise RunError(f"--set {', '.join(fixed)}: a resumed run keeps the [model], [lattice] and "
-                                   "[initial] tables it started with (its checkpoint holds their state); start "
-                                   "a new run (heaplets run) to change them")
+            kept = load_scene(directory / SCENE_FILE, warn=False, read_initial=latest is None)
         except SceneError as e:
             raise RunError(str(e)) from None
+        try:
+            scene = load_scene(directory / SCENE_FILE, changes, read_initial=latest is None, warn=False)
+        except SceneError as e:         # the scene as it was reads: the options are at fault
+            raise ResumeRefused(str(e)) from None
+        fixed = [key for key in changes if key.split(".")[0] in KEPT_ON_RESUME or key in KEYS_KEPT_ON_RESUME]
+        if fixed and latest is not None and ((scene.models, scene.shape, scene.initial, scene.seed)
+                                             != (kept.models, kept.shape, kept.initial, kept.seed)):
+            raise ResumeRefused(f"--set {', '.join(fixed)}: a resumed run keeps the [model], [lattice] and "
+                                "[initial] tables and the seed it started with (its checkpoint holds their "
+                                "state); start a new run (heaplets run) to change them")
         k = latest.k if latest else 0
         if taps is not None and taps < k:
-            raise RunError(f"--taps {taps}: the run has reached k = {k}, and the taps are a new total (not the "
-                           f"taps to add); give {k} or more")
+            raise ResumeRefused(f"--taps {taps}: the run has reached k = {k}, and the taps are a new total (not the "
+                                f"taps to add); give {k} or more")
         done = status.get("status") == "completed" or (status.get("status") == "stopped"
                                                          and status.get("reason") == "saturation")
         # a run whose last checkpoint is at its last tap but that did not end well (a second

@@ -307,7 +307,7 @@ def test_ctrl_c_writes_a_checkpoint_and_resume_gives_the_same_result(scene_file,
     assert (tmp_path / "cut" / "tiny.mp4").is_file()                            # the movie so far
 
     status = (tmp_path / "cut" / "run.json").read_text()
-    assert heaplets("resume", tmp_path / "cut", "--taps", 3) == 1           # a total below the tap reached
+    assert heaplets("resume", tmp_path / "cut", "--taps", 3) == 2           # a total below the tap reached
     assert ("--taps 3: the run has reached k = 5, and the taps are a new total (not the taps to add); give "
             "5 or more") in capsys.readouterr().err
     assert (tmp_path / "cut" / "run.json").read_text() == status
@@ -427,9 +427,37 @@ def test_a_resume_warns_of_unreached_recorders_only_when_it_changes_the_taps(tmp
     err = capsys.readouterr().err
     assert "nothing to do" in err and "lies beyond" not in err
     # a resume it refuses says why, and only that
-    assert heaplets("resume", tmp_path / "run", "--taps", "5", "--set", "lattice.size=16", "-q") == 1
+    assert heaplets("resume", tmp_path / "run", "--taps", "5", "--set", "lattice.size=16", "-q") == 2
     err = capsys.readouterr().err
     assert "a resumed run keeps the [model], [lattice] and [initial] tables" in err and "lies beyond" not in err
+
+
+def test_a_resume_goes_on_with_the_solver_it_is_given_and_refuses_another_seed(scene_file, tmp_path, capsys):
+    """--set solver.KEY changes the relaxation from the checkpoint on (the taps after it
+    are those of a run that changed its solver there); --set run.seed is refused, as the
+    model is (the checkpoint holds the draws); the refusals are the command line's: 2."""
+    import numpy as np
+    assert heaplets("run", scene_file, "-o", tmp_path / "r", "--taps", 2, "-q") == 0
+    assert heaplets("resume", tmp_path / "r", "--taps", 4, "--set", 'solver.scheme="explicit"', "-q") == 0
+    assert load_scene(tmp_path / "r" / "scene.toml").solver.scheme == "explicit"
+    scene = load_scene(scene_file)
+    scene.init_backend()
+    sim, kept = scene.build_simulation(), scene.build_simulation()
+    sim.run(2)
+    kept.run(2)
+    sim.solver = sim.solver.replace(scheme="explicit")
+    later, unchanged = sim.run(2), kept.run(2)
+    got = read_metrics(tmp_path / "r" / "metrics.csv")
+    np.testing.assert_array_equal(got["iterations"][-2:], later["iterations"])
+    np.testing.assert_array_equal(got["V"][-2:], later["V"])
+    assert not np.array_equal(got["V"][-2:], unchanged["V"])            # not the rkl1 run's taps
+    before = (tmp_path / "r" / "scene.toml").read_text()
+    assert heaplets("resume", tmp_path / "r", "--taps", 5, "--set", "run.seed=77") == 2
+    assert ("--set run.seed: a resumed run keeps the [model], [lattice] and [initial] tables and the seed it "
+            "started with" in capsys.readouterr().err)
+    assert heaplets("resume", tmp_path / "r", "--taps", 5, "--set", "run.tapz=5") == 2
+    assert "unknown key 'tapz'" in capsys.readouterr().err
+    assert (tmp_path / "r" / "scene.toml").read_text() == before
 
 
 def test_stop_rules_end_a_run_and_resume_goes_on(scene_file, tmp_path, capsys):
@@ -447,10 +475,10 @@ def test_stop_rules_end_a_run_and_resume_goes_on(scene_file, tmp_path, capsys):
     assert heaplets("resume", tmp_path / "flat") == 0                 # saturated: nothing to do
     assert "nothing to do" in capsys.readouterr().err
     before = (tmp_path / "flat" / "scene.toml").read_text()
-    assert heaplets("resume", tmp_path / "flat", "--set", "model.tapping_intensity=3", "--taps", 5) == 1
-    assert ("--set model.tapping_intensity: a resumed run keeps the [model], [lattice] and [initial] tables it "
-            "started with" in capsys.readouterr().err)
-    assert heaplets("resume", tmp_path / "flat", "--set", "lattice.size=24", "--taps", 5) == 1
+    assert heaplets("resume", tmp_path / "flat", "--set", "model.tapping_intensity=3", "--taps", 5) == 2
+    assert ("--set model.tapping_intensity: a resumed run keeps the [model], [lattice] and [initial] tables and "
+            "the seed it started with" in capsys.readouterr().err)
+    assert heaplets("resume", tmp_path / "flat", "--set", "lattice.size=24", "--taps", 5) == 2
     assert "--set lattice.size: a resumed run keeps" in capsys.readouterr().err
     assert (tmp_path / "flat" / "scene.toml").read_text() == before
     assert json.loads((tmp_path / "flat" / "run.json").read_text())["status"] == "stopped"

@@ -151,7 +151,7 @@ def test_a_resume_of_another_realisation_from_the_start_or_refused_records_no_mi
     assert heaplets("run", scene_file, "-o", later, "--set", "run.taps=2", "-q") == 0
     as_03(later)
     before = (later / "run.json").read_bytes()
-    assert heaplets("resume", later, "--taps", "4", "--set", "model.tapping_intensity=3.0", "-q") == 1
+    assert heaplets("resume", later, "--taps", "4", "--set", "model.tapping_intensity=3.0", "-q") == 2
     capsys.readouterr()
     assert (later / "run.json").read_bytes() == before
 
