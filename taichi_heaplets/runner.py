@@ -45,6 +45,7 @@ import re
 import shlex
 import socket
 import time
+import warnings
 from contextlib import contextmanager
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -313,22 +314,22 @@ class _Segment:
 
     @contextmanager
     def logging_to_file(self):
+        """The package's log into run.log while the run goes on, and the warnings of the
+        simulation (RelaxationWarning and the others) into the package's log, so that they
+        reach run.log and the console alike, named by their class."""
         handler = logging.FileHandler(self.directory / LOG_FILE, encoding="utf-8")
         handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(message)s"))
         handler.setLevel(logging.INFO)
-        loggers = [log, logging.getLogger("py.warnings")]
         old_level = log.level
-        for lg in loggers:
-            lg.addHandler(handler)
+        log.addHandler(handler)
         if log.getEffectiveLevel() > logging.INFO:
             log.setLevel(logging.INFO)
-        logging.captureWarnings(True)
         try:
-            yield
+            with warnings.catch_warnings():
+                warnings.showwarning = _WarningsToLog()
+                yield
         finally:
-            logging.captureWarnings(False)
-            for lg in loggers:
-                lg.removeHandler(handler)
+            log.removeHandler(handler)
             log.setLevel(old_level)
             handler.close()
 
@@ -497,6 +498,27 @@ class _Segment:
             sim.solver = self.scene.solver
         stops.load(extra.get("stops", {}))
         return sim
+
+
+class _WarningsToLog:
+    """``warnings.showwarning`` during a run: each warning into the package's log, named
+    by its class; after the first ``SHOWN`` of a class, the rest at INFO (run.log, and the
+    console with -v), so that a run of many cut-short relaxations does not fill the screen."""
+
+    SHOWN = 3
+
+    def __init__(self):
+        self.seen: dict[str, int] = {}
+
+    def __call__(self, message, category, filename, lineno, file=None, line=None) -> None:
+        name = category.__name__
+        n = self.seen[name] = self.seen.get(name, 0) + 1
+        if n < self.SHOWN:
+            log.warning("%s: %s", name, message)
+        elif n == self.SHOWN:
+            log.warning("%s: %s (the later ones go to run.log only)", name, message)
+        else:
+            log.info("%s: %s", name, message)
 
 
 #: the temporary files of scene.toml's and run.json's atomic writes (recorders.files.atomic_path)

@@ -619,3 +619,15 @@ def test_a_run_without_ffmpeg_lists_the_gif_it_wrote(tmp_path, monkeypatch):
     result = start_run(scene, tmp_path / "run")
     assert (tmp_path / "run" / "m.gif").is_file() and not (tmp_path / "run" / "m.mp4").exists()
     assert str(tmp_path / "run" / "m.gif") in result.outputs
+
+
+def test_a_runs_warnings_reach_the_console_and_run_log(scene_file, tmp_path, capsys):
+    """RelaxationWarning (and the simulation's other warnings) under `heaplets run`: the
+    first three of a class on the console, every one in run.log."""
+    assert heaplets("run", scene_file, "-o", tmp_path / "r", "--taps", 5, "--set", "solver.max_iterations=3",
+                    "-q") == 0
+    err = capsys.readouterr().err
+    said = [line for line in err.splitlines() if "RelaxationWarning: relaxation stopped at max_iterations = 3" in line]
+    assert len(said) == 3 and said[-1].endswith("(the later ones go to run.log only)")
+    logged = (tmp_path / "r" / "run.log").read_text()
+    assert logged.count("RelaxationWarning: relaxation stopped at max_iterations = 3") == 6      # k = 0 .. 5
