@@ -278,6 +278,21 @@ def test_toml_writer_round_trips():
                                         "t": [{"u": 1}, {"u": 2, "w": {"start": 1, "factor": 2.5}}]},
             "z": {"inf": math.inf}}
     assert tomllib.loads(sc.dumps_toml(data)) == data
+    text = "".join(map(chr, range(0x80))) + "\u00e9\u2192\U0001f600"     # every control character, and more
+    assert tomllib.loads(sc.dumps_toml({"description": text}))["description"] == text
+
+
+def test_control_characters_are_kept_in_the_scene_written_back_and_refused_in_file_names(tmp_path):
+    """A description with a line break and a control character reads back from the run's
+    scene.toml (it stopped resume and movie before); a name with one is refused."""
+    base = 'name = "c"\n[lattice]\nsize = 8\n[model]\ntapping_intensity = 12.0\n[run]\ntaps = 1\n'
+    scene = sc.loads_scene('description = "A = 12\\r\\nsecond\\u0001 line"\n' + base)
+    assert scene.description == "A = 12\r\nsecond\u0001 line"
+    assert sc.loads_scene(sc.dumps_toml(scene.to_dict())) == scene
+    with pytest.raises(sc.SceneError, match=r"name = 'a\\x01b' is not allowed; give a file name without control"):
+        sc.loads_scene(base.replace('name = "c"', 'name = "a\\u0001b"'))
+    with pytest.raises(sc.SceneError, match=r"file = 'm\\tv.gif' is not allowed; give a file name without control"):
+        sc.loads_scene(base + '[[record.movie]]\nfile = "m\\tv.gif"\nevery = 1\n')
 
 
 def test_two_heaps_touch_and_rest_at_the_angle_of_repose():

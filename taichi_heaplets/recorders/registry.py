@@ -64,6 +64,8 @@ def filename(name: str, value: Any, suffixes: tuple[str, ...] = ()) -> str:
     if not value or p.is_absolute() or len(p.parts) != 1 or value in (".", ".."):
         raise ValueError(f"{name} = {value!r} is not allowed; give a plain file name (it is written "
                          "inside the run folder)")
+    if any(ord(c) < 0x20 or ord(c) == 0x7F for c in value):
+        raise ValueError(f"{name} = {value!r} is not allowed; give a file name without control characters")
     if suffixes and p.suffix.lower() not in suffixes:
         raise ValueError(f"{name} = {value!r} is not allowed; the name must end in {' or '.join(suffixes)}")
     return value
