@@ -102,8 +102,10 @@ def _solver(solver) -> SolverParams:
 
 
 #: float32 resolves a landing site while the hop's displacement stays below 2**24 sites
-#: (kernels.tap.land): beyond it the landing sites are only as random as the float's last bits
+#: (kernels.tap.land), float64 below 2**53: beyond it the landing sites are only as random as
+#: the float's last bits (in float64 every A past about 1e8 lands the grains alike)
 FLOAT32_HOP_LIMIT = 2.0 ** 24
+HOP_LIMITS = {np.dtype(np.float32): FLOAT32_HOP_LIMIT, np.dtype(np.float64): 2.0 ** 53}
 
 
 def _mean_thickness(value, replicas: int) -> np.ndarray:
@@ -121,12 +123,13 @@ def _mean_thickness(value, replicas: int) -> np.ndarray:
 
 
 def _hops_may_pass(models, a_eff: np.ndarray, dtype) -> bool:
-    """Whether a tap's hops can pass float32's resolution at all: float32, and xi A_eff^2
-    (the hop of a site of one grain or fewer) at or past FLOAT32_HOP_LIMIT for a replica.
-    Only then does a Simulation read its field for ``_hop_warning`` (at set_heights and,
-    until it has warned, before every tap, as sites thin)."""
+    """Whether a tap's hops can pass the precision's resolution at all: xi A_eff^2 (the
+    hop of a site of one grain or fewer) at or past its HOP_LIMITS for a replica. Only
+    then does a Simulation read its field for ``_hop_warning`` (at set_heights and, until
+    it has warned, before every tap, as sites thin)."""
     xi = np.array([m.hop_scale for m in models])
-    return np.dtype(dtype) == np.float32 and bool((xi * a_eff * a_eff >= FLOAT32_HOP_LIMIT).any())
+    with np.errstate(over="ignore"):
+        return bool((xi * a_eff * a_eff >= HOP_LIMITS[np.dtype(dtype)]).any())
 
 
 def _hop_warning(models, a_eff: np.ndarray, heights: np.ndarray, dtype) -> str | None:
@@ -134,19 +137,23 @@ def _hop_warning(models, a_eff: np.ndarray, heights: np.ndarray, dtype) -> str |
     a site of n grains takes off at dv <= A_eff / max(n, 1) (Eq. dv) and hops up to
     xi dv^2 sites (Eq. R_max), the longest from the thinnest occupied site of ``heights``
     (R, sites); a site of one grain or fewer, which any tap may leave, up to xi A_eff^2.
-    None where the next tap's hops stay resolved (or in float64)."""
+    None where the next tap's hops stay resolved."""
     if not _hops_may_pass(models, a_eff, dtype):        # the bound of any tap: no field to read
         return None
+    limit, single = HOP_LIMITS[np.dtype(dtype)], np.dtype(dtype) == np.float32
     xi = np.array([m.hop_scale for m in models])
     thinnest = np.array([np.min(h, where=h > 0, initial=np.inf) for h in heights], dtype=np.float64)
-    following = xi * (a_eff / np.maximum(1.0, thinnest)) ** 2
-    if not (following >= FLOAT32_HOP_LIMIT).any():
-        return None
-    r = int(np.argmax(following))
-    return (f"the next tap's hops reach up to {following[r]:.3g} sites, and a later tap's up to xi A_eff^2 = "
-            f"{xi[r] * a_eff[r] ** 2:.3g} (A = {models[r].tapping_intensity:g}, hop_scale = {xi[r]:g}, A_eff = "
-            f"{a_eff[r]:.4g}): past {FLOAT32_HOP_LIMIT:.3g} sites float32 cannot resolve a landing site, so the "
-            "landings lose their randomness; use precision f64")
+    with np.errstate(over="ignore"):
+        following = xi * (a_eff / np.maximum(1.0, thinnest)) ** 2
+        if not (following >= limit).any():
+            return None
+        r = int(np.argmax(following))
+        return (f"the next tap's hops reach up to {following[r]:.3g} sites, and a later tap's up to xi A_eff^2 = "
+                f"{xi[r] * a_eff[r] ** 2:.3g} (A = {models[r].tapping_intensity:g}, hop_scale = {xi[r]:g}, A_eff = "
+                f"{a_eff[r]:.4g}): past {limit:.3g} sites {'float32' if single else 'float64'} cannot resolve a "
+                "landing site, so the landings lose their randomness; "
+                + ("use precision f64" if single else "such hops cross the lattice many times over anyway: a "
+                   "smaller A or hop_scale gives the same well-mixed landings"))
 
 
 def _resolution_warning(solver: SolverParams, thickness: float, dtype) -> str | None:
@@ -304,13 +311,25 @@ class Simulation:
         a = check_heights(a, a.shape if a.shape in ((N, M), (R, N, M)) else expected)
         if a.ndim == 2:
             a = np.broadcast_to(a, self.shape)
-        a = np.ascontiguousarray(a, dtype=self._np_real)
+        given = a
+        with np.errstate(over="ignore", under="ignore"):
+            a = np.ascontiguousarray(a, dtype=self._np_real)
+        if a.dtype != given.dtype:
+            self._check_cast(given, a)
         mass = a.astype(np.float64).sum(axis=(1, 2))
         if (mass > MAX_MASS).any():
             raise ValueError(f"heights: total mass {mass.max():.4g} grains exceeds the allowed {MAX_MASS:.4g} "
                              "per replica (the range of the exact fixed-point scatter)")
         nbar = mass / (N * M) if mean_thickness is None else _mean_thickness(mean_thickness, R)
         a_eff = np.array([m.effective_intensity(nb) for m, nb in zip(self.models, nbar)])
+        with np.errstate(over="ignore"):
+            held = a_eff.astype(self._np_real)
+        if not np.isfinite(held).all():
+            r = int(np.argmin(np.isfinite(held)))
+            raise ValueError(f"tapping_intensity = {self.models[r].tapping_intensity:g}: A_eff = A nbar = "
+                             f"{a_eff[r]:.4g} is past what {self._np_real.__name__} holds "
+                             f"({float(np.finfo(self._np_real).max):.3g}); give a smaller A"
+                             + (" or precision f64" if self._np_real == np.float32 else ""))
         self._a_eff_values = a_eff                 # float64, for the hops' check at a tap
         self._hops_watched = _hops_may_pass(self.models, a_eff, self._np_real)
         self._check_hops(a)
@@ -318,8 +337,24 @@ class Simulation:
         self._n.from_numpy(a)
         self.mean_thickness = nbar
         self._mean.from_numpy(self.mean_thickness.astype(self._np_real))
-        self._a_eff.from_numpy(a_eff.astype(self._np_real))
+        self._a_eff.from_numpy(held)
         self.initial_mass = mass
+
+    def _check_cast(self, given: np.ndarray, held: np.ndarray) -> None:
+        """Heights given in another type than the precision's: ValueError where a value
+        is past what the precision holds, a warning where nonzero values become 0 (the
+        grains would be lost unsaid; rounding each value to the precision is not said)."""
+        name = self._np_real.__name__
+        if not np.isfinite(held).all():
+            big = float(np.asarray(given, dtype=np.float64)[~np.isfinite(held)].ravel()[0])
+            raise ValueError(f"heights: {big:.4g} is past what {name} holds "
+                             f"({float(np.finfo(self._np_real).max):.3g}); use precision f64")
+        lost = (held == 0) & (given != 0)
+        if lost.any():
+            value = float(np.asarray(given[lost], dtype=np.float64).ravel()[0])
+            self._say(f"heights: {int(lost.sum())} sites of nonzero height (e.g. {value:.3g}) are 0 in {name}, "
+                      f"which holds nothing below {float(np.finfo(self._np_real).smallest_subnormal):.3g}; "
+                      "their grains are not in the layer")
 
     def _say(self, said: str | None) -> None:
         """Warn ``said`` (None: nothing), once a Simulation (from_state sets heights twice),

@@ -267,3 +267,34 @@ def test_random_heights_up_to_ten_million_in_float32():
     assert mass(h) == pytest.approx(mass(n0), rel=1e-6) and h.min() >= 0
     stay = dv <= 0
     np.testing.assert_array_equal(h[stay] >= n0[stay], True)     # they keep their grains (and may get more)
+
+
+def test_hops_past_float64_resolution_are_said_and_intensities_past_the_precision_refused():
+    """float64 resolves a landing up to 2^53 sites: past it (A = 1e12) the warning names
+    float64 and a smaller A. An A_eff the precision cannot hold (1e300 in float32) is
+    refused, naming A; heights that are 0 in float32 (1e-50) are said, values past its
+    range refused."""
+    try:
+        th.init(arch="cpu", precision="f64")
+        with warnings.catch_warnings(record=True) as said:
+            warnings.simplefilter("always")
+            th.Simulation(16, th.ModelParams(1e7), seed=1)              # xi A_eff^2 ~ 1e14: resolved
+            assert said == []
+            th.Simulation(16, th.ModelParams(1e12), seed=1)
+        assert len(said) == 1 and "past 9.01e+15 sites float64 cannot resolve a landing site" in str(said[0].message)
+        assert "a smaller A or hop_scale gives the same well-mixed landings" in str(said[0].message)
+        th.init(arch="cpu", precision="f32")
+        with pytest.raises(ValueError, match=r"^tapping_intensity = 1e\+300: A_eff = A nbar = .* is past what "
+                                             r"float32 holds \(3.4e\+38\); give a smaller A or precision f64$"):
+            th.Simulation(16, th.ModelParams(1e300), seed=1)
+        thin = np.full((8, 8), 1e-50)
+        thin[0, 0] = 3.0
+        with pytest.warns(UserWarning, match=r"heights: 63 sites of nonzero height \(e.g. 1e-50\) are 0 in float32"):
+            sim = th.Simulation(8, th.ModelParams(12.0), initial=thin, seed=1)
+        assert sim.heights().sum() == 3.0
+        huge = np.ones((8, 8))
+        huge[2, 2] = 1e39
+        with pytest.raises(ValueError, match=r"^heights: 1e\+39 is past what float32 holds"):
+            th.Simulation(8, th.ModelParams(12.0), initial=huge, seed=1)
+    finally:
+        th.init(arch="cpu", precision="f32")
