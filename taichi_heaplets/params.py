@@ -36,6 +36,13 @@ def _real(name: str, value: Any) -> float:
     return x
 
 
+def _bound(x: float) -> str:
+    """A range's end as text: short where that is the number itself, else every digit (so
+    that pi/2 never reads as 1.5708, above the refused 1.5707963267948966)."""
+    short = f"{x:g}"
+    return short if float(short) == x else repr(float(x))
+
+
 def check_range(name: str, value: Any, lo: float | None = None, hi: float | None = None,
                 lo_open: bool = False, hi_open: bool = False) -> float:
     """Return ``value`` as a float if it lies in the stated range, else raise ValueError."""
@@ -45,8 +52,8 @@ def check_range(name: str, value: Any, lo: float | None = None, hi: float | None
     if bad:
         left = "(" if lo_open else "["
         right = ")" if hi_open or hi is None else "]"      # inf itself is refused as not finite
-        lo_s = "-inf" if lo is None else f"{lo:g}"
-        hi_s = "inf" if hi is None else f"{hi:g}"
+        lo_s = "-inf" if lo is None else _bound(lo)
+        hi_s = "inf" if hi is None else _bound(hi)
         raise ValueError(f"{name} = {value!r} is out of range; allowed: {left}{lo_s}, {hi_s}{right}")
     return x
 

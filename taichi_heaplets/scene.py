@@ -134,6 +134,18 @@ def _size(name: str, value: Any) -> tuple[int, int]:
     return n, n
 
 
+def _seed_of(replicas: int) -> Callable[[str, Any], int]:
+    """The check of [run] seed: replica r runs seed + r, each in [0, 2**32)."""
+    def check(name: str, value: Any) -> int:
+        try:
+            return check_int(name, value, lo=0, hi=2 ** 32 - replicas)
+        except ValueError as e:
+            if replicas == 1 or "out of range" not in str(e):
+                raise
+            raise ValueError(f"{e} for {replicas} replicas (replica r runs seed + r)") from None
+    return check
+
+
 def _progress(name: str, value: Any) -> str | bool:
     if value == "auto" or isinstance(value, bool):
         return value
@@ -375,7 +387,7 @@ def parse_scene(raw: dict[str, Any], source: str = "<scene>", base: Path | None 
 
     run = top.table("run")
     # replica r runs seed + r (Simulation), each in [0, 2**32)
-    seed = run.get("seed", 0, lambda n, v: check_int(n, v, lo=0, hi=2 ** 32 - (replicas or 1)))
+    seed = run.get("seed", 0, _seed_of(replicas or 1))
     taps = run.get("taps", None, lambda n, v: check_int(n, v, lo=0))
     wall_time = run.get("wall_time", None, _positive)
     checkpoint_every = run.get("checkpoint_every", 60.0, _positive)

@@ -45,6 +45,8 @@ def _shape(shape) -> tuple[int, int]:
     if isinstance(shape, (int, np.integer)) and not isinstance(shape, bool):
         shape = (shape, shape)
     try:
+        if isinstance(shape, (str, bytes)):
+            raise TypeError
         N, M = shape
     except (TypeError, ValueError):
         raise ValueError(f"shape = {shape!r} is not allowed; give (N, M) or N, with N, M >= 1") from None
@@ -80,6 +82,9 @@ def _models(model, R: int | None) -> list[ModelParams]:
 
 def _seeds(seed, R: int) -> list[int]:
     if isinstance(seed, (int, np.integer)) and not isinstance(seed, bool):
+        if R > 1 and 0 <= seed and seed + R - 1 > 2 ** 32 - 1:
+            raise ValueError(f"seed = {seed!r} is out of range for {R} replicas (replica r runs seed + r); "
+                             f"allowed: integers in [0, {2 ** 32 - R}]")
         seeds = [int(seed) + r for r in range(R)]
     else:
         seeds = _listed(seed)

@@ -32,10 +32,10 @@ def scene_file(tmp_path):
     ({"screening": -1}, "screening (p) = -1 is out of range; allowed: [0, inf)"),
     ({"avalanche_rate": 0}, "avalanche_rate (eta) = 0 is out of range; allowed: (0, inf)"),
     ({"avalanche_rate": -1e-9}, "avalanche_rate (eta) = -1e-09 is out of range; allowed: (0, inf)"),
-    ({"angle_of_repose": 0.0}, "angle_of_repose (theta_c) = 0.0 is out of range; allowed: [1e-12, 1.5708)"),
+    ({"angle_of_repose": 0.0}, "angle_of_repose (theta_c) = 0.0 is out of range; allowed: [1e-12, 1.5707963267948966)"),
     ({"angle_of_repose": math.pi / 2},
-     "angle_of_repose (theta_c) = 1.5707963267948966 is out of range; allowed: [1e-12, 1.5708)"),
-    ({"angle_of_repose": -0.3}, "angle_of_repose (theta_c) = -0.3 is out of range; allowed: [1e-12, 1.5708)"),
+     "angle_of_repose (theta_c) = 1.5707963267948966 is out of range; allowed: [1e-12, 1.5707963267948966)"),
+    ({"angle_of_repose": -0.3}, "angle_of_repose (theta_c) = -0.3 is out of range; allowed: [1e-12, 1.5707963267948966)"),
     ({"angle_of_repose": float("nan")}, "angle_of_repose (theta_c) must be finite, got nan"),
     ({"hop_scale": float("inf")}, "hop_scale (xi) must be finite, got inf"),
     ({"tapping_intensity": -1}, "tapping_intensity (A) = -1 is out of range; allowed: [0, inf)"),
@@ -67,6 +67,7 @@ def test_solver_parameters(kwargs, message):
     (0, "shape[0] (N) = 0 is out of range; allowed: integers in [1, 32768]"),
     ((8, 8, 8), "shape = (8, 8, 8) is not allowed; give (N, M) or N, with N, M >= 1"),
     ((8.5, 8), "shape[0] (N) must be an integer, got 8.5"),
+    ("16", "shape = '16' is not allowed; give (N, M) or N, with N, M >= 1"),
 ])
 def test_lattice_sizes(shape, message):
     with pytest.raises(ValueError) as e:
@@ -150,8 +151,8 @@ def test_accuracy_problem_checks_its_initial_state():
     ("model.hop_scale=-1", "[model] hop_scale (xi) = -1 is out of range; allowed: [0, inf)"),
     ("model.screening=-0.5", "[model] screening (p) = -0.5 is out of range; allowed: [0, inf)"),
     ("model.avalanche_rate=0", "[model] avalanche_rate (eta) = 0 is out of range; allowed: (0, inf)"),
-    ("model.angle_of_repose=0", "[model] angle_of_repose (theta_c) = 0 is out of range; allowed: [1e-12, 1.5708)"),
-    ("model.angle_of_repose=1.6", "[model] angle_of_repose (theta_c) = 1.6 is out of range; allowed: [1e-12, 1.5708)"),
+    ("model.angle_of_repose=0", "[model] angle_of_repose (theta_c) = 0 is out of range; allowed: [1e-12, 1.5707963267948966)"),
+    ("model.angle_of_repose=1.6", "[model] angle_of_repose (theta_c) = 1.6 is out of range; allowed: [1e-12, 1.5707963267948966)"),
     ("model.hop_scale=nan", "[model] hop_scale (xi) must be finite, got nan"),
     ("solver.slope_tolerance=0", "[solver] slope_tolerance = 0 is out of range; allowed: (0, inf)"),
     ("solver.slope_tolerance=-1e-3", "[solver] slope_tolerance = -0.001 is out of range; allowed: (0, inf)"),

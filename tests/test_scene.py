@@ -415,3 +415,9 @@ def test_a_scene_takes_every_seed_a_simulation_takes(replicas):
         scene_of(text, overrides={"run.seed": top + 1})
     with pytest.raises(ValueError, match="seed"):
         th.Simulation((4, 4), th.ModelParams(tapping_intensity=12.0), seed=top + 1, replicas=replicas)
+    if replicas:        # both say why the bound is below 2**32 - 1, and name the seed given
+        why = rf"seed = {top + 1} is out of range.* for {R} replicas \(replica r runs seed \+ r\)"
+        with pytest.raises(sc.SceneError, match=why):
+            scene_of(text, overrides={"run.seed": top + 1})
+        with pytest.raises(ValueError, match=why):
+            th.Simulation((4, 4), th.ModelParams(tapping_intensity=12.0), seed=top + 1, replicas=replicas)
