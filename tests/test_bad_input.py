@@ -265,6 +265,13 @@ def test_an_output_path_through_a_file_is_named(scene_file, tmp_path, capsys):
         render.check_movie_path(tmp_path / "afile" / "x.gif")
 
 
+def test_a_date_or_number_where_a_string_belongs_says_to_quote_it(scene_file, capsys):
+    assert heaplets("run", scene_file, "--set", "name=2024-06-01") == 2
+    assert capsys.readouterr().err.endswith("[scene] name = 2024-06-01 is not allowed; give a string, in double "
+                                            "quotes (\"2024-06-01\", which on a command line is --set "
+                                            "'KEY=\"...\"')\n")
+
+
 @pytest.mark.parametrize("command", ["run SCENE", "sweep SWEEP", "accuracy", "movie RUN", "plot RUN"])
 def test_an_empty_output_name_is_refused_not_read_as_the_current_folder(scene_file, tmp_path, capsys, command):
     words = command.replace("SCENE", str(scene_file)).replace("SWEEP", str(tmp_path / "s.toml")).replace(

@@ -46,7 +46,10 @@ def boolean(name: str, value: Any) -> bool:
 def string(name: str, value: Any) -> str:
     """``value`` if it is a string."""
     if not isinstance(value, str):
-        raise ValueError(f"{name} = {value!r} is not allowed; give a string")
+        import datetime
+        shown = value.isoformat() if isinstance(value, (datetime.date, datetime.time)) else repr(value)
+        raise ValueError(f"{name} = {shown} is not allowed; give a string, in double quotes (\"{shown}\", "
+                         "which on a command line is --set 'KEY=\"...\"')")
     return value
 
 
