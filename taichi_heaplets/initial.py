@@ -162,16 +162,20 @@ def _read_file(options, base, shape, replicas, read_file):
     path = path if path.is_absolute() else (base / path)
     if path.suffix not in (".npy", ".npz"):
         options.fail(f"path = {str(path)!r} is not allowed; give a .npy or .npz file")
+    key = options.get("key", "heights", string)
+    if path.suffix == ".npy" and key != "heights":
+        options.fail(f"key = {key!r} is not allowed with a .npy file, which holds one array; key names an array "
+                     "of a .npz archive")
     values: dict[str, Any] = {}
     if not read_file and shape is not None:          # the state is not built: the file is not needed
         values["path"] = str(path.resolve())
-        values["key"] = options.get("key", "heights", string)
+        values["key"] = key
         values["relax"] = options.get("relax", True, boolean)
         return values, shape
     if not path.is_file():
         options.fail(f"path = {str(path)!r}: no such file")
     values["path"] = str(path.resolve())
-    values["key"] = options.get("key", "heights", string)
+    values["key"] = key
     try:
         a = load_heights(path, values["key"])
     except ValueError as e:

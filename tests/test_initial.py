@@ -89,6 +89,8 @@ def test_a_file_relaxed_or_kept(tmp_path, rng):
     ({"kind": "file"}, "initial: path is required"),
     ({"kind": "file", "path": "h.txt"}, "is not allowed; give a .npy or .npz file"),
     ({"kind": "file", "path": "missing.npy"}, "missing.npy': no such file"),
+    ({"kind": "file", "path": "h.npy", "key": "zzz"}, "initial: key = 'zzz' is not allowed with a .npy file, which "
+                                                      "holds one array; key names an array of a .npz archive"),
     ({"kind": "two_heaps", "relax": 1}, "initial: relax = 1 is not allowed; give true or false"),
     ({"kind": "random", "relax": False, "path": "x"}, "initial: unknown key 'path'; allowed: kind, relax"),
     ({"overlap": 0.5}, "initial: unknown key 'overlap'; allowed: kind, relax (no kind is given, so it is "
