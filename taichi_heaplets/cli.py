@@ -21,6 +21,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import logging
+import os
 import sys
 
 COMMANDS: list[tuple[str, str]] = [
@@ -87,6 +88,10 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("heaplets: aborted", file=sys.stderr)
         return 130
+    except BrokenPipeError:         # stdout closed early (`heaplets sweep ... --list | head`): quietly
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())          # so that the flush at exit does not fail again
+        return 128 + 13                                # as a program killed by SIGPIPE
     except Exception as e:
         code = error_code(e)
         if code is None:

@@ -631,3 +631,20 @@ def test_a_runs_warnings_reach_the_console_and_run_log(scene_file, tmp_path, cap
     assert len(said) == 3 and said[-1].endswith("(the later ones go to run.log only)")
     logged = (tmp_path / "r" / "run.log").read_text()
     assert logged.count("RelaxationWarning: relaxation stopped at max_iterations = 3") == 6      # k = 0 .. 5
+
+
+def test_a_listing_cut_short_by_its_reader_ends_quietly():
+    """`heaplets sweep SWEEP --list | head -1`: the closed pipe ends the command with the
+    status of SIGPIPE and no traceback or error line."""
+    import subprocess
+    import sys
+    sweep = Path(__file__).resolve().parents[1] / "assets" / "sweeps" / "fig4.toml"
+    child = subprocess.Popen([sys.executable, "-m", "taichi_heaplets", "sweep", str(sweep), "--list"],
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    first = child.stdout.readline()
+    while first.startswith("[Taichi]"):             # Taichi's banner, printed as it is imported
+        first = child.stdout.readline()
+    child.stdout.close()
+    err = child.stderr.read()
+    assert child.wait(timeout=120) == 141
+    assert first.startswith("A2_s1_") and "Error" not in err and "heaplets: error" not in err, err
