@@ -20,7 +20,9 @@ still exists and detaches the ndarrays still alive, so that they never free anyt
 """
 from __future__ import annotations
 
+import contextlib
 import gc
+import io
 import logging
 import os
 import weakref
@@ -195,7 +197,11 @@ def init(arch: str = "auto", precision: str = "f32", threads: int | None = None,
         # lanes (kernels.avalanche); no other kernel uses vectors, and GPUs need none.
         kwargs["real_matrix_scalarize"] = False
     _generation += 1
-    ti.init(arch=requested, **kwargs)
+    said = io.StringIO()
+    with contextlib.redirect_stdout(said):          # Taichi prints "[Taichi] Starting on arch=...": to the log
+        ti.init(arch=requested, **kwargs)
+    for line in said.getvalue().splitlines():
+        log.info("%s", line)
     got = str(ti.lang.impl.current_cfg().arch).split(".")[-1]
     if named is not None and not _obtained(named, got):
         # Taichi fell back to the CPU (it does so with only a warning of its own)
@@ -220,8 +226,9 @@ def init(arch: str = "auto", precision: str = "f32", threads: int | None = None,
                 "and run no faster, often slower")
         (log.info if said in _SAID else log.warning)("%s", said)
         _SAID.add(said)
-    log.info("taichi_heaplets running on arch=%s (asked %s), precision=%s, threads=%s",
-             got, arch, precision, threads or "all")
+    v = versions()
+    log.info("taichi_heaplets %s on Taichi %s, arch=%s (asked %s), precision=%s, threads=%s", v["taichi_heaplets"],
+             v["taichi"], got, arch, precision, threads or "all")
     return _current
 
 

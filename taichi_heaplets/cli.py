@@ -76,7 +76,10 @@ def setup_logging(verbose: bool = False) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Entry point of the console script. Returns the exit code."""
+    """Entry point of the console script. Returns the exit code. Taichi's banner, which it
+    prints to stdout when it is imported, is left out (stdout holds what the command says;
+    `heaplets info` gives the versions, run.log the backend)."""
+    os.environ.setdefault("ENABLE_TAICHI_HEADER_PRINT", "false")
     parser = build_parser()
     args, unknown = parser.parse_known_args(argv)
     if unknown:         # named by the subcommand they were given to

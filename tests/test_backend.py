@@ -162,3 +162,11 @@ def test_more_threads_than_cores_is_warned_of_once():
     err = python_child(code).stderr
     said = f"threads = {cores + 2} is more than this machine's {cores} cores"
     assert err.count(said) == 1 and "threads = 1 is" not in err and f"threads = {cores} is" not in err
+
+
+def test_taichis_start_line_goes_to_the_log_not_to_stdout():
+    code = ("import logging, taichi_heaplets as th; logging.basicConfig(level=logging.INFO); "
+            "th.init('cpu'); print('DONE')")
+    out = python_child(code)
+    assert "Starting on arch" not in out.stdout and out.stdout.rstrip().endswith("DONE")
+    assert "[Taichi] Starting on arch=" in out.stderr and "on Taichi 1." in out.stderr

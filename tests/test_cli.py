@@ -641,9 +641,7 @@ def test_a_listing_cut_short_by_its_reader_ends_quietly():
     sweep = Path(__file__).resolve().parents[1] / "assets" / "sweeps" / "fig4.toml"
     child = subprocess.Popen([sys.executable, "-m", "taichi_heaplets", "sweep", str(sweep), "--list"],
                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    first = child.stdout.readline()
-    while first.startswith("[Taichi]"):             # Taichi's banner, printed as it is imported
-        first = child.stdout.readline()
+    first = child.stdout.readline()                 # the listing itself: no Taichi banner before it
     child.stdout.close()
     err = child.stderr.read()
     assert child.wait(timeout=120) == 141
