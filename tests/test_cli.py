@@ -634,15 +634,17 @@ def test_a_runs_warnings_reach_the_console_and_run_log(scene_file, tmp_path, cap
 
 
 def test_a_listing_cut_short_by_its_reader_ends_quietly():
-    """`heaplets sweep SWEEP --list | head -1`: the closed pipe ends the command with the
-    status of SIGPIPE and no traceback or error line."""
+    """`heaplets sweep SWEEP --list | head -1`: stdout holds the listing alone (no Taichi
+    banner), and a pipe closed by its reader ends the command with the status of SIGPIPE,
+    no traceback or error line."""
     import subprocess
     import sys
     sweep = Path(__file__).resolve().parents[1] / "assets" / "sweeps" / "fig4.toml"
-    child = subprocess.Popen([sys.executable, "-m", "taichi_heaplets", "sweep", str(sweep), "--list"],
-                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    first = child.stdout.readline()                 # the listing itself: no Taichi banner before it
-    child.stdout.close()
+    command = [sys.executable, "-m", "taichi_heaplets", "sweep", str(sweep), "--list"]
+    listed = subprocess.run(command, capture_output=True, text=True, timeout=120)
+    assert listed.returncode == 0 and listed.stdout.splitlines()[0].startswith("A2_s1_"), listed.stdout[:200]
+    child = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    child.stdout.close()                            # before the command has written a line
     err = child.stderr.read()
     assert child.wait(timeout=120) == 141
-    assert first.startswith("A2_s1_") and "Error" not in err and "heaplets: error" not in err, err
+    assert "Error" not in err and "heaplets: error" not in err, err
