@@ -413,3 +413,39 @@ def test_resamples_without_a_window_are_counted_and_left_out():
     assert fit.ok and np.isfinite(fit.z_err)
     failed = int(re.search(r"(\d+) of 200 resamples had no window", fit.note).group(1))
     assert 20 < failed < 80 and fit.z_replicates.size == 200 - failed
+
+
+def test_a_history_or_a_metrics_table_is_taken_whole_with_its_taps():
+    """fit_ensemble(history) is fit_ensemble(history["V"].T, history["k"]); a batch's
+    metrics table (rows tap by tap, replicas within, the initial state's k = 0 first)
+    gives the same curves; V laid out as the history's (taps, runs) with its k is refused
+    by name, as is a k starting at 0."""
+    rng = np.random.default_rng(3)
+    taps, runs = 80, 10
+    k = np.arange(1, taps + 1)
+    V = 10 * np.minimum(np.maximum(k, 8), 50)[None, :] ** 0.9 * np.exp(0.05 * rng.standard_normal((runs, taps)))
+    history = {"k": np.repeat(k[:, None], runs, axis=1), "V": V.T, "l": V.T ** (1 / 3)}
+    fit = an.fit_ensemble(V, k)
+    assert fit.ok and an.fit_ensemble(history).z == fit.z
+    assert an.find_crossovers(history) == an.find_crossovers(V, k)
+    assert an.detect_pattern(history).pattern == an.detect_pattern(V, k).pattern
+    table = {"k": np.repeat(np.arange(taps + 1), runs), "replica": np.tile(np.arange(runs), taps + 1),
+             "V": np.vstack([np.full(runs, 7.0), V.T]).ravel()}
+    got_V, got_k = an.curves(table)
+    np.testing.assert_array_equal(got_V, V)
+    np.testing.assert_array_equal(got_k, k)
+    assert an.fit_ensemble(table).z == fit.z
+    one = {"k": np.arange(taps + 1), "V": np.r_[7.0, V[0]]}                      # one lattice's metrics.csv
+    assert an.fit_power_law(one).z == an.fit_power_law(V[0], k).z
+    np.testing.assert_array_equal(an.curves(history, "l")[0], V ** (1 / 3))
+    with pytest.raises(ValueError, match=r"has the layout of a batched history's k, \(taps, runs\); give "
+                                         r"history\['V'\]\.T"):
+        an.fit_ensemble(history["V"], history["k"])
+    with pytest.raises(ValueError, match=r"found 0 at index 0: the initial state \(metrics.csv's first row\)"):
+        an.fit_power_law(one["V"], one["k"])
+    with pytest.raises(ValueError, match="k is taken from the table"):
+        an.fit_ensemble(history, k)
+    with pytest.raises(ValueError, match="the table has no column 'V'"):
+        an.curves({"k": k})
+    with pytest.raises(ValueError, match="not tap by tap with replicas 0, 1, ..."):
+        an.curves({**table, "replica": table["replica"][::-1]})

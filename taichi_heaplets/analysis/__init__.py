@@ -9,7 +9,10 @@ taichi_heaplets), so it can analyse saved histories anywhere. Its modules: ``fit
 Notation (Goh & Jacobs): after k taps the layer has thickness n(x, k); its length
 l = sum n^2 / sum n and the heaplet volume V = l^3. For a batched ``Simulation`` the
 history is laid out (taps, replicas); the functions here take runs first, so pass
-``history["V"].T`` (with ``history["k"]`` as it is, or one 1-D k). Any positive
+``history["V"].T`` (with ``history["k"]`` as it is, or one 1-D k), or the history
+itself with no k: ``fit_ensemble(history)``. A metrics table (``recorders.read_metrics``
+of metrics.csv, one row a tap and a replica) may be passed the same way; ``curves``
+gives the (V, k) arrays of either, without the initial state's k = 0. Any positive
 coarsening measure may be passed in place of V (l, or L_S^3 from
 ``structure_factor_length``); the exponent is then that measure's.
 
@@ -101,6 +104,7 @@ N x M lattice (see ``radial_structure_factor`` for the shells).
 """
 from __future__ import annotations
 
+from .checks import curves
 from .fits import (STATUSES, Crossovers, PowerLawFit, WindowRule, find_crossovers, fit_ensemble, fit_power_law,
                    local_slope, log_bin)
 from .pattern import PatternTest, detect_pattern
@@ -109,5 +113,5 @@ from .structure import radial_structure_factor, structure_factor_length
 __all__ = [
     "WindowRule", "PowerLawFit", "Crossovers", "PatternTest",
     "fit_power_law", "fit_ensemble", "find_crossovers", "detect_pattern",
-    "log_bin", "local_slope", "radial_structure_factor", "structure_factor_length", "STATUSES",
+    "log_bin", "local_slope", "radial_structure_factor", "structure_factor_length", "curves", "STATUSES",
 ]

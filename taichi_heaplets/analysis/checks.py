@@ -3,7 +3,7 @@ argument, the value found (and where, in an array) and what is allowed."""
 from __future__ import annotations
 
 import math
-from typing import Any
+from typing import Any, Mapping
 
 import numpy as np
 
@@ -69,9 +69,44 @@ def _positive(name: str, arr: np.ndarray) -> None:
                          f"found {arr[tuple(at)]:g} at index {_index(at)}")
 
 
+def curves(table: Mapping[str, Any], measure: str = "V") -> tuple[np.ndarray, np.ndarray]:
+    """The curves of ``measure`` in a history or a table, as the fits take them: (V, k)
+    with V 1-D (taps,) for one lattice or 2-D (runs, taps) for a batch, and k 1-D (taps,).
+
+    ``table`` is ``Simulation.run``'s history (columns (taps,) or (taps, replicas)) or a
+    metrics table as ``recorders.read_metrics`` reads metrics.csv (one row a tap, or a
+    tap and a replica, tap by tap, with a ``replica`` column). The initial state's row
+    (k = 0, which metrics.csv starts with and a log axis cannot hold) is left out."""
+    for key in ("k", measure):
+        if key not in table:
+            raise ValueError(f"the table has no column {key!r}; it has {', '.join(map(str, table)) or 'none'}")
+    k, V = real_array("k", table["k"]), real_array(measure, table[measure])
+    if k.shape != V.shape:
+        raise ValueError(f"the table's k has shape {k.shape} and its {measure} {V.shape}; they must match")
+    if "replica" in table and V.ndim == 1:          # metrics.csv of a batch: rows tap by tap, replicas within
+        replica = np.asarray(table["replica"])
+        R = int(replica.max()) + 1 if replica.size else 1
+        if replica.shape != V.shape or V.size % R or (replica.reshape(-1, R) != np.arange(R)).any():
+            raise ValueError("the table's rows are not tap by tap with replicas 0, 1, ... within each tap")
+        k, V = k.reshape(-1, R), V.reshape(-1, R)
+    if V.ndim == 2:                                 # (taps, replicas): one column a replica
+        if (k != k[:, :1]).any():
+            raise ValueError("the table's replicas were recorded at different taps")
+        k, V = k[:, 0], V.T
+    elif V.ndim != 1:
+        raise ValueError(f"the table's {measure} has shape {V.shape}; give a history or a metrics table")
+    keep = k > 0
+    return (V[..., keep], k[keep])
+
+
 def check_curves(V: Any, k: Any, ndim: int | tuple[int, ...], need: int,
                  why: str = " (early_bins + min_bins + late_bins of the rule)") -> tuple[np.ndarray, np.ndarray]:
-    """Validate V (1-D, or 2-D runs x taps) and k; return float64 arrays (V as 2-D)."""
+    """Validate V (1-D, or 2-D runs x taps) and k; return float64 arrays (V as 2-D). V
+    may also be a history or a metrics table (``curves``), with k left out."""
+    if isinstance(V, Mapping):
+        if k is not None:
+            raise ValueError("k is taken from the table when V is a history or a table; give no k")
+        V, k = curves(V)
     V = real_array("V", V)
     allowed = (ndim,) if isinstance(ndim, int) else ndim
     if V.ndim not in allowed:
@@ -90,6 +125,9 @@ def check_curves(V: Any, k: Any, ndim: int | tuple[int, ...], need: int,
     else:
         k = real_array("k", k)
         runs = V2.shape[0]
+        if k.ndim == 2 and k.shape == V2.shape and T != runs and (k == k[:, :1]).all() and (k[:, 0] != k[0, 0]).any():
+            raise ValueError(f"V of shape {V.shape} has the layout of a batched history's k, (taps, runs); give "
+                             "history['V'].T (runs, taps), or the history itself with no k")
         if k.ndim == 2 and k.shape in ((T, runs), (runs, T)):    # a batched history's k, one column a run
             check_finite("k", k)
             same = [by_run for by_run, shape in ((k.T, (T, runs)), (k, (runs, T)))
@@ -100,6 +138,10 @@ def check_curves(V: Any, k: Any, ndim: int | tuple[int, ...], need: int,
         if k.ndim != 1 or k.shape[0] != T:
             raise ValueError(f"k must be 1-D with one tap number per sample of V ({T}), got shape {k.shape}")
         check_finite("k", k)
+        if k[0] == 0:
+            raise ValueError("k must be positive (its logarithm is taken); found 0 at index 0: the initial state "
+                             "(metrics.csv's first row) is not a tap of the curve; leave it out, or give the table "
+                             "itself with no k")
         _positive("k", k)
         step = np.diff(k)
         if (step <= 0).any():

@@ -380,7 +380,8 @@ def local_slope(V: Any, k: Any = None, *, bins_per_decade: float = 20.0, smooth:
 def fit_power_law(V: Any, k: Any = None, *, rule: WindowRule | None = None) -> PowerLawFit:
     """Fit V ~ k^z to one curve over the window chosen by ``rule`` (the package's docstring).
 
-    V  1-D, V at each sampled tap (positive, finite)
+    V  1-D, V at each sampled tap (positive, finite); or a one-lattice history or metrics
+       table, with no k (``curves``)
     k  the taps, strictly increasing positive numbers [1, 2, ..., len(V)]
 
     The error bar is the regression standard error of the slope. z is nan, with
@@ -399,7 +400,8 @@ def fit_ensemble(V: Any, k: Any = None, *, rule: WindowRule | None = None, error
     """Fit V ~ k^z to an ensemble of runs, with an error bar from the spread over runs.
 
     V             2-D (runs, taps), at least 2 runs; for a batched Simulation history
-                  pass ``history["V"].T``
+                  pass ``history["V"].T``, or the history itself (or a batch's metrics
+                  table) with no k (``curves``)
     k             the taps [1, 2, ..., taps], or the history's ``history["k"]`` (taps, runs)
     error         "jackknife" (leave one run out) or "bootstrap" (resample runs)
     average       "mean": fit ln <V> (the paper's average); "geometric": fit <ln V>
@@ -473,7 +475,8 @@ def find_crossovers(V: Any, k: Any = None, *, rule: WindowRule | None = None,
                     average: str = "mean") -> Crossovers:
     """Onset and saturation of a curve (rules 3, 4, 8, 9 of the package's docstring).
 
-    V is 1-D (one run) or 2-D (runs, taps; the ensemble curve is used). ``onset`` and
+    V is 1-D (one run) or 2-D (runs, taps; the ensemble curve is used), or a history or
+    metrics table with no k (``curves``). ``onset`` and
     ``saturation`` are sample indices into k, None when the curve never takes off or
     never saturates within the run (see ``took_off`` and ``saturated``).
     """

@@ -51,7 +51,8 @@ def detect_pattern(V: Any, k: Any = None, *, reference: float | None = None,
                by default; ``n_mean**3`` measures it from the flat layer (l = n_mean),
                a lower bound of V
     V          1-D, or 2-D (runs, taps): the verdict is that of the mean curve, and
-               ``per_run``/``fraction`` give each run's own verdict
+               ``per_run``/``fraction`` give each run's own verdict; or a history or
+               metrics table with no k (``curves``)
     """
     rule = rule_or_default(rule)
     V2, k = check_curves(V, k, (1, 2), rule.min_taps)
