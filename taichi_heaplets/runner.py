@@ -62,9 +62,9 @@ from .recorders.metrics import METRICS_FILE, Metrics, Table
 from .recorders.movie import MetricsFigure
 from .recorders.registry import BuildContext
 from .recorders.snapshots import SNAPSHOTS_DIR, CheckpointError, TimedCheckpoints, list_snapshots, read_checkpoint
-from .scene import Scene, SceneError, load_scene
+from .scene import Scene, SceneError, load_scene, overrides_dict
 from .runloop import Guard, Interrupt, Saturation, StopRules, WallTime  # noqa: F401  (runner.Saturation etc.)
-from .runloop import run as run_loop
+from .runloop import check_callbacks, run as run_loop
 from .schema import REALISATION
 from .simulation import MAX_MASS, STATE_KEYS, Simulation
 
@@ -603,6 +603,9 @@ def start_run(scene: Scene, directory, *, force: bool = False, progress: bool | 
               extra_recorders: Iterable[Any] = (), allow_large: bool = False) -> RunResult:
     """Run a scene into a new run folder. ``force`` replaces an earlier run there;
     ``allow_large`` runs a scene that needs more memory than is available."""
+    if not isinstance(scene, Scene):
+        raise ValueError(f"scene must be a Scene (scene.load_scene(path) reads one), got {scene!r}")
+    extra_recorders = check_callbacks(extra_recorders, "extra_recorders")
     directory = Path(directory)
     blocked = file_in_the_way(directory)
     if blocked is not None:
@@ -633,13 +636,14 @@ KEPT_ON_RESUME = ("model", "lattice", "initial")
 KEYS_KEPT_ON_RESUME = ("run.seed",)
 
 
-def resume_run(directory, *, taps: int | None = None, overrides: dict[str, Any] | None = None,
+def resume_run(directory, *, taps: int | None = None, overrides=None,
                progress: bool | None = None, extra_recorders: Iterable[Any] = (),
                allow_large: bool = False) -> RunResult | None:
     """Continue a run folder from its newest readable checkpoint (or from the start when it
     has none). ``taps`` sets a new total; ``overrides`` may change how it runs (e.g.
     backend.arch), not the model; ``allow_large`` as for ``start_run``. Returns None when
     there is nothing left to do."""
+    extra_recorders = check_callbacks(extra_recorders, "extra_recorders")
     directory = Path(directory)
     read_status(directory)
     with folder_lock(directory):
@@ -647,7 +651,10 @@ def resume_run(directory, *, taps: int | None = None, overrides: dict[str, Any] 
         if status.get("status") == REPLACING:
             raise RunError(f"{directory}: its run was being replaced (heaplets run --force) when that stopped, and "
                            "its files are gone in part; start the new run again with `heaplets run --force`")
-        changes = dict(overrides or {})
+        try:
+            changes = overrides_dict(overrides)
+        except SceneError as e:
+            raise ResumeRefused(str(e)) from None
         if taps is not None:
             changes["run.taps"] = taps
         taps = changes.get("run.taps")          # --set run.taps=N is --taps N

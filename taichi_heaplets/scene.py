@@ -438,9 +438,28 @@ def loads_scene(text: str, source: str = "<scene>", overrides: Overrides | None 
         raw = tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
         raise SceneError(f"{source}: not valid TOML: {e}") from None
-    if overrides is not None and not isinstance(overrides, Mapping):
-        overrides = parse_overrides([overrides] if isinstance(overrides, str) else overrides)
-    return parse_scene(apply_overrides(raw, overrides or {}, source), source, base, read_initial=read_initial)
+    return parse_scene(apply_overrides(raw, overrides_dict(overrides), source), source, base,
+                       read_initial=read_initial)
+
+
+def overrides_dict(overrides: Overrides | None) -> dict[str, Any]:
+    """Overrides as a dict of dotted keys: a mapping as it is, ``--set`` strings (one, or a
+    list) through ``parse_overrides``."""
+    if overrides is None:
+        return {}
+    if isinstance(overrides, Mapping):
+        return dict(overrides)
+    if isinstance(overrides, str):
+        overrides = [overrides]
+    try:
+        texts = list(overrides)
+    except TypeError:
+        raise SceneError(f"overrides = {overrides!r} is not allowed; give a dict of dotted keys "
+                         "({'run.taps': 5}) or KEY=VALUE strings (['run.taps=5'])") from None
+    if not all(isinstance(t, str) for t in texts):
+        raise SceneError(f"overrides = {overrides!r} is not allowed; give a dict of dotted keys "
+                         "({'run.taps': 5}) or KEY=VALUE strings (['run.taps=5'])")
+    return parse_overrides(texts)
 
 
 # ---------------------------------------------------------------- overrides

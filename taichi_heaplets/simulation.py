@@ -475,6 +475,9 @@ class Simulation:
         stop       ``stop(sim, record) -> bool``: end the run early (e.g. saturation).
         """
         from . import runloop
+        if guard is not None and not isinstance(guard, Guard):
+            raise ValueError(f"guard must be a Guard (Guard(), Guard(mass_drift=1e-6), Guard(enabled=False)) or "
+                             f"None, got {guard!r}")
         callbacks = [guard or Guard(), *runloop.check_callbacks(recorders, "recorders")]
         if progress is not None:
             bar = all(callable(getattr(progress, m, None)) for m in ("update", "close"))

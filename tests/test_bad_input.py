@@ -536,3 +536,32 @@ def test_guard_leaves_the_checkpoint_of_an_earlier_segment(scene_file, tmp_path)
     assert json.loads((out / STATUS_FILE).read_text())["status"] == "failed"
     result = resume_run(out, taps=6)
     assert result.status == "completed" and result.k == 6
+
+
+def test_the_python_entry_points_name_a_wrong_argument(scene_file, tmp_path):
+    """start_run, resume_run, load_sweep and Simulation.run refuse what they cannot take
+    by the argument's name, and take overrides as a dict or as KEY=VALUE strings alike."""
+    from taichi_heaplets.recorders import Metrics
+    from taichi_heaplets.sweep import SweepError, load_sweep
+    scene = load_scene(scene_file)
+    with pytest.raises(ValueError, match=r"^scene must be a Scene \(scene.load_scene\(path\) reads one\), got '"):
+        start_run(str(scene_file), tmp_path / "a")
+    with pytest.raises(ValueError, match=r"^extra_recorders must be a list of recorders, got .*; give \[Metrics"):
+        start_run(scene, tmp_path / "a", extra_recorders=Metrics(tmp_path / "x.csv"))
+    assert not (tmp_path / "a").exists()
+    assert start_run(load_scene(scene_file, {"run.taps": 1}), tmp_path / "r").k == 1
+    assert resume_run(tmp_path / "r", overrides=["run.taps=2"]).k == 2
+    from taichi_heaplets.runner import ResumeRefused
+    with pytest.raises(ResumeRefused, match=r"overrides = 5 is not allowed; give a dict of dotted keys"):
+        resume_run(tmp_path / "r", overrides=5)
+    sweep = tmp_path / "s.toml"
+    sweep.write_text(f'scene = "{scene_file}"\n[axes]\nA = [12.0]\n')
+    assert load_sweep(sweep, overrides=["run.taps=3"]).runs[0].scene == load_sweep(
+        sweep, overrides={"run.taps": 3}).runs[0].scene
+    for kw, said in ((dict(batch=-1), "batch = -1"), (dict(batch=0), "batch = 0"), (dict(threads=1.5), "threads = 1.5"),
+                     (dict(runs=True), "runs = True")):
+        with pytest.raises(SweepError, match=f"{said} is not allowed; give an integer >= 1"):
+            load_sweep(sweep, **kw)
+    sim = th.Simulation(8, th.ModelParams(tapping_intensity=12.0), seed=1)
+    with pytest.raises(ValueError, match=r"^guard must be a Guard \(Guard\(\), .*got True$"):
+        sim.run(1, guard=True)

@@ -3,6 +3,7 @@ done, failures that stay alone, retries of a dead worker, and the example sweeps
 import csv
 import functools
 import json
+import math
 import os
 import sys
 import textwrap
@@ -585,3 +586,18 @@ def test_sigterm_stops_a_sweep_as_ctrl_c_does(tmp_path):
     assert rc == 128 + signal.SIGTERM, text
     assert f"heaplets: sweep terminated: 0 of 2 runs have their result in {tmp_path / 'out'} (kept)" in text
     assert "Traceback" not in text, text
+
+
+def test_a_table_read_back_gives_numbers_with_nan_for_empty_cells(tmp_path):
+    """summary.csv leaves z empty where a point has no fit: read_table reads that column
+    as floats with nan there, so it can be computed with; columns of words stay words."""
+    path = tmp_path / "t.csv"
+    path.write_text("point,A,z,fit_status,note\n0,12.0,1.0022,ok,\n1,8.0,,no_takeoff,\n2,6,0.5,ok,x\n")
+    t = sw.read_table(path)
+    assert t["point"].dtype.kind == "i" and list(t["point"]) == [0, 1, 2]
+    assert t["A"].dtype.kind == "f" and list(t["A"]) == [12.0, 8.0, 6.0]
+    assert t["z"].dtype.kind == "f" and t["z"][0] == 1.0022 and math.isnan(t["z"][1])
+    assert list(t["fit_status"]) == ["ok", "no_takeoff", "ok"] and list(t["note"]) == ["", "", "x"]
+    empty = tmp_path / "e.csv"
+    empty.write_text("a,b\n,\n,\n")
+    assert sw.read_table(empty)["a"].dtype == object

@@ -110,25 +110,31 @@ def write_table(path: Path, table: dict[str, list[Any]]) -> list[Path]:
 
 
 def read_table(path) -> dict[str, np.ndarray]:
-    """A CSV table written by a sweep, as numpy arrays per column (numbers where every
-    cell is a number, else strings)."""
+    """A CSV table written by a sweep, as numpy arrays per column: integers where every
+    cell is one, floats where every cell is a number or empty (an empty cell, such as the
+    z of a point with no fit, is nan), else strings."""
     with open(path, newline="", encoding="utf-8") as f:
         rows = list(csv.reader(f))
     if not rows:
         return {}
     header, body = rows[0], rows[1:]
-    out = {}
-    for j, c in enumerate(header):
-        cells = [r[j] for r in body]
-        for kind in (int, float):
-            try:
-                out[c] = np.array([kind(x) for x in cells])
-                break
-            except ValueError:
-                continue
-        else:
-            out[c] = np.array(cells, dtype=object)
-    return out
+    return {c: _column([r[j] for r in body]) for j, c in enumerate(header)}
+
+
+def _column(cells: list[str]) -> np.ndarray:
+    """One column of ``read_table``."""
+    given = [x for x in cells if x != ""]
+    if given and len(given) == len(cells):
+        try:
+            return np.array([int(x) for x in cells])
+        except ValueError:
+            pass
+    if given:
+        try:
+            return np.array([float(x) if x != "" else math.nan for x in cells])
+        except ValueError:
+            pass
+    return np.array(cells, dtype=object)
 
 
 def columns_of(rows: list[dict[str, Any]]) -> dict[str, list[Any]]:

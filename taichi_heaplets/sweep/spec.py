@@ -187,11 +187,12 @@ def _lookup(d: dict[str, Any], dotted: str) -> Any:
     return d
 
 
-def load_sweep(path, *, overrides: dict[str, Any] | None = None, runs: int | None = None,
+def load_sweep(path, *, overrides=None, runs: int | None = None,
                threads: int | None = None, batch: int | None = None) -> Sweep:
     """Read and check a sweep file. ``overrides`` sets dotted scene keys of the base
-    (after ``[base]``; axes still win), ``runs`` replaces the runs (seeds) of every grid,
-    ``threads`` and ``batch`` replace those of ``[tasks]``."""
+    (after ``[base]``; axes still win): a dict (``{"run.taps": 5}``) or KEY=VALUE strings,
+    as for ``scene.load_scene``; ``runs`` replaces the runs (seeds) of every grid,
+    ``threads`` and ``batch`` replace those of ``[tasks]`` (integers >= 1)."""
     path = Path(path)
     try:
         text = path.read_text(encoding="utf-8")
@@ -202,12 +203,19 @@ def load_sweep(path, *, overrides: dict[str, Any] | None = None, runs: int | Non
 
 
 def loads_sweep(text: str, source: str = "<sweep>", *, base: Path | None = None,
-                overrides: dict[str, Any] | None = None, runs: int | None = None,
+                overrides=None, runs: int | None = None,
                 threads: int | None = None, batch: int | None = None) -> Sweep:
     """Check a sweep given as TOML text (``base``: the folder paths are relative to)."""
-    from ..scene import TABLES, apply_overrides, parse_scene
+    from ..scene import TABLES, apply_overrides, overrides_dict, parse_scene
     SceneError = _scene_error()
     base = Path(base) if base is not None else Path.cwd()
+    try:
+        overrides = overrides_dict(overrides)
+    except SceneError as e:
+        raise SweepError(f"{source}: {e}") from None
+    for name, value in (("runs", runs), ("threads", threads), ("batch", batch)):
+        if value is not None:
+            _int_value(source, "", name, value)
     try:
         raw = tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
