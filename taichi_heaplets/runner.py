@@ -602,7 +602,10 @@ def _clear(directory: Path) -> None:
 def start_run(scene: Scene, directory, *, force: bool = False, progress: bool | None = None,
               extra_recorders: Iterable[Any] = (), allow_large: bool = False) -> RunResult:
     """Run a scene into a new run folder. ``force`` replaces an earlier run there;
-    ``allow_large`` runs a scene that needs more memory than is available."""
+    ``allow_large`` runs a scene that needs more memory than is available. Taichi is
+    started as the scene's [backend] says (``Scene.init_backend``): where that differs
+    from the backend in use, the Simulations made before end (``BackendResetError``) and
+    the scene's backend stays in use after."""
     if not isinstance(scene, Scene):
         raise ValueError(f"scene must be a Scene (scene.load_scene(path) reads one), got {scene!r}")
     extra_recorders = check_callbacks(extra_recorders, "extra_recorders")

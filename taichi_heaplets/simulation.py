@@ -201,6 +201,15 @@ class Simulation:
                 its options with ``kind`` ({"kind": "two_heaps", "overlap": 0.5}), built
                 and relaxed unless its relax is false; or an array (N, M) or (R, N, M)
                 taken as it is.
+
+    What it holds, besides the methods: ``k`` (the taps done), ``lattice`` (N, M),
+    ``replicas`` (R, 1 for one lattice), ``batched`` (whether it was made as a batch:
+    ``heights()`` is then (R, N, M) and each history column (taps, R); else (N, M) and
+    (taps,)), ``shape`` (R, N, M) in either case, ``models`` and ``seeds`` (one a
+    replica; ``model`` is the first), ``solver`` (settable: the next relaxation takes
+    it), ``mean_thickness`` (nbar a replica, which sets A_eff = A nbar), ``initial_mass``
+    and ``backend`` (``taichi_heaplets.init``'s, whose reset makes the Simulation
+    unusable: ``BackendResetError``).
     """
 
     def __init__(self, shape, model: ModelParams | Sequence[ModelParams], solver: SolverParams | None = None,
@@ -281,10 +290,12 @@ class Simulation:
     # ------------------------------------------------------------ state
     @property
     def replicas(self) -> int:
+        """R, the lattices of the batch (1 for one lattice)."""
         return self.shape[0]
 
     @property
     def lattice(self) -> tuple[int, int]:
+        """(N, M), one lattice's shape."""
         return self.shape[1:]
 
     @property
@@ -457,7 +468,7 @@ class Simulation:
                 "nonfinite": o[:, _red.NONFINITE].astype(np.int64)}
 
     def unstable_sites(self) -> np.ndarray:
-        """The sites with dv > 0 in the last tap, per replica."""
+        """How many sites had dv > 0 in the last tap: an integer array, one a replica."""
         return _small(self._unstable).astype(np.int64)
 
     def run(self, taps: int, recorders: Iterable[Any] = (), *, progress: Any = None,
@@ -492,7 +503,10 @@ class Simulation:
 
     # ------------------------------------------------------------ checkpoints
     def state(self) -> dict[str, Any]:
-        """Everything needed to continue this run exactly (``from_state``)."""
+        """Everything needed to continue this run exactly (``from_state``): arrays and
+        plain values, with the models and the solver as dicts. To keep it in a file, use
+        ``recorders.write_checkpoint(path, state)`` and ``read_checkpoint(path)[0]`` (an
+        ``np.savez`` of it reads back as arrays that ``from_state`` cannot take)."""
         return {"heights": self._n.to_numpy(), "k": self.k, "seeds": np.asarray(self.seeds, dtype=np.int64),
                 "models": [m.to_dict() for m in self.models], "solver": self.solver.to_dict(),
                 "batched": self.batched, "precision": self.backend.precision,

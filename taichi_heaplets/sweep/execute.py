@@ -119,7 +119,15 @@ def run_sweep(sweep: Sweep, directory, *, serial: bool = False, scheduler: Any =
     task_function  what runs one task (default ``run_task``); a result it returns with
                    status "ok" names the realisation that drew it ("realisation":
                    ``schema.REALISATION``), or the next sweep runs it again
+
+    A script that starts the local cluster must do so under ``if __name__ ==
+    "__main__":``: the spawned workers import the script again, and one that runs a
+    sweep at its top level stops them with "Nanny failed to start". A serial sweep
+    starts Taichi for its runs (``taichi_heaplets.init``), which ends the script's own
+    Simulations (``BackendResetError``), and puts the script's backend back after.
     """
+    if not isinstance(sweep, Sweep):
+        raise ValueError(f"sweep must be a Sweep (load_sweep(path) reads one), got {sweep!r}")
     t0 = time.monotonic()
     directory = Path(directory)
     fn = task_function or run_task
