@@ -177,6 +177,11 @@ class ModelParams(_Params):
         return self.screening * math.sin(self.angle_of_repose)
 
 
+#: the largest slope_tolerance: past every slope a layer of 2**30 grains can have (and
+#: (s_c + tolerance)^2 stays within float32)
+MAX_SLOPE_TOLERANCE = 1e12
+
+
 @dataclass(frozen=True)
 class SolverParams(_Params):
     """Numerical settings of the relaxation (the avalanche current J).
@@ -188,7 +193,13 @@ class SolverParams(_Params):
                         convex combination of neighbours: n never goes negative and the
                         maximum never rises; with c <= 3 the cap binds only where slopes
                         steepened since s was measured. The error is first order in c.
-    slope_tolerance     relaxed when no face slope exceeds s_c by more than this; > 0.
+                        At c = 3 the stiffest mode (a checkerboard far above s_c) is
+                        only marginally damped, and in float32, where the weight there
+                        rounds to the cap, not at all: the explicit scheme then runs to
+                        max_iterations (a checkerboard of 1e4 grains; c = 2.99 relaxes
+                        it in 17 passes).
+    slope_tolerance     relaxed when no face slope exceeds s_c by more than this; in
+                        (0, MAX_SLOPE_TOLERANCE = 1e12].
                         Relaxed heaps are steeper by up to this much (V of a heap is about
                         2 % high at 1e-2, 0.1 % at 1e-3).
     check_interval      iterations between host checks of convergence (each check
@@ -226,7 +237,7 @@ class SolverParams(_Params):
         set_ = object.__setattr__
         set_(self, "dt_safety", check_range("dt_safety", self.dt_safety, lo=0, hi=3, lo_open=True))
         set_(self, "slope_tolerance", check_range("slope_tolerance", self.slope_tolerance,
-                                                  lo=0, lo_open=True))
+                                                  lo=0, hi=MAX_SLOPE_TOLERANCE, lo_open=True))
         set_(self, "check_interval", check_int("check_interval", self.check_interval, lo=1, hi=256))
         set_(self, "max_iterations", check_int("max_iterations", self.max_iterations, lo=1))
         check_choice("scheme", self.scheme, SCHEMES)

@@ -114,9 +114,12 @@ def peak_nearest(n: np.ndarray) -> np.ndarray:
 
 
 def peak_window(n: np.ndarray, radius: int = 1) -> np.ndarray:
+    """The highest n within ``radius`` sites along each axis (a square window; on a side
+    of 2 radius + 1 sites or fewer, the whole periodic axis)."""
     out = n.copy()
-    for di in range(-radius, radius + 1):
-        for dj in range(-radius, radius + 1):
+    ri, rj = min(radius, n.shape[0] // 2), min(radius, n.shape[1] // 2)
+    for di in range(-ri, ri + 1):
+        for dj in range(-rj, rj + 1):
             out = np.maximum(out, np.roll(n, (-di, -dj), axis=(0, 1)))
     return out
 

@@ -346,6 +346,7 @@ class Simulation:
                              f"{a_eff[r]:.4g} is past what {self._np_real.__name__} holds "
                              f"({float(np.finfo(self._np_real).max):.3g}); give a smaller A"
                              + (" or precision f64" if self._np_real == np.float32 else ""))
+        self._check_scales(mass)
         self._a_eff_values = a_eff                 # float64, for the hops' check at a tap
         self._hops_watched = _hops_may_pass(self.models, a_eff, self._np_real)
         self._check_hops(a)
@@ -355,6 +356,23 @@ class Simulation:
         self._mean.from_numpy(self.mean_thickness.astype(self._np_real))
         self._a_eff.from_numpy(held)
         self.initial_mass = mass
+
+    def _check_scales(self, mass: np.ndarray) -> None:
+        """ValueError where a model's numbers pass what the precision holds in the kernels:
+        the screening weight p sin(theta_c), or the relaxation's weights beta g^2 of the
+        steepest face a layer of this mass can have (g <= the mass: a column holding all
+        of it), which the explicit step's 12 beta g^2 bounds."""
+        top = float(np.finfo(self._np_real).max)
+        name, hint = self._np_real.__name__, "; use precision f64" if self._np_real == np.float32 else ""
+        for m, grains in zip(self.models, mass):
+            if m.screening_weight > top:
+                raise ValueError(f"screening = {m.screening:g}: its weight p sin(theta_c) = {m.screening_weight:.3g} "
+                                 f"is past what {name} holds ({top:.3g}){hint}, or a smaller screening")
+            if 12.0 * m.beta * float(grains) ** 2 > top:
+                raise ValueError(f"angle_of_repose = {m.angle_of_repose:g} (beta = 1/tan^2 theta_c = {m.beta:.3g}) "
+                                 f"with {float(grains):.3g} grains: the relaxation's weight beta g^2 of a face as "
+                                 f"steep as a column of them would pass what {name} holds ({top:.3g}){hint}, or a "
+                                 "larger angle_of_repose")
 
     def _check_cast(self, given: np.ndarray, held: np.ndarray) -> None:
         """Heights given in another type than the precision's: ValueError where a value
@@ -431,12 +449,21 @@ class Simulation:
         """Relax until no face slope exceeds s_c + slope_tolerance. Returns the iterations
         (an int, or one per replica); the time it took: ``last_relaxation_time``."""
         self.last_iterations, capped = self.relaxation.relax()
+        if capped and self._relaxed_after_all():
+            capped = False
         if capped:
             s = self.solver
             warnings.warn(f"relaxation stopped at max_iterations = {s.max_iterations} before every face "
                           f"slope fell below s_c + {s.slope_tolerance:g} (tap k = {self.k})",
                           RelaxationWarning, stacklevel=_outside_the_package())
         return self.last_iterations.copy() if self.batched else int(self.last_iterations[0])
+
+    def _relaxed_after_all(self) -> bool:
+        """Whether a relaxation stopped by max_iterations had met the stop rule in its last
+        passes, which no check followed (one copy of the field, only then)."""
+        from .reference import _steepest
+        thr2 = self._np_real(self.relaxation._threshold2())
+        return all(_steepest(h) <= thr2 for h in self._n.to_numpy())
 
     @property
     def last_relaxation_time(self) -> float | np.ndarray:

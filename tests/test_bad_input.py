@@ -48,8 +48,8 @@ def test_model_parameters(kwargs, message):
 
 
 @pytest.mark.parametrize("kwargs, message", [
-    ({"slope_tolerance": 0}, "slope_tolerance = 0 is out of range; allowed: (0, inf)"),
-    ({"slope_tolerance": -1e-3}, "slope_tolerance = -0.001 is out of range; allowed: (0, inf)"),
+    ({"slope_tolerance": 0}, "slope_tolerance = 0 is out of range; allowed: (0, 1e+12]"),
+    ({"slope_tolerance": -1e-3}, "slope_tolerance = -0.001 is out of range; allowed: (0, 1e+12]"),
     ({"dt_safety": 0}, "dt_safety = 0 is out of range; allowed: (0, 3]"),
     ({"check_interval": 0}, "check_interval = 0 is out of range; allowed: integers in [1, 256]"),
     ({"max_iterations": 0}, "max_iterations = 0 is out of range; allowed: integers in [1, inf)"),
@@ -154,8 +154,8 @@ def test_accuracy_problem_checks_its_initial_state():
     ("model.angle_of_repose=0", "[model] angle_of_repose (theta_c) = 0 is out of range; allowed: [1e-12, 1.5707963267948966)"),
     ("model.angle_of_repose=1.6", "[model] angle_of_repose (theta_c) = 1.6 is out of range; allowed: [1e-12, 1.5707963267948966)"),
     ("model.hop_scale=nan", "[model] hop_scale (xi) must be finite, got nan"),
-    ("solver.slope_tolerance=0", "[solver] slope_tolerance = 0 is out of range; allowed: (0, inf)"),
-    ("solver.slope_tolerance=-1e-3", "[solver] slope_tolerance = -0.001 is out of range; allowed: (0, inf)"),
+    ("solver.slope_tolerance=0", "[solver] slope_tolerance = 0 is out of range; allowed: (0, 1e+12]"),
+    ("solver.slope_tolerance=-1e-3", "[solver] slope_tolerance = -0.001 is out of range; allowed: (0, 1e+12]"),
     ("lattice.size=0", "[lattice] size = 0 is out of range; allowed: integers in [1, 32768]"),
     ("lattice.size=-4", "[lattice] size = -4 is out of range; allowed: integers in [1, 32768]"),
     ("lattice.size=[8,0]", "[lattice] size[1] = 0 is out of range; allowed: integers in [1, 32768]"),

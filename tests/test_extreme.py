@@ -298,3 +298,29 @@ def test_hops_past_float64_resolution_are_said_and_intensities_past_the_precisio
             th.Simulation(8, th.ModelParams(12.0), initial=huge, seed=1)
     finally:
         th.init(arch="cpu", precision="f32")
+
+
+def test_model_numbers_past_float32_in_the_kernels_are_refused():
+    """A column of 1e7 grains at theta_c = 1e-12 (beta = 1e24): beta g^2 passes float32,
+    whose relaxation then never moved a grain in 200 000 passes; a screening whose weight
+    passes it made every site stable. Both are refused, naming the parameter; the same
+    layer in float64, and the paper's layers in float32, are taken."""
+    column = np.zeros((16, 16))
+    column[3, 3] = 1e7
+    try:
+        th.init(arch="cpu", precision="f32")
+        with pytest.raises(ValueError, match=r"^angle_of_repose = 1e-12 \(beta = 1/tan\^2 theta_c = 1e\+24\) with "
+                                             r"1e\+07 grains: .* use precision f64, or a larger angle_of_repose$"):
+            th.Simulation(16, th.ModelParams(12.0, angle_of_repose=1e-12), initial=column)
+        with pytest.raises(ValueError, match=r"^screening = 1e\+39: its weight p sin\(theta_c\) = 5e\+38 is past "
+                                             r"what float32 holds"):
+            th.Simulation(16, th.ModelParams(12.0, screening=1e39), seed=1)
+        th.Simulation(16, th.ModelParams(12.0, angle_of_repose=1e-12), seed=1)          # 640 grains: taken
+        th.init(arch="cpu", precision="f64")
+        sim = th.Simulation(16, th.ModelParams(12.0, angle_of_repose=1e-12), initial=column)
+        sim.relax()
+        h = sim.heights()
+        assert ref.max_slope(h) <= sim.model.critical_slope + sim.solver.slope_tolerance
+        assert h.sum() == pytest.approx(1e7, rel=1e-12) and h.min() >= 0
+    finally:
+        th.init(arch="cpu", precision="f32")

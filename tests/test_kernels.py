@@ -32,6 +32,23 @@ def test_peak_heights_match_reference(rng, shape, kind, rule):
     assert (got >= n).all()
 
 
+@pytest.mark.parametrize("shape", [(5, 12), (9, 4)])
+def test_a_window_wider_than_the_lattice_is_the_whole_lattice(rng, shape):
+    """peak_radius past half a side wraps the window onto itself: n_T is the largest n of
+    the sites it reaches, the same for every radius past half of both sides (the kernel
+    stops there; a window of radius 1000 took (2001)^2 reads a site)."""
+    n = random_field(rng, shape, "uniform")
+    whole = max(shape) // 2
+    want = np.full(shape, n.max(), np.float32)
+    for radius in (whole, whole + 1, 1000):
+        sim = make(shape, n, peak_rule="window", peak_radius=radius)
+        np.testing.assert_array_equal(sim.peak_heights(), want)
+        np.testing.assert_array_equal(ref.peak_heights(n, "window", radius), want)
+    short = min(shape) // 2 + 1              # whole along the short side alone: the twin's own loops
+    np.testing.assert_array_equal(make(shape, n, peak_rule="window", peak_radius=short).peak_heights(),
+                                  ref.peak_heights(n, "window", short))
+
+
 def test_nearest_peak_is_really_the_nearest():
     n = np.zeros((9, 11), np.float32)
     n[2, 2] = 5.0          # a peak

@@ -41,8 +41,8 @@ def test_model_errors_name_parameter_value_and_range(kwargs, message):
 @pytest.mark.parametrize("kwargs, message", [
     (dict(dt_safety=0), "dt_safety = 0 is out of range; allowed: (0, 3]"),
     (dict(dt_safety=3.5), "dt_safety = 3.5 is out of range; allowed: (0, 3]"),
-    (dict(slope_tolerance=0), "slope_tolerance = 0 is out of range; allowed: (0, inf)"),
-    (dict(slope_tolerance=-1e-3), "slope_tolerance = -0.001 is out of range; allowed: (0, inf)"),
+    (dict(slope_tolerance=0), "slope_tolerance = 0 is out of range; allowed: (0, 1e+12]"),
+    (dict(slope_tolerance=-1e-3), "slope_tolerance = -0.001 is out of range; allowed: (0, 1e+12]"),
     (dict(check_interval=0), "check_interval = 0 is out of range; allowed: integers in [1, 256]"),
     (dict(check_interval=2.5), "check_interval must be an integer, got 2.5"),
     (dict(max_iterations=0), "max_iterations = 0 is out of range; allowed: integers in [1, inf)"),

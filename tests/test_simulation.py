@@ -75,6 +75,26 @@ def test_iteration_cap_warns_and_keeps_mass():
     assert sim.heights().astype(np.float64).sum() == pytest.approx(500.0, rel=1e-6)
 
 
+@pytest.mark.parametrize("scheme", ["explicit", "rkl1"])
+def test_a_cap_met_by_the_last_pass_is_no_warning(scheme):
+    """max_iterations exactly the passes a relaxation needs: the last pass met the stop
+    rule, though no check followed it, so nothing is said; one pass fewer is said."""
+    import warnings
+    n = np.zeros((32, 32), np.float32)
+    n[16, 16] = 200.0
+    solver = th.SolverParams(scheme=scheme, check_interval=16)
+    need = th.Simulation(n.shape, th.ModelParams(tapping_intensity=1.0), solver, initial=n).relax()
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", th.RelaxationWarning)
+        sim = th.Simulation(n.shape, th.ModelParams(tapping_intensity=1.0), solver.replace(max_iterations=need),
+                            initial=n)
+        assert sim.relax() == need
+    cut = th.Simulation(n.shape, th.ModelParams(tapping_intensity=1.0), solver.replace(max_iterations=need // 2),
+                        initial=n)
+    with pytest.warns(th.RelaxationWarning, match=f"max_iterations = {need // 2}"):
+        cut.relax()
+
+
 @pytest.mark.parametrize("cap", [1, 3, 7])
 def test_iteration_cap_is_exact_in_every_layout(cap):
     """A relaxation capped at max_iterations runs exactly that many iterations, odd caps

@@ -13,7 +13,8 @@ previous iteration's field (of the field itself on the first iteration). Each fa
 also caps its own weight w dt = eta (beta g^2 - 1) dt at 1/4, so every update is a
 convex combination of a site and its neighbours: n stays >= 0 and the maximum never
 rises even if slopes steepened since s was measured. With c <= 3 the cap never
-binds unless they did. eta only sets the time unit: the kernels step by eta*dt, and
+binds unless they did, in exact arithmetic; in float32 a face far above s_c at c = 3
+rounds to it, and a checkerboard of such faces then alternates undamped. eta only sets the time unit: the kernels step by eta*dt, and
 each replica's relaxation time in units where eta = 1 (the sum of its eta*dt) is
 kept in ``elapsed``.
 

@@ -286,9 +286,10 @@ def nearest_on_lanes(n: ARR3, top: ARR3, gap: ARR3, nT: ARR3, layout: ti.templat
 @ti.func
 def window_site(r, i, j, n: ti.template(), nT: ti.template(), radius):
     N, M = n.shape[1], n.shape[2]
+    ri, rj = ti.min(radius, N // 2), ti.min(radius, M // 2)     # a wider window wraps onto itself
     h = n[r, i, j]
-    for di in range(-radius, radius + 1):
-        for dj in range(-radius, radius + 1):
+    for di in range(-ri, ri + 1):
+        for dj in range(-rj, rj + 1):
             h = ti.max(h, n[r, wrap(i + di, N), wrap(j + dj, M)])
     nT[r, i, j] = h
 
