@@ -261,18 +261,33 @@ def step_factor(s2, beta: float, safety: float, dtype=np.float32):
     return dt(safety) / (dt(4.0) * max(dt(3.0) * dt(beta) * dt(s2) - dt(1.0), dt(2.0)))
 
 
-def avalanche_iteration(n: np.ndarray, beta: float, sc2: float, thr2: float, safety: float, s2_step=None):
-    """One explicit step with eta*dt from ``s2_step`` (default: n's own steepest face).
-    Returns (new n, relaxed-before-step, steepest g^2 of n)."""
+def _explicit_increment(n: np.ndarray, beta: float, sc2: float, thr2: float, safety: float, s2_step=None):
+    """(the increment of one explicit step, relaxed-before-step, steepest g^2 of n)."""
     dt = n.dtype.type
     gradients = _face_gradients(n)
     s2 = max(g2.max() for _, g2 in gradients)
     if s2 <= dt(thr2):
-        return n.copy(), True, s2
+        return None, True, s2
     c = step_factor(s2 if s2_step is None else s2_step, beta, safety, n.dtype)
     fx, fy = _face_fluxes(gradients, beta, sc2, c, dt)
-    new = n + ((fx - np.roll(fx, 1, axis=0)) + (fy - np.roll(fy, 1, axis=1)))
-    return new, False, s2
+    return (fx - np.roll(fx, 1, axis=0)) + (fy - np.roll(fy, 1, axis=1)), False, s2
+
+
+def avalanche_iteration(n: np.ndarray, beta: float, sc2: float, thr2: float, safety: float, s2_step=None):
+    """One explicit step with eta*dt from ``s2_step`` (default: n's own steepest face).
+    Returns (new n, relaxed-before-step, steepest g^2 of n)."""
+    d, done, s2 = _explicit_increment(n, beta, sc2, thr2, safety, s2_step)
+    return (n.copy(), True, s2) if done else (n + d, False, s2)
+
+
+def _add(n: np.ndarray, lo: np.ndarray | None, d: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+    """n + d; with the remainders ``lo`` (float32, as the kernels), by Fast2Sum, carrying
+    what the sum loses to rounding into the next."""
+    if lo is None:
+        return n + d, None
+    y = lo + d
+    s = n + y
+    return s, y - (s - n)
 
 
 def relax(n: np.ndarray, model, solver, stats: dict | None = None) -> tuple[np.ndarray, int]:
@@ -288,13 +303,14 @@ def relax(n: np.ndarray, model, solver, stats: dict | None = None) -> tuple[np.n
     iterations = 0
     s2_step = None
     time = 0.0
+    lo = np.zeros_like(n) if n.dtype == np.float32 else None     # as the kernels: float32 carries its remainders
     while iterations < solver.max_iterations:
-        new, done, s2 = avalanche_iteration(n, *args, s2_step=s2_step)
+        d, done, s2 = _explicit_increment(n, *args, s2_step=s2_step)
         if done:
             break
         time += float(step_factor(s2 if s2_step is None else s2_step, model.beta, solver.dt_safety, n.dtype))
         s2_step = s2
-        n = new
+        n, lo = _add(n, lo, d)
         iterations += 1
     if stats is not None:
         stats["time"] = time
@@ -369,13 +385,7 @@ def relax_rkl2(n: np.ndarray, model, solver, stats: dict | None = None) -> tuple
             continue
         first_order = k >= 0 and table[k, 0, rkl.FIRST_ORDER] > 0.5
         time += float(c if k < 0 else tau) * rkl.stage_share(reached, stages, first_order)
-        if compensated:
-            y = lo + last
-            s = n + y
-            lo = y - (s - n)
-            n = s
-        else:
-            n = n + last
+        n, lo = _add(n, lo if compensated else None, last)
     if stats is not None:
         stats["time"] = time
     return n, passes

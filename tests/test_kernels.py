@@ -181,13 +181,18 @@ def test_one_avalanche_iteration_matches_reference(rng, shape):
 
 
 @pytest.mark.parametrize("shape", SHAPES)
-def test_relaxation_matches_reference(rng, shape):
-    n = random_field(rng, shape, "smooth")
+@pytest.mark.parametrize("kind", ["smooth", "thick"])
+def test_relaxation_matches_reference(rng, shape, kind):
+    """The explicit relaxation and its twin, bit for bit and pass for pass, float32's
+    rounding remainders carried in both: on a layer of 1e6 grains a site, where a twin
+    without them never met the stop rule in 200 000 passes (the kernels: about 1000)."""
+    n = random_field(rng, shape, "smooth") if kind == "smooth" else \
+        (1e6 * (1 + 1e-3 * rng.random(shape))).astype(np.float32)
     sim = make(shape, n)
     iters = sim.relax()
     want, want_iters = ref.relax(n, sim.model, sim.solver)
-    np.testing.assert_allclose(sim.heights(), want, rtol=1e-4, atol=1e-4)
-    assert abs(iters - want_iters) <= max(2, 0.01 * want_iters)
+    np.testing.assert_array_equal(sim.heights(), want)
+    assert iters == want_iters
 
 
 @pytest.mark.parametrize("shape", SHAPES)
