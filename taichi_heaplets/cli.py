@@ -94,6 +94,7 @@ def main(argv: list[str] | None = None) -> int:
     except BrokenPipeError:         # stdout closed early (`heaplets sweep ... --list | head`): quietly
         devnull = os.open(os.devnull, os.O_WRONLY)
         os.dup2(devnull, sys.stdout.fileno())          # so that the flush at exit does not fail again
+        os.close(devnull)
         return 128 + 13                                # as a program killed by SIGPIPE
     except Exception as e:
         code = error_code(e)

@@ -73,8 +73,9 @@ def panel_images(fields: list[tuple[int, np.ndarray]], style: render.FrameStyle,
 
 def draw_panel(fields: list[tuple[int, np.ndarray]], style: render.FrameStyle, lattice: tuple[int, int],
                title: str | None = None):
-    """Stills (k, field at the stills' resolution) side by side, in rows of at most
-    ``PANEL_COLUMNS`` (as even as they go: 7 stills are rows of 4 and 3), each titled k = ..., in
+    """Stills (k, field at the stills' resolution) side by side, in as few rows as
+    ``PANEL_COLUMNS`` stills a row allow, each row as full as the first, which is no wider
+    than they need (7 stills: rows of 4 and 3; 13: 5, 5 and 3), each titled k = ..., in
     the style's colormap and shading on one shared colour range, with one colour bar
     labelled n (grains per site) and ``title`` above them. Returns the Figure."""
     from matplotlib.cm import ScalarMappable

@@ -316,7 +316,10 @@ class _Segment:
     def logging_to_file(self):
         """The package's log into run.log while the run goes on, and the warnings of the
         simulation (RelaxationWarning and the others) into the package's log, so that they
-        reach run.log and the console alike, named by their class."""
+        reach run.log and the console alike, named by their class. Where the package's log
+        reaches no console (a script that set up no logging), the first warnings of a class
+        are also shown as Python shows warnings."""
+        console = log.hasHandlers()
         handler = logging.FileHandler(self.directory / LOG_FILE, encoding="utf-8")
         handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(message)s"))
         handler.setLevel(logging.INFO)
@@ -326,7 +329,7 @@ class _Segment:
             log.setLevel(logging.INFO)
         try:
             with warnings.catch_warnings():
-                warnings.showwarning = _WarningsToLog()
+                warnings.showwarning = _WarningsToLog(None if console else warnings.showwarning)
                 yield
         finally:
             log.removeHandler(handler)
@@ -507,16 +510,19 @@ class _WarningsToLog:
 
     SHOWN = 3
 
-    def __init__(self):
+    def __init__(self, show=None):
         self.seen: dict[str, int] = {}
+        self.show = show            # Python's own showwarning, where the log reaches no console
 
     def __call__(self, message, category, filename, lineno, file=None, line=None) -> None:
         name = category.__name__
         n = self.seen[name] = self.seen.get(name, 0) + 1
+        if n <= self.SHOWN and self.show is not None:
+            self.show(message, category, filename, lineno, file, line)
         if n < self.SHOWN:
             log.warning("%s: %s", name, message)
         elif n == self.SHOWN:
-            log.warning("%s: %s (the later ones go to run.log only)", name, message)
+            log.warning("%s: %s (any later ones go to run.log only)", name, message)
         else:
             log.info("%s: %s", name, message)
 
@@ -633,19 +639,33 @@ def start_run(scene: Scene, directory, *, force: bool = False, progress: bool | 
         return segment.execute(None)
 
 
-#: the tables of a run's scene that a resume from a checkpoint cannot change (it holds their
-#: state), and the keys: the seed (the checkpoint holds the draws' counters and seeds)
-KEPT_ON_RESUME = ("model", "lattice", "initial")
-KEYS_KEPT_ON_RESUME = ("run.seed",)
+#: what a resume from a checkpoint cannot change, for the checkpoint holds its state: the
+#: scene's tables and keys, each with the part of the Scene it sets
+KEPT_ON_RESUME = {"model": "models", "lattice": "shape", "initial": "initial", "run.seed": "seed",
+                  "backend.precision": "precision"}
+
+
+def _check_kept(scene: Scene, kept: Scene, changes: dict[str, Any]) -> None:
+    """ResumeRefused where the overrides ``changes`` move what the checkpoint fixes
+    (KEPT_ON_RESUME), naming the --set keys that do (``run = {seed = 5}`` included)."""
+    moved = [key for key, part in KEPT_ON_RESUME.items() if getattr(scene, part) != getattr(kept, part)]
+    if not moved:
+        return
+    given = [k for k in changes if any(k == m or k.startswith(m + ".") or m.startswith(k + ".") for m in moved)]
+    raise ResumeRefused(f"--set {', '.join(given or changes)}: a resumed run keeps the [model], [lattice] and "
+                        "[initial] tables, the seed and the precision it started with (its checkpoint holds their "
+                        "state); start a new run (heaplets run) to change them")
 
 
 def resume_run(directory, *, taps: int | None = None, overrides=None,
                progress: bool | None = None, extra_recorders: Iterable[Any] = (),
                allow_large: bool = False) -> RunResult | None:
     """Continue a run folder from its newest readable checkpoint (or from the start when it
-    has none). ``taps`` sets a new total; ``overrides`` may change how it runs (e.g.
-    backend.arch), not the model; ``allow_large`` as for ``start_run``. Returns None when
-    there is nothing left to do."""
+    has none). ``taps`` sets a new total; ``overrides`` (a dict of dotted keys or KEY=VALUE
+    strings, as for ``scene.load_scene``) may change how it runs, e.g. backend.arch, or
+    solver.* from the checkpoint on; from a checkpoint not what it holds
+    (``KEPT_ON_RESUME``: ResumeRefused); ``allow_large`` as for ``start_run``. Returns None
+    when there is nothing left to do."""
     extra_recorders = check_callbacks(extra_recorders, "extra_recorders")
     directory = Path(directory)
     read_status(directory)
@@ -663,19 +683,15 @@ def resume_run(directory, *, taps: int | None = None, overrides=None,
         taps = changes.get("run.taps")          # --set run.taps=N is --taps N
         latest = find_checkpoint(directory)
         try:        # from a checkpoint, the initial state's file is no longer needed
-            kept = load_scene(directory / SCENE_FILE, warn=False, read_initial=latest is None)
-        except SceneError as e:
-            raise RunError(str(e)) from None
-        try:
             scene = load_scene(directory / SCENE_FILE, changes, read_initial=latest is None, warn=False)
-        except SceneError as e:         # the scene as it was reads: the options are at fault
+        except SceneError as e:
+            try:                        # the scene as it was reads: the options are at fault
+                load_scene(directory / SCENE_FILE, warn=False, read_initial=latest is None)
+            except SceneError:
+                raise RunError(str(e)) from None
             raise ResumeRefused(str(e)) from None
-        fixed = [key for key in changes if key.split(".")[0] in KEPT_ON_RESUME or key in KEYS_KEPT_ON_RESUME]
-        if fixed and latest is not None and ((scene.models, scene.shape, scene.initial, scene.seed)
-                                             != (kept.models, kept.shape, kept.initial, kept.seed)):
-            raise ResumeRefused(f"--set {', '.join(fixed)}: a resumed run keeps the [model], [lattice] and "
-                                "[initial] tables and the seed it started with (its checkpoint holds their "
-                                "state); start a new run (heaplets run) to change them")
+        if latest is not None and changes:
+            _check_kept(scene, load_scene(directory / SCENE_FILE, warn=False, read_initial=False), changes)
         k = latest.k if latest else 0
         if taps is not None and taps < k:
             raise ResumeRefused(f"--taps {taps}: the run has reached k = {k}, and the taps are a new total (not the "

@@ -256,6 +256,9 @@ class Simulation:
     @solver.setter
     def solver(self, solver: SolverParams) -> None:
         self.relaxation.solver = _solver(solver)
+        thickness = getattr(self, "mean_thickness", None)
+        if thickness is not None:           # set_heights warns of it for the solver it is made with
+            self._say(_resolution_warning(self.solver, float(thickness.max(initial=0.0)), self._np_real))
 
     def set_layout(self, layout: int, relax: int | None = None, lanes: int | None = None) -> None:
         """Launch the kernels in another loop layout (kernels.lattice; every layout gives

@@ -441,6 +441,8 @@ def test_a_history_or_a_metrics_table_is_taken_whole_with_its_taps():
     with pytest.raises(ValueError, match=r"has the layout of a batched history's k, \(taps, runs\); give "
                                          r"history\['V'\]\.T"):
         an.fit_ensemble(history["V"], history["k"])
+    with pytest.raises(ValueError, match=r"layout of a batched history's k"):          # 3 replicas: not "3 taps"
+        an.fit_ensemble(history["V"][:, :3], history["k"][:, :3])
     with pytest.raises(ValueError, match=r"found 0 at index 0: the initial state \(metrics.csv's first row\)"):
         an.fit_power_law(one["V"], one["k"])
     with pytest.raises(ValueError, match="k is taken from the table"):

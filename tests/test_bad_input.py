@@ -305,6 +305,8 @@ def test_accuracy_list_options_are_refused_empty_unreadable_or_repeated(capsys):
     for option, bad, why in (("--dt-safety", "", "'': give a comma-separated list, e.g. 0.5,1,2"),
                              ("--tolerance", " , ", "' , ': give a comma-separated list, e.g. 1e-4,1e-3"),
                              ("--dt-safety", "1,x", "'1,x': 'x': not a number"),
+                             ("--dt-safety", "0.5,,1", "'0.5,,1': an empty item"),
+                             ("--check-interval", "4,", "'4,': an empty item"),
                              ("--dt-safety", "0.5,1,0.5", "'0.5,1,0.5': '0.5' is given twice; give each value once"),
                              ("--check-interval", "4,4.5", "'4,4.5': '4.5': not an integer"),
                              ("--scheme", "rkl1,rk4", "'rkl1,rk4': 'rk4': choose from explicit, rkl2, rkl1"),

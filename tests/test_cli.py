@@ -18,7 +18,7 @@ import pytest
 
 from taichi_heaplets import cli, schema
 
-from helpers import SignalAt, heaplets, tiny_scene, write_scene
+from helpers import SignalAt, heaplets, python_child, tiny_scene, write_scene
 from taichi_heaplets.recorders import list_snapshots, read_checkpoint, read_metrics
 from taichi_heaplets.runner import CHECKPOINT, resume_run, start_run
 from taichi_heaplets.scene import load_scene
@@ -452,9 +452,12 @@ def test_a_resume_goes_on_with_the_solver_it_is_given_and_refuses_another_seed(s
     np.testing.assert_array_equal(got["V"][-2:], later["V"])
     assert not np.array_equal(got["V"][-2:], unchanged["V"])            # not the rkl1 run's taps
     before = (tmp_path / "r" / "scene.toml").read_text()
-    assert heaplets("resume", tmp_path / "r", "--taps", 5, "--set", "run.seed=77") == 2
-    assert ("--set run.seed: a resumed run keeps the [model], [lattice] and [initial] tables and the seed it "
-            "started with" in capsys.readouterr().err)
+    kept = ("a resumed run keeps the [model], [lattice] and [initial] tables, the seed and the precision it "
+            "started with")
+    for given, named in (("run.seed=77", "run.seed"), ("run={seed = 5, taps = 5}", "run"),
+                         ("backend.precision=f64", "backend.precision")):
+        assert heaplets("resume", tmp_path / "r", "--taps", 5, "--set", given) == 2
+        assert f"--set {named}: {kept}" in capsys.readouterr().err
     assert heaplets("resume", tmp_path / "r", "--taps", 5, "--set", "run.tapz=5") == 2
     assert "unknown key 'tapz'" in capsys.readouterr().err
     assert (tmp_path / "r" / "scene.toml").read_text() == before
@@ -476,8 +479,8 @@ def test_stop_rules_end_a_run_and_resume_goes_on(scene_file, tmp_path, capsys):
     assert "nothing to do" in capsys.readouterr().err
     before = (tmp_path / "flat" / "scene.toml").read_text()
     assert heaplets("resume", tmp_path / "flat", "--set", "model.tapping_intensity=3", "--taps", 5) == 2
-    assert ("--set model.tapping_intensity: a resumed run keeps the [model], [lattice] and [initial] tables and "
-            "the seed it started with" in capsys.readouterr().err)
+    assert ("--set model.tapping_intensity: a resumed run keeps the [model], [lattice] and [initial] tables, "
+            "the seed and the precision it started with" in capsys.readouterr().err)
     assert heaplets("resume", tmp_path / "flat", "--set", "lattice.size=24", "--taps", 5) == 2
     assert "--set lattice.size: a resumed run keeps" in capsys.readouterr().err
     assert (tmp_path / "flat" / "scene.toml").read_text() == before
@@ -628,7 +631,7 @@ def test_a_runs_warnings_reach_the_console_and_run_log(scene_file, tmp_path, cap
                     "-q") == 0
     err = capsys.readouterr().err
     said = [line for line in err.splitlines() if "RelaxationWarning: relaxation stopped at max_iterations = 3" in line]
-    assert len(said) == 3 and said[-1].endswith("(the later ones go to run.log only)")
+    assert len(said) == 3 and said[-1].endswith("(any later ones go to run.log only)")
     logged = (tmp_path / "r" / "run.log").read_text()
     assert logged.count("RelaxationWarning: relaxation stopped at max_iterations = 3") == 6      # k = 0 .. 5
 
@@ -648,3 +651,14 @@ def test_a_listing_cut_short_by_its_reader_ends_quietly():
     err = child.stderr.read()
     assert child.wait(timeout=120) == 141
     assert "Error" not in err and "heaplets: error" not in err, err
+
+
+def test_a_script_that_set_up_no_logging_still_sees_a_runs_warnings(scene_file, tmp_path):
+    """start_run from a script with no logging: the first three warnings of a class are
+    shown as Python shows warnings, and every one is in run.log."""
+    code = ("from taichi_heaplets.runner import start_run; from taichi_heaplets.scene import load_scene; "
+            f"start_run(load_scene({str(scene_file)!r}, {{'solver.max_iterations': 3, 'run.taps': 4}}), "
+            f"{str(tmp_path / 'r')!r})")
+    err = python_child(code).stderr
+    assert err.count("RelaxationWarning: relaxation stopped at max_iterations = 3") == 3, err
+    assert (tmp_path / "r" / "run.log").read_text().count("RelaxationWarning: relaxation stopped") == 5

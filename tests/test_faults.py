@@ -593,11 +593,17 @@ def test_resume_from_a_checkpoint_needs_no_initial_file(tmp_path):
     scene.write_text(text)
     assert heaplets("run", scene, "-o", tmp_path / "whole") == 0
     assert heaplets("run", scene, "-o", tmp_path / "cut", "--taps", "3") == 0
+    assert heaplets("run", scene, "-o", tmp_path / "fresh", "--taps", "3") == 0
+    (tmp_path / "fresh" / CHECKPOINT).unlink()          # a resume from the start, which needs the file
     (tmp_path / "start.npy").rename(tmp_path / "moved.npy")
     assert heaplets("resume", tmp_path / "cut", "--taps", "6") == 0
     a, b = read_metrics(tmp_path / "whole" / "metrics.csv"), read_metrics(tmp_path / "cut" / "metrics.csv")
     np.testing.assert_array_equal(a["V"], b["V"])
     np.testing.assert_array_equal(a["iterations"], b["iterations"])
+    assert heaplets("resume", tmp_path / "fresh", "--taps", "6") == 1       # from the start: the file is gone
+    assert heaplets("resume", tmp_path / "fresh", "--taps", "6", "--set",
+                    f'initial.path="{tmp_path / "moved.npy"}"') == 0       # and --set says where it went
+    np.testing.assert_array_equal(read_metrics(tmp_path / "fresh" / "metrics.csv")["V"], a["V"])
 
 
 # ---------------------------------------------------------------- folders a kill left behind

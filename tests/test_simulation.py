@@ -78,7 +78,7 @@ def test_iteration_cap_warns_and_keeps_mass():
 @pytest.mark.parametrize("scheme", ["explicit", "rkl1"])
 def test_a_cap_met_by_the_last_pass_is_no_warning(scheme):
     """max_iterations exactly the passes a relaxation needs: the last pass met the stop
-    rule, though no check followed it, so nothing is said; one pass fewer is said."""
+    rule, though no check followed it, so nothing is said; half of them is said."""
     import warnings
     n = np.zeros((32, 32), np.float32)
     n[16, 16] = 200.0

@@ -224,3 +224,8 @@ def test_rkl2_in_float32_warns_where_its_tolerance_is_below_the_heights_resoluti
         spike = np.zeros((33, 33), np.float32)
         spike[16, 16] = 1e4
         th.Simulation(spike.shape, th.ModelParams(1.0), th.SolverParams(scheme="rkl2"), initial=spike)
+        later = th.Simulation((16, 16), th.ModelParams(1000.0), th.SolverParams(scheme="rkl1"), seed=1,
+                              initial=thick)
+    with pytest.warns(UserWarning, match="^scheme 'rkl2' in float32: a layer") as said:    # a solver set later too
+        later.solver = th.SolverParams(scheme="rkl2", max_iterations=2000)
+    assert said[0].filename == __file__

@@ -116,6 +116,12 @@ def check_curves(V: Any, k: Any, ndim: int | tuple[int, ...], need: int,
     if V2.shape[0] < 1:
         raise ValueError(f"V must hold at least one run, got shape {V.shape}")
     T = V2.shape[1]
+    if k is not None and V.ndim == 2:
+        given = np.asarray(k)
+        if given.shape == V.shape and T != V.shape[0] and given.dtype.kind in "iuf" and \
+                (given == given[:, :1]).all() and (given[:, 0] != given[0, 0]).any():
+            raise ValueError(f"V of shape {V.shape} has the layout of a batched history's k, (taps, runs); give "
+                             "history['V'].T (runs, taps), or the history itself with no k")
     if T < need:
         raise ValueError(f"V has {T} taps; at least {need} are needed{why}")
     check_finite("V", V)
@@ -125,9 +131,6 @@ def check_curves(V: Any, k: Any, ndim: int | tuple[int, ...], need: int,
     else:
         k = real_array("k", k)
         runs = V2.shape[0]
-        if k.ndim == 2 and k.shape == V2.shape and T != runs and (k == k[:, :1]).all() and (k[:, 0] != k[0, 0]).any():
-            raise ValueError(f"V of shape {V.shape} has the layout of a batched history's k, (taps, runs); give "
-                             "history['V'].T (runs, taps), or the history itself with no k")
         if k.ndim == 2 and k.shape in ((T, runs), (runs, T)):    # a batched history's k, one column a run
             check_finite("k", k)
             same = [by_run for by_run, shape in ((k.T, (T, runs)), (k, (runs, T)))

@@ -25,7 +25,7 @@ def comma_list(text: str, parse, example: str) -> list:
     out = []
     for x in items:
         if not x:
-            continue
+            raise argparse.ArgumentTypeError(f"{text!r}: an empty item; give a comma-separated list, e.g. {example}")
         try:
             value = parse(x)
         except ValueError as e:

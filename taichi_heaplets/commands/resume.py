@@ -22,8 +22,9 @@ def add_parser(sub) -> argparse.ArgumentParser:
     p.add_argument("--arch", choices=ARCH_CHOICES, help="continue on another backend")
     p.add_argument("--threads", type=int, metavar="N", help="CPU threads")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                   help="change how the run goes on, e.g. --set run.wall_time=3600 or run.taps=N (as --taps); "
-                        "from a checkpoint the [model], [lattice] and [initial] stay those of the run")
+                   help="change how the run goes on, e.g. --set run.wall_time=3600, run.taps=N (as --taps) or "
+                        "'solver.scheme=\"explicit\"' (from the checkpoint on); from a checkpoint the [model], "
+                        "[lattice], [initial], run.seed and backend.precision stay those of the run")
     add_allow_large_flag(p)
     add_progress_flags(p)
     p.set_defaults(func=main)

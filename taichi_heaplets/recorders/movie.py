@@ -155,7 +155,7 @@ class Stills(Recorder):
     def open(self, sim) -> None:
         self.style.check()
         try:
-            render.frame_size(sim.lattice, self.style)
+            render.frame_size(sim.lattice, self.style, warn=False)     # a still is no H.264 movie
         except ValueError as e:
             raise ValueError(f"{self.directory.name}: {e}") from None
         self._lattice = sim.lattice

@@ -59,6 +59,12 @@ def frames_name(file: str) -> str:
     return file.replace(".", "_")
 
 
+def control_character(c: str) -> bool:
+    """A character a TOML basic string must escape and a file name should not hold
+    (U+0000-U+001F and U+007F)."""
+    return ord(c) < 0x20 or ord(c) == 0x7F
+
+
 def filename(name: str, value: Any, suffixes: tuple[str, ...] = ()) -> str:
     """A plain file name (no folder, written inside the run folder), ending in one of
     ``suffixes`` when they are given."""
@@ -67,7 +73,7 @@ def filename(name: str, value: Any, suffixes: tuple[str, ...] = ()) -> str:
     if not value or p.is_absolute() or len(p.parts) != 1 or value in (".", ".."):
         raise ValueError(f"{name} = {value!r} is not allowed; give a plain file name (it is written "
                          "inside the run folder)")
-    if any(ord(c) < 0x20 or ord(c) == 0x7F for c in value):
+    if any(map(control_character, value)):
         raise ValueError(f"{name} = {value!r} is not allowed; give a file name without control characters")
     if suffixes and p.suffix.lower() not in suffixes:
         raise ValueError(f"{name} = {value!r} is not allowed; the name must end in {' or '.join(suffixes)}")

@@ -111,8 +111,9 @@ def write_table(path: Path, table: dict[str, list[Any]]) -> list[Path]:
 
 def read_table(path) -> dict[str, np.ndarray]:
     """A CSV table written by a sweep, as numpy arrays per column: integers where every
-    cell is one, floats where every cell is a number or empty (an empty cell, such as the
-    z of a point with no fit, is nan), else strings."""
+    cell is one, floats where every cell is a number or empty and one at least is a number
+    (an empty cell, such as the z of a point with no fit, is nan), else strings (so a
+    column with no number at all, z where no point was fitted included, stays strings)."""
     with open(path, newline="", encoding="utf-8") as f:
         rows = list(csv.reader(f))
     if not rows:
