@@ -247,6 +247,7 @@ class Simulation:
             self.set_heights(start[0] if start.ndim == 3 and not self.batched else start)
             if spec.get("relax", True):
                 self.relax()
+        self._check_twins()
 
     @property
     def solver(self) -> SolverParams:
@@ -359,6 +360,27 @@ class Simulation:
         self._mean.from_numpy(self.mean_thickness.astype(self._np_real))
         self._a_eff.from_numpy(held)
         self.initial_mass = mass
+
+    def _check_twins(self) -> None:
+        """Warn where two replicas have the same seed, model and initial state: they are one
+        run twice, and an ensemble's error bar over the batch comes out too small. The field
+        is read only where a seed and a model repeat."""
+        firsts: dict[tuple, int] = {}
+        pairs = []
+        for r, key in enumerate(zip(self.seeds, self.models)):
+            if key in firsts:
+                pairs.append((firsts[key], r))
+            firsts.setdefault(key, r)
+        if not pairs:
+            return
+        h = self._n.to_numpy()
+        same = [(a, b) for a, b in pairs if np.array_equal(h[a], h[b])]
+        if same:
+            a, b = same[0]
+            self._say(f"replicas {a} and {b} have the same seed ({self.seeds[a]}), model and initial state"
+                      + (f" ({len(same)} such pairs)" if len(same) > 1 else "")
+                      + ": they are one run twice, and an ensemble's error bar over them comes out too small; "
+                        "give each replica its own seed")
 
     def _check_scales(self, mass: np.ndarray) -> None:
         """ValueError where a model's numbers pass what the precision holds in the kernels:

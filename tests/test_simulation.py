@@ -317,3 +317,19 @@ sys.stdout.write(json.dumps({{k: v.tolist() for k, v in h.items() if k != "secon
     import json
     out = [json.loads(python_child(code.format(threads=t)).stdout.strip().splitlines()[-1]) for t in (1, 2)]
     assert out[0] == out[1]
+
+
+def test_replicas_that_are_one_run_twice_are_said():
+    """Two replicas of the same seed, model and initial state are the same run: said once,
+    naming them; replicas that differ in any of the three are not."""
+    import warnings
+    with pytest.warns(UserWarning, match=r"^replicas 0 and 2 have the same seed \(1\), model and initial state: "
+                                         r"they are one run twice") as said:
+        th.Simulation(12, th.ModelParams(tapping_intensity=12.0), seed=[1, 2, 1])
+    assert len(said) == 1 and said[0].filename == __file__
+    own = np.random.default_rng(0).uniform(0, 5, (2, 12, 12))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        th.Simulation(12, th.ModelParams(tapping_intensity=12.0), seed=[1, 2, 3])
+        th.Simulation(12, [th.ModelParams(tapping_intensity=12.0), th.ModelParams(tapping_intensity=8.0)], seed=[1, 1])
+        th.Simulation(12, th.ModelParams(tapping_intensity=12.0), seed=[5, 5], initial=own)

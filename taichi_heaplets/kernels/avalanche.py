@@ -14,9 +14,9 @@ also caps its own weight w dt = eta (beta g^2 - 1) dt at 1/4, so every update is
 convex combination of a site and its neighbours: n stays >= 0 and the maximum never
 rises even if slopes steepened since s was measured. With c <= 3 the cap never
 binds unless they did, in exact arithmetic; in float32 a face far above s_c at c = 3
-rounds to it, and a checkerboard of such faces then alternates undamped. eta only sets the time unit: the kernels step by eta*dt, and
-each replica's relaxation time in units where eta = 1 (the sum of its eta*dt) is
-kept in ``elapsed``.
+rounds to it, and a checkerboard of such faces then alternates undamped. eta only
+sets the time unit: the kernels step by eta*dt, and each replica's relaxation time
+in units where eta = 1 (the sum of its eta*dt) is kept in ``elapsed``.
 
 Stop. An iteration reads n_t, writes n_{t+1} and measures the steepest face of n_t
 on the way. A replica whose n_t has no face steeper than s_c + tolerance is relaxed:
