@@ -342,15 +342,7 @@ class Simulation:
                              "per replica (the range of the exact fixed-point scatter)")
         nbar = mass / (N * M) if mean_thickness is None else _mean_thickness(mean_thickness, R)
         a_eff = np.array([m.effective_intensity(nb) for m, nb in zip(self.models, nbar)])
-        with np.errstate(over="ignore"):
-            held = a_eff.astype(self._np_real)
-        if not np.isfinite(held).all():
-            r = int(np.argmin(np.isfinite(held)))
-            raise ValueError(f"tapping_intensity = {self.models[r].tapping_intensity:g}: A_eff = A nbar = "
-                             f"{a_eff[r]:.4g} is past what {self._np_real.__name__} holds "
-                             f"({float(np.finfo(self._np_real).max):.3g}); give a smaller A"
-                             + (" or precision f64" if self._np_real == np.float32 else ""))
-        self._check_scales(mass)
+        self._check_scales(mass, a_eff)
         self._a_eff_values = a_eff                 # float64, for the hops' check at a tap
         self._hops_watched = _hops_may_pass(self.models, a_eff, self._np_real)
         self._check_hops(a)
@@ -358,7 +350,7 @@ class Simulation:
         self._n.from_numpy(a)
         self.mean_thickness = nbar
         self._mean.from_numpy(self.mean_thickness.astype(self._np_real))
-        self._a_eff.from_numpy(held)
+        self._a_eff.from_numpy(a_eff.astype(self._np_real))
         self.initial_mass = mass
 
     def _check_twins(self) -> None:
@@ -382,14 +374,19 @@ class Simulation:
                       + ": they are one run twice, and an ensemble's error bar over them comes out too small; "
                         "give each replica its own seed")
 
-    def _check_scales(self, mass: np.ndarray) -> None:
+    def _check_scales(self, mass: np.ndarray, a_eff: np.ndarray) -> None:
         """ValueError where a model's numbers pass what the precision holds in the kernels:
-        the screening weight p sin(theta_c), or the relaxation's weights beta g^2 of the
-        steepest face a layer of this mass can have (g <= the mass: a column holding all
-        of it), which the explicit step's 12 beta g^2 bounds."""
+        A_eff = A nbar, the screening weight p sin(theta_c), or the relaxation's weights
+        beta g^2 of the steepest face a layer of this mass can have (g <= the mass: a
+        column holding all of it), which the explicit step's 12 beta g^2 bounds."""
         top = float(np.finfo(self._np_real).max)
-        name, hint = self._np_real.__name__, "; use precision f64" if self._np_real == np.float32 else ""
-        for m, grains in zip(self.models, mass):
+        single = self._np_real == np.float32
+        name, hint = self._np_real.__name__, "; use precision f64" if single else ""
+        for m, grains, intensity in zip(self.models, mass, a_eff):
+            if intensity > top:
+                raise ValueError(f"tapping_intensity = {m.tapping_intensity:g}: A_eff = A nbar = {intensity:.4g} is "
+                                 f"past what {name} holds ({top:.3g}); give a smaller A"
+                                 + (" or precision f64" if single else ""))
             if m.screening_weight > top:
                 raise ValueError(f"screening = {m.screening:g}: its weight p sin(theta_c) = {m.screening_weight:.3g} "
                                  f"is past what {name} holds ({top:.3g}){hint}, or a smaller screening")

@@ -60,6 +60,17 @@ def check_quality(value, name: str = "quality") -> float:
     return check_range(name, value, lo=MOVIE_QUALITY_RANGE[0], hi=MOVIE_QUALITY_RANGE[1])
 
 
+def _framed(name: str, sim, style: render.FrameStyle, warn: bool) -> tuple[int, int]:
+    """The lattice of ``sim``, once ``style``'s colormap and frame size are checked for it
+    (``render.frame_size``; ValueError prefixed with the recorder's ``name``)."""
+    style.check()
+    try:
+        render.frame_size(sim.lattice, style, warn=warn)
+    except ValueError as e:
+        raise ValueError(f"{name}: {e}") from None
+    return sim.lattice
+
+
 class Movie(Recorder):
     """A movie of the field at scheduled taps.
 
@@ -86,12 +97,7 @@ class Movie(Recorder):
         self.written: Path | None = None
 
     def open(self, sim) -> None:
-        self.style.check()
-        try:
-            render.frame_size(sim.lattice, self.style)
-        except ValueError as e:
-            raise ValueError(f"{self.path.name}: {e}") from None
-        self._lattice = sim.lattice
+        self._lattice = _framed(self.path.name, sim, self.style, warn=True)
         if self.frames_dir is not None:
             self.frames_dir.mkdir(parents=True, exist_ok=True)
 
@@ -153,12 +159,7 @@ class Stills(Recorder):
         self._lattice: tuple[int, int] | None = None
 
     def open(self, sim) -> None:
-        self.style.check()
-        try:
-            render.frame_size(sim.lattice, self.style, warn=False)     # a still is no H.264 movie
-        except ValueError as e:
-            raise ValueError(f"{self.directory.name}: {e}") from None
-        self._lattice = sim.lattice
+        self._lattice = _framed(self.directory.name, sim, self.style, warn=False)     # a still is no H.264 movie
         self.directory.mkdir(parents=True, exist_ok=True)
         if self.panel and self.fields_dir is not None:
             self.fields_dir.mkdir(parents=True, exist_ok=True)
