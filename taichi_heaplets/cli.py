@@ -91,7 +91,10 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("heaplets: aborted", file=sys.stderr)
         return 130
-    except BrokenPipeError:         # stdout closed early (`heaplets sweep ... --list | head`): quietly
+    except BrokenPipeError as e:    # stdout closed early (`heaplets sweep ... --list | head`): quietly
+        if not stdout_closed():     # a pipe of the command's own (a child process's): an error like any
+            print(f"heaplets: error: {e}", file=sys.stderr)
+            return 1
         devnull = os.open(os.devnull, os.O_WRONLY)
         os.dup2(devnull, sys.stdout.fileno())          # so that the flush at exit does not fail again
         os.close(devnull)
@@ -102,6 +105,21 @@ def main(argv: list[str] | None = None) -> int:
             raise
         print(f"heaplets: error: {e}", file=sys.stderr)
         return code
+
+
+def stdout_closed() -> bool:
+    """Whether stdout is a pipe whose reader has gone (what a BrokenPipeError from a print
+    means; one from a pipe of the command's own does not). Where the platform cannot say
+    (no ``select.poll``), every BrokenPipeError is read so."""
+    import select
+    try:
+        poll = select.poll()
+        poll.register(sys.stdout.fileno(), select.POLLOUT)
+        return any(events & (select.POLLERR | select.POLLHUP) for _, events in poll.poll(0))
+    except AttributeError:
+        return True
+    except (OSError, ValueError):       # stdout is no file (a script's StringIO, closed)
+        return False
 
 
 def error_code(e: BaseException) -> int | None:

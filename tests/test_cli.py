@@ -662,3 +662,18 @@ def test_a_script_that_set_up_no_logging_still_sees_a_runs_warnings(scene_file, 
     err = python_child(code).stderr
     assert err.count("RelaxationWarning: relaxation stopped at max_iterations = 3") == 3, err
     assert (tmp_path / "r" / "run.log").read_text().count("RelaxationWarning: relaxation stopped") == 5
+
+
+def test_a_broken_pipe_of_the_commands_own_is_an_error_not_a_closed_stdout(monkeypatch, capfd):
+    """A BrokenPipeError from a pipe other than stdout (a child process that died) is an
+    error with its message and status 1; only a stdout whose reader has gone ends quietly."""
+    from taichi_heaplets import cli
+    from taichi_heaplets.commands import info
+
+    def broken(args):
+        raise BrokenPipeError(32, "Broken pipe: the encoder's input")
+    monkeypatch.setattr(info, "main", broken)
+    assert not cli.stdout_closed()
+    assert cli.main(["info"]) == 1
+    err = capfd.readouterr().err
+    assert "heaplets: error: [Errno 32] Broken pipe: the encoder's input" in err, err
