@@ -191,7 +191,8 @@ class Scene:
 
     def unreached(self) -> list[str]:
         """One message per recorder whose ``at`` lists taps after the run's last tap
-        (``run.taps``): nothing is recorded at those taps."""
+        (``run.taps``): nothing is recorded at those taps. A recorder is named by its table,
+        with its index where the scene has several of its kind (``[record.stills[1]]``)."""
         if self.taps is None:
             return []
         out = []
@@ -200,7 +201,7 @@ class Scene:
             for i, r in enumerate(specs):
                 late = [k for k in r.schedule.at if k > self.taps]
                 if late:
-                    where = f"record.{kind.name}[{i}]" if kind.many else f"record.{kind.name}"
+                    where = f"record.{kind.name}[{i}]" if len(specs) > 1 else f"record.{kind.name}"
                     out.append(f"{self.source}: [{where}] at = {late} lies beyond the run's last tap "
                                f"(run.taps = {self.taps}): nothing is recorded there")
         return out

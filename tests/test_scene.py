@@ -265,9 +265,11 @@ def test_recorders_scheduled_after_the_last_tap_are_warned_of(tmp_path, caplog):
         s = sc.load_scene(path)
     assert s.unreached() == [
         f"{path}: [record.snapshots] at = [4] lies beyond the run's last tap (run.taps = 3): nothing is recorded there",
-        f"{path}: [record.stills[0]] at = [5, 9] lies beyond the run's last tap (run.taps = 3): nothing is "
+        f"{path}: [record.stills] at = [5, 9] lies beyond the run's last tap (run.taps = 3): nothing is "
         "recorded there"]
     assert [r.getMessage() for r in caplog.records] == s.unreached()
+    two = sc.parse_scene(sc.apply_overrides(s.to_dict(), {"record.stills": [{"at": [1]}, {"at": [2, 7], "folder": "late"}]}), "two")
+    assert two.unreached()[-1].startswith("two: [record.stills[1]] at = [7] lies beyond")
     caplog.clear()
     assert sc.load_scene(path, {"run.taps": 9}).unreached() == [] and caplog.records == []
     assert sc.load_scene(path, warn=False) == s and caplog.records == []
