@@ -9,6 +9,7 @@ tapping intensity and evolves exactly as it would alone.
 """
 from __future__ import annotations
 
+import math
 import os
 import sys
 import warnings
@@ -137,6 +138,18 @@ def _hops_may_pass(models, a_eff: np.ndarray, dtype) -> bool:
         return bool((xi * a_eff * a_eff >= HOP_LIMITS[np.dtype(dtype)]).any())
 
 
+def _sites(xi: float, a: float, thinnest: float = 1.0) -> str:
+    """xi (a / thinnest)^2 sites as text, also past float64's range (A_eff past about 1e154,
+    where the product is inf): then from its logarithm."""
+    with np.errstate(over="ignore"):
+        x = xi * (a / thinnest) ** 2
+    if np.isfinite(x):
+        return f"{x:.3g}"
+    exponent = math.log10(xi) + 2 * (math.log10(a) - math.log10(thinnest))
+    e = math.floor(exponent)
+    return f"{10 ** (exponent - e):.3g}e+{e}"
+
+
 def _hop_warning(models, a_eff: np.ndarray, heights: np.ndarray, dtype) -> str | None:
     """The warning where float32 cannot resolve the landing site of a hop of the next tap:
     a site of n grains takes off at dv <= A_eff / max(n, 1) (Eq. dv) and hops up to
@@ -152,9 +165,11 @@ def _hop_warning(models, a_eff: np.ndarray, heights: np.ndarray, dtype) -> str |
         following = xi * (a_eff / np.maximum(1.0, thinnest)) ** 2
         if not (following >= limit).any():
             return None
-        r = int(np.argmax(following))
-        return (f"the next tap's hops reach up to {following[r]:.3g} sites, and a later tap's up to xi A_eff^2 = "
-                f"{xi[r] * a_eff[r] ** 2:.3g} (A = {models[r].tapping_intensity:g}, hop_scale = {xi[r]:g}, A_eff = "
+        lg = np.log10(xi, where=xi > 0, out=np.full_like(xi, -np.inf)) + 2 * (np.log10(a_eff) - np.log10(
+            np.maximum(1.0, thinnest)))
+        r = int(np.argmax(lg))
+        return (f"the next tap's hops reach up to {_sites(xi[r], a_eff[r], max(1.0, thinnest[r]))} sites, and a "
+                f"later tap's up to xi A_eff^2 = {_sites(xi[r], a_eff[r])} (A = {models[r].tapping_intensity:g}, hop_scale = {xi[r]:g}, A_eff = "
                 f"{a_eff[r]:.4g}): past {limit:.3g} sites {'float32' if single else 'float64'} cannot resolve a "
                 "landing site, so the landings lose their randomness; "
                 + ("use precision f64" if single else "such hops cross the lattice many times over anyway: a "

@@ -2,6 +2,7 @@
 empty lattice, 1 x 1 and 2 x 3 lattices, heights up to 10^7 in float32. Each runs,
 conserves mass and does what the rule says."""
 import math
+import re
 import sys
 
 import warnings
@@ -281,7 +282,10 @@ def test_hops_past_float64_resolution_are_said_and_intensities_past_the_precisio
             th.Simulation(16, th.ModelParams(1e7), seed=1)              # xi A_eff^2 ~ 1e14: resolved
             assert said == []
             th.Simulation(16, th.ModelParams(1e12), seed=1)
-        assert len(said) == 1 and "past 9.01e+15 sites float64 cannot resolve a landing site" in str(said[0].message)
+            th.Simulation(16, th.ModelParams(1e200), seed=1)        # xi A_eff^2 past float64's range
+        assert len(said) == 2 and "past 9.01e+15 sites float64 cannot resolve a landing site" in str(said[0].message)
+        assert re.search(r"later tap's up to xi A_eff\^2 = \d\.\d+e\+40[01] \(A = 1e\+200", str(said[1].message)), \
+            str(said[1].message)
         assert "a smaller A or hop_scale gives the same well-mixed landings" in str(said[0].message)
         th.init(arch="cpu", precision="f32")
         with pytest.raises(ValueError, match=r"^tapping_intensity = 1e\+300: A_eff = A nbar = .* is past what "
