@@ -161,7 +161,7 @@ def _hop_warning(models, a_eff: np.ndarray, heights: np.ndarray, dtype) -> str |
     limit, single = HOP_LIMITS[np.dtype(dtype)], np.dtype(dtype) == np.float32
     xi = np.array([m.hop_scale for m in models])
     thinnest = np.array([np.min(h, where=h > 0, initial=np.inf) for h in heights], dtype=np.float64)
-    with np.errstate(over="ignore"):
+    with np.errstate(over="ignore", divide="ignore"):
         following = xi * (a_eff / np.maximum(1.0, thinnest)) ** 2
         if not (following >= limit).any():
             return None
@@ -169,8 +169,8 @@ def _hop_warning(models, a_eff: np.ndarray, heights: np.ndarray, dtype) -> str |
             np.maximum(1.0, thinnest)))
         r = int(np.argmax(lg))
         return (f"the next tap's hops reach up to {_sites(xi[r], a_eff[r], max(1.0, thinnest[r]))} sites, and a "
-                f"later tap's up to xi A_eff^2 = {_sites(xi[r], a_eff[r])} (A = {models[r].tapping_intensity:g}, hop_scale = {xi[r]:g}, A_eff = "
-                f"{a_eff[r]:.4g}): past {limit:.3g} sites {'float32' if single else 'float64'} cannot resolve a "
+                f"later tap's up to xi A_eff^2 = {_sites(xi[r], a_eff[r])} (A = {models[r].tapping_intensity:g}, "
+                f"hop_scale = {xi[r]:g}, A_eff = {a_eff[r]:.4g}): past {limit:.3g} sites {'float32' if single else 'float64'} cannot resolve a "
                 "landing site, so the landings lose their randomness; "
                 + ("use precision f64" if single else "such hops cross the lattice many times over anyway: a "
                    "smaller A or hop_scale gives the same well-mixed landings"))
