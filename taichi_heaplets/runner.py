@@ -586,8 +586,10 @@ def _occupied(directory: Path, force: bool, scene_text: str | None = None) -> bo
 
 
 def _unwritable(directory: Path, e: OSError) -> RunError:
-    """The error of a run folder that cannot be made or written, naming the file."""
-    named = f" ({e.filename})" if getattr(e, "filename", None) else ""
+    """The error of a run folder that cannot be made or written, naming the file (where it
+    is not the folder itself)."""
+    name = getattr(e, "filename", None)
+    named = f" ({name})" if name and Path(name) != directory else ""
     return RunError(f"{directory}: cannot make the run folder there: {e.strerror or e}{named}; choose another "
                     "output folder")
 
@@ -603,6 +605,28 @@ def _clear(directory: Path) -> None:
         if p.name != STATUS_FILE:
             shutil.rmtree(p) if p.is_dir() and not p.is_symlink() else p.unlink()
     (directory / STATUS_FILE).unlink(missing_ok=True)
+
+
+def _make_folder(directory: Path) -> None:
+    """Make the run folder and the folders above it that are missing; where that fails,
+    remove those this call made (a name too long for the file system left an empty runs/)."""
+    missing = []
+    above = directory
+    while not above.exists() and above != above.parent:
+        missing.append(above)
+        above = above.parent
+    made = []
+    try:
+        for folder in reversed(missing):
+            folder.mkdir(exist_ok=True)
+            made.append(folder)
+    except OSError:
+        for folder in reversed(made):
+            try:
+                folder.rmdir()
+            except OSError:
+                pass
+        raise
 
 
 def start_run(scene: Scene, directory, *, force: bool = False, progress: bool | None = None,
@@ -623,7 +647,7 @@ def start_run(scene: Scene, directory, *, force: bool = False, progress: bool | 
     _occupied(directory, force, scene_text)
     preflight(scene, allow_large=allow_large)
     try:
-        directory.mkdir(parents=True, exist_ok=True)
+        _make_folder(directory)
     except OSError as e:
         raise _unwritable(directory, e) from None
     with folder_lock(directory):

@@ -695,8 +695,18 @@ def test_a_folder_that_cannot_be_made_is_one_error_line(scene_file, tmp_path, mo
     out = tmp_path / "ro" / "run"
     assert heaplets("run", scene_file, "-o", out) == 1
     assert one_error_line(capsys.readouterr().err) == (
-        f"heaplets: error: {out}: cannot make the run folder there: Operation not permitted ({out}); choose another "
-        "output folder")
+        f"heaplets: error: {out}: cannot make the run folder there: Operation not permitted ({out.parent}); choose "
+        "another output folder")
+
+
+def test_a_folder_name_too_long_is_said_once_and_leaves_no_folder_behind(scene_file, tmp_path, capsys):
+    """A name past the file system's limit (a long scene name makes the default run folder's):
+    the error names the folder once, and the folders made above it on the way are removed."""
+    out = tmp_path / "runs" / "deeper" / ("a" * 300)
+    assert heaplets("run", scene_file, "-o", out) == 1
+    assert one_error_line(capsys.readouterr().err) == (
+        f"heaplets: error: {out}: cannot make the run folder there: File name too long; choose another output folder")
+    assert not (tmp_path / "runs").exists()
 
 
 def test_run_json_takes_every_checkpoints_tap(scene_file, tmp_path):
