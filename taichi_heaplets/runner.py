@@ -157,8 +157,11 @@ def read_status(directory) -> dict[str, Any]:
     if not Path(directory).exists():
         raise RunError(f"{directory}: no such folder; give a run folder (heaplets run)")
     if not path.is_file():
-        began = " (it holds only a scene.toml, as a run stopped as it began leaves it: the same `heaplets run` " \
-            "starts that run again)" if _only_a_start(Path(directory)) else ""
+        began = ""
+        if _only_a_start(Path(directory)):
+            what = "a scene.toml" if (Path(directory) / SCENE_FILE).is_file() else "a scene.toml half-written"
+            began = f" (it holds only {what}, as a run stopped as it began leaves it: the same `heaplets run` " \
+                "starts that run again)"
         raise RunError(f"{directory} is not a run folder (no {STATUS_FILE}){began}")
     try:
         status = json.loads(path.read_text(encoding="utf-8"))

@@ -620,6 +620,11 @@ def test_a_folder_left_by_a_run_killed_as_it_began_is_taken_by_the_same_run(scen
     assert one_error_line(capsys.readouterr().err) == (
         f"heaplets: error: {early} is not a run folder (no run.json) (it holds only a scene.toml, as a run stopped "
         "as it began leaves it: the same `heaplets run` starts that run again)")
+    (early / "scene.toml").unlink()             # killed in the middle of writing it
+    assert heaplets("resume", early) == 1
+    assert one_error_line(capsys.readouterr().err).endswith(
+        "(it holds only a scene.toml half-written, as a run stopped as it began leaves it: the same `heaplets run` "
+        "starts that run again)")
     assert heaplets("run", scene_file, "-o", early, "-q") == 0
     same_result(whole, early)
     assert not (early / ".scene.tmp4242.toml").exists()
