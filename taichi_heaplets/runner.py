@@ -309,6 +309,7 @@ class _Segment:
         self.sim: Simulation | None = None
         self.saved_k: int | None = None     # the last tap saved (a snapshot or checkpoint) in this segment
         self.saved_at = -float("inf")       # when run.json last took it
+        self.notes: list[tuple[int, str]] = []     # (level, message) said before the segment began: into run.log too
 
     # ------------------------------------------------------------ files
     def write_status(self, **changes) -> None:
@@ -412,6 +413,8 @@ class _Segment:
             rules.append(Saturation(**scene.saturation))
         stops = StopRules(rules)
         with self.logging_to_file(), interrupt.installed():
+            for level, message in self.notes:
+                log.log(level, "%s", message)
             be = scene.init_backend()
             self.status.pop("error", None)
             self.status.pop("failed_at_k", None)
@@ -735,14 +738,13 @@ def resume_run(directory, *, taps: int | None = None, overrides=None,
                         "" if taps is not None else "; give --taps to continue further")
             return None
         preflight(scene, allow_large=allow_large, initial=latest is None)
+        segment = _Segment(scene, directory, progress, extra_recorders)     # what it says goes to run.log too
         if "run.taps" in changes:   # the start warned of recorders scheduled after the last tap; again if it moved
-            for message in scene.unreached():
-                log.warning("%s", message)
-        for why in (latest.damaged if latest else []):
-            log.warning("%s; resuming from %s instead", why, latest.path.relative_to(directory))
-        for p in remove_stray_temporaries(directory):
-            log.info("removed %s, left by an interrupted write", p.relative_to(directory))
-        segment = _Segment(scene, directory, progress, extra_recorders)
+            segment.notes += [(logging.WARNING, message) for message in scene.unreached()]
+        segment.notes += [(logging.WARNING, f"{why}; resuming from {latest.path.relative_to(directory)} instead")
+                          for why in (latest.damaged if latest else [])]
+        segment.notes += [(logging.INFO, f"removed {p.relative_to(directory)}, left by an interrupted write")
+                          for p in remove_stray_temporaries(directory)]
         segment.status = status
         segment.rewrite_scene = bool(changes)
         return segment.execute(latest)

@@ -102,7 +102,9 @@ def test_resume_passes_over_a_damaged_checkpoint_to_the_newest_snapshot(cut, who
     assert heaplets("resume", cut) == 0
     err = capsys.readouterr().err
     assert f"{cut / CHECKPOINT}: not a readable checkpoint" in err and "resuming from snapshots/k0000003.npz" in err
-    assert "resuming scene tiny at tap k = 3 from snapshots/k0000003.npz" in (cut / "run.log").read_text()
+    logged = (cut / "run.log").read_text()
+    assert "resuming scene tiny at tap k = 3 from snapshots/k0000003.npz" in logged
+    assert f"{cut / CHECKPOINT}: not a readable checkpoint" in logged        # said in run.log as well
     assert json.loads((cut / "run.json").read_text())["status"] == "completed"
     same_result(whole, cut)
 
@@ -399,6 +401,7 @@ def test_a_resume_removes_stray_temporary_files(cut):
     assert resume_run(cut).status == "completed"
     assert not any(p.exists() for p in stray) and all(p.exists() for p in kept)
     assert not list(cut.rglob(".*tmp*"))
+    assert "removed snapshots/.k0000006.tmp4242.npz, left by an interrupted write" in (cut / "run.log").read_text()
 
 
 # ---------------------------------------------------------------- two processes on one folder
