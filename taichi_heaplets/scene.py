@@ -522,20 +522,35 @@ def _parse_override(text: str) -> tuple[str, Any]:
                          "(--set 'KEY=\"text\"')") from None
 
 
+_ENTRY = re.compile(r"^(.+)\[(\d+)\]$")
+
+
 def apply_overrides(raw: dict[str, Any], overrides: dict[str, Any], source: str = "<scene>") -> dict[str, Any]:
-    """A copy of ``raw`` with each dotted key set (into every entry of an array of tables)."""
+    """A copy of ``raw`` with each dotted key set: into every entry of an array of tables
+    (``record.movie.fps``), or into one, by its index (``record.movie[1].fps``; a single
+    table is entry 0)."""
     import copy
     out = copy.deepcopy(raw)
     for dotted, value in overrides.items():
         parts = dotted.split(".")
-        if parts[0] not in TABLES:
+        if _ENTRY.match(parts[0]) or parts[0] not in TABLES:
             raise SceneError(f"{source}: override {dotted!r}: unknown table {parts[0]!r}; allowed: {', '.join(TABLES)}")
         targets = [out]
-        for part in parts[:-1]:
+        for depth, part in enumerate(parts[:-1]):
+            entry = _ENTRY.match(part)
+            name, index = (entry.group(1), int(entry.group(2))) if entry else (part, None)
             nxt = []
             for t in targets:
-                child = t.setdefault(part, {})
-                nxt.extend(child if isinstance(child, list) else [child])
+                child = t.setdefault(name, {}) if index is None else t.get(name)
+                entries = child if isinstance(child, list) else [child]
+                if index is None:
+                    nxt.extend(entries)
+                elif child is None or index >= len(entries):
+                    there = "none" if child is None else f"{len(entries)} (indices 0-{len(entries) - 1})"
+                    raise SceneError(f"{source}: override {dotted!r}: [{'.'.join(parts[:depth] + [name])}] has no "
+                                     f"entry {index}; the scene has {there}")
+                else:
+                    nxt.append(entries[index])
             targets = nxt
         for t in targets:
             if not isinstance(t, dict):

@@ -178,6 +178,15 @@ def test_overrides_reach_every_entry_of_an_array_of_tables():
     text = BASE + "[[record.movie]]\nevery = 1\nfile = 'a.mp4'\n[[record.movie]]\nevery = 2\nfile = 'b.gif'\n"
     s = scene_of(text, overrides={"record.movie.fps": 3, "lattice.size": [8, 10], "run.taps": 7})
     assert [r.options["fps"] for r in s.recorders_of("movie")] == [3, 3]
+    one = scene_of(text, overrides={"record.movie[1].fps": 4})
+    assert [r.options["fps"] for r in one.recorders_of("movie")] == [10.0, 4]      # the second movie alone
+    single = scene_of(BASE + "[record.stills]\nat = [1]\n", overrides={"record.stills[0].panel": True})
+    assert single.recorders_of("stills")[0].options["panel"] is True           # a single table is entry 0
+    with pytest.raises(sc.SceneError, match=r"override 'record.movie\[2\].fps': \[record.movie\] has no entry 2; "
+                                            r"the scene has 2 \(indices 0-1\)$"):
+        scene_of(text, overrides={"record.movie[2].fps": 4})
+    with pytest.raises(sc.SceneError, match=r"\[record.stills\] has no entry 0; the scene has none$"):
+        scene_of(text, overrides={"record.stills[0].panel": True})
     assert s.shape == (8, 10) and s.taps == 7
     assert sc.parse_override("run.taps=5") == ("run.taps", 5)
     assert sc.parse_override("lattice.size=[4, 6]") == ("lattice.size", [4, 6])
