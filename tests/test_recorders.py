@@ -112,22 +112,6 @@ def test_metrics_resume_drops_rows_past_the_checkpoint(tmp_path):
     assert read_metrics(tmp_path / "m.csv")["k"].tolist() == [0, 1, 2]
 
 
-def test_a_resume_with_its_metrics_table_gone_says_the_rows_it_lacks(tmp_path, caplog):
-    sim = small_sim()
-    again = Metrics(tmp_path / "m.csv")
-    again.resume_at(3)
-    with caplog.at_level("WARNING", logger="taichi_heaplets"):
-        again.initialize(sim)
-    assert [r.getMessage() for r in caplog.records] == [
-        f"{tmp_path / 'm.csv'} is missing: a resumed run's table begins after k = 3, without the rows up to it"]
-    caplog.clear()
-    later = Metrics(tmp_path / "late.csv", at(5))          # nothing was due before the checkpoint: nothing lost
-    later.resume_at(3)
-    with caplog.at_level("WARNING", logger="taichi_heaplets"):
-        later.initialize(sim)
-    assert caplog.records == []
-
-
 # ---------------------------------------------------------------- snapshots
 def test_snapshot_is_a_checkpoint_that_continues_bit_for_bit(tmp_path):
     a = small_sim(seed=7)

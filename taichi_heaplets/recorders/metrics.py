@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import csv
 import io
-import logging
 import math
 import time
 from pathlib import Path
@@ -23,8 +22,6 @@ from .base import Recorder
 from .files import write_text
 from .registry import RecorderKind, register
 from .schedule import Schedule
-
-log = logging.getLogger("taichi_heaplets")
 
 METRICS_FILE = "metrics.csv"
 INTEGER_COLUMNS = (*INTEGER_MEASURES, "replica")
@@ -71,9 +68,6 @@ class Table(Recorder):
         if self._resume_k is not None and self.path.exists():
             self._lines = self._rows_up_to(self._resume_k)
         else:
-            if self._resume_k is not None and self.schedule.taps(self._resume_k):     # rows were written
-                log.warning("%s is missing: a resumed run's table begins after k = %d, without the rows up "
-                            "to it", self.path, self._resume_k)
             self._lines = []
 
     def _rows_up_to(self, k: int) -> list[str]:
