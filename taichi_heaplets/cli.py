@@ -112,12 +112,14 @@ def stdout_closed() -> bool:
     means; one from a pipe of the command's own does not). Where the platform cannot say
     (no ``select.poll``), every BrokenPipeError is read so."""
     import select
+    if sys.stdout is None:              # started with stdout closed (>&-): nothing was printed to it
+        return False
+    if not hasattr(select, "poll"):
+        return True
     try:
         poll = select.poll()
         poll.register(sys.stdout.fileno(), select.POLLOUT)
         return any(events & (select.POLLERR | select.POLLHUP) for _, events in poll.poll(0))
-    except AttributeError:
-        return True
     except (OSError, ValueError):       # stdout is no file (a script's StringIO, closed)
         return False
 

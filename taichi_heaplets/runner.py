@@ -309,7 +309,7 @@ class _Segment:
         self.sim: Simulation | None = None
         self.saved_k: int | None = None     # the last tap saved (a snapshot or checkpoint) in this segment
         self.saved_at = -float("inf")       # when run.json last took it
-        self.notes: list[tuple[int, str]] = []     # (level, message) said before the segment began: into run.log too
+        self.notes: list[tuple[int, str]] = []     # (level, message) of a resume before its segment: run.log too
 
     # ------------------------------------------------------------ files
     def write_status(self, **changes) -> None:
@@ -322,7 +322,7 @@ class _Segment:
         simulation (RelaxationWarning and the others) into the package's log, so that they
         reach run.log and the console alike, named by their class. Where the package's log
         reaches no console (a script that set up no logging), the first warnings of a class
-        are also shown as Python shows warnings."""
+        are also shown as Python shows warnings. Yields run.log's handler."""
         console = log.hasHandlers()
         handler = logging.FileHandler(self.directory / LOG_FILE, encoding="utf-8")
         handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(message)s"))
@@ -334,7 +334,7 @@ class _Segment:
         try:
             with warnings.catch_warnings():
                 warnings.showwarning = _WarningsToLog(None if console else warnings.showwarning)
-                yield
+                yield handler
         finally:
             log.removeHandler(handler)
             log.setLevel(old_level)
@@ -412,9 +412,12 @@ class _Segment:
         if scene.saturation is not None:
             rules.append(Saturation(**scene.saturation))
         stops = StopRules(rules)
-        with self.logging_to_file(), interrupt.installed():
-            for level, message in self.notes:
-                log.log(level, "%s", message)
+        notes = [log.makeRecord(log.name, level, __file__, 0, "%s", (message,), None) for level, message in self.notes]
+        for note in notes:          # on the console first: run.log may be what cannot be opened
+            log.handle(note)
+        with self.logging_to_file() as run_log, interrupt.installed():
+            for note in notes:
+                run_log.handle(note)
             be = scene.init_backend()
             self.status.pop("error", None)
             self.status.pop("failed_at_k", None)
@@ -431,8 +434,6 @@ class _Segment:
                 sim = scene.build_simulation()
                 resume_k = None
             else:
-                for why in resume_from.damaged:
-                    log.info("passed over: %s", why)
                 sim = self._restore(resume_from, stops)
                 self.write_status(k=sim.k)      # an older checkpoint than run.json said, where one was damaged
                 resume_k = sim.k
@@ -624,7 +625,12 @@ def _make_folder(directory: Path) -> None:
     made = []
     try:
         for folder in reversed(missing):
-            folder.mkdir(exist_ok=True)
+            try:
+                folder.mkdir()
+            except FileExistsError:     # made meanwhile (another run), or reached through '..'
+                if not folder.is_dir():
+                    raise
+                continue
             made.append(folder)
     except OSError:
         for folder in reversed(made):

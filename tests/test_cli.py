@@ -677,3 +677,5 @@ def test_a_broken_pipe_of_the_commands_own_is_an_error_not_a_closed_stdout(monke
     assert cli.main(["info"]) == 1
     err = capfd.readouterr().err
     assert "heaplets: error: [Errno 32] Broken pipe: the encoder's input" in err, err
+    monkeypatch.setattr(sys, "stdout", None)         # started with stdout closed: nothing was printed to it
+    assert not cli.stdout_closed()

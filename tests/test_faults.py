@@ -104,9 +104,19 @@ def test_resume_passes_over_a_damaged_checkpoint_to_the_newest_snapshot(cut, who
     assert f"{cut / CHECKPOINT}: not a readable checkpoint" in err and "resuming from snapshots/k0000003.npz" in err
     logged = (cut / "run.log").read_text()
     assert "resuming scene tiny at tap k = 3 from snapshots/k0000003.npz" in logged
-    assert f"{cut / CHECKPOINT}: not a readable checkpoint" in logged        # said in run.log as well
+    assert logged.count(f"{cut / CHECKPOINT}: not a readable checkpoint") == 1     # said in run.log as well, once
     assert json.loads((cut / "run.json").read_text())["status"] == "completed"
     same_result(whole, cut)
+
+
+def test_a_resume_says_what_it_passed_over_even_where_run_log_cannot_be_opened(cut, capsys):
+    damage(cut / CHECKPOINT, "empty")
+    (cut / "run.log").unlink()
+    (cut / "run.log").mkdir()               # run.log cannot be opened: the segment cannot begin
+    assert heaplets("resume", cut) == 1
+    err = capsys.readouterr().err
+    assert f"{cut / CHECKPOINT}: not a readable checkpoint (the file is empty); resuming from snapshots/k0000003.npz" \
+        " instead" in err and "run.log" in err.splitlines()[-1], err
 
 
 def test_a_resume_of_a_run_started_by_another_realisation_warns_once_and_records_it(cut, capsys):
@@ -715,6 +725,11 @@ def test_a_folder_name_too_long_is_said_once_and_leaves_no_folder_behind(scene_f
     assert one_error_line(capsys.readouterr().err) == (
         f"heaplets: error: {out}: cannot make the run folder there: File name too long; choose another output folder")
     assert not (tmp_path / "runs").exists()
+    (tmp_path / "keep").mkdir()         # reached through '..': a folder that was there stays
+    through = tmp_path / "new" / ".." / "keep" / ("a" * 300)
+    assert heaplets("run", scene_file, "-o", through) == 1
+    capsys.readouterr()
+    assert (tmp_path / "keep").is_dir() and not (tmp_path / "new").exists()
 
 
 def test_run_json_takes_every_checkpoints_tap(scene_file, tmp_path):
