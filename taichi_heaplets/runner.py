@@ -124,6 +124,13 @@ class RunResult:
 
 
 # ---------------------------------------------------------------- the run folder
+def _tables(recorders) -> list[Callable[[], None]]:
+    """What writes each table of ``recorders`` to its file, run before every snapshot and
+    checkpoint so that a resumed run finds its rows up to the tap saved: the Tables', and
+    that of the metrics table metrics.png keeps where the scene records no metrics."""
+    return [r.flush for r in recorders if isinstance(r, (Table, MetricsFigure))]
+
+
 def build_recorders(scene: Scene, directory: Path, *, extra: Any = None, resume_k: int | None = None,
                     extra_recorders: Iterable[Any] = (), progress: bool | None = False,
                     saved: Callable[[int], None] | None = None) -> list[Any]:
@@ -141,7 +148,7 @@ def build_recorders(scene: Scene, directory: Path, *, extra: Any = None, resume_
         metrics = [rec.path for rec in recs if isinstance(rec, Metrics)]
         recs.append(MetricsFigure(directory / RUN_FIGURE, metrics[0] if metrics else context.frames / METRICS,
                                   keep_table=not metrics, title=scene.name, start=context.start))
-    context = replace(context, before_write=tuple(rec.flush for rec in recs if isinstance(rec, Table)))
+    context = replace(context, before_write=tuple(_tables(recs)))
     recs += list(extra_recorders)
     recs += [kind.build(r, context) for kind, r in kinds if kind.last]
     if resume_k is not None:
@@ -456,7 +463,7 @@ class _Segment:
             recorders.append(TimedCheckpoints(     # last: every other recorder has its tap on disk first
                 self.directory / CHECKPOINT, scene.checkpoint_every, scene=scene.to_toml(),
                 extra=lambda: {"stops": stops.state()},
-                before_write=[r.flush for r in recorders if isinstance(r, Table)], after_write=[self._checkpointed]))
+                before_write=_tables(recorders), after_write=[self._checkpointed]))
             target = scene.taps if scene.taps is not None else FOREVER
             progress = Progress(scene.taps, initial=sim.k, enabled=self.progress, desc=scene.name)
             # the checkpoints' end writes the last one, before the other recorders finalize

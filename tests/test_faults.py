@@ -23,7 +23,7 @@ from taichi_heaplets import backend, memory, schema
 from taichi_heaplets.recorders import read_checkpoint, read_metrics
 from taichi_heaplets.recorders.files import write_npz
 from taichi_heaplets.recorders.snapshots import CheckpointError, TimedCheckpoints
-from taichi_heaplets.runner import CHECKPOINT, resume_run, start_run
+from taichi_heaplets.runner import CHECKPOINT, FRAMES, resume_run, start_run
 from taichi_heaplets.scene import load_scene
 
 REPO = Path(__file__).resolve().parents[1]
@@ -401,6 +401,39 @@ def test_kill_9_loses_at_most_the_checkpoint_interval(scene_file, whole, tmp_pat
     assert result.status == "completed" and result.taps == 3
     assert "resuming scene tiny at tap k = 5 from checkpoint.npz" in (killed / "run.log").read_text()
     same_result(whole, killed)
+
+
+def test_kill_9_keeps_the_table_of_metrics_png_up_to_the_checkpoint(tmp_path):
+    """A scene with stills and no [record.metrics]: metrics.png's own table (in frames/) is
+    written before every checkpoint as metrics.csv is, so a run killed and resumed draws
+    every tap, as the run never interrupted does."""
+    text = tiny_scene(size=16, taps=8, snapshots_every=100).replace("[record.metrics]\nevery = 1\n",
+                                                                   "[record.stills]\nat = [8]\n")
+    scene_file = write_scene(tmp_path, text.replace("progress = false", "progress = false\ncheckpoint_every = 1e-9"))
+    start_run(load_scene(scene_file), tmp_path / "whole")
+    killed = tmp_path / "killed"
+    code = textwrap.dedent(f"""
+        import os, signal
+        from taichi_heaplets.runner import start_run
+        from taichi_heaplets.scene import load_scene
+
+        class KillAt6:
+            def initialize(self, sim): pass
+            def due(self, k): return k == 6
+            def handle(self, sim, record): os.kill(os.getpid(), signal.SIGKILL)
+            def finalize(self, sim): pass
+        start_run(load_scene({str(scene_file)!r}), {str(killed)!r}, extra_recorders=[KillAt6()])
+        """)
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == -signal.SIGKILL, out.stderr
+    assert read_checkpoint(killed / CHECKPOINT)[0]["k"] == 5
+    assert read_metrics(killed / FRAMES / "metrics.csv")["k"].tolist() == list(range(6))   # on disk at the kill
+    assert resume_run(killed).status == "completed"
+    a, b = read_metrics(tmp_path / "whole" / FRAMES / "metrics.csv"), read_metrics(killed / FRAMES / "metrics.csv")
+    assert b["k"].tolist() == list(range(9))
+    for key in a:
+        if key != "seconds":
+            np.testing.assert_array_equal(a[key], b[key], err_msg=key)
 
 
 def test_a_resume_removes_stray_temporary_files(cut):

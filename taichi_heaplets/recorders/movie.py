@@ -250,6 +250,11 @@ class MetricsFigure(Recorder):
     def handle(self, sim, record) -> None:
         self._metrics.handle(sim, record)
 
+    def flush(self) -> None:
+        """Write the table it keeps, as every table is written before a checkpoint."""
+        if self._metrics is not None:
+            self._metrics.flush()
+
     def finalize(self, sim) -> None:
         if self._metrics is not None:
             self._metrics.finalize(sim)
