@@ -421,7 +421,8 @@ class _Segment:
         stops = StopRules(rules)
         notes = [log.makeRecord(log.name, level, __file__, 0, "%s", (message,), None) for level, message in self.notes]
         for note in notes:          # on the console first: run.log may be what cannot be opened
-            log.handle(note)
+            if log.isEnabledFor(note.levelno):
+                log.handle(note)
         with self.logging_to_file() as run_log, interrupt.installed():
             for note in notes:
                 run_log.handle(note)

@@ -141,8 +141,10 @@ def _hops_may_pass(models, a_eff: np.ndarray, dtype) -> bool:
 def _sites(xi: float, a: float, thinnest: float = 1.0) -> str:
     """xi (a / thinnest)^2 sites as text, also past float64's range (A_eff past about 1e154,
     where the product is inf): then from its logarithm."""
+    if xi == 0 or a == 0:
+        return "0"
     with np.errstate(over="ignore"):
-        x = xi * (a / thinnest) ** 2
+        x = np.float64(xi) * (np.float64(a) / np.float64(thinnest)) ** 2
     if np.isfinite(x):
         return f"{x:.3g}"
     exponent = math.log10(xi) + 2 * (math.log10(a) - math.log10(thinnest))
@@ -170,8 +172,9 @@ def _hop_warning(models, a_eff: np.ndarray, heights: np.ndarray, dtype) -> str |
         r = int(np.argmax(lg))
         return (f"the next tap's hops reach up to {_sites(xi[r], a_eff[r], max(1.0, thinnest[r]))} sites, and a "
                 f"later tap's up to xi A_eff^2 = {_sites(xi[r], a_eff[r])} (A = {models[r].tapping_intensity:g}, "
-                f"hop_scale = {xi[r]:g}, A_eff = {a_eff[r]:.4g}): past {limit:.3g} sites {'float32' if single else 'float64'} cannot resolve a "
-                "landing site, so the landings lose their randomness; "
+                f"hop_scale = {xi[r]:g}, A_eff = {a_eff[r]:.4g}): past {limit:.3g} sites "
+                f"{'float32' if single else 'float64'} cannot resolve a landing site, so the landings lose their "
+                "randomness; "
                 + ("use precision f64" if single else "such hops cross the lattice many times over anyway: a "
                    "smaller A or hop_scale gives the same well-mixed landings"))
 
