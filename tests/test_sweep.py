@@ -588,6 +588,31 @@ def test_sigterm_stops_a_sweep_as_ctrl_c_does(tmp_path):
     assert "Traceback" not in text, text
 
 
+def test_a_folder_left_by_a_killed_sweep_is_taken_again_and_its_temporaries_removed(tmp_path, capsys):
+    """A sweep killed as it began leaves at most its manifest's temporary file and empty
+    runs/ and failed/ folders: the same command takes the folder. Temporary files that a kill
+    left are removed when the sweep starts again; one whose writer still runs is left."""
+    path = write(tmp_path, GRID)
+    began = tmp_path / "began"
+    (began / "runs").mkdir(parents=True)
+    (began / "failed").mkdir()
+    (began / ".sweep.tmp999999999.json").write_text("{")
+    assert cli.main(["sweep", str(path), "-o", str(began), "--serial", "-q"]) == 0
+    assert (began / "sweep.json").is_file() and len(list((began / "runs").glob("*.json"))) == 4
+    stray = [began / ".results.tmp999999999.csv", began / "runs" / ".x.tmp999999999.json"]
+    live = began / f".summary.tmp{os.getppid()}.csv"        # a process still writing it (this one's parent)
+    for p in stray + [live]:
+        p.write_text("x")
+    assert cli.main(["sweep", str(path), "-o", str(began), "--serial", "-q"]) == 0
+    assert not any(p.exists() for p in stray) and live.exists()
+    assert not list(began.glob(".sweep.tmp*"))
+    other = tmp_path / "other"
+    (other / "runs").mkdir(parents=True)
+    (other / "runs" / "mine.txt").write_text("x")             # not what a sweep leaves: refused
+    assert cli.main(["sweep", str(path), "-o", str(other), "--serial", "-q"]) == 2
+    assert "exists and is not a sweep folder (no sweep.json)" in capsys.readouterr().err
+
+
 def test_a_table_read_back_gives_numbers_with_nan_for_empty_cells(tmp_path):
     """summary.csv leaves z empty where a point has no fit: read_table reads that column
     as floats with nan there, so it can be computed with; columns of words stay words."""

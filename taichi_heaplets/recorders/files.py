@@ -1,7 +1,8 @@
 """Atomic file writes: every output goes to a temporary file in the same folder and is
 renamed into place once complete, so an interrupted or killed run never leaves a
 half-written file behind (at worst a stray ``.*.tmp*`` file: ``remove_stray_temporaries``
-deletes those of a run folder when the run is resumed). An OSError raised while writing
+deletes those of a run folder when the run is resumed, and of a sweep folder when its
+sweep starts again). An OSError raised while writing
 names the file it was writing (``OSError.filename``), so that "[Errno 28] No space
 left on device" says where."""
 from __future__ import annotations
@@ -43,15 +44,31 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
         raise
 
 
-TEMPORARY = re.compile(r"^\..+\.tmp\d*(\.[^.]+)?$")     # what atomic_path writes first
+TEMPORARY = re.compile(r"^\..+\.tmp(\d*)(\.[^.]+)?$")     # what atomic_path writes first (the writer's pid)
 
 
-def remove_stray_temporaries(directory: str | os.PathLike) -> list[Path]:
+def _writer_gone(match: re.Match) -> bool:
+    """Whether the process that wrote a temporary file (its pid in the name) has ended."""
+    if not match.group(1):
+        return True
+    try:
+        os.kill(int(match.group(1)), 0)
+    except ProcessLookupError:
+        return True
+    except (PermissionError, OverflowError, ValueError):
+        return False
+    return False
+
+
+def remove_stray_temporaries(directory: str | os.PathLike, *, writers_gone: bool = False) -> list[Path]:
     """Delete the temporary files that atomic writes killed part-way left in ``directory``
-    and below (call only while no process writes there). Returns those removed."""
+    and below. Call it only while no process writes there, or with ``writers_gone``: then
+    only those whose writing process has ended (a sweep folder, which holds no lock, may
+    have another sweep writing into it). Returns those removed."""
     removed = []
     for p in sorted(Path(directory).rglob(".*")):
-        if p.is_file() and TEMPORARY.match(p.name):
+        match = TEMPORARY.match(p.name)
+        if p.is_file() and match and (not writers_gone or _writer_gone(match)):
             with contextlib.suppress(FileNotFoundError):
                 p.unlink()
                 removed.append(p)

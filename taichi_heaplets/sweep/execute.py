@@ -21,7 +21,7 @@ from typing import Any, Callable
 
 from .results import (CURVES, FAILED, MANIFEST, RESULTS, RUNS, SUMMARY, build_table, columns_of, format_summary,
                       mean_curves, read_result, summarize, write_table)
-from ..recorders.files import timestamp
+from ..recorders.files import TEMPORARY, remove_stray_temporaries, timestamp
 from ..schema import REALISATION
 from .spec import Run, Sweep, SweepError, format_value, tomllib
 from .tasks import run_task
@@ -233,19 +233,36 @@ def check_archs(sweep: Sweep) -> None:
 
 
 def _prepare_folder(sweep: Sweep, directory: Path) -> None:
+    """The sweep folder, its manifest written first (so that a sweep killed as it began
+    leaves a folder its command takes again), and the temporary files of writes that a
+    kill cut short removed."""
     if directory.exists() and not directory.is_dir():
         raise SweepError(f"{directory} is not a folder")
-    if directory.is_dir() and any(directory.iterdir()) and not (directory / MANIFEST).is_file():
+    if directory.is_dir() and not (directory / MANIFEST).is_file() and not _only_a_start(directory):
         raise SweepError(f"{directory} exists and is not a sweep folder (no {MANIFEST}); choose another output folder")
     _warn_if_changed(sweep, directory)
-    (directory / RUNS).mkdir(parents=True, exist_ok=True)
-    (directory / FAILED).mkdir(exist_ok=True)
+    for p in remove_stray_temporaries(directory, writers_gone=True):
+        log.info("removed %s, left by an interrupted write", p.relative_to(directory))
     from .. import __version__
     _write_json(directory / MANIFEST, {
         "name": sweep.name, "description": sweep.description, "source": sweep.source, "version": __version__,
         "threads": sweep.threads, "batch": sweep.batch, "columns": list(sweep.columns),
         "runs": [{"id": r.id, "point": r.point, "params": r.params, "seed": r.seed} for r in sweep.runs],
         "sweep_file": sweep.text, "updated": timestamp()})
+    (directory / RUNS).mkdir(exist_ok=True)
+    (directory / FAILED).mkdir(exist_ok=True)
+
+
+def _only_a_start(directory: Path) -> bool:
+    """Whether ``directory`` holds nothing but what a sweep killed as it began leaves: the
+    manifest's temporary file, and empty runs/ and failed/ folders."""
+    for p in directory.iterdir():
+        if p.is_dir() and p.name in (RUNS, FAILED) and not any(p.iterdir()):
+            continue
+        match = TEMPORARY.match(p.name)
+        if not (p.is_file() and match and p.name.startswith(f".{Path(MANIFEST).stem}.tmp")):
+            return False
+    return True
 
 
 def _warn_if_changed(sweep: Sweep, directory: Path) -> None:
