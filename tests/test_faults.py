@@ -377,24 +377,29 @@ def test_timed_checkpoints_follow_the_clock(tmp_path):
         TimedCheckpoints(tmp_path / CHECKPOINT, 0)
 
 
-def test_kill_9_loses_at_most_the_checkpoint_interval(scene_file, whole, tmp_path):
-    scene_file.write_text(scene_file.read_text().replace("every = 3", "every = 100")
-                          .replace("progress = false", "progress = false\ncheckpoint_every = 1e-9"))
-    killed = tmp_path / "killed"
+def kill_9_at(k: int, scene_file: Path, folder: Path) -> None:
+    """Run the scene into ``folder`` in a child process that SIGKILLs itself at tap k."""
     code = textwrap.dedent(f"""
         import os, signal
         from taichi_heaplets.runner import start_run
         from taichi_heaplets.scene import load_scene
 
-        class KillAt6:
+        class KillAt:
             def initialize(self, sim): pass
-            def due(self, k): return k == 6
+            def due(self, k): return k == {k}
             def handle(self, sim, record): os.kill(os.getpid(), signal.SIGKILL)
             def finalize(self, sim): pass
-        start_run(load_scene({str(scene_file)!r}), {str(killed)!r}, extra_recorders=[KillAt6()])
+        start_run(load_scene({str(scene_file)!r}), {str(folder)!r}, extra_recorders=[KillAt()])
         """)
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert out.returncode == -signal.SIGKILL, out.stderr
+
+
+def test_kill_9_loses_at_most_the_checkpoint_interval(scene_file, whole, tmp_path):
+    scene_file.write_text(scene_file.read_text().replace("every = 3", "every = 100")
+                          .replace("progress = false", "progress = false\ncheckpoint_every = 1e-9"))
+    killed = tmp_path / "killed"
+    kill_9_at(6, scene_file, killed)
     assert json.loads((killed / "run.json").read_text())["status"] == "running"
     assert read_checkpoint(killed / CHECKPOINT)[0]["k"] == 5          # the tap before the kill
     result = resume_run(killed)
@@ -412,20 +417,7 @@ def test_kill_9_keeps_the_table_of_metrics_png_up_to_the_checkpoint(tmp_path):
     scene_file = write_scene(tmp_path, text.replace("progress = false", "progress = false\ncheckpoint_every = 1e-9"))
     start_run(load_scene(scene_file), tmp_path / "whole")
     killed = tmp_path / "killed"
-    code = textwrap.dedent(f"""
-        import os, signal
-        from taichi_heaplets.runner import start_run
-        from taichi_heaplets.scene import load_scene
-
-        class KillAt6:
-            def initialize(self, sim): pass
-            def due(self, k): return k == 6
-            def handle(self, sim, record): os.kill(os.getpid(), signal.SIGKILL)
-            def finalize(self, sim): pass
-        start_run(load_scene({str(scene_file)!r}), {str(killed)!r}, extra_recorders=[KillAt6()])
-        """)
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
-    assert out.returncode == -signal.SIGKILL, out.stderr
+    kill_9_at(6, scene_file, killed)
     assert read_checkpoint(killed / CHECKPOINT)[0]["k"] == 5
     assert read_metrics(killed / FRAMES / "metrics.csv")["k"].tolist() == list(range(6))   # on disk at the kill
     assert resume_run(killed).status == "completed"
