@@ -3,9 +3,11 @@ the demo (short forms)."""
 from __future__ import annotations
 
 import csv
-import json
 import importlib.util
 import io
+import json
+import os
+import signal
 import textwrap
 from pathlib import Path
 
@@ -271,6 +273,47 @@ def test_an_interrupted_study_keeps_the_settings_it_finished(tmp_path, capsys, m
         assert [r["role"] for r in table if r["case"] == "relax"][:2] == ["reference", "reference check"]
         assert len({r["role"] + r["check_interval"] + r["precision"] for r in table}) == kept
         assert json.loads((out / "accuracy.json").read_text())["complete"] is False
+    th.init(arch="cpu", precision="f32")
+
+
+def test_sigterm_stops_a_study_as_ctrl_c_does_with_its_own_status(tmp_path, capsys, monkeypatch):
+    from taichi_heaplets import accuracy
+    real = accuracy._Runner.warm_up
+    calls = []
+
+    def warm_up(self, setting):
+        if len(calls) == 2:
+            os.kill(os.getpid(), signal.SIGTERM)       # the handler raises where the study is
+        calls.append(setting)
+        return real(self, setting)
+    monkeypatch.setattr(accuracy._Runner, "warm_up", warm_up)
+    out = tmp_path / "acc"
+    before = signal.getsignal(signal.SIGTERM)
+    assert cli.main(["accuracy", "--size", "8", "--precision", "f32", "--no-plot", "-o", str(out), *QUICK,
+                     "--check-interval", "4,16"]) == 143
+    assert "the 2 settings done" in capsys.readouterr().err
+    assert json.loads((out / "accuracy.json").read_text())["complete"] is False
+    assert signal.getsignal(signal.SIGTERM) == before             # the command's handler is gone again
+    th.init(arch="cpu", precision="f32")
+
+
+def test_a_study_interrupted_while_it_draws_keeps_its_own_files_and_no_older_ones(tmp_path, capsys, monkeypatch):
+    """A folder with an earlier study is said to be replaced; the new files replace the old
+    ones (an interrupt while accuracy.png is drawn leaves the new table and accuracy.json,
+    and no figure of the earlier study); the temporary files a kill left are removed."""
+    from taichi_heaplets.accuracy_report import Report
+    out = tmp_path / "acc"
+    out.mkdir()
+    (out / "accuracy.png").write_bytes(b"an older figure")
+    (out / "accuracy.json").write_text('{"complete": true, "date": "2026-01-02T03:04:05"}')
+    (out / ".accuracy.tmp999999999.png").write_bytes(b"")       # left by a kill
+    monkeypatch.setattr(Report, "plot", lambda self, path, dpi=110: (_ for _ in ()).throw(KeyboardInterrupt))
+    assert cli.main(["accuracy", "--size", "8", "--precision", "f32", "-o", str(out), *QUICK]) == 130
+    err = capsys.readouterr().err
+    assert f"{out} holds a complete study of 2026-01-02T03:04:05: this study replaces its files" in err
+    assert f"heaplets: accuracy interrupted while its files were written: {out} holds accuracy.csv, accuracy.json" in err
+    assert sorted(p.name for p in out.iterdir()) == ["accuracy.csv", "accuracy.json"]
+    assert json.loads((out / "accuracy.json").read_text())["complete"] is True
     th.init(arch="cpu", precision="f32")
 
 

@@ -3,9 +3,13 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
+import json
 import logging
+import signal
 import sys
+import threading
 from pathlib import Path
 from typing import Sequence
 
@@ -179,34 +183,99 @@ def _main(args) -> int:
     out = args.output or Path("runs") / f"accuracy-{problem.name}"
     if args.repeats < 1:
         raise UsageError(f"--repeats = {args.repeats} is out of range; allowed: integers >= 1")
-    try:
-        report = run_accuracy(problem, settings, repeats=args.repeats, arch=arch, threads=threads,
-                              progress=lambda line: log.info("%s", line), time_resolution=args.time_resolution,
-                              cost=args.cost)
-    except AccuracyInterrupted as e:
-        if e.report is None:
-            print("heaplets: accuracy interrupted before the reference was done: nothing to keep", file=sys.stderr)
-            return 130
-        paths = _write(out, e.report, args, complete=False)
-        print(f"heaplets: accuracy interrupted: the {len(e.report.settings())} settings done (the reference's "
-              f"among them) are in {', '.join(map(str, paths))} (accuracy.json: \"complete\": false)",
-              file=sys.stderr)
-        return 130
-    print(report.table())
-    print("wrote " + ", ".join(map(str, _write(out, report, args, complete=True))))
+    _say_replaced(out)
+    stop = _Terminated()
+    with stop.installed():
+        try:
+            report = run_accuracy(problem, settings, repeats=args.repeats, arch=arch, threads=threads,
+                                  progress=lambda line: log.info("%s", line), time_resolution=args.time_resolution,
+                                  cost=args.cost)
+        except AccuracyInterrupted as e:
+            if e.report is None:
+                print("heaplets: accuracy interrupted before the reference was done: nothing to keep", file=sys.stderr)
+                return stop.status
+            try:
+                paths = _write(out, e.report, args, complete=False)
+            except KeyboardInterrupt:
+                return _cut_short(out, stop)
+            print(f"heaplets: accuracy interrupted: the {len(e.report.settings())} settings done (the reference's "
+                  f"among them) are in {', '.join(map(str, paths))} (accuracy.json: \"complete\": false)",
+                  file=sys.stderr)
+            return stop.status
+        print(report.table())
+        try:
+            paths = _write(out, report, args, complete=True)
+        except KeyboardInterrupt:
+            return _cut_short(out, stop)
+    print("wrote " + ", ".join(map(str, paths)))
     return 0
+
+
+class _Terminated:
+    """SIGTERM stops the study as Ctrl-C does (its settings finished are kept), with the
+    exit status 143."""
+
+    def __init__(self):
+        self.signum = None
+
+    @property
+    def status(self) -> int:
+        return 128 + (self.signum or signal.SIGINT)
+
+    def _handle(self, signum, frame):
+        self.signum = signum
+        raise KeyboardInterrupt
+
+    @contextlib.contextmanager
+    def installed(self):
+        if threading.current_thread() is not threading.main_thread():
+            yield
+            return
+        before = signal.signal(signal.SIGTERM, self._handle)
+        try:
+            yield
+        finally:
+            signal.signal(signal.SIGTERM, before)
+
+
+FILES = ("accuracy.csv", "accuracy.json", "accuracy.png")
+
+
+def _say_replaced(out: Path) -> None:
+    """A warning where ``out`` holds a study already: this one's files replace its."""
+    try:
+        about = json.loads((out / "accuracy.json").read_text(encoding="utf-8"))
+        said = f"{'a complete' if about.get('complete') else 'an interrupted'} study of {about.get('date')}"
+    except (OSError, ValueError, AttributeError):
+        if not any((out / name).is_file() for name in FILES):
+            return
+        said = "the files of a study"
+    log.warning("%s holds %s: this study replaces its files", out, said)
+
+
+def _cut_short(out: Path, stop: _Terminated) -> int:
+    """What an interrupt while the files were written leaves: said, with the exit status."""
+    there = [name for name in FILES if (out / name).is_file()]
+    print(f"heaplets: accuracy interrupted while its files were written: {out} holds "
+          f"{', '.join(there) if there else 'none of them'}"
+          + ("" if "accuracy.json" in there else " (no accuracy.json: the study is not kept whole)"),
+          file=sys.stderr)
+    return stop.status
 
 
 def _write(out: Path, report, args, *, complete: bool) -> list[Path]:
     """accuracy.csv, accuracy.json (what the study was: versions, date, machine, problem,
     options, settings; "complete" false for an interrupted study) and, unless --no-plot,
-    accuracy.png."""
-    import json
-
+    accuracy.png. The files of a study there before go first, and the temporary files a
+    kill left; accuracy.json is written after accuracy.csv and before the figure, so an
+    interrupt never leaves an accuracy.json beside another study's table or figure."""
     from ..backend import versions
     from ..bench import machine
-    from ..recorders.files import timestamp, write_text
+    from ..recorders.files import remove_stray_temporaries, timestamp, write_text
     out.mkdir(parents=True, exist_ok=True)
+    remove_stray_temporaries(out, writers_gone=True)
+    for name in ("accuracy.json", "accuracy.png", "accuracy.csv"):
+        (out / name).unlink(missing_ok=True)
     p = report.problem
     about = {"complete": complete, "date": timestamp(), "versions": versions(),
              "machine": {**machine(), "arch": report.arch},
