@@ -747,10 +747,18 @@ def resume_run(directory, *, taps: int | None = None, overrides=None,
         # no taps, which writes them
         tapped = scene.taps is not None and k >= scene.taps
         unwritten = tapped and status.get("status") in ("interrupted", "running", "failed")
+        saturated = status.get("status") == "stopped" and status.get("reason") == "saturation"
         if (tapped and not unwritten) or (done and taps is None):
-            log.warning("%s: nothing to do: the run is %s at k = %d%s", directory, status.get("status"), k,
-                        "" if taps is not None else "; give --taps to continue further")
+            hint = "" if taps is not None else "; give --taps to continue further"
+            if saturated and taps is None:
+                hint = ("; give --taps N to continue further, with --set run.saturation.after=N (the rule that "
+                        "stopped it would stop it again at the next tap)")
+            log.warning("%s: nothing to do: the run is %s at k = %d%s", directory, status.get("status"), k, hint)
             return None
+        if saturated and taps is not None and scene.saturation is not None \
+                and scene.saturation.get("after", 0) < taps:
+            log.warning("%s stopped by saturation at k = %d, and its rule stops it again at the next tap; "
+                        "--set run.saturation.after=%d lets it run to k = %d", directory, k, taps, taps)
         preflight(scene, allow_large=allow_large, initial=latest is None)
         segment = _Segment(scene, directory, progress, extra_recorders)     # what it says goes to run.log too
         if "run.taps" in changes:   # the start warned of recorders scheduled after the last tap; again if it moved

@@ -119,6 +119,43 @@ def test_a_resume_says_what_it_passed_over_even_where_run_log_cannot_be_opened(c
         " instead" in err and "run.log" in err.splitlines()[-1], err
 
 
+def test_a_run_stopped_by_saturation_is_told_how_to_go_on(tmp_path, capsys):
+    """A run that saturation stopped: resume says that --taps needs the rule moved too
+    (run.saturation.after), and with it the run goes on to the new total."""
+    scene = write_scene(tmp_path, tiny_scene(size=16, taps=200, snapshots_every=100)
+                        + "[run.saturation]\nwindow = 2\ntolerance = 0.5\n")
+    out = tmp_path / "sat"
+    assert heaplets("run", scene, "-o", out, "-q") == 0
+    k = json.loads((out / "run.json").read_text())["k"]
+    assert json.loads((out / "run.json").read_text())["reason"] == "saturation" and k < 20
+    capsys.readouterr()
+    assert heaplets("resume", out) == 0
+    assert (f"nothing to do: the run is stopped at k = {k}; give --taps N to continue further, with --set "
+            "run.saturation.after=N") in capsys.readouterr().err
+    assert heaplets("resume", out, "--taps", k + 5) == 0
+    assert (f"stopped by saturation at k = {k}, and its rule stops it again at the next tap; --set "
+            f"run.saturation.after={k + 5} lets it run to k = {k + 5}") in capsys.readouterr().err
+    assert json.loads((out / "run.json").read_text())["k"] == k + 1
+    assert heaplets("resume", out, "--taps", k + 6, "--set", f"run.saturation.after={k + 6}") == 0
+    assert json.loads((out / "run.json").read_text())["k"] == k + 6
+    assert read_metrics(out / "metrics.csv")["k"].tolist() == list(range(k + 7))
+
+
+def test_a_metrics_table_cut_short_from_outside_is_named_by_plot_and_resume(cut, capsys):
+    """A metrics.csv damaged from outside (cut in the middle of a row): plot and resume say
+    which line, in one error line; the resume carries no damage or gap into the table."""
+    path = cut / "metrics.csv"
+    lines = path.read_text().splitlines()
+    cut_text = "\n".join(lines[:3]) + "\n" + lines[3][:5]
+    path.write_text(cut_text)
+    for command in (("plot", cut), ("resume", cut)):
+        assert heaplets(*command) == 1
+        assert one_error_line(capsys.readouterr().err) == (
+            f"heaplets: error: {path}: line 4 is damaged: it has 2 cells where the header has "
+            f"{len(lines[0].split(','))}; restore the file (or remove it, and its rows are lost)")
+    assert path.read_text() == cut_text
+
+
 def test_a_resume_of_a_run_started_by_another_realisation_warns_once_and_records_it(cut, capsys):
     """A run folder of 0.3.0, whose hops took the library's cos and sin: the resume says from
     which tap on the draws are this version's, and run.json keeps both; a later resume is

@@ -74,6 +74,9 @@ class Table(Recorder):
         text = self.path.read_text(encoding="utf-8").splitlines()
         if not text or text[0] != self._header:
             raise ValueError(f"{self.path}: header {text[:1]} does not match this run's columns {self._header!r}")
+        width = len(text[0].split(","))
+        for number, line in enumerate(text[1:], start=2):
+            _check_row(self.path, number, line.split(",") if line else [], width)
         return [line for line in text[1:] if line and int(line.split(",", 1)[0]) <= k]
 
     def handle(self, sim, record) -> None:
@@ -135,6 +138,22 @@ class Metrics(Table):
             yield cells
 
 
+def _check_row(path, number: int, cells: list[str], width: int) -> None:
+    """ValueError naming the file and line where a row of a table is damaged (cut short, or
+    a cell that is not a number): a table is written whole, so only a change from outside
+    does that, and a resumed run would carry the damage on."""
+    what = f"has {len(cells)} cells where the header has {width}" if len(cells) != width else None
+    if what is None:
+        try:
+            int(cells[0])
+            [float(c) for c in cells[1:]]
+        except ValueError:
+            what = "holds a cell that is not a number"
+    if what is not None:
+        raise ValueError(f"{path}: line {number} is damaged: it {what}; restore the file (or remove it, and its "
+                         "rows are lost)")
+
+
 def read_metrics(path) -> dict[str, np.ndarray]:
     """Read a metrics CSV into columns (integers where the column is one)."""
     with open(path, newline="", encoding="utf-8") as f:
@@ -142,6 +161,8 @@ def read_metrics(path) -> dict[str, np.ndarray]:
     if not rows:
         raise ValueError(f"{path}: empty metrics file")
     header, body = rows[0], rows[1:]
+    for number, row in enumerate(body, start=2):
+        _check_row(path, number, row, len(header))
     out = {}
     for j, name in enumerate(header):
         col = [row[j] for row in body]
