@@ -167,6 +167,10 @@ def _draw_fit(ax, fit) -> None:
     ax.plot(kk, fit.amplitude * kk ** fit.z, "k--", lw=1.5, label=_fit_label(fit))
 
 
+#: curves of at most this many taps are drawn with a marker at each
+FEW_POINTS = 3
+
+
 def metrics_figure(table, path, *, title: str | None = None, one_model: bool | None = None) -> Path:
     """Write ``draw_metrics`` to ``path``."""
     return _save(draw_metrics(table, title=title, one_model=one_model), path)
@@ -204,6 +208,8 @@ def draw_metrics(table, *, title: str | None = None, one_model: bool | None = No
         pos = c["k"] > 0
         label = names[replicas[i]] if many and len(curves) <= 8 else None
         kw = {"lw": 1.0, "alpha": 0.45} if many else {"lw": 1.6}
+        if pos.sum() <= FEW_POINTS:         # a line of one point is not drawn: mark the points
+            kw["marker"] = "o"
         ax_v.plot(c["k"][pos], c["V"][pos], label=label if not one_model else None, **kw)
         ax_l.plot(c["k"][pos], c["l"][pos], label=label, **kw)
         ax_i.plot(c["k"][pos], c["iterations"][pos], label=label, **kw)
@@ -228,10 +234,12 @@ def draw_metrics(table, *, title: str | None = None, one_model: bool | None = No
                               label=f"{names[replicas[r]]}: z = {fit.z:.3f} ± {fit.z_err:.2g}")
     for ax, name, key in ((ax_v, "V = l³", "V"), (ax_l, "l = Σn² / Σn", "l")):
         ax.set_xscale("log")
+        tapped = any((c["k"] > 0).any() for c in curves)
         positive = any((c[key][c["k"] > 0] > 0).any() for c in curves)
         ax.set_yscale("log" if positive else "linear")      # an empty layer's V = l = 0
         ax.set_xlabel("taps k")
-        ax.set_ylabel(name if positive else f"{name} (no positive value: linear)")
+        ax.set_ylabel(name if positive else f"{name} (no tap yet)" if not tapped
+                      else f"{name} (no positive value: linear)")
         ax.grid(True, which="both", alpha=0.25)
     ax_v.set_title("heaplet volume V(k)")
     ax_l.set_title("length l(k)")

@@ -106,6 +106,19 @@ def test_an_empty_layers_metrics_draw_on_linear_axes_without_a_warning(tmp_path)
     assert ax_v.get_ylabel() == "V = l³ (no positive value: linear)"
 
 
+def test_a_run_of_a_tap_or_none_draws_its_points(tmp_path):
+    """One tap: its point is marked (a line of one point draws nothing); the initial state
+    alone: the axes say there is no tap yet."""
+    rows = ["k,mass,l,V,max_slope,unstable_fraction,peaks,iterations,seconds",
+            "0,100.0,2.0,8.0,0.5,0.0,3,100,0.01", "1,100.0,2.1,9.261,0.5,0.0,3,120,0.01"]
+    table = tmp_path / "metrics.csv"
+    table.write_text("\n".join(rows) + "\n")
+    ax_v, ax_l, ax_i = plots.draw_metrics(table).axes[:3]
+    assert [(line.get_marker(), list(line.get_xdata())) for line in (ax_v.lines[0], ax_i.lines[0])] == [("o", [1])] * 2
+    table.write_text("\n".join(rows[:2]) + "\n")
+    assert plots.draw_metrics(table).axes[0].get_ylabel() == "V = l³ (no tap yet)"
+
+
 def test_a_metrics_only_run_writes_no_figure(tmp_path):
     scene = write_scene(tmp_path, tiny_scene(size=12, taps=2, snapshots_every=2))
     start_run(load_scene(scene), tmp_path / "run", progress=False)
