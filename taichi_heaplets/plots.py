@@ -380,6 +380,22 @@ def draw_sweep(directory):
 
 
 # ---------------------------------------------------------------- a folder
+def _records_a_table(scene_file: Path) -> bool:
+    """Whether the scene of a run folder records a metrics table (metrics.csv, or the one
+    metrics.png keeps for a movie or stills)."""
+    record = _read_toml(scene_file).get("record", {}) if scene_file.is_file() else {}
+    return any(kind in record for kind in ("metrics", "movie", "stills"))
+
+
+def _status(directory: Path) -> str:
+    """What a run folder's run.json says of it, in words."""
+    try:
+        status = json.loads((directory / "run.json").read_text(encoding="utf-8"))
+        return f"run.json says {status.get('status')} at k = {status.get('k', 0)}"
+    except (OSError, ValueError, AttributeError):
+        return "its run.json cannot be read"
+
+
 def check_figure_path(path) -> None:
     render.check_suffix(path, "figure", FIGURE_SUFFIXES)
 
@@ -410,6 +426,9 @@ def plot_folder(directory, output=None) -> Path:
     table = run_table(directory)
     if table is None:
         if (directory / "run.json").is_file():
+            if _records_a_table(directory / "scene.toml"):
+                raise ValueError(f"{directory}: the run has written no metrics table yet ({_status(directory)}); "
+                                 "`heaplets resume` goes on with it")
             raise ValueError(f"{directory}: the run has no metrics table (metrics.csv): its scene records no "
                              "metrics ([record.metrics]) and no movie or stills")
         raise ValueError(f"{directory} is neither a run folder (run.json, metrics.csv) nor a sweep folder "

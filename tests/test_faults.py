@@ -119,6 +119,23 @@ def test_a_resume_says_what_it_passed_over_even_where_run_log_cannot_be_opened(c
         " instead" in err and "run.log" in err.splitlines()[-1], err
 
 
+def test_plot_and_movie_of_a_run_killed_before_its_first_output_say_so(scene_file, tmp_path, capsys):
+    """A run folder with run.json and scene.toml alone (killed while it compiled): plot and
+    movie say that the run has written nothing yet, not that its scene records nothing."""
+    folder = tmp_path / "early"
+    folder.mkdir()
+    (folder / "scene.toml").write_text(load_scene(scene_file).to_toml())
+    (folder / "run.json").write_text('{"status": "running", "k": 0}')
+    assert heaplets("plot", folder) == 1
+    assert one_error_line(capsys.readouterr().err) == (
+        f"heaplets: error: {folder}: the run has written no metrics table yet (run.json says running at k = 0); "
+        "`heaplets resume` goes on with it")
+    assert heaplets("movie", folder, "-o", tmp_path / "m.gif") == 1
+    assert one_error_line(capsys.readouterr().err) == (
+        f"heaplets: error: {folder}: no snapshots and no kept movie frames yet to make a movie from (run.json says "
+        "running at k = 0); `heaplets resume` goes on with the run")
+
+
 def test_a_run_stopped_by_saturation_is_told_how_to_go_on(tmp_path, capsys):
     """A run that saturation stopped: resume says that --taps needs the rule moved too
     (run.saturation.after), and with it the run goes on to the new total."""

@@ -138,6 +138,10 @@ def main(args) -> int:
         return 0
     frames = _frames(frames_dir)
     if not frames:
+        if scene is not None and (scene.recorders_of("snapshots") or scene.recorders_of("movie")):
+            from ..plots import _status
+            raise ValueError(f"{run_dir}: no snapshots and no kept movie frames yet to make a movie from "
+                             f"({_status(run_dir)}); `heaplets resume` goes on with the run")
         raise ValueError(f"{run_dir}: no snapshots and no kept movie frames to make a movie from (the scene "
                          "needs [record.snapshots] or a [[record.movie]])")
     from .. import render
