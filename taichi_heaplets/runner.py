@@ -477,7 +477,8 @@ class _Segment:
             outputs = [o for rec in recorders if hasattr(rec, "outputs") for o in rec.outputs() if _written(o)]
             self.write_status(status=status, reason=reason, k=sim.k, taps=scene.taps,
                               elapsed_s=round(self.status.get("elapsed_s", 0.0) + seconds, 3), outputs=outputs)
-            log.info("%s at tap k = %d after %d taps in %.1f s%s", status, sim.k, sim.k - k_start, seconds,
+            log.info("%s at tap k = %d after %d tap%s in %.1f s%s", status, sim.k, sim.k - k_start,
+                     "" if sim.k - k_start == 1 else "s", seconds,
                      f" ({reason})" if reason else "")
             return RunResult(self.directory, status, reason, sim.k, sim.k - k_start, seconds, outputs,
                              interrupt.signum)

@@ -471,7 +471,7 @@ def test_stop_rules_end_a_run_and_resume_goes_on(scene_file, tmp_path, capsys):
     assert "completed at tap k = 6 (5 taps" in capsys.readouterr().out
     assert load_scene(tmp_path / "run" / "scene.toml").wall_time == 1000
     assert heaplets("resume", tmp_path / "run", "--set", "run.taps=7", "-q") == 0      # as --taps 7
-    assert "completed at tap k = 7 (1 taps" in capsys.readouterr().out
+    assert "completed at tap k = 7 (1 tap in" in capsys.readouterr().out
     flat = load_scene(scene_file, {"run.saturation": {"window": 1, "tolerance": 10.0}, "run.taps": 6})
     result = start_run(flat, tmp_path / "flat")
     assert (result.status, result.reason, result.k) == ("stopped", "saturation", 2)

@@ -154,7 +154,8 @@ def report(result) -> int:
     """Print where a run got to; return its exit code."""
     if result is None:
         return 0
-    lines = [f"{result.status} at tap k = {result.k} ({result.taps} taps in {result.seconds:.1f} s)"
+    taps = f"{result.taps} tap{'' if result.taps == 1 else 's'}"
+    lines = [f"{result.status} at tap k = {result.k} ({taps} in {result.seconds:.1f} s)"
              + (f", stopped by {result.reason}" if result.reason and result.status != "interrupted" else "")]
     if result.status == "interrupted":
         lines.append(f"checkpoint written; continue with: heaplets resume {shlex.quote(str(result.directory))}")
