@@ -757,7 +757,7 @@ def resume_run(directory, *, taps: int | None = None, overrides=None,
             log.warning("%s: nothing to do: the run is %s at k = %d%s", directory, status.get("status"), k, hint)
             return None
         if saturated and taps is not None and scene.saturation is not None \
-                and scene.saturation.get("after", 0) < taps:
+                and scene.saturation.get("after", 0) <= k < taps - 1:      # it can stop the run at k + 1
             log.warning("%s stopped by saturation at k = %d, and its rule stops it again at the next tap; "
                         "--set run.saturation.after=%d lets it run to k = %d", directory, k, taps, taps)
         preflight(scene, allow_large=allow_large, initial=latest is None)

@@ -533,7 +533,12 @@ def apply_overrides(raw: dict[str, Any], overrides: dict[str, Any], source: str 
     out = copy.deepcopy(raw)
     for dotted, value in overrides.items():
         parts = dotted.split(".")
-        if _ENTRY.match(parts[0]) or parts[0] not in TABLES:
+        if _ENTRY.match(parts[0]) and _ENTRY.match(parts[0]).group(1) in TABLES:
+            raise SceneError(f"{source}: override {dotted!r}: a top-level table takes no index; an index names an "
+                             "entry of an array of tables, such as record.movie[1].fps")
+        if _ENTRY.match(parts[-1]):
+            raise SceneError(f"{source}: override {dotted!r}: give a key after the index (record.movie[1].fps)")
+        if parts[0] not in TABLES:
             raise SceneError(f"{source}: override {dotted!r}: unknown table {parts[0]!r}; allowed: {', '.join(TABLES)}")
         targets = [out]
         for depth, part in enumerate(parts[:-1]):

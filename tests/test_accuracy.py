@@ -307,12 +307,17 @@ def test_a_study_interrupted_while_it_draws_keeps_its_own_files_and_no_older_one
     (out / "accuracy.png").write_bytes(b"an older figure")
     (out / "accuracy.json").write_text('{"complete": true, "date": "2026-01-02T03:04:05"}')
     (out / ".accuracy.tmp999999999.png").write_bytes(b"")       # left by a kill
+    (out / "mine").mkdir()
+    for name in (".bashrc.tmp", "mine/.notes.tmp.txt"):        # the user's own: kept
+        (out / name).write_text("x")
     monkeypatch.setattr(Report, "plot", lambda self, path, dpi=110: (_ for _ in ()).throw(KeyboardInterrupt))
     assert cli.main(["accuracy", "--size", "8", "--precision", "f32", "-o", str(out), *QUICK]) == 130
     err = capsys.readouterr().err
     assert f"{out} holds a complete study of 2026-01-02T03:04:05: this study replaces its files" in err
-    assert f"heaplets: accuracy interrupted while its files were written: {out} holds accuracy.csv, accuracy.json" in err
-    assert sorted(p.name for p in out.iterdir()) == ["accuracy.csv", "accuracy.json"]
+    assert (f"heaplets: accuracy interrupted while its files were written: {out} holds accuracy.csv, accuracy.json "
+            "(accuracy.png is not drawn)") in err
+    assert sorted(p.name for p in out.iterdir()) == [".bashrc.tmp", "accuracy.csv", "accuracy.json", "mine"]
+    assert (out / "mine" / ".notes.tmp.txt").exists()
     assert json.loads((out / "accuracy.json").read_text())["complete"] is True
     th.init(arch="cpu", precision="f32")
 

@@ -171,6 +171,11 @@ def test_a_metrics_table_cut_short_from_outside_is_named_by_plot_and_resume(cut,
             f"heaplets: error: {path}: line 4 is damaged: it has 2 cells where the header has "
             f"{len(lines[0].split(','))}; restore the file (or remove it, and its rows are lost)")
     assert path.read_text() == cut_text
+    bad = lines[:3] + [",".join(c if i != lines[0].split(",").index("iterations") else "1.5"
+                                for i, c in enumerate(lines[3].split(",")))]
+    path.write_text("\n".join(bad) + "\n")                      # an integer column holding 1.5
+    assert heaplets("plot", cut) == 1
+    assert "line 4 is damaged: it holds a cell that is not a number of its column's kind" in capsys.readouterr().err
 
 
 def test_a_resume_of_a_run_started_by_another_realisation_warns_once_and_records_it(cut, capsys):

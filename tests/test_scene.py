@@ -187,6 +187,10 @@ def test_overrides_reach_every_entry_of_an_array_of_tables():
         scene_of(text, overrides={"record.movie[2].fps": 4})
     with pytest.raises(sc.SceneError, match=r"\[record.stills\] has no entry 0; the scene has none$"):
         scene_of(text, overrides={"record.stills[0].panel": True})
+    with pytest.raises(sc.SceneError, match=r"'model\[0\].screening': a top-level table takes no index"):
+        scene_of(text, overrides={"model[0].screening": 1.0})
+    with pytest.raises(sc.SceneError, match=r"'record.movie\[1\]': give a key after the index"):
+        scene_of(text, overrides={"record.movie[1]": {"fps": 7}})
     assert s.shape == (8, 10) and s.taps == 7
     assert sc.parse_override("run.taps=5") == ("run.taps", 5)
     assert sc.parse_override("lattice.size=[4, 6]") == ("lattice.size", [4, 6])

@@ -7,6 +7,7 @@ import contextlib
 import dataclasses
 import json
 import logging
+import re
 import signal
 import sys
 import threading
@@ -239,13 +240,16 @@ class _Terminated:
 
 
 FILES = ("accuracy.csv", "accuracy.json", "accuracy.png")
+#: the temporary files of FILES' atomic writes (recorders.files.atomic_path)
+ACCURACY_TEMPORARIES = re.compile(r"^\.accuracy\.tmp\d+\.(csv|json|png)$")
 
 
 def _say_replaced(out: Path) -> None:
     """A warning where ``out`` holds a study already: this one's files replace its."""
     try:
         about = json.loads((out / "accuracy.json").read_text(encoding="utf-8"))
-        said = f"{'a complete' if about.get('complete') else 'an interrupted'} study of {about.get('date')}"
+        said = f"{'a complete' if about.get('complete') else 'an interrupted'} study" + (
+            f" of {about['date']}" if about.get("date") else "")
     except (OSError, ValueError, AttributeError):
         if not any((out / name).is_file() for name in FILES):
             return
@@ -258,7 +262,8 @@ def _cut_short(out: Path, stop: _Terminated) -> int:
     there = [name for name in FILES if (out / name).is_file()]
     print(f"heaplets: accuracy interrupted while its files were written: {out} holds "
           f"{', '.join(there) if there else 'none of them'}"
-          + ("" if "accuracy.json" in there else " (no accuracy.json: the study is not kept whole)"),
+          + (" (no accuracy.json: the study is not kept whole)" if "accuracy.json" not in there
+             else "" if "accuracy.png" in there else " (accuracy.png is not drawn)"),
           file=sys.stderr)
     return stop.status
 
@@ -273,7 +278,7 @@ def _write(out: Path, report, args, *, complete: bool) -> list[Path]:
     from ..bench import machine
     from ..recorders.files import remove_stray_temporaries, timestamp, write_text
     out.mkdir(parents=True, exist_ok=True)
-    remove_stray_temporaries(out, writers_gone=True)
+    remove_stray_temporaries(out, writers_gone=True, names=ACCURACY_TEMPORARIES)     # its own files alone
     for name in ("accuracy.json", "accuracy.png", "accuracy.csv"):
         (out / name).unlink(missing_ok=True)
     p = report.problem

@@ -47,9 +47,13 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
 TEMPORARY = re.compile(r"^\..+\.tmp(\d*)(\.[^.]+)?$")     # what atomic_path writes first (the writer's pid)
 
 
-def _writer_gone(match: re.Match) -> bool:
-    """Whether the process that wrote a temporary file (its pid in the name) has ended."""
+def _writer_gone(match: re.Match) -> bool | None:
+    """Whether the process that wrote a temporary file (its pid in the name) has ended: None
+    where the name holds no pid (no file of ``atomic_path``'s), True for this process (which
+    has written nothing yet where it looks)."""
     if not match.group(1):
+        return None
+    if int(match.group(1)) == os.getpid():
         return True
     try:
         os.kill(int(match.group(1)), 0)
@@ -60,15 +64,21 @@ def _writer_gone(match: re.Match) -> bool:
     return False
 
 
-def remove_stray_temporaries(directory: str | os.PathLike, *, writers_gone: bool = False) -> list[Path]:
+def remove_stray_temporaries(directory: str | os.PathLike, *, writers_gone: bool = False,
+                             names: re.Pattern | None = None) -> list[Path]:
     """Delete the temporary files that atomic writes killed part-way left in ``directory``
     and below. Call it only while no process writes there, or with ``writers_gone``: then
-    only those whose writing process has ended (a sweep folder, which holds no lock, may
-    have another sweep writing into it). Returns those removed."""
+    only those whose name holds the pid of a process that has ended (a sweep folder, which
+    holds no lock, may have another sweep of this machine writing into it). ``names``: only
+    the files at the top of ``directory`` whose name it matches (a folder not the package's
+    own, such as accuracy's -o). Returns those removed."""
     removed = []
-    for p in sorted(Path(directory).rglob(".*")):
+    found = Path(directory).glob(".*") if names is not None else Path(directory).rglob(".*")
+    for p in sorted(found):
         match = TEMPORARY.match(p.name)
-        if p.is_file() and match and (not writers_gone or _writer_gone(match)):
+        if not (p.is_file() and match) or (names is not None and not names.match(p.name)):
+            continue
+        if not writers_gone or _writer_gone(match):
             with contextlib.suppress(FileNotFoundError):
                 p.unlink()
                 removed.append(p)

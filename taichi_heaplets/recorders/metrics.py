@@ -74,9 +74,9 @@ class Table(Recorder):
         text = self.path.read_text(encoding="utf-8").splitlines()
         if not text or text[0] != self._header:
             raise ValueError(f"{self.path}: header {text[:1]} does not match this run's columns {self._header!r}")
-        width = len(text[0].split(","))
+        header = text[0].split(",")
         for number, line in enumerate(text[1:], start=2):
-            _check_row(self.path, number, line.split(",") if line else [], width)
+            _check_row(self.path, number, line.split(",") if line else [], header)
         return [line for line in text[1:] if line and int(line.split(",", 1)[0]) <= k]
 
     def handle(self, sim, record) -> None:
@@ -138,17 +138,18 @@ class Metrics(Table):
             yield cells
 
 
-def _check_row(path, number: int, cells: list[str], width: int) -> None:
+def _check_row(path, number: int, cells: list[str], header: list[str]) -> None:
     """ValueError naming the file and line where a row of a table is damaged (cut short, or
     a cell that is not a number): a table is written whole, so only a change from outside
     does that, and a resumed run would carry the damage on."""
+    width = len(header)
     what = f"has {len(cells)} cells where the header has {width}" if len(cells) != width else None
     if what is None:
         try:
-            int(cells[0])
-            [float(c) for c in cells[1:]]
+            for name, c in zip(header, cells):
+                int(c) if name in INTEGER_COLUMNS else float(c)
         except ValueError:
-            what = "holds a cell that is not a number"
+            what = "holds a cell that is not a number of its column's kind"
     if what is not None:
         raise ValueError(f"{path}: line {number} is damaged: it {what}; restore the file (or remove it, and its "
                          "rows are lost)")
@@ -162,7 +163,7 @@ def read_metrics(path) -> dict[str, np.ndarray]:
         raise ValueError(f"{path}: empty metrics file")
     header, body = rows[0], rows[1:]
     for number, row in enumerate(body, start=2):
-        _check_row(path, number, row, len(header))
+        _check_row(path, number, row, header)
     out = {}
     for j, name in enumerate(header):
         col = [row[j] for row in body]
