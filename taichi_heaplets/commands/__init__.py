@@ -2,12 +2,44 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import shlex
+import signal
+import threading
 
 from ..params import ARCHS
 
 ARCH_CHOICES = ARCHS         # backend.init's archs (params.ARCHS)
+
+
+class Terminated:
+    """Within ``installed()``, SIGTERM (a batch system's stop, kill) raises KeyboardInterrupt
+    where the command is, as Ctrl-C does, so that the command keeps what it has done;
+    ``status`` is then the exit status of the signal that stopped it (143, or 130 for a
+    Ctrl-C). In a thread other than the main one nothing is installed."""
+
+    def __init__(self):
+        self.signum: int | None = None
+
+    @property
+    def status(self) -> int:
+        return 128 + (self.signum or signal.SIGINT)
+
+    def _handle(self, signum, frame):
+        self.signum = signum
+        raise KeyboardInterrupt
+
+    @contextlib.contextmanager
+    def installed(self):
+        if threading.current_thread() is not threading.main_thread():
+            yield self
+            return
+        before = signal.signal(signal.SIGTERM, self._handle)
+        try:
+            yield self
+        finally:
+            signal.signal(signal.SIGTERM, before)
 
 
 class UsageError(ValueError):

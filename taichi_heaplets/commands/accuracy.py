@@ -3,14 +3,11 @@
 from __future__ import annotations
 
 import argparse
-import contextlib
 import dataclasses
 import json
 import logging
 import re
-import signal
 import sys
-import threading
 from pathlib import Path
 from typing import Sequence
 
@@ -18,8 +15,8 @@ from ..accuracy import (CHECK_INTERVAL, COSTS, DEFAULT_MODEL, DEFAULT_SEED, DEFA
                         DEFAULT_TAPS, DT_SAFETY, PRECISIONS, SLOPE_TOLERANCE, default_name, default_problem, grid,
                         AccuracyInterrupted, problem_from_scene, run_accuracy)
 from ..params import DEFAULT_SCHEME, SCHEMES, SolverParams
-from . import (ARCH_CHOICES, UsageError, check_output, comma_list, int_in, integer, nonnegative_float, nonnegative_int,
-               number, path_arg, positive_int)
+from . import (ARCH_CHOICES, Terminated, UsageError, check_output, comma_list, int_in, integer, nonnegative_float,
+               nonnegative_int, number, path_arg, positive_int)
 
 log = logging.getLogger("taichi_heaplets")
 
@@ -60,7 +57,7 @@ def add_parser(sub) -> argparse.ArgumentParser:
                     "with a tight float64 reference (L1, Linf, relative error of V, mass drift) beside its "
                     "wall time. Prints the table and writes accuracy.csv, accuracy.png (log-log, Pareto "
                     "front marked) and accuracy.json (versions, date, machine, options) into the output folder; "
-                    "a Ctrl-C keeps the settings finished.")
+                    "a Ctrl-C or SIGTERM keeps the settings finished.")
     p.add_argument("scene", type=Path, nargs="?", metavar="SCENE",
                    help="a scene file: its lattice, first model, seed and initial state are used (default: "
                         f"the paper's random state, {DEFAULT_SHAPE[0]} x {DEFAULT_SHAPE[1]}, "
@@ -185,7 +182,7 @@ def _main(args) -> int:
     if args.repeats < 1:
         raise UsageError(f"--repeats = {args.repeats} is out of range; allowed: integers >= 1")
     _say_replaced(out)
-    stop = _Terminated()
+    stop = Terminated()
     with stop.installed():
         try:
             report = run_accuracy(problem, settings, repeats=args.repeats, arch=arch, threads=threads,
@@ -212,33 +209,6 @@ def _main(args) -> int:
     return 0
 
 
-class _Terminated:
-    """SIGTERM stops the study as Ctrl-C does (its settings finished are kept), with the
-    exit status 143."""
-
-    def __init__(self):
-        self.signum = None
-
-    @property
-    def status(self) -> int:
-        return 128 + (self.signum or signal.SIGINT)
-
-    def _handle(self, signum, frame):
-        self.signum = signum
-        raise KeyboardInterrupt
-
-    @contextlib.contextmanager
-    def installed(self):
-        if threading.current_thread() is not threading.main_thread():
-            yield
-            return
-        before = signal.signal(signal.SIGTERM, self._handle)
-        try:
-            yield
-        finally:
-            signal.signal(signal.SIGTERM, before)
-
-
 FILES = ("accuracy.csv", "accuracy.json", "accuracy.png")
 #: the temporary files of FILES' atomic writes (recorders.files.atomic_path)
 ACCURACY_TEMPORARIES = re.compile(r"^\.accuracy\.tmp\d+\.(csv|json|png)$")
@@ -257,7 +227,7 @@ def _say_replaced(out: Path) -> None:
     log.warning("%s holds %s: this study replaces its files", out, said)
 
 
-def _cut_short(out: Path, stop: _Terminated) -> int:
+def _cut_short(out: Path, stop: Terminated) -> int:
     """What an interrupt while the files were written leaves: said, with the exit status."""
     there = [name for name in FILES if (out / name).is_file()]
     print(f"heaplets: accuracy interrupted while its files were written: {out} holds "

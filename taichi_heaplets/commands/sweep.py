@@ -8,7 +8,7 @@ from pathlib import Path
 
 from ..params import PRECISIONS
 from ..sweep import SweepError, load_sweep, read_result, run_sweep
-from . import ARCH_CHOICES, add_progress_flags, path_arg, progress_choice
+from . import ARCH_CHOICES, Terminated, add_progress_flags, path_arg, progress_choice
 
 
 def add_parser(sub) -> argparse.ArgumentParser:
@@ -76,25 +76,18 @@ def _main(args) -> int:
             print(f"{r.id}  {r.label}  {state}")
         print(f"{len(sweep.runs)} runs at {len(sweep.points)} parameter points")
         return 0
-    stopped_by: list[int] = []
-
-    def terminated(signum, frame):      # SIGTERM (a batch system's stop, kill) ends the sweep as Ctrl-C does
-        stopped_by.append(signum)
-        raise KeyboardInterrupt
-
-    previous = signal.signal(signal.SIGTERM, terminated)
-    try:
-        result = run_sweep(sweep, out, serial=args.serial, scheduler=args.scheduler, workers=args.workers,
-                           retries=args.retries, force=args.force, progress=progress_choice(args))
-    except KeyboardInterrupt:
-        signal.signal(signal.SIGTERM, signal.SIG_IGN)
-        done = sum(read_result(out, r) is not None for r in sweep.runs)
-        print(f"heaplets: sweep {'terminated' if stopped_by else 'interrupted'}: {done} of {len(sweep.runs)} runs "
-              f"have their result in {out} (kept); "
-              + ("the same command without --force" if args.force else "the same command")
-              + " goes on, skipping them, and writes the tables at the end", file=sys.stderr)
-        return 128 + (stopped_by[0] if stopped_by else signal.SIGINT)
-    finally:
-        signal.signal(signal.SIGTERM, previous)
+    stop = Terminated()     # SIGTERM (a batch system's stop, kill) ends the sweep as Ctrl-C does
+    with stop.installed():
+        try:
+            result = run_sweep(sweep, out, serial=args.serial, scheduler=args.scheduler, workers=args.workers,
+                               retries=args.retries, force=args.force, progress=progress_choice(args))
+        except KeyboardInterrupt:
+            signal.signal(signal.SIGTERM, signal.SIG_IGN)
+            done = sum(read_result(out, r) is not None for r in sweep.runs)
+            print(f"heaplets: sweep {'terminated' if stop.signum else 'interrupted'}: {done} of {len(sweep.runs)} "
+                  f"runs have their result in {out} (kept); "
+                  + ("the same command without --force" if args.force else "the same command")
+                  + " goes on, skipping them, and writes the tables at the end", file=sys.stderr)
+            return stop.status
     print(result.text)
     return result.exit_code
