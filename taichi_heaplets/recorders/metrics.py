@@ -162,14 +162,15 @@ def read_metrics(path) -> dict[str, np.ndarray]:
     if not rows:
         raise ValueError(f"{path}: empty metrics file")
     header, body = rows[0], rows[1:]
-    for number, row in enumerate(body, start=2):
-        _check_row(path, number, row, header)
-    out = {}
-    for j, name in enumerate(header):
-        col = [row[j] for row in body]
-        out[name] = np.array([int(x) for x in col], dtype=np.int64) if name in INTEGER_COLUMNS \
-            else np.array([float(x) for x in col])
-    return out
+    try:            # the cells parsed once; only a damaged table is read again, row by row
+        if any(len(row) != len(header) for row in body):
+            raise IndexError
+        return {name: np.array([int(row[j]) for row in body], dtype=np.int64) if name in INTEGER_COLUMNS
+                else np.array([float(row[j]) for row in body]) for j, name in enumerate(header)}
+    except (ValueError, IndexError):
+        for number, row in enumerate(body, start=2):     # the damaged line, named
+            _check_row(path, number, row, header)
+        raise
 
 
 register(RecorderKind(
