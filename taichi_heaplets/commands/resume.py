@@ -18,7 +18,8 @@ def add_parser(sub) -> argparse.ArgumentParser:
                                    "and figures were written (a second Ctrl-C, a kill) writes them. A folder "
                                    "that another process is running is refused.")
     p.add_argument("run_dir", type=Path, metavar="RUN_DIR", help="the run folder")
-    p.add_argument("--taps", type=int, metavar="N", help="a new total number of taps (to run further)")
+    p.add_argument("--taps", type=int, metavar="N", help="a new total number of taps (to run further; a run that saturation "
+                        "stopped also needs --set run.saturation.after=N)")
     p.add_argument("--arch", choices=ARCH_CHOICES, help="continue on another backend")
     p.add_argument("--threads", type=int, metavar="N", help="CPU threads")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",

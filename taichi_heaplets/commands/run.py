@@ -25,7 +25,8 @@ def add_parser(sub) -> argparse.ArgumentParser:
     p.add_argument("--threads", type=int, metavar="N", help="CPU threads (overrides [backend] threads)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override any scene key, e.g. --set lattice.size=64 --set model.tapping_intensity=6 "
-                        "(the value is read as TOML; repeat for more)")
+                        "(the value is read as TOML; repeat for more; record.movie.fps=5 sets every movie, "
+                        "record.movie[1].fps=5 the second)")
     p.add_argument("--force", action="store_true",
                    help="replace an earlier run in the output folder (everything in the folder is deleted)")
     add_allow_large_flag(p)
