@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 
 from . import render
-from .recorders.files import atomic_path
+from .recorders.files import atomic_path, not_a_folder
 
 FIGURE_SUFFIXES = (".png", ".pdf", ".svg")
 RUN_FIGURE = "metrics.png"
@@ -415,12 +415,9 @@ def plot_folder(directory, output=None) -> Path:
     directory = Path(directory)
     if output is not None:
         check_figure_path(output)
-    if not directory.is_dir():
-        if directory.is_file():
-            raise ValueError(f"{directory}: a file, not a folder; give the run or sweep folder it is in "
-                             f"({directory.parent})")
-        raise ValueError(f"{directory}: no such folder; give a run folder (heaplets run) or a sweep folder "
-                         "(heaplets sweep)")
+    wrong = not_a_folder(directory, "a run folder (heaplets run) or a sweep folder (heaplets sweep)")
+    if wrong:
+        raise ValueError(wrong)
     if (directory / "sweep.json").is_file():
         return sweep_figure(directory, output)
     table = run_table(directory)
@@ -433,10 +430,24 @@ def plot_folder(directory, output=None) -> Path:
                              "metrics ([record.metrics]) and no movie or stills")
         raise ValueError(f"{directory} is neither a run folder (run.json, metrics.csv) nor a sweep folder "
                          "(sweep.json)")
-    title = None
+    return metrics_figure(table, output or directory / RUN_FIGURE, title=_run_title(directory, table))
+
+
+def _run_title(directory: Path, table: Path) -> str | None:
+    """The title of a run folder's figure: its scene, the last tap of its table (run.json's
+    k can trail it after a kill) and what run.json says, "stopped without ending" where it
+    says running and its process has gone; None without a readable run.json."""
+    from .recorders.metrics import read_metrics
+    from .runner import _killed
     try:
         status = json.loads((directory / "run.json").read_text(encoding="utf-8"))
-        title = f"{status.get('scene', directory.name)}: k = {status.get('k', '?')} ({status.get('status', '?')})"
     except (OSError, ValueError):
-        pass
-    return metrics_figure(table, output or directory / RUN_FIGURE, title=title)
+        return None
+    if not isinstance(status, dict):
+        return None
+    said = status.get("status", "?")
+    if said == "running" and _killed(status):
+        said = "stopped without ending"
+    k = read_metrics(table).get("k")
+    last = int(np.max(k)) if k is not None and k.size else status.get("k", "?")
+    return f"{status.get('scene', directory.name)}: k = {last} ({said})"

@@ -57,7 +57,7 @@ from . import __version__
 from . import memory as _memory
 from .plots import RUN_FIGURE
 from .recorders import Progress, registry
-from .recorders.files import file_in_the_way, remove_stray_temporaries, timestamp, write_text
+from .recorders.files import file_in_the_way, not_a_folder, remove_stray_temporaries, timestamp, write_text
 from .recorders.metrics import METRICS_FILE, Metrics, Table
 from .recorders.movie import MetricsFigure
 from .recorders.registry import BuildContext
@@ -161,8 +161,9 @@ def build_recorders(scene: Scene, directory: Path, *, extra: Any = None, resume_
 def read_status(directory) -> dict[str, Any]:
     """The run.json of a run folder; RunError naming the file when it is missing or damaged."""
     path = Path(directory) / STATUS_FILE
-    if not Path(directory).exists():
-        raise RunError(f"{directory}: no such folder; give a run folder (heaplets run)")
+    wrong = not_a_folder(directory, "a run folder (heaplets run)")
+    if wrong:
+        raise RunError(wrong)
     if not path.is_file():
         began = ""
         if _only_a_start(Path(directory)):

@@ -439,8 +439,32 @@ def loads_scene(text: str, source: str = "<scene>", overrides: Overrides | None 
         raw = tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
         raise SceneError(f"{source}: not valid TOML: {e}") from None
-    return parse_scene(apply_overrides(raw, overrides_dict(overrides), source), source, base,
-                       read_initial=read_initial)
+    overrides = overrides_dict(overrides)
+    try:
+        return parse_scene(apply_overrides(raw, overrides, source), source, base, read_initial=read_initial)
+    except SceneError as e:
+        dotted = _override_named(str(e), source, overrides)
+        if dotted is None:
+            raise
+        raise SceneError(f"{source}: override {dotted!r}: {str(e)[len(source) + 2:]}") from None
+
+
+def _override_named(message: str, source: str, overrides: dict[str, Any]) -> str | None:
+    """The override whose key a SceneError's message (``_Table.fail``'s "SOURCE: [TABLE]
+    ...") is about, or None: its value came from --set, not from the file."""
+    if not message.startswith(f"{source}: ["):
+        return None
+    rest = message[len(source) + 3:]
+    end = rest.find("] ")
+    if end < 0:
+        return None
+    where, said = rest[:end], rest[end + 2:]
+    for dotted in reversed(list(overrides)):
+        table, _dot, key = dotted.rpartition(".")
+        same = table == where or ("[" not in table and re.sub(r"\[\d+\]", "", where) == table)
+        if same and re.search(rf"(?<![\w.]){re.escape(key)}(?!\w)", said):
+            return dotted
+    return None
 
 
 def overrides_dict(overrides: Overrides | None) -> dict[str, Any]:

@@ -162,14 +162,14 @@ def test_accuracy_problem_checks_its_initial_state():
 ])
 def test_bad_scene_values_stop_the_command_before_it_writes(scene_file, tmp_path, capsys, override, message):
     out = tmp_path / "never"
+    key, _, value = override.partition("=")
     assert heaplets("run", scene_file, "-o", out, "--set", override) == 2
-    assert capsys.readouterr().err == f"heaplets: error: {scene_file}: {message}\n"
+    assert capsys.readouterr().err == f"heaplets: error: {scene_file}: override {key!r}: {message}\n"
     assert not out.exists()
     # the same through the library: SceneError is a ValueError
-    key, _, value = override.partition("=")
     with pytest.raises(ValueError) as e:
         load_scene(scene_file, {key: tomllib.loads(f"v = {value}")["v"]})
-    assert isinstance(e.value, SceneError) and str(e.value) == f"{scene_file}: {message}"
+    assert isinstance(e.value, SceneError) and str(e.value) == f"{scene_file}: override {key!r}: {message}"
 
 
 @pytest.mark.parametrize("name, array, message", [
@@ -220,7 +220,8 @@ def test_an_initial_file_that_is_not_an_array_is_named(scene_file, tmp_path, cap
 def test_set_values_keep_their_toml_type(scene_file, tmp_path, capsys, override, message):
     out = tmp_path / "never"
     assert heaplets("run", scene_file, "-o", out, "--set", override) == 2
-    assert capsys.readouterr().err == f"heaplets: error: {scene_file}: {message}\n"
+    key = override.partition("=")[0]
+    assert capsys.readouterr().err == f"heaplets: error: {scene_file}: override {key!r}: {message}\n"
     assert not out.exists()
 
 
@@ -240,11 +241,11 @@ def test_a_malformed_set_value_is_an_error_naming_it(scene_file, tmp_path, capsy
 def test_accuracy_command_refuses_bad_input_before_it_writes(scene_file, tmp_path, capsys):
     out = tmp_path / "never"
     assert heaplets("accuracy", scene_file, "-o", out, "--set", "model.avalanche_rate=-1") == 2
-    assert capsys.readouterr().err == (f"heaplets: error: {scene_file}: [model] avalanche_rate (eta) = -1 is out "
-                                       "of range; allowed: (0, inf)\n")
+    assert capsys.readouterr().err == (f"heaplets: error: {scene_file}: override 'model.avalanche_rate': [model] "
+                                       "avalanche_rate (eta) = -1 is out of range; allowed: (0, inf)\n")
     assert heaplets("accuracy", "-o", out, "--set", "model.avalanche_rate=-1") == 2
-    assert capsys.readouterr().err == ("heaplets: error: default scene: [model] avalanche_rate (eta) = -1 is out "
-                                       "of range; allowed: (0, inf)\n")
+    assert capsys.readouterr().err == ("heaplets: error: default scene: override 'model.avalanche_rate': [model] "
+                                       "avalanche_rate (eta) = -1 is out of range; allowed: (0, inf)\n")
     assert heaplets("accuracy", "-o", out, "--size", "0") == 2
     assert capsys.readouterr().err == "heaplets: error: --size = 0 is out of range; allowed: integers >= 1\n"
     assert heaplets("accuracy", "-o", out, "--dt-safety", "0,5") == 2

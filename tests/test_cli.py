@@ -183,6 +183,21 @@ def test_run_refuses_an_occupied_folder_unless_forced(scene_file, tmp_path, caps
                                        "folder (heaplets run)\n")
 
 
+@pytest.mark.parametrize("command", ["resume", "movie"])
+def test_a_file_or_nothing_where_a_run_folder_goes(tmp_path, capsys, command):
+    """resume and movie name what they were given, as plot does: no such folder, or a file
+    and the folder it is in."""
+    given = tmp_path / "metrics.csv"
+    given.write_text("k,V\n")
+    extra = ["-o", str(tmp_path / "m.gif")] if command == "movie" else []
+    assert heaplets(command, given, *extra) == 1
+    assert capsys.readouterr().err == (f"heaplets: error: {given}: a file, not a folder; give a run folder "
+                                       f"(heaplets run) (the file is in {tmp_path})\n")
+    assert heaplets(command, tmp_path / "nowhere", *extra) == 1
+    assert capsys.readouterr().err == (f"heaplets: error: {tmp_path / 'nowhere'}: no such folder; give a run "
+                                       "folder (heaplets run)\n")
+
+
 @pytest.mark.ffmpeg
 def test_movie_from_snapshots(scene_file, tmp_path, capsys):
     out = tmp_path / "run"
@@ -358,6 +373,21 @@ def test_the_checkpoint_is_written_before_the_movie_so_a_second_ctrl_c_loses_not
 
 
 @pytest.mark.ffmpeg
+def test_a_second_ctrl_c_says_how_the_run_goes_on(scene_file, tmp_path, capsys, monkeypatch):
+    """`heaplets run` stopped by a second Ctrl-C (here while its movie is encoded) exits 130
+    and says the command that goes on, which does."""
+    out = tmp_path / "cut"
+    abort_while_encoding(monkeypatch, out / CHECKPOINT, 2)
+    capsys.readouterr()
+    assert heaplets("run", scene_file, "-o", out, "-q") == 130
+    assert capsys.readouterr().err.splitlines()[-1] == (
+        f"heaplets: aborted (run.json says interrupted at k = 8); continue with: heaplets resume {out}, "
+        "from the newest state on disk")
+    assert heaplets("resume", out, "-q") == 0
+    assert "completed at tap k = 8 (0 taps" in capsys.readouterr().out
+
+
+@pytest.mark.ffmpeg
 def test_a_signal_during_the_last_tap_leaves_a_completed_run_that_still_exits_128_plus_signal(scene_file, tmp_path):
     done = start_run(load_scene(scene_file), tmp_path / "late", extra_recorders=[SignalAt(8, signal.SIGTERM)])
     assert (done.status, done.k, done.signum, done.exit_code) == ("completed", 8, signal.SIGTERM,
@@ -460,6 +490,9 @@ def test_a_resume_goes_on_with_the_solver_it_is_given_and_refuses_another_seed(s
         assert f"--set {named}: {kept}" in capsys.readouterr().err
     assert heaplets("resume", tmp_path / "r", "--taps", 5, "--set", "run.tapz=5") == 2
     assert "unknown key 'tapz'" in capsys.readouterr().err
+    assert heaplets("resume", tmp_path / "r", "--taps", 5, "--set", "solver.dt_safety=5") == 2
+    assert capsys.readouterr().err == (f"heaplets: error: {tmp_path / 'r' / 'scene.toml'}: override "
+                                       "'solver.dt_safety': [solver] dt_safety = 5 is out of range; allowed: (0, 3]\n")
     assert (tmp_path / "r" / "scene.toml").read_text() == before
 
 

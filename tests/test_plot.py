@@ -3,6 +3,7 @@ folder and on a sweep folder."""
 from __future__ import annotations
 
 import json
+import os
 import textwrap
 
 import numpy as np
@@ -156,6 +157,30 @@ def test_plot_command_on_a_run_folder(run_dir, tmp_path, capsys):
     assert (tmp_path / "fig.svg").read_text().lstrip().startswith("<?xml")
 
 
+def test_the_title_of_a_killed_run_says_so_and_gives_the_table_s_last_tap(run_dir, tmp_path):
+    """run.json of a killed run says running, at a k that may trail its table: the title
+    gives the table's last tap and says that the run stopped without ending."""
+    import shutil
+    import subprocess
+    import sys
+    folder = tmp_path / "cut"
+    shutil.copytree(run_dir, folder)
+    table = plots.run_table(folder)
+    last = int(read_metrics(table)["k"].max())
+    status = json.loads((folder / "run.json").read_text())
+    assert plots._run_title(folder, table) == f"{status['scene']}: k = {last} (completed)"
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    status.update(status="running", pid=dead.pid, k=last - 1)
+    (folder / "run.json").write_text(json.dumps(status))
+    assert plots._run_title(folder, table) == f"{status['scene']}: k = {last} (stopped without ending)"
+    status.update(pid=os.getpid())              # a live process: it runs
+    (folder / "run.json").write_text(json.dumps(status))
+    assert plots._run_title(folder, table) == f"{status['scene']}: k = {last} (running)"
+    (folder / "run.json").write_text("[]")
+    assert plots._run_title(folder, table) is None
+
+
 @pytest.mark.parametrize("args, message", [
     (["{tmp}/nothing"], "{tmp}/nothing: no such folder; give a run folder (heaplets run) or a sweep folder "
                         "(heaplets sweep)"),
@@ -163,7 +188,8 @@ def test_plot_command_on_a_run_folder(run_dir, tmp_path, capsys):
     (["{tmp}", "-o", "{tmp}/fig.txt"], "figure file '{tmp}/fig.txt': the suffix '.txt' is not allowed; "
                                        "choose one of .png, .pdf, .svg"),
     (["{tmp}", "-o", "{tmp}"], "-o {tmp}: that is a folder; give the name of a file"),
-    (["{tmp}/run.txt"], "{tmp}/run.txt: a file, not a folder; give the run or sweep folder it is in ({tmp})"),
+    (["{tmp}/run.txt"], "{tmp}/run.txt: a file, not a folder; give a run folder (heaplets run) or a sweep folder "
+                        "(heaplets sweep) (the file is in {tmp})"),
 ])
 def test_plot_command_errors_are_one_line(tmp_path, capsys, args, message):
     (tmp_path / "run.txt").write_text("")

@@ -243,7 +243,25 @@ def test_a_string_where_a_number_belongs_is_refused(key, value, message):
     text = BASE + '[initial]\nkind = "two_heaps"\n[[record.movie]]\nevery = 1\n'
     with pytest.raises(sc.SceneError) as e:
         scene_of(text, overrides=dict([sc.parse_override(f"{key}={value}")]))
-    assert str(e.value).startswith(f"test.toml: {message}")
+    assert str(e.value).startswith(f"test.toml: override {key!r}: {message}")
+
+
+@pytest.mark.parametrize("overrides, message", [
+    ({"run.taps": 5}, "test.toml: [solver] dt_safety = 5 is out of range"),          # the file's value
+    ({"record.movie.every": 2}, "test.toml: [solver] dt_safety = 5 is out of range"),  # another key
+    ({"solver.dt_safety": 7}, "test.toml: override 'solver.dt_safety': [solver] dt_safety = 7 is out of range"),
+    ({"record.movie[0].fps": -1}, "test.toml: override 'record.movie[0].fps': [record.movie[0]] fps = -1 is out"),
+    ({"record.movie.fps": -1, "solver.dt_safety": 1}, "test.toml: override 'record.movie.fps': [record.movie[0]] "
+                                                      "fps = -1 is out"),
+])
+def test_an_error_names_the_override_only_where_its_value_came_from_one(overrides, message):
+    """The file's own dt_safety = 5 is the file's fault, whatever else is overridden; an
+    override's value is the override's."""
+    bad_file = "out of range" in message and "override" not in message
+    text = BASE + ('[solver]\ndt_safety = 5\n' if bad_file else "") + '[[record.movie]]\nevery = 1\n'
+    with pytest.raises(sc.SceneError) as e:
+        scene_of(text, overrides=overrides)
+    assert str(e.value).startswith(message)
 
 
 def test_no_module_needs_tomllib_of_python_311(tmp_path):

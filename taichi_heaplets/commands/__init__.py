@@ -3,10 +3,13 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import json
 import os
 import shlex
 import signal
+import sys
 import threading
+from pathlib import Path
 
 from ..params import ARCHS
 
@@ -180,6 +183,27 @@ def progress_choice(args) -> bool | None:
     if args.quiet:
         return False
     return True if args.progress else None
+
+
+def run_and_report(directory, start) -> int:
+    """``report(start())`` for `run` and `resume` (``start`` calls start_run or resume_run
+    on ``directory``). A second Ctrl-C, which stops the first one's checkpoint or the movie
+    part way, leaves run.json saying "interrupted" (reason "aborted"): it is said, with the
+    command that goes on from the newest state on disk; exit status 130."""
+    try:
+        result = start()
+    except KeyboardInterrupt:
+        said = "heaplets: aborted"
+        try:
+            status = json.loads((Path(directory) / "run.json").read_text(encoding="utf-8"))
+        except (OSError, ValueError):
+            status = None
+        if isinstance(status, dict) and status.get("reason") == "aborted":
+            said += (f" (run.json says interrupted at k = {status.get('k', 0)}); continue with: heaplets resume "
+                     f"{shlex.quote(str(directory))}, from the newest state on disk")
+        print(said, file=sys.stderr)
+        return 130
+    return report(result)
 
 
 def report(result) -> int:

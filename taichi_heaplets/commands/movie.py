@@ -81,8 +81,10 @@ def check_options(args) -> None:
 def main(args) -> int:
     check_options(args)
     run_dir = args.run_dir
-    if not run_dir.is_dir():
-        raise ValueError(f"{run_dir}: no such run folder")
+    from ..recorders.files import not_a_folder
+    wrong = not_a_folder(run_dir, "a run folder (heaplets run)")
+    if wrong:
+        raise ValueError(wrong)
     from ..sweep.results import MANIFEST
     if (run_dir / MANIFEST).is_file():
         raise ValueError(f"{run_dir} is a sweep folder, whose runs record their metrics only; for a movie of "

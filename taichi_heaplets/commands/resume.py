@@ -4,7 +4,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from . import ARCH_CHOICES, add_progress_flags, progress_choice, report
+from . import ARCH_CHOICES, add_progress_flags, progress_choice, run_and_report
 from .run import add_allow_large_flag
 
 
@@ -40,5 +40,6 @@ def main(args) -> int:
         overrides["backend.arch"] = args.arch
     if args.threads is not None:
         overrides["backend.threads"] = args.threads
-    return report(resume_run(args.run_dir, taps=args.taps, overrides=overrides, progress=progress_choice(args),
-                             allow_large=args.allow_large))
+    return run_and_report(args.run_dir, lambda: resume_run(args.run_dir, taps=args.taps, overrides=overrides,
+                                                           progress=progress_choice(args),
+                                                           allow_large=args.allow_large))

@@ -5,7 +5,7 @@ import argparse
 from pathlib import Path
 
 from ..params import PRECISIONS
-from . import ARCH_CHOICES, add_progress_flags, path_arg, progress_choice, report
+from . import ARCH_CHOICES, add_progress_flags, path_arg, progress_choice, run_and_report
 
 
 def add_parser(sub) -> argparse.ArgumentParser:
@@ -60,5 +60,5 @@ def main(args) -> int:
     from ..scene import load_scene
     scene = load_scene(args.scene, overrides_of(args))
     out = args.output or Path("runs") / scene.name
-    return report(start_run(scene, out, force=args.force, progress=progress_choice(args),
-                            allow_large=args.allow_large))
+    return run_and_report(out, lambda: start_run(scene, out, force=args.force, progress=progress_choice(args),
+                                                 allow_large=args.allow_large))

@@ -24,6 +24,18 @@ def file_in_the_way(folder: str | os.PathLike) -> Path | None:
     return None
 
 
+def not_a_folder(path: str | os.PathLike, give: str) -> str | None:
+    """What is wrong with ``path`` as a folder to read, or None where it is one: no such
+    folder, or a file (then the folder it is in); ``give`` says what to give instead
+    ("a run folder (heaplets run)"). One wording for every command that reads a folder."""
+    path = Path(path)
+    if path.is_dir():
+        return None
+    if path.exists():
+        return f"{path}: a file, not a folder; give {give} (the file is in {path.parent})"
+    return f"{path}: no such folder; give {give}"
+
+
 @contextlib.contextmanager
 def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
     """Yield a temporary path next to ``path`` (same suffix, so writers that infer the
