@@ -459,10 +459,18 @@ def _override_named(message: str, source: str, overrides: dict[str, Any]) -> str
     if end < 0:
         return None
     where, said = rest[:end], rest[end + 2:]
+    # the message's subject: the key it begins with ("dt_safety = 5 is ...", "size[1] = 0 ...",
+    # "geometric.start = ..."), or the one an "unknown key 'x'" names; never a key of its
+    # "allowed:" list, its "did you mean" or its reasons ("for scheme = ...")
+    unknown = re.match(r"unknown key '([^']*)'", said)
+    subject = unknown.group(1) if unknown else re.match(r"[A-Za-z_][A-Za-z0-9_]*", said)
+    if subject is None:
+        return None
+    subject = subject if unknown else subject.group(0)
     for dotted in reversed(list(overrides)):
         table, _dot, key = dotted.rpartition(".")
         same = table == where or ("[" not in table and re.sub(r"\[\d+\]", "", where) == table)
-        if same and re.search(rf"(?<![\w.]){re.escape(key)}(?!\w)", said):
+        if same and key == subject:
             return dotted
     return None
 

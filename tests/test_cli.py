@@ -387,6 +387,32 @@ def test_a_second_ctrl_c_says_how_the_run_goes_on(scene_file, tmp_path, capsys, 
     assert "completed at tap k = 8 (0 taps" in capsys.readouterr().out
 
 
+def test_a_run_force_stopped_before_it_replaced_the_folder_does_not_point_at_the_earlier_run(scene_file, tmp_path,
+                                                                                            capsys, monkeypatch):
+    """A Ctrl-C before `run --force` has replaced its folder leaves the earlier run's run.json
+    (here one aborted itself): the message gives no resume of that other run."""
+    from taichi_heaplets import runner
+    out = tmp_path / "r"
+    assert heaplets("run", scene_file, "-o", out, "--taps", 2, "-q") == 0
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])       # the earlier run's process, ended
+    dead.wait()
+    status = json.loads((out / "run.json").read_text())
+    status.update(status="interrupted", reason="aborted", pid=dead.pid)
+    (out / "run.json").write_text(json.dumps(status))
+
+    def stopped(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(runner, "preflight", stopped)
+    capsys.readouterr()
+    assert heaplets("run", scene_file, "-o", out, "--force", "-q") == 130
+    assert capsys.readouterr().err.splitlines()[-1] == "heaplets: aborted"
+    assert heaplets("resume", out, "-q") == 130            # the folder's own run: resume again
+    assert capsys.readouterr().err.splitlines()[-1] == (
+        f"heaplets: aborted (run.json says interrupted at k = 2); continue with: heaplets resume {out}, from the "
+        "newest state on disk")
+
+
 @pytest.mark.ffmpeg
 def test_a_signal_during_the_last_tap_leaves_a_completed_run_that_still_exits_128_plus_signal(scene_file, tmp_path):
     done = start_run(load_scene(scene_file), tmp_path / "late", extra_recorders=[SignalAt(8, signal.SIGTERM)])

@@ -253,12 +253,23 @@ def test_a_string_where_a_number_belongs_is_refused(key, value, message):
     ({"record.movie[0].fps": -1}, "test.toml: override 'record.movie[0].fps': [record.movie[0]] fps = -1 is out"),
     ({"record.movie.fps": -1, "solver.dt_safety": 1}, "test.toml: override 'record.movie.fps': [record.movie[0]] "
                                                       "fps = -1 is out"),
+    # a misspelt key of the file, beside an override of the key it was meant to be (which the
+    # message's "did you mean" and "allowed:" name): the file's
+    ({"solver.dt_safety": 1}, "test.toml: [solver] unknown key 'dtsafety'"),
+    ({"record.movie.every": 2}, "test.toml: [record.movie[0]] unknown key 'evry'"),
+    # ... and an override's own misspelling: the override's
+    ({"solver.dtsafety": 1}, "test.toml: override 'solver.dtsafety': [solver] unknown key 'dtsafety'"),
 ])
 def test_an_error_names_the_override_only_where_its_value_came_from_one(overrides, message):
-    """The file's own dt_safety = 5 is the file's fault, whatever else is overridden; an
-    override's value is the override's."""
-    bad_file = "out of range" in message and "override" not in message
-    text = BASE + ('[solver]\ndt_safety = 5\n' if bad_file else "") + '[[record.movie]]\nevery = 1\n'
+    """The file's own dt_safety = 5, or its misspelt key, is the file's fault, whatever
+    else is overridden; an override's value or key is the override's."""
+    bad_file = "override" not in message
+    text = BASE + '[[record.movie]]\nevery = 1\n'
+    if bad_file:
+        text = BASE + {"out of range": '[solver]\ndt_safety = 5\n[[record.movie]]\nevery = 1\n',
+                       "'dtsafety'": '[solver]\ndtsafety = 1\n[[record.movie]]\nevery = 1\n',
+                       "'evry'": '[[record.movie]]\nevery = 1\nevry = 2\n'}[
+            next(k for k in ("out of range", "'dtsafety'", "'evry'") if k in message)]
     with pytest.raises(sc.SceneError) as e:
         scene_of(text, overrides=overrides)
     assert str(e.value).startswith(message)

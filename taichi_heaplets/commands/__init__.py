@@ -185,11 +185,13 @@ def progress_choice(args) -> bool | None:
     return True if args.progress else None
 
 
-def run_and_report(directory, start) -> int:
+def run_and_report(directory, start, *, resuming: bool = False) -> int:
     """``report(start())`` for `run` and `resume` (``start`` calls start_run or resume_run
     on ``directory``). A second Ctrl-C, which stops the first one's checkpoint or the movie
     part way, leaves run.json saying "interrupted" (reason "aborted"): it is said, with the
-    command that goes on from the newest state on disk; exit status 130."""
+    command that goes on from the newest state on disk; exit status 130. Only where
+    run.json is this process's (or ``resuming``: the folder's run is the one to go on
+    with): a `run --force` stopped before it replaced the folder leaves the earlier run's."""
     try:
         result = start()
     except KeyboardInterrupt:
@@ -198,7 +200,8 @@ def run_and_report(directory, start) -> int:
             status = json.loads((Path(directory) / "run.json").read_text(encoding="utf-8"))
         except (OSError, ValueError):
             status = None
-        if isinstance(status, dict) and status.get("reason") == "aborted":
+        ours = isinstance(status, dict) and (resuming or status.get("pid") == os.getpid())
+        if ours and status.get("reason") == "aborted":
             said += (f" (run.json says interrupted at k = {status.get('k', 0)}); continue with: heaplets resume "
                      f"{shlex.quote(str(directory))}, from the newest state on disk")
         print(said, file=sys.stderr)

@@ -42,4 +42,4 @@ def main(args) -> int:
         overrides["backend.threads"] = args.threads
     return run_and_report(args.run_dir, lambda: resume_run(args.run_dir, taps=args.taps, overrides=overrides,
                                                            progress=progress_choice(args),
-                                                           allow_large=args.allow_large))
+                                                           allow_large=args.allow_large), resuming=True)

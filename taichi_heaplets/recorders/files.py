@@ -32,7 +32,8 @@ def not_a_folder(path: str | os.PathLike, give: str) -> str | None:
     if path.is_dir():
         return None
     if path.exists():
-        return f"{path}: a file, not a folder; give {give} (the file is in {path.parent})"
+        there = "the current folder" if path.parent == Path(".") else path.parent
+        return f"{path}: a file, not a folder; give {give} (the file is in {there})"
     return f"{path}: no such folder; give {give}"
 
 
