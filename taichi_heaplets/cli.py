@@ -80,13 +80,19 @@ def main(argv: list[str] | None = None) -> int:
     prints to stdout when it is imported, is left out (stdout holds what the command says;
     `heaplets info` gives the versions, run.log the backend)."""
     os.environ.setdefault("ENABLE_TAICHI_HEADER_PRINT", "false")
-    parser = build_parser()
+    try:
+        parser = build_parser()
+    except KeyboardInterrupt:       # a Ctrl-C as the commands load: nothing begun, no traceback
+        print("heaplets: aborted", file=sys.stderr)
+        return 130
     args, unknown = parser.parse_known_args(argv)
     if unknown:         # named by the subcommand they were given to
         sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
         sub.choices[args.command].error(f"unrecognized arguments: {' '.join(unknown)}")
     setup_logging(getattr(args, "verbose", False))
     try:
+        if getattr(args, "kernels", False):
+            load_kernels()
         return int(args.func(args) or 0)
     except KeyboardInterrupt:
         print("heaplets: aborted", file=sys.stderr)
@@ -105,6 +111,33 @@ def main(argv: list[str] | None = None) -> int:
             raise
         print(f"heaplets: error: {e}", file=sys.stderr)
         return code
+
+
+def load_kernels() -> None:
+    """Import Taichi and the package's kernels (``simulation``) with SIGINT and SIGTERM held
+    until they are in, then act on one that came: Taichi 1.7.4's ti.func looks for a class
+    around each function it decorates (``kernel_impl._inside_class``, which reads source
+    lines) inside a bare ``except:``, which swallowed a Ctrl-C landing there, and a command
+    stopped in its first second then ran to its end. A held SIGINT raises KeyboardInterrupt;
+    a held SIGTERM goes to the handler that was there (``commands.Terminated``'s), or ends
+    the process as it would have."""
+    import signal
+    import threading
+    if threading.current_thread() is not threading.main_thread():
+        importlib.import_module("taichi_heaplets.simulation")
+        return
+    held: list[int] = []
+    before = {s: signal.signal(s, lambda signum, frame: held.append(signum)) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        importlib.import_module("taichi_heaplets.simulation")
+    finally:
+        for s, handler in before.items():
+            signal.signal(s, handler)
+        for s in held[:1]:
+            if callable(before[s]):
+                before[s](s, None)          # SIGINT: Python's default_int_handler raises KeyboardInterrupt
+            elif before[s] == signal.SIG_DFL:
+                signal.raise_signal(s)
 
 
 def stdout_closed() -> bool:

@@ -413,6 +413,40 @@ def test_a_run_force_stopped_before_it_replaced_the_folder_does_not_point_at_the
         "newest state on disk")
 
 
+def test_a_signal_while_the_kernels_load_is_held_and_then_acted_on(scene_file, tmp_path, capsys, monkeypatch):
+    """Taichi 1.7.4 swallows a KeyboardInterrupt raised while it defines a kernel (a bare
+    except:); cli.load_kernels holds SIGINT and SIGTERM over the import and acts on them
+    after it: here an import that, as Taichi's does, swallows what its signal raises."""
+    real = cli.importlib.import_module
+
+    def swallowing(signum):
+        def load(name):
+            if name != "taichi_heaplets.simulation":
+                return real(name)
+            try:
+                os.kill(os.getpid(), signum)
+                time.sleep(0.05)            # the handler runs in here
+            except:                         # noqa: E722 (Taichi's)
+                pass
+        return load
+
+    monkeypatch.setattr(cli.importlib, "import_module", swallowing(signal.SIGINT))
+    with pytest.raises(KeyboardInterrupt):
+        cli.load_kernels()
+    assert heaplets("run", scene_file, "-o", tmp_path / "never", "-q") == 130
+    assert capsys.readouterr().err.splitlines()[-1] == "heaplets: aborted"
+    assert not (tmp_path / "never").exists()
+    got = []
+    before = signal.signal(signal.SIGTERM, lambda signum, frame: got.append(signum))
+    try:
+        monkeypatch.setattr(cli.importlib, "import_module", swallowing(signal.SIGTERM))
+        cli.load_kernels()
+        assert got == [signal.SIGTERM]      # the handler that was there, once the import is in
+    finally:
+        signal.signal(signal.SIGTERM, before)
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+
+
 @pytest.mark.ffmpeg
 def test_a_signal_during_the_last_tap_leaves_a_completed_run_that_still_exits_128_plus_signal(scene_file, tmp_path):
     done = start_run(load_scene(scene_file), tmp_path / "late", extra_recorders=[SignalAt(8, signal.SIGTERM)])

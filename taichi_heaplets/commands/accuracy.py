@@ -100,7 +100,7 @@ def add_parser(sub) -> argparse.ArgumentParser:
     p.add_argument("--threads", type=positive_int, metavar="N", help="CPU threads")
     p.add_argument("--no-plot", action="store_true", help="write the CSV only")
     p.add_argument("-v", "--verbose", action="store_true", help="log each setting's result as it finishes")
-    p.set_defaults(func=main)
+    p.set_defaults(func=main, kernels=True)       # cli.main imports them first (cli.load_kernels)
     return p
 
 

@@ -78,7 +78,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--no-numba", action="store_true", help="leave out the numba peer")
     p.add_argument("--no-batch", action="store_true", help="leave out the batched-replica comparison")
     p.add_argument("-o", "--output", default="bench.json", help="JSON file of the results (default bench.json)")
-    p.set_defaults(func=main)
+    p.set_defaults(func=main, kernels=True)       # cli.main imports them first (cli.load_kernels)
     return p
 
 

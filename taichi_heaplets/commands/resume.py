@@ -28,7 +28,7 @@ def add_parser(sub) -> argparse.ArgumentParser:
                         "[lattice], [initial], run.seed and backend.precision stay those of the run")
     add_allow_large_flag(p)
     add_progress_flags(p)
-    p.set_defaults(func=main)
+    p.set_defaults(func=main, kernels=True)       # cli.main imports them first (cli.load_kernels)
     return p
 
 

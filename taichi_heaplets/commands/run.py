@@ -31,7 +31,7 @@ def add_parser(sub) -> argparse.ArgumentParser:
                    help="replace an earlier run in the output folder (everything in the folder is deleted)")
     add_allow_large_flag(p)
     add_progress_flags(p)
-    p.set_defaults(func=main)
+    p.set_defaults(func=main, kernels=True)       # cli.main imports them first (cli.load_kernels)
     return p
 
 
