@@ -236,21 +236,44 @@ def folder_lock(directory: Path):
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
-            who = ""
-            try:
-                status = read_status(directory)
-                if status.get("status") == "running" and status.get("pid"):
-                    who = f" (pid {status['pid']} on {status.get('host', '?')})"
-            except RunError:
-                pass
-            raise RunError(f"{directory} is in use by another heaplets process{who}; wait for it to end, "
-                           f"or stop it (Ctrl-C or kill) and then `heaplets resume {shlex.quote(str(directory))}`") from None
+            raise _in_use(directory) from None
         except OSError as e:     # a file system without locks: go on unguarded
             log.warning("%s: cannot lock the run folder (%s); make sure no other process runs it",
                         directory, e.strerror)
         yield
     finally:
         os.close(fd)
+
+
+def _in_use(directory: Path) -> RunError:
+    """The refusal of a run folder whose lock another process holds, naming it."""
+    who = ""
+    try:
+        status = read_status(directory)
+        if status.get("status") == "running" and status.get("pid"):
+            who = f" (pid {status['pid']} on {status.get('host', '?')})"
+    except RunError:
+        pass
+    return RunError(f"{directory} is in use by another heaplets process{who}; wait for it to end, "
+                    f"or stop it (Ctrl-C or kill) and then `heaplets resume {shlex.quote(str(directory))}`")
+
+
+def _locked(directory: Path) -> bool:
+    """Whether another process holds the run folder's lock (``folder_lock``) now."""
+    import fcntl
+    try:
+        fd = os.open(directory, os.O_RDONLY | getattr(os, "O_DIRECTORY", 0))
+    except OSError:
+        return False
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        return False
+    except BlockingIOError:
+        return True
+    except OSError:
+        return False
+    finally:
+        os.close(fd)        # and the lock with it, where it was taken
 
 
 def preflight(scene: Scene, *, allow_large: bool = False, initial: bool = True):
@@ -666,6 +689,8 @@ def start_run(scene: Scene, directory, *, force: bool = False, progress: bool | 
     if blocked is not None:
         raise RunError(f"{directory}: cannot make the run folder there: {blocked} is a file, not a folder")
     scene_text = scene.to_toml()
+    if directory.is_dir() and _locked(directory):     # a run going on there: say so, whatever run.json says
+        raise _in_use(directory)
     _occupied(directory, force, scene_text)
     preflight(scene, allow_large=allow_large)
     try:
@@ -739,11 +764,11 @@ def resume_run(directory, *, taps: int | None = None, overrides=None,
         if latest is not None and changes:
             _check_kept(scene, load_scene(directory / SCENE_FILE, warn=False, read_initial=False), changes)
         k = latest.k if latest else 0
-        if taps is not None and taps < k:
-            raise ResumeRefused(f"--taps {taps}: the run has reached k = {k}, and the taps are a new total (not the "
-                                f"taps to add); give {k} or more")
         done = status.get("status") == "completed" or (status.get("status") == "stopped"
                                                          and status.get("reason") == "saturation")
+        if taps is not None and taps < k:   # (of a run that ended at k, a total of k does nothing, and says so)
+            raise ResumeRefused(f"--taps {taps}: the run has reached k = {k}, and the taps are a new total (not the "
+                                f"taps to add); give {k + 1 if done else k} or more")
         # a run whose last checkpoint is at its last tap but that did not end well (a second
         # signal, a kill or a failure while its movie and figures were written) resumes for
         # no taps, which writes them

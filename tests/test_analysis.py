@@ -334,6 +334,8 @@ V_OK = synthetic(np.random.default_rng(25), 3, K[:100], 1.0, 10, 50)
     (lambda: an.find_crossovers(np.ones((2, 3, 4))), "V must be 1-D (taps,) or 2-D (runs, taps), got shape (2, 3, 4)"),
     (lambda: an.fit_ensemble(V_OK[:1]), "fit_ensemble needs at least 2 runs for an error bar, got 1; "
                                         "use fit_power_law for one curve"),
+    (lambda: an.fit_ensemble({"k": np.arange(101), "V": np.r_[1.0, V_OK[0]]}),     # a one-run metrics table
+     "fit_ensemble needs at least 2 runs for an error bar, got 1; use fit_power_law for one curve"),
     (lambda: an.fit_power_law(V_OK[0, :9]), "V has 9 taps; at least 10 are needed "
                                             "(early_bins + min_bins + late_bins of the rule)"),
     (lambda: an.fit_power_law(np.r_[V_OK[0, :5], np.nan, V_OK[0, 6:]]), "V must be finite; found nan at index 5"),

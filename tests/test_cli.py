@@ -331,6 +331,24 @@ def test_ctrl_c_writes_a_checkpoint_and_resume_gives_the_same_result(scene_file,
     assert_same_run(tmp_path / "whole", tmp_path / "cut")
     assert heaplets("resume", tmp_path / "cut") == 0                            # nothing left to do
     assert "nothing to do" in capsys.readouterr().err
+    assert heaplets("resume", tmp_path / "cut", "--taps", 8) == 0               # the same total: the same
+    assert "nothing to do" in capsys.readouterr().err
+    assert heaplets("resume", tmp_path / "cut", "--taps", 3) == 2               # ended at 8: 9 goes on
+    assert "give 9 or more" in capsys.readouterr().err
+
+
+def test_a_run_interrupted_before_its_first_checkpoint_says_it_has_none(scene_file, tmp_path, capsys):
+    """A Ctrl-C before the first tap's checkpoint: the report says there is none yet, and
+    the resume begins the run again."""
+    from taichi_heaplets import commands
+    from taichi_heaplets.runner import RunResult
+    folder = tmp_path / "early"
+    assert heaplets("run", scene_file, "-o", folder, "--taps", 1, "-q") == 0
+    (folder / CHECKPOINT).unlink()
+    capsys.readouterr()
+    assert commands.report(RunResult(folder, "interrupted", "interrupted", 0, 0, 0.1, signum=signal.SIGINT)) == 130
+    assert capsys.readouterr().out.splitlines()[1] == (
+        f"no checkpoint yet (the run begins again from its initial state); continue with: heaplets resume {folder}")
 
 
 def abort_while_encoding(monkeypatch, checkpoint: Path, signals: int) -> list:

@@ -509,6 +509,9 @@ def test_a_folder_locked_by_another_process_is_refused(cut, capsys):
         assert line.startswith(f"heaplets: error: {cut} is in use by another heaplets process")
         assert heaplets("run", cut / "scene.toml", "-o", cut, "--force") == 1
         assert "is in use by another heaplets process" in capsys.readouterr().err
+        assert heaplets("run", cut / "scene.toml", "-o", cut) == 1        # not "already holds a run"
+        line = one_error_line(capsys.readouterr().err)
+        assert line.startswith(f"heaplets: error: {cut} is in use by another heaplets process")
     finally:
         os.close(fd)
     assert (cut / "run.json").read_bytes() == before and (cut / CHECKPOINT).exists()

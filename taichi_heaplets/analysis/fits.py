@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, replace
-from typing import Any
+from typing import Any, Mapping
 
 import numpy as np
 
@@ -418,9 +418,9 @@ def fit_ensemble(V: Any, k: Any = None, *, rule: WindowRule | None = None, error
         raise ValueError(f"error must be 'jackknife' or 'bootstrap', got {error!r}")
     if average not in ("mean", "geometric"):
         raise ValueError(f"average must be 'mean' or 'geometric', got {average!r}")
-    V2, k = check_curves(V, k, 2, rule.min_taps)
+    V2, k = check_curves(V, k, (1, 2) if isinstance(V, Mapping) else 2, rule.min_taps)
     R = V2.shape[0]
-    if R < 2:
+    if R < 2:           # (a history or a table of one run gives one curve)
         raise ValueError(f"fit_ensemble needs at least 2 runs for an error bar, got {R}; "
                          f"use fit_power_law for one curve")
     if error == "bootstrap":

@@ -217,7 +217,10 @@ def report(result) -> int:
     lines = [f"{result.status} at tap k = {result.k} ({taps} in {result.seconds:.1f} s)"
              + (f", stopped by {result.reason}" if result.reason and result.status != "interrupted" else "")]
     if result.status == "interrupted":
-        lines.append(f"checkpoint written; continue with: heaplets resume {shlex.quote(str(result.directory))}")
+        from ..runner import CHECKPOINT
+        saved = "checkpoint written" if (Path(result.directory) / CHECKPOINT).is_file() else \
+            "no checkpoint yet (the run begins again from its initial state)"
+        lines.append(f"{saved}; continue with: heaplets resume {shlex.quote(str(result.directory))}")
     lines.append(f"run folder: {result.directory}")
     print("\n".join(lines))
     return result.exit_code

@@ -28,7 +28,8 @@ def add_parser(sub) -> argparse.ArgumentParser:
                         "(the value is read as TOML; repeat for more; record.movie.fps=5 sets every movie, "
                         "record.movie[1].fps=5 the second)")
     p.add_argument("--force", action="store_true",
-                   help="replace an earlier run in the output folder (everything in the folder is deleted)")
+                   help="replace an earlier run in the output folder (everything in that run folder is deleted; a "
+                        "folder that holds anything but a run is refused)")
     add_allow_large_flag(p)
     add_progress_flags(p)
     p.set_defaults(func=main, kernels=True)       # cli.main imports them first (cli.load_kernels)

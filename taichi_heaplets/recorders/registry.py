@@ -27,7 +27,12 @@ from .schedule import SCHEDULE_KEYS, Schedule
 def number(name: str, value: Any) -> Any:
     """Refuse a string where a number belongs (TOML's "12" is text, not 12)."""
     if isinstance(value, str):
-        raise ValueError(f"{name} = {value!r} is not allowed: it is a string; give a number (without quotes)")
+        try:
+            float(value)
+            hint = " (without quotes)"          # a number written as text: "12"
+        except ValueError:
+            hint = ""
+        raise ValueError(f"{name} = {value!r} is not allowed: it is a string; give a number{hint}")
     return value
 
 
