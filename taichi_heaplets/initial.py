@@ -129,7 +129,8 @@ def load_heights(path: Path, key: str = "heights") -> np.ndarray:
                 raise ValueError("it holds one array in .npy format, not an archive; name it .npy")
             with a as f:
                 if key not in f.files:
-                    raise ValueError(f"{path} holds no array {key!r}; it holds {', '.join(f.files) or 'none'}")
+                    held = ", ".join(map(repr, f.files)) or "none"
+                    raise ValueError(f"{path} holds no array {key!r} (initial.key); it holds {held}")
                 return np.asarray(f[key])
         if not isinstance(a, np.ndarray):
             a.close()

@@ -212,10 +212,20 @@ def test_an_initial_file_that_is_not_an_array_is_named(scene_file, tmp_path, cap
     assert err.count("\n") == 1 and not out.exists()
 
 
+def test_an_archive_without_the_array_named_says_which_it_holds(scene_file, tmp_path, capsys):
+    np.savez(tmp_path / "z.npz", a=np.ones((16, 16)), heights=np.ones((16, 16)))
+    scene_file.write_text(scene_file.read_text() + '\n[initial]\nkind = "file"\npath = "z.npz"\nkey = "b"\n')
+    assert heaplets("run", scene_file, "-o", tmp_path / "never") == 2
+    err = capsys.readouterr().err
+    assert "holds no array 'b' (initial.key); it holds 'a', 'heights'" in err and err.count("\n") == 1
+
+
 @pytest.mark.parametrize("override, message", [
     ('model.tapping_intensity="12"', "[model] tapping_intensity = '12' is not allowed: it is a string; give a "
                                      "number (without quotes)"),
     ("record.snapshots.every='2'", "[record.snapshots] every must be an integer, got '2'"),
+    ("model.tapping_intensity=abc", "[model] tapping_intensity = 'abc' is not allowed: it is a string; give a "
+                                    "number"),       # typed without quotes: no advice to leave them out
 ])
 def test_set_values_keep_their_toml_type(scene_file, tmp_path, capsys, override, message):
     out = tmp_path / "never"

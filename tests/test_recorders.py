@@ -279,7 +279,7 @@ def test_mp4_is_h264_yuv420p_with_every_frame(tmp_path):
     ({"fps": -5}, "fps = -5 is out of range; allowed: (0, 120]"),
     ({"fps": "10"}, "fps = '10' is not allowed: it is a string; give a number (without quotes)"),
     ({"quality": 50}, "quality = 50 is out of range; allowed: [1, 10]"),
-    ({"quality": "high"}, "quality = 'high' is not allowed: it is a string; give a number (without quotes)"),
+    ({"quality": "high"}, "quality = 'high' is not allowed: it is a string; give a number"),        # no number in quotes
 ])
 def test_a_movie_checks_its_fps_and_quality_before_any_tap(tmp_path, kwargs, message):
     """As a scene's [record.movie] does: a bad fps or quality is refused when the recorder is
