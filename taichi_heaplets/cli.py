@@ -91,7 +91,8 @@ def main(argv: list[str] | None = None) -> int:
         sub.choices[args.command].error(f"unrecognized arguments: {' '.join(unknown)}")
     setup_logging(getattr(args, "verbose", False))
     try:
-        if getattr(args, "kernels", False):
+        kernels = getattr(args, "kernels", False)
+        if kernels(args) if callable(kernels) else kernels:
             load_kernels()
         return int(args.func(args) or 0)
     except KeyboardInterrupt:
@@ -113,8 +114,13 @@ def main(argv: list[str] | None = None) -> int:
         return code
 
 
+#: what ``load_kernels`` imports: Taichi and every kernel module (``peaks`` is not
+#: imported by ``simulation``, but by the peak rules at the first tap)
+KERNEL_MODULES = ("taichi_heaplets.simulation", "taichi_heaplets.kernels.peaks")
+
+
 def load_kernels() -> None:
-    """Import Taichi and the package's kernels (``simulation``) with SIGINT and SIGTERM held
+    """Import Taichi and the package's kernels (KERNEL_MODULES) with SIGINT and SIGTERM held
     until they are in, then act on one that came: Taichi 1.7.4's ti.func looks for a class
     around each function it decorates (``kernel_impl._inside_class``, which reads source
     lines) inside a bare ``except:``, which swallowed a Ctrl-C landing there, and a command
@@ -124,12 +130,14 @@ def load_kernels() -> None:
     import signal
     import threading
     if threading.current_thread() is not threading.main_thread():
-        importlib.import_module("taichi_heaplets.simulation")
+        for name in KERNEL_MODULES:
+            importlib.import_module(name)
         return
     held: list[int] = []
     before = {s: signal.signal(s, lambda signum, frame: held.append(signum)) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
-        importlib.import_module("taichi_heaplets.simulation")
+        for name in KERNEL_MODULES:
+            importlib.import_module(name)
     finally:
         for s, handler in before.items():
             signal.signal(s, handler)

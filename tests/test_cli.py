@@ -117,7 +117,8 @@ def test_command_line_errors_are_one_line(capsys, argv, message):
 def test_console_script_and_module_entry_point():
     script = Path(sys.executable).with_name("heaplets")
     out = subprocess.run([str(script) if script.exists() else "heaplets", "info", "--json"],
-                         capture_output=True, text=True, timeout=120)
+                         capture_output=True, text=True, timeout=120,
+                         env={**os.environ, "ENABLE_TAICHI_HEADER_PRINT": "true"})     # the banner asked for
     assert out.returncode == 0, out.stderr
     info = json.loads(out.stdout)               # stdout holds the JSON alone (Taichi's banner: stderr)
     assert info["taichi"].startswith("1.") and "cpu" in info["archs"] and info["auto picks"] in info["archs"]
@@ -436,16 +437,18 @@ def test_a_signal_while_the_kernels_load_is_held_and_then_acted_on(scene_file, t
     except:); cli.load_kernels holds SIGINT and SIGTERM over the import and acts on them
     after it: here an import that, as Taichi's does, swallows what its signal raises."""
     real = cli.importlib.import_module
+    loaded = []
 
     def swallowing(signum):
         def load(name):
-            if name != "taichi_heaplets.simulation":
+            if name != cli.KERNEL_MODULES[0]:
                 return real(name)
             try:
                 os.kill(os.getpid(), signum)
                 time.sleep(0.05)            # the handler runs in here
             except:                         # noqa: E722 (Taichi's)
                 pass
+            loaded.append(name)
         return load
 
     monkeypatch.setattr(cli.importlib, "import_module", swallowing(signal.SIGINT))
@@ -454,12 +457,13 @@ def test_a_signal_while_the_kernels_load_is_held_and_then_acted_on(scene_file, t
     assert heaplets("run", scene_file, "-o", tmp_path / "never", "-q") == 130
     assert capsys.readouterr().err.splitlines()[-1] == "heaplets: aborted"
     assert not (tmp_path / "never").exists()
-    got = []
-    before = signal.signal(signal.SIGTERM, lambda signum, frame: got.append(signum))
+    got = []                # (the signal, and whether the import had ended when the handler ran)
+    before = signal.signal(signal.SIGTERM, lambda signum, frame: got.append((signum, len(loaded))))
     try:
+        loaded.clear()
         monkeypatch.setattr(cli.importlib, "import_module", swallowing(signal.SIGTERM))
         cli.load_kernels()
-        assert got == [signal.SIGTERM]      # the handler that was there, once the import is in
+        assert got == [(signal.SIGTERM, 1)]     # the handler that was there, once the import is in
     finally:
         signal.signal(signal.SIGTERM, before)
     assert signal.getsignal(signal.SIGINT) is signal.default_int_handler

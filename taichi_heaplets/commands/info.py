@@ -14,7 +14,7 @@ def add_parser(sub) -> argparse.ArgumentParser:
                                    "used for MP4 movies. Taichi is not started.")
     p.add_argument("--json", action="store_true",
                    help="print the same as JSON (stdout holds the JSON alone; Taichi's banner goes to stderr)")
-    p.set_defaults(func=main, kernels=True)       # cli.main imports them first (cli.load_kernels)
+    p.set_defaults(func=main)
     return p
 
 

@@ -44,7 +44,8 @@ def add_parser(sub) -> argparse.ArgumentParser:
     p.add_argument("--force", action="store_true", help="run again the runs that already have a result")
     p.add_argument("--list", action="store_true", help="list the runs and whether each is done; run nothing")
     add_progress_flags(p)
-    p.set_defaults(func=main, kernels=True)       # cli.main imports them first (cli.load_kernels)
+    # cli.main imports the kernels first (cli.load_kernels) where this process runs them: --serial
+    p.set_defaults(func=main, kernels=lambda args: args.serial and not args.list)
     return p
 
 
