@@ -121,31 +121,14 @@ KERNEL_MODULES = ("taichi_heaplets.simulation", "taichi_heaplets.kernels.peaks")
 
 def load_kernels() -> None:
     """Import Taichi and the package's kernels (KERNEL_MODULES) with SIGINT and SIGTERM held
-    until they are in, then act on one that came: Taichi 1.7.4's ti.func looks for a class
-    around each function it decorates (``kernel_impl._inside_class``, which reads source
-    lines) inside a bare ``except:``, which swallowed a Ctrl-C landing there, and a command
-    stopped in its first second then ran to its end. A held SIGINT raises KeyboardInterrupt;
-    a held SIGTERM goes to the handler that was there (``commands.Terminated``'s), or ends
-    the process as it would have."""
-    import signal
-    import threading
-    if threading.current_thread() is not threading.main_thread():
+    until they are in (``signals.held``: Taichi 1.7.4 swallowed a Ctrl-C landing in its
+    kernels' definitions, and a command stopped in its first second ran to its end), then
+    act on one that came: a held SIGINT raises KeyboardInterrupt; a held SIGTERM goes to
+    the handler that was there, or ends the process as it would have."""
+    from .signals import held
+    with held():
         for name in KERNEL_MODULES:
             importlib.import_module(name)
-        return
-    held: list[int] = []
-    before = {s: signal.signal(s, lambda signum, frame: held.append(signum)) for s in (signal.SIGINT, signal.SIGTERM)}
-    try:
-        for name in KERNEL_MODULES:
-            importlib.import_module(name)
-    finally:
-        for s, handler in before.items():
-            signal.signal(s, handler)
-        for s in held[:1]:
-            if callable(before[s]):
-                before[s](s, None)          # SIGINT: Python's default_int_handler raises KeyboardInterrupt
-            elif before[s] == signal.SIG_DFL:
-                signal.raise_signal(s)
 
 
 def stdout_closed() -> bool:

@@ -30,7 +30,9 @@ DPI = 120
 
 
 def _figure(width: float, height: float, layout: str | None = None):
-    from matplotlib.figure import Figure
+    from .signals import held
+    with held():                # a Ctrl-C in matplotlib's C extensions crashed the interpreter at exit
+        from matplotlib.figure import Figure
     return Figure(figsize=(width, height), dpi=DPI, layout=layout)
 
 

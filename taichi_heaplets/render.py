@@ -47,7 +47,9 @@ LIGHT_ALTITUDE = 45.0     # ... at this angle above the horizon
 @functools.lru_cache(maxsize=None)
 def colormap_lut(name: str) -> np.ndarray:
     """The (256, 3) uint8 palette of a matplotlib colormap: 254 levels, then black, white."""
-    import matplotlib
+    from .signals import held
+    with held():                # a Ctrl-C in matplotlib's C extensions crashed the interpreter at exit
+        import matplotlib
     try:
         cmap = matplotlib.colormaps[name]
     except KeyError:
@@ -415,16 +417,24 @@ def colorbar_strip(height: int, lohi: tuple[float, float] | None, ticks: int = 6
 
 
 # ---------------------------------------------------------------- files
+def _pil_image():
+    """Pillow's Image module, imported with signals held (``signals.held``)."""
+    from .signals import held
+    with held():
+        from PIL import Image
+    return Image
+
+
 def write_png(path, rgb: np.ndarray) -> None:
     """Write an RGB image (H, W, 3) as a PNG, atomically."""
-    from PIL import Image
+    Image = _pil_image()
     with atomic_path(path) as tmp:
         Image.fromarray(np.ascontiguousarray(rgb)).save(tmp, format="PNG")
 
 
 def read_png(path) -> np.ndarray:
     """An RGB PNG as a (H, W, 3) uint8 array."""
-    from PIL import Image
+    Image = _pil_image()
     with Image.open(path) as im:
         return np.asarray(im.convert("RGB"))
 
@@ -536,13 +546,13 @@ def _write_mp4(path: Path, frames: Iterator[np.ndarray], lut, fps, quality, exe:
 
 def _rgb_palette_image(img: np.ndarray):
     """A palette image of an RGB frame (a relief frame in a GIF): Pillow's median cut, no dithering."""
-    from PIL import Image
+    Image = _pil_image()
     return Image.fromarray(np.ascontiguousarray(img)).quantize(256, method=Image.Quantize.MEDIANCUT,
                                                                   dither=Image.Dither.NONE)
 
 
 def _write_gif(path: Path, frames: Iterator[np.ndarray], lut, fps) -> None:
-    from PIL import Image
+    Image = _pil_image()
     palette = lut.reshape(-1).tolist()
     images = []
     for img in frames:

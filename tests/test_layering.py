@@ -10,7 +10,7 @@ import pytest
 from helpers import python_child
 
 HEAVY = ("taichi", "matplotlib", "imageio", "imageio_ffmpeg", "PIL")
-LIGHT = ["params", "peak_rules", "analysis", "scene", "initial", "recorders.schedule", "recorders.registry", "render", "recorders.files", "schema"]
+LIGHT = ["params", "peak_rules", "analysis", "scene", "initial", "recorders.schedule", "recorders.registry", "render", "recorders.files", "schema", "signals"]
 
 
 def loaded_after(code: str) -> set[str]:
