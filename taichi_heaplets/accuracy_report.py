@@ -259,9 +259,11 @@ class Report:
         """Log-log error against the cost (wall time, CPU time or iterations), one panel per
         case and error measure; the
         front is the line, the defaults are stars, the reference check a cross."""
-        from matplotlib.backends.backend_agg import FigureCanvasAgg
-        from matplotlib.figure import Figure
-        from matplotlib.ticker import FuncFormatter, MaxNLocator, NullFormatter
+        from .signals import held
+        with held():            # a Ctrl-C in matplotlib's C extensions crashed the interpreter at exit
+            from matplotlib.backends.backend_agg import FigureCanvasAgg
+            from matplotlib.figure import Figure
+            from matplotlib.ticker import FuncFormatter, MaxNLocator, NullFormatter
         fig = Figure(figsize=(4.2 * len(METRICS), 3.6 * len(CASES)), layout="constrained")
         FigureCanvasAgg(fig)
         axes = fig.subplots(len(CASES), len(METRICS), squeeze=False)

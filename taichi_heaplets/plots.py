@@ -32,6 +32,7 @@ DPI = 120
 def _figure(width: float, height: float, layout: str | None = None):
     from .signals import held
     with held():                # a Ctrl-C in matplotlib's C extensions crashed the interpreter at exit
+        from matplotlib.backends import backend_agg  # noqa: F401  (savefig's, with its C extension)
         from matplotlib.figure import Figure
     return Figure(figsize=(width, height), dpi=DPI, layout=layout)
 

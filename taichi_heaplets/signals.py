@@ -9,10 +9,10 @@ Why. Two imports go wrong when the KeyboardInterrupt of a Ctrl-C is raised insid
   "ImportError: initialization failed", and the interpreter then crashed at exit
   ("Fatal Python error: PyThreadState_Get", status 134).
 Within ``held()`` the two signals are only recorded; at its end the handlers that were
-there are back, and the first signal that came is given to its handler then (Python's
-raises KeyboardInterrupt; the run loop's asks the run to stop after its tap), or, where
-the default was in place, raised again, so that the process ends as it would have. A
-signal that was ignored stays ignored. Standard library only: no Taichi at import.
+there are back, and each signal that came is given to its handler then (Python's raises
+KeyboardInterrupt; the run loop's asks the run to stop after its tap, and aborts it at a
+second), or, where the default was in place, raised again, so that the process ends as
+it would have. Standard library only: no Taichi at import.
 """
 from __future__ import annotations
 
@@ -29,19 +29,33 @@ HELD = (signal.SIGINT, signal.SIGTERM)
 def held() -> Iterator[None]:
     """Hold SIGINT and SIGTERM over the block (module docstring); nested blocks hand a
     signal on to the one around them. Outside the main thread, where Python runs no
-    signal handler, nothing is held."""
+    signal handler, nothing is held; nor is a signal that is ignored (SIG_IGN: a child
+    process started in the block inherits that) or whose handler was set from C, not
+    from Python (``signal.getsignal`` says None; it could not be put back). Every signal
+    that came goes to its handler in order, so that the run loop's first Ctrl-C asks the
+    run to stop and a second aborts it. The handlers are swapped with the signals
+    blocked, so that none lands between two swaps."""
     if threading.current_thread() is not threading.main_thread():
         yield
         return
     came: list[int] = []
-    before = {s: signal.signal(s, lambda signum, frame: came.append(signum)) for s in HELD}
+    mask = signal.pthread_sigmask(signal.SIG_BLOCK, HELD)
+    try:
+        before = {s: signal.signal(s, lambda signum, frame: came.append(signum)) for s in HELD
+                  if callable(signal.getsignal(s)) or signal.getsignal(s) == signal.SIG_DFL}
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, mask)
     try:
         yield
     finally:
-        for s, handler in before.items():
-            signal.signal(s, handler)
-        for s in came[:1]:
+        signal.pthread_sigmask(signal.SIG_BLOCK, HELD)
+        try:
+            for s, handler in before.items():
+                signal.signal(s, handler)
+        finally:
+            signal.pthread_sigmask(signal.SIG_SETMASK, mask)
+        for s in came:
             if callable(before[s]):
                 before[s](s, None)
-            elif before[s] == signal.SIG_DFL:
+            else:                       # SIG_DFL: as it would have ended the process
                 signal.raise_signal(s)
