@@ -12,6 +12,7 @@ model); the z of a sweep are those of its ``summary.csv``.
 """
 from __future__ import annotations
 
+import importlib
 import json
 import math
 from dataclasses import replace
@@ -32,7 +33,7 @@ DPI = 120
 def _figure(width: float, height: float, layout: str | None = None):
     from .signals import held
     with held():                # a Ctrl-C in matplotlib's C extensions crashed the interpreter at exit
-        from matplotlib.backends import backend_agg  # noqa: F401  (savefig's, with its C extension)
+        importlib.import_module("matplotlib.backends.backend_agg")     # savefig's, with its C extension
         from matplotlib.figure import Figure
     return Figure(figsize=(width, height), dpi=DPI, layout=layout)
 
