@@ -393,11 +393,11 @@ def _records_a_table(scene_file: Path) -> bool:
 
 def _status(directory: Path) -> str:
     """What a run folder's run.json says of it, in words."""
-    try:
-        status = json.loads((directory / "run.json").read_text(encoding="utf-8"))
-        return f"run.json says {status.get('status')} at k = {status.get('k', 0)}"
-    except (OSError, ValueError, AttributeError):
+    from .runner import status_or_none
+    status = status_or_none(directory)
+    if status is None:
         return "its run.json cannot be read"
+    return f"run.json says {status.get('status')} at k = {status.get('k', 0)}"
 
 
 def check_figure_path(path) -> None:
@@ -442,12 +442,9 @@ def _run_title(directory: Path, table: Path) -> str | None:
     k can trail it after a kill) and what run.json says, "stopped without ending" where it
     says running and its process has gone; None without a readable run.json."""
     from .recorders.metrics import read_metrics
-    from .runner import _killed
-    try:
-        status = json.loads((directory / "run.json").read_text(encoding="utf-8"))
-    except (OSError, ValueError):
-        return None
-    if not isinstance(status, dict):
+    from .runner import _killed, status_or_none
+    status = status_or_none(directory)
+    if status is None:
         return None
     said = status.get("status", "?")
     if said == "running" and _killed(status):

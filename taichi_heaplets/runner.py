@@ -182,6 +182,15 @@ def read_status(directory) -> dict[str, Any]:
     return status
 
 
+def status_or_none(directory) -> dict[str, Any] | None:
+    """``read_status``, or None where run.json is missing or cannot be read (for what
+    only says what it says)."""
+    try:
+        return read_status(directory)
+    except RunError:
+        return None
+
+
 @dataclass
 class Checkpoint:
     """The newest readable checkpoint or snapshot of a run folder, as read."""

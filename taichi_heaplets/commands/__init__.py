@@ -3,7 +3,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import json
 import os
 import shlex
 import signal
@@ -195,12 +194,10 @@ def run_and_report(directory, start, *, resuming: bool = False) -> int:
     try:
         result = start()
     except KeyboardInterrupt:
+        from ..runner import status_or_none
         said = "heaplets: aborted"
-        try:
-            status = json.loads((Path(directory) / "run.json").read_text(encoding="utf-8"))
-        except (OSError, ValueError):
-            status = None
-        ours = isinstance(status, dict) and (resuming or status.get("pid") == os.getpid())
+        status = status_or_none(directory)
+        ours = status is not None and (resuming or status.get("pid") == os.getpid())
         if ours and status.get("reason") == "aborted":
             said += (f" (run.json says interrupted at k = {status.get('k', 0)}); continue with: heaplets resume "
                      f"{shlex.quote(str(directory))}, from the newest state on disk")
